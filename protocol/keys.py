@@ -1,0 +1,73 @@
+"""The registry of Zenoh key expressions of a run, with their expected rates.
+
+One place names every key; nothing else in the project formats a key string by hand.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+ROOT = "vogs"
+_ID = re.compile(r"^-?[A-Za-z0-9_.]+$")  # agent and run ids: no '/', '*', '$', '#', '?'
+
+
+@dataclass(frozen=True)
+class KeySpec:
+    name: str  # the registry name
+    template: str  # with {run}, {agent}, {src}, {dst} placeholders
+    rate_hz: float | None  # expected publication rate per concrete key, None for event-driven
+    message: str  # the message kind carried
+    description: str
+
+
+REGISTRY: dict[str, KeySpec] = {
+    spec.name: spec
+    for spec in (
+        KeySpec("clock", "{root}/{run}/clock", 10.0, "Clock", "virtual-clock frame ticks from the launcher"),
+        KeySpec("beacon", "{root}/{run}/beacon/{agent}", 10.0, "PoseBeacon", "pose, ROI and byte allowance"),
+        KeySpec("tx", "{root}/{run}/tx/{src}/{dst}", 10.0, "GaussianPacket", "sender -> broker"),
+        KeySpec("rx", "{root}/{run}/rx/{dst}/{src}", 10.0, "GaussianPacket", "broker -> receiver, when due"),
+        KeySpec("flush", "{root}/{run}/flush/{dst}", 10.0, "Flush", "every packet of a frame is delivered or lost"),
+        KeySpec("stats", "{root}/{run}/stats/{agent}", 10.0, "Stats", "per-frame counters of an agent"),
+        KeySpec("alive", "{root}/{run}/alive/{agent}", None, "liveliness", "liveliness token of an agent"),
+    )
+}
+
+
+def check_id(kind: str, value: str) -> str:
+    if not isinstance(value, str) or not _ID.match(value):
+        raise ValueError(f"{kind} id {value!r} must be letters, digits, '_', '.' or a leading '-'")
+    return value
+
+
+def key(name: str, *, run: str, agent: str = "", src: str = "", dst: str = "") -> str:
+    """A concrete key expression, e.g. ``key("tx", run="r1", src="641", dst="650")``."""
+    spec = REGISTRY[name]
+    check_id("run", run)
+    fields = {"root": ROOT, "run": run}
+    for field, value in (("agent", agent), ("src", src), ("dst", dst)):
+        if "{" + field + "}" in spec.template:
+            fields[field] = check_id(field, value)
+    return spec.template.format(**fields)
+
+
+def wildcard(name: str, *, run: str, **fixed: str) -> str:
+    """A key expression matching all keys of one kind in a run; named fields may be fixed."""
+    spec = REGISTRY[name]
+    check_id("run", run)
+    fields = {"root": ROOT, "run": run, "agent": "*", "src": "*", "dst": "*"}
+    fields.update({k: check_id(k, v) for k, v in fixed.items()})
+    return spec.template.format(**fields)
+
+
+def parse(name: str, key_expr: str) -> dict[str, str]:
+    """Split a concrete key of kind ``name`` into its fields (run, agent / src, dst)."""
+    spec = REGISTRY[name]
+    pattern = re.escape(spec.template).replace(re.escape("{root}"), ROOT)
+    for field in ("run", "agent", "src", "dst"):
+        pattern = pattern.replace(re.escape("{" + field + "}"), f"(?P<{field}>[^/]+)")
+    match = re.fullmatch(pattern, str(key_expr))
+    if match is None:
+        raise ValueError(f"key {key_expr!r} is not a {name} key ({spec.template})")
+    return match.groupdict()

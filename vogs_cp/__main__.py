@@ -1,0 +1,3 @@
+from vogs_cp.cli import main
+
+raise SystemExit(main())

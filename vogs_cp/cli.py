@@ -1,0 +1,71 @@
+"""The `vogs-cp` command line: a thin dispatcher to the subcommands' own modules.
+
+Each subcommand module exposes ``add_arguments(parser)`` and ``main(args) -> int``; it is imported
+only when its subcommand runs, so `vogs-cp --help` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import sys
+
+from vogs_cp import __version__
+from vogs_cp.errors import VogsCpError
+
+COMMANDS: dict[str, tuple[str, str]] = {
+    "run": ("vogs_cp.agents.run_cli", "replay a scenario as live agents (broker + one process per CAV)"),
+    "agent": ("vogs_cp.agents.agent_cli", "one vehicle process (normally started by `run`)"),
+    "broker": ("vogs_cp.broker.cli", "the Zenoh router and V2X channel process"),
+    "generate": ("vogs_cp.scenarios.generate_cli", "write a synthetic town in the OPV2V on-disk format"),
+    "inspect": ("vogs_cp.scenarios.inspect_cli", "summarise an OPV2V / Semantic-OPV2V dataset folder"),
+    "train": ("vogs_cp.agents.train_cli", "train the vision encoder or the cross-agent fusion"),
+    "eval": ("vogs_cp.agents.eval_cli", "evaluate single, zero-shot, naive and learned fusion"),
+    "sweep": ("vogs_cp.agents.sweep_cli", "grid of virtual-clock runs over budgets, codecs, channels"),
+    "view": ("vogs_cp.agents.view_cli", "open a saved Rerun recording of a run"),
+}
+
+
+def _usage() -> str:
+    width = max(len(name) for name in COMMANDS)
+    lines = [f"usage: vogs-cp COMMAND [options]   (vogs-cp {__version__})", "", "commands:"]
+    lines += [f"  {name:<{width}}  {text}" for name, (_, text) in COMMANDS.items()]
+    lines += ["", "`vogs-cp COMMAND --help` shows the options of one command."]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help"):
+        print(_usage())
+        return 0
+    if argv[0] == "--version":
+        print(__version__)
+        return 0
+    name = argv[0]
+    if name not in COMMANDS:
+        print(f"vogs-cp: error: unknown command {name!r}\n\n{_usage()}", file=sys.stderr)
+        return 2
+    module_name, text = COMMANDS[name]
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name != module_name:
+            raise
+        print(f"vogs-cp {name}: this command is not available in this build", file=sys.stderr)
+        return 2
+    parser = argparse.ArgumentParser(prog=f"vogs-cp {name}", description=text)
+    module.add_arguments(parser)
+    args = parser.parse_args(argv[1:])
+    logging.basicConfig(
+        level=getattr(args, "log_level", "INFO"),
+        format="%(asctime)s %(name)s %(levelname)s %(message)s",
+    )
+    try:
+        return int(module.main(args) or 0)
+    except VogsCpError as exc:
+        print(f"vogs-cp {name}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130

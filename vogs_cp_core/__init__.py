@@ -1,0 +1,39 @@
+"""vogs_cp_core: pure math and models of VOGS-CP (torch in, torch out; no I/O, no Zenoh)."""
+
+from vogs_cp_core.gaussians import EMPTY_CHANNEL, EMPTY_LABEL, FLOATS_PER_GAUSSIAN, NUM_CLASSES, Gaussians
+from vogs_cp_core.geometry import covariances, cull_to_roi, transform_gaussians
+from vogs_cp_core.grid import VoxelGrid
+from vogs_cp_core.rotations import (
+    pose_to_matrix,
+    q2r,
+    quat_canonical,
+    quat_conjugate,
+    quat_multiply,
+    quat_normalize,
+    r2q,
+    random_quaternions,
+    relative_transform,
+    rigid_inverse,
+)
+
+__all__ = [
+    "EMPTY_CHANNEL",
+    "EMPTY_LABEL",
+    "FLOATS_PER_GAUSSIAN",
+    "NUM_CLASSES",
+    "Gaussians",
+    "VoxelGrid",
+    "covariances",
+    "cull_to_roi",
+    "pose_to_matrix",
+    "q2r",
+    "quat_canonical",
+    "quat_conjugate",
+    "quat_multiply",
+    "quat_normalize",
+    "r2q",
+    "random_quaternions",
+    "relative_transform",
+    "rigid_inverse",
+    "transform_gaussians",
+]
