@@ -1,0 +1,172 @@
+"""The one Zenoh configuration helper every vogs-cp process uses.
+
+Zenoh's own defaults listen on all interfaces and join UDP multicast scouting; nothing here may do
+that by accident. ``make_config`` therefore starts from a safe base: routers and peers listen on
+127.0.0.1 only, clients do not listen at all and connect to a router on 127.0.0.1, multicast and
+gossip scouting are off and shared memory is off unless asked for. A user's JSON5 file
+(``--zenoh-config``) is loaded first; ``--listen`` / ``--connect`` then override its endpoints.
+Where the file sets endpoints or scouting explicitly, the file wins over the loopback defaults:
+that is how a user spreads agents over several hosts through routers.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+from collections.abc import Sequence
+from pathlib import Path
+
+import zenoh
+
+from vogs_cp.errors import VogsCpError
+
+LOOPBACK = "127.0.0.1"
+DEFAULT_ROUTER_PORT = 7447
+MODES = ("router", "peer", "client")
+
+
+class ZenohConfigError(VogsCpError):
+    """A Zenoh configuration flag, endpoint or file that cannot be used."""
+
+
+def free_port(host: str = LOOPBACK) -> int:
+    """A TCP port on ``host`` that nothing listens on right now (the OS picks it)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
+        sock.bind((host, 0))
+        return int(sock.getsockname()[1])
+
+
+def loopback_endpoint(port: int) -> str:
+    """The Zenoh TCP locator of ``port`` on 127.0.0.1, e.g. ``tcp/127.0.0.1:7447``."""
+    if not 0 < int(port) < 65536:
+        raise ZenohConfigError(f"port {port!r} is outside 1..65535")
+    return f"tcp/{LOOPBACK}:{int(port)}"
+
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """Add the shared ``--listen``, ``--connect``, ``--zenoh-config`` and ``--zenoh-shm`` flags."""
+    group = parser.add_argument_group("zenoh")
+    group.add_argument(
+        "--listen",
+        action="append",
+        metavar="ENDPOINT",
+        help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; default: loopback only)",
+    )
+    group.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help=f"Zenoh endpoint of a router to connect to (repeatable; default for clients: "
+        f"tcp/{LOOPBACK}:{DEFAULT_ROUTER_PORT})",
+    )
+    group.add_argument(
+        "--zenoh-config",
+        type=Path,
+        metavar="FILE.json5",
+        help="a Zenoh JSON5 configuration file, loaded first; --listen/--connect override its endpoints",
+    )
+    group.add_argument(
+        "--zenoh-shm",
+        action="store_true",
+        help="enable Zenoh shared-memory transport (off by default)",
+    )
+
+
+def config_from_args(args: argparse.Namespace, *, mode: str) -> zenoh.Config:
+    """``make_config`` fed from the flags that ``add_zenoh_arguments`` added."""
+    return make_config(
+        mode=mode,
+        listen=getattr(args, "listen", None),
+        connect=getattr(args, "connect", None),
+        config_file=getattr(args, "zenoh_config", None),
+        shm=bool(getattr(args, "zenoh_shm", False)),
+    )
+
+
+def make_config(
+    *,
+    mode: str,
+    listen: Sequence[str] | None = None,
+    connect: Sequence[str] | None = None,
+    config_file: str | Path | None = None,
+    shm: bool = False,
+) -> zenoh.Config:
+    """A Zenoh config for one vogs-cp process.
+
+    mode: "router" (the broker), "client" (agents, launcher, tests) or "peer".
+    listen / connect: endpoints such as ``tcp/127.0.0.1:7447``; None keeps the file's or the
+    loopback default (router: listen on tcp/127.0.0.1:7447; client: connect there, listen nowhere;
+    peer: listen on an OS-chosen loopback port).
+    config_file: a Zenoh JSON5 file loaded before anything else.
+    shm: enable the shared-memory transport (which creates files under /dev/shm).
+    """
+    if mode not in MODES:
+        raise ZenohConfigError(f"zenoh mode {mode!r} is not one of {', '.join(MODES)}")
+    listen = _check_endpoints("--listen", listen)
+    connect = _check_endpoints("--connect", connect)
+    config = _load_file(config_file)
+    defaults = zenoh.Config()
+
+    _insert(config, "mode", mode)
+    if listen is not None:
+        _insert(config, "listen/endpoints", listen)
+    elif not _set_by_file(config, defaults, "listen/endpoints"):
+        _insert(config, "listen/endpoints", _default_listen(mode))
+    if connect is not None:
+        _insert(config, "connect/endpoints", connect)
+    elif not _set_by_file(config, defaults, "connect/endpoints") and mode == "client":
+        _insert(config, "connect/endpoints", [loopback_endpoint(DEFAULT_ROUTER_PORT)])
+    for key in ("scouting/multicast/enabled", "scouting/gossip/enabled"):
+        if not _set_by_file(config, defaults, key):
+            _insert(config, key, False)
+    _insert(config, "transport/shared_memory/enabled", bool(shm))
+    return config
+
+
+def _default_listen(mode: str) -> list[str]:
+    if mode == "router":
+        return [loopback_endpoint(DEFAULT_ROUTER_PORT)]
+    if mode == "peer":
+        return [f"tcp/{LOOPBACK}:0"]
+    return []  # a client never listens: nothing to bind, not even 0.0.0.0
+
+
+def _check_endpoints(flag: str, endpoints: Sequence[str] | None) -> list[str] | None:
+    if endpoints is None:
+        return None
+    if isinstance(endpoints, str):
+        endpoints = [endpoints]
+    checked = []
+    for endpoint in endpoints:
+        proto, sep, address = str(endpoint).partition("/")
+        if not sep or not proto or not address:
+            raise ZenohConfigError(
+                f"{flag} endpoint {endpoint!r} is not PROTOCOL/ADDRESS, e.g. tcp/127.0.0.1:7447"
+            )
+        checked.append(str(endpoint))
+    return checked
+
+
+def _load_file(config_file: str | Path | None) -> zenoh.Config:
+    if config_file is None:
+        return zenoh.Config()
+    path = Path(config_file)
+    if not path.is_file():
+        raise ZenohConfigError(f"zenoh config file {str(path)!r} does not exist")
+    try:
+        return zenoh.Config.from_file(str(path))
+    except Exception as exc:  # zenoh raises its own ZError with the parser's message
+        raise ZenohConfigError(f"zenoh config file {str(path)!r} is not valid: {exc}") from exc
+
+
+def _set_by_file(config: zenoh.Config, defaults: zenoh.Config, key: str) -> bool:
+    """Whether the loaded file changed ``key`` away from Zenoh's built-in default."""
+    return json.loads(config.get_json(key)) != json.loads(defaults.get_json(key))
+
+
+def _insert(config: zenoh.Config, key: str, value: object) -> None:
+    try:
+        config.insert_json5(key, json.dumps(value))
+    except Exception as exc:  # zenoh validates endpoints and values itself
+        raise ZenohConfigError(f"zenoh config {key} = {value!r} is rejected: {exc}") from exc
