@@ -84,6 +84,26 @@ class OccupancyMetric:
         self._bev += other._bev
         return self
 
+    def state_dict(self) -> dict[str, Any]:
+        """The accumulated counts as plain lists (JSON-able), so another process can merge them."""
+        return {
+            "num_classes": self.num_classes,
+            "ignore_label": self.ignore_label,
+            "confusion": self._confusion.tolist(),
+            "bev_confusion": self._bev.tolist(),
+        }
+
+    @classmethod
+    def from_state(cls, state: dict[str, Any]) -> OccupancyMetric:
+        metric = cls(num_classes=state["num_classes"], ignore_label=state["ignore_label"],
+                     empty_label=state["num_classes"])
+        confusion = torch.tensor(state["confusion"], dtype=torch.int64)
+        bev = torch.tensor(state["bev_confusion"], dtype=torch.int64)
+        if confusion.shape != metric._confusion.shape or bev.shape != metric._bev.shape:
+            raise ValueError("OccupancyMetric.from_state: the confusion matrices have the wrong shape")
+        metric._confusion, metric._bev = confusion, bev
+        return metric
+
     def update(self, pred_labels: Tensor, gt_labels: Tensor) -> None:
         """Add one frame (or a batch): pred_labels, gt_labels [..., X, Y, Z] integer labels."""
         pred, gt = self._check(pred_labels, gt_labels)

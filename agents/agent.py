@@ -1,0 +1,332 @@
+"""One vehicle process: replay its CAV, beacon, encode, package and send; as an ego also receive,
+fuse, splat, score and log (docs/RUNTIME.md gives the frame protocol)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import signal
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vogs_cp import protocol
+from vogs_cp.agents.bus import Bus
+from vogs_cp.agents.config import RunConfig
+from vogs_cp.agents.ego import ArrivedPacket, EgoFrameCloser
+from vogs_cp.agents.encoders import make_encoder
+from vogs_cp.agents.fusion import make_fusion
+from vogs_cp.errors import VogsCpError
+from vogs_cp.protocol import keys
+from vogs_cp_core import VoxelGrid, cull_to_roi, relative_transform, transform_gaussians
+
+log = logging.getLogger(__name__)
+
+FRAME_PERIOD_NS = 100_000_000  # OPV2V is recorded at 10 Hz
+BEACON_WAIT_S = 30.0
+FLUSH_WAIT_S = 120.0
+TICK_WAIT_S = 600.0
+
+
+class AgentError(VogsCpError):
+    """The agent cannot go on (its scenario, its peers or its link failed)."""
+
+
+@dataclass(frozen=True)
+class AgentPlan:
+    """What the launcher decided for one agent of a run."""
+
+    cav: str
+    run_id: str
+    data_root: str
+    scenario: str
+    split: str
+    n_frames: int
+    egos: tuple[str, ...]
+    peers: tuple[str, ...]  # every CAV of the run, self included
+    keys_dir: str | None  # signing keys: <dir>/<cav>.key and <dir>/registry.json
+    t0_wall_ns: int | None = None  # real-time clock: wall time of frame 0
+
+
+def noisy_pose(pose: torch.Tensor, *, sigma_m: float, sigma_deg: float, seed: int, cav: str, frame: int) -> torch.Tensor:
+    """The pose an agent believes it has: true pose plus Gaussian noise on x, y and yaw (as HEAL)."""
+    if sigma_m == 0 and sigma_deg == 0:
+        return pose.clone()
+    rng = np.random.default_rng([seed, zlib.crc32(cav.encode()), frame])
+    dx, dy = rng.normal(0.0, sigma_m, size=2)
+    dyaw = math.radians(rng.normal(0.0, sigma_deg))
+    c, s = math.cos(dyaw), math.sin(dyaw)
+    delta = torch.eye(4, dtype=torch.float64)
+    delta[:2, :2] = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+    delta[0, 3], delta[1, 3] = dx, dy
+    out = pose.double().clone()
+    out[:3, :3] = delta[:3, :3] @ out[:3, :3]
+    out[:2, 3] += delta[:2, 3]
+    return out
+
+
+class VehicleAgent:
+    def __init__(self, config: RunConfig, plan: AgentPlan, bus: Bus) -> None:
+        from vogs_cp.scenarios import open_dataset
+
+        self.config, self.plan, self.bus = config, plan, bus
+        self.cav = plan.cav
+        self.is_ego = plan.cav in plan.egos
+        self.grid = VoxelGrid()
+        self.scenario = open_dataset(plan.data_root).scenario(plan.scenario, split=plan.split)
+        self.timestamps = self.scenario.timestamps[: plan.n_frames]
+        self.encoder = make_encoder(config.encoder, self.scenario, grid=self.grid, max_gaussians=config.max_gaussians)
+        self.signer, self.verifier = self._load_keys()
+        self.beacons: dict[tuple[str, int], protocol.PoseBeacon] = {}
+        self.alive: set[str] = set()
+        self.ticks: set[int] = set()
+        self.arrived: dict[int, list[ArrivedPacket]] = {}
+        self.flushes: dict[int, protocol.Flush] = {}
+        self.seq = 0
+        self.stop = False
+        self.out = Path(config.out)
+        self.rows_path = self.out / "frames.jsonl"
+        self.closer = (
+            EgoFrameCloser(
+                ego=self.cav,
+                grid=self.grid,
+                fuse=make_fusion(config.fusion),
+                deadline_ms=config.deadline_ms,
+                latency_compensation=config.latency_compensation,
+                verifier=self.verifier,
+                comm_range_m=config.comm_range_m,
+            )
+            if self.is_ego
+            else None
+        )
+        self.viz = None
+
+    # -- set-up -------------------------------------------------------------------------------
+    def _load_keys(self):
+        if not self.config.sign or self.plan.keys_dir is None:
+            return None, None
+        keys_dir = Path(self.plan.keys_dir)
+        registry = protocol.KeyRegistry.load(keys_dir / "registry.json")
+        signer = protocol.Signer.load(self.cav, keys_dir / f"{self.cav}.key")
+        verifier = protocol.Verifier(registry) if self.is_ego else None
+        return signer, verifier
+
+    def start(self) -> None:
+        self.bus.subscribe("beacon")
+        if self.config.clock == "virtual":
+            self.bus.subscribe("clock")
+        if self.is_ego:
+            self.bus.subscribe("rx", dst=self.cav)
+            self.bus.subscribe("flush", dst=self.cav)
+        self.bus.watch_alive()
+        self.bus.declare_alive(self.cav)
+
+    # -- events -------------------------------------------------------------------------------
+    def _pump(self, timeout_s: float) -> None:
+        """Handle one event (or none within the timeout)."""
+        event = self.bus.next_event(timeout_s)
+        if event is None:
+            return
+        if event.kind == "alive":
+            agent = keys.parse("alive", event.key)["agent"]
+            (self.alive.add if event.joined else self.alive.discard)(agent)
+            return
+        try:
+            if event.kind == "rx":
+                sender = keys.parse("rx", event.key)["src"]
+                header = protocol.peek_header(event.payload)
+                latency = None
+                if self.config.clock == "realtime" and self.plan.t0_wall_ns is not None:
+                    latency = (event.t_arrival_wall_ns - self._wall_of(header.frame)) / 1e6 * self.config.speed
+                self.arrived.setdefault(header.frame, []).append(
+                    ArrivedPacket(sender, header.seq, event.payload, latency)
+                )
+                return
+            message = protocol.decode(event.payload)
+        except protocol.ProtocolError as exc:
+            log.warning("dropping a malformed %s message on %s: %s", event.kind, event.key, exc)
+            if event.kind == "rx" and self.closer is not None:
+                self.closer.reject_reasons[exc.reason] += 1
+            return
+        if isinstance(message, protocol.PoseBeacon):
+            self.beacons[(message.sender, message.frame)] = message
+        elif isinstance(message, protocol.Clock):
+            self.ticks.add(message.frame)
+        elif isinstance(message, protocol.Flush):
+            self.flushes[message.frame] = message
+
+    def _wait(self, ready, *, timeout_s: float, what: str, fatal: bool = True) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not ready():
+            if self.stop:
+                raise AgentError("stopped")
+            left = deadline - time.monotonic()
+            if left <= 0:
+                if fatal:
+                    raise AgentError(f"agent {self.cav}: no {what} within {timeout_s:.0f} s")
+                return False
+            self._pump(min(left, 0.5))
+        return True
+
+    def _wall_of(self, frame: int) -> int:
+        return int(self.plan.t0_wall_ns + frame * FRAME_PERIOD_NS / self.config.speed)
+
+    # -- one frame ----------------------------------------------------------------------------
+    def run(self) -> int:
+        self.start()
+        if self.is_ego:
+            self.out.mkdir(parents=True, exist_ok=True)
+        for index, timestamp in enumerate(self.timestamps):
+            if self.config.clock == "virtual":
+                self._wait(lambda i=index: i in self.ticks, timeout_s=TICK_WAIT_S, what=f"clock tick {index}")
+            else:
+                while (delay := (self._wall_of(index) - time.time_ns()) / 1e9) > 0:
+                    self._pump(min(delay, 0.05))
+            self.frame(index, timestamp)
+        if self.closer is not None:
+            self._write_summary()
+        return 0
+
+    def frame(self, index: int, timestamp: str) -> None:
+        from vogs_cp.scenarios import load_frame
+
+        frame = load_frame(self.scenario, self.cav, timestamp, images=self.config.encoder == "learned")
+        t_capture_ns = index * FRAME_PERIOD_NS
+        sigma_m, sigma_deg = self.config.pose_noise
+        pose = noisy_pose(frame.lidar_to_world, sigma_m=sigma_m, sigma_deg=sigma_deg,
+                          seed=self.config.seed, cav=self.cav, frame=index)
+        others = [p for p in self.plan.peers if p != self.cav]
+        allowance = {}
+        if self.is_ego and self.config.budget is not None and others:
+            allowance = {p: self.config.budget // len(others) for p in others}
+        beacon = protocol.PoseBeacon(self.cav, index, t_capture_ns, pose.numpy(), self.grid.range_min,
+                                     self.grid.range_max, allowance)
+        self.bus.put("beacon", protocol.encode(beacon), agent=self.cav)
+
+        tic = time.perf_counter()
+        encoded = self.encoder.encode(frame)
+        encode_ms = (time.perf_counter() - tic) * 1e3
+
+        receivers = [e for e in self.plan.egos if e != self.cav]
+        self._wait(lambda: all((r, index) in self.beacons or r not in self.alive for r in receivers),
+                   timeout_s=BEACON_WAIT_S, what=f"beacons of frame {index}", fatal=False)
+        counters: dict[str, float] = {"encode_wall_ms": encode_ms, "n_gaussians": len(encoded.gaussians)}
+        for receiver in sorted(receivers):
+            beacon_r = self.beacons.get((receiver, index))
+            if beacon_r is None:
+                continue
+            n_bytes = self._send(index, t_capture_ns, pose, encoded.gaussians, beacon_r)
+            if n_bytes is not None:
+                counters[f"bytes_to/{receiver}"] = n_bytes
+        self.bus.put("stats", protocol.encode(protocol.Stats(self.cav, index, "sender", counters)), agent=self.cav)
+
+        if self.closer is not None:
+            self._close_ego_frame(index, timestamp, t_capture_ns, pose, encoded, encode_ms)
+        self._forget(index)
+
+    def _send(self, index, t_capture_ns, pose, gaussians, beacon_r) -> int | None:
+        receiver_pose = torch.as_tensor(np.asarray(beacon_r.pose), dtype=torch.float64)
+        if float(torch.linalg.norm(receiver_pose[:2, 3] - pose[:2, 3])) > self.config.comm_range_m:
+            return None
+        moved = transform_gaussians(gaussians, relative_transform(pose, receiver_pose))
+        culled, _ = cull_to_roi(moved, beacon_r.roi_min, beacon_r.roi_max)
+        allowance = beacon_r.allowance_bytes.get(self.cav)
+        packet_fields = dict(sender=self.cav, receiver=beacon_r.sender, frame=index, seq=self.seq,
+                             t_capture_ns=t_capture_ns, sender_pose=pose.numpy(),
+                             roi_min=tuple(beacon_r.roi_min), roi_max=tuple(beacon_r.roi_max))
+        if allowance is not None:
+            culled, _ = protocol.select_for_budget(
+                culled, int(allowance), self.config.codec, self.config.selection,
+                packet=packet_fields, signed=self.signer is not None, seed=self.config.seed + index,
+            )
+        data = protocol.encode(protocol.GaussianPacket(gaussians=culled, **packet_fields),
+                               codec=self.config.codec, signer=self.signer)
+        self.seq += 1
+        self.bus.put("tx", data, src=self.cav, dst=beacon_r.sender)
+        return len(data)
+
+    def _close_ego_frame(self, index, timestamp, t_capture_ns, pose, encoded, encode_ms) -> None:
+        from vogs_cp.scenarios import collaborative_gt, ego_gt
+
+        if self.config.clock == "virtual":
+            self._wait(lambda: index in self.flushes, timeout_s=FLUSH_WAIT_S, what=f"flush of frame {index}")
+        else:
+            deadline_ns = self._wall_of(index) + int(self.config.deadline_ms * 1e6 / self.config.speed)
+            while index not in self.flushes and (left := (deadline_ns - time.time_ns()) / 1e9) > 0:
+                self._pump(min(left, 0.02))
+        flush = self.flushes.get(index)
+        peer_poses = {
+            sender: torch.as_tensor(np.asarray(b.pose), dtype=torch.float64)
+            for (sender, f), b in self.beacons.items()
+            if f == index and sender != self.cav
+        }
+        row = self.closer.close(
+            frame=index,
+            t_capture_ns=t_capture_ns,
+            ego_pose=pose,
+            own=encoded.gaussians,
+            empty_weight=encoded.empty_weight,
+            arrived=self.arrived.get(index, []),
+            outcomes=list(flush.outcomes) if flush is not None else None,
+            peer_poses=peer_poses,
+            gt_collab=collaborative_gt(self.scenario, self.cav, timestamp, self.grid, range_m=self.config.comm_range_m),
+            gt_ego=ego_gt(self.scenario, self.cav, timestamp, self.grid),
+        )
+        row["timestamp"] = timestamp
+        row["encode_wall_ms"] = round(encode_ms, 3)
+        self._append_row(row)
+        counters = {"rx_bytes": row["rx_bytes"], "n_gaussians_fused": row["n_gaussians_fused"]}
+        self.bus.put("stats", protocol.encode(protocol.Stats(self.cav, index, "ego", counters)), agent=self.cav)
+
+    def _append_row(self, row: dict) -> None:
+        line = (json.dumps(row, sort_keys=True) + "\n").encode()
+        fd = os.open(self.rows_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, line)  # one write per row: rows of several egos never interleave
+        finally:
+            os.close(fd)
+
+    def _forget(self, index: int) -> None:
+        for key in [k for k in self.beacons if k[1] < index]:
+            del self.beacons[key]
+        for store in (self.arrived, self.flushes):
+            for frame in [f for f in store if f < index]:
+                del store[frame]
+
+    def _write_summary(self) -> None:
+        summary = self.closer.summary()
+        summary["ego"] = self.cav
+        summary["metric_state"] = {
+            "collab": self.closer.collab.state_dict(),
+            "single": self.closer.single.state_dict(),
+        }
+        path = self.out / "egos" / f"{self.cav}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(summary, indent=2, sort_keys=True))
+
+
+def run_agent(config: RunConfig, plan: AgentPlan, zenoh_config) -> int:
+    bus = Bus(zenoh_config, run=plan.run_id)
+    agent = None
+
+    def on_signal(signum, _frame):
+        if agent is not None:
+            agent.stop = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    try:
+        agent = VehicleAgent(config, plan, bus)
+        return agent.run()
+    except AgentError as exc:
+        if agent is not None and agent.stop:
+            return 0
+        raise exc
+    finally:
+        bus.close()

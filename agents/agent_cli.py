@@ -1,0 +1,49 @@
+"""`vogs-cp agent`: one vehicle process, started by `vogs-cp run` or by hand with `--connect`."""
+
+from __future__ import annotations
+
+import argparse
+
+from vogs_cp.agents.config import add_run_arguments, config_from_args
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--cav", required=True, help="this agent's CAV id (its folder name)")
+    parser.add_argument("--run-id", required=True, help="the run's id (isolates concurrent runs)")
+    parser.add_argument("--egos", help="comma list of the run's egos (default: from --ego / the scenario)")
+    parser.add_argument("--peers", help="comma list of every CAV of the run (default: the scenario's)")
+    parser.add_argument("--keys", help="folder with <cav>.key and registry.json (signatures)")
+    parser.add_argument("--t0-wall-ns", type=int, help="real-time clock: wall time of frame 0 (ns since epoch)")
+    parser.add_argument("--log-level", default="INFO")
+    add_run_arguments(parser)
+    parser.add_argument("--zenoh-shm", action="store_true", help=argparse.SUPPRESS)
+
+
+def main(args: argparse.Namespace) -> int:
+    from vogs_cp.agents.agent import AgentPlan, run_agent
+    from vogs_cp.agents.plan import resolve_run
+    from vogs_cp.broker.zenoh_config import make_config
+
+    config = config_from_args(args)
+    resolved = resolve_run(config)
+    peers = tuple(args.peers.split(",")) if args.peers else resolved.cavs
+    egos = tuple(args.egos.split(",")) if args.egos else resolved.egos
+    if args.cav not in peers:
+        from vogs_cp.agents.config import ConfigError
+
+        raise ConfigError(f"--cav: {args.cav} is not a CAV of the run ({', '.join(peers)})")
+    plan = AgentPlan(
+        cav=args.cav,
+        run_id=args.run_id,
+        data_root=resolved.data_root,
+        scenario=resolved.scenario,
+        split=resolved.split,
+        n_frames=resolved.n_frames,
+        egos=egos,
+        peers=peers,
+        keys_dir=args.keys,
+        t0_wall_ns=args.t0_wall_ns,
+    )
+    zenoh_config = make_config(mode="client", listen=config.listen or None, connect=config.connect or None,
+                               config_file=config.zenoh_config)
+    return run_agent(config, plan, zenoh_config)

@@ -1,0 +1,85 @@
+"""A Zenoh session for one vogs-cp process: cached publishers, subscriptions delivered to one
+thread-safe inbox, liveliness. Zenoh's callbacks run on Zenoh's threads behind a bounded queue and
+exert no back-pressure, so they only append to the inbox; all work happens on the process's thread.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from vogs_cp.protocol import keys
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Event:
+    kind: str  # registry name of the key ("beacon", "rx", ...), or "alive"
+    key: str
+    payload: bytes
+    t_arrival_wall_ns: int
+    joined: bool = True  # for "alive": token appeared (True) or vanished (False)
+
+
+class Bus:
+    def __init__(self, config: zenoh.Config, *, run: str) -> None:
+        self.run = run
+        self.session = zenoh.open(config)
+        self.inbox: queue.Queue[Event] = queue.Queue()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._subscribers: list = []
+        self._tokens: list = []
+        self._lock = threading.Lock()
+        self._closed = False
+
+    def subscribe(self, name: str, **fixed: str) -> None:
+        expr = keys.wildcard(name, run=self.run, **fixed)
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            self.inbox.put(Event(name, str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+        self._subscribers.append(self.session.declare_subscriber(expr, on_sample))
+
+    def watch_alive(self) -> None:
+        expr = keys.wildcard("alive", run=self.run)
+
+        def on_token(sample: zenoh.Sample) -> None:
+            joined = sample.kind == zenoh.SampleKind.PUT
+            self.inbox.put(Event("alive", str(sample.key_expr), b"", time.time_ns(), joined))
+
+        self._subscribers.append(self.session.liveliness().declare_subscriber(expr, on_token, history=True))
+
+    def declare_alive(self, agent: str) -> None:
+        self._tokens.append(self.session.liveliness().declare_token(keys.key("alive", run=self.run, agent=agent)))
+
+    def put(self, name: str, data: bytes, **fields: str) -> None:
+        key = keys.key(name, run=self.run, **fields)
+        with self._lock:
+            pub = self._publishers.get(key)
+            if pub is None:
+                pub = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+                self._publishers[key] = pub
+        pub.put(bytes(data))
+
+    def next_event(self, timeout_s: float | None) -> Event | None:
+        try:
+            return self.inbox.get(timeout=timeout_s)
+        except queue.Empty:
+            return None
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for item in (*self._tokens, *self._subscribers, *self._publishers.values()):
+            try:
+                item.undeclare()
+            except Exception:  # noqa: BLE001 - best effort while the session goes down
+                log.debug("undeclare failed", exc_info=True)
+        self.session.close()

@@ -1,0 +1,89 @@
+"""Pluggable image-to-Gaussian encoders of a vehicle agent.
+
+`oracle` fits Gaussians to the CAV's own semantic LiDAR points: an upper bound on what a camera
+encoder can send, and not vision-only. `learned` runs the shipped VOGS-CP vision encoder on the
+CAV's four camera images.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from vogs_cp.errors import VogsCpError
+from vogs_cp_core import Gaussians, VoxelGrid
+from vogs_cp_core.oracle import fit_gaussians_to_points
+
+# Oracle Gaussians carry opacity 1 and 0.9 on their class; with this empty weight a voxel is
+# occupied where the summed density of its Gaussians exceeds about 0.35 (the empty Gaussian's own
+# density is about 0.9 inside the grid).
+ORACLE_EMPTY_WEIGHT = 0.4
+
+
+class EncoderError(VogsCpError):
+    """The encoder asked for cannot run (for example no trained checkpoint)."""
+
+
+@dataclass(frozen=True)
+class EncodedFrame:
+    gaussians: Gaussians  # in the CAV's LiDAR frame
+    empty_weight: float  # the weight of the empty Gaussian the ego splats with
+    vision_only: bool
+
+
+class OracleEncoder:
+    name = "oracle"
+
+    def __init__(self, scenario, *, grid: VoxelGrid, max_gaussians: int) -> None:
+        self.scenario = scenario
+        self.grid = grid
+        self.max_gaussians = max_gaussians
+
+    def encode(self, frame) -> EncodedFrame:
+        from vogs_cp.scenarios import load_semantic_points
+
+        xyz, labels = load_semantic_points(self.scenario, frame.cav_id, frame.timestamp)
+        g = fit_gaussians_to_points(
+            torch.from_numpy(xyz),
+            torch.from_numpy(labels.astype("int64")),
+            range_min=self.grid.range_min,
+            range_max=self.grid.range_max,
+            cell_size=min(self.grid.voxel_size),
+            max_gaussians=self.max_gaussians,
+        )
+        return EncodedFrame(g, ORACLE_EMPTY_WEIGHT, vision_only=False)
+
+
+class LearnedEncoder:
+    name = "learned"
+
+    def __init__(self, *, checkpoint: str | None = None, device: str = "cpu") -> None:
+        from vogs_cp.agents.training import load_encoder
+
+        try:
+            self.model = load_encoder(checkpoint)
+        except FileNotFoundError as exc:
+            raise EncoderError(f"--encoder learned needs a trained checkpoint: {exc}") from None
+        self.model.eval().to(device)
+        self.device = device
+        weight = getattr(self.model, "empty_weight", None)
+        self.empty_weight = float(weight.detach()) if isinstance(weight, torch.Tensor) else float(weight or 10.0)
+
+    @torch.no_grad()
+    def encode(self, frame) -> EncodedFrame:
+        import numpy as np
+
+        images = np.stack([cam.image for cam in frame.cameras])  # [4, H, W, 3] uint8
+        images = torch.from_numpy(images).permute(0, 3, 1, 2).float().div(255.0)[None]  # [1, 4, 3, H, W]
+        l2i = torch.stack([torch.as_tensor(cam.lidar_to_image, dtype=torch.float32) for cam in frame.cameras])
+        g = self.model(images.to(self.device), l2i[None].to(self.device))[0]
+        return EncodedFrame(g.detach().to("cpu"), self.empty_weight, vision_only=True)
+
+
+def make_encoder(name: str, scenario, *, grid: VoxelGrid, max_gaussians: int):
+    if name == "oracle":
+        return OracleEncoder(scenario, grid=grid, max_gaussians=max_gaussians)
+    if name == "learned":
+        return LearnedEncoder()
+    raise EncoderError(f"--encoder: unknown encoder {name!r} (oracle, learned)")

@@ -1,0 +1,62 @@
+"""Resolve a RunConfig against the dataset: which scenario, which CAVs, which egos, how many frames."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+from vogs_cp.agents.config import ConfigError, RunConfig
+
+MAX_AGENTS = 7
+
+
+@dataclass(frozen=True)
+class ResolvedRun:
+    data_root: str
+    scenario: str
+    split: str
+    cavs: tuple[str, ...]
+    egos: tuple[str, ...]
+    n_frames: int
+    default_data: bool
+
+
+def resolve_run(config: RunConfig) -> ResolvedRun:
+    from vogs_cp.scenarios import default_scenario, open_dataset
+
+    default_data = config.data is None
+    root = Path(default_scenario()) if default_data else Path(config.data)
+    if not root.exists():
+        raise ConfigError(f"--data: {root} does not exist")
+    dataset = open_dataset(root)
+    candidates = [s for s in dataset.scenarios if config.split is None or s.split == config.split]
+    if config.scenario is not None:
+        candidates = [s for s in candidates if s.name == config.scenario]
+    if not candidates:
+        names = ", ".join(sorted({f"{s.split}/{s.name}" for s in dataset.scenarios})) or "none"
+        raise ConfigError(f"--scenario/--split: no scenario {config.scenario or ''!r} in {root} (has: {names})")
+    scenario = candidates[0]
+    cavs = tuple(scenario.cav_ids)
+    if config.cavs is not None:
+        cavs = tuple(sorted(cavs, key=_id_order)[: config.cavs])
+    if len(cavs) > MAX_AGENTS:
+        cavs = tuple(sorted(cavs, key=_id_order)[:MAX_AGENTS])
+    if config.ego is None:
+        egos = (scenario.ego_id if scenario.ego_id in cavs else sorted(cavs, key=_id_order)[0],)
+    elif config.ego == "all":
+        egos = cavs
+    else:
+        egos = tuple(e.strip() for e in config.ego.split(",") if e.strip())
+        unknown = [e for e in egos if e not in cavs]
+        if unknown:
+            raise ConfigError(f"--ego: {', '.join(unknown)} not among the CAVs of {scenario.name} ({', '.join(cavs)})")
+    n_frames = len(scenario.timestamps) if config.frames is None else min(config.frames, len(scenario.timestamps))
+    return ResolvedRun(str(root), scenario.name, scenario.split, cavs, egos, n_frames, default_data)
+
+
+def _id_order(cav: str) -> tuple[int, int | str]:
+    try:
+        value = int(cav)
+    except ValueError:
+        return (2, cav)
+    return (0, value) if value >= 0 else (1, -value)

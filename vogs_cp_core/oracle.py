@@ -1,0 +1,76 @@
+"""The oracle encoder's math: semantic Gaussians fitted to labelled 3D points.
+
+An upper bound for the vision encoder (it reads the CAV's own semantic LiDAR, so it is not
+vision-only): points are grouped by (voxel, label); each group becomes one Gaussian whose mean and
+covariance are the group's, with scales floored so that a Gaussian covers its voxel.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
+from vogs_cp_core.rotations import r2q
+
+
+def fit_gaussians_to_points(
+    points: Tensor,  # [N, 3]
+    labels: Tensor,  # [N] project labels 1..12 (0 and 13 are skipped)
+    *,
+    range_min: tuple[float, float, float],
+    range_max: tuple[float, float, float],
+    cell_size: float = 0.4,
+    min_scale: float = 0.2,
+    max_scale: float = 1.8,
+    max_gaussians: int = 25_600,
+    confidence: float = 0.9,
+) -> Gaussians:
+    """One Gaussian per occupied (cell, label) pair of the points inside [range_min, range_max).
+
+    Semantics put ``confidence`` on the label's channel and spread the rest over the other 11
+    classes (the empty channel stays 0). When more than ``max_gaussians`` groups exist, the ones
+    with the most points are kept.
+    """
+    points = points.to(torch.float64)
+    labels = labels.to(torch.long)
+    lo = torch.tensor(range_min, dtype=torch.float64)
+    hi = torch.tensor(range_max, dtype=torch.float64)
+    keep = ((points >= lo) & (points < hi)).all(dim=1) & (labels >= 1) & (labels <= NUM_CLASSES - 1)
+    points, labels = points[keep], labels[keep]
+    if points.shape[0] == 0:
+        return Gaussians.empty()
+    cells = torch.floor((points - lo) / cell_size).long()  # [N, 3]
+    dims = torch.ceil((hi - lo) / cell_size).long() + 1
+    key = ((cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]) * NUM_CLASSES + labels
+    groups, inverse, counts = torch.unique(key, return_inverse=True, return_counts=True)  # [G], [N], [G]
+    g = groups.shape[0]
+    sums = torch.zeros(g, 3, dtype=torch.float64).index_add_(0, inverse, points)
+    outer = torch.zeros(g, 3, 3, dtype=torch.float64).index_add_(
+        0, inverse, points.unsqueeze(2) * points.unsqueeze(1)
+    )
+    n = counts.to(torch.float64)
+    means = sums / n[:, None]  # [G, 3]
+    cov = outer / n[:, None, None] - means.unsqueeze(2) * means.unsqueeze(1)  # [G, 3, 3]
+    eigval, eigvec = torch.linalg.eigh(cov)  # ascending, [G, 3], [G, 3, 3]
+    # A right-handed frame, so the columns are a rotation matrix.
+    flip = torch.linalg.det(eigvec) < 0
+    eigvec[flip, :, 0] = -eigvec[flip, :, 0]
+    scales = eigval.clamp_min(0).sqrt().clamp(min_scale, max_scale)
+    rotations = r2q(eigvec)
+    group_label = groups % NUM_CLASSES  # [G]
+    if g > max_gaussians:
+        order = torch.argsort(counts, descending=True, stable=True)[:max_gaussians]
+        order = torch.sort(order).values
+        means, scales, rotations, group_label = means[order], scales[order], rotations[order], group_label[order]
+        g = max_gaussians
+    semantics = torch.full((g, NUM_CLASSES), (1.0 - confidence) / (NUM_CLASSES - 2), dtype=torch.float32)
+    semantics[:, NUM_CLASSES - 1] = 0.0
+    semantics[torch.arange(g), group_label - 1] = confidence
+    return Gaussians(
+        means.float(),
+        scales.float(),
+        rotations.float(),
+        torch.ones(g, dtype=torch.float32),
+        semantics,
+    )
