@@ -1,0 +1,378 @@
+"""Gaussian-to-voxel splatting: semantic Gaussians -> per-voxel logits [X, Y, Z, 13].
+
+Support of one Gaussian i (GaussianFormer's local aggregation). Its mean voxel is
+floor((m_i - range_min) / voxel); it touches the voxels of the cube whose index differs from the mean
+voxel by at most r_ik = ceil(radius_sigmas * max(s_i) / voxel_k) along each axis k, clipped to the
+grid. With ``support="ellipsoid"`` (the default) a voxel of the cube contributes only if its centre x
+lies inside the radius_sigmas ellipsoid, q_i(x) = d^T Sigma_i^-1 d <= radius_sigmas^2 with
+d = x - m_i (the Gaussian is truncated at radius_sigmas standard deviations, as 3DGS does; at 3 sigma
+the dropped tail is below exp(-4.5) = 1.1 % of the peak). With ``support="cube"`` every voxel of the
+cube contributes, which is GaussianFormer's untruncated local aggregation. The cube always contains
+the ellipsoid, so the two differ only by that tail. g_i(x) = exp(-q_i(x) / 2), 0 outside the support.
+
+``mode="additive"`` (the paper's eq. additive):
+    logit_c(x) = sum_i a_i g_i(x) c_i,c                      for every channel c of 0..12.
+With an ``EmptyGaussian`` e, the normal Gaussians contribute 0 on the empty channel 12 (their
+c_i,12 is ignored) and
+    logit_12(x) = weight * a_e * exp(-1/2 (x - m_e)^T diag(s_e)^-2 (x - m_e)),
+evaluated at every voxel (the empty Gaussian is never truncated).
+
+``mode="probabilistic"`` (GaussianFormer-2's probabilistic superposition):
+    occupancy o(x) = 1 - prod_i (1 - min(a_i g_i(x), 1 - 1e-6))
+    mixture weight p_i(x) = a_i rho_i(x) / sum_j a_j rho_j(x), rho_i(x) = g_i(x) / (s_i,0 s_i,1 s_i,2)
+        (the normalised Gaussian density up to the common factor (2 pi)^-3/2)
+    out_c(x) = o(x) * sum_i p_i(x) c_i,c   for c in 0..11 (0 where no Gaussian reaches x)
+    out_12(x) = 1 - o(x).
+The semantics are used as given: pass probabilities over the 12 classes (for example a softmax) to get
+a distribution over the 13 channels; c_i,12 is ignored. This mode models empty space itself and takes
+no empty Gaussian.
+
+Backends: ``reference`` (brute force over every Gaussian-voxel pair, the oracle; small inputs only),
+``torch`` (vectorised local aggregation, differentiable in every attribute and the empty weight, any
+device), ``numba`` (compiled float32 CPU loop, forward only), ``auto`` (numba on CPU when nothing
+requires grad and the dtype is float32, else torch).
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor
+from torch.utils.checkpoint import checkpoint
+
+from vogs_cp_core.gaussians import EMPTY_CHANNEL, NUM_CLASSES, Gaussians
+from vogs_cp_core.geometry import covariances
+from vogs_cp_core.grid import VoxelGrid
+from vogs_cp_core.rotations import q2r
+
+Mode = Literal["additive", "probabilistic"]
+Backend = Literal["auto", "torch", "reference", "numba"]
+Support = Literal["ellipsoid", "cube"]
+
+MODES = ("additive", "probabilistic")
+BACKENDS = ("auto", "torch", "reference", "numba")
+SUPPORTS = ("ellipsoid", "cube")
+OCCUPANCY_CLAMP = 1.0 - 1e-6  # keeps log(1 - a g) finite where a Gaussian of opacity 1 peaks
+PAIRS_PER_CHUNK = 1 << 21  # bounds the torch backend's per-chunk temporaries (about 100 B per pair)
+
+
+@dataclass(frozen=True)
+class EmptyGaussian:
+    """The one large, fixed Gaussian of the reference code that models empty space (additive mode).
+
+    weight: a float, or a scalar tensor (learnable: ``EmptyGaussian.learnable()``) that scales its
+    density on the empty channel.
+    """
+
+    mean: tuple[float, float, float] = (0.0, 0.0, -0.7)
+    scale: tuple[float, float, float] = (50.0, 50.0, 4.0)
+    opacity: float = 1.0
+    weight: float | Tensor = 10.0
+
+    def __post_init__(self) -> None:
+        if len(self.mean) != 3 or len(self.scale) != 3 or min(self.scale) <= 0:
+            raise ValueError(
+                f"EmptyGaussian needs 3 mean values and 3 positive scales, got {self.mean}, {self.scale}"
+            )
+        if isinstance(self.weight, Tensor) and self.weight.numel() != 1:
+            raise ValueError(f"EmptyGaussian.weight must be a scalar, got shape {list(self.weight.shape)}")
+
+    @staticmethod
+    def learnable(init: float = 10.0) -> EmptyGaussian:
+        """An empty Gaussian whose weight is a scalar parameter initialised at ``init``."""
+        return EmptyGaussian(weight=torch.nn.Parameter(torch.tensor(float(init))))
+
+
+def splat(
+    g: Gaussians,
+    grid: VoxelGrid,
+    *,
+    radius_sigmas: float = 3.0,
+    empty: EmptyGaussian | None = None,
+    mode: Mode = "additive",
+    backend: Backend = "auto",
+    support: Support = "ellipsoid",
+) -> Tensor:
+    """Splat Gaussians into the grid -> logits [X, Y, Z, 13] in g's dtype and device (module docstring)."""
+    _check_args(
+        g, grid, radius_sigmas=radius_sigmas, empty=empty, mode=mode, backend=backend, support=support
+    )
+    chosen = _choose_backend(g, empty, backend)
+    if chosen == "numba":
+        from vogs_cp_core._splat_numba import accumulate_numba
+
+        acc = accumulate_numba(g, grid, radius_sigmas=radius_sigmas, mode=mode, support=support)
+    elif chosen == "reference":
+        acc = _accumulate_reference(g, grid, radius_sigmas=radius_sigmas, mode=mode, support=support)
+    else:
+        acc = _accumulate_torch(g, grid, radius_sigmas=radius_sigmas, mode=mode, support=support)
+    return finish(acc, grid, mode=mode, empty=empty)
+
+
+def logits_to_labels(logits: Tensor) -> Tensor:
+    """logits [X, Y, Z, 13] -> labels uint8 [X, Y, Z] in 1..13 (argmax channel + 1)."""
+    if logits.dim() != 4 or logits.shape[-1] != NUM_CLASSES:
+        raise ValueError(f"logits must be [X, Y, Z, {NUM_CLASSES}], got {list(logits.shape)}")
+    return (logits.argmax(dim=-1) + 1).to(torch.uint8)
+
+
+def count_pairs(
+    g: Gaussians, grid: VoxelGrid, radius_sigmas: float = 3.0, *, support: Support = "cube"
+) -> int:
+    """Gaussian-voxel pairs inside the grid: the cube voxels (``support="cube"``, the work the local
+    aggregation visits) or only those inside the radius_sigmas ellipsoid (``support="ellipsoid"``)."""
+    if support == "cube":
+        lo, hi = cube_bounds(g, grid, radius_sigmas)
+        return int((hi - lo + 1).clamp_min(0).prod(dim=-1).sum())
+    n = 0
+    with torch.no_grad():
+        for start, stop in _chunk_ranges(g, grid, radius_sigmas, PAIRS_PER_CHUNK):
+            _, _, q = _cube_pairs(g.detach(), grid, radius_sigmas, start, stop)
+            n += int((q <= radius_sigmas**2).sum())
+    return n
+
+
+def cube_bounds(g: Gaussians, grid: VoxelGrid, radius_sigmas: float) -> tuple[Tensor, Tensor]:
+    """Per Gaussian, the inclusive voxel index range of its cube clipped to the grid -> (lo, hi), [P, 3] long.
+
+    Computed in float64 from the detached attributes so that every backend visits the same voxels.
+    """
+    centre_idx, radius = _mean_voxel_and_radius(g, grid, radius_sigmas)
+    shape = torch.tensor(grid.shape, device=g.device)
+    lo = (centre_idx - radius).clamp_min(0)
+    hi = torch.minimum(centre_idx + radius, shape - 1)
+    return lo, hi  # [P, 3] each; empty where hi < lo on some axis
+
+
+def precisions(g: Gaussians) -> Tensor:
+    """Sigma^-1 = R S^-2 R^T for every Gaussian -> [P, 3, 3] (differentiable)."""
+    rot = q2r(g.rotations)  # [P, 3, 3]
+    rs = rot / g.scales.unsqueeze(-2)  # [P, 3, 3], R S^-1
+    return rs @ rs.transpose(-1, -2)
+
+
+def finish(acc: Tensor, grid: VoxelGrid, *, mode: Mode, empty: EmptyGaussian | None) -> Tensor:
+    """Turn a backend's accumulated sums [X, Y, Z, K] into the output logits [X, Y, Z, 13].
+
+    additive: K = 13, the sums are the logits (channel 12 replaced by the empty Gaussian if given).
+    probabilistic: K = 14, channels 0..11 sum a rho c, 12 sums a rho, 13 sums log(1 - a g).
+    """
+    if mode == "additive":
+        if empty is None:
+            return acc
+        dens = empty_density(empty, grid, dtype=acc.dtype, device=acc.device)  # [X, Y, Z]
+        weight = torch.as_tensor(empty.weight, dtype=acc.dtype, device=acc.device).reshape(())
+        return torch.cat((acc[..., :EMPTY_CHANNEL], (weight * dens).unsqueeze(-1)), dim=-1)
+    occupancy = 1.0 - torch.exp(acc[..., 13])  # [X, Y, Z]
+    denom = acc[..., 12:13]
+    reached = denom > 0
+    mixture = torch.where(reached, acc[..., :12] / torch.where(reached, denom, torch.ones_like(denom)), 0.0)
+    return torch.cat((occupancy.unsqueeze(-1) * mixture, (1.0 - occupancy).unsqueeze(-1)), dim=-1)
+
+
+def empty_density(
+    empty: EmptyGaussian, grid: VoxelGrid, *, dtype: torch.dtype, device: torch.device | str
+) -> Tensor:
+    """a_e exp(-1/2 (x - m_e)^T diag(s_e)^-2 (x - m_e)) at every voxel centre -> [X, Y, Z]."""
+    d = grid.centres(dtype=dtype, device=device) - torch.tensor(empty.mean, dtype=dtype, device=device)
+    z = d / torch.tensor(empty.scale, dtype=dtype, device=device)  # [X, Y, Z, 3]
+    return empty.opacity * torch.exp(-0.5 * (z * z).sum(dim=-1))
+
+
+def pair_coefficients(g: Gaussians, mode: Mode) -> Tensor:
+    """What each Gaussian adds per unit of g_i(x) -> [P, 13] (additive: a c) or [P, 13] (probabilistic:
+    a rho-normalisation times c on 0..11, then the mixture denominator on 12)."""
+    if mode == "additive":
+        return g.opacities.unsqueeze(-1) * g.semantics
+    prior = g.opacities / g.scales.prod(dim=-1)  # [P], a_i / sqrt(det Sigma_i)
+    return torch.cat((prior.unsqueeze(-1) * g.semantics[:, :12], prior.unsqueeze(-1)), dim=-1)
+
+
+def _check_args(
+    g: Gaussians,
+    grid: VoxelGrid,
+    *,
+    radius_sigmas: float,
+    empty: EmptyGaussian | None,
+    mode: str,
+    backend: str,
+    support: str,
+) -> None:
+    if not isinstance(g, Gaussians):
+        raise TypeError(f"splat needs Gaussians, got {type(g).__name__}")
+    if not isinstance(grid, VoxelGrid):
+        raise TypeError(f"splat needs a VoxelGrid, got {type(grid).__name__}")
+    if mode not in MODES:
+        raise ValueError(f"splat mode must be one of {MODES}, got {mode!r}")
+    if backend not in BACKENDS:
+        raise ValueError(f"splat backend must be one of {BACKENDS}, got {backend!r}")
+    if support not in SUPPORTS:
+        raise ValueError(f"splat support must be one of {SUPPORTS}, got {support!r}")
+    if not (radius_sigmas > 0 and math.isfinite(radius_sigmas)):
+        raise ValueError(f"splat radius_sigmas must be positive and finite, got {radius_sigmas}")
+    if empty is not None and mode == "probabilistic":
+        raise ValueError("splat: the probabilistic mode models empty space as 1 - occupancy; pass empty=None")
+    if len(g) and bool((g.scales <= 0).any()):
+        raise ValueError("splat: Gaussians.scales must be positive")
+
+
+def _requires_grad(g: Gaussians, empty: EmptyGaussian | None) -> bool:
+    if not torch.is_grad_enabled():
+        return False
+    tensors = list(g.as_tuple())
+    if empty is not None and isinstance(empty.weight, Tensor):
+        tensors.append(empty.weight)
+    return any(t.requires_grad for t in tensors)
+
+
+def _choose_backend(g: Gaussians, empty: EmptyGaussian | None, backend: str) -> str:
+    grad = _requires_grad(g, empty)
+    if backend == "numba":
+        if grad:
+            raise ValueError(
+                "splat backend 'numba' is forward only: inputs require grad, use backend 'torch'"
+            )
+        if g.device.type != "cpu":
+            raise ValueError(f"splat backend 'numba' runs on the CPU, Gaussians are on {g.device}")
+        return backend
+    if backend != "auto":
+        return backend
+    if not grad and g.device.type == "cpu" and g.dtype == torch.float32:
+        if importlib.util.find_spec("numba") is not None:
+            return "numba"
+    return "torch"
+
+
+def _mean_voxel_and_radius(g: Gaussians, grid: VoxelGrid, radius_sigmas: float) -> tuple[Tensor, Tensor]:
+    """Mean voxel index [P, 3] and per-axis cube radius in voxels [P, 3] (long)."""
+    lo = torch.tensor(grid.range_min, dtype=torch.float64, device=g.device)
+    size = torch.tensor(grid.voxel_size, dtype=torch.float64, device=g.device)
+    means = g.means.detach().double()
+    centre_idx = torch.floor((means - lo) / size).long()
+    reach = radius_sigmas * g.scales.detach().double().amax(dim=-1, keepdim=True)  # [P, 1] metres
+    radius = torch.ceil(reach / size).long()  # [P, 3]
+    return centre_idx, radius
+
+
+def _chunk_ranges(
+    g: Gaussians, grid: VoxelGrid, radius_sigmas: float, pairs_per_chunk: int
+) -> list[tuple[int, int]]:
+    """Split the Gaussians into consecutive ranges of at most about pairs_per_chunk cube pairs each."""
+    lo, hi = cube_bounds(g, grid, radius_sigmas)
+    counts = (hi - lo + 1).clamp_min(0).prod(dim=-1)  # [P]
+    ends = torch.cumsum(counts, 0)
+    ranges, start, done = [], 0, 0
+    while start < len(g):
+        stop = int(torch.searchsorted(ends, done + pairs_per_chunk, right=True))
+        stop = max(stop, start + 1)
+        ranges.append((start, stop))
+        done = int(ends[stop - 1])
+        start = stop
+    return ranges
+
+
+def _cube_pairs(g: Gaussians, grid: VoxelGrid, radius_sigmas: float, start: int, stop: int):
+    """The cube pairs of Gaussians start..stop -> (gaussian index [N], flat voxel [N], q [N])."""
+    sub = g[start:stop]
+    lo, hi = cube_bounds(sub.detach(), grid, radius_sigmas)  # [p, 3]
+    ext = (hi - lo + 1).clamp_min(0)  # [p, 3]
+    counts = ext.prod(dim=-1)  # [p]
+    local_g = torch.repeat_interleave(torch.arange(len(sub), device=g.device), counts)  # [N]
+    first = torch.cumsum(counts, 0) - counts  # [p]
+    k = torch.arange(local_g.shape[0], device=g.device) - first[local_g]  # [N], rank inside the cube
+    ez, ey = ext[local_g, 2], ext[local_g, 1]
+    idx = torch.stack((k // (ez * ey), (k // ez) % ey, k % ez), dim=-1) + lo[local_g]  # [N, 3]
+    nx, ny, nz = grid.shape
+    vox = (idx[:, 0] * ny + idx[:, 1]) * nz + idx[:, 2]  # [N]
+    vmin = torch.tensor(grid.range_min, dtype=g.dtype, device=g.device)
+    vsize = torch.tensor(grid.voxel_size, dtype=g.dtype, device=g.device)
+    d = vmin + (idx.to(g.dtype) + 0.5) * vsize - sub.means[local_g]  # [N, 3]
+    prec = precisions(sub)[local_g]  # [N, 3, 3]
+    q = torch.einsum("ni,nij,nj->n", d, prec, d)  # [N]
+    return local_g + start, vox, q
+
+
+def _accumulate_torch(
+    g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, mode: Mode, support: Support
+) -> Tensor:
+    """Vectorised local aggregation, chunked; each chunk is recomputed in backward (bounded memory)."""
+    channels = NUM_CLASSES + (1 if mode == "probabilistic" else 0)
+    acc = g.means.new_zeros(grid.num_voxels, channels)  # [V, K]
+    if len(g) == 0:
+        return acc.reshape(*grid.shape, channels)
+    q_max = radius_sigmas**2 if support == "ellipsoid" else math.inf
+    grad = _requires_grad(g, None)
+    for start, stop in _chunk_ranges(g, grid, radius_sigmas, PAIRS_PER_CHUNK):
+        args = (g.means, g.scales, g.rotations, g.opacities, g.semantics)
+        run = lambda *t, a=start, b=stop: _chunk_sums(  # noqa: E731
+            Gaussians(*t), grid, radius_sigmas=radius_sigmas, mode=mode, q_max=q_max, start=a, stop=b
+        )
+        part = checkpoint(run, *args, use_reentrant=False) if grad else run(*args)
+        acc = acc + part
+    return acc.reshape(*grid.shape, channels)
+
+
+def _chunk_sums(
+    g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, mode: Mode, q_max: float, start: int, stop: int
+) -> Tensor:
+    """Sums of Gaussians start..stop over their support -> [V, K]."""
+    with torch.no_grad():
+        gi, vox, q = _cube_pairs(g.detach(), grid, radius_sigmas, start, stop)
+        keep = q <= q_max
+        gi, vox = gi[keep], vox[keep]
+    # q again with autograd, on the kept pairs only (a few percent of the cube under the ellipsoid)
+    vmin = torch.tensor(grid.range_min, dtype=g.dtype, device=g.device)
+    vsize = torch.tensor(grid.voxel_size, dtype=g.dtype, device=g.device)
+    nx, ny, nz = grid.shape
+    idx = torch.stack((vox // (ny * nz), (vox // nz) % ny, vox % nz), dim=-1)  # [N, 3]
+    d = vmin + (idx.to(g.dtype) + 0.5) * vsize - g.means[gi]  # [N, 3]
+    q = torch.einsum("ni,nij,nj->n", d, precisions(g[start:stop])[gi - start], d)  # [N]
+    w = torch.exp(-0.5 * q)  # [N]
+    coef = pair_coefficients(g[start:stop], mode)[gi - start]  # [N, 13]
+    channels = NUM_CLASSES + (1 if mode == "probabilistic" else 0)
+    out = g.means.new_zeros(grid.num_voxels, channels)
+    if mode == "additive":
+        return out.index_add(0, vox, w.unsqueeze(-1) * coef)
+    t = (g.opacities[gi] * w).clamp(max=OCCUPANCY_CLAMP)  # [N]
+    return out.index_add(0, vox, torch.cat((w.unsqueeze(-1) * coef, torch.log1p(-t).unsqueeze(-1)), dim=-1))
+
+
+def _accumulate_reference(
+    g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, mode: Mode, support: Support
+) -> Tensor:
+    """Brute force: every Gaussian against every voxel, with the support tested voxel by voxel."""
+    centres = grid.centres(dtype=g.dtype, device=g.device).reshape(-1, 3)  # [V, 3]
+    nx, ny, nz = grid.shape
+    vidx = torch.stack(
+        torch.meshgrid(*(torch.arange(n, device=g.device) for n in grid.shape), indexing="ij"), dim=-1
+    ).reshape(-1, 3)  # [V, 3]
+    centre_idx, radius = _mean_voxel_and_radius(g, grid, radius_sigmas)
+    inv_cov = torch.linalg.inv(covariances(g))  # [P, 3, 3]
+    v = grid.num_voxels
+    logits = g.means.new_zeros(v, NUM_CLASSES)  # additive sums
+    numer = g.means.new_zeros(v, 12)
+    denom = g.means.new_zeros(v)
+    empty_prob = g.means.new_ones(v)  # prod_i (1 - a_i g_i)
+    for i in range(len(g)):
+        d = centres - g.means[i]  # [V, 3]
+        q = ((d @ inv_cov[i]) * d).sum(dim=-1)  # [V]
+        inside = ((vidx - centre_idx[i]).abs() <= radius[i]).all(dim=-1)
+        if support == "ellipsoid":
+            inside = inside & (q <= radius_sigmas**2)
+        dens = torch.where(inside, torch.exp(-0.5 * q), torch.zeros_like(q))  # [V]
+        a, c = g.opacities[i], g.semantics[i]
+        if mode == "additive":
+            logits = logits + a * dens.unsqueeze(-1) * c
+        else:
+            rho = dens / (g.scales[i, 0] * g.scales[i, 1] * g.scales[i, 2])
+            numer = numer + a * rho.unsqueeze(-1) * c[:12]
+            denom = denom + a * rho
+            empty_prob = empty_prob * (1.0 - (a * dens).clamp(max=OCCUPANCY_CLAMP))
+    if mode == "additive":
+        return logits.reshape(nx, ny, nz, NUM_CLASSES)
+    acc = torch.cat((numer, denom.unsqueeze(-1), torch.log(empty_prob).unsqueeze(-1)), dim=-1)
+    return acc.reshape(nx, ny, nz, NUM_CLASSES + 1)
