@@ -3,6 +3,13 @@
 from vogs_cp_core.gaussians import EMPTY_CHANNEL, EMPTY_LABEL, FLOATS_PER_GAUSSIAN, NUM_CLASSES, Gaussians
 from vogs_cp_core.geometry import covariances, cull_to_roi, transform_gaussians
 from vogs_cp_core.grid import VoxelGrid
+from vogs_cp_core.losses import (
+    REFERENCE_CLASS_WEIGHTS,
+    lovasz_softmax,
+    occupancy_loss,
+    weighted_cross_entropy,
+)
+from vogs_cp_core.metrics import OccupancyMetric
 from vogs_cp_core.rotations import (
     pose_to_matrix,
     q2r,
@@ -21,10 +28,14 @@ __all__ = [
     "EMPTY_LABEL",
     "FLOATS_PER_GAUSSIAN",
     "NUM_CLASSES",
+    "REFERENCE_CLASS_WEIGHTS",
+    "OccupancyMetric",
     "Gaussians",
     "VoxelGrid",
     "covariances",
     "cull_to_roi",
+    "lovasz_softmax",
+    "occupancy_loss",
     "pose_to_matrix",
     "q2r",
     "quat_canonical",
@@ -36,4 +47,5 @@ __all__ = [
     "relative_transform",
     "rigid_inverse",
     "transform_gaussians",
+    "weighted_cross_entropy",
 ]
