@@ -89,14 +89,19 @@ class OccupancyMetric:
         return {
             "num_classes": self.num_classes,
             "ignore_label": self.ignore_label,
+            "empty_label": self.empty_label,
             "confusion": self._confusion.tolist(),
             "bev_confusion": self._bev.tolist(),
         }
 
     @classmethod
     def from_state(cls, state: dict[str, Any]) -> OccupancyMetric:
-        metric = cls(num_classes=state["num_classes"], ignore_label=state["ignore_label"],
-                     empty_label=state["num_classes"])
+        """The inverse of ``state_dict``."""
+        metric = cls(
+            num_classes=state["num_classes"],
+            ignore_label=state["ignore_label"],
+            empty_label=state.get("empty_label", state["num_classes"]),
+        )
         confusion = torch.tensor(state["confusion"], dtype=torch.int64)
         bev = torch.tensor(state["bev_confusion"], dtype=torch.int64)
         if confusion.shape != metric._confusion.shape or bev.shape != metric._bev.shape:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 import torch
 
@@ -180,3 +182,12 @@ def test_random_case_matches_a_brute_force_count():
 def test_bad_inputs_are_named(pred, gt, error, message):
     with pytest.raises(error, match=message):
         OccupancyMetric().update(pred, gt)
+
+
+def test_state_dict_round_trips_through_json():
+    state = json.loads(json.dumps(_two_frame_metric().state_dict()))
+    restored = OccupancyMetric.from_state(state)
+    assert restored.compute() == _two_frame_metric().compute()
+    state["confusion"] = state["confusion"][:-1]
+    with pytest.raises(ValueError, match="wrong shape"):
+        OccupancyMetric.from_state(state)
