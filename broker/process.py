@@ -1,0 +1,350 @@
+"""The broker process: a Zenoh router opened from Python that applies the channel model between the
+``tx`` and ``rx`` keys of one run (docs/RUNTIME.md).
+
+Zenoh's callbacks only stamp the arrival time and hand the sample to one queue; a single worker
+thread decodes, feeds the ``FrameScheduler`` and performs its actions (publishing deliveries when
+due, then flushes), so events are handled in arrival order and no callback ever blocks.
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import json
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO
+
+import zenoh
+
+from vogs_cp import protocol
+from vogs_cp.broker.channel import PRESETS, ChannelConfig, ChannelModel
+from vogs_cp.broker.link_stats import LinkStats
+from vogs_cp.broker.schedule import CLOCKS, REALTIME, VIRTUAL, Delivery, FrameFlush, FrameScheduler, TxPacket
+from vogs_cp.broker.zenoh_config import make_config
+from vogs_cp.errors import VogsCpError
+from vogs_cp.protocol import keys
+
+log = logging.getLogger(__name__)
+
+BROKER_ID = "broker"  # the agent id of the broker's own Stats on stats/broker
+BROKER_ROLE = "broker"
+_STOP = object()
+
+
+class BrokerError(VogsCpError):
+    """The broker cannot start or go on."""
+
+
+@dataclass(frozen=True)
+class BrokerConfig:
+    run_id: str
+    clock: str = VIRTUAL
+    channel: ChannelConfig = PRESETS["ideal"]
+    seed: int = 0
+    out: Path | None = None  # where links.jsonl goes; None: nowhere
+    speed: float = 1.0  # real-time clock: simulated seconds per wall second
+    listen: tuple[str, ...] = ()
+    connect: tuple[str, ...] = ()
+    zenoh_config: Path | None = None
+    shm: bool = False
+
+    def __post_init__(self) -> None:
+        try:
+            keys.check_id("run", self.run_id)
+        except ValueError as exc:
+            raise BrokerError(f"--run: {exc}") from None
+        if self.clock not in CLOCKS:
+            raise BrokerError(f"--clock {self.clock!r} is not one of {', '.join(CLOCKS)}")
+        if not self.speed > 0:
+            raise BrokerError(f"--speed must be positive, got {self.speed}")
+
+
+@dataclass(frozen=True)
+class _Inbound:
+    kind: str  # "tx", "beacon", "stats", "alive"
+    key: str
+    payload: bytes
+    t_wall_ns: int
+    joined: bool = True
+
+
+class Broker:
+    """The broker, usable in-process (tests, benchmarks) or from ``vogs-cp broker``.
+
+    ``start()`` opens the router session and the worker; ``close()`` stops both, writes the run's
+    per-link totals and closes the session. Also a context manager.
+    """
+
+    def __init__(self, config: BrokerConfig, *, zenoh_config: zenoh.Config | None = None) -> None:
+        self.config = config
+        self._zenoh_config = zenoh_config
+        self.scheduler = FrameScheduler(ChannelModel(config.channel, seed=config.seed), clock=config.clock)
+        self.counters: dict[str, int] = {"rejected": 0, "frames_flushed": 0, "packets_forwarded": 0}
+        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        self._timers: list[tuple[int, int, object]] = []  # (due wall ns, order, action)
+        self._order = itertools.count()
+        self._publishers: dict[str, zenoh.Publisher] = {}
+        self._declared: list = []
+        self._session: zenoh.Session | None = None
+        self._worker: threading.Thread | None = None
+        self._links_file: IO[str] | None = None
+        self._t_ref_ns = time.time_ns()
+        self.error: BaseException | None = None
+
+    # --- life cycle ---------------------------------------------------------------------------
+    def start(self) -> Broker:
+        config = self.config
+        zconf = self._zenoh_config or make_config(
+            mode="router",
+            listen=list(config.listen) or None,
+            connect=list(config.connect) or None,
+            config_file=config.zenoh_config,
+            shm=config.shm,
+        )
+        if config.out is not None:
+            Path(config.out).mkdir(parents=True, exist_ok=True)
+            self._links_file = open(Path(config.out) / "links.jsonl", "w", buffering=1)  # noqa: SIM115
+            self._write(
+                {
+                    "kind": "config",
+                    "run": config.run_id,
+                    "clock": config.clock,
+                    "seed": config.seed,
+                    "speed": config.speed,
+                    "channel": config.channel.to_dict(),
+                }
+            )
+        try:
+            self._session = zenoh.open(zconf)
+        except zenoh.ZError as exc:
+            raise BrokerError(
+                f"cannot open the router session ({config.listen or 'default endpoint'}): {exc}"
+            ) from exc
+        run = config.run_id
+        for name in ("tx", "beacon", "stats"):
+            self._declared.append(
+                self._session.declare_subscriber(keys.wildcard(name, run=run), self._on_sample(name))
+            )
+        self._declared.append(
+            self._session.liveliness().declare_subscriber(
+                keys.wildcard("alive", run=run), self._on_token, history=True
+            )
+        )
+        self._worker = threading.Thread(target=self._work, name="broker-worker", daemon=True)
+        self._worker.start()
+        log.info(
+            "broker for run %s up: clock %s, channel %s, seed %d",
+            run,
+            config.clock,
+            config.channel.name,
+            config.seed,
+        )
+        return self
+
+    def close(self) -> None:
+        if self._worker is not None:
+            self._inbox.put(_STOP)
+            self._worker.join()
+            self._worker = None
+        for (sender, receiver), stats in sorted(self.scheduler.totals.items()):
+            self._write({"kind": "total", "sender": sender, "receiver": receiver, **stats.to_record()})
+        if self._session is not None:
+            for item in (*self._declared, *self._publishers.values()):
+                try:
+                    item.undeclare()
+                except zenoh.ZError as exc:  # already gone with a closing session
+                    log.debug("undeclare failed: %s", exc)
+            self._declared.clear()
+            self._publishers.clear()
+            self._session.close()
+            self._session = None
+        if self._links_file is not None:
+            self._links_file.close()
+            self._links_file = None
+        log.info("broker for run %s closed: %s", self.config.run_id, self.counters)
+
+    def __enter__(self) -> Broker:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise BrokerError("the broker is not started")
+        return self._session
+
+    # --- Zenoh callbacks: stamp and hand over, never block --------------------------------------
+    def _on_sample(self, kind: str):
+        def callback(sample: zenoh.Sample) -> None:
+            self._inbox.put(_Inbound(kind, str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+
+        return callback
+
+    def _on_token(self, sample: zenoh.Sample) -> None:
+        joined = sample.kind == zenoh.SampleKind.PUT
+        self._inbox.put(_Inbound("alive", str(sample.key_expr), b"", time.time_ns(), joined))
+
+    # --- the worker -----------------------------------------------------------------------------
+    def _work(self) -> None:
+        try:
+            while True:
+                timeout = None
+                if self._timers:
+                    timeout = max(0.0, (self._timers[0][0] - time.time_ns()) / 1e9)
+                try:
+                    item = self._inbox.get(timeout=timeout)
+                except queue.Empty:
+                    item = None
+                if item is _STOP:
+                    return
+                if item is not None:
+                    self._handle(item)
+                self._run_due_timers()
+        except BaseException as exc:  # a dead worker must not look like a healthy broker
+            self.error = exc
+            log.exception("broker worker failed")
+
+    def _run_due_timers(self) -> None:
+        now = time.time_ns()
+        while self._timers and self._timers[0][0] <= now:
+            _, _, action = heapq.heappop(self._timers)
+            self._perform(action)
+
+    def _handle(self, item: _Inbound) -> None:
+        try:
+            if item.kind == "tx":
+                actions = self._on_tx(item)
+            elif item.kind == "beacon":
+                actions = self._on_beacon(item)
+            elif item.kind == "stats":
+                actions = self._on_stats(item)
+            else:
+                agent = keys.parse("alive", item.key)["agent"]
+                if item.joined:
+                    log.info("agent %s joined", agent)
+                    self.scheduler.join(agent)
+                    actions = []
+                else:
+                    log.info("agent %s left", agent)
+                    actions = self.scheduler.leave(agent, now_ns=self._sim_ns(item.t_wall_ns))
+        except (protocol.ProtocolError, ValueError) as exc:
+            self.counters["rejected"] += 1
+            log.warning("rejected %s message on %s: %s", item.kind, item.key, exc)
+            return
+        for action in actions:
+            if action.due_ns is None:
+                self._perform(action)
+            else:
+                heapq.heappush(self._timers, (self._wall_ns(action.due_ns), next(self._order), action))
+
+    def _on_tx(self, item: _Inbound) -> list:
+        fields = keys.parse("tx", item.key)
+        header = protocol.peek_header(item.payload)
+        if header.kind != "GaussianPacket" or (header.sender, header.receiver) != (
+            fields["src"],
+            fields["dst"],
+        ):
+            raise ValueError(
+                f"a {header.kind} from {header.sender} to {header.receiver} does not belong on this tx key"
+            )
+        packet = TxPacket(
+            header.sender, header.receiver, header.frame, header.seq, header.t_capture_ns, item.payload
+        )
+        return self.scheduler.packet(packet, now_ns=self._sim_ns(item.t_wall_ns))
+
+    def _on_beacon(self, item: _Inbound) -> list:
+        beacon = protocol.decode(item.payload)
+        if not isinstance(beacon, protocol.PoseBeacon):
+            raise ValueError(f"expected a PoseBeacon, got {type(beacon).__name__}")
+        xy = (float(beacon.pose[0, 3]), float(beacon.pose[1, 3]))
+        self.scheduler.beacon(beacon.sender, frame=beacon.frame, xy=xy, t_capture_ns=beacon.t_capture_ns)
+        return []
+
+    def _on_stats(self, item: _Inbound) -> list:
+        stats = protocol.decode(item.payload)
+        if not isinstance(stats, protocol.Stats):
+            raise ValueError(f"expected a Stats, got {type(stats).__name__}")
+        if stats.agent == BROKER_ID or stats.role != "sender":
+            return []
+        return self.scheduler.sender_done(stats.agent, frame=stats.frame, now_ns=self._sim_ns(item.t_wall_ns))
+
+    def _perform(self, action: object) -> None:
+        if isinstance(action, Delivery):
+            self._deliver(action)
+        elif isinstance(action, FrameFlush):
+            self._flush(action)
+
+    def _deliver(self, delivery: Delivery) -> None:
+        packet = delivery.packet
+        attachment = json.dumps({"t_delivery_ns": delivery.t_delivery_ns, "latency_ms": delivery.latency_ms})
+        self._put(
+            keys.key("rx", run=self.config.run_id, dst=packet.receiver, src=packet.sender),
+            packet.data,
+            attachment=attachment.encode(),
+        )
+        self.counters["packets_forwarded"] += 1
+
+    def _flush(self, flush: FrameFlush) -> None:
+        run = self.config.run_id
+        for receiver, outcomes in flush.outcomes.items():
+            message = protocol.Flush(
+                receiver=receiver,
+                frame=flush.frame,
+                t_flush_ns=flush.t_flush_ns,
+                outcomes=tuple(
+                    protocol.LinkOutcome(o.sender, o.seq, o.bytes, o.status, o.reason or "", o.latency_ms)
+                    for o in outcomes
+                ),
+            )
+            self._put(keys.key("flush", run=run, dst=receiver), protocol.encode(message))
+        frame_total = LinkStats()
+        for (sender, receiver), stats in sorted(flush.links.items()):
+            frame_total.merge(stats)
+            self._write(
+                {
+                    "kind": "frame",
+                    "frame": flush.frame,
+                    "sender": sender,
+                    "receiver": receiver,
+                    **stats.to_record(),
+                }
+            )
+        counters = {**frame_total.to_record(), "links": len(flush.links), "receivers": len(flush.outcomes)}
+        stats_message = protocol.Stats(
+            agent=BROKER_ID, frame=flush.frame, role=BROKER_ROLE, counters=counters
+        )
+        self._put(keys.key("stats", run=run, agent=BROKER_ID), protocol.encode(stats_message))
+        self.counters["frames_flushed"] += 1
+
+    def _put(self, key: str, data: bytes, *, attachment: bytes | None = None) -> None:
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            # BLOCK, not Zenoh's default DROP for puts: the channel model decides losses, not Zenoh
+            publisher = self.session.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            self._publishers[key] = publisher
+        publisher.put(bytes(data), attachment=attachment)
+
+    def _write(self, record: dict) -> None:
+        if self._links_file is not None:
+            self._links_file.write(json.dumps(record) + "\n")
+
+    # --- real-time clock: simulated time runs ``speed`` times faster than the wall clock -------
+    def _sim_ns(self, wall_ns: int) -> int:
+        if self.config.speed == 1.0:
+            return wall_ns
+        return self._t_ref_ns + round((wall_ns - self._t_ref_ns) * self.config.speed)
+
+    def _wall_ns(self, sim_ns: int) -> int:
+        if self.config.speed == 1.0:
+            return sim_ns
+        return self._t_ref_ns + round((sim_ns - self._t_ref_ns) / self.config.speed)
+
+
+__all__ = ["BROKER_ID", "REALTIME", "VIRTUAL", "Broker", "BrokerConfig", "BrokerError"]
