@@ -1,0 +1,245 @@
+"""Splatting: the torch and numba backends against the brute-force reference, and hand-computed values."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from vogs_cp_core import Gaussians, VoxelGrid, random_quaternions, transform_gaussians
+from vogs_cp_core.splat import EmptyGaussian, count_pairs, logits_to_labels, splat
+
+# 10 x 10 x 6 voxels of 0.4 m, symmetric about the origin in x and y (a 90 degree yaw maps it onto itself)
+GRID = VoxelGrid((-2.0, -2.0, -1.2), (2.0, 2.0, 1.2), (10, 10, 6))
+MODES = ("additive", "probabilistic")
+SUPPORTS = ("ellipsoid", "cube")
+
+
+def random_gaussians(n: int, *, seed: int, dtype=torch.float64, margin: float = 0.2) -> Gaussians:
+    """Means in and a little around GRID, kept 0.04 m or more from voxel faces (so the mean voxel of a
+    moved copy is unambiguous), scales log-uniform in [0.08, 0.6], semantics in [0, 1]."""
+    gen = torch.Generator().manual_seed(seed)
+    lo = torch.tensor(GRID.range_min, dtype=torch.float64) - margin
+    hi = torch.tensor(GRID.range_max, dtype=torch.float64) + margin
+    means = lo + torch.rand(n, 3, generator=gen, dtype=torch.float64) * (hi - lo)
+    frac = torch.remainder(means / 0.4, 1.0)
+    means = means + (0.1 - frac).clamp_min(0) * 0.4 - (frac - 0.9).clamp_min(0) * 0.4
+    log_s = torch.rand(n, 3, generator=gen, dtype=torch.float64) * math.log(0.6 / 0.08) + math.log(0.08)
+    return Gaussians(
+        means,
+        torch.exp(log_s),
+        random_quaternions(n, generator=gen, dtype=torch.float64),
+        0.1 + 0.9 * torch.rand(n, generator=gen, dtype=torch.float64),
+        torch.rand(n, 13, generator=gen, dtype=torch.float64),
+    ).to(dtype=dtype)
+
+
+def isotropic(mean, scale: float, opacity: float, semantics) -> Gaussians:
+    t = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
+    return Gaussians(t([mean]), t([[scale] * 3]), t([[1.0, 0, 0, 0]]), t([opacity]), t([semantics]))
+
+
+@pytest.mark.parametrize("support", SUPPORTS)
+@pytest.mark.parametrize("mode", MODES)
+def test_torch_and_numba_equal_reference(mode, support):
+    g = random_gaussians(40, seed=1)
+    ref = splat(g, GRID, mode=mode, backend="reference", support=support)
+    assert ref.shape == (10, 10, 6, 13) and ref.abs().max() > 0.5
+    torch.testing.assert_close(splat(g, GRID, mode=mode, backend="torch", support=support), ref)
+    numba = splat(g.to(dtype=torch.float32), GRID, mode=mode, backend="numba", support=support)
+    assert numba.dtype == torch.float32
+    torch.testing.assert_close(numba.double(), ref, atol=2e-5, rtol=1e-4)
+
+
+def test_empty_gaussian_backends_agree_and_auto_is_numba_without_grad():
+    g = random_gaussians(30, seed=2, dtype=torch.float32)
+    empty = EmptyGaussian(weight=3.0)
+    ref = splat(g.to(dtype=torch.float64), GRID, empty=empty, backend="reference")
+    torch.testing.assert_close(
+        splat(g, GRID, empty=empty, backend="numba").double(), ref, atol=2e-5, rtol=1e-4
+    )
+    torch.testing.assert_close(splat(g, GRID, empty=empty).double(), ref, atol=2e-5, rtol=1e-4)
+
+
+def test_numba_is_independent_of_thread_count():
+    g = random_gaussians(60, seed=3, dtype=torch.float32)
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = splat(g, GRID, backend="numba")
+        torch.set_num_threads(2)
+        two = splat(g, GRID, backend="numba")
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(one, two)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_torch_gradients_equal_reference_and_pass_gradcheck(mode):
+    g = random_gaussians(3, seed=4)
+    grid = VoxelGrid((-0.8, -0.8, -0.4), (0.8, 0.8, 0.4), (4, 4, 2))
+    g = Gaussians(g.means * 0.3, g.scales, g.rotations, g.opacities * 0.9, g.semantics)
+    leaves = [t.clone().requires_grad_(True) for t in g.as_tuple()]
+    weight = torch.tensor(10.0, dtype=torch.float64, requires_grad=True)
+    empty = EmptyGaussian(weight=weight) if mode == "additive" else None
+    probe = torch.randn(4, 4, 2, 13, generator=torch.Generator().manual_seed(5), dtype=torch.float64)
+
+    def grads(backend):
+        out = splat(Gaussians(*leaves), grid, empty=empty, mode=mode, backend=backend, radius_sigmas=2.5)
+        inputs = leaves + ([weight] if empty is not None else [])
+        return torch.autograd.grad((out * probe).sum(), inputs)
+
+    for got, want in zip(grads("torch"), grads("reference"), strict=True):
+        assert want.abs().max() > 0
+        torch.testing.assert_close(got, want)
+
+    def f(means, scales, rotations, opacities, semantics, w):
+        e = EmptyGaussian(weight=w) if mode == "additive" else None
+        g = Gaussians(means, scales, rotations, opacities, semantics)
+        return splat(g, grid, empty=e, mode=mode, backend="torch", radius_sigmas=2.5)
+
+    assert torch.autograd.gradcheck(f, (*leaves, weight), eps=1e-6, atol=1e-5)
+
+
+@pytest.mark.parametrize("backend", ("reference", "torch", "numba"))
+def test_single_isotropic_gaussian_on_a_voxel_centre(backend):
+    a, s = 0.7, 0.3
+    c = [0.1 * (k + 1) for k in range(13)]
+    g = isotropic([0.2, -0.2, 0.2], s, a, c)  # centre of voxel (5, 4, 3)
+    if backend == "numba":
+        g = g.to(dtype=torch.float32)
+    out = splat(g, GRID, backend=backend).double()
+    expected = torch.tensor(c, dtype=torch.float64) * a
+    tol = dict(atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(out[5, 4, 3], expected, **tol)
+    face = expected * math.exp(-(0.4**2) / (2 * s**2))
+    for idx in [(4, 4, 3), (6, 4, 3), (5, 3, 3), (5, 5, 3), (5, 4, 2), (5, 4, 4)]:
+        torch.testing.assert_close(out[idx], face, **tol)
+    # the cube has radius ceil(3 * 0.3 / 0.4) = 3 voxels: nothing beyond it
+    assert out[5, 4, 3].sum() > 0 and out[1, 4, 3].abs().sum() == 0 and out[9, 4, 3].abs().sum() == 0
+
+
+def test_ellipsoid_support_truncates_the_cube_corners():
+    # s = 0.3: the voxel two steps away along x and y (0.8 m, 0.8 m) is in the cube but at
+    # sqrt(2) * 0.8 / 0.3 = 3.77 sigma, outside the 3 sigma ellipsoid
+    g = isotropic([0.2, -0.2, 0.2], 0.3, 1.0, [1.0] * 13)
+    q = 2 * 0.8**2 / 0.3**2
+    for backend in ("reference", "torch"):
+        assert splat(g, GRID, backend=backend)[7, 6, 3, 0] == 0
+        cube = splat(g, GRID, backend=backend, support="cube")[7, 6, 3, 0]
+        assert cube.item() == pytest.approx(math.exp(-q / 2), rel=1e-9)
+
+
+@pytest.mark.parametrize("backend", ("torch", "numba"))
+def test_shifting_gaussians_by_one_voxel_shifts_the_grid(backend):
+    dtype = torch.float32 if backend == "numba" else torch.float64
+    g = random_gaussians(40, seed=6)
+    shifted = Gaussians(g.means + torch.tensor([0.4, 0.0, 0.0]).double(), *g.as_tuple()[1:])
+    out = splat(g.to(dtype=dtype), GRID, backend=backend)
+    out_shifted = splat(shifted.to(dtype=dtype), GRID, backend=backend)
+    torch.testing.assert_close(out_shifted[1:], out[:-1], atol=2e-5, rtol=1e-4)
+    z_shift = Gaussians(g.means + torch.tensor([0.0, 0.0, -0.4]).double(), *g.as_tuple()[1:])
+    out_z = splat(z_shift.to(dtype=dtype), GRID, backend=backend)
+    torch.testing.assert_close(out_z[:, :, :-1], out[:, :, 1:], atol=2e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_yaw_of_90_degrees_rotates_the_grid(mode):
+    g = random_gaussians(40, seed=7)
+    yaw = torch.tensor([[0.0, -1, 0, 0], [1, 0, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]], dtype=torch.float64)
+    out = splat(g, GRID, mode=mode, backend="torch")
+    out_rot = splat(transform_gaussians(g, yaw), GRID, mode=mode, backend="torch")
+    # (x, y) -> (-y, x): voxel (i, j) goes to (9 - j, i)
+    i, j = torch.meshgrid(torch.arange(10), torch.arange(10), indexing="ij")
+    torch.testing.assert_close(out_rot[9 - j, i], out[i, j])
+    assert out.abs().max() > 0.5
+
+
+def test_empty_gaussian_hand_computed_and_normal_gaussians_leave_the_empty_channel():
+    grid = VoxelGrid((0.0, 0.0, -0.8), (0.8, 0.4, 0.0), (2, 1, 2))  # centres x 0.2, 0.6; y 0.2; z -0.6, -0.2
+    g = isotropic([0.2, 0.2, -0.6], 0.3, 0.5, [0.0] * 12 + [100.0])  # its own empty channel is ignored
+    empty = EmptyGaussian()
+    for backend in ("reference", "torch"):
+        out = splat(g, grid, empty=empty, backend=backend)
+        for ix, x in enumerate((0.2, 0.6)):
+            for iz, z in enumerate((-0.6, -0.2)):
+                dens = math.exp(-0.5 * ((x / 50) ** 2 + (0.2 / 50) ** 2 + ((z + 0.7) / 4) ** 2))
+                assert out[ix, 0, iz, 12].item() == pytest.approx(10 * dens, rel=1e-12)
+        assert out[..., :12].abs().sum() == 0
+    weight = torch.tensor(10.0, dtype=torch.float64, requires_grad=True)
+    out = splat(g, grid, empty=EmptyGaussian(weight=weight), backend="torch")
+    (grad,) = torch.autograd.grad(out[..., 12].sum(), weight)
+    assert grad.item() == pytest.approx(out[..., 12].sum().item() / 10, rel=1e-12)
+    assert EmptyGaussian.learnable().weight.requires_grad
+
+
+def test_probabilistic_mode_hand_computed():
+    grid = VoxelGrid((0.0, 0.0, 0.0), (0.8, 0.4, 0.4), (2, 1, 1))  # centres (0.2, 0.2, 0.2), (0.6, 0.2, 0.2)
+    t = lambda v: torch.tensor(v, dtype=torch.float64)  # noqa: E731
+    c1 = [1.0] + [0.0] * 12
+    c2 = [0.0, 1.0] + [0.0] * 11
+    g = Gaussians(
+        t([[0.2, 0.2, 0.2], [0.6, 0.2, 0.2]]),
+        t([[0.4] * 3, [0.2] * 3]),
+        t([[1.0, 0, 0, 0]] * 2),
+        t([0.8, 0.5]),
+        t([c1, c2]),
+    )
+    for backend in ("reference", "torch"):
+        out = splat(g, grid, mode="probabilistic", backend=backend)
+        g1_far = math.exp(-0.5 * (0.4 / 0.4) ** 2)  # Gaussian 1 at voxel 1 (1 sigma)
+        g2_far = math.exp(-0.5 * (0.4 / 0.2) ** 2)  # Gaussian 2 at voxel 0 (2 sigma)
+        for v, (d1, d2) in enumerate([(1.0, g2_far), (g1_far, 1.0)]):
+            occupancy = 1 - (1 - 0.8 * d1) * (1 - 0.5 * d2)
+            r1, r2 = 0.8 * d1 / 0.4**3, 0.5 * d2 / 0.2**3
+            assert out[v, 0, 0, 0].item() == pytest.approx(occupancy * r1 / (r1 + r2), rel=1e-12)
+            assert out[v, 0, 0, 1].item() == pytest.approx(occupancy * r2 / (r1 + r2), rel=1e-12)
+            assert out[v, 0, 0, 12].item() == pytest.approx(1 - occupancy, rel=1e-12)
+            assert out[v, 0, 0, 2:12].abs().sum() == 0
+
+
+def test_probabilistic_mode_far_from_every_gaussian_is_empty():
+    g = isotropic([-1.8, -1.8, -1.0], 0.1, 1.0, [1.0] * 13)
+    out = splat(g, GRID, mode="probabilistic", backend="torch")
+    expected = torch.zeros(13, dtype=torch.float64)
+    expected[12] = 1.0
+    assert torch.equal(out[9, 9, 5], expected)
+    assert out[0, 0, 0, 12] < 1e-5  # an opacity-1 Gaussian at its centre: occupied
+
+
+def test_logits_to_labels():
+    logits = torch.zeros(2, 1, 1, 13)
+    logits[0, 0, 0, 4] = 1.0
+    logits[1, 0, 0, 12] = 2.0
+    labels = logits_to_labels(logits)
+    assert labels.dtype == torch.uint8 and labels.flatten().tolist() == [5, 13]
+    with pytest.raises(ValueError, match=r"logits must be \[X, Y, Z, 13\], got \[2, 13\]"):
+        logits_to_labels(torch.zeros(2, 13))
+
+
+def test_count_pairs_hand_computed():
+    # s = 0.2: radius ceil(3 * 0.2 / 0.4) = 2 voxels, a 5 x 5 x 5 cube
+    centre = isotropic([0.2, 0.2, 0.2], 0.2, 1.0, [1.0] * 13)
+    assert count_pairs(centre, GRID) == 125
+    corner = isotropic([-1.8, -1.8, -1.0], 0.2, 1.0, [1.0] * 13)  # voxel (0, 0, 0): 3 x 3 x 3 left
+    assert count_pairs(corner, GRID) == 27
+    outside = isotropic([5.0, 0.0, 0.0], 0.2, 1.0, [1.0] * 13)
+    assert count_pairs(Gaussians.cat([centre, corner, outside]), GRID) == 152
+    # inside 3 sigma = 0.6 m of a voxel centre: offsets (i, j, k) with 0.16 (i^2 + j^2 + k^2) <= 0.36,
+    # that is i^2 + j^2 + k^2 <= 2: 1 + 6 + 12 = 19 voxels
+    assert count_pairs(centre, GRID, support="ellipsoid") == 19
+
+
+def test_bad_arguments_are_named():
+    g = isotropic([0.0, 0.0, 0.0], 0.2, 1.0, [1.0] * 13)
+    with pytest.raises(ValueError, match="splat mode must be one of"):
+        splat(g, GRID, mode="max")
+    with pytest.raises(ValueError, match="splat backend must be one of"):
+        splat(g, GRID, backend="cuda")
+    with pytest.raises(ValueError, match="probabilistic mode models empty space"):
+        splat(g, GRID, mode="probabilistic", empty=EmptyGaussian())
+    grad = Gaussians(g.means.requires_grad_(True), *g.as_tuple()[1:])
+    with pytest.raises(ValueError, match="'numba' is forward only"):
+        splat(grad, GRID, backend="numba")
+    assert splat(grad, GRID).requires_grad  # auto falls back to torch when grad is needed
