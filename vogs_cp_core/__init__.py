@@ -22,6 +22,7 @@ from vogs_cp_core.rotations import (
     relative_transform,
     rigid_inverse,
 )
+from vogs_cp_core.splat import EmptyGaussian, count_pairs, logits_to_labels, splat
 
 __all__ = [
     "EMPTY_CHANNEL",
@@ -30,10 +31,13 @@ __all__ = [
     "NUM_CLASSES",
     "REFERENCE_CLASS_WEIGHTS",
     "OccupancyMetric",
+    "EmptyGaussian",
     "Gaussians",
     "VoxelGrid",
     "covariances",
     "cull_to_roi",
+    "count_pairs",
+    "logits_to_labels",
     "lovasz_softmax",
     "occupancy_loss",
     "pose_to_matrix",
@@ -46,6 +50,7 @@ __all__ = [
     "random_quaternions",
     "relative_transform",
     "rigid_inverse",
+    "splat",
     "transform_gaussians",
     "weighted_cross_entropy",
 ]
