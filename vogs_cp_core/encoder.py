@@ -1,0 +1,266 @@
+"""The image-to-Gaussian encoder (GaussianFormer style): 4 camera images -> P semantic Gaussians.
+
+Pipeline: a small CNN + FPN (``backbone.ImageBackbone``) gives features at strides 4, 8 and 16 for every
+camera. P learnable anchor Gaussians (means, scales, rotations, opacities, semantics, and a feature
+vector each) go through ``num_blocks`` refinement blocks. A block places keypoints around each
+Gaussian (the mean, the 6 ends of its scaled axes, and learned offsets, all scaled by the Gaussian's
+scale and turned by its rotation), projects them into every camera with ``lidar_to_image``, samples the
+features there (``grid_sample``), weights the samples over cameras, levels and keypoints (a softmax over
+the valid ones: points behind a camera or outside its image are masked), updates the Gaussian's feature
+(attention-style residual, then an FFN) and from it refines the Gaussian: mean by a bounded residual
+(tanh, at most ``max_step_m`` per block), scale in [0.01, 1.8], rotation (normalised quaternion),
+opacity (sigmoid) and semantics (softplus over the 12 classes; the empty channel is always 0).
+
+Empty space is the large fixed empty Gaussian of the splatting step; its one learnable number, the weight
+of the empty channel, lives here as ``empty_weight`` (initialised at 10).
+
+Supervision: only the Gaussians of the last block are supervised, through the occupancy splatted from
+them (cross-entropy + Lovász); the earlier blocks, the anchors, the backbone and ``empty_weight`` learn
+through that one loss. Nothing is pretrained.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+
+import torch
+from torch import Tensor, nn
+from torch.nn import functional as F
+
+from vogs_cp_core.backbone import ImageBackbone
+from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
+from vogs_cp_core.rotations import q2r, quat_canonical, quat_normalize
+
+SCALE_MIN, SCALE_MAX = 0.01, 1.8
+SUPPORTED_NUM_GAUSSIANS = (6400, 25600)
+_FIXED_OFFSETS = (
+    (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (-1.0, 0.0, 0.0),
+    (0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0),
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class EncoderConfig:
+    """Sizes of the encoder; JSON-able (stored in checkpoints)."""
+
+    num_gaussians: int = 6400
+    embed_dim: int = 64
+    num_blocks: int = 3
+    num_learned_points: int = 2
+    feature_dim: int = 32
+    num_cameras: int = 4
+    backbone_channels: tuple[int, int, int, int] = (16, 32, 64, 96)
+    range_min: tuple[float, float, float] = (-20.0, -20.0, -2.3)
+    range_max: tuple[float, float, float] = (20.0, 20.0, 0.9)
+    init_scale_m: float = 0.5
+    max_step_m: float = 2.0
+    image_size: tuple[int, int] = (176, 128)  # (width, height) the checkpoint was trained at
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> EncoderConfig:
+        fields = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return EncoderConfig(**fields)
+
+
+def _inverse_sigmoid(x: Tensor) -> Tensor:
+    x = x.clamp(1e-4, 1 - 1e-4)
+    return torch.log(x / (1 - x))
+
+
+class _RefineBlock(nn.Module):
+    """One refinement block: keypoints -> sampled image features -> updated feature -> refined Gaussian."""
+
+    def __init__(self, cfg: EncoderConfig) -> None:
+        super().__init__()
+        c = cfg.embed_dim
+        self.num_points = len(_FIXED_OFFSETS) + cfg.num_learned_points
+        self.num_levels = len(ImageBackbone.STRIDES)
+        self.cfg = cfg
+        self.register_buffer("fixed_offsets", torch.tensor(_FIXED_OFFSETS), persistent=False)  # [7, 3]
+        self.param_embed = nn.Sequential(nn.Linear(3 + 3 + 4 + 1 + NUM_CLASSES, c), nn.ReLU(inplace=True), nn.Linear(c, c))
+        self.learned_offsets = nn.Linear(c, cfg.num_learned_points * 3)
+        self.sample_weights = nn.Linear(c, cfg.num_cameras * self.num_levels * self.num_points)
+        self.out_proj = nn.Linear(cfg.feature_dim, c)
+        self.norm1 = nn.LayerNorm(c)
+        self.ffn = nn.Sequential(nn.Linear(c, 2 * c), nn.ReLU(inplace=True), nn.Linear(2 * c, c))
+        self.norm2 = nn.LayerNorm(c)
+        # Zero-initialised last layer: an untrained block leaves the Gaussian where it was.
+        self.head = nn.Sequential(nn.Linear(c, c), nn.ReLU(inplace=True), nn.Linear(c, 3 + 3 + 4 + 1 + 12))
+        nn.init.zeros_(self.head[-1].weight)
+        nn.init.zeros_(self.head[-1].bias)
+        self.register_buffer("lo", torch.tensor(cfg.range_min), persistent=False)
+        self.register_buffer("hi", torch.tensor(cfg.range_max), persistent=False)
+
+    def _param_features(self, means: Tensor, scales: Tensor, rots: Tensor, opa: Tensor, sem: Tensor) -> Tensor:
+        unit = (means - self.lo) / (self.hi - self.lo) * 2 - 1  # [B, P, 3] in about [-1, 1]
+        return torch.cat((unit, torch.log(scales), rots, opa[..., None], sem), dim=-1)  # [B, P, 24]
+
+    def keypoints(self, feat: Tensor, means: Tensor, scales: Tensor, rots: Tensor) -> Tensor:
+        """Keypoints [B, P, K, 3]: offsets in the Gaussian's own frame, scaled by it, turned by its rotation."""
+        b, p, _ = means.shape
+        learned = torch.tanh(self.learned_offsets(feat)).view(b, p, -1, 3) * 3.0  # [B, P, Kl, 3]
+        offsets = torch.cat((self.fixed_offsets.expand(b, p, -1, -1), learned), dim=2)  # [B, P, K, 3]
+        local = offsets * scales[:, :, None, :]  # [B, P, K, 3]
+        rot = q2r(rots)  # [B, P, 3, 3]
+        return means[:, :, None, :] + torch.einsum("bpij,bpkj->bpki", rot, local)
+
+    def sample(
+        self,
+        feat: Tensor,  # [B, P, C]
+        points: Tensor,  # [B, P, K, 3] LiDAR frame
+        levels: list[Tensor],  # per level [B, Cf, h, N * w]: the N cameras side by side
+        lidar_to_image: Tensor,  # [B, N, 4, 4] to pixels of the [H, W] input images
+        image_hw: tuple[int, int],
+    ) -> Tensor:
+        """Image features at the keypoints, weighted over cameras, levels and keypoints -> [B, P, Cf].
+
+        Only the (keypoint, camera) pairs that project in front of the camera and inside its image are
+        sampled; the softmax over cameras x levels x keypoints is taken over those alone.
+        """
+        b, p, k, _ = points.shape
+        n = lidar_to_image.shape[1]
+        h_img, w_img = image_hw
+        homo = torch.cat((points, torch.ones_like(points[..., :1])), dim=-1).reshape(b, 1, p * k, 4)
+        cam = homo @ lidar_to_image.transpose(-1, -2)  # [B, N, P*K, 4]
+        depth = cam[..., 2]
+        uv = cam[..., :2] / depth.clamp_min(1e-3)[..., None]  # [B, N, P*K, 2] pixels
+        valid = (depth > 0.1) & (uv[..., 0] >= 0) & (uv[..., 0] < w_img) & (uv[..., 1] >= 0) & (uv[..., 1] < h_img)
+        valid = valid.view(b, n, p, k).permute(0, 2, 1, 3)  # [B, P, N, K]
+        uv = uv.view(b, n, p, k, 2).permute(0, 2, 1, 3, 4)  # [B, P, N, K, 2]
+
+        logits = self.sample_weights(feat).view(b, p, n, self.num_levels, k)  # [B, P, N, L, K]
+        logits = logits.masked_fill(~valid[:, :, :, None, :], float("-inf")).reshape(b, p, -1)
+        seen = valid.flatten(2).any(dim=-1, keepdim=True)  # [B, P, 1]
+        weights = torch.softmax(logits.masked_fill(~seen, 0.0), dim=-1)
+        weights = weights.masked_fill(~seen, 0.0).view(b, p, n, self.num_levels, k)
+
+        out = []
+        for i in range(b):
+            pi, ni, ki = valid[i].nonzero(as_tuple=True)  # [V] each
+            px = uv[i, pi, ni, ki]  # [V, 2] pixels of the input image
+            # Normalised coordinates in the side-by-side image: camera n covers [n / N, (n + 1) / N).
+            gx = (ni.to(px.dtype) + px[:, 0] / w_img) / n * 2 - 1
+            gy = px[:, 1] / h_img * 2 - 1
+            grid = torch.stack((gx, gy), dim=-1).view(1, 1, -1, 2)  # [1, 1, V, 2]
+            acc = feat.new_zeros(p, levels[0].shape[1])  # [P, Cf]
+            for lvl, fmap in enumerate(levels):
+                sampled = F.grid_sample(fmap[i : i + 1], grid, mode="bilinear", align_corners=False)
+                w = weights[i, pi, ni, lvl, ki]  # [V]
+                acc = acc.index_add(0, pi, sampled.view(fmap.shape[1], -1).t() * w[:, None])  # [V, Cf]
+            out.append(acc)
+        return torch.stack(out)  # [B, P, Cf]
+
+    def forward(
+        self,
+        feat: Tensor,  # [B, P, C]
+        state: tuple[Tensor, Tensor, Tensor, Tensor, Tensor],
+        levels: list[Tensor],
+        lidar_to_image: Tensor,  # [B, N, 4, 4]
+        image_hw: tuple[int, int],
+    ) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]:
+        means, scales, rots, opa, sem = state
+        feat = feat + self.param_embed(self._param_features(means, scales, rots, opa, sem))
+        points = self.keypoints(feat, means, scales, rots)
+        feat = self.norm1(feat + self.out_proj(self.sample(feat, points, levels, lidar_to_image, image_hw)))
+        feat = self.norm2(feat + self.ffn(feat))
+
+        d_mean, d_scale, d_rot, d_opa, sem_logits = self.head(feat).split((3, 3, 4, 1, 12), dim=-1)
+        means = means + torch.tanh(d_mean) * self.cfg.max_step_m
+        means = torch.maximum(torch.minimum(means, self.hi), self.lo)
+        span = SCALE_MAX - SCALE_MIN
+        scales = SCALE_MIN + span * torch.sigmoid(_inverse_sigmoid((scales - SCALE_MIN) / span) + d_scale)
+        rots = quat_normalize(rots + d_rot)
+        opa = torch.sigmoid(_inverse_sigmoid(opa) + d_opa.squeeze(-1))
+        sem_cls = F.softplus(sem_logits + _inverse_softplus(sem[..., :12]))
+        sem = torch.cat((sem_cls, torch.zeros_like(sem_cls[..., :1])), dim=-1)  # [B, P, 13]
+        return feat, (means, scales, rots, opa, sem)
+
+
+def _inverse_softplus(y: Tensor) -> Tensor:
+    y = y.clamp_min(1e-4)
+    return y + torch.log(-torch.expm1(-y))
+
+
+class GaussianEncoder(nn.Module):
+    """forward(images [B, N, 3, H, W] in [0, 1], lidar_to_image [B, N, 4, 4]) -> list of B Gaussians (LiDAR frame).
+
+    ``lidar_to_image`` maps homogeneous LiDAR points to homogeneous pixel coordinates (u z, v z, z, 1) of
+    the images as given, OpenCV axes: the dataset's intrinsic @ axis swap @ inv(camera_to_lidar). Images of
+    another size than ``cfg.image_size`` are resized to it first (and the matrices rescaled), so an agent
+    may pass the full 800 x 600 frames.
+    """
+
+    def __init__(self, cfg: EncoderConfig | None = None) -> None:
+        super().__init__()
+        cfg = cfg or EncoderConfig()
+        if cfg.num_gaussians < 1:
+            raise ValueError(f"EncoderConfig.num_gaussians must be >= 1, got {cfg.num_gaussians}")
+        self.cfg = cfg
+        c, p = cfg.embed_dim, cfg.num_gaussians
+        self.backbone = ImageBackbone(channels=cfg.backbone_channels, out_channels=cfg.feature_dim)
+        gen = torch.Generator().manual_seed(0)
+        unit = torch.rand(p, 3, generator=gen) * 0.96 + 0.02
+        self.anchor_means = nn.Parameter(_inverse_sigmoid(unit))  # [P, 3], sigmoid -> unit box
+        self.anchor_scales = nn.Parameter(torch.full((p, 3), _scale_to_raw(cfg.init_scale_m)))  # [P, 3]
+        self.anchor_rots = nn.Parameter(torch.tensor([1.0, 0.0, 0.0, 0.0]).repeat(p, 1))  # [P, 4]
+        self.anchor_opacity = nn.Parameter(torch.full((p,), float(_inverse_sigmoid(torch.tensor(0.1)))))  # [P]
+        self.anchor_semantics = nn.Parameter(torch.zeros(p, 12))  # [P, 12] softplus logits
+        self.anchor_feat = nn.Parameter(torch.randn(p, c, generator=gen) * 0.02)  # [P, C]
+        self.blocks = nn.ModuleList([_RefineBlock(cfg) for _ in range(cfg.num_blocks)])
+        self.empty_weight = nn.Parameter(torch.tensor(10.0))
+        self.register_buffer("lo", torch.tensor(cfg.range_min), persistent=False)
+        self.register_buffer("hi", torch.tensor(cfg.range_max), persistent=False)
+
+    def _anchors(self, b: int) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]:
+        means = self.lo + (self.hi - self.lo) * torch.sigmoid(self.anchor_means)  # [P, 3]
+        span = SCALE_MAX - SCALE_MIN
+        scales = SCALE_MIN + span * torch.sigmoid(self.anchor_scales)
+        rots = quat_normalize(self.anchor_rots)
+        opa = torch.sigmoid(self.anchor_opacity)
+        sem_cls = F.softplus(self.anchor_semantics)
+        sem = torch.cat((sem_cls, torch.zeros_like(sem_cls[:, :1])), dim=-1)  # [P, 13]
+        expand = lambda t: t.unsqueeze(0).expand(b, *t.shape)  # noqa: E731
+        state = tuple(expand(t) for t in (means, scales, rots, opa, sem))
+        return expand(self.anchor_feat), state
+
+    def _to_trained_size(self, images: Tensor, lidar_to_image: Tensor) -> tuple[Tensor, Tensor]:
+        """Resize images [B, N, 3, H, W] to cfg.image_size and rescale lidar_to_image [B, N, 4, 4] to match."""
+        b, n, _, h, w = images.shape
+        tw, th = self.cfg.image_size
+        if (w, h) == (tw, th):
+            return images, lidar_to_image
+        resized = F.interpolate(images.reshape(b * n, 3, h, w), size=(th, tw), mode="bilinear", antialias=True,
+                                align_corners=False).view(b, n, 3, th, tw)
+        rows = lidar_to_image.new_tensor([tw / w, th / h, 1.0, 1.0]).view(4, 1)
+        return resized, lidar_to_image * rows
+
+    def forward(self, images: Tensor, lidar_to_image: Tensor) -> list[Gaussians]:
+        if images.dim() != 5 or images.shape[2] != 3:
+            raise ValueError(f"images must be [B, N, 3, H, W], got {list(images.shape)}")
+        b, n, _, h, w = images.shape
+        if tuple(lidar_to_image.shape) != (b, n, 4, 4):
+            raise ValueError(f"lidar_to_image must be [{b}, {n}, 4, 4] for these images, got {list(lidar_to_image.shape)}")
+        if n != self.cfg.num_cameras:
+            raise ValueError(f"the encoder was built for {self.cfg.num_cameras} cameras, got {n}")
+        images, lidar_to_image = self._to_trained_size(images, lidar_to_image)
+        h, w = images.shape[-2:]
+        levels = self.backbone(images.reshape(b * n, 3, h, w))  # per level [B * N, C, h_l, w_l]
+        levels = [
+            f.view(b, n, *f.shape[1:]).permute(0, 2, 3, 1, 4).reshape(b, f.shape[1], f.shape[2], n * f.shape[3])
+            for f in levels
+        ]  # per level [B, Cf, h_l, N * w_l]: the cameras side by side, one grid_sample for all
+        feat, state = self._anchors(b)
+        l2i = lidar_to_image.to(images.dtype)
+        for block in self.blocks:
+            feat, state = block(feat, state, levels, l2i, (h, w))
+        means, scales, rots, opa, sem = state
+        rots = quat_canonical(rots)
+        return [Gaussians(means[i], scales[i], rots[i], opa[i], sem[i]) for i in range(b)]
+
+
+def _scale_to_raw(scale_m: float) -> float:
+    unit = (scale_m - SCALE_MIN) / (SCALE_MAX - SCALE_MIN)
+    return float(_inverse_sigmoid(torch.tensor(unit)))

@@ -1,0 +1,203 @@
+"""Cross-agent Gaussian fusion (paper, section "Cross-Agent Gaussian Fusion") and the evaluated variants.
+
+Every ego Gaussian k gathers the received Gaussians within rho (at most 32, nearest first). For each pair
+an MLP reads z_kj = [f_ego_k | f_rel_kj] and proposes an update u_kj = (dm, s*, r*, a*, c*); the proposals
+are pooled over the neighbours (mean or attention), then
+
+    m^ = m + mean(dm),  s^ = s*,  r^ = r*,  a^ = a*,  c^ = alpha c + (1 - alpha) c*,
+    alpha = conf(c) / (conf(c) + conf(c*)),  conf(v) = max(v / (1^T v + eps)).
+
+Only ego Gaussians with at least one neighbour change. The proposal heads are residual around the ego
+Gaussian and start at zero, so an untrained module leaves geometry and opacity as they were.
+
+Received Gaussians with no ego Gaussian within rho carry information the ego has not seen at all (the
+occluded regions that make collaboration worth it); they are appended unchanged, as in stacking. Received
+Gaussians that do have an ego partner are absorbed into it. ``keep_unmatched=False`` returns the refined
+ego set alone, as the paper's figure describes.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
+from vogs_cp_core.neighbors import has_neighbor, radius_neighbors
+from vogs_cp_core.rotations import quat_canonical, quat_normalize
+
+FUSION_VARIANTS = ("single", "zero-shot", "naive", "learned")
+SCALE_MIN, SCALE_MAX = 0.01, 1.8
+_EGO_DIM = 3 + 3 + 4 + 1 + NUM_CLASSES  # 24
+_REL_DIM = 3 + 3 + 1 + 1 + NUM_CLASSES  # 21
+_PROPOSAL_DIM = 3 + 3 + 4 + 1 + (NUM_CLASSES - 1)  # 23: dm, s, r, a, 12 class logits
+
+
+@dataclass(frozen=True)
+class FusionOutput:
+    """The fused set and how it was formed.
+
+    gaussians: refined ego Gaussians [N] followed by the unmatched received ones; changed: [N] bool, ego
+    Gaussians that had a neighbour; neighbours: [N, K] long into received (-1 padded); weights: [N, K]
+    pooling weights (rows without neighbours are 0, others sum to 1); n_appended: received Gaussians appended.
+    """
+
+    gaussians: Gaussians
+    changed: Tensor  # [N]
+    neighbours: Tensor  # [N, K]
+    weights: Tensor  # [N, K]
+    n_appended: int
+
+
+def confidence(v: Tensor, *, eps: float = 1e-6) -> Tensor:
+    """conf(v) = max(v / (1^T v + eps)) over the last axis; v: [..., C] non-negative -> [...]."""
+    return (v / (v.sum(dim=-1, keepdim=True) + eps)).amax(dim=-1)
+
+
+class CrossAgentFusion(nn.Module):
+    """The learned fusion module; forward(ego, received) -> Gaussians, both in the ego frame."""
+
+    def __init__(
+        self,
+        *,
+        radius: float = 0.4,
+        max_neighbors: int = 32,
+        hidden: int = 128,
+        attn_dim: int = 32,
+        pooling: Literal["attention", "mean"] = "attention",
+        extent: tuple[float, float, float] = (20.0, 20.0, 1.6),
+        keep_unmatched: bool = True,
+    ) -> None:
+        super().__init__()
+        if pooling not in ("attention", "mean"):
+            raise ValueError(f"pooling must be 'attention' or 'mean', got {pooling!r}")
+        self.radius, self.max_neighbors, self.pooling = float(radius), int(max_neighbors), pooling
+        self.keep_unmatched = keep_unmatched
+        self.attn_dim = attn_dim
+        self.register_buffer("extent", torch.tensor(extent, dtype=torch.float32), persistent=False)
+        self.mlp = nn.Sequential(
+            nn.Linear(_EGO_DIM + _REL_DIM, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, hidden),
+            nn.ReLU(),
+            nn.Linear(hidden, _PROPOSAL_DIM),
+        )
+        nn.init.zeros_(self.mlp[-1].weight)
+        nn.init.zeros_(self.mlp[-1].bias)
+        self.query = nn.Linear(_EGO_DIM, attn_dim)
+        self.key = nn.Linear(_REL_DIM, attn_dim)
+
+    def config(self) -> dict:
+        return {
+            "radius": self.radius,
+            "max_neighbors": self.max_neighbors,
+            "hidden": self.mlp[0].out_features,
+            "attn_dim": self.attn_dim,
+            "pooling": self.pooling,
+            "extent": [float(v) for v in self.extent.tolist()],
+            "keep_unmatched": self.keep_unmatched,
+        }
+
+    def _ego_features(self, g: Gaussians) -> Tensor:
+        """f_ego = [m, s, r, a, c] -> [N, 24]; means divided by the grid half-extent."""
+        sem = g.semantics / (g.semantics.sum(-1, keepdim=True) + 1e-6)
+        return torch.cat(
+            (g.means / self.extent, g.scales, g.rotations, g.opacities[:, None], sem), dim=-1
+        )
+
+    def _rel_features(self, ego: Gaussians, nb: tuple[Tensor, ...]) -> Tensor:
+        """f_rel = [m_j - m_k, s_j - s_k, |<r_j, r_k>|, a_j, c_j]; ego [N], nb fields [N, K, ...] -> [N, K, 21]."""
+        nb_means, nb_scales, nb_rots, nb_opa, nb_sem = nb
+        dm = (nb_means - ego.means[:, None]) / self.radius
+        ds = nb_scales - ego.scales[:, None]
+        cos = (nb_rots * ego.rotations[:, None]).sum(-1, keepdim=True).abs()
+        sem = nb_sem / (nb_sem.sum(-1, keepdim=True) + 1e-6)
+        return torch.cat((dm, ds, cos, nb_opa[..., None], sem), dim=-1)
+
+    def forward(self, ego: Gaussians, received: Gaussians) -> Gaussians:
+        return self.fuse(ego, received).gaussians
+
+    def fuse(self, ego: Gaussians, received: Gaussians) -> FusionOutput:
+        """Fuse received [M] into ego [N]; see FusionOutput."""
+        n, k = len(ego), self.max_neighbors
+        hood = radius_neighbors(ego.means, received.means, radius=self.radius, max_neighbors=k)
+        changed = hood.mask.any(dim=1)  # [N]
+        weights = torch.zeros(n, k, dtype=ego.dtype, device=ego.device)
+        out = ego
+        rows = changed.nonzero().squeeze(1)  # [Na]
+        if rows.numel() > 0:
+            sub = ego[rows]
+            mask = hood.mask[rows]  # [Na, K]
+            idx = hood.index[rows].clamp_min(0)  # [Na, K]
+            nb = tuple(t[idx] for t in received.as_tuple())  # fields [Na, K, ...]
+            w, refined = self._refine(sub, nb, mask)
+            weights = weights.index_put((rows,), w)
+            out = Gaussians(*(t.index_put((rows,), r) for t, r in zip(ego.as_tuple(), refined.as_tuple())))
+        n_appended = 0
+        if self.keep_unmatched and len(received) > 0:
+            matched = has_neighbor(received.means, ego.means, radius=self.radius)  # [M]
+            extra = received[~matched]
+            n_appended = len(extra)
+            out = Gaussians.cat([out, extra])
+        return FusionOutput(out, changed, hood.index, weights, n_appended)
+
+    def _refine(self, ego: Gaussians, nb: tuple[Tensor, ...], mask: Tensor) -> tuple[Tensor, Gaussians]:
+        """ego [Na], nb [Na, K], mask [Na, K] (each row has >= 1 True) -> (weights [Na, K], refined ego [Na])."""
+        f_ego = self._ego_features(ego)  # [Na, 24]
+        f_rel = self._rel_features(ego, nb)  # [Na, K, 21]
+        z = torch.cat((f_ego[:, None].expand(-1, f_rel.shape[1], -1), f_rel), dim=-1)  # [Na, K, 45]
+        u = self.mlp(z)  # [Na, K, 23]
+        if self.pooling == "attention":
+            logits = (self.query(f_ego)[:, None] * self.key(f_rel)).sum(-1) / math.sqrt(self.attn_dim)
+            logits = logits.masked_fill(~mask, float("-inf"))
+            w = torch.softmax(logits, dim=1)  # [Na, K]
+        else:
+            w = mask.to(u.dtype) / mask.sum(dim=1, keepdim=True)
+        w = w.masked_fill(~mask, 0.0)
+
+        dm, ds, dr, da, dc = u.split((3, 3, 4, 1, NUM_CLASSES - 1), dim=-1)
+        # Proposals per pair, residual around the ego Gaussian and kept in the valid ranges.
+        s_star = (ego.scales[:, None] * torch.exp(torch.tanh(ds))).clamp(SCALE_MIN, SCALE_MAX)  # [Na, K, 3]
+        r_star = quat_normalize(ego.rotations[:, None] + dr)  # [Na, K, 4]
+        a_logit = torch.logit(ego.opacities.clamp(1e-4, 1 - 1e-4))[:, None, None]
+        a_star = torch.sigmoid(a_logit + da)  # [Na, K, 1]
+        c_cls = torch.nn.functional.softplus(dc)  # [Na, K, 12]
+        c_star = torch.cat((c_cls, torch.zeros_like(c_cls[..., :1])), dim=-1)  # [Na, K, 13], empty channel 0
+
+        pool = lambda x: (w[..., None] * x).sum(dim=1)  # noqa: E731  [Na, K, D] -> [Na, D]
+        means = ego.means + pool(torch.tanh(dm) * self.radius)
+        scales = pool(s_star)
+        rotations = quat_canonical(quat_normalize(pool(r_star)))
+        opacities = pool(a_star).squeeze(-1)
+        c_bar = pool(c_star)  # [Na, 13]
+        conf_ego, conf_nb = confidence(ego.semantics), confidence(c_bar)
+        alpha = (conf_ego / (conf_ego + conf_nb + 1e-12))[:, None]
+        semantics = alpha * ego.semantics + (1 - alpha) * c_bar
+        return w, Gaussians(means, scales, rotations, opacities, semantics)
+
+
+def fuse_variant(
+    variant: str,
+    ego: Gaussians,
+    received: list[Gaussians],
+    *,
+    fusion: CrossAgentFusion | None = None,
+) -> Gaussians:
+    """The ego's scene for one evaluated variant; received sets are already in the ego frame.
+
+    single: ego alone; zero-shot and naive: stacking (they differ by the encoder weights that made the
+    Gaussians); learned: the fusion module over all received sets stacked.
+    """
+    if variant not in FUSION_VARIANTS:
+        raise ValueError(f"unknown fusion variant {variant!r}; expected one of {FUSION_VARIANTS}")
+    if variant == "single" or not received:
+        return ego
+    stacked = Gaussians.cat(received)
+    if variant in ("zero-shot", "naive"):
+        return Gaussians.cat([ego, stacked])
+    if fusion is None:
+        raise ValueError("the learned fusion variant needs a CrossAgentFusion module")
+    return fusion(ego, stacked)
