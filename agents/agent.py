@@ -180,8 +180,7 @@ class VehicleAgent:
     # -- one frame ----------------------------------------------------------------------------
     def run(self) -> int:
         self.start()
-        if self.is_ego:
-            self.out.mkdir(parents=True, exist_ok=True)
+        self.out.mkdir(parents=True, exist_ok=True)
         for index, timestamp in enumerate(self.timestamps):
             if self.config.clock == "virtual":
                 self._wait(lambda i=index: i in self.ticks, timeout_s=TICK_WAIT_S, what=f"clock tick {index}")
@@ -236,6 +235,7 @@ class VehicleAgent:
             return None
         moved = transform_gaussians(gaussians, relative_transform(pose, receiver_pose))
         culled, _ = cull_to_roi(moved, beacon_r.roi_min, beacon_r.roi_max)
+        n_in_roi = len(culled)
         allowance = beacon_r.allowance_bytes.get(self.cav)
         packet_fields = dict(sender=self.cav, receiver=beacon_r.sender, frame=index, seq=self.seq,
                              t_capture_ns=t_capture_ns, sender_pose=pose.numpy(),
@@ -247,8 +247,11 @@ class VehicleAgent:
             )
         data = protocol.encode(protocol.GaussianPacket(gaussians=culled, **packet_fields),
                                codec=self.config.codec, signer=self.signer)
-        self.seq += 1
         self.bus.put("tx", data, src=self.cav, dst=beacon_r.sender)
+        _append_line(self.out / "tx.jsonl", {"sender": self.cav, "receiver": beacon_r.sender, "frame": index,
+                                              "seq": self.seq, "bytes": len(data), "n_gaussians": len(culled),
+                                              "n_gaussians_in_roi": n_in_roi, "codec": self.config.codec})
+        self.seq += 1
         return len(data)
 
     def _close_ego_frame(self, index, timestamp, t_capture_ns, pose, encoded, encode_ms) -> None:
@@ -280,17 +283,9 @@ class VehicleAgent:
         )
         row["timestamp"] = timestamp
         row["encode_wall_ms"] = round(encode_ms, 3)
-        self._append_row(row)
+        _append_line(self.rows_path, row)
         counters = {"rx_bytes": row["rx_bytes"], "n_gaussians_fused": row["n_gaussians_fused"]}
         self.bus.put("stats", protocol.encode(protocol.Stats(self.cav, index, "ego", counters)), agent=self.cav)
-
-    def _append_row(self, row: dict) -> None:
-        line = (json.dumps(row, sort_keys=True) + "\n").encode()
-        fd = os.open(self.rows_path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
-        try:
-            os.write(fd, line)  # one write per row: rows of several egos never interleave
-        finally:
-            os.close(fd)
 
     def _forget(self, index: int) -> None:
         for key in [k for k in self.beacons if k[1] < index]:
@@ -309,6 +304,16 @@ class VehicleAgent:
         path = self.out / "egos" / f"{self.cav}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(summary, indent=2, sort_keys=True))
+
+
+def _append_line(path: Path, record: dict) -> None:
+    """Append one JSON line with a single write, so lines of several processes never interleave."""
+    line = (json.dumps(record, sort_keys=True) + "\n").encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, line)
+    finally:
+        os.close(fd)
 
 
 def run_agent(config: RunConfig, plan: AgentPlan, zenoh_config) -> int:

@@ -28,7 +28,8 @@ START_TIMEOUT_S = 120.0
 FRAME_TIMEOUT_S = 300.0
 STOP_TIMEOUT_S = 10.0
 LOG_TAIL_LINES = 20
-OUTPUTS = ("frames.jsonl", "summary.json", "links.jsonl", "run.json", "egos", "logs", "keys")
+OUTPUTS = ("frames.jsonl", "summary.json", "links.jsonl", "tx.jsonl", "run.json", "scene.rrd", "egos", "logs", "keys",
+           "rrd")
 
 
 class LaunchError(VogsCpError):

@@ -1,0 +1,80 @@
+import argparse
+
+import pytest
+
+from vogs_cp.agents.config import (
+    ConfigError,
+    RunConfig,
+    add_run_arguments,
+    config_from_args,
+    config_to_argv,
+    parse_bytes,
+)
+
+
+def parse(argv):
+    parser = argparse.ArgumentParser()
+    add_run_arguments(parser)
+    return config_from_args(parser.parse_args(argv))
+
+
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [("300KB", 300_000), ("20KiB", 20_480), ("1MB", 1_000_000), ("1.5MB", 1_500_000), ("512", 512),
+     ("2MiB", 2 * 1024**2), ("20kb", 20_000), ("7B", 7)],
+)
+def test_parse_bytes(text, expected):
+    assert parse_bytes(text) == expected
+
+
+@pytest.mark.parametrize("text", ["", "KB", "12XB", "-5", "1e3KB", "20 K B"])
+def test_parse_bytes_rejects_garbage_naming_the_flag(text):
+    with pytest.raises(ConfigError, match="--budget"):
+        parse_bytes(text)
+
+
+def test_flags_fill_the_config():
+    config = parse(["--budget", "20KB", "--pose-noise", "0.2,0.5", "--latency-compensation", "--no-sign",
+                    "--frames", "5", "--channel", "dsrc", "--ego", "all"])
+    assert config.budget == 20_000
+    assert config.pose_noise == (0.2, 0.5)
+    assert config.latency_compensation and not config.sign
+    assert (config.frames, config.channel, config.ego) == (5, "dsrc", "all")
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [(["--frames", "x"], "--frames"), (["--frames", "0"], "--frames"), (["--fusion", "magic"], "--fusion"),
+     (["--clock", "fast"], "--clock"), (["--pose-noise", "a,b"], "--pose-noise"), (["--loss", "2"], "--loss"),
+     (["--speed", "0"], "--speed"), (["--budget", "lots"], "--budget")],
+)
+def test_bad_flag_values_name_the_flag(argv, message):
+    with pytest.raises(ConfigError, match=message):
+        parse(argv)
+
+
+def test_run_file_then_flags_override(tmp_path):
+    path = tmp_path / "run.toml"
+    path.write_text('[run]\nframes = 7\nbudget = "300KB"\nchannel = "cv2x"\nshared_medium = true\n')
+    config = parse(["--config", str(path), "--frames", "3"])
+    assert (config.frames, config.budget, config.channel, config.shared_medium) == (3, 300_000, "cv2x", True)
+
+
+def test_run_file_errors_name_the_file_and_setting(tmp_path):
+    bad = tmp_path / "bad.toml"
+    bad.write_text("frames = [\n")
+    with pytest.raises(ConfigError, match="bad.toml.*not valid TOML"):
+        parse(["--config", str(bad)])
+    unknown = tmp_path / "unknown.toml"
+    unknown.write_text("colour = 'blue'\n")
+    with pytest.raises(ConfigError, match="unknown setting 'colour'"):
+        parse(["--config", str(unknown)])
+    with pytest.raises(ConfigError, match="does not exist"):
+        parse(["--config", str(tmp_path / "missing.toml")])
+
+
+def test_argv_round_trip():
+    config = RunConfig(frames=5, budget=20_000, pose_noise=(0.2, 0.2), latency_compensation=True, sign=False,
+                       channel="dsrc", loss=0.1, connect=("tcp/127.0.0.1:7447",), seed=3)
+    assert parse(config_to_argv(config)) == config
+    assert config_to_argv(RunConfig()) == []

@@ -1,0 +1,132 @@
+"""Real multi-process runs: `vogs-cp run` as a subprocess over Zenoh on 127.0.0.1.
+
+Every test checks afterwards that the launcher, the broker and every agent it started are gone
+(their PIDs come from `<out>/run.json`) and kills any that are not.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+from conftest import child_env, vogs_cp_argv
+
+RUN_TIMEOUT_S = 240.0
+
+
+@pytest.fixture(scope="session")
+def cache_home(tmp_path_factory) -> Path:
+    """An XDG cache of this test session, holding the embedded default scenario (generated once)."""
+    home = tmp_path_factory.mktemp("xdg-cache")
+    previous = os.environ.get("XDG_CACHE_HOME")
+    os.environ["XDG_CACHE_HOME"] = str(home)
+    try:
+        from vogs_cp.scenarios import default_scenario
+
+        default_scenario()
+    finally:
+        if previous is None:
+            os.environ.pop("XDG_CACHE_HOME", None)
+        else:
+            os.environ["XDG_CACHE_HOME"] = previous
+    return home
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie child of ours has exited; only a process still running counts.
+    with contextlib.suppress(OSError):
+        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+        return state != "Z"
+    return False
+
+
+@dataclass
+class RunResult:
+    returncode: int
+    out: Path
+    log: str
+
+    def rows(self) -> list[dict]:
+        return [json.loads(line) for line in (self.out / "frames.jsonl").read_text().splitlines() if line]
+
+    def summary(self) -> dict:
+        return json.loads((self.out / "summary.json").read_text())
+
+    def tx(self) -> list[dict]:
+        path = self.out / "tx.jsonl"
+        return [json.loads(line) for line in path.read_text().splitlines() if line] if path.exists() else []
+
+    def links(self) -> list[dict]:
+        path = self.out / "links.jsonl"
+        return [json.loads(line) for line in path.read_text().splitlines() if line] if path.exists() else []
+
+
+class Runner:
+    def __init__(self, tmp_path: Path, cache_home: Path, shm_guard) -> None:
+        self.tmp_path, self.cache_home, self.shm_guard = tmp_path, cache_home, shm_guard
+        self.started: list[tuple[subprocess.Popen, Path]] = []
+
+    def start(self, *args: str, name: str = "run") -> tuple[subprocess.Popen, Path]:
+        out = self.tmp_path / name
+        log_path = self.tmp_path / f"{name}.log"
+        with open(log_path, "wb") as handle:
+            proc = subprocess.Popen(
+                vogs_cp_argv("run", "--out", str(out), "--quiet", "--rerun", "none", *args),
+                stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                env=child_env({"XDG_CACHE_HOME": str(self.cache_home)}),
+            )
+        self.started.append((proc, out))
+        return proc, out
+
+    def run(self, *args: str, name: str = "run", timeout_s: float = RUN_TIMEOUT_S) -> RunResult:
+        proc, out = self.start(*args, name=name)
+        try:
+            proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=30)
+        log = (self.tmp_path / f"{name}.log").read_text(errors="replace")
+        return RunResult(proc.returncode, out, log)
+
+    def leftover_pids(self, out: Path) -> list[int]:
+        path = out / "run.json"
+        if not path.exists():
+            return []
+        run = json.loads(path.read_text())
+        pids = [*run["agents"].values(), run["broker_pid"]]
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(pid_alive(p) for p in pids):
+            time.sleep(0.1)
+        return [p for p in pids if pid_alive(p)]
+
+    def close(self) -> list[int]:
+        leftovers = []
+        for proc, out in self.started:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+            for pid in self.leftover_pids(out):
+                leftovers.append(pid)
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(pid, signal.SIGKILL)
+        return leftovers
+
+
+@pytest.fixture
+def runner(tmp_path, cache_home, zenoh_shm_guard):
+    r = Runner(tmp_path, cache_home, zenoh_shm_guard)
+    yield r
+    leftovers = r.close()
+    assert not leftovers, f"processes left running after the run: {leftovers}"
+    assert not zenoh_shm_guard.new_files(), "the run left /dev/shm/*.zenoh files behind"

@@ -1,0 +1,109 @@
+"""`vogs-cp run` end to end: the default scenario as live processes (oracle encoder)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import time
+
+import pytest
+
+pytestmark = pytest.mark.integration
+
+FRAMES = 5
+
+
+def assert_ok(result):
+    assert result.returncode == 0, result.log[-4000:]
+
+
+def test_default_run_logs_every_frame_with_exact_sizes(runner):
+    result = runner.run("--frames", str(FRAMES))
+    assert_ok(result)
+    rows = result.rows()
+    run = json.loads((result.out / "run.json").read_text())
+    assert [r["frame"] for r in rows] == list(range(FRAMES))
+    assert {r["ego"] for r in rows} == {run["ego"]}
+    assert set(run["agents"]) >= {run["ego"]} and len(run["agents"]) >= 2
+
+    sent = {(t["sender"], t["receiver"], t["frame"]): t for t in result.tx()}
+    fused = [(row, e) for row in rows for e in row["rx"] if e["status"] == "fused"]
+    assert fused, "no packet was fused"
+    for row, entry in fused:
+        tx = sent[(entry["sender"], row["ego"], row["frame"])]
+        assert entry["bytes"] == tx["bytes"]
+        assert entry["n_gaussians"] == tx["n_gaussians"]
+    for row in rows:
+        assert row["rx_bytes"] == sum(e["bytes"] for e in row["rx"] if e["status"] == "fused")
+        assert row["n_gaussians_fused"] == row["n_gaussians_ego"] + sum(
+            e["n_gaussians"] for e in row["rx"] if e["status"] == "fused")
+
+    summary = result.summary()
+    assert summary["iou"] >= summary["iou_single"]
+    assert summary["frames"] == FRAMES
+    assert summary["packets_by_status"]["fused"] == len(fused)
+    assert "collaborative" in result.log and "real-time factor" in result.log
+
+
+def test_budget_caps_the_bytes_of_each_frame(runner, cache_home):
+    budget = 20_000
+    result = runner.run("--frames", "3", "--budget", "20KB")
+    assert_ok(result)
+    for row in result.rows():
+        received = sum(e["bytes"] for e in row["rx"] if e["status"] in ("fused", "late"))
+        senders = [e for e in row["rx"] if e["status"] in ("fused", "late")]
+        assert received <= budget
+        assert senders and received >= 0.9 * budget, (received, row["rx"])
+
+
+def test_dsrc_queues_and_ages_out_megabyte_packets(runner):
+    result = runner.run("--frames", "6", "--channel", "dsrc", "--queue-age", "300", "--codec", "f32")
+    assert_ok(result)
+    rows = result.rows()
+    statuses = [e["status"] for row in rows for e in row["rx"]]
+    assert "lost" in statuses or "late" in statuses
+    mean_bytes = [e["bytes"] for row in rows for e in row["rx"] if e["bytes"]]
+    assert max(mean_bytes) > 300_000  # MB-scale packets: each takes far longer than a frame at 6 Mbit/s
+    ego_lost = sum(1 for row in rows for e in row["rx"] if e["status"] == "lost")
+    broker = [line for line in result.links() if line.get("receiver") == rows[0]["ego"]]
+    broker_lost = sum(int(line.get("lost", 0)) for line in broker if line.get("final", True))
+    assert broker_lost == ego_lost
+
+
+def test_killed_sender_leaves_and_the_ego_goes_on(runner):
+    proc, out = runner.start("--frames", "12", "--clock", "virtual", name="kill")
+    deadline = time.monotonic() + 180
+    victim = None
+    while time.monotonic() < deadline and proc.poll() is None:
+        rows_path = out / "frames.jsonl"
+        if (out / "run.json").exists() and rows_path.exists() and len(rows_path.read_text().splitlines()) >= 3:
+            run = json.loads((out / "run.json").read_text())
+            victim = next(cav for cav in run["agents"] if cav not in run["egos"])
+            os.kill(run["agents"][victim], signal.SIGKILL)
+            break
+        time.sleep(0.1)
+    assert victim is not None, "the run never reached frame 3"
+    proc.wait(timeout=240)
+    log = (runner.tmp_path / "kill.log").read_text()
+    assert proc.returncode == 0, log[-4000:]
+    rows = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
+    assert [r["frame"] for r in rows] == list(range(12))
+    senders_by_frame = [{e["sender"] for e in r["rx"]} for r in rows]
+    killed_at = next(i for i, s in enumerate(senders_by_frame) if victim not in s)
+    assert all(victim not in s for s in senders_by_frame[killed_at:])
+    summary = json.loads((out / "summary.json").read_text())
+    assert victim in summary["departed_agents"]
+
+
+def _strip_wall(rows):
+    return [{k: v for k, v in row.items() if not (k.endswith("_wall_ms") or k.endswith("_wall_s"))} for row in rows]
+
+
+def test_virtual_clock_is_deterministic_with_loss_and_jitter(runner):
+    args = ("--frames", "4", "--loss", "0.3", "--jitter", "20", "--latency", "40", "--seed", "7")
+    first = runner.run(*args, name="first")
+    second = runner.run(*args, name="second")
+    assert_ok(first)
+    assert_ok(second)
+    assert _strip_wall(first.rows()) == _strip_wall(second.rows())
