@@ -28,7 +28,9 @@ REGISTRY: dict[str, KeySpec] = {
         KeySpec("beacon", "{root}/{run}/beacon/{agent}", 10.0, "PoseBeacon", "pose, ROI and byte allowance"),
         KeySpec("tx", "{root}/{run}/tx/{src}/{dst}", 10.0, "GaussianPacket", "sender -> broker"),
         KeySpec("rx", "{root}/{run}/rx/{dst}/{src}", 10.0, "GaussianPacket", "broker -> receiver, when due"),
-        KeySpec("flush", "{root}/{run}/flush/{dst}", 10.0, "Flush", "every packet of a frame is delivered or lost"),
+        KeySpec(
+            "flush", "{root}/{run}/flush/{dst}", 10.0, "Flush", "every packet of a frame is delivered or lost"
+        ),
         KeySpec("stats", "{root}/{run}/stats/{agent}", 10.0, "Stats", "per-frame counters of an agent"),
         KeySpec("alive", "{root}/{run}/alive/{agent}", None, "liveliness", "liveliness token of an agent"),
     )

@@ -1,0 +1,165 @@
+"""Exact packet sizes and the selection of Gaussians that fits a byte budget.
+
+Sizes count the whole message on the wire: envelope, header, payload and signature. For the
+f32, f16 and compact (zstd off) codecs the size is exactly ``fixed + n * bytes_per_gaussian``;
+with zstd it depends on the data, so ``select_for_budget`` searches the count by encoding.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from vogs_cp.protocol import codecs
+from vogs_cp.protocol.envelope import _header_of, assemble, encode
+from vogs_cp.protocol.errors import ProtocolError
+from vogs_cp.protocol.messages import KIND_CODES, MAX_INT64, GaussianPacket
+from vogs_cp.protocol.signing import SIGNATURE_BYTES, Signer
+from vogs_cp_core import Gaussians
+
+POLICIES = ("confidence", "random", "stratified")
+_WORST_ID = "x" * 64
+_IDENTITY = np.eye(4)
+
+
+def _template_or_worst(template: GaussianPacket | None) -> GaussianPacket:
+    """The packet whose header fields size the header; without one, the largest possible header."""
+    if template is not None:
+        return template
+    big = MAX_INT64
+    return GaussianPacket(
+        _WORST_ID, _WORST_ID, big, big, big, _IDENTITY, (-1.0,) * 3, (1.0,) * 3, Gaussians.empty()
+    )
+
+
+def packet_size(
+    n_gaussians: int,
+    *,
+    codec: str,
+    template: GaussianPacket | None = None,
+    signed: bool = True,
+    signer_id: str | None = None,
+    **codec_options,
+) -> int:
+    """Bytes on the wire of a GaussianPacket of n Gaussians (header and signature included).
+
+    Exact given ``template`` (the packet's header fields: sender, receiver, frame, seq,
+    t_capture_ns; its gaussians are ignored) and, when signed, ``signer_id`` (default: the
+    sender). Without a template it is an upper bound over all headers. For compact with zstd on
+    it is the size with zstd off, an upper bound too (the encoder never lets zstd grow a packet).
+    """
+    opts = codecs.check_codec(codec, codec_options)
+    packet = _template_or_worst(template)
+    header = _header_of(packet)
+    header["codec"] = codec
+    header["codec_params"] = codecs.header_params(codec, opts)
+    if signed:
+        header["signer"] = signer_id if signer_id is not None else packet.sender
+    fixed = len(assemble(KIND_CODES[GaussianPacket], header, b"", 0, signed=signed))
+    return (
+        fixed
+        + n_gaussians * codecs.bytes_per_gaussian(codec, **codec_options)
+        + (SIGNATURE_BYTES if signed else 0)
+    )
+
+
+def rank(gaussians: Gaussians, policy: str = "confidence", *, seed: int = 0, cell_m: float = 2.0) -> Tensor:
+    """All indices [P] (int64) in the order a policy keeps Gaussians, most wanted first.
+
+    confidence: opacity x largest semantic channel, descending (ties by index); random: a seeded
+    permutation; stratified: round robin over cells of ``cell_m`` metres in a seeded order, each
+    cell giving its most confident Gaussian first, so any prefix covers space evenly.
+    """
+    n = len(gaussians)
+    if policy not in POLICIES:
+        raise ValueError(f"policy {policy!r} is not one of {POLICIES}")
+    g = gaussians.detach().to("cpu")
+    score = (g.opacities * g.semantics.max(dim=1).values).double().numpy() if n else np.zeros(0)
+    if policy == "random":
+        return torch.randperm(n, generator=torch.Generator().manual_seed(seed))
+    by_score = np.argsort(-score, kind="stable")
+    if policy == "confidence":
+        return torch.from_numpy(by_score.astype(np.int64))
+    means = g.means.double().numpy()
+    cells = np.floor((means - means.min(axis=0, initial=0.0)) / cell_m).astype(np.int64)  # [P, 3]
+    _, cell_id = np.unique(cells, axis=0, return_inverse=True)
+    cell_id = cell_id.reshape(-1)
+    n_cells = int(cell_id.max()) + 1 if n else 0
+    cell_rank = np.random.default_rng(seed).permutation(n_cells)
+    order = by_score[np.argsort(cell_id[by_score], kind="stable")]  # by cell, confident first
+    first = np.searchsorted(cell_id[order], np.arange(n_cells))
+    within = np.arange(n) - first[cell_id[order]]  # position inside its cell
+    final = order[np.lexsort((cell_rank[cell_id[order]], within))]
+    return torch.from_numpy(final.astype(np.int64))
+
+
+def select_for_budget(
+    gaussians: Gaussians,
+    budget_bytes: int,
+    codec: str = "f32",
+    policy: str = "confidence",
+    *,
+    template: GaussianPacket | None = None,
+    signer: Signer | None = None,
+    signed: bool | None = None,
+    seed: int = 0,
+    **codec_options,
+) -> tuple[Gaussians, Tensor]:
+    """The largest prefix (by ``policy``, see ``rank``) whose encoded packet fits ``budget_bytes``.
+
+    Returns (subset, index) with subset = gaussians[index] and index [K] ascending (the input's
+    order kept). The packet of the subset, header and signature included, never exceeds the
+    budget, and adding the next Gaussian of the ranking would: for codecs of fixed size per
+    Gaussian the budget is short by less than one Gaussian's bytes. If even an empty packet does
+    not fit, returns zero Gaussians (the caller should then send nothing). ``template`` gives the
+    packet's header fields (and, for compact with zstd, its ROI: required then); signing is on
+    unless ``signed=False`` and no signer is given.
+    """
+    is_signed = signer is not None or signed is not False
+    signer_id = signer.agent_id if signer is not None else None
+    opts = codecs.check_codec(codec, codec_options)
+    n = len(gaussians)
+    order = rank(gaussians, policy, seed=seed)
+    fixed = packet_size(0, codec=codec, template=template, signed=is_signed, signer_id=signer_id, **codec_options)
+    per = codecs.bytes_per_gaussian(codec, **codec_options)
+    count = 0 if budget_bytes < fixed else min(n, (budget_bytes - fixed) // per)
+    if codec == "compact" and opts["zstd"] and count < n and budget_bytes >= fixed:
+        if template is None:
+            raise ProtocolError("option", "select_for_budget with zstd needs the packet template (its ROI)")
+        count = _search_zstd(
+            gaussians, order, count, budget_bytes, template, is_signed, signer_id, codec_options
+        )
+    index = torch.sort(order[:count]).values
+    return gaussians[index], index
+
+
+def _search_zstd(gaussians, order, fits, budget, template, signed, signer_id, codec_options) -> int:
+    """Largest k with size(k) <= budget by bisection, given size(fits) <= budget."""
+    delta = packet_size(
+        0, codec="compact", template=template, signed=signed, signer_id=signer_id, **codec_options
+    )
+    delta -= packet_size(0, codec="compact", template=template, signed=False, **codec_options)
+
+    def encoded(k: int) -> int:
+        index = torch.sort(order[:k]).values
+        packet = GaussianPacket(
+            *template.header_fields()[:5],
+            template.sender_pose,
+            template.roi_min,
+            template.roi_max,
+            gaussians[index],
+        )
+        return len(encode(packet, codec="compact", **codec_options)) + delta
+
+    lo, hi = fits, len(gaussians) + 1  # size(lo) fits; hi is taken not to
+    if encoded(len(gaussians)) <= budget:
+        return len(gaussians)
+    hi = len(gaussians)
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if encoded(mid) <= budget:
+            lo = mid
+        else:
+            hi = mid
+    return lo

@@ -1,0 +1,404 @@
+"""The one versioned envelope of every message, and encode / decode / peek_header.
+
+Layout (little-endian)::
+
+    offset  bytes  field
+    0       4      magic b"VGCP"
+    4       1      schema version (SCHEMA_VERSION)
+    5       1      kind: 1 Clock, 2 PoseBeacon, 3 GaussianPacket, 4 Flush, 5 Stats
+    6       1      flags: bit 0 = signed; other bits 0
+    7       1      reserved, 0
+    8       4      header_bytes H: length of the msgpack header map
+    12      4      payload_bytes L
+    16      4      n_gaussians (GaussianPacket; 0 for other kinds)
+    20      H      header: msgpack map, units in the field names (t_capture_ns, roi_min_m, ...)
+    ...     0-7    zero padding so the payload starts at a multiple of 8
+    A       L      payload: codec planes (see ``codecs``); empty for other kinds
+    A+L     64     Ed25519 signature over bytes [0, A+L) when signed
+
+Fields are never renumbered or reused; a change of layout bumps SCHEMA_VERSION. The count sits
+in the fixed prefix so that a packet's size is an exact affine function of it.
+"""
+
+from __future__ import annotations
+
+import struct
+from typing import Any
+
+import msgpack
+import numpy as np
+
+from vogs_cp.protocol import codecs
+from vogs_cp.protocol.errors import ProtocolError
+from vogs_cp.protocol.messages import (
+    KIND_CODES,
+    KIND_NAMES,
+    Clock,
+    Flush,
+    GaussianPacket,
+    LinkOutcome,
+    Message,
+    PacketHeader,
+    PoseBeacon,
+    Stats,
+    check_agent_id,
+    check_count,
+)
+from vogs_cp.protocol.signing import SIGNATURE_BYTES, Signer, Verifier
+from vogs_cp_core import Gaussians
+
+MAGIC = b"VGCP"
+SCHEMA_VERSION = 1
+PREFIX = struct.Struct("<4sBBBBIII")
+PREFIX_BYTES = PREFIX.size  # 20
+FLAG_SIGNED = 0x01
+MAX_MESSAGE_BYTES = 64 << 20
+MAX_HEADER_BYTES = 1 << 20
+
+_HEADER_KEYS = {
+    Clock: ("frame", "t_sim_ns"),
+    PoseBeacon: ("sender", "frame", "t_capture_ns", "pose_world", "roi_min_m", "roi_max_m", "allowance_bytes"),
+    GaussianPacket: (
+        "sender", "receiver", "frame", "seq", "t_capture_ns", "sender_pose_world",
+        "roi_min_m", "roi_max_m", "codec", "codec_params",
+    ),
+    Flush: ("receiver", "frame", "t_flush_ns", "outcomes"),
+    Stats: ("agent", "frame", "role", "counters"),
+}  # fmt: skip
+_KIND_CLASSES = {code: cls for cls, code in KIND_CODES.items()}
+_EMPTY = Gaussians.empty()  # the gaussians of a packet shell whose header is checked first
+
+
+def _align8(n: int) -> int:
+    return (n + 7) & ~7
+
+
+def _pose_bytes(pose: np.ndarray) -> bytes:
+    return np.ascontiguousarray(pose, dtype="<f8").tobytes()
+
+
+def _header_of(message: Message) -> dict[str, Any]:
+    """The header map of a message (a GaussianPacket's codec fields are added by the caller)."""
+    if isinstance(message, Clock):
+        return {"frame": message.frame, "t_sim_ns": message.t_sim_ns}
+    if isinstance(message, PoseBeacon):
+        return {
+            "sender": message.sender,
+            "frame": message.frame,
+            "t_capture_ns": message.t_capture_ns,
+            "pose_world": _pose_bytes(message.pose),
+            "roi_min_m": list(message.roi_min),
+            "roi_max_m": list(message.roi_max),
+            "allowance_bytes": dict(message.allowance_bytes),
+        }
+    if isinstance(message, GaussianPacket):
+        return {
+            "sender": message.sender,
+            "receiver": message.receiver,
+            "frame": message.frame,
+            "seq": message.seq,
+            "t_capture_ns": message.t_capture_ns,
+            "sender_pose_world": _pose_bytes(message.sender_pose),
+            "roi_min_m": list(message.roi_min),
+            "roi_max_m": list(message.roi_max),
+        }
+    if isinstance(message, Flush):
+        outcomes = [[o.sender, o.seq, o.bytes, o.status, o.reason, o.latency_ms] for o in message.outcomes]
+        return {
+            "receiver": message.receiver,
+            "frame": message.frame,
+            "t_flush_ns": message.t_flush_ns,
+            "outcomes": outcomes,
+        }
+    if isinstance(message, Stats):
+        return {
+            "agent": message.agent,
+            "frame": message.frame,
+            "role": message.role,
+            "counters": dict(message.counters),
+        }
+    raise ProtocolError("kind", f"cannot encode {type(message).__name__}: not a protocol message")
+
+
+def _identity(message: Message) -> str | None:
+    """The agent a message speaks for, which must be its signer (None: any registered signer)."""
+    if isinstance(message, PoseBeacon | GaussianPacket):
+        return message.sender
+    if isinstance(message, Stats):
+        return message.agent
+    return None
+
+
+def assemble(kind_code: int, header: dict, payload: bytes, n_gaussians: int, *, signed: bool) -> bytes:
+    """Prefix, header, padding and payload: everything a signature covers."""
+    packed = msgpack.packb(header, use_bin_type=True)
+    prefix = PREFIX.pack(
+        MAGIC,
+        SCHEMA_VERSION,
+        kind_code,
+        FLAG_SIGNED if signed else 0,
+        0,
+        len(packed),
+        len(payload),
+        n_gaussians,
+    )
+    pad = _align8(PREFIX_BYTES + len(packed)) - PREFIX_BYTES - len(packed)
+    return b"".join((prefix, packed, b"\0" * pad, payload))
+
+
+def encode(message: Message, *, codec: str = "f32", signer: Signer | None = None, **codec_options) -> bytes:
+    """Message -> bytes on the wire. ``codec`` and its options apply to GaussianPackets only.
+
+    compact options: top_k (1-13, default 2), rotation_bits (4-10, default 7), zstd (default
+    True), zstd_level (default 3), sort (default: as zstd). With a signer, the message is signed
+    and carries the signer's id; a message that speaks for an agent must be signed by it.
+    """
+    header = _header_of(message)
+    payload, n = b"", 0
+    if isinstance(message, GaussianPacket):
+        opts = codecs.check_codec(codec, codec_options)
+        n = len(message.gaussians)
+        if n > codecs.MAX_GAUSSIANS:
+            raise ProtocolError(
+                "too_large", f"{n} Gaussians exceed the limit of {codecs.MAX_GAUSSIANS} per packet"
+            )
+        params, payload = codecs.encode_payload(
+            message.gaussians, codec=codec, opts=opts, roi_min=message.roi_min, roi_max=message.roi_max
+        )
+        header["codec"] = codec
+        header["codec_params"] = params
+    if signer is not None:
+        identity = _identity(message)
+        if identity is not None and identity != signer.agent_id:
+            raise ProtocolError(
+                "signer_mismatch", f"{type(message).__name__} of {identity!r} signed by {signer.agent_id!r}"
+            )
+        header["signer"] = signer.agent_id
+    body = assemble(KIND_CODES[type(message)], header, payload, n, signed=signer is not None)
+    if len(body) + SIGNATURE_BYTES > MAX_MESSAGE_BYTES:
+        raise ProtocolError("too_large", f"message of {len(body)} bytes exceeds {MAX_MESSAGE_BYTES}")
+    return body + signer.sign(body) if signer is not None else body
+
+
+# ---------------------------------------------------------------------------------------------
+# decoding
+
+
+class _Frame:
+    """The parsed envelope of a message; the payload is not touched."""
+
+    __slots__ = ("buf", "kind", "cls", "signed", "header", "n", "payload_offset", "payload_bytes", "size")
+
+    def __init__(self, data: Any) -> None:
+        if not isinstance(data, bytes | bytearray | memoryview):
+            raise ProtocolError("type", f"a message is bytes, got {type(data).__name__}")
+        buf = memoryview(data)
+        if buf.ndim != 1 or buf.itemsize != 1 or not buf.c_contiguous:
+            raise ProtocolError("type", "a message must be a contiguous byte buffer")
+        size = buf.nbytes
+        if size > MAX_MESSAGE_BYTES:
+            raise ProtocolError("too_large", f"message of {size} bytes exceeds {MAX_MESSAGE_BYTES}")
+        if size < PREFIX_BYTES:
+            raise ProtocolError(
+                "truncated", f"message of {size} bytes is shorter than the {PREFIX_BYTES}-byte prefix"
+            )
+        magic, version, kind, flags, reserved, h_len, p_len, n = PREFIX.unpack_from(buf, 0)
+        if magic != MAGIC:
+            raise ProtocolError("bad_magic", f"message starts with {bytes(magic)!r}, not {MAGIC!r}")
+        if version != SCHEMA_VERSION:
+            raise ProtocolError("version", f"schema version {version}, this build reads {SCHEMA_VERSION}")
+        if kind not in _KIND_CLASSES:
+            raise ProtocolError("kind", f"unknown message kind {kind}")
+        if flags & ~FLAG_SIGNED or reserved:
+            raise ProtocolError("flags", f"unknown flags {flags:#04x} or reserved byte {reserved}")
+        if h_len > MAX_HEADER_BYTES:
+            raise ProtocolError("too_large", f"header of {h_len} bytes exceeds {MAX_HEADER_BYTES}")
+        cls = _KIND_CLASSES[kind]
+        if cls is not GaussianPacket and (n or p_len):
+            raise ProtocolError(
+                "length", f"a {cls.__name__} has no payload, prefix says {p_len} bytes, {n} Gaussians"
+            )
+        if n > codecs.MAX_GAUSSIANS:
+            raise ProtocolError(
+                "too_large", f"{n} Gaussians exceed the limit of {codecs.MAX_GAUSSIANS} per packet"
+            )
+        signed = bool(flags & FLAG_SIGNED)
+        payload_offset = _align8(PREFIX_BYTES + h_len)
+        expected = payload_offset + p_len + (SIGNATURE_BYTES if signed else 0)
+        if size < expected:
+            raise ProtocolError("truncated", f"message of {size} bytes, its prefix announces {expected}")
+        if size > expected:
+            raise ProtocolError("length", f"message of {size} bytes, its prefix announces {expected}")
+        if any(buf[PREFIX_BYTES + h_len : payload_offset]):
+            raise ProtocolError("padding", "header padding is not zero")
+        try:
+            header = msgpack.unpackb(buf[PREFIX_BYTES : PREFIX_BYTES + h_len], raw=False, strict_map_key=True)
+        except Exception as exc:  # msgpack raises many types on garbage; all mean one thing here
+            raise ProtocolError(
+                "header", f"header is not valid msgpack: {type(exc).__name__}: {exc}"
+            ) from exc
+        if not isinstance(header, dict):
+            raise ProtocolError("header", f"header must be a map, got {type(header).__name__}")
+        keys = set(_HEADER_KEYS[cls]) | ({"signer"} if signed else set())
+        if set(header) != keys:
+            raise ProtocolError(
+                "header",
+                f"{cls.__name__} header has fields {sorted(map(str, header))}, expected {sorted(keys)}",
+            )
+        self.buf, self.kind, self.cls, self.signed, self.header = buf, kind, cls, signed, header
+        self.n, self.payload_offset, self.payload_bytes, self.size = n, payload_offset, p_len, size
+
+    @property
+    def signed_end(self) -> int:
+        return self.payload_offset + self.payload_bytes
+
+
+def _get(header: dict, name: str, types: type, what: str) -> Any:
+    value = header[name]
+    if not isinstance(value, types):
+        raise ProtocolError("field", f"header field {name} must be {what}, got {type(value).__name__}")
+    return value
+
+
+def _pose(header: dict, name: str) -> np.ndarray:
+    raw = _get(header, name, bytes, "128 bytes")
+    if len(raw) != 128:
+        raise ProtocolError("field", f"header field {name} must be 128 bytes (4 x 4 float64), got {len(raw)}")
+    return np.frombuffer(raw, dtype="<f8").reshape(4, 4)
+
+
+def _build(frame: _Frame) -> Message:
+    """The message of a parsed envelope; a GaussianPacket's gaussians are decoded too."""
+    h, cls = frame.header, frame.cls
+    if cls is Clock:
+        return Clock(h["frame"], h["t_sim_ns"])
+    if cls is PoseBeacon:
+        allowance = _get(h, "allowance_bytes", dict, "a map")
+        return PoseBeacon(
+            h["sender"],
+            h["frame"],
+            h["t_capture_ns"],
+            _pose(h, "pose_world"),
+            h["roi_min_m"],
+            h["roi_max_m"],
+            allowance,
+        )
+    if cls is Flush:
+        outcomes = _get(h, "outcomes", list, "a list")
+        for item in outcomes:
+            if not isinstance(item, list) or len(item) != 6:
+                raise ProtocolError(
+                    "field", "every Flush outcome must be [sender, seq, bytes, status, reason, latency_ms]"
+                )
+        return Flush(
+            h["receiver"], h["frame"], h["t_flush_ns"], tuple(LinkOutcome(*item) for item in outcomes)
+        )
+    if cls is Stats:
+        return Stats(h["agent"], h["frame"], h["role"], _get(h, "counters", dict, "a map"))
+    codec = _get(h, "codec", str, "a codec name")
+    if codec not in codecs.CODECS:
+        raise ProtocolError("codec", f"codec {codec!r} is not one of {codecs.CODECS}")
+    params = _get(h, "codec_params", dict, "a map")
+    shell = GaussianPacket(
+        h["sender"], h["receiver"], h["frame"], h["seq"], h["t_capture_ns"], _pose(h, "sender_pose_world"),
+        h["roi_min_m"], h["roi_max_m"], _EMPTY,
+    )  # fmt: skip
+    gaussians = codecs.decode_payload(
+        frame.buf, offset=frame.payload_offset, length=frame.payload_bytes, n=frame.n, codec=codec,
+        params=params, roi_min=shell.roi_min, roi_max=shell.roi_max,
+    )  # fmt: skip
+    return GaussianPacket(
+        *shell.header_fields()[:5], shell.sender_pose, shell.roi_min, shell.roi_max, gaussians
+    )
+
+
+def _stream(frame: _Frame) -> tuple[tuple, int, int | None]:
+    """(replay stream, counter, capture time) of a message, read from its header."""
+    h, name = frame.header, frame.cls.__name__
+    if frame.cls is GaussianPacket:
+        return (name, h["sender"], h["receiver"]), h["seq"], h["t_capture_ns"]
+    if frame.cls is PoseBeacon:
+        return (name, h["sender"], ""), h["frame"], h["t_capture_ns"]
+    if frame.cls is Flush:
+        return (name, "", h["receiver"]), h["frame"], h["t_flush_ns"]
+    if frame.cls is Stats:
+        return (name, h["agent"], h["role"]), h["frame"], None
+    return (name, "", ""), h["frame"], h["t_sim_ns"]
+
+
+def _verify(frame: _Frame, verifier: Verifier, now_ns: int | None) -> None:
+    if not frame.signed:
+        raise ProtocolError("unsigned", f"{frame.cls.__name__} is not signed and signatures are required")
+    signer = check_agent_id("signer", frame.header["signer"])
+    identity = frame.header.get("agent" if frame.cls is Stats else "sender")
+    if frame.cls in (PoseBeacon, GaussianPacket, Stats) and identity != signer:
+        raise ProtocolError("signer_mismatch", f"{frame.cls.__name__} of {identity!r} signed by {signer!r}")
+    stream, counter, t_ns = _stream(frame)
+    for name, value in (("counter", counter), ("time", t_ns)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
+            raise ProtocolError("field", f"header {name} {value!r} must be a non-negative integer")
+    end = frame.signed_end
+    verifier.verify(
+        signer_id=signer, signed=frame.buf[:end], signature=frame.buf[end : end + SIGNATURE_BYTES],
+        stream=stream, counter=counter, t_ns=t_ns, now_ns=now_ns,
+    )  # fmt: skip
+
+
+def _guard(fn):
+    """Only ProtocolError may leave decoding; anything else is a defect, reported as reason 'internal'."""
+
+    def wrapped(data, **kwargs):
+        try:
+            return fn(data, **kwargs)
+        except ProtocolError:
+            raise
+        except Exception as exc:
+            raise ProtocolError(
+                "internal", f"decoder failed on this input: {type(exc).__name__}: {exc}"
+            ) from exc
+
+    wrapped.__name__, wrapped.__doc__, wrapped.__wrapped__ = fn.__name__, fn.__doc__, fn
+    return wrapped
+
+
+@_guard
+def decode(
+    data: bytes | bytearray | memoryview, *, verifier: Verifier | None = None, now_ns: int | None = None
+) -> Message:
+    """Bytes -> message, validated; raises ProtocolError (with a ``reason``) for any bad input.
+
+    With a verifier the message must be signed by a registered key, not replayed and, given
+    now_ns and the verifier's max_age_ns, not stale. Without one, signatures are not checked.
+    Decoded f32 Gaussians are float32 tensors sharing memory with ``data``: treat them as read-only.
+    """
+    frame = _Frame(data)
+    if verifier is not None:
+        _verify(frame, verifier, now_ns)
+    elif frame.signed:
+        check_agent_id("signer", frame.header["signer"])
+    return _build(frame)
+
+
+@_guard
+def peek_header(data: bytes | bytearray | memoryview) -> PacketHeader:
+    """The routing fields of a message, without decoding its payload or checking its signature."""
+    frame = _Frame(data)
+    h, cls = frame.header, frame.cls
+    sender = {PoseBeacon: "sender", GaussianPacket: "sender", Stats: "agent"}.get(cls)
+    receiver = {GaussianPacket: "receiver", Flush: "receiver"}.get(cls)
+    t_name = {PoseBeacon: "t_capture_ns", GaussianPacket: "t_capture_ns"}.get(cls)
+    codec = h.get("codec")
+    if cls is GaussianPacket and codec not in codecs.CODECS:
+        raise ProtocolError("codec", f"codec {codec!r} is not one of {codecs.CODECS}")
+    return PacketHeader(
+        kind=KIND_NAMES[frame.kind],
+        sender=check_agent_id("sender", h[sender]) if sender else None,
+        receiver=check_agent_id("receiver", h[receiver]) if receiver else None,
+        frame=check_count("frame", h["frame"]),
+        seq=check_count("seq", h["seq"]) if cls is GaussianPacket else None,
+        t_capture_ns=check_count("t_capture_ns", h[t_name]) if t_name else None,
+        n_gaussians=frame.n,
+        codec=codec,
+        signed=frame.signed,
+        size_bytes=frame.size,
+    )
