@@ -13,11 +13,15 @@ SCENE_FILE = "scene.rrd"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run_dir", type=Path, help=f"a run's output folder (holding {SCENE_FILE}) or an .rrd file")
+    parser.add_argument(
+        "run_dir", type=Path, help=f"a run's output folder (holding {SCENE_FILE}) or an .rrd file"
+    )
     parser.add_argument(
         "--print-command", action="store_true", help="print the viewer command instead of running it"
     )
-    parser.add_argument("--telemetry", action="store_true", help="let the Rerun viewer send its usage analytics")
+    parser.add_argument(
+        "--telemetry", action="store_true", help="let the Rerun viewer send its usage analytics"
+    )
 
 
 def resolve_recording(run_dir: Path) -> Path:
@@ -29,7 +33,9 @@ def resolve_recording(run_dir: Path) -> Path:
     if not path.is_file() and parts_dir(path).is_dir():
         finish_recording(path)
     if not path.is_file():
-        raise RerunError(f"no Rerun recording at {path} (run `vogs-cp run` with --rerun save:... or the default)")
+        raise RerunError(
+            f"no Rerun recording at {path} (run `vogs-cp run` with --rerun save:... or the default)"
+        )
     return path
 
 

@@ -17,7 +17,7 @@ rerun's analytics pipeline reads as "disabled" without touching the user's rerun
 the caller passes ``telemetry=True``. The in-process SDK only logs; it sends no analytics.
 
 Entity paths (a small vocabulary): ``world`` (left-handed x-forward, y-right, z-up view
-coordinates and the class annotation context), ``world/<agent>`` (pose), ``world/<agent>/roi``,
+coordinates, FRU, and the class annotation context), ``world/<agent>`` (pose), ``world/<agent>/roi``,
 ``world/<agent>/cam/<camera>`` (pinhole and image), ``world/<ego>/received/<sender>``,
 ``world/<ego>/fused``, ``world/<ego>/occupancy``, ``world/<ego>/gt``, ``metrics/bytes/<sender>``,
 ``metrics/latency_ms/<sender>``, ``metrics/iou``, ``metrics/miou``. Timelines: ``frame``
@@ -33,11 +33,12 @@ import re
 import shutil
 import socket
 import subprocess
+import tempfile
 import time
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, NamedTuple
+from typing import IO, Literal, NamedTuple
 
 import numpy as np
 import rerun as rr
@@ -51,6 +52,7 @@ log = logging.getLogger(__name__)
 
 DEFAULT_PORT = 9876
 APPLICATION_ID = "vogs-cp"
+WORLD_VIEW_COORDINATES = rr.ViewCoordinates.FRU
 
 # One row per label 0..13 (DESIGN.md); colours after CARLA's semantic palette.
 CLASS_NAMES: tuple[str, ...] = (
@@ -132,13 +134,17 @@ def parse_rerun_spec(text: str) -> RerunSpec:
         return RerunSpec("none")
     if mode == "save":
         if not arg or Path(arg).suffix != ".rrd":
-            raise RerunSpecError(f"--rerun {text!r}: save needs a file path ending in .rrd (accepted: {_SPEC_FORMS})")
+            raise RerunSpecError(
+                f"--rerun {text!r}: save needs a file path ending in .rrd (accepted: {_SPEC_FORMS})"
+            )
         return RerunSpec("save", path=Path(arg))
     if mode in ("spawn", "serve"):
         if not sep:
             return RerunSpec(mode, port=DEFAULT_PORT)
         if not arg.isdigit() or not 1 <= int(arg) <= 65535:
-            raise RerunSpecError(f"--rerun {text!r}: PORT must be an integer in 1..65535 (accepted: {_SPEC_FORMS})")
+            raise RerunSpecError(
+                f"--rerun {text!r}: PORT must be an integer in 1..65535 (accepted: {_SPEC_FORMS})"
+            )
         return RerunSpec(mode, port=int(arg))
     raise RerunSpecError(f"--rerun {text!r} is not one of {_SPEC_FORMS}")
 
@@ -169,7 +175,9 @@ def rerun_executable() -> Path:
         return bundled
     found = shutil.which("rerun")
     if found is None:
-        raise RerunError("the rerun executable was not found (rerun-sdk's rerun_cli/rerun, or `rerun` on PATH)")
+        raise RerunError(
+            "the rerun executable was not found (rerun-sdk's rerun_cli/rerun, or `rerun` on PATH)"
+        )
     return Path(found)
 
 
@@ -191,14 +199,28 @@ def merge_recordings(paths: Sequence[Path], out_path: Path, *, telemetry: bool =
     paths = [Path(p) for p in paths]
     missing = [str(p) for p in paths if not p.is_file()]
     if not paths or missing:
-        raise RerunError(f"cannot merge Rerun recordings into {out_path}: missing inputs {missing or '(none given)'}")
+        raise RerunError(
+            f"cannot merge Rerun recordings into {out_path}: missing inputs {missing or '(none given)'}"
+        )
     out_path = Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
-    cmd = [str(rerun_executable()), "rrd", "merge", "--continue-on-error", "-o", str(out_path), *map(str, paths)]
-    done = subprocess.run(cmd, env=rerun_env(telemetry=telemetry), capture_output=True, text=True, check=False)
+    cmd = [
+        str(rerun_executable()),
+        "rrd",
+        "merge",
+        "--continue-on-error",
+        "-o",
+        str(out_path),
+        *map(str, paths),
+    ]
+    done = subprocess.run(
+        cmd, env=rerun_env(telemetry=telemetry), capture_output=True, text=True, check=False
+    )
     if done.returncode != 0 or not out_path.is_file():
         tail = (done.stderr or done.stdout).strip().splitlines()[-3:]
-        raise RerunError(f"`rerun rrd merge` into {out_path} failed (exit {done.returncode}): {' | '.join(tail)}")
+        raise RerunError(
+            f"`rerun rrd merge` into {out_path} failed (exit {done.returncode}): {' | '.join(tail)}"
+        )
     return out_path
 
 
@@ -262,13 +284,13 @@ def _port_accepts(port: int) -> bool:
 
 
 def start_rerun_service(
-    spec: RerunSpec, *, telemetry: bool = False, ready_timeout_s: float = 15.0
+    spec: RerunSpec, *, telemetry: bool = False, ready_timeout_s: float = 15.0, log_path: Path | None = None
 ) -> RerunService | None:
     """Start the run's one viewer (spawn) or headless gRPC proxy (serve), bound to 127.0.0.1.
 
     Returns once the port accepts connections; None for save and none, which need no process.
     For spawn, a viewer already listening on the port is reused (as ``rr.spawn`` does); for
-    serve, a busy port is an error.
+    serve, a busy port is an error. The process's output goes to ``log_path`` (else nowhere).
     """
     if spec.mode not in ("spawn", "serve"):
         return None
@@ -283,20 +305,37 @@ def start_rerun_service(
         cmd.append("--serve-grpc")
     else:
         cmd += ["--expect-data-soon", "--hide-welcome-screen"]
-    process = subprocess.Popen(
-        cmd, env=rerun_env(telemetry=telemetry), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE
+    # Output to a file, never a pipe nobody reads: a full pipe would block the server mid-run.
+    log_file = open(log_path, "wb") if log_path is not None else tempfile.TemporaryFile()  # noqa: SIM115
+    with log_file:
+        process = subprocess.Popen(
+            cmd, env=rerun_env(telemetry=telemetry), stdout=log_file, stderr=subprocess.STDOUT
+        )
+        _wait_listening(spec, process, cmd, log_file, ready_timeout_s)
+    log.info(
+        "Rerun %s on %s (pid %d)", "viewer" if spec.mode == "spawn" else "gRPC server", spec.url, process.pid
     )
-    deadline = time.monotonic() + ready_timeout_s
+    return RerunService(spec, process)
+
+
+def _wait_listening(
+    spec: RerunSpec, process: subprocess.Popen[bytes], cmd: list[str], log_file: IO[bytes], timeout_s: float
+) -> None:
+    assert spec.port is not None
+    deadline = time.monotonic() + timeout_s
     while not _port_accepts(spec.port):
         if process.poll() is not None:
-            err = process.stderr.read().decode(errors="replace").strip().splitlines()[-2:] if process.stderr else []
-            raise RerunError(f"--rerun {spec}: `{' '.join(cmd)}` exited with {process.returncode}: {' | '.join(err)}")
+            log_file.seek(0)
+            err = log_file.read().decode(errors="replace").strip().splitlines()[-2:]
+            raise RerunError(
+                f"--rerun {spec}: `{' '.join(cmd)}` exited with {process.returncode}: {' | '.join(err)}"
+            )
         if time.monotonic() > deadline:
             RerunService(spec, process).stop()
-            raise RerunError(f"--rerun {spec}: rerun did not listen on 127.0.0.1:{spec.port} within {ready_timeout_s} s")
+            raise RerunError(
+                f"--rerun {spec}: rerun did not listen on 127.0.0.1:{spec.port} within {timeout_s} s"
+            )
         time.sleep(0.05)
-    log.info("Rerun %s on %s (pid %d)", "viewer" if spec.mode == "spawn" else "gRPC server", spec.url, process.pid)
-    return RerunService(spec, process)
 
 
 # --------------------------------------------------------------------------------------------
@@ -319,7 +358,9 @@ class CameraView(NamedTuple):
 
 def default_blueprint(*, ego: str, camera_names: Sequence[str] = ()) -> rrb.Blueprint:
     """The 3D scene, the ego's cameras and the metric time series."""
-    cams = [rrb.Spatial2DView(origin=f"world/{ego}/cam/{name}", name=f"{ego} {name}") for name in camera_names]
+    cams = [
+        rrb.Spatial2DView(origin=f"world/{ego}/cam/{name}", name=f"{ego} {name}") for name in camera_names
+    ]
     series = rrb.Vertical(
         rrb.TimeSeriesView(origin="metrics/bytes", name="bytes per message"),
         rrb.TimeSeriesView(origin="metrics/latency_ms", name="latency (ms)"),
@@ -413,14 +454,20 @@ class SceneLogger:
             return
         if len(class_names) != len(class_colors):
             raise ValueError(f"{len(class_names)} class names but {len(class_colors)} class colours")
-        infos = [rr.AnnotationInfo(id=i, label=n, color=c) for i, (n, c) in enumerate(zip(class_names, class_colors))]
+        infos = [
+            rr.AnnotationInfo(id=i, label=n, color=c)
+            for i, (n, c) in enumerate(zip(class_names, class_colors))
+        ]
         self._rec.log("world", rr.AnnotationContext(infos), static=True)
-        # CARLA / OPV2V: x forward, y right, z up (left-handed); all math stays in that frame.
-        self._rec.log("world", rr.ViewCoordinates.LEFT_HAND_Z_UP, static=True)
+        # CARLA / OPV2V: x forward, y right, z up, a left-handed z-up frame; all math stays in it.
+        # FRU names those exact axes (rerun's LEFT_HAND_Z_UP is RBU: same handedness and up axis).
+        self._rec.log("world", WORLD_VIEW_COORDINATES, static=True)
         if ego is not None:
             lo, hi = np.asarray(grid.range_min), np.asarray(grid.range_max)
             self._rec.log(
-                f"world/{ego}/grid", rr.Boxes3D(mins=[lo], sizes=[hi - lo], colors=[(90, 90, 90)]), static=True
+                f"world/{ego}/grid",
+                rr.Boxes3D(mins=[lo], sizes=[hi - lo], colors=[(90, 90, 90)]),
+                static=True,
             )
             self._rec.send_blueprint(default_blueprint(ego=ego, camera_names=camera_names), make_active=True)
 
