@@ -291,6 +291,8 @@ def start_rerun_service(
     Returns once the port accepts connections; None for save and none, which need no process.
     For spawn, a viewer already listening on the port is reused (as ``rr.spawn`` does); for
     serve, a busy port is an error. The process's output goes to ``log_path`` (else nowhere).
+    A spawned viewer runs in its own session, so it outlives the run (and a Ctrl-C of it) until
+    the user closes it: call ``stop()`` on a serve service at the end of a run, not on spawn.
     """
     if spec.mode not in ("spawn", "serve"):
         return None
@@ -309,7 +311,11 @@ def start_rerun_service(
     log_file = open(log_path, "wb") if log_path is not None else tempfile.TemporaryFile()  # noqa: SIM115
     with log_file:
         process = subprocess.Popen(
-            cmd, env=rerun_env(telemetry=telemetry), stdout=log_file, stderr=subprocess.STDOUT
+            cmd,
+            env=rerun_env(telemetry=telemetry),
+            stdout=log_file,
+            stderr=subprocess.STDOUT,
+            start_new_session=spec.mode == "spawn",
         )
         _wait_listening(spec, process, cmd, log_file, ready_timeout_s)
     log.info(
