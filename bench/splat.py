@@ -1,0 +1,121 @@
+"""Splatting throughput: Gaussian-voxel pairs per second of each backend, one JSON object per line.
+
+Seeded Gaussians on the default OPV2V grid (means uniform in the grid, scales log-uniform in
+[0.08, 0.6] m, random rotations, radius_sigmas 3). Pairs are the cube pairs inside the grid
+(``count_pairs``), the same unit for every backend and support, so figures compare as ratios.
+The reference runs on a subsample of the Gaussians and is scaled by that subsample's own pair count.
+
+    .venv/bin/python bench/splat.py [--quick]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import time
+from collections.abc import Callable
+from functools import partial
+
+import torch
+
+from vogs_cp_core import Gaussians, VoxelGrid, random_quaternions
+from vogs_cp_core._splat_numba import warm_up
+from vogs_cp_core.splat import count_pairs, splat
+
+RADIUS_SIGMAS = 3.0
+
+
+def seeded_gaussians(n: int, grid: VoxelGrid, *, seed: int = 0) -> Gaussians:
+    gen = torch.Generator().manual_seed(seed)
+    lo, hi = torch.tensor(grid.range_min), torch.tensor(grid.range_max)
+    means = lo + torch.rand(n, 3, generator=gen) * (hi - lo)
+    scales = torch.exp(torch.empty(n, 3).uniform_(math.log(0.08), math.log(0.6), generator=gen))
+    semantics = torch.softmax(torch.randn(n, 13, generator=gen), dim=-1)
+    return Gaussians(
+        means, scales, random_quaternions(n, generator=gen), torch.rand(n, generator=gen), semantics
+    )
+
+
+def median_seconds(fn: Callable[[], object], repeats: int) -> float:
+    """Median wall time of fn over repeats calls, after one untimed call (JIT, caches, allocator)."""
+    fn()
+    times = []
+    for _ in range(repeats):
+        tic = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - tic)
+    return statistics.median(times)
+
+
+def forward_and_backward(g: Gaussians, grid: VoxelGrid, backend: str) -> None:
+    leaves = [t.detach().clone().requires_grad_(True) for t in g.as_tuple()]
+    out = splat(Gaussians(*leaves), grid, radius_sigmas=RADIUS_SIGMAS, backend=backend)
+    out.sum().backward()
+
+
+def emit(metric: str, pairs: int, seconds: float, **context) -> None:
+    row = {"metric": metric, "value": round(pairs / seconds), "unit": "pairs/s", **context}
+    row.update(seconds=round(seconds, 6), pairs=pairs, cores=os.cpu_count())
+    print(json.dumps(row), flush=True)
+
+
+def main(*, quick: bool) -> None:
+    grid = VoxelGrid()
+    fast_repeats, slow_repeats = (1, 1) if quick else (7, 3)
+    subsample = 16 if quick else 64
+    warm_up()  # the JIT compiles (or loads its cache) here, outside every measurement
+    for n in (6_400, 25_600):
+        g = seeded_gaussians(n, grid)
+        sub = g[:subsample]
+        pairs, sub_pairs = count_pairs(g, grid, RADIUS_SIGMAS), count_pairs(sub, grid, RADIUS_SIGMAS)
+        inside = round(count_pairs(g, grid, RADIUS_SIGMAS, support="ellipsoid") / pairs, 4)
+        for threads in sorted({1, os.cpu_count() or 1}):
+            torch.set_num_threads(threads)
+            context = dict(n=n, threads=threads, inside_fraction=inside)
+            for support in ("cube", "ellipsoid"):
+                run = partial(splat, g, grid, radius_sigmas=RADIUS_SIGMAS, backend="numba", support=support)
+                seconds = median_seconds(run, fast_repeats)
+                emit("splat_forward_pairs_per_s", pairs, seconds, **context, backend="numba", support=support)
+            context["support"] = "ellipsoid"
+            run = partial(splat, g, grid, radius_sigmas=RADIUS_SIGMAS, backend="torch")
+            emit(
+                "splat_forward_pairs_per_s",
+                pairs,
+                median_seconds(run, slow_repeats),
+                **context,
+                backend="torch",
+            )
+            run = partial(splat, sub, grid, radius_sigmas=RADIUS_SIGMAS, backend="reference")
+            seconds = median_seconds(run, slow_repeats)
+            emit(
+                "splat_forward_pairs_per_s",
+                sub_pairs,
+                seconds,
+                **context,
+                backend="reference",
+                subsample=subsample,
+            )
+            seconds = median_seconds(partial(forward_and_backward, g, grid, "torch"), slow_repeats)
+            emit("splat_backward_pairs_per_s", pairs, seconds, **context, backend="torch")
+            seconds = median_seconds(partial(forward_and_backward, sub, grid, "reference"), slow_repeats)
+            emit(
+                "splat_backward_pairs_per_s",
+                sub_pairs,
+                seconds,
+                **context,
+                backend="reference",
+                subsample=subsample,
+            )
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--quick", action="store_true", help="one repeat each and a smaller reference subsample"
+    )
+    main(quick=parser.parse_args().quick)
