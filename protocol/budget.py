@@ -56,7 +56,7 @@ def packet_size(
     header["codec_params"] = codecs.header_params(codec, opts)
     if signed:
         header["signer"] = signer_id if signer_id is not None else packet.sender
-    fixed = len(assemble(KIND_CODES[GaussianPacket], header, b"", 0, signed=signed))
+    fixed = len(assemble(KIND_CODES[GaussianPacket], header, [], 0, signed=signed))
     return (
         fixed
         + n_gaussians * codecs.bytes_per_gaussian(codec, **codec_options)
@@ -121,7 +121,9 @@ def select_for_budget(
     opts = codecs.check_codec(codec, codec_options)
     n = len(gaussians)
     order = rank(gaussians, policy, seed=seed)
-    fixed = packet_size(0, codec=codec, template=template, signed=is_signed, signer_id=signer_id, **codec_options)
+    fixed = packet_size(
+        0, codec=codec, template=template, signed=is_signed, signer_id=signer_id, **codec_options
+    )
     per = codecs.bytes_per_gaussian(codec, **codec_options)
     count = 0 if budget_bytes < fixed else min(n, (budget_bytes - fixed) // per)
     if codec == "compact" and opts["zstd"] and count < n and budget_bytes >= fixed:

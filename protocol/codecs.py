@@ -57,6 +57,7 @@ _FIELD_WIDTHS = (3, 3, 4, 1, NUM_CLASSES)  # floats per Gaussian in each plane
 _FLOAT_BYTES = {"f32": 4, "f16": 2}
 _COMPACT_DEFAULTS = {"top_k": 2, "rotation_bits": 7, "zstd": True, "zstd_level": 3, "sort": None}
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
+_LITTLE_ENDIAN = np.little_endian
 
 # Decoded f32 tensors share the (immutable) input buffer; torch warns about that for every array.
 warnings.filterwarnings("ignore", message="The given NumPy array is not writable", module=__name__)
@@ -142,18 +143,38 @@ def validate_fields(
     *,
     codec: str,
 ) -> None:
-    """fields: float32 arrays means [P,3], scales [P,3], rotations [P,4], opacities [P], semantics [P,13]."""
+    """fields: float32 arrays means [P,3], scales [P,3], rotations [P,4], opacities [P], semantics [P,13].
+
+    The fast path is a few min / max reductions, which NaN poisons, so that it fails on NaN too;
+    only a failure pays for finding the reason.
+    """
     means, scales, rotations, opacities, semantics = fields
-    for name, arr in zip(("means", "scales", "rotations", "opacities", "semantics"), fields):
-        if not np.isfinite(arr).all():
-            raise ProtocolError("nonfinite", f"Gaussian {name} hold non-finite values")
     if len(means) == 0:
         return
     lo, hi = np.asarray(roi_min), np.asarray(roi_max)
     # f16 rounds a mean on the ROI boundary by up to 2^-11 of its magnitude
     rel = 2.0**-10 if codec == "f16" else 1e-6
     tol = np.maximum(np.abs(lo), np.abs(hi)) * rel + 1e-5
-    outside = ((means < lo - tol) | (means > hi + tol)).any(axis=1)
+    norm_tol = 4e-3 if codec == "f16" else 1e-3
+    sq = np.einsum("ij,ij->i", rotations, rotations)  # [P], squared norms
+    ok = (
+        (means.min(axis=0) >= lo - tol).all()
+        and (means.max(axis=0) <= hi + tol).all()
+        and SCALE_MIN_M <= scales.min() <= scales.max() <= SCALE_MAX_M
+        and (1 - norm_tol) ** 2 <= sq.min() <= sq.max() <= (1 + norm_tol) ** 2
+        and 0.0 <= opacities.min() <= opacities.max() <= 1.0
+        and 0.0 <= semantics.min() <= semantics.max() <= 1.0
+    )
+    if not ok:
+        _diagnose(fields, roi_min, roi_max, tol, norm_tol)
+
+
+def _diagnose(fields, roi_min, roi_max, tol, norm_tol) -> None:
+    means, scales, rotations, opacities, semantics = fields
+    for name, arr in zip(("means", "scales", "rotations", "opacities", "semantics"), fields):
+        if not np.isfinite(arr).all():
+            raise ProtocolError("nonfinite", f"Gaussian {name} hold non-finite values")
+    outside = ((means < np.asarray(roi_min) - tol) | (means > np.asarray(roi_max) + tol)).any(axis=1)
     if outside.any():
         i = int(np.argmax(outside))
         raise ProtocolError(
@@ -164,7 +185,6 @@ def validate_fields(
             "scale",
             f"Gaussian scales span [{scales.min():.3g}, {scales.max():.3g}] m, outside [{SCALE_MIN_M}, {SCALE_MAX_M}]",
         )
-    norm_tol = 4e-3 if codec == "f16" else 1e-3
     norms = np.sqrt((rotations.astype(np.float64) ** 2).sum(axis=1))
     if (np.abs(norms - 1.0) > norm_tol).any():
         raise ProtocolError(
@@ -172,8 +192,7 @@ def validate_fields(
         )
     if (opacities < 0).any() or (opacities > 1).any():
         raise ProtocolError("opacity", "Gaussian opacities must lie in [0, 1]")
-    if (semantics < 0).any() or (semantics > 1).any():
-        raise ProtocolError("semantics", "Gaussian semantics must lie in [0, 1]")
+    raise ProtocolError("semantics", "Gaussian semantics must lie in [0, 1]")
 
 
 def _fields_numpy(g: Gaussians) -> tuple[np.ndarray, ...]:
@@ -188,16 +207,15 @@ def _to_gaussians(fields: tuple[np.ndarray, ...]) -> Gaussians:
 # f32 / f16
 
 
-def _encode_float(g: Gaussians, codec: str, roi_min, roi_max) -> bytes:
-    dtype = np.dtype("<f4") if codec == "f32" else np.dtype("<f2")
-    fields = tuple(a.astype(dtype) for a in _fields_numpy(g))
-    validate_fields(
-        tuple(a.astype(np.float32) for a in fields) if codec == "f16" else fields,
-        roi_min,
-        roi_max,
-        codec=codec,
-    )
-    return b"".join(a.tobytes() for a in fields)
+def _encode_float(g: Gaussians, codec: str, roi_min, roi_max) -> list:
+    """-> the payload as a list of buffers (the envelope joins them in one copy)."""
+    dtype = torch.float32 if codec == "f32" else torch.float16
+    fields = tuple(t.detach().to("cpu", dtype).contiguous() for t in g.as_tuple())
+    seen = fields if codec == "f32" else tuple(t.float() for t in fields)
+    validate_fields(tuple(t.numpy() for t in seen), roi_min, roi_max, codec=codec)
+    if not _LITTLE_ENDIAN:
+        return [t.numpy().astype(t.numpy().dtype.newbyteorder("<")).tobytes() for t in fields]
+    return [memoryview(t.numpy()).cast("B") for t in fields]
 
 
 def _decode_float(buf, offset: int, n: int, codec: str, roi_min, roi_max) -> Gaussians:
@@ -206,12 +224,14 @@ def _decode_float(buf, offset: int, n: int, codec: str, roi_min, roi_max) -> Gau
     for width in _FIELD_WIDTHS:
         arr = np.frombuffer(buf, dtype=dtype, count=n * width, offset=offset)
         offset += n * width * dtype.itemsize
-        if codec == "f16" or not arr.flags.aligned or not dtype.isnative:
-            arr = arr.astype(np.float32)
+        if not arr.flags.aligned or not dtype.isnative:
+            arr = arr.astype(dtype.newbyteorder("="))
         fields.append(arr.reshape(n, width) if width > 1 else arr)
-    fields = tuple(fields)
-    validate_fields(fields, roi_min, roi_max, codec=codec)
-    return _to_gaussians(fields)
+    tensors = [torch.from_numpy(a) for a in fields]
+    if codec == "f16":
+        tensors = [t.float() for t in tensors]
+    validate_fields(tuple(t.numpy() for t in tensors), roi_min, roi_max, codec=codec)
+    return Gaussians(*tensors)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -253,7 +273,7 @@ def _morton(q: np.ndarray) -> np.ndarray:
 def compact_order(means: torch.Tensor | np.ndarray, roi_min, roi_max) -> np.ndarray:
     """The order [P] in which ``compact`` with sort=True sends Gaussians (Morton order of the means)."""
     m = means.detach().cpu().numpy() if isinstance(means, torch.Tensor) else np.asarray(means)
-    return np.argsort(_morton(_quantise_means(m, roi_min, roi_max)), kind="stable")
+    return _morton_sort(_morton(_quantise_means(m, roi_min, roi_max)))
 
 
 _local = threading.local()
@@ -277,7 +297,7 @@ def _encode_compact(g: Gaussians, opts: dict, roi_min, roi_max) -> tuple[dict, b
     q_means = _quantise_means(means, roi_min, roi_max)  # [P, 3] uint16
     if opts["sort"] and n:
         codes = _morton(q_means)
-        order = np.argsort(codes, kind="stable")
+        order = _morton_sort(codes)
         codes = codes[order]
         means_u64 = np.diff(codes, prepend=np.uint64(0))  # [P], < 2^48
         scales, rotations, opacities, semantics = (
@@ -310,8 +330,7 @@ def _encode_compact(g: Gaussians, opts: dict, roi_min, roi_max) -> tuple[dict, b
     records[:, col] = np.rint(opacities.astype(np.float64) * 255.0).astype(np.uint8)
     col += 1
     k = layout.top_k
-    top = np.argsort(-semantics, axis=1, kind="stable")[:, :k]  # [P, k] descending
-    probs = np.take_along_axis(semantics, top, axis=1)
+    top, probs = _top_k(semantics, k)  # [P, k] each, descending
     nibbles = np.zeros((n, 2 * layout.class_bytes), dtype=np.uint8)
     nibbles[:, :k] = top
     records[:, col : col + layout.class_bytes] = nibbles[:, 0::2] | (nibbles[:, 1::2] << 4)
@@ -334,6 +353,31 @@ def _encode_compact(g: Gaussians, opts: dict, roi_min, roi_max) -> tuple[dict, b
         "log_scale_max": lmax,
     }
     return params, payload
+
+
+def _top_k(semantics: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """The k largest channels [P, k] and their values [P, k], descending, ties to the lower channel."""
+    if k > 3:
+        top = np.argsort(-semantics, axis=1, kind="stable")[:, :k]
+        return top, np.take_along_axis(semantics, top, axis=1)
+    work = semantics.copy()
+    rows = np.arange(len(work))
+    top = np.empty((len(work), k), dtype=np.int64)
+    probs = np.empty((len(work), k), dtype=semantics.dtype)
+    for j in range(k):
+        top[:, j] = work.argmax(axis=1)
+        probs[:, j] = work[rows, top[:, j]]
+        work[rows, top[:, j]] = -1.0
+    return top, probs
+
+
+def _morton_sort(codes: np.ndarray) -> np.ndarray:
+    """A stable argsort of 48-bit codes; below 2^16 items, one sort of (code, index) words."""
+    n = len(codes)
+    if n > 1 << 16:
+        return np.argsort(codes, kind="stable")
+    keyed = np.sort((codes << np.uint64(16)) | np.arange(n, dtype=np.uint64))
+    return (keyed & np.uint64(0xFFFF)).astype(np.int64)
 
 
 def _pack_rotations(q: np.ndarray, bits: int) -> np.ndarray:
@@ -483,10 +527,11 @@ def _decode_semantics(planes: np.ndarray, n: int, k: int) -> np.ndarray:
 # entry points used by the envelope
 
 
-def encode_payload(g: Gaussians, *, codec: str, opts: dict, roi_min, roi_max) -> tuple[dict, bytes]:
-    """-> (codec header parameters, payload bytes). ``opts`` from ``check_codec``."""
+def encode_payload(g: Gaussians, *, codec: str, opts: dict, roi_min, roi_max) -> tuple[dict, list]:
+    """-> (codec header parameters, payload as a list of buffers). ``opts`` from ``check_codec``."""
     if codec == "compact":
-        return _encode_compact(g, opts, roi_min, roi_max)
+        params, payload = _encode_compact(g, opts, roi_min, roi_max)
+        return params, [payload]
     return {}, _encode_float(g, codec, roi_min, roi_max)
 
 

@@ -129,21 +129,14 @@ def _identity(message: Message) -> str | None:
     return None
 
 
-def assemble(kind_code: int, header: dict, payload: bytes, n_gaussians: int, *, signed: bool) -> bytes:
-    """Prefix, header, padding and payload: everything a signature covers."""
+def assemble(kind_code: int, header: dict, payload: list, n_gaussians: int, *, signed: bool) -> bytes:
+    """Prefix, header, padding and payload (a list of byte buffers): everything a signature covers."""
     packed = msgpack.packb(header, use_bin_type=True)
-    prefix = PREFIX.pack(
-        MAGIC,
-        SCHEMA_VERSION,
-        kind_code,
-        FLAG_SIGNED if signed else 0,
-        0,
-        len(packed),
-        len(payload),
-        n_gaussians,
-    )
+    p_len = sum(memoryview(part).nbytes for part in payload)
+    flags = FLAG_SIGNED if signed else 0
+    prefix = PREFIX.pack(MAGIC, SCHEMA_VERSION, kind_code, flags, 0, len(packed), p_len, n_gaussians)
     pad = _align8(PREFIX_BYTES + len(packed)) - PREFIX_BYTES - len(packed)
-    return b"".join((prefix, packed, b"\0" * pad, payload))
+    return b"".join((prefix, packed, b"\0" * pad, *payload))
 
 
 def encode(message: Message, *, codec: str = "f32", signer: Signer | None = None, **codec_options) -> bytes:
@@ -154,7 +147,7 @@ def encode(message: Message, *, codec: str = "f32", signer: Signer | None = None
     and carries the signer's id; a message that speaks for an agent must be signed by it.
     """
     header = _header_of(message)
-    payload, n = b"", 0
+    payload, n = [], 0
     if isinstance(message, GaussianPacket):
         opts = codecs.check_codec(codec, codec_options)
         n = len(message.gaussians)
