@@ -33,11 +33,18 @@ def _template_or_worst(template: GaussianPacket | None) -> GaussianPacket:
     )
 
 
+def _as_template(packet: GaussianPacket | dict | None) -> GaussianPacket | None:
+    if packet is None or isinstance(packet, GaussianPacket):
+        return packet
+    fields = {k: v for k, v in packet.items() if k != "gaussians"}
+    return GaussianPacket(**fields, gaussians=Gaussians.empty())
+
+
 def packet_size(
     n_gaussians: int,
     *,
     codec: str,
-    template: GaussianPacket | None = None,
+    template: GaussianPacket | dict | None = None,
     signed: bool = True,
     signer_id: str | None = None,
     **codec_options,
@@ -50,7 +57,7 @@ def packet_size(
     it is the size with zstd off, an upper bound too (the encoder never lets zstd grow a packet).
     """
     opts = codecs.check_codec(codec, codec_options)
-    packet = _template_or_worst(template)
+    packet = _template_or_worst(_as_template(template))
     header = _header_of(packet)
     header["codec"] = codec
     header["codec_params"] = codecs.header_params(codec, opts)
@@ -101,6 +108,7 @@ def select_for_budget(
     policy: str = "confidence",
     *,
     template: GaussianPacket | None = None,
+    packet: GaussianPacket | dict | None = None,
     signer: Signer | None = None,
     signed: bool | None = None,
     seed: int = 0,
@@ -114,8 +122,10 @@ def select_for_budget(
     Gaussian the budget is short by less than one Gaussian's bytes. If even an empty packet does
     not fit, returns zero Gaussians (the caller should then send nothing). ``template`` gives the
     packet's header fields (and, for compact with zstd, its ROI: required then); signing is on
-    unless ``signed=False`` and no signer is given.
+    unless ``signed=False`` and no signer is given. ``packet`` is the same as ``template``, also
+    as a dict of GaussianPacket fields without ``gaussians``.
     """
+    template = _as_template(template if template is not None else packet)
     is_signed = signer is not None or signed is not False
     signer_id = signer.agent_id if signer is not None else None
     opts = codecs.check_codec(codec, codec_options)
@@ -128,7 +138,9 @@ def select_for_budget(
     count = 0 if budget_bytes < fixed else min(n, (budget_bytes - fixed) // per)
     if codec == "compact" and opts["zstd"] and count < n and budget_bytes >= fixed:
         if template is None:
-            raise ProtocolError("option", "select_for_budget with zstd needs the packet template (its ROI)")
+            raise ProtocolError(
+                reason="option", message="select_for_budget with zstd needs the packet template (its ROI)"
+            )
         count = _search_zstd(
             gaussians, order, count, budget_bytes, template, is_signed, signer_id, codec_options
         )

@@ -84,15 +84,17 @@ class CompactLayout:
 def compact_options(options: dict) -> dict:
     unknown = set(options) - set(_COMPACT_DEFAULTS)
     if unknown:
-        raise ProtocolError("option", f"unknown compact codec options {sorted(unknown)}")
+        raise ProtocolError(reason="option", message=f"unknown compact codec options {sorted(unknown)}")
     opts = {**_COMPACT_DEFAULTS, **options}
     if not (isinstance(opts["top_k"], int) and 1 <= opts["top_k"] <= NUM_CLASSES):
         raise ProtocolError(
-            "option", f"compact top_k must be an int in 1..{NUM_CLASSES}, got {opts['top_k']!r}"
+            reason="option",
+            message=f"compact top_k must be an int in 1..{NUM_CLASSES}, got {opts['top_k']!r}",
         )
     if not (isinstance(opts["rotation_bits"], int) and 4 <= opts["rotation_bits"] <= 10):
         raise ProtocolError(
-            "option", f"compact rotation_bits must be an int in 4..10, got {opts['rotation_bits']!r}"
+            reason="option",
+            message=f"compact rotation_bits must be an int in 4..10, got {opts['rotation_bits']!r}",
         )
     opts["zstd"] = bool(opts["zstd"])
     opts["sort"] = opts["zstd"] if opts["sort"] is None else bool(opts["sort"])
@@ -102,11 +104,11 @@ def compact_options(options: dict) -> dict:
 def check_codec(codec: str, options: dict) -> dict:
     """Validated codec options (defaults filled in for compact)."""
     if codec not in CODECS:
-        raise ProtocolError("codec", f"codec {codec!r} is not one of {CODECS}")
+        raise ProtocolError(reason="codec", message=f"codec {codec!r} is not one of {CODECS}")
     if codec == "compact":
         return compact_options(options)
     if options:
-        raise ProtocolError("option", f"codec {codec} takes no options, got {sorted(options)}")
+        raise ProtocolError(reason="option", message=f"codec {codec} takes no options, got {sorted(options)}")
     return {}
 
 
@@ -173,26 +175,28 @@ def _diagnose(fields, roi_min, roi_max, tol, norm_tol) -> None:
     means, scales, rotations, opacities, semantics = fields
     for name, arr in zip(("means", "scales", "rotations", "opacities", "semantics"), fields):
         if not np.isfinite(arr).all():
-            raise ProtocolError("nonfinite", f"Gaussian {name} hold non-finite values")
+            raise ProtocolError(reason="nonfinite", message=f"Gaussian {name} hold non-finite values")
     outside = ((means < np.asarray(roi_min) - tol) | (means > np.asarray(roi_max) + tol)).any(axis=1)
     if outside.any():
         i = int(np.argmax(outside))
         raise ProtocolError(
-            "roi", f"Gaussian {i} mean {means[i].tolist()} lies outside the ROI {roi_min}..{roi_max}"
+            reason="roi",
+            message=f"Gaussian {i} mean {means[i].tolist()} lies outside the ROI {roi_min}..{roi_max}",
         )
     if (scales < SCALE_MIN_M).any() or (scales > SCALE_MAX_M).any():
         raise ProtocolError(
-            "scale",
-            f"Gaussian scales span [{scales.min():.3g}, {scales.max():.3g}] m, outside [{SCALE_MIN_M}, {SCALE_MAX_M}]",
+            reason="scale",
+            message=f"Gaussian scales span [{scales.min():.3g}, {scales.max():.3g}] m, outside [{SCALE_MIN_M}, {SCALE_MAX_M}]",
         )
     norms = np.sqrt((rotations.astype(np.float64) ** 2).sum(axis=1))
     if (np.abs(norms - 1.0) > norm_tol).any():
         raise ProtocolError(
-            "rotation", f"Gaussian rotations are not unit quaternions (norm up to {norms.max():.4g})"
+            reason="rotation",
+            message=f"Gaussian rotations are not unit quaternions (norm up to {norms.max():.4g})",
         )
     if (opacities < 0).any() or (opacities > 1).any():
-        raise ProtocolError("opacity", "Gaussian opacities must lie in [0, 1]")
-    raise ProtocolError("semantics", "Gaussian semantics must lie in [0, 1]")
+        raise ProtocolError(reason="opacity", message="Gaussian opacities must lie in [0, 1]")
+    raise ProtocolError(reason="semantics", message="Gaussian semantics must lie in [0, 1]")
 
 
 def _fields_numpy(g: Gaussians) -> tuple[np.ndarray, ...]:
@@ -401,14 +405,18 @@ def _unpack_rotations(code: np.ndarray, bits: int) -> np.ndarray:
     """Smallest-three codes uint32 [P] -> unit quaternions float32 [P,4] with w >= 0."""
     n = len(code)
     if n and (code >> np.uint32(2 + 3 * bits)).any():
-        raise ProtocolError("rotation", "compact rotation codes have bits set beyond their width")
+        raise ProtocolError(
+            reason="rotation", message="compact rotation codes have bits set beyond their width"
+        )
     levels = (1 << bits) - 1
     big = (code & np.uint32(3)).astype(np.int64)
     small = np.stack([(code >> np.uint32(2 + i * bits)) & np.uint32(levels) for i in range(3)], axis=1)
     small = (small.astype(np.float64) / levels * 2.0 - 1.0) * _INV_SQRT2  # [P, 3]
     sumsq = (small**2).sum(axis=1)
     if (sumsq > 0.76).any():
-        raise ProtocolError("rotation", "compact rotation codes do not describe unit quaternions")
+        raise ProtocolError(
+            reason="rotation", message="compact rotation codes do not describe unit quaternions"
+        )
     q = np.empty((n, 4), dtype=np.float64)
     np.put_along_axis(q, big[:, None], np.sqrt(1.0 - sumsq)[:, None], axis=1)
     others = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])[big]
@@ -421,19 +429,25 @@ def _unpack_rotations(code: np.ndarray, bits: int) -> np.ndarray:
 def _check_compact_params(params: dict) -> tuple[CompactLayout, bool, bool, float, float]:
     expected = {"top_k", "rotation_bits", "zstd", "sorted", "log_scale_min", "log_scale_max"}
     if not isinstance(params, dict) or set(params) != expected:
-        raise ProtocolError("codec_params", f"compact codec parameters must be exactly {sorted(expected)}")
+        raise ProtocolError(
+            reason="codec_params", message=f"compact codec parameters must be exactly {sorted(expected)}"
+        )
     k, bits = params["top_k"], params["rotation_bits"]
     if type(k) is not int or not 1 <= k <= NUM_CLASSES or type(bits) is not int or not 4 <= bits <= 10:
-        raise ProtocolError("codec_params", f"compact top_k {k!r} or rotation_bits {bits!r} out of range")
+        raise ProtocolError(
+            reason="codec_params", message=f"compact top_k {k!r} or rotation_bits {bits!r} out of range"
+        )
     if type(params["zstd"]) is not bool or type(params["sorted"]) is not bool:
-        raise ProtocolError("codec_params", "compact zstd and sorted must be booleans")
+        raise ProtocolError(reason="codec_params", message="compact zstd and sorted must be booleans")
     lmin, lmax = params["log_scale_min"], params["log_scale_max"]
     if type(lmin) is not float or type(lmax) is not float:
-        raise ProtocolError("codec_params", "compact log scale range must be floats")
+        raise ProtocolError(reason="codec_params", message="compact log scale range must be floats")
     if not (math.isfinite(lmin) and math.isfinite(lmax)):
-        raise ProtocolError("nonfinite", "compact log scale range is not finite")
+        raise ProtocolError(reason="nonfinite", message="compact log scale range is not finite")
     if not (math.log(SCALE_MIN_M) - 1e-9 <= lmin <= lmax <= math.log(SCALE_MAX_M) + 1e-9):
-        raise ProtocolError("scale", f"compact log scale range [{lmin}, {lmax}] is outside the scale limits")
+        raise ProtocolError(
+            reason="scale", message=f"compact log scale range [{lmin}, {lmax}] is outside the scale limits"
+        )
     return CompactLayout(k, bits), params["zstd"], params["sorted"], lmin, lmax
 
 
@@ -441,15 +455,17 @@ def _decompress(payload, expected: int) -> bytes:
     try:
         size = zstandard.frame_content_size(payload)
     except zstandard.ZstdError as exc:
-        raise ProtocolError("zstd", f"compact payload is not a zstd frame: {exc}") from exc
+        raise ProtocolError(reason="zstd", message=f"compact payload is not a zstd frame: {exc}") from exc
     if size != expected:
-        raise ProtocolError("zstd", f"zstd frame holds {size} bytes, the header's count needs {expected}")
+        raise ProtocolError(
+            reason="zstd", message=f"zstd frame holds {size} bytes, the header's count needs {expected}"
+        )
     try:
         raw = zstandard.ZstdDecompressor().decompress(payload, max_output_size=expected)
     except zstandard.ZstdError as exc:
-        raise ProtocolError("zstd", f"compact payload does not decompress: {exc}") from exc
+        raise ProtocolError(reason="zstd", message=f"compact payload does not decompress: {exc}") from exc
     if len(raw) != expected:
-        raise ProtocolError("zstd", f"zstd frame gave {len(raw)} bytes, expected {expected}")
+        raise ProtocolError(reason="zstd", message=f"zstd frame gave {len(raw)} bytes, expected {expected}")
     return raw
 
 
@@ -460,7 +476,8 @@ def _decode_compact(payload, n: int, params: dict, roi_min, roi_max) -> Gaussian
         payload = _decompress(payload, expected)
     elif len(payload) != expected:
         raise ProtocolError(
-            "length", f"compact payload holds {len(payload)} bytes, {n} Gaussians need {expected}"
+            reason="length",
+            message=f"compact payload holds {len(payload)} bytes, {n} Gaussians need {expected}",
         )
     planes = np.frombuffer(payload, dtype=np.uint8, count=expected).reshape(layout.record_bytes, n)
     col = 0
@@ -470,7 +487,7 @@ def _decode_compact(payload, n: int, params: dict, roi_min, roi_max) -> Gaussian
             deltas |= planes[b].astype(np.uint64) << np.uint64(8 * b)
         codes = np.cumsum(deltas, dtype=np.uint64)
         if n and ((codes[1:] < codes[:-1]).any() or codes[-1] >= np.uint64(1 << 48)):  # a wrap decreases
-            raise ProtocolError("length", "compact Morton differences overflow 48 bits")
+            raise ProtocolError(reason="length", message="compact Morton differences overflow 48 bits")
         q = np.stack([_compact1by2(codes >> np.uint64(a)) for a in range(3)], axis=1)
     else:
         q = np.stack(
@@ -508,16 +525,22 @@ def _decode_semantics(planes: np.ndarray, n: int, k: int) -> np.ndarray:
     nibbles[:, 1::2] = packed >> 4
     classes = nibbles[:, :k]
     if (nibbles[:, k:] != 0).any():
-        raise ProtocolError("semantics", "compact semantic class padding is not zero")
+        raise ProtocolError(reason="semantics", message="compact semantic class padding is not zero")
     if (classes >= NUM_CLASSES).any():
-        raise ProtocolError("semantics", f"compact semantic class index beyond {NUM_CLASSES - 1}")
+        raise ProtocolError(
+            reason="semantics", message=f"compact semantic class index beyond {NUM_CLASSES - 1}"
+        )
     if k > 1:
         srt = np.sort(classes, axis=1)
         if (srt[:, 1:] == srt[:, :-1]).any():
-            raise ProtocolError("semantics", "compact top-k semantic classes repeat within a Gaussian")
+            raise ProtocolError(
+                reason="semantics", message="compact top-k semantic classes repeat within a Gaussian"
+            )
     probs = planes[class_bytes : class_bytes + k].T  # [P, k] uint8
     if k > 1 and (probs[:, 1:] > probs[:, :-1]).any():
-        raise ProtocolError("semantics", "compact top-k semantic probabilities are not in descending order")
+        raise ProtocolError(
+            reason="semantics", message="compact top-k semantic probabilities are not in descending order"
+        )
     semantics = np.zeros((n, NUM_CLASSES), dtype=np.float32)
     np.put_along_axis(semantics, classes, probs.astype(np.float32) / np.float32(255.0), axis=1)
     return semantics
@@ -542,8 +565,12 @@ def decode_payload(
     if codec == "compact":
         return _decode_compact(memoryview(buf)[offset : offset + length], n, params, roi_min, roi_max)
     if params != {}:
-        raise ProtocolError("codec_params", f"codec {codec} takes no parameters, header holds {params!r:.80}")
+        raise ProtocolError(
+            reason="codec_params", message=f"codec {codec} takes no parameters, header holds {params!r:.80}"
+        )
     expected = n * bytes_per_gaussian(codec)
     if length != expected:
-        raise ProtocolError("length", f"{codec} payload holds {length} bytes, {n} Gaussians need {expected}")
+        raise ProtocolError(
+            reason="length", message=f"{codec} payload holds {length} bytes, {n} Gaussians need {expected}"
+        )
     return _decode_float(buf, offset, n, codec, roi_min, roi_max)

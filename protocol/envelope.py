@@ -117,7 +117,9 @@ def _header_of(message: Message) -> dict[str, Any]:
             "role": message.role,
             "counters": dict(message.counters),
         }
-    raise ProtocolError("kind", f"cannot encode {type(message).__name__}: not a protocol message")
+    raise ProtocolError(
+        reason="kind", message=f"cannot encode {type(message).__name__}: not a protocol message"
+    )
 
 
 def _identity(message: Message) -> str | None:
@@ -153,7 +155,8 @@ def encode(message: Message, *, codec: str = "f32", signer: Signer | None = None
         n = len(message.gaussians)
         if n > codecs.MAX_GAUSSIANS:
             raise ProtocolError(
-                "too_large", f"{n} Gaussians exceed the limit of {codecs.MAX_GAUSSIANS} per packet"
+                reason="too_large",
+                message=f"{n} Gaussians exceed the limit of {codecs.MAX_GAUSSIANS} per packet",
             )
         params, payload = codecs.encode_payload(
             message.gaussians, codec=codec, opts=opts, roi_min=message.roi_min, roi_max=message.roi_max
@@ -164,12 +167,15 @@ def encode(message: Message, *, codec: str = "f32", signer: Signer | None = None
         identity = _identity(message)
         if identity is not None and identity != signer.agent_id:
             raise ProtocolError(
-                "signer_mismatch", f"{type(message).__name__} of {identity!r} signed by {signer.agent_id!r}"
+                reason="signer_mismatch",
+                message=f"{type(message).__name__} of {identity!r} signed by {signer.agent_id!r}",
             )
         header["signer"] = signer.agent_id
     body = assemble(KIND_CODES[type(message)], header, payload, n, signed=signer is not None)
     if len(body) + SIGNATURE_BYTES > MAX_MESSAGE_BYTES:
-        raise ProtocolError("too_large", f"message of {len(body)} bytes exceeds {MAX_MESSAGE_BYTES}")
+        raise ProtocolError(
+            reason="too_large", message=f"message of {len(body)} bytes exceeds {MAX_MESSAGE_BYTES}"
+        )
     return body + signer.sign(body) if signer is not None else body
 
 
@@ -184,59 +190,76 @@ class _Frame:
 
     def __init__(self, data: Any) -> None:
         if not isinstance(data, bytes | bytearray | memoryview):
-            raise ProtocolError("type", f"a message is bytes, got {type(data).__name__}")
+            raise ProtocolError(reason="type", message=f"a message is bytes, got {type(data).__name__}")
         buf = memoryview(data)
         if buf.ndim != 1 or buf.itemsize != 1 or not buf.c_contiguous:
-            raise ProtocolError("type", "a message must be a contiguous byte buffer")
+            raise ProtocolError(reason="type", message="a message must be a contiguous byte buffer")
         size = buf.nbytes
         if size > MAX_MESSAGE_BYTES:
-            raise ProtocolError("too_large", f"message of {size} bytes exceeds {MAX_MESSAGE_BYTES}")
+            raise ProtocolError(
+                reason="too_large", message=f"message of {size} bytes exceeds {MAX_MESSAGE_BYTES}"
+            )
         if size < PREFIX_BYTES:
             raise ProtocolError(
-                "truncated", f"message of {size} bytes is shorter than the {PREFIX_BYTES}-byte prefix"
+                reason="truncated",
+                message=f"message of {size} bytes is shorter than the {PREFIX_BYTES}-byte prefix",
             )
         magic, version, kind, flags, reserved, h_len, p_len, n = PREFIX.unpack_from(buf, 0)
         if magic != MAGIC:
-            raise ProtocolError("bad_magic", f"message starts with {bytes(magic)!r}, not {MAGIC!r}")
+            raise ProtocolError(
+                reason="bad_magic", message=f"message starts with {bytes(magic)!r}, not {MAGIC!r}"
+            )
         if version != SCHEMA_VERSION:
-            raise ProtocolError("version", f"schema version {version}, this build reads {SCHEMA_VERSION}")
+            raise ProtocolError(
+                reason="version", message=f"schema version {version}, this build reads {SCHEMA_VERSION}"
+            )
         if kind not in _KIND_CLASSES:
-            raise ProtocolError("kind", f"unknown message kind {kind}")
+            raise ProtocolError(reason="kind", message=f"unknown message kind {kind}")
         if flags & ~FLAG_SIGNED or reserved:
-            raise ProtocolError("flags", f"unknown flags {flags:#04x} or reserved byte {reserved}")
+            raise ProtocolError(
+                reason="flags", message=f"unknown flags {flags:#04x} or reserved byte {reserved}"
+            )
         if h_len > MAX_HEADER_BYTES:
-            raise ProtocolError("too_large", f"header of {h_len} bytes exceeds {MAX_HEADER_BYTES}")
+            raise ProtocolError(
+                reason="too_large", message=f"header of {h_len} bytes exceeds {MAX_HEADER_BYTES}"
+            )
         cls = _KIND_CLASSES[kind]
         if cls is not GaussianPacket and (n or p_len):
             raise ProtocolError(
-                "length", f"a {cls.__name__} has no payload, prefix says {p_len} bytes, {n} Gaussians"
+                reason="length",
+                message=f"a {cls.__name__} has no payload, prefix says {p_len} bytes, {n} Gaussians",
             )
         if n > codecs.MAX_GAUSSIANS:
             raise ProtocolError(
-                "too_large", f"{n} Gaussians exceed the limit of {codecs.MAX_GAUSSIANS} per packet"
+                reason="too_large",
+                message=f"{n} Gaussians exceed the limit of {codecs.MAX_GAUSSIANS} per packet",
             )
         signed = bool(flags & FLAG_SIGNED)
         payload_offset = _align8(PREFIX_BYTES + h_len)
         expected = payload_offset + p_len + (SIGNATURE_BYTES if signed else 0)
         if size < expected:
-            raise ProtocolError("truncated", f"message of {size} bytes, its prefix announces {expected}")
+            raise ProtocolError(
+                reason="truncated", message=f"message of {size} bytes, its prefix announces {expected}"
+            )
         if size > expected:
-            raise ProtocolError("length", f"message of {size} bytes, its prefix announces {expected}")
+            raise ProtocolError(
+                reason="length", message=f"message of {size} bytes, its prefix announces {expected}"
+            )
         if any(buf[PREFIX_BYTES + h_len : payload_offset]):
-            raise ProtocolError("padding", "header padding is not zero")
+            raise ProtocolError(reason="padding", message="header padding is not zero")
         try:
             header = msgpack.unpackb(buf[PREFIX_BYTES : PREFIX_BYTES + h_len], raw=False, strict_map_key=True)
         except Exception as exc:  # msgpack raises many types on garbage; all mean one thing here
             raise ProtocolError(
-                "header", f"header is not valid msgpack: {type(exc).__name__}: {exc}"
+                reason="header", message=f"header is not valid msgpack: {type(exc).__name__}: {exc}"
             ) from exc
         if not isinstance(header, dict):
-            raise ProtocolError("header", f"header must be a map, got {type(header).__name__}")
+            raise ProtocolError(reason="header", message=f"header must be a map, got {type(header).__name__}")
         keys = set(_HEADER_KEYS[cls]) | ({"signer"} if signed else set())
         if set(header) != keys:
             raise ProtocolError(
-                "header",
-                f"{cls.__name__} header has fields {sorted(map(str, header))}, expected {sorted(keys)}",
+                reason="header",
+                message=f"{cls.__name__} header has fields {sorted(map(str, header))}, expected {sorted(keys)}",
             )
         self.buf, self.kind, self.cls, self.signed, self.header = buf, kind, cls, signed, header
         self.n, self.payload_offset, self.payload_bytes, self.size = n, payload_offset, p_len, size
@@ -249,14 +272,18 @@ class _Frame:
 def _get(header: dict, name: str, types: type, what: str) -> Any:
     value = header[name]
     if not isinstance(value, types):
-        raise ProtocolError("field", f"header field {name} must be {what}, got {type(value).__name__}")
+        raise ProtocolError(
+            reason="field", message=f"header field {name} must be {what}, got {type(value).__name__}"
+        )
     return value
 
 
 def _pose(header: dict, name: str) -> np.ndarray:
     raw = _get(header, name, bytes, "128 bytes")
     if len(raw) != 128:
-        raise ProtocolError("field", f"header field {name} must be 128 bytes (4 x 4 float64), got {len(raw)}")
+        raise ProtocolError(
+            reason="field", message=f"header field {name} must be 128 bytes (4 x 4 float64), got {len(raw)}"
+        )
     return np.frombuffer(raw, dtype="<f8").reshape(4, 4)
 
 
@@ -281,7 +308,8 @@ def _build(frame: _Frame) -> Message:
         for item in outcomes:
             if not isinstance(item, list) or len(item) != 6:
                 raise ProtocolError(
-                    "field", "every Flush outcome must be [sender, seq, bytes, status, reason, latency_ms]"
+                    reason="field",
+                    message="every Flush outcome must be [sender, seq, bytes, status, reason, latency_ms]",
                 )
         return Flush(
             h["receiver"], h["frame"], h["t_flush_ns"], tuple(LinkOutcome(*item) for item in outcomes)
@@ -290,7 +318,7 @@ def _build(frame: _Frame) -> Message:
         return Stats(h["agent"], h["frame"], h["role"], _get(h, "counters", dict, "a map"))
     codec = _get(h, "codec", str, "a codec name")
     if codec not in codecs.CODECS:
-        raise ProtocolError("codec", f"codec {codec!r} is not one of {codecs.CODECS}")
+        raise ProtocolError(reason="codec", message=f"codec {codec!r} is not one of {codecs.CODECS}")
     params = _get(h, "codec_params", dict, "a map")
     shell = GaussianPacket(
         h["sender"], h["receiver"], h["frame"], h["seq"], h["t_capture_ns"], _pose(h, "sender_pose_world"),
@@ -321,15 +349,21 @@ def _stream(frame: _Frame) -> tuple[tuple, int, int | None]:
 
 def _verify(frame: _Frame, verifier: Verifier, now_ns: int | None) -> None:
     if not frame.signed:
-        raise ProtocolError("unsigned", f"{frame.cls.__name__} is not signed and signatures are required")
+        raise ProtocolError(
+            reason="unsigned", message=f"{frame.cls.__name__} is not signed and signatures are required"
+        )
     signer = check_agent_id("signer", frame.header["signer"])
     identity = frame.header.get("agent" if frame.cls is Stats else "sender")
     if frame.cls in (PoseBeacon, GaussianPacket, Stats) and identity != signer:
-        raise ProtocolError("signer_mismatch", f"{frame.cls.__name__} of {identity!r} signed by {signer!r}")
+        raise ProtocolError(
+            reason="signer_mismatch", message=f"{frame.cls.__name__} of {identity!r} signed by {signer!r}"
+        )
     stream, counter, t_ns = _stream(frame)
     for name, value in (("counter", counter), ("time", t_ns)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
-            raise ProtocolError("field", f"header {name} {value!r} must be a non-negative integer")
+            raise ProtocolError(
+                reason="field", message=f"header {name} {value!r} must be a non-negative integer"
+            )
     end = frame.signed_end
     verifier.verify(
         signer_id=signer, signed=frame.buf[:end], signature=frame.buf[end : end + SIGNATURE_BYTES],
@@ -347,7 +381,7 @@ def _guard(fn):
             raise
         except Exception as exc:
             raise ProtocolError(
-                "internal", f"decoder failed on this input: {type(exc).__name__}: {exc}"
+                reason="internal", message=f"decoder failed on this input: {type(exc).__name__}: {exc}"
             ) from exc
 
     wrapped.__name__, wrapped.__doc__, wrapped.__wrapped__ = fn.__name__, fn.__doc__, fn
@@ -382,7 +416,7 @@ def peek_header(data: bytes | bytearray | memoryview) -> PacketHeader:
     t_name = {PoseBeacon: "t_capture_ns", GaussianPacket: "t_capture_ns"}.get(cls)
     codec = h.get("codec")
     if cls is GaussianPacket and codec not in codecs.CODECS:
-        raise ProtocolError("codec", f"codec {codec!r} is not one of {codecs.CODECS}")
+        raise ProtocolError(reason="codec", message=f"codec {codec!r} is not one of {codecs.CODECS}")
     return PacketHeader(
         kind=KIND_NAMES[frame.kind],
         sender=check_agent_id("sender", h[sender]) if sender else None,

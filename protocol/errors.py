@@ -13,7 +13,7 @@ class ProtocolError(VogsCpError):
     names the field and what is wrong with it.
     """
 
-    def __init__(self, reason: str, message: str) -> None:
+    def __init__(self, message: str, *, reason: str) -> None:
         super().__init__(f"{message} [{reason}]")
         self.reason = reason
         self.detail = message

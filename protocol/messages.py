@@ -24,7 +24,7 @@ MAX_INT64 = (1 << 63) - 1
 
 
 def _fail(message: str) -> ProtocolError:
-    return ProtocolError("field", message)
+    return ProtocolError(reason="field", message=message)
 
 
 def check_agent_id(name: str, value: Any) -> str:
@@ -48,7 +48,7 @@ def check_float(name: str, value: Any, *, minimum: float | None = None) -> float
         raise _fail(f"{name} must be a number, got {type(value).__name__}")
     value = float(value)
     if not math.isfinite(value):
-        raise ProtocolError("nonfinite", f"{name} = {value} is not finite")
+        raise ProtocolError(reason="nonfinite", message=f"{name} = {value} is not finite")
     if minimum is not None and value < minimum:
         raise _fail(f"{name} = {value} is below {minimum}")
     return value
@@ -85,7 +85,7 @@ def check_pose(name: str, value: Any) -> np.ndarray:
     if pose.shape != (4, 4):
         raise _fail(f"{name} must have shape [4, 4], got {list(pose.shape)}")
     if not np.isfinite(pose).all():
-        raise ProtocolError("nonfinite", f"{name} has non-finite entries")
+        raise ProtocolError(reason="nonfinite", message=f"{name} has non-finite entries")
     rot = pose[:3, :3]
     if not np.allclose(pose[3], (0.0, 0.0, 0.0, 1.0), atol=1e-6) or not np.allclose(
         rot @ rot.T, np.eye(3), atol=1e-4

@@ -57,6 +57,22 @@ class Signer:
     def sign(self, data: bytes) -> bytes:
         return self._key.sign(data)
 
+    def save(self, path: str | Path) -> None:
+        """Write the private key as hex, readable by the owner only."""
+        path = Path(path)
+        path.write_text(self.private_bytes().hex() + "\n")
+        path.chmod(0o600)
+
+    @staticmethod
+    def load(agent_id: str, path: str | Path) -> Signer:
+        try:
+            raw = bytes.fromhex(Path(path).read_text().strip())
+            return Signer(agent_id, raw)
+        except (OSError, ValueError) as exc:
+            raise ProtocolError(
+                reason="key_file", message=f"cannot load the private key of {agent_id!r} from {path}: {exc}"
+            ) from exc
+
 
 class KeyRegistry:
     """The public key of every agent of a run: agent id -> Ed25519PublicKey."""
@@ -102,7 +118,9 @@ class KeyRegistry:
                 raise ValueError("expected {'schema': 1, 'algorithm': 'ed25519', 'keys': {agent: hex}}")
             return KeyRegistry({agent: bytes.fromhex(value) for agent, value in doc["keys"].items()})
         except (ValueError, TypeError, AttributeError) as exc:
-            raise ProtocolError("key_registry", f"key registry JSON is not valid: {exc}") from exc
+            raise ProtocolError(
+                reason="key_registry", message=f"key registry JSON is not valid: {exc}"
+            ) from exc
 
     def save(self, path: str | Path) -> None:
         Path(path).write_text(self.to_json() + "\n")
@@ -112,7 +130,9 @@ class KeyRegistry:
         try:
             text = Path(path).read_text()
         except OSError as exc:
-            raise ProtocolError("key_registry", f"cannot read key registry {path}: {exc}") from exc
+            raise ProtocolError(
+                reason="key_registry", message=f"cannot read key registry {path}: {exc}"
+            ) from exc
         return KeyRegistry.from_json(text)
 
 
@@ -152,13 +172,13 @@ class Verifier:
         key = self.registry.get(signer_id)
         if key is None:
             raise ProtocolError(
-                "unknown_signer", f"no public key for signer {signer_id!r} in the key registry"
+                reason="unknown_signer", message=f"no public key for signer {signer_id!r} in the key registry"
             )
         try:
             key.verify(bytes(signature), bytes(signed))
         except InvalidSignature as exc:
             raise ProtocolError(
-                "signature", f"signature of {signer_id!r} does not match the message"
+                reason="signature", message=f"signature of {signer_id!r} does not match the message"
             ) from exc
         if (
             self.max_age_ns is not None
@@ -167,14 +187,16 @@ class Verifier:
             and abs(now_ns - t_ns) > self.max_age_ns
         ):
             raise ProtocolError(
-                "stale", f"message of {signer_id!r} at t={t_ns} ns is {now_ns - t_ns} ns from now"
+                reason="stale",
+                message=f"message of {signer_id!r} at t={t_ns} ns is {now_ns - t_ns} ns from now",
             )
         with self._lock:
             newest = self._newest.get(stream)
             seen = self._seen.setdefault(stream, set())
             if newest is not None and (counter <= newest - self.replay_window or counter in seen):
                 raise ProtocolError(
-                    "replay", f"{stream[0]} {counter} of {signer_id!r} was seen before or is too old"
+                    reason="replay",
+                    message=f"{stream[0]} {counter} of {signer_id!r} was seen before or is too old",
                 )
             seen.add(counter)
             if newest is None or counter > newest:
