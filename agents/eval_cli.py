@@ -1,0 +1,141 @@
+"""`vogs-cp eval`: score single, zero-shot, naive and learned fusion on a split, as the paper's Table 1.
+
+Every variant is scored on the collaborative ground truth of the dataset's ego (the same voxels for all,
+so the columns compare); "single (ego GT)" is the single-agent model on the ego's own GT, the
+single-agent setting of the paper. Writes OUT.md and OUT.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger(__name__)
+
+VARIANTS = ("single", "zero-shot", "naive", "learned")
+CLASS_LABELS = tuple(range(1, 13))
+CLASS_NAMES = ("Building", "Fence", "Terrain", "Pole", "Road", "Sidewalk", "Vegetation", "Vehicles", "Wall",
+               "Guard rail", "Traffic sign", "Bridge")
+# The paper's Table 1 (Semantic-OPV2V): GSFormer single agent, then zero-shot, naive and learned fusion.
+PAPER = {
+    "single": {"iou": 67.76, "miou": 29.20, "per_class": (3.84, 14.10, 68.97, 5.94, 79.37, 70.55, 12.54, 49.25, 30.79, 15.01, 0.0, 0.0)},
+    "zero-shot": {"iou": 67.88, "miou": 30.54, "per_class": (3.91, 17.29, 72.00, 8.44, 81.35, 68.91, 13.72, 49.56, 30.49, 20.78, 0.0, 0.0)},
+    "naive": {"iou": 70.10, "miou": 36.02, "per_class": (7.18, 25.66, 76.05, 12.67, 78.60, 75.88, 16.42, 57.14, 35.25, 41.00, 6.35, 0.0)},
+    "learned": {"iou": 72.87, "miou": 37.44, "per_class": (9.61, 29.20, 74.51, 12.19, 83.05, 78.22, 20.43, 60.49, 36.45, 32.50, 8.26, 4.35)},
+}  # fmt: skip
+PAPER_BEV_LEARNED = {"vehicle": 75.30, "road": 84.96, "other": 80.19}  # up to 7 agents
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="dataset root (OPV2V layout)")
+    parser.add_argument("--split", default="test", help="split to evaluate (default test)")
+    parser.add_argument("--ckpt", help="checkpoint (default: the shipped one)")
+    parser.add_argument("--out", help="write OUT.md and OUT.json (default ./eval-<split>)")
+    parser.add_argument("--max-frames", type=int, help="evaluate at most this many frames (evenly spaced)")
+    parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
+    parser.add_argument("--threads", type=int, help="torch CPU threads")
+    parser.add_argument("--log-level", default="INFO")
+
+
+@torch.no_grad()
+def evaluate(ckpt: dict, samples: list, *, device: str = "cpu") -> dict:
+    """Scores of every variant the checkpoint supports over the samples -> {name: OccupancyMetric.compute()}."""
+    from vogs_cp.agents.training import (
+        encode,
+        encoder_from_checkpoint,
+        fusion_from_checkpoint,
+        received_in_ego_frame,
+        splat_radius,
+    )
+    from vogs_cp_core import OccupancyMetric, VoxelGrid, logits_to_labels, splat
+    from vogs_cp_core.fusion import fuse_variant
+    from vogs_cp_core.splat import EmptyGaussian
+
+    grid = VoxelGrid()
+    radius = splat_radius(ckpt)
+    encoders = {"single": encoder_from_checkpoint(ckpt).to(device)}
+    if "naive_encoder" in ckpt:
+        encoders["naive"] = encoder_from_checkpoint(ckpt, variant="naive").to(device)
+    fusion = fusion_from_checkpoint(ckpt).to(device) if "fusion" in ckpt else None
+    variants = [v for v in VARIANTS if (v != "naive" or "naive" in encoders) and (v != "learned" or fusion)]
+    metrics = {v: OccupancyMetric() for v in [*variants, "single (ego GT)"]}
+    empties = {k: EmptyGaussian(weight=float(m.empty_weight)) for k, m in encoders.items()}
+
+    def labels(g, which: str):
+        return logits_to_labels(splat(g.to("cpu"), grid, empty=empties[which], radius_sigmas=radius))
+
+    from tqdm import tqdm
+
+    for s in tqdm(samples, desc="eval", dynamic_ncols=True, leave=False):
+        per_encoder = {}
+        for name, model in encoders.items():
+            gs = encode(model, [s.ego, *s.others], torch.device(device))
+            per_encoder[name] = (gs[0], received_in_ego_frame(gs[1:], s.others, s.ego, grid))
+        ego, received = per_encoder["single"]
+        single = labels(ego, "single")
+        metrics["single"].update(single, s.gt_collab)
+        metrics["single (ego GT)"].update(single, s.gt_ego)
+        metrics["zero-shot"].update(labels(fuse_variant("zero-shot", ego, received), "single"), s.gt_collab)
+        if "naive" in metrics:
+            n_ego, n_recv = per_encoder["naive"]
+            metrics["naive"].update(labels(fuse_variant("naive", n_ego, n_recv), "naive"), s.gt_collab)
+        if "learned" in metrics:
+            fused = fuse_variant("learned", ego, received, fusion=fusion)
+            metrics["learned"].update(labels(fused, "single"), s.gt_collab)
+    return {name: m.compute() for name, m in metrics.items()}
+
+
+def _fmt(v) -> str:
+    return "n/a" if v is None else f"{v:.2f}"
+
+
+def to_markdown(results: dict, *, title: str) -> str:
+    """The Table 1 shape: IoU, mIoU, per-class IoU, then BEV IoU; measured columns, then the paper's."""
+    ours = [v for v in (*VARIANTS, "single (ego GT)") if v in results]
+    paper = list(VARIANTS)
+    head = ["", *ours, *(f"paper {v}" for v in paper)]
+    rows = [("IoU", "iou"), ("mIoU", "miou")]
+    lines = [f"### {title}", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, key in rows:
+        lines.append("| " + " | ".join([name, *(_fmt(results[v][key]) for v in ours),
+                                         *(_fmt(PAPER[v][key]) for v in paper)]) + " |")
+    for i, (label, name) in enumerate(zip(CLASS_LABELS, CLASS_NAMES)):
+        cells = [_fmt(results[v]["per_class"].get(label)) for v in ours]
+        lines.append("| " + " | ".join([name, *cells, *(_fmt(PAPER[v]["per_class"][i]) for v in paper)]) + " |")
+    for key in ("vehicle", "road", "other"):
+        cells = [_fmt(results[v]["bev"].get(key)) for v in ours]
+        pap = [_fmt(PAPER_BEV_LEARNED[key]) if v == "learned" else "" for v in paper]
+        lines.append("| " + " | ".join([f"BEV {key}", *cells, *pap]) + " |")
+    lines += ["", "IoU in percent, accumulated over all frames; n/a: class absent from GT and prediction.",
+              "Paper: Semantic-OPV2V (Table 1; BEV: Table 2, up to 7 agents)."]
+    return "\n".join(lines) + "\n"
+
+
+def main(args: argparse.Namespace) -> int:
+    from vogs_cp.agents.train_cli import resolve_device
+    from vogs_cp.agents.training import encoder_from_checkpoint, load_checkpoint, load_samples
+    from vogs_cp_core import VoxelGrid
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = resolve_device(args.device)
+    ckpt = load_checkpoint(args.ckpt)
+    image_size = encoder_from_checkpoint(ckpt).cfg.image_size
+    samples = load_samples(args.data, split=args.split, image_size=image_size, grid=VoxelGrid(), egos="dataset",
+                           max_frames=args.max_frames)
+    results = evaluate(ckpt, samples, device=device)
+    out = Path(args.out or f"eval-{args.split}")
+    title = f"{args.data} split {args.split}: {len(samples)} ego frames, checkpoint {args.ckpt or 'shipped'}"
+    md = to_markdown(results, title=title)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".md").write_text(md)
+    payload = {"data": str(args.data), "split": args.split, "frames": len(samples), "ckpt": args.ckpt or "shipped",
+               "results": results, "paper": PAPER}
+    out.with_suffix(".json").write_text(json.dumps(payload, indent=2, default=str) + "\n")
+    print(md)
+    log.info("wrote %s and %s", out.with_suffix(".md"), out.with_suffix(".json"))
+    return 0

@@ -1,0 +1,82 @@
+"""`vogs-cp train`: train the vision encoder (--stage single) or the cross-agent fusion (--stage collab)."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+
+import torch
+
+from vogs_cp.errors import VogsCpError
+
+log = logging.getLogger(__name__)
+
+
+def resolve_device(name: str) -> str:
+    """auto -> cuda when available, else cpu; an explicit cuda without one is an error."""
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise VogsCpError(f"--device {name}: no CUDA device is available in this build")
+    if name != "cpu" and not name.startswith("cuda"):
+        raise VogsCpError(f"--device must be auto, cpu or cuda[:N], got {name!r}")
+    return name
+
+
+def _image_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"image size must be WIDTHxHEIGHT, got {text!r}") from None
+    if w < 16 or h < 16:
+        raise argparse.ArgumentTypeError(f"image size must be at least 16x16, got {text!r}")
+    return w, h
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--stage", choices=("single", "collab"), required=True,
+                        help="single: the image-to-Gaussian encoder; collab: fusion, from the single checkpoint")
+    parser.add_argument("--data", required=True, help="dataset root (OPV2V layout; its train split is used)")
+    parser.add_argument("--out", required=True, help="checkpoint to write (its optimiser state goes to OUT.state.pt)")
+    parser.add_argument("--init", help="collab stage: the single-agent checkpoint to start from")
+    parser.add_argument("--fusion", choices=("learned", "naive"), default="learned",
+                        help="collab stage: the learned fusion module, or stacking trained end to end (naive)")
+    parser.add_argument("--resume", action="store_true", help="continue the run whose checkpoint is --out")
+    parser.add_argument("--steps", type=int, default=1000, help="optimiser steps (default 1000)")
+    parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (default 1e-3)")
+    parser.add_argument("--weight-decay", type=float, default=0.01)
+    parser.add_argument("--warmup", type=int, default=50, help="linear warm-up steps before the cosine decay")
+    parser.add_argument("--clip", type=float, default=35.0, help="gradient-norm clip (default 35)")
+    parser.add_argument("--accum", type=int, default=1, help="micro-batches accumulated per step")
+    parser.add_argument("--batch", type=int, default=1, help="frames per micro-batch")
+    parser.add_argument("--num-gaussians", type=int, default=6400, help="P anchors (single stage; default 6400)")
+    parser.add_argument("--image-size", type=_image_size, default=(176, 128), help="WxH the cameras are resized to")
+    parser.add_argument("--radius-sigmas", type=float, default=3.0, help="splat truncation (single stage)")
+    parser.add_argument("--max-frames", type=int, help="use at most this many training frames (evenly spaced)")
+    parser.add_argument("--time-limit", type=float, help="stop (and save) after this many seconds")
+    parser.add_argument("--checkpoint-every", type=int, default=100)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--device", default="auto", help="auto, cpu or cuda (default auto)")
+    parser.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    parser.add_argument("--log-level", default="INFO")
+
+
+def main(args: argparse.Namespace) -> int:
+    from vogs_cp.agents.training import TrainConfig, train
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    for name in ("steps", "accum", "batch", "num_gaussians", "checkpoint_every"):
+        if getattr(args, name) < 1:
+            raise VogsCpError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    cfg = TrainConfig(
+        stage=args.stage, data=args.data, out=args.out, fusion=args.fusion, init=args.init, steps=args.steps,
+        lr=args.lr, weight_decay=args.weight_decay, warmup=args.warmup, clip=args.clip, accum=args.accum,
+        batch=args.batch, num_gaussians=args.num_gaussians, image_size=args.image_size,
+        radius_sigmas=args.radius_sigmas, max_frames=args.max_frames, seed=args.seed,
+        device=resolve_device(args.device), checkpoint_every=args.checkpoint_every, time_limit_s=args.time_limit,
+    )
+    ckpt = train(cfg, resume=args.resume)
+    history = ckpt.get("history", {})
+    log.info("wrote %s (%s)", args.out, ", ".join(f"{k}: {v['metrics']}" for k, v in history.items()))
+    return 0

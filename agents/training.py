@@ -1,0 +1,527 @@
+"""Training of the vision encoder and the cross-agent fusion, checkpoints, and the loaders the agents call.
+
+A checkpoint is one ``torch.save`` of plain tensors and JSON-able values, so that it loads with
+``torch.load(weights_only=True)``:
+
+    {"format": 1,
+     "encoder_config": {...}, "encoder": state_dict,        # single-agent stage (also zero-shot)
+     "naive_encoder": state_dict,                            # collab stage, --fusion naive (stacking)
+     "fusion_config": {...}, "fusion": state_dict,           # collab stage, --fusion learned
+     "splat": {"radius_sigmas": r},
+     "history": {stage: {"config": {...}, "metrics": {...}}}}
+
+The optimiser state for ``--resume`` lives beside it in ``<out>.state.pt`` and is not shipped.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import math
+import random
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+
+from vogs_cp.errors import VogsCpError
+from vogs_cp_core import Gaussians, VoxelGrid, cull_to_roi, relative_transform, transform_gaussians
+from vogs_cp_core.encoder import EncoderConfig, GaussianEncoder
+from vogs_cp_core.fusion import CrossAgentFusion, fuse_variant
+from vogs_cp_core.losses import occupancy_loss
+from vogs_cp_core.splat import EmptyGaussian, splat
+
+log = logging.getLogger(__name__)
+
+CHECKPOINT_FORMAT = 1
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+SHIPPED_NAME = "vogs_cp.pt"
+STAGES = ("single", "collab")
+COLLAB_FUSIONS = ("learned", "naive")
+
+
+class CheckpointError(VogsCpError):
+    """A checkpoint file is missing, unreadable or lacks the part asked for."""
+
+
+class MissingCheckpointError(CheckpointError, FileNotFoundError):
+    """No checkpoint at the given path, or none shipped."""
+
+
+# --------------------------------------------------------------------------- checkpoints and loaders
+
+
+def shipped_checkpoint() -> Path | None:
+    """The checkpoint shipped in the package (agents/weights/vogs_cp.pt), or None if there is none."""
+    path = WEIGHTS_DIR / SHIPPED_NAME
+    return path if path.is_file() else None
+
+
+def load_checkpoint(path: str | Path | None = None) -> dict:
+    """Read a checkpoint with torch.load(weights_only=True); path None means the shipped one."""
+    if path is None:
+        path = shipped_checkpoint()
+        if path is None:
+            raise MissingCheckpointError(f"no checkpoint shipped in {WEIGHTS_DIR} (train one with `vogs-cp train`)")
+    path = Path(path)
+    if not path.is_file():
+        raise MissingCheckpointError(f"{path}: no such checkpoint file")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for truncated or foreign files
+        raise CheckpointError(f"{path}: not a readable vogs-cp checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT or "encoder" not in ckpt:
+        raise CheckpointError(f"{path}: not a vogs-cp checkpoint of format {CHECKPOINT_FORMAT}")
+    return ckpt
+
+
+def save_checkpoint(path: str | Path, ckpt: dict) -> None:
+    """Write atomically (a killed run never leaves a half-written checkpoint)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(ckpt, tmp)
+    tmp.replace(path)
+
+
+def encoder_from_checkpoint(ckpt: dict, *, variant: str = "single") -> GaussianEncoder:
+    """The encoder of one variant: "single" (also zero-shot and learned) or "naive"."""
+    key = {"single": "encoder", "zero-shot": "encoder", "learned": "encoder", "naive": "naive_encoder"}.get(variant)
+    if key is None:
+        raise CheckpointError(f"unknown encoder variant {variant!r} (single, zero-shot, naive, learned)")
+    if key not in ckpt:
+        raise CheckpointError(f"the checkpoint has no {key!r} (train it with `vogs-cp train --stage collab --fusion naive`)")
+    model = GaussianEncoder(EncoderConfig.from_dict(ckpt["encoder_config"]))
+    model.load_state_dict({k: v.float() for k, v in ckpt[key].items()})
+    return model.eval()
+
+
+def fusion_from_checkpoint(ckpt: dict) -> CrossAgentFusion:
+    if "fusion" not in ckpt:
+        raise CheckpointError("the checkpoint has no learned fusion (train it with `vogs-cp train --stage collab`)")
+    module = CrossAgentFusion(**_fusion_kwargs(ckpt["fusion_config"]))
+    module.load_state_dict({k: v.float() for k, v in ckpt["fusion"].items()})
+    return module.eval()
+
+
+def _fusion_kwargs(cfg: dict) -> dict:
+    out = dict(cfg)
+    out["extent"] = tuple(out["extent"])
+    return out
+
+
+def load_encoder(path: str | Path | None = None, *, variant: str = "single", device: str = "cpu") -> GaussianEncoder:
+    """The trained encoder (eval mode); path None loads the shipped checkpoint."""
+    return encoder_from_checkpoint(load_checkpoint(path), variant=variant).to(device)
+
+
+def load_fusion(path: str | Path | None = None, *, device: str = "cpu") -> CrossAgentFusion:
+    """The trained cross-agent fusion (eval mode); path None loads the shipped checkpoint."""
+    return fusion_from_checkpoint(load_checkpoint(path)).to(device)
+
+
+def splat_radius(ckpt: dict) -> float:
+    return float(ckpt.get("splat", {}).get("radius_sigmas", 3.0))
+
+
+# --------------------------------------------------------------------------- data
+
+
+@dataclass(frozen=True)
+class CavSample:
+    """One CAV at one timestamp, ready for the encoder."""
+
+    cav_id: str
+    images: Tensor  # [4, 3, H, W] uint8
+    lidar_to_image: Tensor  # [4, 4, 4] float32, pixels of these images
+    lidar_to_world: Tensor  # [4, 4] float64
+
+
+@dataclass(frozen=True)
+class EgoSample:
+    """One ego frame: its own cameras, the in-range neighbours' cameras, and both ground truths."""
+
+    key: str  # scenario/cav/timestamp
+    ego: CavSample
+    others: tuple[CavSample, ...]
+    gt_ego: Tensor  # [X, Y, Z] uint8
+    gt_collab: Tensor  # [X, Y, Z] uint8
+
+
+def _cav_sample(scenario, cav: str, ts: str, image_size: tuple[int, int]) -> CavSample:
+    from vogs_cp.scenarios.dataset import load_frame
+
+    frame = load_frame(scenario, cav, ts, images=True, image_size=tuple(image_size))
+    images = np.stack([cam.image for cam in frame.cameras])  # [4, H, W, 3]
+    return CavSample(
+        cav_id=cav,
+        images=torch.from_numpy(images).permute(0, 3, 1, 2).contiguous(),
+        lidar_to_image=torch.stack([cam.lidar_to_image for cam in frame.cameras]).float(),
+        lidar_to_world=frame.lidar_to_world,
+    )
+
+
+def load_samples(
+    data: str | Path,
+    *,
+    split: str,
+    image_size: tuple[int, int],
+    grid: VoxelGrid,
+    egos: str = "all",
+    max_frames: int | None = None,
+) -> list[EgoSample]:
+    """Every (scenario, ego, timestamp) of a split, in memory. egos: "all" CAVs take the ego role in turn
+    (training), or "dataset" (only each scenario's own ego, as OPV2V evaluates)."""
+    from vogs_cp.scenarios.dataset import open_dataset
+    from vogs_cp.scenarios.gt import cavs_in_range, collaborative_gt, ego_gt
+
+    dataset = open_dataset(data)
+    scenarios = [s for s in dataset.scenarios if s.split == split]
+    if not scenarios:
+        raise VogsCpError(f"{data}: no scenario in split {split!r} (splits: {', '.join(dataset.splits) or 'none'})")
+    jobs = []
+    for sc in scenarios:
+        ego_ids = sc.cav_ids if egos == "all" else (sc.ego_id,)
+        for ts in sc.timestamps:
+            jobs.extend((sc, ego, ts) for ego in ego_ids)
+    if max_frames is not None and len(jobs) > max_frames:
+        keep = np.linspace(0, len(jobs) - 1, max_frames).round().astype(int)
+        jobs = [jobs[i] for i in keep]
+    cache: dict[tuple[str, str, str], CavSample] = {}
+
+    def cav(sc, c: str, ts: str) -> CavSample:
+        key = (sc.id, c, ts)
+        if key not in cache:
+            cache[key] = _cav_sample(sc, c, ts, image_size)
+        return cache[key]
+
+    samples = []
+    for sc, ego, ts in _progress(jobs, desc=f"load {split}"):
+        others = tuple(cav(sc, c, ts) for c in cavs_in_range(sc, ego, ts) if c != ego)
+        samples.append(
+            EgoSample(
+                key=f"{sc.id}/{ego}/{ts}",
+                ego=cav(sc, ego, ts),
+                others=others,
+                gt_ego=ego_gt(sc, ego, ts, grid),
+                gt_collab=collaborative_gt(sc, ego, ts, grid),
+            )
+        )
+    return samples
+
+
+def _progress(items, *, desc: str):
+    from tqdm import tqdm
+
+    return tqdm(items, desc=desc, dynamic_ncols=True, leave=False)
+
+
+def encode(model: GaussianEncoder, cavs: Sequence[CavSample], device: torch.device) -> list[Gaussians]:
+    """Run the encoder on several CAVs at once -> one Gaussians per CAV, in its own LiDAR frame."""
+    images = torch.stack([c.images for c in cavs]).to(device).float().div_(255.0)  # [B, 4, 3, H, W]
+    l2i = torch.stack([c.lidar_to_image for c in cavs]).to(device)  # [B, 4, 4, 4]
+    return model(images, l2i)
+
+
+def received_in_ego_frame(
+    gaussians: Sequence[Gaussians], senders: Sequence[CavSample], ego: CavSample, grid: VoxelGrid
+) -> list[Gaussians]:
+    """Package each sender's Gaussians for the ego: transform into its frame and cull to its grid (the ROI)."""
+    out = []
+    for g, s in zip(gaussians, senders):
+        t = relative_transform(s.lidar_to_world, ego.lidar_to_world)  # [4, 4] sender -> ego
+        moved = transform_gaussians(g, t)
+        out.append(cull_to_roi(moved, grid.range_min, grid.range_max)[0])
+    return out
+
+
+# --------------------------------------------------------------------------- training
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    stage: str
+    data: str
+    out: str
+    fusion: str = "learned"
+    init: str | None = None
+    steps: int = 1000
+    lr: float = 1e-3
+    weight_decay: float = 0.01
+    warmup: int = 50
+    clip: float = 35.0
+    accum: int = 1
+    batch: int = 1
+    num_gaussians: int = 6400
+    image_size: tuple[int, int] = (176, 128)
+    radius_sigmas: float = 3.0
+    max_frames: int | None = None
+    seed: int = 0
+    device: str = "cpu"
+    checkpoint_every: int = 100
+    time_limit_s: float | None = None
+    encoder_overrides: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["image_size"] = list(self.image_size)
+        return d
+
+
+def lr_factor(step: int, *, warmup: int, total: int) -> float:
+    """Linear warm-up to 1 over `warmup` steps, then cosine decay to 0 at `total`."""
+    if step < warmup:
+        return (step + 1) / warmup
+    progress = (step - warmup) / max(1, total - warmup)
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, progress)))
+
+
+class Trainer:
+    """Optimises one module (encoder or fusion) with AdamW, warm-up + cosine, clipping and accumulation."""
+
+    def __init__(self, params: list[nn.Parameter], cfg: TrainConfig) -> None:
+        self.params = [p for p in params if p.requires_grad]
+        self.cfg = cfg
+        decay = [p for p in self.params if p.dim() >= 2]
+        no_decay = [p for p in self.params if p.dim() < 2]
+        self.opt = torch.optim.AdamW(
+            [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+            lr=cfg.lr,
+        )
+        self.sched = torch.optim.lr_scheduler.LambdaLR(
+            self.opt, lambda s: lr_factor(s, warmup=cfg.warmup, total=cfg.steps)
+        )
+        self.step = 0
+
+    def update(self, micro_losses: Iterator[Tensor]) -> tuple[float, float]:
+        """Backward each micro-batch loss (already divided by accum), clip, step -> (loss, grad norm)."""
+        total = 0.0
+        for loss in micro_losses:
+            loss.backward()
+            total += float(loss.detach())
+        norm = float(torch.nn.utils.clip_grad_norm_(self.params, self.cfg.clip))
+        self.opt.step()
+        self.sched.step()
+        self.opt.zero_grad(set_to_none=True)
+        self.step += 1
+        return total, norm
+
+    def state(self) -> dict:
+        return {"step": self.step, "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict()}
+
+    def load_state(self, state: dict) -> None:
+        self.opt.load_state_dict(state["optimizer"])
+        self.sched.load_state_dict(state["scheduler"])
+        self.step = int(state["step"])
+
+
+def _state_path(out: Path) -> Path:
+    return out.with_name(out.name + ".state.pt")
+
+
+def _cycle(n: int, seed: int, start: int) -> Iterator[int]:
+    """Sample indices, a fresh shuffle each epoch; skip the first `start` draws (resume)."""
+    rng = random.Random(seed)
+    drawn = 0
+    while True:
+        order = list(range(n))
+        rng.shuffle(order)
+        for i in order:
+            if drawn >= start:
+                yield i
+            drawn += 1
+
+
+def train(cfg: TrainConfig, *, resume: bool = False) -> dict:
+    """Run one stage; writes cfg.out (and its .state.pt) and returns the checkpoint dict."""
+    if cfg.stage not in STAGES:
+        raise VogsCpError(f"--stage must be one of {STAGES}, got {cfg.stage!r}")
+    if cfg.stage == "collab" and cfg.fusion not in COLLAB_FUSIONS:
+        raise VogsCpError(f"--fusion must be one of {COLLAB_FUSIONS}, got {cfg.fusion!r}")
+    torch.manual_seed(cfg.seed)
+    device = torch.device(cfg.device)
+    out = Path(cfg.out)
+    grid = VoxelGrid()
+    state = None
+    if resume:
+        if not _state_path(out).is_file():
+            raise VogsCpError(f"--resume: no training state at {_state_path(out)}")
+        state = torch.load(_state_path(out), map_location="cpu", weights_only=True)
+        base = load_checkpoint(out)
+    elif cfg.stage == "collab":
+        if cfg.init is None:
+            raise VogsCpError("--stage collab starts from the single-agent checkpoint: pass --init CKPT")
+        base = load_checkpoint(cfg.init)
+    else:
+        base = None
+    if cfg.stage == "single":
+        return _train_single(cfg, base=base, state=state, grid=grid, device=device)
+    return _train_collab(cfg, base=base, state=state, grid=grid, device=device)
+
+
+def _log_stage(ckpt: dict, cfg: TrainConfig, metrics: dict) -> None:
+    name = cfg.stage if cfg.stage == "single" else f"collab-{cfg.fusion}"
+    ckpt.setdefault("history", {})[name] = {"config": cfg.to_dict(), "metrics": metrics}
+
+
+def _run_loop(cfg: TrainConfig, trainer: Trainer, n: int, micro_loss, save) -> dict:
+    """The shared loop: progress bar with the loss, periodic checkpoints, optional time limit."""
+    from tqdm import tqdm
+
+    order = _cycle(n, cfg.seed, trainer.step * cfg.accum * cfg.batch)
+    losses: list[float] = []
+    t0 = time.monotonic()
+    bar = tqdm(total=cfg.steps, initial=trainer.step, desc=f"train {cfg.stage}", dynamic_ncols=True)
+    while trainer.step < cfg.steps:
+        batches = ([next(order) for _ in range(cfg.batch)] for _ in range(cfg.accum))
+        loss, norm = trainer.update(micro_loss(b) / cfg.accum for b in batches)
+        losses.append(loss)
+        bar.update(1)
+        bar.set_postfix(loss=f"{loss:.3f}", avg=f"{np.mean(losses[-50:]):.3f}", lr=f"{trainer.sched.get_last_lr()[0]:.2e}")
+        elapsed = time.monotonic() - t0
+        out_of_time = cfg.time_limit_s is not None and elapsed > cfg.time_limit_s
+        if trainer.step % cfg.checkpoint_every == 0 or trainer.step == cfg.steps or out_of_time:
+            save(_metrics(losses, trainer, elapsed))
+        if out_of_time:
+            log.info("time limit of %.0f s reached at step %d", cfg.time_limit_s, trainer.step)
+            break
+    bar.close()
+    return _metrics(losses, trainer, time.monotonic() - t0)
+
+
+def _metrics(losses: list[float], trainer: Trainer, elapsed: float) -> dict:
+    first = float(np.mean(losses[:20])) if losses else None
+    last = float(np.mean(losses[-50:])) if losses else None
+    return {"steps": trainer.step, "loss_first20": first, "loss_last50": last, "wall_s": round(elapsed, 1)}
+
+
+def _train_single(cfg: TrainConfig, *, base: dict | None, state: dict | None, grid: VoxelGrid, device) -> dict:
+    if base is not None:
+        enc_cfg = EncoderConfig.from_dict(base["encoder_config"])
+        model = GaussianEncoder(enc_cfg)
+        model.load_state_dict(base["encoder"])
+    else:
+        enc_cfg = EncoderConfig(num_gaussians=cfg.num_gaussians, image_size=tuple(cfg.image_size), **cfg.encoder_overrides)
+        model = GaussianEncoder(enc_cfg)
+    model.to(device).train()
+    samples = load_samples(cfg.data, split="train", image_size=enc_cfg.image_size, grid=grid, max_frames=cfg.max_frames)
+    log.info("single stage: %d training frames, %d Gaussians, %d parameters", len(samples),
+             enc_cfg.num_gaussians, sum(p.numel() for p in model.parameters()))
+    trainer = Trainer(list(model.parameters()), cfg)
+    if state is not None:
+        trainer.load_state(state)
+    empty = EmptyGaussian(weight=model.empty_weight)
+
+    def micro_loss(batch: list[int]) -> Tensor:
+        items = [samples[i] for i in batch]
+        gs = encode(model, [s.ego for s in items], device)
+        return sum(
+            occupancy_loss(splat(g, grid, empty=empty, radius_sigmas=cfg.radius_sigmas, backend="torch"),
+                           s.gt_ego.to(device))
+            for g, s in zip(gs, items)
+        ) / len(items)
+
+    ckpt = {
+        "format": CHECKPOINT_FORMAT,
+        "encoder_config": enc_cfg.to_dict(),
+        "splat": {"radius_sigmas": cfg.radius_sigmas},
+        "history": dict(base.get("history", {})) if base else {},
+    }
+
+    def save(metrics: dict) -> None:
+        ckpt["encoder"] = _cpu_state(model)
+        _log_stage(ckpt, cfg, metrics)
+        save_checkpoint(cfg.out, ckpt)
+        save_checkpoint(_state_path(Path(cfg.out)), trainer.state())
+
+    metrics = _run_loop(cfg, trainer, len(samples), micro_loss, save)
+    log.info("single stage done: %s", metrics)
+    return ckpt
+
+
+def _train_collab(cfg: TrainConfig, *, base: dict, state: dict | None, grid: VoxelGrid, device) -> dict:
+    enc_cfg = EncoderConfig.from_dict(base["encoder_config"])
+    samples = load_samples(cfg.data, split="train", image_size=enc_cfg.image_size, grid=grid, max_frames=cfg.max_frames)
+    samples = [s for s in samples if s.others]
+    if not samples:
+        raise VogsCpError(f"{cfg.data}: no training frame has a neighbour in range; the collab stage needs some")
+    ckpt = copy.copy(base)
+    ckpt["history"] = dict(base.get("history", {}))
+    radius_sigmas = splat_radius(base)
+    if cfg.fusion == "learned":
+        model, micro_loss = _learned_fusion_setup(cfg, base, samples, grid, device, radius_sigmas)
+        key = "fusion"
+    else:
+        model, micro_loss = _naive_setup(cfg, base, samples, grid, device, radius_sigmas)
+        key = "naive_encoder"
+    trainer = Trainer(list(model.parameters()), cfg)
+    if state is not None:
+        trainer.load_state(state)
+
+    def save(metrics: dict) -> None:
+        ckpt[key] = _cpu_state(model)
+        if key == "fusion":
+            ckpt["fusion_config"] = model.config()
+        _log_stage(ckpt, cfg, metrics)
+        save_checkpoint(cfg.out, ckpt)
+        save_checkpoint(_state_path(Path(cfg.out)), trainer.state())
+
+    metrics = _run_loop(cfg, trainer, len(samples), micro_loss, save)
+    log.info("collab stage (%s) done: %s", cfg.fusion, metrics)
+    return ckpt
+
+
+def _learned_fusion_setup(cfg, base, samples, grid, device, radius_sigmas):
+    """The encoder stays frozen at its single-agent weights: its Gaussians are computed once."""
+    encoder = encoder_from_checkpoint(base).to(device)
+    empty = EmptyGaussian(weight=float(encoder.empty_weight.detach()))
+    cached = []
+    with torch.no_grad():
+        for s in _progress(samples, desc="encode"):
+            gs = encode(encoder, [s.ego, *s.others], device)
+            cached.append((gs[0], Gaussians.cat(received_in_ego_frame(gs[1:], s.others, s.ego, grid))))
+    fusion = CrossAgentFusion().to(device).train()
+    if "fusion" in base and "fusion_config" in base:
+        fusion = CrossAgentFusion(**_fusion_kwargs(base["fusion_config"])).to(device)
+        fusion.load_state_dict(base["fusion"])
+        fusion.train()
+
+    def micro_loss(batch: list[int]) -> Tensor:
+        total = 0.0
+        for i in batch:
+            ego, received = cached[i]
+            fused = fusion(ego, received)
+            logits = splat(fused, grid, empty=empty, radius_sigmas=radius_sigmas, backend="torch")
+            total = total + occupancy_loss(logits, samples[i].gt_collab.to(device))
+        return total / len(batch)
+
+    return fusion, micro_loss
+
+
+def _naive_setup(cfg, base, samples, grid, device, radius_sigmas):
+    """Stacking trained end to end: a copy of the single-agent encoder fine-tuned on the stacked scene."""
+    key = "naive_encoder" if "naive_encoder" in base else "encoder"
+    model = GaussianEncoder(EncoderConfig.from_dict(base["encoder_config"]))
+    model.load_state_dict(base[key])
+    model.to(device).train()
+    empty = EmptyGaussian(weight=model.empty_weight)
+
+    def micro_loss(batch: list[int]) -> Tensor:
+        total = 0.0
+        for i in batch:
+            s = samples[i]
+            gs = encode(model, [s.ego, *s.others], device)
+            stacked = fuse_variant("naive", gs[0], received_in_ego_frame(gs[1:], s.others, s.ego, grid))
+            logits = splat(stacked, grid, empty=empty, radius_sigmas=radius_sigmas, backend="torch")
+            total = total + occupancy_loss(logits, s.gt_collab.to(device))
+        return total / len(batch)
+
+    return model, micro_loss
+
+
+def _cpu_state(model: nn.Module) -> dict[str, Tensor]:
+    return {k: v.detach().to("cpu").clone() for k, v in model.state_dict().items()}
