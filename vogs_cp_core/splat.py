@@ -37,7 +37,9 @@ from __future__ import annotations
 
 import importlib.util
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
+from functools import partial
 from typing import Literal
 
 import torch
@@ -128,12 +130,7 @@ def count_pairs(
     if support == "cube":
         lo, hi = cube_bounds(g, grid, radius_sigmas)
         return int((hi - lo + 1).clamp_min(0).prod(dim=-1).sum())
-    n = 0
-    with torch.no_grad():
-        for start, stop in _chunk_ranges(g, grid, radius_sigmas, PAIRS_PER_CHUNK):
-            _, _, q = _cube_pairs(g.detach(), grid, radius_sigmas, start, stop)
-            n += int((q <= radius_sigmas**2).sum())
-    return n
+    return sum(len(gi) for gi, _ in _support_pairs(g, grid, radius_sigmas, radius_sigmas**2))
 
 
 def cube_bounds(g: Gaussians, grid: VoxelGrid, radius_sigmas: float) -> tuple[Tensor, Tensor]:
@@ -258,87 +255,81 @@ def _mean_voxel_and_radius(g: Gaussians, grid: VoxelGrid, radius_sigmas: float) 
     return centre_idx, radius
 
 
-def _chunk_ranges(
-    g: Gaussians, grid: VoxelGrid, radius_sigmas: float, pairs_per_chunk: int
-) -> list[tuple[int, int]]:
-    """Split the Gaussians into consecutive ranges of at most about pairs_per_chunk cube pairs each."""
-    lo, hi = cube_bounds(g, grid, radius_sigmas)
-    counts = (hi - lo + 1).clamp_min(0).prod(dim=-1)  # [P]
-    ends = torch.cumsum(counts, 0)
-    ranges, start, done = [], 0, 0
-    while start < len(g):
-        stop = int(torch.searchsorted(ends, done + pairs_per_chunk, right=True))
-        stop = max(stop, start + 1)
-        ranges.append((start, stop))
-        done = int(ends[stop - 1])
-        start = stop
-    return ranges
+def _support_pairs(
+    g: Gaussians, grid: VoxelGrid, radius_sigmas: float, q_max: float
+) -> Iterator[tuple[Tensor, Tensor]]:
+    """Yield (gaussian index [N], flat voxel index [N]) of the pairs in the support, chunk by chunk.
+
+    Gaussians with one cube radius share one offset table [M, 3], so a chunk is a dense [p, M] block
+    (out-of-grid cells masked) evaluated by broadcasting, without per-pair gathers.
+    """
+    with torch.no_grad():
+        g = g.detach()
+        centre_idx, radius = _mean_voxel_and_radius(g, grid, radius_sigmas)  # [P, 3] each
+        shape = torch.tensor(grid.shape, device=g.device)
+        vmin = torch.tensor(grid.range_min, dtype=g.dtype, device=g.device)
+        vsize = torch.tensor(grid.voxel_size, dtype=g.dtype, device=g.device)
+        _, ny, nz = grid.shape
+        prec = _precision6(g)  # [P, 6]
+        radii, group = torch.unique(radius, dim=0, return_inverse=True)
+        for r, members in zip(
+            radii.tolist(), (torch.nonzero(group == u).flatten() for u in range(len(radii)))
+        ):
+            axes = [torch.arange(-k, k + 1, device=g.device) for k in r]
+            offsets = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)  # [M, 3]
+            for chunk in members.split(max(1, PAIRS_PER_CHUNK // len(offsets))):
+                idx = centre_idx[chunk].unsqueeze(1) + offsets  # [p, M, 3]
+                inside = ((idx >= 0) & (idx < shape)).all(dim=-1)  # [p, M]
+                if q_max < math.inf:
+                    d = vmin + (idx.to(g.dtype) + 0.5) * vsize - g.means[chunk].unsqueeze(1)  # [p, M, 3]
+                    inside &= _quadratic(d, prec[chunk].unsqueeze(1)) <= q_max
+                ci, mi = torch.nonzero(inside, as_tuple=True)
+                cell = idx[ci, mi]  # [N, 3]
+                yield chunk[ci], (cell[:, 0] * ny + cell[:, 1]) * nz + cell[:, 2]
 
 
-def _cube_pairs(g: Gaussians, grid: VoxelGrid, radius_sigmas: float, start: int, stop: int):
-    """The cube pairs of Gaussians start..stop -> (gaussian index [N], flat voxel [N], q [N])."""
-    sub = g[start:stop]
-    lo, hi = cube_bounds(sub.detach(), grid, radius_sigmas)  # [p, 3]
-    ext = (hi - lo + 1).clamp_min(0)  # [p, 3]
-    counts = ext.prod(dim=-1)  # [p]
-    local_g = torch.repeat_interleave(torch.arange(len(sub), device=g.device), counts)  # [N]
-    first = torch.cumsum(counts, 0) - counts  # [p]
-    k = torch.arange(local_g.shape[0], device=g.device) - first[local_g]  # [N], rank inside the cube
-    ez, ey = ext[local_g, 2], ext[local_g, 1]
-    idx = torch.stack((k // (ez * ey), (k // ez) % ey, k % ez), dim=-1) + lo[local_g]  # [N, 3]
-    nx, ny, nz = grid.shape
-    vox = (idx[:, 0] * ny + idx[:, 1]) * nz + idx[:, 2]  # [N]
-    vmin = torch.tensor(grid.range_min, dtype=g.dtype, device=g.device)
-    vsize = torch.tensor(grid.voxel_size, dtype=g.dtype, device=g.device)
-    d = vmin + (idx.to(g.dtype) + 0.5) * vsize - sub.means[local_g]  # [N, 3]
-    prec = precisions(sub)[local_g]  # [N, 3, 3]
-    q = torch.einsum("ni,nij,nj->n", d, prec, d)  # [N]
-    return local_g + start, vox, q
+def _precision6(g: Gaussians) -> Tensor:
+    """The 6 distinct entries (xx, xy, xz, yy, yz, zz) of Sigma^-1 -> [P, 6] (differentiable)."""
+    p = precisions(g)
+    return torch.stack((p[:, 0, 0], p[:, 0, 1], p[:, 0, 2], p[:, 1, 1], p[:, 1, 2], p[:, 2, 2]), dim=-1)
+
+
+def _quadratic(d: Tensor, p6: Tensor) -> Tensor:
+    """d^T P d for d [..., 3] and P given by its 6 entries [..., 6] (broadcast) -> [...]."""
+    x, y, z = d.unbind(-1)
+    xx, xy, xz, yy, yz, zz = p6.unbind(-1)
+    return xx * x * x + yy * y * y + zz * z * z + 2 * (xy * x * y + xz * x * z + yz * y * z)
 
 
 def _accumulate_torch(
     g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, mode: Mode, support: Support
 ) -> Tensor:
-    """Vectorised local aggregation, chunked; each chunk is recomputed in backward (bounded memory)."""
+    """Vectorised local aggregation, chunked; under autograd each chunk's sums are recomputed in
+    backward from the saved pair indices, so memory stays bounded by one chunk plus 16 B per pair."""
     channels = NUM_CLASSES + (1 if mode == "probabilistic" else 0)
     acc = g.means.new_zeros(grid.num_voxels, channels)  # [V, K]
-    if len(g) == 0:
-        return acc.reshape(*grid.shape, channels)
     q_max = radius_sigmas**2 if support == "ellipsoid" else math.inf
     grad = _requires_grad(g, None)
-    for start, stop in _chunk_ranges(g, grid, radius_sigmas, PAIRS_PER_CHUNK):
-        args = (g.means, g.scales, g.rotations, g.opacities, g.semantics)
-        run = lambda *t, a=start, b=stop: _chunk_sums(  # noqa: E731
-            Gaussians(*t), grid, radius_sigmas=radius_sigmas, mode=mode, q_max=q_max, start=a, stop=b
-        )
-        part = checkpoint(run, *args, use_reentrant=False) if grad else run(*args)
-        acc = acc + part
+    for gi, vox in _support_pairs(g, grid, radius_sigmas, q_max):
+        run = partial(_pair_sums, grid=grid, mode=mode, gi=gi, vox=vox)
+        acc = acc + (checkpoint(run, *g.as_tuple(), use_reentrant=False) if grad else run(*g.as_tuple()))
     return acc.reshape(*grid.shape, channels)
 
 
-def _chunk_sums(
-    g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, mode: Mode, q_max: float, start: int, stop: int
-) -> Tensor:
-    """Sums of Gaussians start..stop over their support -> [V, K]."""
-    with torch.no_grad():
-        gi, vox, q = _cube_pairs(g.detach(), grid, radius_sigmas, start, stop)
-        keep = q <= q_max
-        gi, vox = gi[keep], vox[keep]
-    # q again with autograd, on the kept pairs only (a few percent of the cube under the ellipsoid)
+def _pair_sums(*fields: Tensor, grid: VoxelGrid, mode: Mode, gi: Tensor, vox: Tensor) -> Tensor:
+    """Sums over the pairs (gaussian gi [N], voxel vox [N]) of the Gaussians given by their fields -> [V, K]."""
+    g = Gaussians(*fields)
     vmin = torch.tensor(grid.range_min, dtype=g.dtype, device=g.device)
     vsize = torch.tensor(grid.voxel_size, dtype=g.dtype, device=g.device)
-    nx, ny, nz = grid.shape
+    _, ny, nz = grid.shape
     idx = torch.stack((vox // (ny * nz), (vox // nz) % ny, vox % nz), dim=-1)  # [N, 3]
-    d = vmin + (idx.to(g.dtype) + 0.5) * vsize - g.means[gi]  # [N, 3]
-    q = torch.einsum("ni,nij,nj->n", d, precisions(g[start:stop])[gi - start], d)  # [N]
-    w = torch.exp(-0.5 * q)  # [N]
-    coef = pair_coefficients(g[start:stop], mode)[gi - start]  # [N, 13]
-    channels = NUM_CLASSES + (1 if mode == "probabilistic" else 0)
-    out = g.means.new_zeros(grid.num_voxels, channels)
-    if mode == "additive":
-        return out.index_add(0, vox, w.unsqueeze(-1) * coef)
-    t = (g.opacities[gi] * w).clamp(max=OCCUPANCY_CLAMP)  # [N]
-    return out.index_add(0, vox, torch.cat((w.unsqueeze(-1) * coef, torch.log1p(-t).unsqueeze(-1)), dim=-1))
+    d = vmin + (idx.to(g.dtype) + 0.5) * vsize - g.means.index_select(0, gi)  # [N, 3]
+    w = torch.exp(-0.5 * _quadratic(d, _precision6(g).index_select(0, gi)))  # [N]
+    contrib = w.unsqueeze(-1) * pair_coefficients(g, mode).index_select(0, gi)  # [N, 13]
+    if mode == "probabilistic":
+        t = (g.opacities.index_select(0, gi) * w).clamp(max=OCCUPANCY_CLAMP)  # [N]
+        contrib = torch.cat((contrib, torch.log1p(-t).unsqueeze(-1)), dim=-1)  # [N, 14]
+    return g.means.new_zeros(grid.num_voxels, contrib.shape[-1]).index_add(0, vox, contrib)
 
 
 def _accumulate_reference(
