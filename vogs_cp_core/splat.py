@@ -261,31 +261,48 @@ def _support_pairs(
     """Yield (gaussian index [N], flat voxel index [N]) of the pairs in the support, chunk by chunk.
 
     Gaussians with one cube radius share one offset table [M, 3], so a chunk is a dense [p, M] block
-    (out-of-grid cells masked) evaluated by broadcasting, without per-pair gathers.
+    (out-of-grid cells masked) evaluated by broadcasting, without per-pair gathers. (No yield inside
+    torch.no_grad: it would switch grad off in the caller too.)
     """
+    g = g.detach()
+    centre_idx, radius = _mean_voxel_and_radius(g, grid, radius_sigmas)  # [P, 3] each
     with torch.no_grad():
-        g = g.detach()
-        centre_idx, radius = _mean_voxel_and_radius(g, grid, radius_sigmas)  # [P, 3] each
-        shape = torch.tensor(grid.shape, device=g.device)
+        prec = _precision6(g)  # [P, 6]
+    radii, group = torch.unique(radius, dim=0, return_inverse=True)
+    for u, r in enumerate(radii.tolist()):
+        axes = [torch.arange(-k, k + 1, device=g.device) for k in r]
+        offsets = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)  # [M, 3]
+        members = torch.nonzero(group == u).flatten()
+        for chunk in members.split(max(1, PAIRS_PER_CHUNK // len(offsets))):
+            yield _block_pairs(
+                g, grid, q_max=q_max, chunk=chunk, centre_idx=centre_idx, offsets=offsets, prec=prec
+            )
+
+
+@torch.no_grad()
+def _block_pairs(
+    g: Gaussians,
+    grid: VoxelGrid,
+    *,
+    q_max: float,
+    chunk: Tensor,
+    centre_idx: Tensor,
+    offsets: Tensor,
+    prec: Tensor,
+) -> tuple[Tensor, Tensor]:
+    """The support pairs of the Gaussians chunk [p] over the cube offsets [M, 3] -> (gaussian [N], voxel [N])."""
+    shape = torch.tensor(grid.shape, device=g.device)
+    idx = centre_idx[chunk].unsqueeze(1) + offsets  # [p, M, 3]
+    inside = ((idx >= 0) & (idx < shape)).all(dim=-1)  # [p, M]
+    if q_max < math.inf:
         vmin = torch.tensor(grid.range_min, dtype=g.dtype, device=g.device)
         vsize = torch.tensor(grid.voxel_size, dtype=g.dtype, device=g.device)
-        _, ny, nz = grid.shape
-        prec = _precision6(g)  # [P, 6]
-        radii, group = torch.unique(radius, dim=0, return_inverse=True)
-        for r, members in zip(
-            radii.tolist(), (torch.nonzero(group == u).flatten() for u in range(len(radii)))
-        ):
-            axes = [torch.arange(-k, k + 1, device=g.device) for k in r]
-            offsets = torch.stack(torch.meshgrid(*axes, indexing="ij"), dim=-1).reshape(-1, 3)  # [M, 3]
-            for chunk in members.split(max(1, PAIRS_PER_CHUNK // len(offsets))):
-                idx = centre_idx[chunk].unsqueeze(1) + offsets  # [p, M, 3]
-                inside = ((idx >= 0) & (idx < shape)).all(dim=-1)  # [p, M]
-                if q_max < math.inf:
-                    d = vmin + (idx.to(g.dtype) + 0.5) * vsize - g.means[chunk].unsqueeze(1)  # [p, M, 3]
-                    inside &= _quadratic(d, prec[chunk].unsqueeze(1)) <= q_max
-                ci, mi = torch.nonzero(inside, as_tuple=True)
-                cell = idx[ci, mi]  # [N, 3]
-                yield chunk[ci], (cell[:, 0] * ny + cell[:, 1]) * nz + cell[:, 2]
+        d = vmin + (idx.to(g.dtype) + 0.5) * vsize - g.means[chunk].unsqueeze(1)  # [p, M, 3]
+        inside &= _quadratic(d, prec[chunk].unsqueeze(1)) <= q_max
+    ci, mi = torch.nonzero(inside, as_tuple=True)
+    cell = idx[ci, mi]  # [N, 3]
+    _, ny, nz = grid.shape
+    return chunk[ci], (cell[:, 0] * ny + cell[:, 1]) * nz + cell[:, 2]
 
 
 def _precision6(g: Gaussians) -> Tensor:
