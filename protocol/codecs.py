@@ -59,7 +59,7 @@ _COMPACT_DEFAULTS = {"top_k": 2, "rotation_bits": 7, "zstd": True, "zstd_level":
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 _LITTLE_ENDIAN = np.little_endian
 
-# Decoded f32 tensors share the (immutable) input buffer; torch warns about that for every array.
+# Decoded f32 tensors share the (immutable) input buffer; torch warns about that once per process.
 warnings.filterwarnings("ignore", message="The given NumPy array is not writable", module=__name__)
 
 
@@ -219,7 +219,7 @@ def _encode_float(g: Gaussians, codec: str, roi_min, roi_max) -> list:
     validate_fields(tuple(t.numpy() for t in seen), roi_min, roi_max, codec=codec)
     if not _LITTLE_ENDIAN:
         return [t.numpy().astype(t.numpy().dtype.newbyteorder("<")).tobytes() for t in fields]
-    return [memoryview(t.numpy()).cast("B") for t in fields]
+    return [t.numpy().reshape(-1).view(np.uint8) for t in fields]
 
 
 def _decode_float(buf, offset: int, n: int, codec: str, roi_min, roi_max) -> Gaussians:
