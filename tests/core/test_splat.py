@@ -243,3 +243,17 @@ def test_bad_arguments_are_named():
     with pytest.raises(ValueError, match="'numba' is forward only"):
         splat(grad, GRID, backend="numba")
     assert splat(grad, GRID).requires_grad  # auto falls back to torch when grad is needed
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+@pytest.mark.parametrize("mode", MODES)
+def test_torch_backend_on_cuda_equals_the_cpu_reference(mode):
+    g = random_gaussians(40, seed=8)
+    empty = EmptyGaussian() if mode == "additive" else None
+    ref = splat(g, GRID, mode=mode, empty=empty, backend="reference")
+    leaves = [t.cuda().requires_grad_(True) for t in g.as_tuple()]
+    out = splat(Gaussians(*leaves), GRID, mode=mode, empty=empty)  # auto: torch, the only backend on CUDA
+    assert out.device.type == "cuda"
+    torch.testing.assert_close(out.cpu(), ref)
+    out.sum().backward()
+    assert all(t.grad is not None and torch.isfinite(t.grad).all() for t in leaves)
