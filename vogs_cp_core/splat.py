@@ -181,8 +181,8 @@ def empty_density(
 
 
 def pair_coefficients(g: Gaussians, mode: Mode) -> Tensor:
-    """What each Gaussian adds per unit of g_i(x) -> [P, 13] (additive: a c) or [P, 13] (probabilistic:
-    a rho-normalisation times c on 0..11, then the mixture denominator on 12)."""
+    """What each Gaussian adds per unit of g_i(x) -> [P, 13]: additive a_i c_i; probabilistic
+    a_i / (s_i,0 s_i,1 s_i,2) times c_i on channels 0..11 and alone on channel 12 (the mixture's denominator)."""
     if mode == "additive":
         return g.opacities.unsqueeze(-1) * g.semantics
     prior = g.opacities / g.scales.prod(dim=-1)  # [P], a_i / sqrt(det Sigma_i)
