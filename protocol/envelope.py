@@ -376,7 +376,8 @@ def _guard(fn):
 
     def wrapped(data, **kwargs):
         try:
-            return fn(data, **kwargs)
+            with np.errstate(all="ignore"):  # overflow of hostile values is caught by the checks
+                return fn(data, **kwargs)
         except ProtocolError:
             raise
         except Exception as exc:

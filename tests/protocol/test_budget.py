@@ -1,0 +1,121 @@
+"""Exact packet sizes and budgeted selection: never over the budget, short of it by less than a Gaussian."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from protocol_strategies import packet, random_gaussians
+
+from vogs_cp.protocol import (
+    GaussianPacket,
+    Signer,
+    bytes_per_gaussian,
+    encode,
+    generate_keypair,
+    packet_size,
+    rank,
+    select_for_budget,
+)
+
+SIGNER = Signer("641", generate_keypair()[0])
+POOL = random_gaussians(600, seed=11)
+CASES = st.sampled_from(
+    [
+        ("f32", {}),
+        ("f16", {}),
+        ("compact", {"zstd": False}),
+        ("compact", {"zstd": True}),
+        ("compact", {"top_k": 3, "zstd": False}),
+    ]
+)
+
+
+def with_gaussians(template: GaussianPacket, g) -> GaussianPacket:
+    return GaussianPacket(
+        *template.header_fields()[:5], template.sender_pose, template.roi_min, template.roi_max, g
+    )
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 50), st.integers(0, 10**6), st.integers(0, 1 << 40), st.sampled_from(["f32", "f16", "compact"]),
+       st.booleans())  # fmt: skip
+def test_packet_size_is_exact_with_a_template(n, frame, seq, codec, signed):
+    template = packet(POOL[:0], frame=frame, seq=seq)
+    options = {"zstd": False} if codec == "compact" else {}
+    data = encode(
+        with_gaussians(template, POOL[:n]), codec=codec, signer=SIGNER if signed else None, **options
+    )
+    assert packet_size(n, codec=codec, template=template, signed=signed, **options) == len(data)
+    assert packet_size(n, codec=codec, signed=signed, **options) >= len(data)  # no template: an upper bound
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 600), st.integers(0, 70_000), CASES, st.sampled_from(["confidence", "random", "stratified"]),
+       st.integers(0, 3))  # fmt: skip
+def test_selection_fits_and_leaves_less_than_one_gaussian(n, budget, case, policy, seed):
+    codec, options = case
+    g = POOL[:n]
+    template = packet(POOL[:0], seq=seed)
+    subset, index = select_for_budget(
+        g, budget, codec, policy, template=template, signer=SIGNER, seed=seed, **options
+    )
+    assert torch.equal(index, torch.sort(index).values) and len(set(index.tolist())) == len(index)
+    assert torch.equal(subset.means, g.means[index])
+    size = len(encode(with_gaussians(template, subset), codec=codec, signer=SIGNER, **options))
+    empty = packet_size(0, codec=codec, template=template, **options)
+    if budget < empty:
+        assert len(subset) == 0  # even the empty packet does not fit: send nothing
+        return
+    assert size <= budget
+    if len(subset) == n:
+        return
+    if codec == "compact" and options["zstd"]:  # the next Gaussian of the ranking would not fit
+        order = rank(g, policy, seed=seed)
+        grown = torch.sort(order[: len(subset) + 1]).values
+        assert len(encode(with_gaussians(template, g[grown]), codec=codec, signer=SIGNER, **options)) > budget
+    else:
+        assert budget - size < bytes_per_gaussian(codec, **options)
+
+
+def test_confidence_policy_keeps_the_most_confident():
+    g = random_gaussians(200, seed=12)
+    score = g.opacities * g.semantics.max(dim=1).values
+    template = packet(g[:0])
+    per = bytes_per_gaussian("f32")
+    budget = packet_size(0, codec="f32", template=template) + 50 * per
+    subset, index = select_for_budget(g, budget, "f32", "confidence", template=template)
+    assert len(subset) == 50
+    assert set(index.tolist()) == set(torch.topk(score, 50).indices.tolist())
+
+
+def test_random_policy_is_seeded_and_stratified_spreads_over_space():
+    g = random_gaussians(400, seed=13)
+    # half of the set is bunched in one corner cell, with the highest confidence
+    g.means[:200] = torch.tensor([-19.5, -19.5, -2.0]) + 0.1 * torch.rand(200, 3)
+    g.opacities[:200] = 1.0
+    g.semantics[:200] = torch.nn.functional.one_hot(torch.zeros(200, dtype=torch.long), 13).float()
+    template = packet(g[:0])
+    budget = packet_size(0, codec="f32", template=template) + 100 * bytes_per_gaussian("f32")
+    _, a = select_for_budget(g, budget, "f32", "random", template=template, seed=1)
+    _, b = select_for_budget(g, budget, "f32", "random", template=template, seed=1)
+    _, c = select_for_budget(g, budget, "f32", "random", template=template, seed=2)
+    assert torch.equal(a, b) and not torch.equal(a, c)
+    _, conf = select_for_budget(g, budget, "f32", "confidence", template=template)
+    _, strat = select_for_budget(g, budget, "f32", "stratified", template=template)
+    assert (conf < 200).all()  # confidence takes only the bunch
+    assert (strat < 200).sum() <= 5  # stratified: one per cell first, the bunch is one cell
+
+
+def test_select_accepts_packet_fields_as_a_dict():
+    g = random_gaussians(100, seed=14)
+    fields = dict(sender="641", receiver="650", frame=1, seq=2, t_capture_ns=3, sender_pose=torch.eye(4).numpy(),
+                  roi_min=(-20, -20, -2.3), roi_max=(20, 20, 0.9))  # fmt: skip
+    subset, _ = select_for_budget(g, 3000, "f16", packet=fields, signed=True)
+    assert len(encode(GaussianPacket(gaussians=subset, **fields), codec="f16", signer=SIGNER)) <= 3000
+
+
+def test_unknown_policy_is_rejected():
+    with pytest.raises(ValueError, match="policy"):
+        select_for_budget(POOL, 10_000, "f32", "loudest")
