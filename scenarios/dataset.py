@@ -1,0 +1,326 @@
+"""The OPV2V / Semantic-OPV2V on-disk layout: splits, scenarios, CAVs, timestamps and per-frame records.
+
+Layout: ``<root>/<split>/<scenario>/<cav_id>/<timestamp>.yaml`` with ``<timestamp>_camera0..3.png``,
+``<timestamp>.pcd`` and (Semantic-OPV2V) ``<timestamp>_semantic.pcd``. Opening a dataset only lists
+folders; YAML and images are read per frame by `load_frame`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+from PIL import Image, UnidentifiedImageError
+
+from vogs_cp.scenarios.errors import ScenarioError
+from vogs_cp_core import pose_to_matrix
+
+log = logging.getLogger(__name__)
+
+CAMERA_NAMES = ("camera0", "camera1", "camera2", "camera3")  # front, right-rear, left-rear, back
+FRAME_PERIOD_NS = 100_000_000  # OPV2V records at 10 Hz
+COMM_RANGE_M = 70.0
+
+# OpenCV camera axes (x right, y down, z forward) -> UE4 camera axes (x forward, y right, z up).
+OPENCV_TO_UE4 = torch.tensor(
+    [[0.0, 0.0, 1.0, 0.0], [1.0, 0.0, 0.0, 0.0], [0.0, -1.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]],
+    dtype=torch.float64,
+)
+
+
+def _is_int(name: str) -> bool:
+    try:
+        int(name)
+    except ValueError:
+        return False
+    return True
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One recorded scenario: its CAV folders (sorted numerically) and the timestamps all of them share."""
+
+    name: str
+    split: str
+    path: Path
+    cav_ids: tuple[str, ...]
+    ego_id: str
+    timestamps: tuple[str, ...]
+
+    @property
+    def id(self) -> str:
+        return f"{self.split}/{self.name}" if self.split else self.name
+
+    def cav_path(self, cav_id: str) -> Path:
+        if cav_id not in self.cav_ids:
+            raise ScenarioError(f"{self.path}: no CAV {cav_id!r} (CAVs: {', '.join(self.cav_ids)})")
+        return self.path / cav_id
+
+    def frame_index(self, timestamp: str) -> int:
+        try:
+            return self.timestamps.index(timestamp)
+        except ValueError:
+            raise ScenarioError(
+                f"{self.path}: no timestamp {timestamp!r} (has {self.timestamps[0]}..{self.timestamps[-1]})"
+            ) from None
+
+
+def _timestamps_of(cav_dir: Path) -> tuple[str, ...]:
+    names = [p.stem for p in cav_dir.glob("*.yaml") if _is_int(p.stem)]
+    return tuple(sorted(names, key=int))
+
+
+def read_scenario(path: Path, *, split: str = "") -> Scenario:
+    """List one scenario folder; raises ScenarioError when it has no CAVs or their timestamps differ."""
+    path = Path(path)
+    if not path.is_dir():
+        raise ScenarioError(f"{path}: scenario folder does not exist")
+    cav_ids = tuple(sorted((p.name for p in path.iterdir() if p.is_dir() and _is_int(p.name)), key=int))
+    if not cav_ids:
+        raise ScenarioError(f"{path}: scenario folder holds no CAV folders (numeric names)")
+    per_cav = {cav: _timestamps_of(path / cav) for cav in cav_ids}
+    first = per_cav[cav_ids[0]]
+    if not first:
+        raise ScenarioError(f"{path / cav_ids[0]}: CAV folder holds no <timestamp>.yaml files")
+    for cav, stamps in per_cav.items():
+        if stamps != first:
+            missing = sorted(set(first) - set(stamps), key=int)[:3]
+            extra = sorted(set(stamps) - set(first), key=int)[:3]
+            raise ScenarioError(
+                f"{path / cav}: timestamps do not match CAV {cav_ids[0]}'s "
+                f"(missing {missing or 'none'}, extra {extra or 'none'})"
+            )
+    non_negative = [c for c in cav_ids if int(c) >= 0]
+    ego = non_negative[0] if non_negative else cav_ids[0]
+    return Scenario(name=path.name, split=split, path=path, cav_ids=cav_ids, ego_id=ego, timestamps=first)
+
+
+def _is_scenario_dir(path: Path) -> bool:
+    return any(p.is_dir() and _is_int(p.name) for p in path.iterdir())
+
+
+@dataclass(frozen=True)
+class Dataset:
+    """An OPV2V-style dataset root and the scenarios found under it (splits sorted by name)."""
+
+    root: Path
+    scenarios: list[Scenario]
+
+    @property
+    def splits(self) -> tuple[str, ...]:
+        return tuple(dict.fromkeys(s.split for s in self.scenarios))
+
+    def scenario(self, name: str, split: str | None = None) -> Scenario:
+        """The scenario called `name` (or `split/name`); ScenarioError when absent or ambiguous."""
+        if split is None and "/" in name:
+            split, name = name.rsplit("/", 1)
+        found = [s for s in self.scenarios if s.name == name and (split is None or s.split == split)]
+        if not found:
+            raise ScenarioError(f"{self.root}: no scenario {name!r}" + (f" in split {split!r}" if split else ""))
+        if len(found) > 1:
+            raise ScenarioError(f"{self.root}: scenario {name!r} is in several splits; name one of {[s.split for s in found]}")
+        return found[0]
+
+
+def open_dataset(root: str | Path) -> Dataset:
+    """Open ``<root>/<split>/<scenario>`` (or a single split folder, or a single scenario folder)."""
+    root = Path(root).expanduser()
+    if not root.is_dir():
+        raise ScenarioError(f"{root}: dataset folder does not exist")
+    if _is_scenario_dir(root):
+        return Dataset(root=root, scenarios=[read_scenario(root)])
+    subdirs = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
+    if any(_is_scenario_dir(p) for p in subdirs):  # root is one split folder
+        scenarios = [read_scenario(p, split=root.name) for p in subdirs if _is_scenario_dir(p)]
+        return Dataset(root=root, scenarios=scenarios)
+    scenarios = []
+    for split_dir in subdirs:
+        for p in sorted(split_dir.iterdir()):
+            if p.is_dir() and not p.name.startswith(".") and _is_scenario_dir(p):
+                scenarios.append(read_scenario(p, split=split_dir.name))
+    if not scenarios:
+        raise ScenarioError(f"{root}: no scenarios found (expected <split>/<scenario>/<cav_id>/<timestamp>.yaml)")
+    return Dataset(root=root, scenarios=scenarios)
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """One vehicle listed in a CAV's YAML (CARLA world frame, metres, degrees)."""
+
+    vehicle_id: str
+    location: tuple[float, float, float]
+    center: tuple[float, float, float]  # bounding-box centre relative to `location`, in the vehicle frame
+    extent: tuple[float, float, float]  # half sizes
+    angle: tuple[float, float, float]  # roll, yaw, pitch
+    speed_kmh: float
+
+    def box_to_world(self) -> torch.Tensor:
+        """[4, 4] float64: the bounding box's frame (centred, axis-aligned with the box) -> world."""
+        roll, yaw, pitch = self.angle
+        t = pose_to_matrix([*self.location, roll, yaw, pitch])
+        t[:3, 3] += t[:3, :3] @ torch.tensor(self.center, dtype=torch.float64)
+        return t
+
+
+@dataclass(frozen=True)
+class CameraFrame:
+    """One camera of a CAV at one timestamp; matrices for the image size actually loaded."""
+
+    name: str
+    intrinsic: torch.Tensor  # [3, 3] float64
+    camera_to_lidar: torch.Tensor  # [4, 4] float64, UE4 camera axes -> LiDAR frame
+    lidar_to_image: torch.Tensor  # [4, 4] float64: [u*d, v*d, d, 1] = M @ [x, y, z, 1] (d: depth)
+    image_size: tuple[int, int]  # (width, height)
+    image: np.ndarray | None  # [H, W, 3] uint8
+    path: Path
+
+
+@dataclass(frozen=True)
+class CavFrame:
+    """One CAV at one timestamp."""
+
+    cav_id: str
+    timestamp: str
+    frame_index: int
+    t_capture_ns: int
+    lidar_pose: tuple[float, float, float, float, float, float]  # x, y, z, roll, yaw, pitch
+    lidar_to_world: torch.Tensor  # [4, 4] float64
+    ego_speed_kmh: float
+    cameras: tuple[CameraFrame, ...]
+    vehicles: tuple[Vehicle, ...]
+
+
+def read_yaml(path: Path) -> dict:
+    """A frame's YAML as a dict; ScenarioError when missing, unparsable or not a mapping."""
+    try:
+        text = path.read_text()
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read YAML ({exc.strerror or exc})") from None
+    try:
+        data = yaml.load(text, Loader=yaml.CSafeLoader)
+    except yaml.YAMLError as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise ScenarioError(f"{path}: corrupt YAML ({first})") from None
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{path}: corrupt YAML (top level is {type(data).__name__}, not a mapping)")
+    return data
+
+
+def _floats(data: dict, key: str, shape: tuple[int, ...], path: Path) -> np.ndarray:
+    if key not in data:
+        raise ScenarioError(f"{path}: YAML has no {key!r}")
+    try:
+        arr = np.asarray(data[key], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ScenarioError(f"{path}: YAML {key!r} is not numeric") from None
+    if arr.shape != shape or not np.isfinite(arr).all():
+        raise ScenarioError(f"{path}: YAML {key!r} must be {list(shape)} finite numbers, got shape {list(arr.shape)}")
+    return arr
+
+
+def _vehicles(data: dict, path: Path) -> tuple[Vehicle, ...]:
+    raw = data.get("vehicles") or {}
+    if not isinstance(raw, dict):
+        raise ScenarioError(f"{path}: YAML 'vehicles' is not a mapping")
+    out = []
+    for vid, v in sorted(raw.items(), key=lambda kv: str(kv[0])):
+        where = f"vehicles/{vid}"
+        if not isinstance(v, dict):
+            raise ScenarioError(f"{path}: YAML {where!r} is not a mapping")
+        vals = {k: tuple(float(x) for x in _floats(v, k, (3,), path)) for k in ("location", "center", "extent", "angle")}
+        out.append(Vehicle(vehicle_id=str(vid), speed_kmh=float(v.get("speed", 0.0)), **vals))
+    return tuple(out)
+
+
+def lidar_to_image_matrix(intrinsic: torch.Tensor, camera_to_lidar: torch.Tensor) -> torch.Tensor:
+    """K [3, 3], camera (UE4 axes) -> LiDAR [4, 4] => [4, 4] mapping LiDAR points to [u*d, v*d, d, 1]."""
+    k4 = torch.eye(4, dtype=torch.float64)
+    k4[:3, :3] = intrinsic
+    return k4 @ torch.linalg.inv(OPENCV_TO_UE4) @ torch.linalg.inv(camera_to_lidar)
+
+
+def _camera(
+    data: dict, name: str, cav_dir: Path, timestamp: str, yaml_path: Path, *, images: bool, image_size: tuple[int, int] | None
+) -> CameraFrame:
+    cam = data.get(name)
+    if not isinstance(cam, dict):
+        raise ScenarioError(f"{yaml_path}: YAML has no {name!r} mapping")
+    where = Path(f"{yaml_path}#{name}")
+    intrinsic = torch.from_numpy(_floats(cam, "intrinsic", (3, 3), where))
+    extrinsic = torch.from_numpy(_floats(cam, "extrinsic", (4, 4), where))
+    png = cav_dir / f"{timestamp}_{name}.png"
+    if not png.is_file():
+        raise ScenarioError(f"{png}: camera image is missing")
+    try:
+        with Image.open(png) as im:
+            width, height = im.size
+            pixels = np.asarray(im.convert("RGB")) if images else None
+    except (OSError, UnidentifiedImageError) as exc:
+        raise ScenarioError(f"{png}: camera image cannot be read ({exc})") from None
+    cx, cy = float(intrinsic[0, 2]), float(intrinsic[1, 2])
+    if abs(2.0 * cx - width) > 2.0 or abs(2.0 * cy - height) > 2.0:
+        raise ScenarioError(
+            f"{png}: image is {width}x{height} but its intrinsics have the principal point at "
+            f"({cx:g}, {cy:g}), which is a {2 * cx:g}x{2 * cy:g} image"
+        )
+    if image_size is not None and tuple(image_size) != (width, height):
+        new_w, new_h = int(image_size[0]), int(image_size[1])
+        scale = torch.tensor([[new_w / width], [new_h / height], [1.0]], dtype=torch.float64)
+        intrinsic = intrinsic * scale
+        if pixels is not None:
+            pixels = np.asarray(Image.fromarray(pixels).resize((new_w, new_h), Image.BILINEAR))
+        width, height = new_w, new_h
+    return CameraFrame(
+        name=name,
+        intrinsic=intrinsic,
+        camera_to_lidar=extrinsic,
+        lidar_to_image=lidar_to_image_matrix(intrinsic, extrinsic),
+        image_size=(width, height),
+        image=pixels,
+        path=png,
+    )
+
+
+def load_frame(
+    scenario: Scenario,
+    cav_id: str,
+    timestamp: str,
+    *,
+    images: bool = True,
+    image_size: tuple[int, int] | None = None,
+) -> CavFrame:
+    """Read one CAV's YAML and cameras at `timestamp`. `image_size` (W, H) resizes images and intrinsics."""
+    cav_dir = scenario.cav_path(cav_id)
+    index = scenario.frame_index(timestamp)
+    yaml_path = cav_dir / f"{timestamp}.yaml"
+    data = read_yaml(yaml_path)
+    pose = _floats(data, "lidar_pose", (6,), yaml_path)
+    speed = data.get("ego_speed", 0.0)
+    if not isinstance(speed, int | float) or not math.isfinite(speed):
+        raise ScenarioError(f"{yaml_path}: YAML 'ego_speed' is not a number")
+    cameras = tuple(
+        _camera(data, name, cav_dir, timestamp, yaml_path, images=images, image_size=image_size) for name in CAMERA_NAMES
+    )
+    return CavFrame(
+        cav_id=cav_id,
+        timestamp=timestamp,
+        frame_index=index,
+        t_capture_ns=index * FRAME_PERIOD_NS,
+        lidar_pose=tuple(float(v) for v in pose),
+        lidar_to_world=pose_to_matrix(pose.tolist()),
+        ego_speed_kmh=float(speed),
+        cameras=cameras,
+        vehicles=_vehicles(data, yaml_path),
+    )
+
+
+def load_lidar_pose(scenario: Scenario, cav_id: str, timestamp: str) -> torch.Tensor:
+    """Only the LiDAR pose [4, 4] float64 of one CAV at `timestamp` (no images read)."""
+    yaml_path = scenario.cav_path(cav_id) / f"{timestamp}.yaml"
+    scenario.frame_index(timestamp)
+    return pose_to_matrix(_floats(read_yaml(yaml_path), "lidar_pose", (6,), yaml_path).tolist())

@@ -1,0 +1,75 @@
+"""The embedded default scenario: generated on first use into the user's cache, reused afterwards."""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from vogs_cp.scenarios.errors import ScenarioError
+from vogs_cp.scenarios.generate import DEFAULT_IMAGE_SIZE, GENERATOR_VERSION, generate_town
+
+log = logging.getLogger(__name__)
+
+DEFAULT_SEED = 7
+DEFAULT_CAVS = 3
+DEFAULT_FRAMES = 20
+STAMP_FILE = "vogs_default.json"
+
+
+def _stamp() -> dict:
+    return {"generator_version": GENERATOR_VERSION, "seed": DEFAULT_SEED, "cavs": DEFAULT_CAVS,
+            "frames": DEFAULT_FRAMES, "image_size": list(DEFAULT_IMAGE_SIZE), "splits": {"test": 1}}
+
+
+def cache_root() -> Path:
+    """$XDG_CACHE_HOME/vogs-cp, or ~/.cache/vogs-cp."""
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "vogs-cp"
+
+
+def _is_complete(folder: Path, stamp: dict) -> bool:
+    try:
+        return json.loads((folder / STAMP_FILE).read_text()) == stamp
+    except (OSError, ValueError):
+        return False
+
+
+def default_scenario(*, cache_dir: str | Path | None = None, progress: bool = True) -> Path:
+    """The dataset root of the default scenario (3 CAVs, 20 frames, one `test` scenario).
+
+    Generated into a temporary folder beside the target and renamed into place, so two processes that
+    call this at once both end with the same complete folder; a changed generator version or seed
+    gives a new folder name, hence a fresh generation.
+    """
+    parent = Path(cache_dir) if cache_dir is not None else cache_root()
+    stamp = _stamp()
+    target = parent / f"default-v{GENERATOR_VERSION}-seed{DEFAULT_SEED}"
+    if _is_complete(target, stamp):
+        return target
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=parent, prefix=".default-tmp-"))
+    except OSError as exc:
+        raise ScenarioError(f"{parent}: cannot create the default scenario's cache folder ({exc})") from None
+    try:
+        log.info("generating the default scenario into %s (first use)", target)
+        generate_town(tmp, seed=DEFAULT_SEED, n_cavs=DEFAULT_CAVS, n_frames=DEFAULT_FRAMES, splits={"test": 1},
+                      image_size=DEFAULT_IMAGE_SIZE, progress=progress)
+        (tmp / STAMP_FILE).write_text(json.dumps(stamp))
+        if target.exists() and not _is_complete(target, stamp):
+            shutil.rmtree(target, ignore_errors=True)  # a stale or broken earlier attempt
+        try:
+            os.rename(tmp, target)
+        except OSError:
+            if not _is_complete(target, stamp):  # lost the race to a process whose result is broken
+                raise
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+    if not _is_complete(target, stamp):
+        raise ScenarioError(f"{target}: default scenario is incomplete after generation")
+    return target

@@ -1,0 +1,198 @@
+"""`generate_town`: write synthetic towns in the OPV2V / Semantic-OPV2V on-disk layout.
+
+Per scenario: a procedural town (`town.py`), 1-7 CAVs driving at 10 Hz, and per CAV and frame the YAML
+of the real format, four camera PNGs rendered with OPV2V's rig, ``<timestamp>.pcd`` (x y z intensity)
+and ``<timestamp>_semantic.pcd`` (x y z rgb, CARLA tag in the blue byte), all from one ray caster.
+Deterministic: every byte depends only on the arguments.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+from pathlib import Path
+
+import numpy as np
+import yaml
+from PIL import Image
+from tqdm import tqdm
+
+from vogs_cp.scenarios.dataset import CAMERA_NAMES
+from vogs_cp.scenarios.errors import ScenarioError
+from vogs_cp.scenarios.pcd import pack_rgb_float, write_pcd
+from vogs_cp.scenarios.render import (
+    CAMERA_FOV_DEG,
+    CAMERA_MOUNTS,
+    LIDAR_HEIGHT_M,
+    LidarSpec,
+    intrinsic_for,
+    render_camera,
+    scan_lidar,
+    yaw_pose,
+)
+from vogs_cp.scenarios.town import Town, Track, build_town
+
+log = logging.getLogger(__name__)
+
+GENERATOR_VERSION = 1
+DEFAULT_IMAGE_SIZE = (400, 300)
+DEFAULT_SPLITS: Mapping[str, int] = {"train": 1, "validate": 1, "test": 1}
+SPLIT_CODES = {"train": 0, "validate": 1, "test": 2}
+MAX_CAVS = 7
+DEFAULT_LIDAR = LidarSpec()
+FIRST_TIMESTAMP = 68  # OPV2V's recordings start a little after spawn and step by 2 (20 Hz sim, 10 Hz saved)
+VEHICLE_LIST_RANGE_M = 120.0
+
+
+def _split_code(split: str) -> int:
+    return SPLIT_CODES.get(split, 3 + sum(ord(c) for c in split))
+
+
+def scenario_name(seed: int, split: str, index: int) -> str:
+    return f"town_s{seed}_{split}_{index:02d}"
+
+
+def timestamp_name(frame: int) -> str:
+    return f"{FIRST_TIMESTAMP + 2 * frame:06d}"
+
+
+def _cav_ids(seed_words: tuple[int, ...], n_cavs: int) -> list[str]:
+    rng = np.random.default_rng([*seed_words, 99])
+    return [str(v) for v in sorted(rng.choice(np.arange(100, 2000), size=n_cavs, replace=False).tolist())]
+
+
+def _pose6(m: np.ndarray) -> list[float]:
+    """[4, 4] with roll = pitch = 0 -> OPV2V [x, y, z, roll, yaw, pitch]."""
+    yaw = float(np.degrees(np.arctan2(m[1, 0], m[0, 0])))
+    return [float(m[0, 3]), float(m[1, 3]), float(m[2, 3]), 0.0, yaw, 0.0]
+
+
+def _vehicle_entry(tr: Track, frame: int) -> dict:
+    half_l, half_w, half_h = tr.extent
+    x, y = tr.xy[frame]
+    return {
+        "angle": [0.0, float(tr.yaw_deg[frame]), 0.0],
+        "center": [0.0, 0.0, float(half_h)],
+        "extent": [float(half_l), float(half_w), float(half_h)],
+        "location": [float(x), float(y), 0.0],
+        "speed": float(tr.speed_kmh[frame]),
+    }
+
+
+def _write_cav_frame(town: Town, *, cav: Track, frame: int, folder: Path, image_size: tuple[int, int],
+                     lidar: LidarSpec, boxes, noise_rng: np.random.Generator) -> None:
+    own = boxes.select(boxes.obj != cav.index)
+    x, y = cav.xy[frame]
+    yaw = float(cav.yaw_deg[frame])
+    vehicle_to_world = yaw_pose(float(x), float(y), 0.0, yaw)
+    lidar_to_world = vehicle_to_world @ yaw_pose(0.0, 0.0, LIDAR_HEIGHT_M, 0.0)
+    world_to_lidar = np.linalg.inv(lidar_to_world)
+    stamp = timestamp_name(frame)
+    intrinsic = intrinsic_for(*image_size)
+    data: dict = {}
+    for name, mount in zip(CAMERA_NAMES, CAMERA_MOUNTS):
+        cam_to_world = vehicle_to_world @ yaw_pose(mount[0], mount[1], mount[2], mount[4])
+        image = render_camera(town, own, cam_to_world=cam_to_world, intrinsic=intrinsic, size=image_size,
+                              rng=noise_rng)
+        Image.fromarray(image).save(folder / f"{stamp}_{name}.png", compress_level=1)
+        data[name] = {
+            "cords": _pose6(cam_to_world),
+            "extrinsic": (world_to_lidar @ cam_to_world).tolist(),
+            "intrinsic": intrinsic.tolist(),
+        }
+    xyz, tag, intensity = scan_lidar(town, own, lidar_to_world=lidar_to_world, spec=lidar)
+    rgb = np.zeros((len(tag), 3), np.uint8)
+    rgb[:, 2] = tag
+    write_pcd(folder / f"{stamp}_semantic.pcd", {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2],
+                                                 "rgb": pack_rgb_float(rgb)})
+    write_pcd(folder / f"{stamp}.pcd", {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "intensity": intensity})
+    here = np.array([x, y])
+    vehicles = {
+        int(tr.vehicle_id): _vehicle_entry(tr, frame)
+        for tr in town.tracks
+        if tr is not cav and float(np.linalg.norm(tr.xy[frame] - here)) <= VEHICLE_LIST_RANGE_M
+    }
+    pose = _pose6(vehicle_to_world)
+    head = {
+        "lidar_pose": _pose6(lidar_to_world),
+        "true_ego_pos": pose,
+        "predicted_ego_pos": pose,
+        "ego_speed": float(cav.speed_kmh[frame]),
+    }
+    doc = {**head, **data, "vehicles": vehicles}
+    (folder / f"{stamp}.yaml").write_text(yaml.dump(doc, Dumper=yaml.CSafeDumper, default_flow_style=None,
+                                                    sort_keys=False))
+
+
+def _protocol(*, seed: int, split: str, index: int, n_cavs: int, n_frames: int, image_size, lidar: LidarSpec,
+              has_bridge: bool) -> dict:
+    return {
+        "description": "vogs-cp synthetic town in the OPV2V layout",
+        "generator": {"name": "vogs-cp", "version": GENERATOR_VERSION, "seed": seed, "split": split, "index": index},
+        "world": {"fixed_delta_seconds": 0.1, "town": "synthetic", "bridge": has_bridge},
+        "scenario": {"cavs": n_cavs, "frames": n_frames},
+        "sensor": {
+            "camera": {"fov": CAMERA_FOV_DEG, "image_size_x": image_size[0], "image_size_y": image_size[1],
+                       "positions": [list(m) for m in CAMERA_MOUNTS]},
+            "lidar": {"channels": lidar.channels, "range": lidar.max_range_m, "upper_fov": lidar.upper_fov_deg,
+                      "lower_fov": lidar.lower_fov_deg, "points_per_rotation": lidar.channels * lidar.n_azimuth,
+                      "height": LIDAR_HEIGHT_M},
+        },
+    }
+
+
+def _check(*, n_cavs: int, n_frames: int, splits: Mapping[str, int], image_size) -> None:
+    if not 1 <= n_cavs <= MAX_CAVS:
+        raise ScenarioError(f"generate: --cavs must be 1..{MAX_CAVS}, got {n_cavs}")
+    if n_frames < 1:
+        raise ScenarioError(f"generate: --frames must be at least 1, got {n_frames}")
+    if not splits or any(int(v) < 0 for v in splits.values()) or sum(splits.values()) < 1:
+        raise ScenarioError(f"generate: scenarios per split must be non-negative and not all zero, got {dict(splits)}")
+    w, h = image_size
+    if w < 16 or h < 12 or w % 2 or h % 2:
+        raise ScenarioError(f"generate: image size {w}x{h} must be even and at least 16x12")
+
+
+def generate_town(
+    out_dir: str | Path,
+    *,
+    seed: int,
+    n_cavs: int = 3,
+    n_frames: int = 20,
+    splits: Mapping[str, int] = DEFAULT_SPLITS,
+    image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
+    progress: bool = True,
+    lidar: LidarSpec = DEFAULT_LIDAR,
+) -> list[Path]:
+    """Write ``out_dir/<split>/<scenario>/...`` for `splits` {split: number of scenarios}; -> scenario folders.
+
+    Even-indexed scenarios of each split have an overpass (bridge). The lowest CAV id is the ego.
+    """
+    image_size = (int(image_size[0]), int(image_size[1]))
+    _check(n_cavs=n_cavs, n_frames=n_frames, splits=splits, image_size=image_size)
+    out = Path(out_dir)
+    jobs = [(split, i) for split, count in splits.items() for i in range(int(count))]
+    written = []
+    with tqdm(total=len(jobs) * n_frames * n_cavs, disable=not progress, desc="generate", unit="cav-frame") as bar:
+        for split, index in jobs:
+            seed_words = (int(seed), _split_code(split), index)
+            has_bridge = index % 2 == 0
+            cav_ids = _cav_ids(seed_words, n_cavs)
+            town = build_town(seed_words, n_cavs=n_cavs, n_frames=n_frames, has_bridge=has_bridge, cav_ids=cav_ids)
+            folder = out / split / scenario_name(seed, split, index)
+            cavs = [tr for tr in town.tracks if tr.is_cav]
+            for cav in cavs:
+                (folder / cav.vehicle_id).mkdir(parents=True, exist_ok=True)
+            protocol = _protocol(seed=seed, split=split, index=index, n_cavs=n_cavs, n_frames=n_frames,
+                                 image_size=image_size, lidar=lidar, has_bridge=has_bridge)
+            (folder / "data_protocol.yaml").write_text(yaml.dump(protocol, Dumper=yaml.CSafeDumper, sort_keys=False))
+            for frame in range(n_frames):
+                boxes = town.boxes(frame)
+                for k, cav in enumerate(cavs):
+                    noise_rng = np.random.default_rng([*seed_words, k, frame, 1])
+                    _write_cav_frame(town, cav=cav, frame=frame, folder=folder / cav.vehicle_id,
+                                     image_size=image_size, lidar=lidar, boxes=boxes, noise_rng=noise_rng)
+                    bar.update(1)
+            log.info("wrote %s (%d CAVs, %d frames)", folder, n_cavs, n_frames)
+            written.append(folder)
+    return written

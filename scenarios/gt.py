@@ -1,0 +1,197 @@
+"""Ground-truth semantic occupancy from semantic LiDAR: the ego's own and the collaborative one.
+
+Per DESIGN.md: points inside the grid, each voxel takes the majority label of its points (ties go to
+the smaller label), voxels without points are 13 (empty). Collaborative GT: the points of every CAV
+within communication range of the ego (2-D distance between LiDAR poses), moved into the ego's LiDAR
+frame, voxelised the same way. Results are cached in memory (LRU) and on disk next to the data
+(``<scenario>/.vogs_gt/*.npz``), keyed by the grid and invalidated when a source file changes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import tempfile
+import zipfile
+from collections import OrderedDict
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from vogs_cp.scenarios.classes import EMPTY_LABEL, NUM_LABELS, carla_tags_to_classes
+from vogs_cp.scenarios.dataset import COMM_RANGE_M, Scenario, load_lidar_pose
+from vogs_cp.scenarios.errors import ScenarioError
+from vogs_cp.scenarios.pcd import read_pcd
+from vogs_cp_core import VoxelGrid, relative_transform
+
+log = logging.getLogger(__name__)
+
+CACHE_DIR_NAME = ".vogs_gt"
+_MEMORY_CACHE_SIZE = 64
+_memory: OrderedDict[tuple, np.ndarray] = OrderedDict()
+DEFAULT_GRID = VoxelGrid()
+
+
+def semantic_pcd_path(scenario: Scenario, cav_id: str, timestamp: str) -> Path:
+    return scenario.cav_path(cav_id) / f"{timestamp}_semantic.pcd"
+
+
+def load_semantic_points(scenario: Scenario, cav_id: str, timestamp: str) -> tuple[np.ndarray, np.ndarray]:
+    """-> (xyz float32 [N, 3] in that CAV's LiDAR frame, project labels uint8 [N] in 0..12)."""
+    scenario.frame_index(timestamp)
+    path = semantic_pcd_path(scenario, cav_id, timestamp)
+    if not path.is_file():
+        raise ScenarioError(f"{path}: semantic point cloud is missing")
+    cloud = read_pcd(path)
+    if cloud.colors is None:
+        raise ScenarioError(f"{path}: PCD has no colour field (rgb, rgba or r g b), so no CARLA tags")
+    finite = np.isfinite(cloud.points).all(axis=1)
+    return cloud.points[finite], carla_tags_to_classes(cloud.colors[finite, 2])
+
+
+def voxelize(points: np.ndarray | torch.Tensor, labels: np.ndarray | torch.Tensor, grid: VoxelGrid) -> np.ndarray:
+    """points [N, 3], labels [N] in 0..13 -> uint8 [X, Y, Z]: majority label per voxel, 13 where no point."""
+    pts = np.asarray(points.numpy() if isinstance(points, torch.Tensor) else points, dtype=np.float64)
+    lab = np.asarray(labels.numpy() if isinstance(labels, torch.Tensor) else labels).astype(np.int64)
+    if pts.ndim != 2 or pts.shape[1] != 3 or lab.shape != (pts.shape[0],):
+        raise ValueError(f"voxelize needs points [N, 3] and labels [N], got {list(pts.shape)} and {list(lab.shape)}")
+    if lab.size and (lab.min() < 0 or lab.max() >= NUM_LABELS):
+        raise ValueError(f"voxelize labels must lie in 0..{NUM_LABELS - 1}, got {lab.min()}..{lab.max()}")
+    shape = np.array(grid.shape)
+    idx = np.floor((pts - np.array(grid.range_min)) / np.array(grid.voxel_size)).astype(np.int64)  # [N, 3]
+    inside = ((idx >= 0) & (idx < shape)).all(axis=1)
+    idx, lab = idx[inside], lab[inside]
+    flat = (idx[:, 0] * shape[1] + idx[:, 1]) * shape[2] + idx[:, 2]  # [M]
+    n_vox = grid.num_voxels
+    counts = np.bincount(flat * NUM_LABELS + lab, minlength=n_vox * NUM_LABELS).reshape(n_vox, NUM_LABELS)
+    out = counts.argmax(axis=1).astype(np.uint8)  # first maximum: ties go to the smaller label
+    out[counts.sum(axis=1) == 0] = EMPTY_LABEL
+    return out.reshape(grid.shape)
+
+
+def _pose_xy(scenario: Scenario, cav_id: str, timestamp: str) -> np.ndarray:
+    return load_lidar_pose(scenario, cav_id, timestamp)[:2, 3].numpy()
+
+
+def cavs_in_range(scenario: Scenario, ego_id: str, timestamp: str, range_m: float = COMM_RANGE_M) -> tuple[str, ...]:
+    """The ego and every CAV whose LiDAR is within `range_m` (2-D) of the ego's, in the scenario's id order."""
+    ego_xy = _pose_xy(scenario, ego_id, timestamp)
+    return tuple(
+        cav
+        for cav in scenario.cav_ids
+        if cav == ego_id or float(np.linalg.norm(_pose_xy(scenario, cav, timestamp) - ego_xy)) <= range_m
+    )
+
+
+def pairwise_distances(scenario: Scenario, timestamp: str) -> dict[tuple[str, str], float]:
+    """2-D distances (m) between the LiDAR poses of every pair of CAVs at `timestamp`."""
+    xy = {cav: _pose_xy(scenario, cav, timestamp) for cav in scenario.cav_ids}
+    ids = scenario.cav_ids
+    return {(a, b): float(np.linalg.norm(xy[a] - xy[b])) for i, a in enumerate(ids) for b in ids[i + 1 :]}
+
+
+def _signature(paths: Sequence[Path]) -> str:
+    items = []
+    for p in paths:
+        try:
+            st = p.stat()
+        except OSError:
+            raise ScenarioError(f"{p}: file is missing") from None
+        items.append([p.name if p.parent.name == "" else f"{p.parent.name}/{p.name}", st.st_size, st.st_mtime_ns])
+    return json.dumps(items)
+
+
+def _grid_key(grid: VoxelGrid, extra: str) -> str:
+    text = json.dumps([grid.range_min, grid.range_max, grid.shape, extra])
+    return hashlib.sha1(text.encode()).hexdigest()[:12]
+
+
+def _cached(
+    *, kind: str, scenario: Scenario, ego_id: str, timestamp: str, grid: VoxelGrid, extra: str,
+    sources: Sequence[Path], compute: Callable[[], np.ndarray],
+) -> torch.Tensor:
+    signature = _signature(sources)
+    key = (kind, str(scenario.path), ego_id, timestamp, grid, extra, signature)
+    if key in _memory:
+        _memory.move_to_end(key)
+        return torch.from_numpy(_memory[key].copy())
+    cache_file = scenario.path / CACHE_DIR_NAME / f"{ego_id}_{timestamp}_{kind}_{_grid_key(grid, extra)}.npz"
+    labels = None
+    if cache_file.is_file():
+        try:
+            with np.load(cache_file) as npz:
+                if str(npz["signature"]) == signature and tuple(npz["labels"].shape) == grid.shape:
+                    labels = npz["labels"].astype(np.uint8)
+        except (OSError, ValueError, KeyError, zipfile.BadZipFile) as exc:
+            log.warning("ignoring unreadable GT cache %s: %s", cache_file, exc)
+    if labels is None:
+        labels = compute()
+        _write_cache(cache_file, labels, signature)
+    _memory[key] = labels
+    while len(_memory) > _MEMORY_CACHE_SIZE:
+        _memory.popitem(last=False)
+    return torch.from_numpy(labels.copy())
+
+
+def _write_cache(path: Path, labels: np.ndarray, signature: str) -> None:
+    """Atomic write (temp file + rename); a read-only dataset just goes uncached on disk."""
+    try:
+        path.parent.mkdir(exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".npz")
+        with os.fdopen(fd, "wb") as f:
+            np.savez_compressed(f, labels=labels, signature=np.array(signature))
+        os.replace(tmp, path)
+    except OSError as exc:
+        log.debug("cannot write GT cache %s: %s", path, exc)
+
+
+def clear_memory_cache() -> None:
+    _memory.clear()
+
+
+def ego_gt(scenario: Scenario, ego_id: str, timestamp: str, grid: VoxelGrid = DEFAULT_GRID) -> torch.Tensor:
+    """The ego's own GT: torch uint8 [X, Y, Z] in 1..13 (0 where unknown points win) in its LiDAR frame."""
+    pcd = semantic_pcd_path(scenario, ego_id, timestamp)
+
+    def compute() -> np.ndarray:
+        return voxelize(*load_semantic_points(scenario, ego_id, timestamp), grid)
+
+    return _cached(kind="ego", scenario=scenario, ego_id=ego_id, timestamp=timestamp, grid=grid, extra="",
+                   sources=[pcd], compute=compute)
+
+
+def collaborative_points(
+    scenario: Scenario, ego_id: str, timestamp: str, *, range_m: float = COMM_RANGE_M
+) -> tuple[np.ndarray, np.ndarray]:
+    """Every in-range CAV's semantic points moved into the ego's LiDAR frame -> (xyz [N, 3] f64, labels [N])."""
+    cavs = cavs_in_range(scenario, ego_id, timestamp, range_m)
+    ego_pose = load_lidar_pose(scenario, ego_id, timestamp)
+    all_pts, all_lab = [], []
+    for cav in cavs:
+        pts, lab = load_semantic_points(scenario, cav, timestamp)
+        pts = pts.astype(np.float64)
+        if cav != ego_id:  # the ego's own points stay bit-exact, so ego-occupied implies collab-occupied
+            t = relative_transform(load_lidar_pose(scenario, cav, timestamp), ego_pose).numpy()
+            pts = pts @ t[:3, :3].T + t[:3, 3]
+        all_pts.append(pts)
+        all_lab.append(lab)
+    return np.concatenate(all_pts), np.concatenate(all_lab)
+
+
+def collaborative_gt(
+    scenario: Scenario, ego_id: str, timestamp: str, grid: VoxelGrid = DEFAULT_GRID, *, range_m: float = COMM_RANGE_M
+) -> torch.Tensor:
+    """Collaborative GT: torch uint8 [X, Y, Z], all in-range CAVs' points voxelised in the ego's frame."""
+    cavs = cavs_in_range(scenario, ego_id, timestamp, range_m)
+    sources = [semantic_pcd_path(scenario, c, timestamp) for c in cavs]
+    sources += [scenario.cav_path(c) / f"{timestamp}.yaml" for c in cavs]
+
+    def compute() -> np.ndarray:
+        return voxelize(*collaborative_points(scenario, ego_id, timestamp, range_m=range_m), grid)
+
+    return _cached(kind="collab", scenario=scenario, ego_id=ego_id, timestamp=timestamp, grid=grid,
+                   extra=f"{range_m:g}|{','.join(cavs)}", sources=sources, compute=compute)
