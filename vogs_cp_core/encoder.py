@@ -9,7 +9,7 @@ features there (``grid_sample``), weights the samples over cameras, levels and k
 the valid ones: points behind a camera or outside its image are masked), updates the Gaussian's feature
 (attention-style residual, then an FFN) and from it refines the Gaussian: mean by a bounded residual
 (tanh, at most ``max_step_m`` per block), scale in [0.01, 1.8], rotation (normalised quaternion),
-opacity (sigmoid) and semantics (softplus over the 12 classes; the empty channel is always 0).
+opacity (sigmoid) and semantics (10 x softplus over the 12 classes; the empty channel is always 0).
 
 Empty space is the large fixed empty Gaussian of the splatting step; its one learnable number, the weight
 of the empty channel, lives here as ``empty_weight`` (initialised at 10).
@@ -32,6 +32,9 @@ from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
 from vogs_cp_core.rotations import q2r, quat_canonical, quat_normalize
 
 SCALE_MIN, SCALE_MAX = 0.01, 1.8
+# Semantics are SEMANTIC_SCALE * softplus(logits): the splatted class logits must be able to outgrow the
+# empty Gaussian's weight (about 10 at the start) within a few optimiser steps.
+SEMANTIC_SCALE = 10.0
 SUPPORTED_NUM_GAUSSIANS = (6400, 25600)
 _FIXED_OFFSETS = (
     (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (-1.0, 0.0, 0.0),
@@ -174,7 +177,7 @@ class _RefineBlock(nn.Module):
         scales = SCALE_MIN + span * torch.sigmoid(_inverse_sigmoid((scales - SCALE_MIN) / span) + d_scale)
         rots = quat_normalize(rots + d_rot)
         opa = torch.sigmoid(_inverse_sigmoid(opa) + d_opa.squeeze(-1))
-        sem_cls = F.softplus(sem_logits + _inverse_softplus(sem[..., :12]))
+        sem_cls = SEMANTIC_SCALE * F.softplus(sem_logits + _inverse_softplus(sem[..., :12] / SEMANTIC_SCALE))
         sem = torch.cat((sem_cls, torch.zeros_like(sem_cls[..., :1])), dim=-1)  # [B, P, 13]
         return feat, (means, scales, rots, opa, sem)
 
@@ -220,7 +223,7 @@ class GaussianEncoder(nn.Module):
         scales = SCALE_MIN + span * torch.sigmoid(self.anchor_scales)
         rots = quat_normalize(self.anchor_rots)
         opa = torch.sigmoid(self.anchor_opacity)
-        sem_cls = F.softplus(self.anchor_semantics)
+        sem_cls = SEMANTIC_SCALE * F.softplus(self.anchor_semantics)
         sem = torch.cat((sem_cls, torch.zeros_like(sem_cls[:, :1])), dim=-1)  # [P, 13]
         expand = lambda t: t.unsqueeze(0).expand(b, *t.shape)  # noqa: E731
         state = tuple(expand(t) for t in (means, scales, rots, opa, sem))

@@ -25,6 +25,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
+from vogs_cp_core.encoder import SEMANTIC_SCALE
 from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
 from vogs_cp_core.neighbors import has_neighbor, radius_neighbors
 from vogs_cp_core.rotations import quat_canonical, quat_normalize
@@ -164,7 +165,7 @@ class CrossAgentFusion(nn.Module):
         r_star = quat_normalize(ego.rotations[:, None] + dr)  # [Na, K, 4]
         a_logit = torch.logit(ego.opacities.clamp(1e-4, 1 - 1e-4))[:, None, None]
         a_star = torch.sigmoid(a_logit + da)  # [Na, K, 1]
-        c_cls = torch.nn.functional.softplus(dc)  # [Na, K, 12]
+        c_cls = SEMANTIC_SCALE * torch.nn.functional.softplus(dc)  # [Na, K, 12], the encoder's scale
         c_star = torch.cat((c_cls, torch.zeros_like(c_cls[..., :1])), dim=-1)  # [Na, K, 13], empty channel 0
 
         pool = lambda x: (w[..., None] * x).sum(dim=1)  # noqa: E731  [Na, K, D] -> [Na, D]

@@ -135,9 +135,9 @@ def test_confidence_blend_hand_computed() -> None:
         torch.zeros(1, 3), torch.full((1, 3), 0.2), torch.tensor([[1.0, 0, 0, 0]]), torch.ones(1), torch.zeros(1, 13)
     )
     ego.semantics[0, 0] = 1.0  # conf 1
-    fused = CrossAgentFusion()(ego, ego)  # untrained: c* = softplus(0) on 12 classes, conf 1/12
+    fused = CrossAgentFusion()(ego, ego)  # untrained: c* = 10 softplus(0) on 12 classes, conf 1/12
     alpha = 1.0 / (1.0 + 1.0 / 12.0)
-    expected = alpha * ego.semantics[0] + (1 - alpha) * torch.cat((torch.full((12,), 0.6931472), torch.zeros(1)))
+    expected = alpha * ego.semantics[0] + (1 - alpha) * torch.cat((torch.full((12,), 6.931472), torch.zeros(1)))
     assert torch.allclose(fused.semantics[0], expected, atol=1e-5)
 
 

@@ -1,0 +1,135 @@
+"""The image-to-Gaussian encoder: shapes, value ranges, keypoints, masking of invalid projections, overfit."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from vogs_cp_core import VoxelGrid
+from vogs_cp_core.encoder import EncoderConfig, GaussianEncoder
+from vogs_cp_core.losses import occupancy_loss
+from vogs_cp_core.splat import EmptyGaussian, splat
+
+# UE4 camera axes (x forward, y right, z up) -> OpenCV (x right, y down, z forward).
+UE4_TO_OPENCV = torch.tensor([[0.0, 1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
+
+
+def rig(width: int, height: int, *, yaws=(0.0, 100.0, -100.0, 180.0)) -> torch.Tensor:
+    """An OPV2V-like rig of 4 cameras at the LiDAR origin -> lidar_to_image [4, 4, 4]."""
+    f = 335.6 * width / 800.0
+    k = torch.tensor([[f, 0, width / 2, 0], [0, f, height / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
+    mats = []
+    for yaw in yaws:
+        c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
+        cam_to_lidar = torch.eye(4)
+        cam_to_lidar[:2, :2] = torch.tensor([[c, -s], [s, c]])
+        mats.append(k @ UE4_TO_OPENCV @ torch.linalg.inv(cam_to_lidar))
+    return torch.stack(mats)
+
+
+def small_config(**kw) -> EncoderConfig:
+    base = dict(num_gaussians=96, embed_dim=32, num_blocks=2, feature_dim=16, backbone_channels=(8, 16, 16, 16),
+                image_size=(64, 48))
+    base.update(kw)
+    return EncoderConfig(**base)
+
+
+def _perturb_heads(model: GaussianEncoder) -> None:
+    """Untrained heads are zero (an untrained block keeps its Gaussian); give them weights for the tests."""
+    torch.manual_seed(0)
+    with torch.no_grad():
+        for block in model.blocks:
+            block.head[-1].weight.normal_(0.0, 0.5)
+
+
+def test_output_shapes_and_value_ranges() -> None:
+    cfg = small_config()
+    model = GaussianEncoder(cfg)
+    _perturb_heads(model)
+    images = torch.rand(2, 4, 3, 48, 64)
+    out = model(images, rig(64, 48).expand(2, -1, -1, -1))
+    assert len(out) == 2
+    lo, hi = torch.tensor(cfg.range_min), torch.tensor(cfg.range_max)
+    for g in out:
+        assert g.means.shape == (96, 3) and g.semantics.shape == (96, 13)
+        assert ((g.means >= lo) & (g.means <= hi)).all()
+        assert ((g.scales >= 0.01) & (g.scales <= 1.8)).all()
+        assert torch.allclose(g.rotations.norm(dim=-1), torch.ones(96), atol=1e-5) and (g.rotations[:, 0] >= 0).all()
+        assert ((g.opacities > 0) & (g.opacities < 1)).all()
+        assert (g.semantics[:, :12] >= 0).all() and (g.semantics[:, 12] == 0).all()
+    assert not torch.allclose(out[0].means, out[1].means)  # different images, different Gaussians
+
+
+def test_supported_sizes_and_bad_inputs() -> None:
+    for p in (6400, 25600):
+        model = GaussianEncoder(small_config(num_gaussians=p))
+        assert model.anchor_means.shape == (p, 3)
+    model = GaussianEncoder(small_config())
+    with pytest.raises(ValueError, match=r"images must be \[B, N, 3, H, W\]"):
+        model(torch.rand(4, 3, 48, 64), rig(64, 48)[None])
+    with pytest.raises(ValueError, match=r"lidar_to_image must be \[1, 4, 4, 4\]"):
+        model(torch.rand(1, 4, 3, 48, 64), rig(64, 48))
+
+
+def test_keypoints_are_scaled_and_rotated_by_the_gaussian() -> None:
+    model = GaussianEncoder(small_config(num_learned_points=1))
+    block = model.blocks[0]
+    means = torch.tensor([[[1.0, 2.0, -1.0]]])
+    scales = torch.tensor([[[0.5, 0.2, 0.1]]])
+    half = math.sqrt(0.5)
+    rots = torch.tensor([[[half, 0.0, 0.0, half]]])  # 90 degrees about z: x -> y, y -> -x
+    points = block.keypoints(torch.zeros(1, 1, 32), means, scales, rots)[0, 0]  # [8, 3]
+    expected = torch.tensor([[1.0, 2.0, -1.0], [1.0, 2.5, -1.0], [1.0, 1.5, -1.0], [0.8, 2.0, -1.0],
+                             [1.2, 2.0, -1.0], [1.0, 2.0, -0.9], [1.0, 2.0, -1.1]])
+    assert torch.allclose(points[:7], expected, atol=1e-6)
+
+
+def test_invalid_projections_are_masked() -> None:
+    model = GaussianEncoder(small_config())
+    _perturb_heads(model)
+    behind = rig(64, 48)
+    behind[:, 2] = torch.tensor([0.0, 0.0, 0.0, -1.0])  # depth -1 everywhere: nothing is in front of a camera
+    a = model(torch.rand(1, 4, 3, 48, 64), behind[None])[0]
+    b = model(torch.rand(1, 4, 3, 48, 64), behind[None])[0]
+    for x, y in zip(a.as_tuple(), b.as_tuple()):
+        assert torch.equal(x, y)  # the images cannot matter when no projection is valid
+    c = model(torch.rand(1, 4, 3, 48, 64), rig(64, 48)[None])[0]
+    assert not torch.allclose(a.means, c.means)
+
+
+def test_images_of_another_size_are_resized_with_their_matrices() -> None:
+    model = GaussianEncoder(small_config())
+    images = torch.rand(1, 4, 3, 96, 128)
+    l2i = rig(128, 96)[None]
+    resized, scaled = model._to_trained_size(images, l2i)
+    assert resized.shape == (1, 4, 3, 48, 64)
+    assert torch.allclose(scaled, rig(64, 48)[None], atol=1e-5)
+
+
+def test_tiny_overfit_loss_halves() -> None:
+    """One frame, a few hundred steps: the encoder, splatting and loss train together."""
+    torch.manual_seed(0)
+    grid = VoxelGrid(range_min=(-4.0, -4.0, -2.3), range_max=(4.0, 4.0, 0.9), shape=(20, 20, 8))
+    cfg = small_config(num_gaussians=128, range_min=grid.range_min, range_max=grid.range_max, init_scale_m=0.4,
+                       max_step_m=1.0)
+    model = GaussianEncoder(cfg)
+    gt = torch.full(grid.shape, 13, dtype=torch.uint8)
+    gt[:, :, 0] = 5  # road
+    gt[:, 12:, 0] = 6  # sidewalk
+    gt[4:9, 3:7, 1:4] = 8  # a vehicle
+    images = torch.rand(1, 4, 3, 48, 64)
+    l2i = rig(64, 48)[None]
+    empty = EmptyGaussian(weight=model.empty_weight)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-2)
+    losses = []
+    for _ in range(150):
+        g = model(images, l2i)[0]
+        loss = occupancy_loss(splat(g, grid, empty=empty, backend="torch"), gt)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
+    assert last < 0.5 * first, (first, last)
