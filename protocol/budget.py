@@ -149,7 +149,7 @@ def select_for_budget(
 
 
 def _search_zstd(gaussians, order, fits, budget, template, signed, signer_id, codec_options) -> int:
-    """Largest k with size(k) <= budget by bisection, given size(fits) <= budget."""
+    """Largest k with size(k) <= budget and size(k + 1) > budget, given size(fits) <= budget."""
     delta = packet_size(
         0, codec="compact", template=template, signed=signed, signer_id=signer_id, **codec_options
     )
@@ -166,10 +166,21 @@ def _search_zstd(gaussians, order, fits, budget, template, signed, signer_id, co
         )
         return len(encode(packet, codec="compact", **codec_options)) + delta
 
-    lo, hi = fits, len(gaussians) + 1  # size(lo) fits; hi is taken not to
-    if encoded(len(gaussians)) <= budget:
-        return len(gaussians)
-    hi = len(gaussians)
+    n = len(gaussians)
+    full = encoded(n)
+    if full <= budget:
+        return n
+    lo, hi = fits, n  # size(lo) fits, size(hi) does not
+    # bracket around the count that the full set's compression ratio predicts, then bisect
+    fixed = encoded(0)
+    guess = int((budget - fixed) / max(full - fixed, 1) * n)
+    for factor in (0.98, 1.02):
+        k = min(max(int(guess * factor), lo + 1), hi - 1)
+        if lo < k < hi:
+            if encoded(k) <= budget:
+                lo = k
+            else:
+                hi = k
     while hi - lo > 1:
         mid = (lo + hi) // 2
         if encoded(mid) <= budget:
