@@ -126,13 +126,21 @@ class Broker:
                 f"cannot open the router session ({config.listen or 'default endpoint'}): {exc}"
             ) from exc
         run = config.run_id
-        for name in ("tx", "beacon", "stats"):
-            self._declared.append(
-                self._session.declare_subscriber(keys.wildcard(name, run=run), self._on_sample(name))
+        # One subscriber for the whole run, and callbacks on Zenoh's network thread: Zenoh-python
+        # runs each subscriber's Python callback on its own thread, which would reorder one agent's
+        # tx packets against its sender Stats. Own publications (rx, flush) are not echoed back.
+        self._declared.append(
+            self._session.declare_subscriber(
+                _run_wildcard(run),
+                zenoh.handlers.Callback(self._on_sample, indirect=False),
+                allowed_origin=zenoh.Locality.REMOTE,
             )
+        )
         self._declared.append(
             self._session.liveliness().declare_subscriber(
-                keys.wildcard("alive", run=run), self._on_token, history=True
+                keys.wildcard("alive", run=run),
+                zenoh.handlers.Callback(self._on_token, indirect=False),
+                history=True,
             )
         )
         self._worker = threading.Thread(target=self._work, name="broker-worker", daemon=True)
@@ -181,11 +189,11 @@ class Broker:
         return self._session
 
     # --- Zenoh callbacks: stamp and hand over, never block --------------------------------------
-    def _on_sample(self, kind: str):
-        def callback(sample: zenoh.Sample) -> None:
-            self._inbox.put(_Inbound(kind, str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
-
-        return callback
+    def _on_sample(self, sample: zenoh.Sample) -> None:
+        key = str(sample.key_expr)
+        kind = _kind_of(key)
+        if kind is not None:
+            self._inbox.put(_Inbound(kind, key, sample.payload.to_bytes(), time.time_ns()))
 
     def _on_token(self, sample: zenoh.Sample) -> None:
         joined = sample.kind == zenoh.SampleKind.PUT
@@ -345,6 +353,26 @@ class Broker:
         if self.config.speed == 1.0:
             return sim_ns
         return self._t_ref_ns + round((sim_ns - self._t_ref_ns) / self.config.speed)
+
+
+_INBOUND_KINDS = ("tx", "beacon", "stats")
+
+
+def _kind_of(key: str) -> str | None:
+    """Which of the keys the broker consumes ``key`` is (None: clock, rx, flush, ...)."""
+    for name in _INBOUND_KINDS:
+        try:
+            keys.parse(name, key)
+        except ValueError:
+            continue
+        return name
+    return None
+
+
+def _run_wildcard(run: str) -> str:
+    """Every key of one run: the registry's common prefix of ``run`` followed by ``**``."""
+    prefix = keys.key("clock", run=run).rsplit("/", 1)[0]
+    return f"{prefix}/**"
 
 
 __all__ = ["BROKER_ID", "REALTIME", "VIRTUAL", "Broker", "BrokerConfig", "BrokerError"]

@@ -99,6 +99,7 @@ class FrameScheduler:
 
     # --- events -------------------------------------------------------------------------------
     def join(self, agent: str) -> None:
+        log.debug("join %s", agent)
         self.alive.add(agent)
 
     def leave(self, agent: str, *, now_ns: int) -> list[Action]:
@@ -124,6 +125,7 @@ class FrameScheduler:
                 packet.frame,
             )
             return []
+        log.debug("packet %s->%s frame %d seq %d", packet.sender, packet.receiver, packet.frame, packet.seq)
         state = self._frame(packet.frame)
         if self.clock == VIRTUAL:
             state.packets.append(packet)
@@ -139,6 +141,7 @@ class FrameScheduler:
 
     def sender_done(self, agent: str, *, frame: int, now_ns: int) -> list[Action]:
         """The agent's sender Stats for ``frame``: it has sent every packet of that frame."""
+        log.debug("sender %s done with frame %d", agent, frame)
         if frame in self._closed:
             return []
         self._frame(frame).senders_done.add(agent)
@@ -159,6 +162,9 @@ class FrameScheduler:
         return actions
 
     def _close(self, frame: int, state: _Frame, now_ns: int) -> list[Action]:
+        log.debug(
+            "closing frame %d: alive %s, done %s", frame, sorted(self.alive), sorted(state.senders_done)
+        )
         del self._frames[frame]
         self._closed.add(frame)
         actions: list[Action] = []

@@ -24,6 +24,7 @@ from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import pytest
+
 from vogs_cp.broker.zenoh_config import free_port
 
 log = logging.getLogger("tests")

@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import pytest
+
 from vogs_cp.broker.channel import (
     DELIVERED,
     LOST,

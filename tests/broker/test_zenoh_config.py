@@ -6,6 +6,7 @@ import argparse
 import json
 
 import pytest
+
 from vogs_cp.broker.zenoh_config import (
     ZenohConfigError,
     add_zenoh_arguments,
