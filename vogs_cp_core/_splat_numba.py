@@ -87,7 +87,7 @@ def accumulate_numba(
     g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, mode: str, support: str
 ) -> Tensor:
     """The backend sums [X, Y, Z, K] of vogs_cp_core.splat.finish, computed by the compiled kernel."""
-    from vogs_cp_core.splat import OCCUPANCY_CLAMP, cube_bounds, pair_coefficients, precisions
+    from vogs_cp_core.splat import OCCUPANCY_CLAMP, cube_bounds, pair_coefficients, precision6
 
     channels = NUM_CLASSES + (1 if mode == "probabilistic" else 0)
     nx, ny, nz = grid.shape
@@ -96,13 +96,9 @@ def accumulate_numba(
         with torch.no_grad():
             g = g.detach().to(dtype=torch.float32)
             lo, hi = cube_bounds(g, grid, radius_sigmas)  # [P, 3] each
-            order = torch.argsort(
-                (lo[:, 0] * ny + lo[:, 1]) * nz + lo[:, 2]
-            )  # neighbours in memory, neighbours in time
-            p = precisions(g.to(dtype=torch.float64))  # [P, 3, 3]
-            prec = torch.stack(
-                (p[:, 0, 0], p[:, 0, 1], p[:, 0, 2], p[:, 1, 1], p[:, 1, 2], p[:, 2, 2]), dim=-1
-            )
+            # Gaussians that are neighbours in the grid run one after the other (cache locality)
+            order = torch.argsort((lo[:, 0] * ny + lo[:, 1]) * nz + lo[:, 2])
+            prec = precision6(g.to(dtype=torch.float64))  # [P, 6]
             coef = torch.zeros(len(g), LANES, dtype=torch.float32)
             coef[:, :NUM_CLASSES] = pair_coefficients(g.to(dtype=torch.float64), mode).float()
         threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))

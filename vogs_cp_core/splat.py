@@ -267,7 +267,7 @@ def _support_pairs(
     g = g.detach()
     centre_idx, radius = _mean_voxel_and_radius(g, grid, radius_sigmas)  # [P, 3] each
     with torch.no_grad():
-        prec = _precision6(g)  # [P, 6]
+        prec = precision6(g)  # [P, 6]
     radii, group = torch.unique(radius, dim=0, return_inverse=True)
     for u, r in enumerate(radii.tolist()):
         axes = [torch.arange(-k, k + 1, device=g.device) for k in r]
@@ -305,7 +305,7 @@ def _block_pairs(
     return chunk[ci], (cell[:, 0] * ny + cell[:, 1]) * nz + cell[:, 2]
 
 
-def _precision6(g: Gaussians) -> Tensor:
+def precision6(g: Gaussians) -> Tensor:
     """The 6 distinct entries (xx, xy, xz, yy, yz, zz) of Sigma^-1 -> [P, 6] (differentiable)."""
     p = precisions(g)
     return torch.stack((p[:, 0, 0], p[:, 0, 1], p[:, 0, 2], p[:, 1, 1], p[:, 1, 2], p[:, 2, 2]), dim=-1)
@@ -341,7 +341,7 @@ def _pair_sums(*fields: Tensor, grid: VoxelGrid, mode: Mode, gi: Tensor, vox: Te
     _, ny, nz = grid.shape
     idx = torch.stack((vox // (ny * nz), (vox // nz) % ny, vox % nz), dim=-1)  # [N, 3]
     d = vmin + (idx.to(g.dtype) + 0.5) * vsize - g.means.index_select(0, gi)  # [N, 3]
-    w = torch.exp(-0.5 * _quadratic(d, _precision6(g).index_select(0, gi)))  # [N]
+    w = torch.exp(-0.5 * _quadratic(d, precision6(g).index_select(0, gi)))  # [N]
     contrib = w.unsqueeze(-1) * pair_coefficients(g, mode).index_select(0, gi)  # [N, 13]
     if mode == "probabilistic":
         t = (g.opacities.index_select(0, gi) * w).clamp(max=OCCUPANCY_CLAMP)  # [N]
