@@ -50,7 +50,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--accum", type=int, default=1, help="micro-batches accumulated per step")
     parser.add_argument("--batch", type=int, default=1, help="frames per micro-batch")
     parser.add_argument("--num-gaussians", type=int, default=6400, help="P anchors (single stage; default 6400)")
-    parser.add_argument("--image-size", type=_image_size, default=(176, 128), help="WxH the cameras are resized to")
+    parser.add_argument("--image-size", type=_image_size, default=(192, 144), help="WxH the cameras are resized to")
     parser.add_argument("--radius-sigmas", type=float, default=3.0, help="splat truncation (single stage)")
     parser.add_argument("--max-frames", type=int, help="use at most this many training frames (evenly spaced)")
     parser.add_argument("--time-limit", type=float, help="stop (and save) after this many seconds")

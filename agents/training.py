@@ -257,7 +257,7 @@ class TrainConfig:
     accum: int = 1
     batch: int = 1
     num_gaussians: int = 6400
-    image_size: tuple[int, int] = (176, 128)
+    image_size: tuple[int, int] = (192, 144)
     radius_sigmas: float = 3.0
     max_frames: int | None = None
     seed: int = 0

@@ -55,9 +55,9 @@ class EncoderConfig:
     backbone_channels: tuple[int, int, int, int] = (16, 32, 64, 96)
     range_min: tuple[float, float, float] = (-20.0, -20.0, -2.3)
     range_max: tuple[float, float, float] = (20.0, 20.0, 0.9)
-    init_scale_m: float = 0.5
+    init_scale_m: float = 0.35
     max_step_m: float = 2.0
-    image_size: tuple[int, int] = (176, 128)  # (width, height) the checkpoint was trained at
+    image_size: tuple[int, int] = (192, 144)  # (width, height) the checkpoint was trained at
 
     def to_dict(self) -> dict:
         return asdict(self)

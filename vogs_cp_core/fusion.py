@@ -109,14 +109,14 @@ class CrossAgentFusion(nn.Module):
             (g.means / self.extent, g.scales, g.rotations, g.opacities[:, None], sem), dim=-1
         )
 
-    def _rel_features(self, ego: Gaussians, nb: tuple[Tensor, ...]) -> Tensor:
-        """f_rel = [m_j - m_k, s_j - s_k, |<r_j, r_k>|, a_j, c_j]; ego [N], nb fields [N, K, ...] -> [N, K, 21]."""
-        nb_means, nb_scales, nb_rots, nb_opa, nb_sem = nb
-        dm = (nb_means - ego.means[:, None]) / self.radius
-        ds = nb_scales - ego.scales[:, None]
-        cos = (nb_rots * ego.rotations[:, None]).sum(-1, keepdim=True).abs()
-        sem = nb_sem / (nb_sem.sum(-1, keepdim=True) + 1e-6)
-        return torch.cat((dm, ds, cos, nb_opa[..., None], sem), dim=-1)
+    def _rel_features(self, ego: tuple[Tensor, ...], nb: Gaussians) -> Tensor:
+        """f_rel = [m_j - m_k, s_j - s_k, |<r_j, r_k>|, a_j, c_j] per pair; ego fields [V, ...], nb [V] -> [V, 21]."""
+        means, scales, rots = ego[:3]
+        dm = (nb.means - means) / self.radius
+        ds = nb.scales - scales
+        cos = (nb.rotations * rots).sum(-1, keepdim=True).abs()
+        sem = nb.semantics / (nb.semantics.sum(-1, keepdim=True) + 1e-6)
+        return torch.cat((dm, ds, cos, nb.opacities[:, None], sem), dim=-1)
 
     def forward(self, ego: Gaussians, received: Gaussians) -> Gaussians:
         return self.fuse(ego, received).gaussians
@@ -130,11 +130,7 @@ class CrossAgentFusion(nn.Module):
         out = ego
         rows = changed.nonzero().squeeze(1)  # [Na]
         if rows.numel() > 0:
-            sub = ego[rows]
-            mask = hood.mask[rows]  # [Na, K]
-            idx = hood.index[rows].clamp_min(0)  # [Na, K]
-            nb = tuple(t[idx] for t in received.as_tuple())  # fields [Na, K, ...]
-            w, refined = self._refine(sub, nb, mask)
+            w, refined = self._refine(ego[rows], received, hood.index[rows], hood.mask[rows])
             weights = weights.index_put((rows,), w)
             out = Gaussians(*(t.index_put((rows,), r) for t, r in zip(ego.as_tuple(), refined.as_tuple())))
         n_appended = 0
@@ -145,30 +141,39 @@ class CrossAgentFusion(nn.Module):
             out = Gaussians.cat([out, extra])
         return FusionOutput(out, changed, hood.index, weights, n_appended)
 
-    def _refine(self, ego: Gaussians, nb: tuple[Tensor, ...], mask: Tensor) -> tuple[Tensor, Gaussians]:
-        """ego [Na], nb [Na, K], mask [Na, K] (each row has >= 1 True) -> (weights [Na, K], refined ego [Na])."""
-        f_ego = self._ego_features(ego)  # [Na, 24]
-        f_rel = self._rel_features(ego, nb)  # [Na, K, 21]
-        z = torch.cat((f_ego[:, None].expand(-1, f_rel.shape[1], -1), f_rel), dim=-1)  # [Na, K, 45]
-        u = self.mlp(z)  # [Na, K, 23]
-        if self.pooling == "attention":
-            logits = (self.query(f_ego)[:, None] * self.key(f_rel)).sum(-1) / math.sqrt(self.attn_dim)
-            logits = logits.masked_fill(~mask, float("-inf"))
-            w = torch.softmax(logits, dim=1)  # [Na, K]
-        else:
-            w = mask.to(u.dtype) / mask.sum(dim=1, keepdim=True)
-        w = w.masked_fill(~mask, 0.0)
+    def _refine(self, ego: Gaussians, received: Gaussians, index: Tensor, mask: Tensor) -> tuple[Tensor, Gaussians]:
+        """ego [Na], neighbour index/mask [Na, K] into received (each row has >= 1) -> (weights [Na, K], refined [Na]).
 
+        The MLP runs on the V real pairs only (padding to K would multiply its cost by K / mean count).
+        """
+        na, k = mask.shape
+        pair_row, pair_slot = mask.nonzero(as_tuple=True)  # [V] each, grouped by row
+        nb = received[index[pair_row, pair_slot]]  # [V]
+        f_ego = self._ego_features(ego)  # [Na, 24]
+        ego_pairs = tuple(t[pair_row] for t in ego.as_tuple())  # fields [V, ...]
+        f_rel = self._rel_features(ego_pairs, nb)  # [V, 21]
+        u = self.mlp(torch.cat((f_ego[pair_row], f_rel), dim=-1))  # [V, 23]
+        if self.pooling == "attention":
+            score = (self.query(f_ego)[pair_row] * self.key(f_rel)).sum(-1) / math.sqrt(self.attn_dim)  # [V]
+        else:
+            score = torch.zeros_like(u[:, 0])
+        logits = torch.full((na, k), float("-inf"), dtype=u.dtype, device=u.device)
+        logits = logits.index_put((pair_row, pair_slot), score)
+        w = torch.softmax(logits, dim=1).masked_fill(~mask, 0.0)  # [Na, K]; mean pooling: 1 / count
+        w_pair = w[pair_row, pair_slot][:, None]  # [V, 1]
+
+        e_means, e_scales, e_rots, e_opa, _ = ego_pairs
         dm, ds, dr, da, dc = u.split((3, 3, 4, 1, NUM_CLASSES - 1), dim=-1)
         # Proposals per pair, residual around the ego Gaussian and kept in the valid ranges.
-        s_star = (ego.scales[:, None] * torch.exp(torch.tanh(ds))).clamp(SCALE_MIN, SCALE_MAX)  # [Na, K, 3]
-        r_star = quat_normalize(ego.rotations[:, None] + dr)  # [Na, K, 4]
-        a_logit = torch.logit(ego.opacities.clamp(1e-4, 1 - 1e-4))[:, None, None]
-        a_star = torch.sigmoid(a_logit + da)  # [Na, K, 1]
-        c_cls = SEMANTIC_SCALE * torch.nn.functional.softplus(dc)  # [Na, K, 12], the encoder's scale
-        c_star = torch.cat((c_cls, torch.zeros_like(c_cls[..., :1])), dim=-1)  # [Na, K, 13], empty channel 0
+        s_star = (e_scales * torch.exp(torch.tanh(ds))).clamp(SCALE_MIN, SCALE_MAX)  # [V, 3]
+        r_star = quat_normalize(e_rots + dr)  # [V, 4]
+        a_star = torch.sigmoid(torch.logit(e_opa.clamp(1e-4, 1 - 1e-4))[:, None] + da)  # [V, 1]
+        c_cls = SEMANTIC_SCALE * torch.nn.functional.softplus(dc)  # [V, 12], the encoder's scale
+        c_star = torch.cat((c_cls, torch.zeros_like(c_cls[:, :1])), dim=-1)  # [V, 13], empty channel 0
 
-        pool = lambda x: (w[..., None] * x).sum(dim=1)  # noqa: E731  [Na, K, D] -> [Na, D]
+        def pool(x: Tensor) -> Tensor:  # [V, D] -> [Na, D], weighted sum over each row's pairs
+            return torch.zeros(na, x.shape[1], dtype=x.dtype, device=x.device).index_add(0, pair_row, w_pair * x)
+
         means = ego.means + pool(torch.tanh(dm) * self.radius)
         scales = pool(s_star)
         rotations = quat_canonical(quat_normalize(pool(r_star)))
