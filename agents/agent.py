@@ -52,6 +52,8 @@ class AgentPlan:
     peers: tuple[str, ...]  # every CAV of the run, self included
     keys_dir: str | None  # signing keys: <dir>/<cav>.key and <dir>/registry.json
     t0_wall_ns: int | None = None  # real-time clock: wall time of frame 0
+    rerun: str = "none"  # a resolved --rerun spec: save:PATH.rrd, spawn:PORT, serve:PORT, none
+    recording_id: str | None = None  # every process of the run logs into this Rerun recording
 
 
 def noisy_pose(pose: torch.Tensor, *, sigma_m: float, sigma_deg: float, seed: int, cav: str, frame: int) -> torch.Tensor:
@@ -105,7 +107,20 @@ class VehicleAgent:
             if self.is_ego
             else None
         )
-        self.viz = None
+        self.viz = self._open_viz()
+
+    def _open_viz(self):
+        from vogs_cp.agents.viz import SceneLogger, parse_rerun_spec
+
+        spec = parse_rerun_spec(self.plan.rerun)
+        if spec.mode == "none":
+            return None
+        save_path = None if spec.mode == "save" else self.out / "scene.rrd"
+        viz = SceneLogger(spec, recording_id=self.plan.recording_id or self.plan.run_id, process_name=self.cav,
+                          save_path=save_path)
+        viz.log_static(grid=self.grid, ego=self.cav if self.cav == self.plan.egos[0] else None,
+                       camera_names=("camera0", "camera1", "camera2", "camera3"))
+        return viz
 
     # -- set-up -------------------------------------------------------------------------------
     def _load_keys(self):
@@ -190,12 +205,15 @@ class VehicleAgent:
             self.frame(index, timestamp)
         if self.closer is not None:
             self._write_summary()
+        if self.viz is not None:
+            self.viz.close()
         return 0
 
     def frame(self, index: int, timestamp: str) -> None:
         from vogs_cp.scenarios import load_frame
 
-        frame = load_frame(self.scenario, self.cav, timestamp, images=self.config.encoder == "learned")
+        frame = load_frame(self.scenario, self.cav, timestamp,
+                           images=self.config.encoder == "learned" or self.viz is not None)
         t_capture_ns = index * FRAME_PERIOD_NS
         sigma_m, sigma_deg = self.config.pose_noise
         pose = noisy_pose(frame.lidar_to_world, sigma_m=sigma_m, sigma_deg=sigma_deg,
@@ -207,6 +225,11 @@ class VehicleAgent:
         beacon = protocol.PoseBeacon(self.cav, index, t_capture_ns, pose.numpy(), self.grid.range_min,
                                      self.grid.range_max, allowance)
         self.bus.put("beacon", protocol.encode(beacon), agent=self.cav)
+        if self.viz is not None:
+            self.viz.log_agent(self.cav, frame=index, t_sim_ns=t_capture_ns, pose=pose, roi_min=self.grid.range_min,
+                               roi_max=self.grid.range_max,
+                               cameras=[(c.name, c.image, c.intrinsic, c.camera_to_lidar) for c in frame.cameras
+                                        if c.image is not None])
 
         tic = time.perf_counter()
         encoded = self.encoder.encode(frame)
@@ -230,7 +253,7 @@ class VehicleAgent:
         self._forget(index)
 
     def _send(self, index, t_capture_ns, pose, gaussians, beacon_r) -> int | None:
-        receiver_pose = torch.as_tensor(np.asarray(beacon_r.pose), dtype=torch.float64)
+        receiver_pose = torch.tensor(np.array(beacon_r.pose), dtype=torch.float64)
         if float(torch.linalg.norm(receiver_pose[:2, 3] - pose[:2, 3])) > self.config.comm_range_m:
             return None
         moved = transform_gaussians(gaussians, relative_transform(pose, receiver_pose))
@@ -265,7 +288,7 @@ class VehicleAgent:
                 self._pump(min(left, 0.02))
         flush = self.flushes.get(index)
         peer_poses = {
-            sender: torch.as_tensor(np.asarray(b.pose), dtype=torch.float64)
+            sender: torch.tensor(np.array(b.pose), dtype=torch.float64)
             for (sender, f), b in self.beacons.items()
             if f == index and sender != self.cav
         }
@@ -283,9 +306,30 @@ class VehicleAgent:
         )
         row["timestamp"] = timestamp
         row["encode_wall_ms"] = round(encode_ms, 3)
+        if self.viz is not None:
+            self._log_ego_frame(index, t_capture_ns, row)
         _append_line(self.rows_path, row)
         counters = {"rx_bytes": row["rx_bytes"], "n_gaussians_fused": row["n_gaussians_fused"]}
         self.bus.put("stats", protocol.encode(protocol.Stats(self.cav, index, "ego", counters)), agent=self.cav)
+
+    def _log_ego_frame(self, index: int, t_capture_ns: int, row: dict) -> None:
+        from vogs_cp.scenarios import collaborative_gt
+
+        at = dict(frame=index, t_sim_ns=t_capture_ns)
+        for sender, gaussians in self.closer.last_received.items():
+            self.viz.log_gaussians(f"world/{self.cav}/received/{sender}", gaussians, **at)
+        if self.closer.last_fused is not None:
+            self.viz.log_gaussians(f"world/{self.cav}/fused", self.closer.last_fused, **at)
+        gt = collaborative_gt(self.scenario, self.cav, self.timestamps[index], self.grid,
+                              range_m=self.config.comm_range_m)
+        self.viz.log_occupancy(self.cav, pred_labels=self.closer.last_labels, gt_labels=gt, grid=self.grid, **at)
+        fused = [e for e in row["rx"] if e["status"] == "fused" and "from_frame" not in e]
+        self.viz.log_metrics(
+            self.cav,
+            bytes_by_sender={e["sender"]: e["bytes"] for e in row["rx"] if e["sender"] != self.cav},
+            latency_ms_by_sender={e["sender"]: e["latency_ms"] for e in fused},
+            iou=row["iou"], miou=row["miou"], **at,
+        )
 
     def _forget(self, index: int) -> None:
         for key in [k for k in self.beacons if k[1] < index]:
@@ -334,4 +378,6 @@ def run_agent(config: RunConfig, plan: AgentPlan, zenoh_config) -> int:
             return 0
         raise exc
     finally:
+        if agent is not None and agent.viz is not None:
+            agent.viz.close()
         bus.close()

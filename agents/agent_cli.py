@@ -14,9 +14,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--peers", help="comma list of every CAV of the run (default: the scenario's)")
     parser.add_argument("--keys", help="folder with <cav>.key and registry.json (signatures)")
     parser.add_argument("--t0-wall-ns", type=int, help="real-time clock: wall time of frame 0 (ns since epoch)")
+    parser.add_argument("--recording-id", help="the Rerun recording id every process of the run shares")
     parser.add_argument("--log-level", default="INFO")
     add_run_arguments(parser)
     parser.add_argument("--zenoh-shm", action="store_true", help=argparse.SUPPRESS)
+
+
+def _agent_rerun(config) -> str:
+    """`--rerun save` (the run's default) means <out>/scene.rrd."""
+    from pathlib import Path
+
+    return f"save:{Path(config.out) / 'scene.rrd'}" if config.rerun == "save" else config.rerun
 
 
 def main(args: argparse.Namespace) -> int:
@@ -43,6 +51,8 @@ def main(args: argparse.Namespace) -> int:
         peers=peers,
         keys_dir=args.keys,
         t0_wall_ns=args.t0_wall_ns,
+        rerun=_agent_rerun(config),
+        recording_id=args.recording_id,
     )
     zenoh_config = make_config(mode="client", listen=config.listen or None, connect=config.connect or None,
                                config_file=config.zenoh_config)

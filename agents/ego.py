@@ -66,6 +66,10 @@ class EgoFrameCloser:
     message_bytes: list[int] = field(default_factory=list)
     message_gaussians: list[int] = field(default_factory=list)
     _held: list[_Held] = field(default_factory=list)
+    # What the last closed frame held, for the viewer: sender -> Gaussians fused, the fused set, labels.
+    last_received: dict[str, Gaussians] = field(default_factory=dict)
+    last_fused: Gaussians | None = None
+    last_labels: torch.Tensor | None = None
 
     def close(
         self,
@@ -83,9 +87,9 @@ class EgoFrameCloser:
     ) -> dict:
         timings: dict[str, float] = {}
         tic = time.perf_counter()
-        rx, received = self._classify(frame, ego_pose, arrived, outcomes, peer_poses)
+        rx, by_sender = self._classify(frame, ego_pose, arrived, outcomes, peer_poses)
         held_now = self._take_held(frame, ego_pose)
-        received += [g for _, g in held_now]
+        received = list(by_sender.values()) + [g for _, g in held_now]
         for sender, n_bytes in ((h.sender, h.n_bytes) for h, _ in held_now):
             rx.append({"sender": sender, "bytes": n_bytes, "n_gaussians": None, "latency_ms": None,
                        "status": "fused", "from_frame": frame - 1})
@@ -101,6 +105,7 @@ class EgoFrameCloser:
             labels_fused = logits_to_labels(splat(fused, self.grid, empty=empty))
             labels_single = labels_fused if fused is own else logits_to_labels(splat(own, self.grid, empty=empty))
         timings["splat_wall_ms"] = (time.perf_counter() - tic) * 1e3
+        self.last_received, self.last_fused, self.last_labels = by_sender, fused, labels_fused
 
         tic = time.perf_counter()
         scores = {}
@@ -132,7 +137,7 @@ class EgoFrameCloser:
     def _classify(self, frame, ego_pose, arrived, outcomes, peer_poses):
         by_key = {(p.sender, p.seq): p for p in arrived}
         rx: list[dict] = []
-        received: list[Gaussians] = []
+        received: dict[str, Gaussians] = {}
         seen_senders: set[str] = set()
         if outcomes is None:  # real-time clock, flush not there by the deadline
             outcomes = [protocol.LinkOutcome(p.sender, p.seq, len(p.data), "delivered", "", p.latency_ms or 0.0)
@@ -170,7 +175,7 @@ class EgoFrameCloser:
                     self._held.append(_Held(out.sender, frame, len(packet.data), ego_pose.clone(), message.gaussians))
                 continue
             entry["status"] = "fused"
-            received.append(message.gaussians)
+            received[out.sender] = message.gaussians
         for sender, pose in sorted(peer_poses.items()):
             if sender in seen_senders or sender == self.ego:
                 continue

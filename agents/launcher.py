@@ -63,6 +63,7 @@ class Launch:
     bus: Bus | None = None
     stopping: bool = False
     departed: list[str] = field(default_factory=list)
+    frames_wall_s: float | None = None  # from the first frame's start to the last frame's end
 
 
 def _wait_port(host: str, port: int, *, timeout_s: float, child: Child) -> None:
@@ -114,12 +115,14 @@ def _start(launch: Launch, name: str, argv: list[str], *, critical: bool) -> Chi
     return child
 
 
-def _check_children(launch: Launch, *, finished_ok: bool = False) -> None:
+def _check_children(launch: Launch) -> None:
+    """A critical process that exits early fails the run; an agent that fails or is killed leaves it.
+
+    An agent exits 0 only after its last frame, so exit code 0 is never a departure.
+    """
     for child in launch.children.values():
         code = child.proc.poll()
-        if code is None or child.reported:
-            continue
-        if code == 0 and finished_ok:
+        if code is None or child.reported or (code == 0 and child.name != "broker"):
             continue
         child.reported = True
         if child.critical:
@@ -165,8 +168,11 @@ def _wait_for(launch: Launch, ready, *, timeout_s: float, what: str, on_event) -
 
 def launch_run(config: RunConfig, *, progress: bool = True) -> Path:
     """Run a whole scenario; returns the output folder (frames.jsonl, summary.json, ...)."""
+    from vogs_cp.agents.agent_cli import _agent_rerun
+    from vogs_cp.agents.viz import finish_recording, parse_rerun_spec, start_rerun_service
     from vogs_cp.broker.zenoh_config import free_port, loopback_endpoint, make_config
 
+    rerun_spec = parse_rerun_spec(_agent_rerun(config))
     resolved = resolve_run(config)
     out = Path(config.out)
     _prepare_out(out)
@@ -181,7 +187,9 @@ def launch_run(config: RunConfig, *, progress: bool = True) -> Path:
 
     for sig in previous:
         signal.signal(sig, on_signal)
+    service = None
     try:
+        service = start_rerun_service(rerun_spec, log_path=out / "logs" / "rerun.log")
         _run(launch, make_config, port, progress)
     finally:
         if launch.bus is not None:
@@ -189,9 +197,13 @@ def launch_run(config: RunConfig, *, progress: bool = True) -> Path:
         _stop_all(launch)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+        if rerun_spec.mode != "none":
+            finish_recording(rerun_spec.path if rerun_spec.mode == "save" else out / "scene.rrd")
+        if service is not None and rerun_spec.mode == "serve":
+            service.stop()
     if launch.stopping:
         raise KeyboardInterrupt
-    _write_summary(launch, wall_s=time.time() - wall_start)
+    _write_summary(launch, wall_s=time.time() - wall_start, frames_wall_s=launch.frames_wall_s)
     return out
 
 
@@ -221,7 +233,7 @@ def _run(launch: Launch, make_config, port: int, progress: bool) -> None:
         t0_wall_ns = time.time_ns() + int(15e9)  # room for every process to start and load
     for cav in resolved.cavs:
         argv = ["agent", "--cav", cav, "--run-id", launch.run_id, "--egos", ",".join(resolved.egos),
-                "--peers", ",".join(resolved.cavs), *base]
+                "--peers", ",".join(resolved.cavs), "--recording-id", launch.run_id, *base]
         if keys_dir is not None:
             argv += ["--keys", str(keys_dir)]
         if t0_wall_ns is not None:
@@ -263,6 +275,7 @@ def _run(launch: Launch, make_config, port: int, progress: bool) -> None:
     _wait_for(launch, lambda: set(resolved.cavs) <= alive, timeout_s=START_TIMEOUT_S,
               what=f"agents {', '.join(sorted(set(resolved.cavs) - alive))} to start", on_event=on_event)
     bar = _progress(resolved.n_frames, progress)
+    t_first = time.monotonic()
     for frame in range(resolved.n_frames):
         if config.clock == "virtual":
             launch.bus.put("clock", protocol.encode(protocol.Clock(frame, frame * 100_000_000)))
@@ -271,6 +284,7 @@ def _run(launch: Launch, make_config, port: int, progress: bool) -> None:
         done.pop(frame, None)
         bar.update(1)
     bar.close()
+    launch.frames_wall_s = time.monotonic() - t_first
     deadline = time.monotonic() + 60.0
     for name in resolved.cavs:
         child = launch.children[name]
@@ -279,7 +293,7 @@ def _run(launch: Launch, make_config, port: int, progress: bool) -> None:
                 child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 log.warning("agent %s did not exit after the last frame", name)
-    _check_children(launch, finished_ok=True)
+    _check_children(launch)
 
 
 def _progress(total: int, enabled: bool):
@@ -288,9 +302,9 @@ def _progress(total: int, enabled: bool):
     return tqdm(total=total, desc="frames", unit="frame", disable=not enabled, file=sys.stderr)
 
 
-def _write_summary(launch: Launch, *, wall_s: float) -> None:
+def _write_summary(launch: Launch, *, wall_s: float, frames_wall_s: float | None) -> None:
     from vogs_cp.agents.summary import build_summary
 
     summary = build_summary(launch.out, config=launch.config, resolved=launch.resolved, wall_s=wall_s,
-                            run_id=launch.run_id, departed=launch.departed, version=__version__)
+                            frames_wall_s=frames_wall_s, run_id=launch.run_id, departed=launch.departed, version=__version__)
     (launch.out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))

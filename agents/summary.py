@@ -37,7 +37,8 @@ def read_rows(out: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
-def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s: float, run_id: str,
+def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s: float,
+                  frames_wall_s: float | None, run_id: str,
                   departed: list[str], version: str) -> dict:
     rows = read_rows(out)
     collab, single = OccupancyMetric(), OccupancyMetric()
@@ -82,7 +83,9 @@ def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s
         "departed_agents": departed,
         "egos": egos,
         "wall_s": round(wall_s, 3),
-        "realtime_factor": round(n_frames * FRAME_PERIOD_S / wall_s, 4) if wall_s > 0 else None,
+        "frames_wall_s": None if frames_wall_s is None else round(frames_wall_s, 3),
+        # simulated seconds per wall second over the frames themselves (start-up of the processes excluded)
+        "realtime_factor": round(n_frames * FRAME_PERIOD_S / frames_wall_s, 4) if frames_wall_s else None,
     }
 
 
@@ -103,7 +106,8 @@ def format_summary(summary: dict) -> str:
         f"  single                {pct(summary['iou_single'])}  {pct(summary['miou_single'])}",
         f"  collaborative         {pct(summary['iou'])}  {pct(summary['miou'])}",
         "  packets               " + ", ".join(f"{k} {v}" for k, v in status.items()),
-        f"  real-time factor      {summary['realtime_factor']}  ({summary['wall_s']:.1f} s wall)",
+        f"  real-time factor      {summary['realtime_factor']}  ({summary['frames_wall_s']} s for the frames, "
+        f"{summary['wall_s']:.1f} s in all)",
     ]
     if summary.get("departed_agents"):
         lines.append(f"  agents that left      {', '.join(summary['departed_agents'])}")
