@@ -1,0 +1,309 @@
+"""Transport benchmarks: what the broker adds on top of Zenoh, as JSON lines.
+
+    .venv/bin/python bench/transport.py [--only NAME] [--n N]
+
+- ``broker_added_latency_ms`` (median and p99): 1 MB GaussianPackets, `ideal` channel, real-time
+  clock. The same sender process puts, alternately, the same bytes directly on the receiver's ``rx``
+  key (routed by the Zenoh router only) and on ``tx`` (through the broker's channel logic); the
+  receiver process measures put-to-arrival on the shared wall clock. Added = via broker - direct.
+- ``broker_packets_per_s``: 100 kB packets put back to back through the broker.
+
+Figures are wall-clock measurements on a shared machine: compare within one run, not across runs.
+``MEASUREMENTS`` lists the benchmark functions; each takes the parsed arguments and returns metric dicts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import queue
+import statistics
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+log = logging.getLogger("bench.transport")
+
+RUN = "bench"
+SENDER, RECEIVER = "641", "650"
+ROI_MIN, ROI_MAX = (-20.0, -20.0, -2.3), (20.0, 20.0, 0.9)
+BYTES_PER_GAUSSIAN_F32 = 96
+WARMUP = 5  # first iterations of every path, not scored
+
+
+def _packet_bytes(*, seq: int, target_bytes: int) -> bytes:
+    """An encoded f32 GaussianPacket of about ``target_bytes`` (header included)."""
+    import numpy as np
+    import torch
+
+    from vogs_cp import protocol
+    from vogs_cp_core import Gaussians
+
+    n = max(1, target_bytes // BYTES_PER_GAUSSIAN_F32)
+    gen = torch.Generator().manual_seed(seq)
+    lo, hi = torch.tensor(ROI_MIN), torch.tensor(ROI_MAX)
+    rotations = torch.zeros(n, 4)
+    rotations[:, 0] = 1.0
+    gaussians = Gaussians(
+        means=lo + torch.rand(n, 3, generator=gen) * (hi - lo),  # [n, 3]
+        scales=torch.full((n, 3), 0.5),
+        rotations=rotations,  # [n, 4]
+        opacities=torch.full((n,), 0.5),
+        semantics=torch.full((n, 13), 1.0 / 13),
+    )
+    message = protocol.GaussianPacket(SENDER, RECEIVER, 0, seq, 0, np.eye(4), ROI_MIN, ROI_MAX, gaussians)
+    return protocol.encode(message)
+
+
+def _open_client(endpoint: str):
+    import zenoh
+
+    from vogs_cp.broker.zenoh_config import make_config
+
+    return zenoh.open(make_config(mode="client", connect=[endpoint]))
+
+
+# --- the sender process ----------------------------------------------------------------------
+def _sender_main(args: argparse.Namespace) -> int:
+    """Put packets as told and print one JSON object {seq: t_put_ns} when done."""
+    import zenoh
+
+    from vogs_cp import protocol
+    from vogs_cp.protocol import keys
+
+    session = _open_client(args.endpoint)
+    block = zenoh.CongestionControl.BLOCK
+    tx = session.declare_publisher(
+        keys.key("tx", run=RUN, src=SENDER, dst=RECEIVER), congestion_control=block
+    )
+    rx = session.declare_publisher(
+        keys.key("rx", run=RUN, dst=RECEIVER, src=SENDER), congestion_control=block
+    )
+    token = session.liveliness().declare_token(keys.key("alive", run=RUN, agent=SENDER))
+    template = _packet_bytes(seq=0, target_bytes=args.bytes)
+    put_ns: dict[int, int] = {}
+    if args.mode == "latency":
+        # seq 2i: direct, 2i + 1: via the broker; the bytes differ only in the header's seq
+        for i in range(args.n + WARMUP):
+            for seq, publisher in ((2 * i, rx), (2 * i + 1, tx)):
+                data = _with_seq(template, seq)
+                put_ns[seq] = time.time_ns()
+                publisher.put(data)
+                time.sleep(args.gap_ms / 1e3)  # pacing, so that no packet queues behind another
+    else:
+        datas = [_with_seq(template, seq) for seq in range(args.n)]
+        for seq, data in enumerate(datas):
+            put_ns[seq] = time.time_ns()
+            tx.put(data)
+    session.put(
+        keys.key("stats", run=RUN, agent=SENDER),
+        protocol.encode(protocol.Stats(SENDER, 0, "sender", {})),
+        congestion_control=block,
+    )
+    print(json.dumps(put_ns), flush=True)
+    time.sleep(args.linger_s)  # keep the session until the receiver has everything
+    token.undeclare()
+    session.close()
+    return 0
+
+
+def _with_seq(template: bytes, seq: int) -> bytes:
+    """``template`` re-encoded with another seq (cheap enough off the timed path)."""
+    from vogs_cp import protocol
+
+    packet = protocol.decode(template)
+    return protocol.encode(
+        protocol.GaussianPacket(
+            packet.sender,
+            packet.receiver,
+            packet.frame,
+            seq,
+            packet.t_capture_ns,
+            packet.sender_pose,
+            packet.roi_min,
+            packet.roi_max,
+            packet.gaussians,
+        )
+    )
+
+
+# --- the receiver (this process) ----------------------------------------------------------
+def _with_broker_and_sender(
+    *, mode: str, n: int, n_bytes: int, gap_ms: float = 0.0, timeout_s: float = 120.0
+) -> tuple[dict[int, int], dict[int, int]]:
+    """Start a realtime `ideal` broker and a sender process; return ({seq: t_put}, {seq: t_arrival})."""
+    from vogs_cp import protocol
+    from vogs_cp.broker.zenoh_config import free_port, loopback_endpoint
+    from vogs_cp.protocol import keys
+
+    endpoint = loopback_endpoint(free_port())
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    broker_cmd = [
+        sys.executable,
+        "-m",
+        "vogs_cp",
+        "broker",
+        "--run",
+        RUN,
+        "--clock",
+        "realtime",
+        "--channel",
+        "ideal",
+        "--listen",
+        endpoint,
+        "--log-level",
+        "WARNING",
+    ]
+    broker = subprocess.Popen(broker_cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    sender = None
+    try:
+        session = _connect_when_listening(endpoint, broker)
+        arrivals: queue.SimpleQueue = queue.SimpleQueue()
+        sub = session.declare_subscriber(
+            keys.wildcard("rx", run=RUN, dst=RECEIVER),
+            lambda s: arrivals.put((time.time_ns(), s.payload.to_bytes())),
+        )
+        expected = 2 * (n + WARMUP) if mode == "latency" else n
+        sender_cmd = [
+            sys.executable,
+            str(Path(__file__).resolve()),
+            "--sender",
+            "--endpoint",
+            endpoint,
+            "--mode",
+            mode,
+            "--n",
+            str(n),
+            "--bytes",
+            str(n_bytes),
+            "--gap-ms",
+            str(gap_ms),
+        ]
+        sender = subprocess.Popen(sender_cmd, env=env, stdout=subprocess.PIPE, text=True)
+        arrival_ns: dict[int, int] = {}
+        deadline = time.monotonic() + timeout_s
+        while len(arrival_ns) < expected:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise RuntimeError(
+                    f"only {len(arrival_ns)} of {expected} packets arrived in {timeout_s:.0f} s"
+                )
+            try:
+                t, data = arrivals.get(timeout=left)
+            except queue.Empty:
+                continue
+            arrival_ns[protocol.peek_header(data).seq] = t
+        put_ns = {int(k): v for k, v in json.loads(sender.stdout.readline()).items()}
+        sub.undeclare()
+        session.close()
+        return put_ns, arrival_ns
+    finally:
+        for proc in (sender, broker):
+            if proc is not None and proc.poll() is None:
+                proc.terminate()
+                try:
+                    proc.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    proc.kill()
+                    proc.wait()
+
+
+def _connect_when_listening(endpoint: str, broker: subprocess.Popen, timeout_s: float = 60.0):
+    import zenoh
+
+    deadline = time.monotonic() + timeout_s
+    while True:
+        if broker.poll() is not None:
+            raise RuntimeError(f"the broker exited: {broker.stderr.read().decode(errors='replace')}")
+        try:
+            return _open_client(endpoint)
+        except zenoh.ZError:
+            if time.monotonic() > deadline:
+                raise
+            time.sleep(0.1)  # the router is still starting: nothing to wait on but its port
+
+
+def _percentile(values: list[float], q: float) -> float:
+    ordered = sorted(values)
+    return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
+
+
+def broker_added_latency(args: argparse.Namespace) -> list[dict]:
+    n, n_bytes = args.n, 1_000_000
+    put_ns, arrival_ns = _with_broker_and_sender(mode="latency", n=n, n_bytes=n_bytes, gap_ms=20.0)
+    scored = range(WARMUP, n + WARMUP)
+    direct = [(arrival_ns[2 * i] - put_ns[2 * i]) / 1e6 for i in scored]
+    broker = [(arrival_ns[2 * i + 1] - put_ns[2 * i + 1]) / 1e6 for i in scored]
+    context = {
+        "unit": "ms",
+        "n": n,
+        "packet_bytes": n_bytes,
+        "channel": "ideal",
+        "clock": "realtime",
+        "cores": os.cpu_count(),
+    }
+    rows = []
+    for stat, fn in (("median", statistics.median), ("p99", lambda v: _percentile(v, 99))):
+        rows.append(
+            {
+                "metric": "broker_added_latency_ms",
+                "value": round(fn(broker) - fn(direct), 3),
+                "stat": stat,
+                "direct_ms": round(fn(direct), 3),
+                "via_broker_ms": round(fn(broker), 3),
+                **context,
+            }
+        )
+    return rows
+
+
+def broker_packets_per_s(args: argparse.Namespace) -> list[dict]:
+    n, n_bytes = max(args.n * 4, 100), 100_000
+    put_ns, arrival_ns = _with_broker_and_sender(mode="throughput", n=n, n_bytes=n_bytes)
+    span_s = (max(arrival_ns.values()) - min(put_ns.values())) / 1e9
+    return [
+        {
+            "metric": "broker_packets_per_s",
+            "value": round(n / span_s, 1),
+            "unit": "packets/s",
+            "n": n,
+            "packet_bytes": n_bytes,
+            "mbit_per_s": round(8 * n * n_bytes / span_s / 1e6, 1),
+            "channel": "ideal",
+            "clock": "realtime",
+            "cores": os.cpu_count(),
+        }
+    ]
+
+
+MEASUREMENTS: list[Callable[[argparse.Namespace], list[dict]]] = [broker_added_latency, broker_packets_per_s]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--only", help="run only the measurement with this function name")
+    parser.add_argument("--n", type=int, default=50, help="packets per scored path (default 50)")
+    parser.add_argument("--sender", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--endpoint", help=argparse.SUPPRESS)
+    parser.add_argument("--mode", default="latency", help=argparse.SUPPRESS)
+    parser.add_argument("--bytes", type=int, default=1_000_000, help=argparse.SUPPRESS)
+    parser.add_argument("--gap-ms", type=float, default=20.0, help=argparse.SUPPRESS)
+    parser.add_argument("--linger-s", type=float, default=2.0, help=argparse.SUPPRESS)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING)
+    if args.sender:
+        return _sender_main(args)
+    for measure in MEASUREMENTS:
+        if args.only and measure.__name__ != args.only:
+            continue
+        for row in measure(args):
+            print(json.dumps(row), flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
