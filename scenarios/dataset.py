@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import logging
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -33,12 +34,12 @@ OPENCV_TO_UE4 = torch.tensor(
 )
 
 
+_INT_NAME = re.compile(r"-?[0-9]+")
+
+
 def _is_int(name: str) -> bool:
-    try:
-        int(name)
-    except ValueError:
-        return False
-    return True
+    """A CAV folder or timestamp name: an optionally negative decimal (not `int()`, which takes "1_2")."""
+    return _INT_NAME.fullmatch(name) is not None
 
 
 @dataclass(frozen=True)
@@ -263,7 +264,7 @@ def _camera(
     except (OSError, UnidentifiedImageError) as exc:
         raise ScenarioError(f"{png}: camera image cannot be read ({exc})") from None
     cx, cy = float(intrinsic[0, 2]), float(intrinsic[1, 2])
-    if abs(2.0 * cx - width) > 2.0 or abs(2.0 * cy - height) > 2.0:
+    if abs(2.0 * cx - width) > 1.0 or abs(2.0 * cy - height) > 1.0:
         raise ScenarioError(
             f"{png}: image is {width}x{height} but its intrinsics have the principal point at "
             f"({cx:g}, {cy:g}), which is a {2 * cx:g}x{2 * cy:g} image"

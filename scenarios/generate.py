@@ -9,7 +9,10 @@ Deterministic: every byte depends only on the arguments.
 from __future__ import annotations
 
 import logging
+import multiprocessing
+import os
 from collections.abc import Mapping
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -153,6 +156,36 @@ def _check(*, n_cavs: int, n_frames: int, splits: Mapping[str, int], image_size)
         raise ScenarioError(f"generate: image size {w}x{h} must be even and at least 16x12")
 
 
+_WORKER_STATE: dict = {}
+
+
+def _init_worker(state: dict) -> None:
+    _WORKER_STATE.update(state)
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+def _render_frame(frame: int) -> int:
+    """Write every CAV of one frame (runs in a worker process, or inline); -> the number of CAV-frames."""
+    st = _WORKER_STATE
+    town: Town = st["town"]
+    boxes = town.boxes(frame)
+    cavs = [tr for tr in town.tracks if tr.is_cav]
+    for k, cav in enumerate(cavs):
+        noise_rng = np.random.default_rng([*st["seed_words"], k, frame, 1])
+        _write_cav_frame(town, cav=cav, frame=frame, folder=st["folder"] / cav.vehicle_id,
+                         image_size=st["image_size"], lidar=st["lidar"], boxes=boxes, noise_rng=noise_rng)
+    return len(cavs)
+
+
+def default_workers() -> int:
+    """Worker processes for generation: the CPUs this process may use, at most 4."""
+    try:
+        n = len(os.sched_getaffinity(0))
+    except AttributeError:
+        n = os.cpu_count() or 1
+    return max(1, min(4, n))
+
+
 def generate_town(
     out_dir: str | Path,
     *,
@@ -163,13 +196,17 @@ def generate_town(
     image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
     progress: bool = True,
     lidar: LidarSpec = DEFAULT_LIDAR,
+    workers: int | None = None,
 ) -> list[Path]:
     """Write ``out_dir/<split>/<scenario>/...`` for `splits` {split: number of scenarios}; -> scenario folders.
 
     Even-indexed scenarios of each split have an overpass (bridge). The lowest CAV id is the ego.
+    Frames are rendered by `workers` processes (default: `default_workers()`); the output does not
+    depend on how many.
     """
     image_size = (int(image_size[0]), int(image_size[1]))
     _check(n_cavs=n_cavs, n_frames=n_frames, splits=splits, image_size=image_size)
+    workers = default_workers() if workers is None else max(1, int(workers))
     out = Path(out_dir)
     jobs = [(split, i) for split, count in splits.items() for i in range(int(count))]
     written = []
@@ -180,19 +217,23 @@ def generate_town(
             cav_ids = _cav_ids(seed_words, n_cavs)
             town = build_town(seed_words, n_cavs=n_cavs, n_frames=n_frames, has_bridge=has_bridge, cav_ids=cav_ids)
             folder = out / split / scenario_name(seed, split, index)
-            cavs = [tr for tr in town.tracks if tr.is_cav]
-            for cav in cavs:
+            for cav in (tr for tr in town.tracks if tr.is_cav):
                 (folder / cav.vehicle_id).mkdir(parents=True, exist_ok=True)
             protocol = _protocol(seed=seed, split=split, index=index, n_cavs=n_cavs, n_frames=n_frames,
                                  image_size=image_size, lidar=lidar, has_bridge=has_bridge)
             (folder / "data_protocol.yaml").write_text(yaml.dump(protocol, Dumper=yaml.CSafeDumper, sort_keys=False))
-            for frame in range(n_frames):
-                boxes = town.boxes(frame)
-                for k, cav in enumerate(cavs):
-                    noise_rng = np.random.default_rng([*seed_words, k, frame, 1])
-                    _write_cav_frame(town, cav=cav, frame=frame, folder=folder / cav.vehicle_id,
-                                     image_size=image_size, lidar=lidar, boxes=boxes, noise_rng=noise_rng)
-                    bar.update(1)
+            state = {"town": town, "seed_words": seed_words, "folder": folder, "image_size": image_size,
+                     "lidar": lidar}
+            if workers == 1 or n_frames == 1:
+                _init_worker(state)
+                for frame in range(n_frames):
+                    bar.update(_render_frame(frame))
+            else:
+                ctx = multiprocessing.get_context("fork")
+                with ProcessPoolExecutor(max_workers=min(workers, n_frames), mp_context=ctx,
+                                         initializer=_init_worker, initargs=(state,)) as pool:
+                    for done in pool.map(_render_frame, range(n_frames)):
+                        bar.update(done)
             log.info("wrote %s (%d CAVs, %d frames)", folder, n_cavs, n_frames)
             written.append(folder)
     return written

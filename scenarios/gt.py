@@ -100,7 +100,8 @@ def _signature(paths: Sequence[Path]) -> str:
         try:
             st = p.stat()
         except OSError:
-            raise ScenarioError(f"{p}: file is missing") from None
+            what = "semantic point cloud" if p.suffix == ".pcd" else "YAML"
+            raise ScenarioError(f"{p}: {what} is missing") from None
         items.append([p.name if p.parent.name == "" else f"{p.parent.name}/{p.name}", st.st_size, st.st_mtime_ns])
     return json.dumps(items)
 

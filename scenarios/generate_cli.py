@@ -1,0 +1,52 @@
+"""`vogs-cp generate`: write a synthetic town in the OPV2V on-disk format."""
+
+from __future__ import annotations
+
+import argparse
+
+from vogs_cp.scenarios.errors import ScenarioError
+from vogs_cp.scenarios.generate import DEFAULT_IMAGE_SIZE, SPLIT_CODES, generate_town
+
+
+def parse_splits(text: str) -> dict[str, int]:
+    """"2" -> 2 per train/validate/test; "train=4,validate=1,test=1" -> as written."""
+    text = text.strip()
+    try:
+        if "=" not in text:
+            n = int(text)
+            return {split: n for split in SPLIT_CODES}
+        out = {}
+        for item in text.split(","):
+            name, _, count = item.partition("=")
+            out[name.strip()] = int(count)
+        return out
+    except ValueError:
+        raise ScenarioError(f"--scenarios-per-split {text!r}: expected N or train=N,validate=N,test=N") from None
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise ScenarioError(f"--image-size {text!r}: expected WxH, such as 400x300") from None
+    return w, h
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="dataset root to write (<split>/<scenario>/...)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--cavs", type=int, default=3, help="CAVs per scenario (1-7)")
+    parser.add_argument("--frames", type=int, default=20, help="frames per scenario at 10 Hz")
+    parser.add_argument("--scenarios-per-split", default="1", help="N, or train=N,validate=N,test=N")
+    parser.add_argument("--image-size", default=f"{DEFAULT_IMAGE_SIZE[0]}x{DEFAULT_IMAGE_SIZE[1]}", help="WxH")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--log-level", default="INFO")
+
+
+def main(args: argparse.Namespace) -> int:
+    folders = generate_town(args.out, seed=args.seed, n_cavs=args.cavs, n_frames=args.frames,
+                            splits=parse_splits(args.scenarios_per_split), image_size=parse_size(args.image_size),
+                            progress=not args.no_progress)
+    for folder in folders:
+        print(folder)
+    return 0

@@ -1,0 +1,100 @@
+"""`vogs-cp inspect`: summarise an OPV2V / Semantic-OPV2V dataset folder and one frame's ground truth."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import torch
+
+from vogs_cp.scenarios.classes import CLASS_NAMES, EMPTY_LABEL, NUM_LABELS
+from vogs_cp.scenarios.dataset import COMM_RANGE_M, Dataset, Scenario, open_dataset
+from vogs_cp.scenarios.errors import ScenarioError
+from vogs_cp.scenarios.gt import cavs_in_range, collaborative_gt, ego_gt, pairwise_distances
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--data", required=True, help="dataset root (<split>/<scenario>/<cav>/...)")
+    parser.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    parser.add_argument("--frame", help="SCENARIO/CAV/TIMESTAMP (SCENARIO may be split/name); default: the "
+                                        "first timestamp of the first scenario, seen by its ego")
+    parser.add_argument("--range", type=float, default=COMM_RANGE_M, help="communication range in metres")
+    parser.add_argument("--log-level", default="WARNING")
+
+
+def _pick_frame(ds: Dataset, spec: str | None) -> tuple[Scenario, str, str]:
+    if spec is None:
+        s = ds.scenarios[0]
+        return s, s.ego_id, s.timestamps[0]
+    parts = spec.strip("/").split("/")
+    if len(parts) < 3:
+        raise ScenarioError(f"--frame {spec!r}: expected SCENARIO/CAV/TIMESTAMP")
+    scenario = ds.scenario("/".join(parts[:-2]))
+    cav, ts = parts[-2], parts[-1]
+    scenario.cav_path(cav)
+    scenario.frame_index(ts)
+    return scenario, cav, ts
+
+
+def _counts(labels: torch.Tensor) -> dict[str, int]:
+    counts = torch.bincount(labels.flatten().long(), minlength=NUM_LABELS).tolist()
+    return {str(k): int(v) for k, v in enumerate(counts)}
+
+
+def summarise(data: str, *, frame: str | None = None, range_m: float = COMM_RANGE_M) -> dict:
+    """The inspect JSON object (DESIGN.md) plus pairwise distances and the occupied-voxel ratio."""
+    ds = open_dataset(data)
+    scenario, cav, ts = _pick_frame(ds, frame)
+    gt_e = ego_gt(scenario, cav, ts)
+    gt_c = collaborative_gt(scenario, cav, ts, range_m=range_m)
+    occ_e = int(((gt_e != EMPTY_LABEL) & (gt_e != 0)).sum())
+    occ_c = int(((gt_c != EMPTY_LABEL) & (gt_c != 0)).sum())
+    return {
+        "root": str(ds.root),
+        "scenarios": [
+            {"name": s.name, "split": s.split, "cavs": list(s.cav_ids), "ego": s.ego_id, "frames": len(s.timestamps)}
+            for s in ds.scenarios
+        ],
+        "frame": {
+            "id": f"{scenario.name}/{cav}/{ts}",
+            "scenario": scenario.id,
+            "cav": cav,
+            "timestamp": ts,
+            "cavs_in_range": list(cavs_in_range(scenario, cav, ts, range_m)),
+            "gt_ego": _counts(gt_e),
+            "gt_collaborative": _counts(gt_c),
+            "occupied_ego": occ_e,
+            "occupied_collaborative": occ_c,
+            "collaborative_to_ego_ratio": (occ_c / occ_e) if occ_e else None,
+            "distances_m": {f"{a}-{b}": round(d, 3) for (a, b), d in pairwise_distances(scenario, ts).items()},
+        },
+    }
+
+
+def _text(summary: dict) -> str:
+    lines = [f"dataset {summary['root']}: {len(summary['scenarios'])} scenario(s)"]
+    for s in summary["scenarios"]:
+        lines.append(f"  {s['split'] or '-':<9} {s['name']:<28} cavs {','.join(s['cavs'])} (ego {s['ego']}), "
+                     f"{s['frames']} frames")
+    f = summary["frame"]
+    lines.append(f"frame {f['id']} (in range: {', '.join(f['cavs_in_range'])})")
+    lines.append(f"  {'label':<16} {'ego GT':>8} {'collab GT':>10}")
+    for k in range(NUM_LABELS):
+        e, c = f["gt_ego"][str(k)], f["gt_collaborative"][str(k)]
+        if e or c:
+            lines.append(f"  {k:>2} {CLASS_NAMES[k]:<13} {e:>8} {c:>10}")
+    ratio = f["collaborative_to_ego_ratio"]
+    lines.append(f"  occupied voxels: ego {f['occupied_ego']}, collaborative {f['occupied_collaborative']}, "
+                 f"ratio {ratio:.3f}" if ratio is not None else "  occupied voxels: ego 0")
+    lines.append("  pairwise distances (m): " + (", ".join(f"{k} {v:.1f}" for k, v in f["distances_m"].items())
+                                               or "none"))
+    return "\n".join(lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    summary = summarise(args.data, frame=args.frame, range_m=args.range)
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(_text(summary))
+    return 0
