@@ -117,3 +117,44 @@ def test_trainer_clips_accumulates_and_resumes() -> None:
     again = Trainer([torch.nn.Parameter(w.detach().clone())], cfg)
     again.load_state(state)
     assert again.step == 1 and again.sched.get_last_lr() == trainer.sched.get_last_lr()
+
+
+def test_train_resume_collab_and_eval_end_to_end(tmp_path) -> None:
+    """Both stages, --resume and the evaluation table on a tiny generated town (a few steps, tiny model)."""
+    import dataclasses
+    import json
+
+    from vogs_cp.agents.eval_cli import VARIANTS, evaluate
+    from vogs_cp.agents.training import load_samples, train
+    from vogs_cp.cli import main as cli_main
+    from vogs_cp.scenarios.generate import generate_town
+    from vogs_cp_core import VoxelGrid
+
+    data = tmp_path / "ds"
+    generate_town(data, seed=5, n_cavs=2, n_frames=1, splits={"train": 1, "test": 1}, image_size=(64, 48),
+                  progress=False)
+    overrides = {"embed_dim": 16, "num_blocks": 1, "feature_dim": 8, "backbone_channels": (8, 8, 8, 8)}
+    single = TrainConfig(stage="single", data=str(data), out=str(tmp_path / "s.pt"), steps=2, warmup=1,
+                         num_gaussians=64, image_size=(64, 48), encoder_overrides=overrides, checkpoint_every=1)
+    train(single)
+    assert load_checkpoint(tmp_path / "s.pt")["history"]["single"]["metrics"]["steps"] == 2
+    train(dataclasses.replace(single, steps=3), resume=True)
+    assert load_checkpoint(tmp_path / "s.pt")["history"]["single"]["metrics"]["steps"] == 3
+
+    collab = dataclasses.replace(single, stage="collab", init=str(tmp_path / "s.pt"), out=str(tmp_path / "c.pt"),
+                                 steps=1)
+    train(collab)
+    train(dataclasses.replace(collab, fusion="naive", init=str(tmp_path / "c.pt")))
+    ckpt = load_checkpoint(tmp_path / "c.pt")
+    assert {"encoder", "fusion", "naive_encoder"} <= set(ckpt)
+    assert set(ckpt["history"]) == {"single", "collab-learned", "collab-naive"}
+
+    samples = load_samples(data, split="test", image_size=(64, 48), grid=VoxelGrid(), egos="dataset")
+    results = evaluate(ckpt, samples)
+    assert set(results) == {*VARIANTS, "single (ego GT)"}
+    for scores in results.values():
+        assert scores["iou"] is None or 0.0 <= scores["iou"] <= 100.0
+    out = tmp_path / "table"
+    assert cli_main(["eval", "--data", str(data), "--ckpt", str(tmp_path / "c.pt"), "--out", str(out)]) == 0
+    assert "| mIoU |" in out.with_suffix(".md").read_text()
+    assert json.loads(out.with_suffix(".json").read_text())["frames"] == len(samples)
