@@ -1,5 +1,7 @@
 """vogs_cp_core: pure math and models of VOGS-CP (torch in, torch out; no I/O, no Zenoh)."""
 
+from vogs_cp_core.encoder import EncoderConfig, GaussianEncoder
+from vogs_cp_core.fusion import CrossAgentFusion, fuse_variant
 from vogs_cp_core.gaussians import EMPTY_CHANNEL, EMPTY_LABEL, FLOATS_PER_GAUSSIAN, NUM_CLASSES, Gaussians
 from vogs_cp_core.geometry import covariances, cull_to_roi, transform_gaussians
 from vogs_cp_core.grid import VoxelGrid
@@ -10,6 +12,7 @@ from vogs_cp_core.losses import (
     weighted_cross_entropy,
 )
 from vogs_cp_core.metrics import OccupancyMetric
+from vogs_cp_core.neighbors import radius_neighbors
 from vogs_cp_core.rotations import (
     pose_to_matrix,
     q2r,
@@ -25,6 +28,11 @@ from vogs_cp_core.rotations import (
 from vogs_cp_core.splat import EmptyGaussian, count_pairs, logits_to_labels, splat
 
 __all__ = [
+    "CrossAgentFusion",
+    "EncoderConfig",
+    "GaussianEncoder",
+    "fuse_variant",
+    "radius_neighbors",
     "EMPTY_CHANNEL",
     "EMPTY_LABEL",
     "FLOATS_PER_GAUSSIAN",
