@@ -164,9 +164,9 @@ def _init_worker(state: dict) -> None:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
-def _render_frame(frame: int) -> int:
-    """Write every CAV of one frame (runs in a worker process, or inline); -> the number of CAV-frames."""
-    st = _WORKER_STATE
+def _render_frame(frame: int, state: dict | None = None) -> int:
+    """Write every CAV of one frame (in a worker process, or inline with `state`); -> CAV-frames written."""
+    st = _WORKER_STATE if state is None else state
     town: Town = st["town"]
     boxes = town.boxes(frame)
     cavs = [tr for tr in town.tracks if tr.is_cav]
@@ -225,9 +225,8 @@ def generate_town(
             state = {"town": town, "seed_words": seed_words, "folder": folder, "image_size": image_size,
                      "lidar": lidar}
             if workers == 1 or n_frames == 1:
-                _init_worker(state)
                 for frame in range(n_frames):
-                    bar.update(_render_frame(frame))
+                    bar.update(_render_frame(frame, state))
             else:
                 ctx = multiprocessing.get_context("fork")
                 with ProcessPoolExecutor(max_workers=min(workers, n_frames), mp_context=ctx,

@@ -241,8 +241,8 @@ def _tracks(make_rng, *, n_cavs: int, n_frames: int, xc: float, cross_xs, cav_id
         "cross-": _Lane((xc + 1.75, 0.0), -90.0, -(MAIN_HALF + 3.2), rng.uniform(4.5, 6.5)),
     }
     # main-road lanes use arc length = x (yaw 0) or -x (yaw 180); cross lanes: +y or -y towards the main road
-    roles = [("main+", xc - 30.0), ("cross+", -26.0), ("main-", -(xc - 2.0)), ("main+2", xc - 12.0),
-             ("cross-", -28.0), ("main+", xc - 50.0), ("main-2", -(xc + 30.0))]
+    roles = [("main+", xc - 22.0), ("cross+", -24.0), ("main-", -(xc + 8.0)), ("main+2", xc - 6.0),
+             ("cross-", -26.0), ("main+", xc - 42.0), ("main-2", -(xc + 30.0))]
     out: list[Track] = []
     index = 0
 
@@ -502,7 +502,7 @@ def build_town(seed_words: tuple[int, ...], *, n_cavs: int, n_frames: int, has_b
     b = BoxBuilder()
     xc = float(main.uniform(-4, 4))
     back_ys = [s * main.uniform(58, 75) for s in (-1.0, 1.0) if main.random() < 0.75]
-    half_x = 180.0 + 9.5 * n_frames * 0.1
+    half_x = max(260.0, 180.0 + 9.5 * n_frames * 0.1)  # fixed for short runs: frame 0 never depends on T
     half_y = 110.0
     cross_xs = [xc]
     for direction in (1.0, -1.0):
@@ -515,7 +515,7 @@ def build_town(seed_words: tuple[int, ...], *, n_cavs: int, n_frames: int, has_b
     reserved: list[tuple[float, float]] = []
     xb = None
     if has_bridge:  # overpass over the CAVs' approach to the central intersection
-        xb = float(main.uniform(xc - 23, xc - 17))
+        xb = float(main.uniform(xc - 29, xc - 25))
         reserved.append((xb - 6.0, xb + 6.0))
     xs_edges = [-half_x] + [v for cx in cross_xs for v in (cx - CROSS_HALF, cx + CROSS_HALF)] + [half_x]
     for side in (-1.0, 1.0):
@@ -550,6 +550,11 @@ def _main_road_furniture(b: BoxBuilder, rng, *, cross_xs, xb: float | None) -> N
         for sx in (-1.0, 1.0):
             for sy in (-1.0, 1.0):
                 _traffic_light(b, cx + sx * (CROSS_HALF + 0.6), sy * (MAIN_HALF + 0.6), (0.0, -sy))
+        # signs at the kerb of each approach: main-road traffic keeps right (+x at y > 0), cross traffic stops
+        _sign(b, rng, cx - CROSS_HALF - 2.5, MAIN_HALF + 0.5, 0)
+        _sign(b, rng, cx + CROSS_HALF + 2.5, -(MAIN_HALF + 0.5), 0)
+        _sign(b, rng, cx - CROSS_HALF - 0.5, -(MAIN_HALF + 2.5), 1)
+        _sign(b, rng, cx + CROSS_HALF + 0.5, MAIN_HALF + 2.5, 1)
     for a, c in zip(cross_xs[:-1], cross_xs[1:]):
         lo, hi = a + CROSS_HALF + 12, c - CROSS_HALF - 12
         if hi - lo > 10 and (rng.random() < 0.6 or (xb is not None and lo < xb < hi)):

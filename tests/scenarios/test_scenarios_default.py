@@ -1,0 +1,66 @@
+"""The embedded default scenario: cached by version and seed, safe under concurrent first use."""
+
+from __future__ import annotations
+
+import threading
+
+from vogs_cp.scenarios import cache_root, default_scenario, open_dataset
+from vogs_cp.scenarios import default as default_module
+from vogs_cp.scenarios import generate as generate_module
+from vogs_cp.scenarios.render import LidarSpec
+
+
+def _tiny_generator(calls):
+    real = generate_module.generate_town
+
+    def fake(out_dir, **kwargs):
+        calls.append(out_dir)
+        kwargs.update(n_frames=1, image_size=(32, 24), lidar=LidarSpec(channels=8, n_azimuth=64), workers=1)
+        return real(out_dir, **kwargs)
+
+    return fake
+
+
+def test_cache_root_honours_xdg(monkeypatch, tmp_path):
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    assert cache_root() == tmp_path / "vogs-cp"
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    assert cache_root() == tmp_path / "home" / ".cache" / "vogs-cp"
+
+
+def test_generated_once_then_reused(monkeypatch, tmp_path):
+    calls = []
+    monkeypatch.setattr(default_module, "generate_town", _tiny_generator(calls))
+    root = default_scenario(cache_dir=tmp_path, progress=False)
+    (s,) = open_dataset(root).scenarios
+    assert (s.split, len(s.cav_ids)) == ("test", 3)
+    assert default_scenario(cache_dir=tmp_path, progress=False) == root
+    assert len(calls) == 1
+    # a new generator version is a new folder, generated afresh
+    monkeypatch.setattr(default_module, "GENERATOR_VERSION", default_module.GENERATOR_VERSION + 1)
+    newer = default_scenario(cache_dir=tmp_path, progress=False)
+    assert newer != root and len(calls) == 2
+    assert not list(tmp_path.glob(".default-tmp-*"))  # no temporary folders left behind
+
+
+def test_concurrent_first_use_gives_one_complete_folder(monkeypatch, tmp_path):
+    calls = []
+    monkeypatch.setattr(default_module, "generate_town", _tiny_generator(calls))
+    results, errors = [], []
+
+    def use():
+        try:
+            results.append(default_scenario(cache_dir=tmp_path, progress=False))
+        except Exception as exc:  # noqa: BLE001 - the test reports any failure of either caller
+            errors.append(exc)
+
+    threads = [threading.Thread(target=use) for _ in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert errors == []
+    assert len(set(results)) == 1
+    assert len(open_dataset(results[0]).scenarios[0].timestamps) == 1
+    assert not list(tmp_path.glob(".default-tmp-*"))
