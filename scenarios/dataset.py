@@ -320,8 +320,20 @@ def load_frame(
     )
 
 
+_POSE_CACHE: dict[tuple[str, int, int], torch.Tensor] = {}
+
+
 def load_lidar_pose(scenario: Scenario, cav_id: str, timestamp: str) -> torch.Tensor:
-    """Only the LiDAR pose [4, 4] float64 of one CAV at `timestamp` (no images read)."""
+    """Only the LiDAR pose [4, 4] float64 of one CAV at `timestamp` (no images read; cached per file state)."""
     yaml_path = scenario.cav_path(cav_id) / f"{timestamp}.yaml"
     scenario.frame_index(timestamp)
-    return pose_to_matrix(_floats(read_yaml(yaml_path), "lidar_pose", (6,), yaml_path).tolist())
+    try:
+        st = yaml_path.stat()
+    except OSError:
+        raise ScenarioError(f"{yaml_path}: YAML is missing") from None
+    key = (str(yaml_path), st.st_mtime_ns, st.st_size)
+    if key not in _POSE_CACHE:
+        if len(_POSE_CACHE) > 4096:
+            _POSE_CACHE.clear()
+        _POSE_CACHE[key] = pose_to_matrix(_floats(read_yaml(yaml_path), "lidar_pose", (6,), yaml_path).tolist())
+    return _POSE_CACHE[key].clone()
