@@ -17,6 +17,7 @@ import numpy as np
 import torch
 
 from vogs_cp import protocol
+from vogs_cp.agents.allowance import split_budget
 from vogs_cp.agents.bus import Bus
 from vogs_cp.agents.config import RunConfig
 from vogs_cp.agents.ego import ArrivedPacket, EgoFrameCloser
@@ -87,10 +88,13 @@ class VehicleAgent:
         self.signer, self.verifier = self._load_keys()
         self.beacons: dict[tuple[str, int], protocol.PoseBeacon] = {}
         self.alive: set[str] = set()
+        self.departed: set[str] = set()  # peers whose liveliness token vanished: not waited for again
         self.ticks: set[int] = set()
         self.arrived: dict[int, list[ArrivedPacket]] = {}
         self.flushes: dict[int, protocol.Flush] = {}
         self.seq = 0
+        self.granted: dict[str, int] = {}
+        self.last_use: dict[str, tuple[int, int]] = {}  # sender -> (bytes it sent, bytes granted) last frame
         self.stop = False
         self.out = Path(config.out)
         self.rows_path = self.out / "frames.jsonl"
@@ -150,7 +154,11 @@ class VehicleAgent:
             return
         if event.kind == "alive":
             agent = keys.parse("alive", event.key)["agent"]
-            (self.alive.add if event.joined else self.alive.discard)(agent)
+            if event.joined:
+                self.alive.add(agent)
+            else:
+                self.alive.discard(agent)
+                self.departed.add(agent)
             return
         try:
             if event.kind == "rx":
@@ -218,10 +226,11 @@ class VehicleAgent:
         sigma_m, sigma_deg = self.config.pose_noise
         pose = noisy_pose(frame.lidar_to_world, sigma_m=sigma_m, sigma_deg=sigma_deg,
                           seed=self.config.seed, cav=self.cav, frame=index)
-        others = [p for p in self.plan.peers if p != self.cav]
+        others = [p for p in self.plan.peers if p != self.cav and p not in self.departed]
         allowance = {}
         if self.is_ego and self.config.budget is not None and others:
-            allowance = {p: self.config.budget // len(others) for p in others}
+            allowance = split_budget(self.config.budget, others, self.last_use)
+        self.granted = allowance
         beacon = protocol.PoseBeacon(self.cav, index, t_capture_ns, pose.numpy(), self.grid.range_min,
                                      self.grid.range_max, allowance)
         self.bus.put("beacon", protocol.encode(beacon), agent=self.cav)
@@ -236,7 +245,7 @@ class VehicleAgent:
         encode_ms = (time.perf_counter() - tic) * 1e3
 
         receivers = [e for e in self.plan.egos if e != self.cav]
-        self._wait(lambda: all((r, index) in self.beacons or r not in self.alive for r in receivers),
+        self._wait(lambda: all((r, index) in self.beacons or r in self.departed for r in receivers),
                    timeout_s=BEACON_WAIT_S, what=f"beacons of frame {index}", fatal=False)
         counters: dict[str, float] = {"encode_wall_ms": encode_ms, "n_gaussians": len(encoded.gaussians)}
         for receiver in sorted(receivers):
@@ -287,6 +296,11 @@ class VehicleAgent:
             while index not in self.flushes and (left := (deadline_ns - time.time_ns()) / 1e9) > 0:
                 self._pump(min(left, 0.02))
         flush = self.flushes.get(index)
+        if flush is not None:
+            # Packets the broker delivered before its flush: in order on one link, but never fatal to wait.
+            wanted = {(o.sender, o.seq) for o in flush.outcomes if o.status == "delivered"}
+            self._wait(lambda: wanted <= {(p.sender, p.seq) for p in self.arrived.get(index, [])},
+                       timeout_s=2.0, what=f"delivered packets of frame {index}", fatal=False)
         peer_poses = {
             sender: torch.tensor(np.array(b.pose), dtype=torch.float64)
             for (sender, f), b in self.beacons.items()
@@ -304,6 +318,9 @@ class VehicleAgent:
             gt_collab=collaborative_gt(self.scenario, self.cav, timestamp, self.grid, range_m=self.config.comm_range_m),
             gt_ego=ego_gt(self.scenario, self.cav, timestamp, self.grid),
         )
+        self.last_use = {e["sender"]: (e["bytes"], self.granted[e["sender"]]) for e in row["rx"]
+                         if e["sender"] in self.granted and e["status"] in ("fused", "late", "rejected")
+                         and "from_frame" not in e}
         row["timestamp"] = timestamp
         row["encode_wall_ms"] = round(encode_ms, 3)
         if self.viz is not None:

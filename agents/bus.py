@@ -1,6 +1,11 @@
 """A Zenoh session for one vogs-cp process: cached publishers, subscriptions delivered to one
-thread-safe inbox, liveliness. Zenoh's callbacks run on Zenoh's threads behind a bounded queue and
-exert no back-pressure, so they only append to the inbox; all work happens on the process's thread.
+thread-safe inbox, liveliness.
+
+By default zenoh-python runs each subscriber's callbacks on a thread of its own, so samples of two
+subscriptions can overtake each other (a flush before the packets the broker sent ahead of it).
+The callbacks here are direct (``indirect=False``): they run on the thread that reads the one
+link to the router, in arrival order, and only append to the inbox; all work happens on the
+process's own thread.
 """
 
 from __future__ import annotations
@@ -44,7 +49,8 @@ class Bus:
         def on_sample(sample: zenoh.Sample) -> None:
             self.inbox.put(Event(name, str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
-        self._subscribers.append(self.session.declare_subscriber(expr, on_sample))
+        handler = zenoh.handlers.Callback(on_sample, indirect=False)
+        self._subscribers.append(self.session.declare_subscriber(expr, handler))
 
     def watch_alive(self) -> None:
         expr = keys.wildcard("alive", run=self.run)
@@ -53,7 +59,8 @@ class Bus:
             joined = sample.kind == zenoh.SampleKind.PUT
             self.inbox.put(Event("alive", str(sample.key_expr), b"", time.time_ns(), joined))
 
-        self._subscribers.append(self.session.liveliness().declare_subscriber(expr, on_token, history=True))
+        handler = zenoh.handlers.Callback(on_token, indirect=False)
+        self._subscribers.append(self.session.liveliness().declare_subscriber(expr, handler, history=True))
 
     def declare_alive(self, agent: str) -> None:
         self._tokens.append(self.session.liveliness().declare_token(keys.key("alive", run=self.run, agent=agent)))

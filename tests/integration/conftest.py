@@ -11,14 +11,22 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
-from conftest import child_env, vogs_cp_argv
 
 RUN_TIMEOUT_S = 240.0
+
+
+def run_argv(*args: str) -> list[str]:
+    return [sys.executable, "-m", "vogs_cp", "run", *args]
+
+
+def run_env(cache_home: Path) -> dict[str, str]:
+    return dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1", XDG_CACHE_HOME=str(cache_home))
 
 
 @pytest.fixture(scope="session")
@@ -82,9 +90,9 @@ class Runner:
         log_path = self.tmp_path / f"{name}.log"
         with open(log_path, "wb") as handle:
             proc = subprocess.Popen(
-                vogs_cp_argv("run", "--out", str(out), "--quiet", "--rerun", "none", *args),
+                run_argv("--out", str(out), "--quiet", "--rerun", "none", *args),
                 stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                env=child_env({"XDG_CACHE_HOME": str(self.cache_home)}),
+                env=run_env(self.cache_home),
             )
         self.started.append((proc, out))
         return proc, out

@@ -48,27 +48,35 @@ def test_default_run_logs_every_frame_with_exact_sizes(runner):
 
 def test_budget_caps_the_bytes_of_each_frame(runner, cache_home):
     budget = 20_000
-    result = runner.run("--frames", "3", "--budget", "20KB")
+    result = runner.run("--frames", "4", "--budget", "20KB")
     assert_ok(result)
-    for row in result.rows():
+    rows = result.rows()
+    for row in rows:
         received = sum(e["bytes"] for e in row["rx"] if e["status"] in ("fused", "late"))
-        senders = [e for e in row["rx"] if e["status"] in ("fused", "late")]
         assert received <= budget
-        assert senders and received >= 0.9 * budget, (received, row["rx"])
+    # From frame 1 on, the ego regrants what a neighbour left unused (frame 0 is an equal split).
+    for row in rows[1:]:
+        received = sum(e["bytes"] for e in row["rx"] if e["status"] in ("fused", "late"))
+        assert received >= 0.9 * budget, (received, row["rx"])
 
 
-def test_dsrc_queues_and_ages_out_megabyte_packets(runner):
+def test_dsrc_queues_and_ages_out_large_packets(runner):
     result = runner.run("--frames", "6", "--channel", "dsrc", "--queue-age", "300", "--codec", "f32")
     assert_ok(result)
     rows = result.rows()
-    statuses = [e["status"] for row in rows for e in row["rx"]]
-    assert "lost" in statuses or "late" in statuses
-    mean_bytes = [e["bytes"] for row in rows for e in row["rx"] if e["bytes"]]
-    assert max(mean_bytes) > 300_000  # MB-scale packets: each takes far longer than a frame at 6 Mbit/s
-    ego_lost = sum(1 for row in rows for e in row["rx"] if e["status"] == "lost")
-    broker = [line for line in result.links() if line.get("receiver") == rows[0]["ego"]]
-    broker_lost = sum(int(line.get("lost", 0)) for line in broker if line.get("final", True))
-    assert broker_lost == ego_lost
+    ego = rows[0]["ego"]
+    entries = [e for row in rows for e in row["rx"]]
+    # Each packet needs more airtime than a frame period at 6 Mbit/s (75 kB per 100 ms): the queue grows.
+    assert max(e["bytes"] for e in entries) > 6e6 / 8 * 0.1
+    statuses = {e["status"] for e in entries}
+    assert "late" in statuses and "lost" in statuses, statuses
+    assert any(e.get("reason") == "queue_age" for e in entries if e["status"] == "lost")
+    frames = [r for r in result.links() if r.get("kind") == "frame" and r["receiver"] == ego]
+    broker_lost = sum(r["lost_loss"] + r["lost_queue_age"] + r["lost_range"] for r in frames)
+    broker_delivered = sum(r["packets_delivered"] for r in frames)
+    assert broker_lost == sum(1 for e in entries if e["status"] == "lost")
+    assert broker_delivered == sum(1 for e in entries if e["status"] in ("fused", "late", "rejected"))
+    assert result.summary()["packets_by_status"]["lost"] == broker_lost
 
 
 def test_killed_sender_leaves_and_the_ego_goes_on(runner):
