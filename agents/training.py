@@ -479,11 +479,15 @@ def _learned_fusion_setup(cfg, base, samples, grid, device, radius_sigmas):
     """The encoder stays frozen at its single-agent weights: its Gaussians are computed once."""
     encoder = encoder_from_checkpoint(base).to(device)
     empty = EmptyGaussian(weight=float(encoder.empty_weight.detach()))
+    per_cav: dict[int, Gaussians] = {}  # one forward per CAV frame, shared by the samples that hold it
     cached = []
     with torch.no_grad():
         for s in _progress(samples, desc="encode"):
-            gs = encode(encoder, [s.ego, *s.others], device)
-            cached.append((gs[0], Gaussians.cat(received_in_ego_frame(gs[1:], s.others, s.ego, grid))))
+            todo = [c for c in (s.ego, *s.others) if id(c) not in per_cav]
+            if todo:
+                per_cav.update(zip((id(c) for c in todo), encode(encoder, todo, device)))
+            received = received_in_ego_frame([per_cav[id(c)] for c in s.others], s.others, s.ego, grid)
+            cached.append((per_cav[id(s.ego)], Gaussians.cat(received)))
     fusion = CrossAgentFusion().to(device).train()
     if "fusion" in base and "fusion_config" in base:
         fusion = CrossAgentFusion(**_fusion_kwargs(base["fusion_config"])).to(device)
