@@ -13,12 +13,7 @@ import torch
 
 from vogs_cp.errors import VogsCpError
 from vogs_cp_core import Gaussians, VoxelGrid
-from vogs_cp_core.oracle import fit_gaussians_to_points
-
-# Oracle Gaussians carry opacity 1 and 0.9 on their class; with this empty weight a voxel is
-# occupied where the summed density of its Gaussians exceeds about 0.35 (the empty Gaussian's own
-# density is about 0.9 inside the grid).
-ORACLE_EMPTY_WEIGHT = 0.4
+from vogs_cp_core.oracle import EMPTY_WEIGHT_BY_CELL, fit_gaussians_adaptive
 
 
 class EncoderError(VogsCpError):
@@ -44,15 +39,17 @@ class OracleEncoder:
         from vogs_cp.scenarios import load_semantic_points
 
         xyz, labels = load_semantic_points(self.scenario, frame.cav_id, frame.timestamp)
-        g = fit_gaussians_to_points(
+        g, cell = fit_gaussians_adaptive(
             torch.from_numpy(xyz),
             torch.from_numpy(labels.astype("int64")),
             range_min=self.grid.range_min,
             range_max=self.grid.range_max,
-            cell_size=min(self.grid.voxel_size),
             max_gaussians=self.max_gaussians,
+            voxel_size=min(self.grid.voxel_size),
         )
-        return EncodedFrame(g, ORACLE_EMPTY_WEIGHT, vision_only=False)
+        # The empty weight makes a voxel occupied where its Gaussians' summed density passes about
+        # 0.2-0.45 (the empty Gaussian's own density is about 0.9 inside the grid).
+        return EncodedFrame(g, EMPTY_WEIGHT_BY_CELL[cell], vision_only=False)
 
 
 class LearnedEncoder:

@@ -25,6 +25,7 @@ def fit_gaussians_to_points(
     max_scale: float = 1.8,
     max_gaussians: int = 25_600,
     confidence: float = 0.9,
+    opacity: float = 1.0,
 ) -> Gaussians:
     """One Gaussian per occupied (cell, label) pair of the points inside [range_min, range_max).
 
@@ -71,6 +72,49 @@ def fit_gaussians_to_points(
         means.float(),
         scales.float(),
         rotations.float(),
-        torch.ones(g, dtype=torch.float32),
+        torch.full((g,), float(opacity), dtype=torch.float32),
         semantics,
     )
+
+
+CELL_SIZES = (0.4, 0.3, 0.2, 0.15, 0.1)
+# The empty Gaussian's weight that gives the oracle its best IoU at each cell size (measured on the
+# synthetic town: finer cells overlap more, so their summed density is higher).
+EMPTY_WEIGHT_BY_CELL = {0.4: 0.4, 0.3: 0.35, 0.2: 0.25, 0.15: 0.2, 0.1: 0.2}
+_COUNT_EXPONENT = 1.35  # groups grow about as cell^-1.35 on LiDAR surfaces
+
+
+def fit_gaussians_adaptive(
+    points: Tensor,  # [N, 3]
+    labels: Tensor,  # [N]
+    *,
+    range_min: tuple[float, float, float],
+    range_max: tuple[float, float, float],
+    max_gaussians: int,
+    voxel_size: float = 0.4,
+    min_scale: float = 0.2,
+) -> tuple[Gaussians, float]:
+    """Fit at the finest cell of CELL_SIZES whose group count stays within ``max_gaussians``.
+
+    The Gaussian count then follows the asked-for size (never over it), as a learned encoder's P
+    anchors do. Opacity is scaled by (cell / voxel)^2, since about (voxel / cell)^2 groups cover one
+    voxel's face. Returns the Gaussians and the cell size used (see EMPTY_WEIGHT_BY_CELL).
+    """
+
+    def fit(cell: float) -> Gaussians:
+        return fit_gaussians_to_points(
+            points, labels, range_min=range_min, range_max=range_max, cell_size=cell, min_scale=min_scale,
+            max_gaussians=max_gaussians, opacity=min(1.0, (cell / voxel_size) ** 2),
+        )
+
+    coarsest = CELL_SIZES[0]
+    g = fit(coarsest)
+    n0 = max(len(g), 1)
+    predicted = [c for c in CELL_SIZES if n0 * (coarsest / c) ** _COUNT_EXPONENT <= max_gaussians]
+    index = CELL_SIZES.index(predicted[-1]) if predicted else 0
+    while index > 0:
+        finer = fit(CELL_SIZES[index])
+        if len(finer) < max_gaussians:
+            return finer, CELL_SIZES[index]
+        index -= 1
+    return g, coarsest

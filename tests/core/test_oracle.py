@@ -1,0 +1,39 @@
+import torch
+
+from vogs_cp_core import covariances
+from vogs_cp_core.oracle import CELL_SIZES, fit_gaussians_adaptive, fit_gaussians_to_points
+
+RANGE = dict(range_min=(-20.0, -20.0, -2.3), range_max=(20.0, 20.0, 0.9))
+
+
+def test_one_group_gets_the_points_mean_covariance_and_label():
+    gen = torch.Generator().manual_seed(0)
+    pts = torch.rand(500, 3, generator=gen, dtype=torch.float64) * torch.tensor([0.3, 0.3, 0.01]) + 0.05
+    g = fit_gaussians_to_points(pts, torch.full((500,), 5), cell_size=0.4, min_scale=0.0, max_scale=10.0, **RANGE)
+    assert len(g) == 1
+    torch.testing.assert_close(g.means[0].double(), pts.mean(0), atol=1e-6, rtol=0)
+    cov = torch.cov(pts.T, correction=0)
+    torch.testing.assert_close(covariances(g)[0].double(), cov, atol=1e-6, rtol=1e-4)
+    assert g.semantics[0].argmax() == 4 and g.semantics[0, 12] == 0  # label 5 is channel 4; no empty mass
+    torch.testing.assert_close(g.semantics.sum(1), torch.ones(1))
+
+
+def test_groups_split_by_cell_and_label_and_skip_unknown_and_outside():
+    pts = torch.tensor([[0.1, 0.1, 0.1], [0.2, 0.1, 0.1], [0.1, 0.1, 0.1], [1.1, 0.1, 0.1], [30.0, 0, 0], [0.3, 0.3, 0]])
+    labels = torch.tensor([1, 1, 2, 1, 1, 0])
+    g = fit_gaussians_to_points(pts, labels, cell_size=0.4, **RANGE)
+    assert len(g) == 3  # (cell 0, label 1), (cell 0, label 2), (cell 2, label 1); label 0 and x=30 dropped
+    assert sorted(g.semantics.argmax(1).tolist()) == [0, 0, 1]
+    assert (g.scales >= 0.2).all()  # the scale floor covers a voxel
+
+
+def test_adaptive_follows_the_asked_count_and_never_exceeds_it():
+    gen = torch.Generator().manual_seed(1)
+    pts = (torch.rand(40_000, 3, generator=gen) * torch.tensor([40.0, 40.0, 0.05]) - torch.tensor([20.0, 20.0, 1.9]))
+    labels = torch.full((40_000,), 5)
+    small, cell_small = fit_gaussians_adaptive(pts, labels, max_gaussians=3_000, **RANGE)
+    large, cell_large = fit_gaussians_adaptive(pts, labels, max_gaussians=30_000, **RANGE)
+    assert len(small) <= 3_000 and len(large) <= 30_000
+    assert len(large) > len(small) and cell_large < cell_small
+    assert cell_small in CELL_SIZES and cell_large in CELL_SIZES
+    torch.testing.assert_close(large.opacities, torch.full_like(large.opacities, (cell_large / 0.4) ** 2))
