@@ -281,7 +281,11 @@ def lr_factor(step: int, *, warmup: int, total: int) -> float:
 
 
 class Trainer:
-    """Optimises one module (encoder or fusion) with AdamW, warm-up + cosine, clipping and accumulation."""
+    """Optimises one module (encoder or fusion) with AdamW, warm-up + cosine, clipping and accumulation.
+
+    The schedule position is the step count, or, under a time limit, whichever of steps and elapsed time
+    is further along, so that a run cut by its time budget still ends its cosine at a low rate.
+    """
 
     def __init__(self, params: list[nn.Parameter], cfg: TrainConfig) -> None:
         self.params = [p for p in params if p.requires_grad]
@@ -292,30 +296,30 @@ class Trainer:
             [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
             lr=cfg.lr,
         )
-        self.sched = torch.optim.lr_scheduler.LambdaLR(
-            self.opt, lambda s: lr_factor(s, warmup=cfg.warmup, total=cfg.steps)
-        )
         self.step = 0
+        self.lr = cfg.lr * lr_factor(0, warmup=cfg.warmup, total=cfg.steps)
 
-    def update(self, micro_losses: Iterator[Tensor]) -> tuple[float, float]:
+    def update(self, micro_losses: Iterator[Tensor], *, time_fraction: float = 0.0) -> tuple[float, float]:
         """Backward each micro-batch loss (already divided by accum), clip, step -> (loss, grad norm)."""
+        position = max(self.step, int(time_fraction * self.cfg.steps))
+        self.lr = self.cfg.lr * lr_factor(position, warmup=self.cfg.warmup, total=self.cfg.steps)
+        for group in self.opt.param_groups:
+            group["lr"] = self.lr
         total = 0.0
         for loss in micro_losses:
             loss.backward()
             total += float(loss.detach())
         norm = float(torch.nn.utils.clip_grad_norm_(self.params, self.cfg.clip))
         self.opt.step()
-        self.sched.step()
         self.opt.zero_grad(set_to_none=True)
         self.step += 1
         return total, norm
 
     def state(self) -> dict:
-        return {"step": self.step, "optimizer": self.opt.state_dict(), "scheduler": self.sched.state_dict()}
+        return {"step": self.step, "optimizer": self.opt.state_dict()}
 
     def load_state(self, state: dict) -> None:
         self.opt.load_state_dict(state["optimizer"])
-        self.sched.load_state_dict(state["scheduler"])
         self.step = int(state["step"])
 
 
@@ -378,10 +382,11 @@ def _run_loop(cfg: TrainConfig, trainer: Trainer, n: int, micro_loss, save) -> d
     bar = tqdm(total=cfg.steps, initial=trainer.step, desc=f"train {cfg.stage}", dynamic_ncols=True)
     while trainer.step < cfg.steps:
         batches = ([next(order) for _ in range(cfg.batch)] for _ in range(cfg.accum))
-        loss, norm = trainer.update(micro_loss(b) / cfg.accum for b in batches)
+        fraction = (time.monotonic() - t0) / cfg.time_limit_s if cfg.time_limit_s else 0.0
+        loss, norm = trainer.update((micro_loss(b) / cfg.accum for b in batches), time_fraction=fraction)
         losses.append(loss)
         bar.update(1)
-        bar.set_postfix(loss=f"{loss:.3f}", avg=f"{np.mean(losses[-50:]):.3f}", lr=f"{trainer.sched.get_last_lr()[0]:.2e}")
+        bar.set_postfix(loss=f"{loss:.3f}", avg=f"{np.mean(losses[-50:]):.3f}", lr=f"{trainer.lr:.2e}")
         elapsed = time.monotonic() - t0
         out_of_time = cfg.time_limit_s is not None and elapsed > cfg.time_limit_s
         if trainer.step % cfg.checkpoint_every == 0 or trainer.step == cfg.steps or out_of_time:

@@ -116,7 +116,10 @@ def test_trainer_clips_accumulates_and_resumes() -> None:
     state = trainer.state()
     again = Trainer([torch.nn.Parameter(w.detach().clone())], cfg)
     again.load_state(state)
-    assert again.step == 1 and again.sched.get_last_lr() == trainer.sched.get_last_lr()
+    assert again.step == 1
+    assert torch.equal(again.opt.state_dict()["state"][0]["exp_avg"], trainer.opt.state_dict()["state"][0]["exp_avg"])
+    trainer.update(iter([w.sum()]), time_fraction=0.5)  # half the time budget spent: half-way down the cosine
+    assert trainer.lr == pytest.approx(0.1 * lr_factor(10, warmup=2, total=20))
 
 
 def test_train_resume_collab_and_eval_end_to_end(tmp_path) -> None:
