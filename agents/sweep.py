@@ -377,7 +377,7 @@ def run_sweep(points: Sequence[SweepPoint], *, out: str | Path, jobs: int | None
     log_dir = out / "logs"
     log_dir.mkdir(parents=True, exist_ok=True)
     env = child_env(env)
-    invocation = time.strftime("%Y-%m-%dT%H:%M:%S")
+    invocation = f"{time.strftime('%Y-%m-%dT%H:%M:%S')}-{os.getpid()}"
     outcomes: dict[str, PointOutcome] = {}
     pending: list[SweepPoint] = []
     for point in points:
@@ -397,8 +397,10 @@ def run_sweep(points: Sequence[SweepPoint], *, out: str | Path, jobs: int | None
                 while pending and len(running) < jobs:
                     point = pending.pop(0)
                     Path(point.config.out).mkdir(parents=True, exist_ok=True)
-                    running.append(_start(point, log_dir=log_dir, env=env))
-                    _record(out, {"event": "start", "slug": point.slug, "invocation": invocation})
+                    job = _start(point, log_dir=log_dir, env=env)
+                    running.append(job)
+                    _record(out, {"event": "start", "slug": point.slug, "invocation": invocation,
+                                  "pid": job.proc.pid})
                 time.sleep(POLL_S)
                 for job in [j for j in running if j.proc.poll() is not None]:
                     running.remove(job)
