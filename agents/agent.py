@@ -93,6 +93,7 @@ class VehicleAgent:
         self.arrived: dict[int, list[ArrivedPacket]] = {}
         self.flushes: dict[int, protocol.Flush] = {}
         self.seq = 0
+        self.closed_poses: dict[int, torch.Tensor] = {}  # frames the ego has closed -> its pose then
         self.granted: dict[str, int] = {}
         self.last_use: dict[str, tuple[int, int]] = {}  # sender -> (bytes it sent, bytes granted) last frame
         self.stop = False
@@ -167,9 +168,12 @@ class VehicleAgent:
                 latency = None
                 if self.config.clock == "realtime" and self.plan.t0_wall_ns is not None:
                     latency = (event.t_arrival_wall_ns - self._wall_of(header.frame)) / 1e6 * self.config.speed
-                self.arrived.setdefault(header.frame, []).append(
-                    ArrivedPacket(sender, header.seq, event.payload, latency)
-                )
+                packet = ArrivedPacket(sender, header.seq, event.payload, latency)
+                if header.frame in self.closed_poses:
+                    self.closer.hold_late_arrival(frame=header.frame, ego_pose=self.closed_poses[header.frame],
+                                                  packet=packet)
+                else:
+                    self.arrived.setdefault(header.frame, []).append(packet)
                 return
             message = protocol.decode(event.payload)
         except protocol.ProtocolError as exc:
@@ -295,6 +299,10 @@ class VehicleAgent:
             deadline_ns = self._wall_of(index) + int(self.config.deadline_ms * 1e6 / self.config.speed)
             while index not in self.flushes and (left := (deadline_ns - time.time_ns()) / 1e9) > 0:
                 self._pump(min(left, 0.02))
+            # What is already in the inbox was received (its latency counts from its arrival stamp),
+            # even when this process runs behind the wall clock.
+            while not self.bus.inbox.empty():
+                self._pump(0.0)
         flush = self.flushes.get(index)
         if flush is not None:
             # Packets the broker delivered before its flush: in order on one link, but never fatal to wait.
@@ -321,6 +329,7 @@ class VehicleAgent:
         self.last_use = {e["sender"]: (e["bytes"], self.granted[e["sender"]]) for e in row["rx"]
                          if e["sender"] in self.granted and e["status"] in ("fused", "late", "rejected")
                          and "from_frame" not in e}
+        self.closed_poses = {index: pose}
         row["timestamp"] = timestamp
         row["encode_wall_ms"] = round(encode_ms, 3)
         if self.viz is not None:

@@ -139,6 +139,7 @@ class EgoFrameCloser:
         rx: list[dict] = []
         received: dict[str, Gaussians] = {}
         seen_senders: set[str] = set()
+        realtime_missing = outcomes is None
         if outcomes is None:  # real-time clock, flush not there by the deadline
             outcomes = [protocol.LinkOutcome(p.sender, p.seq, len(p.data), "delivered", "", p.latency_ms or 0.0)
                         for p in arrived]
@@ -158,6 +159,8 @@ class EgoFrameCloser:
                 entry["reason"] = "missing"
                 continue
             entry["bytes"] = len(packet.data)
+            if packet.latency_ms is not None:  # real-time clock: the wall clock's word, not the model's
+                entry["latency_ms"] = round(float(packet.latency_ms), 6)
             try:
                 message = protocol.decode(packet.data, verifier=self.verifier)
                 if not isinstance(message, protocol.GaussianPacket) or message.receiver != self.ego:
@@ -183,7 +186,25 @@ class EgoFrameCloser:
             if distance > self.comm_range_m:
                 rx.append({"sender": sender, "bytes": 0, "n_gaussians": 0, "latency_ms": None,
                            "status": "out_of_range", "distance_m": round(distance, 3)})
+            elif realtime_missing:
+                # Real-time clock: in range, but nothing had arrived by the deadline.
+                rx.append({"sender": sender, "bytes": 0, "n_gaussians": None, "latency_ms": None,
+                           "status": "late", "reason": "deadline"})
         return rx, received
+
+    def hold_late_arrival(self, *, frame: int, ego_pose: torch.Tensor, packet: ArrivedPacket) -> None:
+        """A packet of an already closed frame (real-time clock): kept for the next frame when
+        latency compensation is on, dropped otherwise; counted as late either way."""
+        self.status_counts["late_after_close"] += 1
+        if not self.latency_compensation:
+            return
+        try:
+            message = protocol.decode(packet.data, verifier=self.verifier)
+        except protocol.ProtocolError as exc:
+            self.reject_reasons[exc.reason] += 1
+            return
+        if isinstance(message, protocol.GaussianPacket):
+            self._held.append(_Held(packet.sender, frame, len(packet.data), ego_pose.clone(), message.gaussians))
 
     def _take_held(self, frame: int, ego_pose: torch.Tensor):
         """Late packets of the previous frame, moved from the ego's old frame into its current one."""

@@ -115,3 +115,27 @@ def test_virtual_clock_is_deterministic_with_loss_and_jitter(runner):
     assert_ok(first)
     assert_ok(second)
     assert _strip_wall(first.rows()) == _strip_wall(second.rows())
+
+
+def test_realtime_clock_measures_latency_on_the_wall_clock(runner):
+    result = runner.run("--frames", "3", "--clock", "realtime", "--speed", "0.2", "--max-gaussians", "6400",
+                        "--latency-compensation", name="realtime")
+    assert_ok(result)
+    rows = result.rows()
+    assert [r["frame"] for r in rows] == [0, 1, 2]
+    arrived = [e for r in rows for e in r["rx"] if e["latency_ms"] is not None]
+    assert arrived and all(e["latency_ms"] > 0 for e in arrived)
+    for e in arrived:  # the deadline (100 ms of simulated time) decides fused against late
+        assert (e["status"] == "late") == (e["latency_ms"] > 100.0)
+    assert result.summary()["config"]["clock"] == "realtime"
+
+
+def test_sigint_stops_every_process(runner):
+    proc, out = runner.start("--frames", "20", name="interrupted")
+    deadline = time.monotonic() + 180
+    while time.monotonic() < deadline and not (out / "frames.jsonl").exists():
+        assert proc.poll() is None, (runner.tmp_path / "interrupted.log").read_text()[-3000:]
+        time.sleep(0.1)
+    proc.send_signal(signal.SIGINT)
+    assert proc.wait(timeout=60) == 130
+    assert runner.leftover_pids(out) == []
