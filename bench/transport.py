@@ -7,6 +7,10 @@
   key (routed by the Zenoh router only) and on ``tx`` (through the broker's channel logic); the
   receiver process measures put-to-arrival on the shared wall clock. Added = via broker - direct.
 - ``broker_packets_per_s``: 100 kB packets put back to back through the broker.
+- ``ego_frame_ms`` (decode, fuse, splat, score and total): the ego's per-frame work, in process on
+  one thread, for 25,600 ego Gaussians plus 3 signed f32 packets of 8,000 Gaussians each.
+- ``realtime_factor``: simulated seconds per wall second of the default `vogs-cp run` (oracle
+  encoder, virtual clock, no recording), over its frames (process start-up excluded).
 
 Figures are wall-clock measurements on a shared machine: compare within one run, not across runs.
 ``MEASUREMENTS`` lists the benchmark functions; each takes the parsed arguments and returns metric dicts.
@@ -17,6 +21,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import math
 import os
 import queue
 import statistics
@@ -280,13 +285,95 @@ def broker_packets_per_s(args: argparse.Namespace) -> list[dict]:
     ]
 
 
-MEASUREMENTS: list[Callable[[argparse.Namespace], list[dict]]] = [broker_added_latency, broker_packets_per_s]
+def _random_gaussians(n: int, *, seed: int, grid):
+    import torch
+
+    from vogs_cp_core import Gaussians, random_quaternions
+
+    gen = torch.Generator().manual_seed(seed)
+    lo, hi = torch.tensor(grid.range_min), torch.tensor(grid.range_max)
+    means = lo + torch.rand(n, 3, generator=gen) * (hi - lo)
+    scales = torch.exp(torch.empty(n, 3).uniform_(math.log(0.08), math.log(0.6), generator=gen))
+    semantics = torch.softmax(torch.randn(n, 13, generator=gen) * 3, dim=1)
+    semantics[:, 12] = 0
+    opacities = torch.rand(n, generator=gen).clamp_min(0.05)
+    return Gaussians(means, scales, random_quaternions(n, generator=gen), opacities, semantics)
+
+
+def ego_frame_ms(args: argparse.Namespace) -> list[dict]:
+    import torch
+
+    from vogs_cp import protocol
+    from vogs_cp.agents.ego import ArrivedPacket, EgoFrameCloser
+    from vogs_cp.agents.fusion import zero_shot
+    from vogs_cp_core import VoxelGrid
+
+    torch.set_num_threads(1)
+    grid = VoxelGrid()
+    own = _random_gaussians(25_600, seed=0, grid=grid)
+    registry = protocol.KeyRegistry()
+    signers = {}
+    for sender in ("1", "2", "3"):
+        private, public = protocol.generate_keypair()
+        registry.add(sender, public)
+        signers[sender] = protocol.Signer(sender, private)
+    gt = torch.randint(0, 14, grid.shape, generator=torch.Generator().manual_seed(1), dtype=torch.uint8)
+    pose = torch.eye(4, dtype=torch.float64)
+    phases = ("decode_wall_ms", "fuse_wall_ms", "splat_wall_ms", "score_wall_ms")
+    samples: dict[str, list[float]] = {k: [] for k in phases}
+    repeats = max(3, args.n // 10)
+    closer = EgoFrameCloser(ego="0", grid=grid, fuse=zero_shot, verifier=protocol.Verifier(registry))
+    for frame in range(repeats + 1):
+        arrived, outcomes = [], []
+        for index, (sender, signer) in enumerate(signers.items()):
+            g = _random_gaussians(8_000, seed=10 * frame + index + 1, grid=grid)
+            packet = protocol.GaussianPacket(sender, "0", frame, frame, frame * 100_000_000, pose.numpy(),
+                                             grid.range_min, grid.range_max, g)
+            data = protocol.encode(packet, codec="f32", signer=signer)
+            arrived.append(ArrivedPacket(sender, frame, data))
+            outcomes.append(protocol.LinkOutcome(sender, frame, len(data), "delivered", "", 1.0))
+        row = closer.close(frame=frame, t_capture_ns=frame * 100_000_000, ego_pose=pose, own=own, empty_weight=0.4,
+                           arrived=arrived, outcomes=outcomes, peer_poses={}, gt_collab=gt, gt_ego=gt)
+        assert row["n_gaussians_fused"] == 25_600 + 3 * 8_000
+        if frame == 0:
+            continue  # JIT compilation and first-touch allocations
+        for k in phases:
+            samples[k].append(row[k])
+    context = {"n_ego": 25_600, "senders": 3, "n_per_sender": 8_000, "codec": "f32", "signed": True,
+               "threads": 1, "repeats": repeats, "cores": os.cpu_count()}
+    rows = [{"metric": "ego_frame_ms", "phase": k.removesuffix("_wall_ms"), "value": round(statistics.median(v), 3),
+             "unit": "ms", **context} for k, v in samples.items()]
+    total = [sum(samples[k][i] for k in phases) for i in range(repeats)]
+    rows.append({"metric": "ego_frame_ms", "phase": "total", "value": round(statistics.median(total), 3),
+                 "unit": "ms", **context})
+    return rows
+
+
+def realtime_factor(args: argparse.Namespace) -> list[dict]:
+    import json as json_
+    import tempfile
+
+    from vogs_cp.agents.config import RunConfig
+    from vogs_cp.agents.launcher import launch_run
+
+    with tempfile.TemporaryDirectory(prefix="vogs-bench-") as tmp:
+        out = launch_run(RunConfig(frames=args.frames, out=tmp, rerun="none"), progress=False)
+        summary = json_.loads((Path(out) / "summary.json").read_text())
+    return [{"metric": "realtime_factor", "value": summary["realtime_factor"], "unit": "sim_s/wall_s",
+             "frames": summary["frames"], "cavs": len(summary["resolved"]["cavs"]), "encoder": "oracle",
+             "clock": "virtual", "frames_wall_s": summary["frames_wall_s"], "goal": 1.0, "cores": os.cpu_count()}]
+
+
+MEASUREMENTS: list[Callable[[argparse.Namespace], list[dict]]] = [
+    broker_added_latency, broker_packets_per_s, ego_frame_ms, realtime_factor,
+]
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--only", help="run only the measurement with this function name")
     parser.add_argument("--n", type=int, default=50, help="packets per scored path (default 50)")
+    parser.add_argument("--frames", type=int, default=20, help="frames of the realtime_factor run (default 20)")
     parser.add_argument("--sender", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
     parser.add_argument("--mode", default="latency", help=argparse.SUPPRESS)
