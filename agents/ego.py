@@ -90,9 +90,9 @@ class EgoFrameCloser:
         rx, by_sender = self._classify(frame, ego_pose, arrived, outcomes, peer_poses)
         held_now = self._take_held(frame, ego_pose)
         received = list(by_sender.values()) + [g for _, g in held_now]
-        for sender, n_bytes in ((h.sender, h.n_bytes) for h, _ in held_now):
-            rx.append({"sender": sender, "bytes": n_bytes, "n_gaussians": None, "latency_ms": None,
-                       "status": "fused", "from_frame": frame - 1})
+        for held, moved in held_now:
+            rx.append({"sender": held.sender, "bytes": held.n_bytes, "n_gaussians": len(moved), "latency_ms": None,
+                       "status": "fused", "from_frame": held.frame})
         timings["decode_wall_ms"] = (time.perf_counter() - tic) * 1e3
 
         tic = time.perf_counter()
@@ -116,7 +116,7 @@ class EgoFrameCloser:
         ):
             frame_metric = OccupancyMetric()
             frame_metric.update(pred, gt)
-            total.update(pred, gt)
+            total.merge(frame_metric)
             scores[f"iou{name}"], scores[f"miou{name}"] = _scores(frame_metric)
         timings["score_wall_ms"] = (time.perf_counter() - tic) * 1e3
 
@@ -228,8 +228,7 @@ class EgoFrameCloser:
             "per_class_single": single["per_class"],
             "bev": collab.get("bev"),
             "absent_classes": collab.get("absent"),
-            "iou_ego_gt": self.ego_gt.compute()["iou"],
-            "miou_ego_gt": self.ego_gt.compute()["miou"],
+            **{f"{k}_ego_gt": v for k, v in self.ego_gt.compute().items() if k in ("iou", "miou")},
             "mean_bytes_per_message": (sum(self.message_bytes) / n) if n else 0.0,
             "mean_gaussians_per_message": (sum(self.message_gaussians) / n) if n else 0.0,
             "packets_by_status": {s: int(self.status_counts.get(s, 0)) for s in STATUSES},

@@ -231,7 +231,10 @@ def _decode_float(buf, offset: int, n: int, codec: str, roi_min, roi_max) -> Gau
         if not arr.flags.aligned or not dtype.isnative:
             arr = arr.astype(dtype.newbyteorder("="))
         fields.append(arr.reshape(n, width) if width > 1 else arr)
-    tensors = [torch.from_numpy(a) for a in fields]
+    with warnings.catch_warnings():
+        # Zero-copy views of the received bytes are read-only by design; torch warns about that.
+        warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+        tensors = [torch.from_numpy(a) for a in fields]
     if codec == "f16":
         tensors = [t.float() for t in tensors]
     validate_fields(tuple(t.numpy() for t in tensors), roi_min, roi_max, codec=codec)

@@ -1,0 +1,100 @@
+"""The ego's frame logic without Zenoh: statuses, byte accounting, late packets, compensation."""
+
+import torch
+
+from vogs_cp import protocol
+from vogs_cp.agents.ego import ArrivedPacket, EgoFrameCloser
+from vogs_cp.agents.fusion import zero_shot
+from vogs_cp_core import Gaussians, VoxelGrid
+
+GRID = VoxelGrid(range_min=(-4.0, -4.0, -0.8), range_max=(4.0, 4.0, 0.8), shape=(20, 20, 4))
+
+
+def blob(x: float, label: int, n: int = 4) -> Gaussians:
+    sem = torch.zeros(n, 13)
+    sem[:, label - 1] = 1.0
+    means = torch.tensor([[x, 0.0, 0.0]]).repeat(n, 1) + torch.linspace(0, 0.1, n)[:, None]
+    return Gaussians(means, torch.full((n, 3), 0.3), torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+                     torch.ones(n), sem)
+
+
+def packet(sender: str, seq: int, g: Gaussians, *, frame: int = 0, signer=None) -> bytes:
+    msg = protocol.GaussianPacket(sender, "0", frame, seq, frame * 100_000_000, torch.eye(4, dtype=torch.float64).numpy(),
+                                  GRID.range_min, GRID.range_max, g)
+    return protocol.encode(msg, codec="f32", signer=signer)
+
+
+def closer(**kw) -> EgoFrameCloser:
+    return EgoFrameCloser(ego="0", grid=GRID, fuse=zero_shot, **kw)
+
+
+def close(c, *, frame=0, own=None, arrived=(), outcomes=(), peers=None, pose=None):
+    gt = torch.full(GRID.shape, 13, dtype=torch.uint8)
+    return c.close(frame=frame, t_capture_ns=frame * 100_000_000, ego_pose=torch.eye(4, dtype=torch.float64) if pose is None else pose,
+                   own=blob(-2.0, 1) if own is None else own, empty_weight=0.4, arrived=list(arrived),
+                   outcomes=list(outcomes), peer_poses=peers or {}, gt_collab=gt, gt_ego=gt)
+
+
+def test_statuses_and_bytes_follow_the_outcomes():
+    good, late, broken = packet("1", 0, blob(1.0, 8)), packet("2", 0, blob(2.0, 5, n=3)), b"garbage, not a packet"
+    far = torch.eye(4, dtype=torch.float64)
+    far[0, 3] = 500.0
+    row = close(
+        closer(deadline_ms=100.0),
+        arrived=[ArrivedPacket("1", 0, good), ArrivedPacket("2", 0, late), ArrivedPacket("3", 0, broken)],
+        outcomes=[protocol.LinkOutcome("1", 0, len(good), "delivered", "", 12.5),
+                  protocol.LinkOutcome("2", 0, len(late), "delivered", "", 140.0),
+                  protocol.LinkOutcome("3", 0, len(broken), "delivered", "", 1.0),
+                  protocol.LinkOutcome("4", 0, 999, "lost", "queue_age", None)],
+        peers={"5": far},
+    )
+    by = {e["sender"]: e for e in row["rx"]}
+    assert by["1"]["status"] == "fused" and by["1"]["bytes"] == len(good) and by["1"]["n_gaussians"] == 4
+    assert by["2"]["status"] == "late" and by["2"]["latency_ms"] == 140.0
+    assert by["3"]["status"] == "rejected" and by["3"]["reason"] == "bad_magic"
+    assert by["4"]["status"] == "lost" and by["4"]["reason"] == "queue_age"
+    assert by["5"]["status"] == "out_of_range" and by["5"]["bytes"] == 0
+    assert row["rx_bytes"] == len(good)
+    assert row["n_gaussians_fused"] == row["n_gaussians_ego"] + 4
+
+
+def test_fused_scene_scores_at_least_as_well_when_the_neighbour_adds_what_the_ego_misses():
+    c = closer()
+    gt = torch.full(GRID.shape, 13, dtype=torch.uint8)
+    gt[5, 10, 2] = 1  # the ego's own blob at x=-2
+    gt[15, 10, 2] = 8  # the neighbour's car at x=2
+    data = packet("1", 0, blob(2.0, 8))
+    row = c.close(frame=0, t_capture_ns=0, ego_pose=torch.eye(4, dtype=torch.float64), own=blob(-2.0, 1),
+                  empty_weight=0.4, arrived=[ArrivedPacket("1", 0, data)],
+                  outcomes=[protocol.LinkOutcome("1", 0, len(data), "delivered", "", 0.0)], peer_poses={},
+                  gt_collab=gt, gt_ego=gt)
+    assert row["iou"] > row["iou_single"]
+    assert c.summary()["packets_by_status"]["fused"] == 1
+
+
+def test_a_late_packet_is_compensated_into_the_next_frame():
+    c = closer(latency_compensation=True)
+    data = packet("1", 0, blob(1.0, 8))
+    close(c, frame=0, arrived=[ArrivedPacket("1", 0, data)],
+          outcomes=[protocol.LinkOutcome("1", 0, len(data), "delivered", "", 250.0)])
+    moved = torch.eye(4, dtype=torch.float64)
+    moved[0, 3] = 1.0  # the ego drove 1 m forward: old points are 1 m further back in its new frame
+    row = close(c, frame=1, pose=moved)
+    held = [e for e in row["rx"] if e.get("from_frame") == 0]
+    assert held and held[0]["status"] == "fused" and held[0]["n_gaussians"] == 4
+    torch.testing.assert_close(c.last_fused.means[-4:, 0], blob(1.0, 8).means[:, 0] - 1.0)
+
+
+def test_signed_packets_verify_and_forgeries_are_rejected():
+    private, public = protocol.generate_keypair()
+    registry = protocol.KeyRegistry()
+    registry.add("1", public)
+    other, _ = protocol.generate_keypair()
+    good = packet("1", 0, blob(1.0, 8), signer=protocol.Signer("1", private))
+    forged = packet("1", 1, blob(1.0, 8), signer=protocol.Signer("1", other))
+    row = close(closer(verifier=protocol.Verifier(registry)),
+                arrived=[ArrivedPacket("1", 0, good), ArrivedPacket("1", 1, forged)],
+                outcomes=[protocol.LinkOutcome("1", 0, len(good), "delivered", "", 1.0),
+                          protocol.LinkOutcome("1", 1, len(forged), "delivered", "", 1.0)])
+    assert [e["status"] for e in row["rx"]] == ["fused", "rejected"]
+    assert row["rx"][1]["reason"] == "signature"
