@@ -534,9 +534,10 @@ def _preamble(outcomes: Sequence[PointOutcome]) -> str:
     return text
 
 
-def write_markdown(outcomes: Sequence[PointOutcome], path: str | Path) -> Path:
+def write_markdown(outcomes: Sequence[PointOutcome], path: str | Path, *, command: str | None = None) -> Path:
     path = Path(path)
-    path.write_text(f"{_preamble(outcomes)}\n\n{markdown_table(outcomes)}\n")
+    made_by = f"Made by `{command}`.\n\n" if command else ""
+    path.write_text(f"{made_by}{_preamble(outcomes)}\n\n{markdown_table(outcomes)}\n")
     return path
 
 
@@ -560,8 +561,12 @@ def _series_label(values: Sequence[tuple[str, Any]]) -> str:
 
 
 def _plot(outcomes: Sequence[PointOutcome], *, path: Path, x_of: Callable[[PointOutcome], float],
-          grouped_by: Callable[[PointOutcome], tuple[tuple[str, Any], ...]], xlabel: str, title: str) -> Path:
-    """mIoU of each series against x (solid), and the ego alone (dashed: one grey line when it is the same for all)."""
+          grouped_by: Callable[[PointOutcome], tuple[tuple[str, Any], ...]], xlabel: str, title: str,
+          note_of: Callable[[PointOutcome], str] = lambda o: "") -> Path:
+    """mIoU of each series against x (solid), and the ego alone (dashed: one grey line when it is the same for all).
+
+    ``note_of`` labels each point (the swept values that move it along x but do not name its series).
+    """
     from matplotlib.figure import Figure
 
     groups: dict[tuple, list[PointOutcome]] = {}
@@ -577,7 +582,11 @@ def _plot(outcomes: Sequence[PointOutcome], *, path: Path, x_of: Callable[[Point
         colour = f"C{index % 10}"
         members = sorted(members, key=x_of)
         xs = [x_of(o) for o in members]
-        ax.plot(xs, [o.summary["miou"] for o in members], "o-", color=colour, label=_series_label(key))
+        ys = [o.summary["miou"] for o in members]
+        ax.plot(xs, ys, "o-", color=colour, label=_series_label(key))
+        for x, y, outcome in zip(xs, ys, members, strict=True):
+            if note := note_of(outcome):
+                ax.annotate(note, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7, color=colour)
         own = [o.summary.get("miou_single") for o in members]
         if not one_single and all(v is not None for v in own):
             ax.plot(xs, own, "x--", color=colour, alpha=0.6, label=f"{_series_label(key)}: ego alone")
@@ -608,7 +617,10 @@ def write_plots(outcomes: Sequence[PointOutcome], *, out: str | Path, axes: Mapp
         written.append(_plot(
             outcomes, path=out / PLOT_FILES["mb"], x_of=lambda o: o.summary["mean_bytes_per_message"] / 1e6,
             grouped_by=others({"budgets", "gaussians", "codecs"}, lead=lambda o: (("codecs", o.point.config.codec),)),
-            xlabel="MB per message", title="mIoU against communication volume"))
+            xlabel="MB per message",
+            title="mIoU against communication volume" + (" (labels: Gaussians per agent)" if "gaussians" in many else ""),
+            note_of=lambda o: ", ".join(str(v) if n == "gaussians" else _short(n, v) for n, v in o.point.values
+                                        if n in many and n in ("budgets", "gaussians"))))
     if "latencies" in many:
         written.append(_plot(
             outcomes, path=out / PLOT_FILES["latency"], x_of=lambda o: o.point.value("latencies"),
@@ -621,11 +633,11 @@ def write_plots(outcomes: Sequence[PointOutcome], *, out: str | Path, axes: Mapp
     return written
 
 
-def write_report(outcomes: Sequence[PointOutcome], *, out: str | Path,
-                 axes: Mapping[str, Sequence[Any]]) -> list[Path]:
-    """sweep.csv, sweep.md and the plots; -> the files written."""
+def write_report(outcomes: Sequence[PointOutcome], *, out: str | Path, axes: Mapping[str, Sequence[Any]],
+                 command: str | None = None) -> list[Path]:
+    """sweep.csv, sweep.md (headed by ``command`` when given) and the plots; -> the files written."""
     out = Path(out)
-    return [write_csv(outcomes, out / "sweep.csv"), write_markdown(outcomes, out / "sweep.md"),
+    return [write_csv(outcomes, out / "sweep.csv"), write_markdown(outcomes, out / "sweep.md", command=command),
             *write_plots(outcomes, out=out, axes=axes)]
 
 

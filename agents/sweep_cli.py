@@ -68,6 +68,18 @@ def _check_agents(base: RunConfig, axes: dict[str, tuple]) -> None:
                          f"scenario {resolved.scenario}")
 
 
+def _command_line(args: argparse.Namespace) -> str:
+    """The sweep's own flags as a user would retype them (the output folder left out)."""
+    parts = ["vogs-cp sweep"]
+    for axis in AXES:
+        if (text := getattr(args, f"axis_{axis.name}")) is not None:
+            parts.append(f"{axis.flag} {text}")
+    for flag in ("frames", "seed", "data", "config"):
+        if (value := getattr(args, flag)) is not None:
+            parts.append(f"--{flag} {value}")
+    return " ".join(parts)
+
+
 def main(args: argparse.Namespace) -> int:
     from tqdm.contrib.logging import logging_redirect_tqdm
 
@@ -82,7 +94,7 @@ def main(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     with logging_redirect_tqdm():
         outcomes = run_sweep(points, out=out, jobs=jobs, progress=not args.quiet)
-    files = write_report(outcomes, out=out, axes=axes)
+    files = write_report(outcomes, out=out, axes=axes, command=_command_line(args))
     counts = {status: sum(o.status == status for o in outcomes) for status in ("ran", "reused", "failed")}
     print(f"sweep of {len(points)} points: {counts['ran']} ran, {counts['reused']} reused, {counts['failed']} failed")
     print((out / "sweep.md").read_text(), end="")

@@ -324,6 +324,7 @@ def test_real_sweep_interrupted_then_resumed(tmp_path, tiny_town, zenoh_shm_guar
         assert 0 < compact < f32 / 3
 
     table = (out / "sweep.md").read_text().splitlines()
+    assert table[0].startswith("Made by `vogs-cp sweep --codecs f32,compact --latencies 0,150 --agents 2 --frames 2")
     data_rows = [line for line in table if line.startswith("| f32") or line.startswith("| compact")]
     assert len(data_rows) == 4
     for line in data_rows:
