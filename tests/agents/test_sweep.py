@@ -31,6 +31,7 @@ from vogs_cp.agents.sweep import (
     point_argv,
     point_row,
     point_slug,
+    run_sweep,
     write_report,
 )
 
@@ -227,6 +228,22 @@ def tiny_town(tmp_path_factory) -> Path:
 def test_cli_rejects_more_agents_than_the_scenario_has(tmp_path, capsys, tiny_town):
     assert cli.main(["sweep", "--out", str(tmp_path), "--data", str(tiny_town), "--agents", "2,3"]) == 2
     assert "--agents: 3 is more than the 2 CAVs" in capsys.readouterr().err
+
+
+def test_failed_points_are_reported_and_the_sweep_goes_on(tmp_path, tiny_town, caplog):
+    """Both points fail fast (no such scenario): each is tried, reported with its log tail, and listed as failed."""
+    base = RunConfig(data=str(tiny_town), scenario="nowhere", frames=1)
+    points = expand_grid(base, {"codecs": ("f32", "f16")}, out=tmp_path)
+    with caplog.at_level("WARNING", logger="vogs_cp.agents.sweep"):
+        outcomes = run_sweep(points, out=tmp_path, jobs=1, progress=False,
+                             env=dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "cache")))
+    assert [o.status for o in outcomes] == ["failed", "failed"]
+    for outcome in outcomes:
+        assert outcome.returncode == 2 and "no scenario 'nowhere'" in outcome.log_tail
+        assert f"sweep point {outcome.point.slug} failed (exit code 2)" in caplog.text
+    assert [e["event"] for e in _events(tmp_path)] == ["start", "failed", "start", "failed"]
+    write_report(outcomes, out=tmp_path, axes={"codecs": ("f32", "f16")})
+    assert "All 2 points failed." in (tmp_path / "sweep.md").read_text()
 
 
 def _events(out: Path) -> list[dict]:
