@@ -180,7 +180,7 @@ def parse_axis(name: str, text: str) -> tuple[Any, ...]:
     axis = AXES_BY_NAME[name]
     items = [item.strip() for item in str(text).split(",")]
     if not items or any(not item for item in items):
-        raise SweepError(f"{axis.flag}: {text!r} has an empty item; give a comma list such as {axis.help.split('e.g. ')[-1]}")
+        raise SweepError(f"{axis.flag}: {text!r} has an empty item; give a comma list of values")
     values = tuple(axis.parse(item, axis.flag) for item in items)
     seen: dict[Any, str] = {}
     for item, value in zip(items, values, strict=True):
