@@ -61,6 +61,7 @@ def packet_size(
     header = _header_of(packet)
     header["codec"] = codec
     header["codec_params"] = codecs.header_params(codec, opts)
+    header["semantic_scale"] = 1.0  # a msgpack float64 whatever its value: 9 bytes
     if signed:
         header["signer"] = signer_id if signer_id is not None else packet.sender
     fixed = len(assemble(KIND_CODES[GaussianPacket], header, [], 0, signed=signed))

@@ -22,6 +22,7 @@ in the fixed prefix so that a packet's size is an exact affine function of it.
 
 from __future__ import annotations
 
+import math
 import struct
 from typing import Any
 
@@ -48,19 +49,20 @@ from vogs_cp.protocol.signing import SIGNATURE_BYTES, Signer, Verifier
 from vogs_cp_core import Gaussians
 
 MAGIC = b"VGCP"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 PREFIX = struct.Struct("<4sBBBBIII")
 PREFIX_BYTES = PREFIX.size  # 20
 FLAG_SIGNED = 0x01
 MAX_MESSAGE_BYTES = 64 << 20
 MAX_HEADER_BYTES = 1 << 20
+MAX_SEMANTIC_SCALE = 1e6  # semantics above 1 travel divided by their packet maximum (see semantic_scale)
 
 _HEADER_KEYS = {
     Clock: ("frame", "t_sim_ns"),
     PoseBeacon: ("sender", "frame", "t_capture_ns", "pose_world", "roi_min_m", "roi_max_m", "allowance_bytes"),
     GaussianPacket: (
         "sender", "receiver", "frame", "seq", "t_capture_ns", "sender_pose_world",
-        "roi_min_m", "roi_max_m", "codec", "codec_params",
+        "roi_min_m", "roi_max_m", "codec", "codec_params", "semantic_scale",
     ),
     Flush: ("receiver", "frame", "t_flush_ns", "outcomes"),
     Stats: ("agent", "frame", "role", "counters"),
@@ -158,11 +160,13 @@ def encode(message: Message, *, codec: str = "f32", signer: Signer | None = None
                 reason="too_large",
                 message=f"{n} Gaussians exceed the limit of {codecs.MAX_GAUSSIANS} per packet",
             )
+        gaussians, scale = _to_wire_semantics(message.gaussians)
         params, payload = codecs.encode_payload(
-            message.gaussians, codec=codec, opts=opts, roi_min=message.roi_min, roi_max=message.roi_max
+            gaussians, codec=codec, opts=opts, roi_min=message.roi_min, roi_max=message.roi_max
         )
         header["codec"] = codec
         header["codec_params"] = params
+        header["semantic_scale"] = scale
     if signer is not None:
         identity = _identity(message)
         if identity is not None and identity != signer.agent_id:
@@ -269,6 +273,19 @@ class _Frame:
         return self.payload_offset + self.payload_bytes
 
 
+def _to_wire_semantics(g: Gaussians) -> tuple[Gaussians, float]:
+    """Semantics travel in [0, 1]; larger ones (a learned encoder's scaled class scores) are divided
+    by their packet-wide maximum, sent as ``semantic_scale`` and multiplied back on decode."""
+    if len(g) == 0:
+        return g, 1.0
+    peak = float(g.semantics.max())
+    if not (peak > 1.0 and math.isfinite(peak)):
+        return g, 1.0  # the codec's own checks report non-finite values
+    if not peak <= MAX_SEMANTIC_SCALE:
+        raise ProtocolError(reason="semantics", message=f"Gaussian semantics reach {peak}, beyond {MAX_SEMANTIC_SCALE}")
+    return Gaussians(g.means, g.scales, g.rotations, g.opacities, g.semantics / peak), peak
+
+
 def _get(header: dict, name: str, types: type, what: str) -> Any:
     value = header[name]
     if not isinstance(value, types):
@@ -328,6 +345,12 @@ def _build(frame: _Frame) -> Message:
         frame.buf, offset=frame.payload_offset, length=frame.payload_bytes, n=frame.n, codec=codec,
         params=params, roi_min=shell.roi_min, roi_max=shell.roi_max,
     )  # fmt: skip
+    scale = _get(h, "semantic_scale", float, "a float")
+    if not 1.0 <= scale <= MAX_SEMANTIC_SCALE:
+        raise ProtocolError(reason="semantics", message=f"semantic_scale {scale} is outside [1, {MAX_SEMANTIC_SCALE}]")
+    if scale != 1.0:
+        gaussians = Gaussians(gaussians.means, gaussians.scales, gaussians.rotations, gaussians.opacities,
+                              gaussians.semantics * scale)
     return GaussianPacket(
         *shell.header_fields()[:5], shell.sender_pose, shell.roi_min, shell.roi_max, gaussians
     )

@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from protocol_strategies import packet, random_gaussians
 
 from vogs_cp.protocol import (
+    SCHEMA_VERSION,
     Clock,
     Flush,
     KeyRegistry,
@@ -97,7 +98,7 @@ def test_random_bytes_and_random_bodies_behind_a_valid_prefix():
         body = rng.integers(0, 256, rng.integers(0, 400), dtype=np.uint8).tobytes()
         kind, n = int(rng.integers(0, 7)), int(rng.integers(0, 5)) if i % 2 else 0
         prefix = struct.pack(
-            "<4sBBBBIII", b"VGCP", 1, kind, i % 2, 0, len(body) // 2, len(body) - len(body) // 2, n
+            "<4sBBBBIII", b"VGCP", SCHEMA_VERSION, kind, i % 2, 0, len(body) // 2, len(body) - len(body) // 2, n
         )
         only_protocol_errors(prefix + body)
 
@@ -106,7 +107,7 @@ def frame(kind: int, header: object, payload: bytes = b"", n: int = 0, flags: in
     packed = msgpack.packb(header, use_bin_type=True)
     pad = (-(20 + len(packed))) % 8
     return (
-        struct.pack("<4sBBBBIII", b"VGCP", 1, kind, flags, 0, len(packed), len(payload), n)
+        struct.pack("<4sBBBBIII", b"VGCP", SCHEMA_VERSION, kind, flags, 0, len(packed), len(payload), n)
         + packed
         + b"\0" * pad
         + payload

@@ -6,7 +6,7 @@ import pytest
 import torch
 from make_golden import GOLDEN, PRIVATE_KEY, gaussians, messages
 
-from vogs_cp.protocol import GaussianPacket, KeyRegistry, Signer, Verifier, decode, encode
+from vogs_cp.protocol import SCHEMA_VERSION, GaussianPacket, KeyRegistry, Signer, Verifier, decode, encode
 
 MESSAGES = messages()
 
@@ -39,7 +39,7 @@ def test_golden_bytes_decode_to_the_message(name):
 
 def test_golden_prefix_is_the_documented_layout():
     data = (GOLDEN / "packet_f32.bin").read_bytes()
-    assert data[:4] == b"VGCP" and data[4] == 1 and data[5] == 3 and data[6] == 1 and data[7] == 0
+    assert data[:4] == b"VGCP" and data[4] == SCHEMA_VERSION == 2 and data[5] == 3 and data[6] == 1 and data[7] == 0
     assert int.from_bytes(data[16:20], "little") == 3
     h_len = int.from_bytes(data[8:12], "little")
     payload_at = (20 + h_len + 7) // 8 * 8

@@ -172,3 +172,29 @@ def test_beacon_pose_is_float64_numpy_from_torch():
     beacon = PoseBeacon("1", 0, 0, pose, (-1, -1, -1), (1, 1, 1), {})
     assert isinstance(beacon.pose, np.ndarray) and beacon.pose.dtype == np.float64
     assert np.array_equal(decode(encode(beacon)).pose, pose.numpy())
+
+
+def test_semantics_above_one_travel_scaled_and_come_back():
+    import numpy as np
+    import torch
+
+    from vogs_cp import protocol
+    from vogs_cp_core import Gaussians
+
+    n = 50
+    gen = torch.Generator().manual_seed(3)
+    sem = torch.rand(n, 13, generator=gen) * 5.0  # a learned encoder's scaled class scores
+    sem[torch.arange(n), torch.randint(0, 12, (n,), generator=gen)] += 20.0  # with a clear winner
+    sem[:, 12] = 0
+    g = Gaussians(torch.rand(n, 3, generator=gen) * 2 - 1, torch.full((n, 3), 0.3),
+                  torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1), torch.rand(n, generator=gen), sem)
+    packet = protocol.GaussianPacket("1", "2", 0, 0, 0, np.eye(4), (-20, -20, -3), (20, 20, 1), g)
+    for codec, tol in (("f32", 1e-5), ("f16", 25.0 * 2**-10), ("compact", 25.0 / 255)):
+        options = {"sort": False} if codec == "compact" else {}  # keep the input order
+        data = protocol.encode(packet, codec=codec, **options)
+        if codec != "compact":
+            assert len(data) == protocol.packet_size(n, codec=codec, template=packet, signed=False)
+        back = protocol.decode(data).gaussians.semantics
+        top = sem.argmax(1)
+        assert (back.argmax(1) == top).all()
+        torch.testing.assert_close(back.gather(1, top[:, None]), sem.gather(1, top[:, None]), atol=tol, rtol=1e-5)
