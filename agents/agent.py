@@ -23,6 +23,7 @@ from vogs_cp.agents.config import RunConfig
 from vogs_cp.agents.ego import ArrivedPacket, EgoFrameCloser
 from vogs_cp.agents.encoders import make_encoder
 from vogs_cp.agents.fusion import make_fusion
+from vogs_cp.agents.plan import resolve_models
 from vogs_cp.errors import VogsCpError
 from vogs_cp.protocol import keys
 from vogs_cp_core import VoxelGrid, cull_to_roi, relative_transform, transform_gaussians
@@ -84,7 +85,8 @@ class VehicleAgent:
         self.grid = VoxelGrid()
         self.scenario = open_dataset(plan.data_root).scenario(plan.scenario, split=plan.split)
         self.timestamps = self.scenario.timestamps[: plan.n_frames]
-        self.encoder = make_encoder(config.encoder, self.scenario, grid=self.grid, max_gaussians=config.max_gaussians)
+        encoder_name, fusion_name = resolve_models(config.encoder, config.fusion)
+        self.encoder = make_encoder(encoder_name, self.scenario, grid=self.grid, max_gaussians=config.max_gaussians)
         self.signer, self.verifier = self._load_keys()
         self.beacons: dict[tuple[str, int], protocol.PoseBeacon] = {}
         self.alive: set[str] = set()
@@ -103,7 +105,7 @@ class VehicleAgent:
             EgoFrameCloser(
                 ego=self.cav,
                 grid=self.grid,
-                fuse=make_fusion(config.fusion),
+                fuse=make_fusion(fusion_name),
                 deadline_ms=config.deadline_ms,
                 latency_compensation=config.latency_compensation,
                 verifier=self.verifier,
@@ -224,8 +226,8 @@ class VehicleAgent:
     def frame(self, index: int, timestamp: str) -> None:
         from vogs_cp.scenarios import load_frame
 
-        frame = load_frame(self.scenario, self.cav, timestamp,
-                           images=self.config.encoder == "learned" or self.viz is not None)
+        frame = load_frame(self.scenario, self.cav, timestamp, image_size=self.encoder.image_size,
+                           images=self.encoder.needs_images or self.viz is not None)
         t_capture_ns = index * FRAME_PERIOD_NS
         sigma_m, sigma_deg = self.config.pose_noise
         pose = noisy_pose(frame.lidar_to_world, sigma_m=sigma_m, sigma_deg=sigma_deg,
@@ -320,6 +322,7 @@ class VehicleAgent:
             ego_pose=pose,
             own=encoded.gaussians,
             empty_weight=encoded.empty_weight,
+            radius_sigmas=encoded.radius_sigmas,
             arrived=self.arrived.get(index, []),
             outcomes=list(flush.outcomes) if flush is not None else None,
             peer_poses=peer_poses,

@@ -35,8 +35,8 @@ def parse_bytes(text: str | int | float, *, name: str = "--budget") -> int:
     return int(round(float(match.group(1)) * _UNITS[unit]))
 
 
-ENCODERS = ("oracle", "learned")
-FUSIONS = ("single", "zero-shot", "learned")
+ENCODERS = ("auto", "oracle", "learned")
+FUSIONS = ("auto", "single", "zero-shot", "learned")
 CLOCKS = ("virtual", "realtime")
 
 
@@ -50,8 +50,8 @@ class RunConfig:
     frames: int | None = None  # None = every frame of the scenario
     ego: str | None = None  # CAV id, comma list, "all"; None = the scenario's ego
     cavs: int | None = None  # use only the first K CAVs (sorted by id)
-    encoder: str = "oracle"
-    fusion: str = "zero-shot"
+    encoder: str = "auto"  # learned when a trained checkpoint ships, else oracle
+    fusion: str = "auto"  # learned when the checkpoint holds the fusion module, else zero-shot
     codec: str = "f32"
     budget: int | None = None  # bytes per frame an ego accepts from all senders together; None = unlimited
     selection: str = "confidence"

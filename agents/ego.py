@@ -79,6 +79,7 @@ class EgoFrameCloser:
         ego_pose: torch.Tensor,  # [4, 4] the ego's own (possibly noisy) world pose
         own: Gaussians,
         empty_weight: float,
+        radius_sigmas: float = 3.0,
         arrived: list[ArrivedPacket],
         outcomes: list | None,  # protocol.LinkOutcome of the broker's flush; None if it did not come
         peer_poses: dict[str, torch.Tensor],  # sender -> [4, 4] world pose from its frame-t beacon
@@ -102,8 +103,9 @@ class EgoFrameCloser:
         tic = time.perf_counter()
         empty = EmptyGaussian(weight=empty_weight)
         with torch.no_grad():
-            labels_fused = logits_to_labels(splat(fused, self.grid, empty=empty))
-            labels_single = labels_fused if fused is own else logits_to_labels(splat(own, self.grid, empty=empty))
+            labels_fused = logits_to_labels(splat(fused, self.grid, empty=empty, radius_sigmas=radius_sigmas))
+            labels_single = labels_fused if fused is own else logits_to_labels(
+                splat(own, self.grid, empty=empty, radius_sigmas=radius_sigmas))
         timings["splat_wall_ms"] = (time.perf_counter() - tic) * 1e3
         self.last_received, self.last_fused, self.last_labels = by_sender, fused, labels_fused
 

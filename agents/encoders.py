@@ -25,10 +25,13 @@ class EncodedFrame:
     gaussians: Gaussians  # in the CAV's LiDAR frame
     empty_weight: float  # the weight of the empty Gaussian the ego splats with
     vision_only: bool
+    radius_sigmas: float = 3.0  # the splat truncation the encoder was trained with
 
 
 class OracleEncoder:
     name = "oracle"
+    needs_images = False
+    image_size = None  # images (for the viewer only) at the dataset's size
 
     def __init__(self, scenario, *, grid: VoxelGrid, max_gaussians: int) -> None:
         self.scenario = scenario
@@ -54,18 +57,26 @@ class OracleEncoder:
 
 class LearnedEncoder:
     name = "learned"
+    needs_images = True
 
     def __init__(self, *, checkpoint: str | None = None, device: str = "cpu") -> None:
-        from vogs_cp.agents.training import load_encoder
+        from vogs_cp.agents.training import (
+            CheckpointError,
+            encoder_from_checkpoint,
+            load_checkpoint,
+            splat_radius,
+        )
 
         try:
-            self.model = load_encoder(checkpoint)
-        except FileNotFoundError as exc:
+            ckpt = load_checkpoint(checkpoint)
+            self.model = encoder_from_checkpoint(ckpt)
+        except CheckpointError as exc:
             raise EncoderError(f"--encoder learned needs a trained checkpoint: {exc}") from None
         self.model.eval().to(device)
         self.device = device
-        weight = getattr(self.model, "empty_weight", None)
-        self.empty_weight = float(weight.detach()) if isinstance(weight, torch.Tensor) else float(weight or 10.0)
+        self.empty_weight = float(self.model.empty_weight.detach())
+        self.radius_sigmas = splat_radius(ckpt)
+        self.image_size = tuple(ckpt["encoder_config"]["image_size"])  # (W, H) the encoder was trained at
 
     @torch.no_grad()
     def encode(self, frame) -> EncodedFrame:
@@ -75,7 +86,8 @@ class LearnedEncoder:
         images = torch.from_numpy(images).permute(0, 3, 1, 2).float().div(255.0)[None]  # [1, 4, 3, H, W]
         l2i = torch.stack([torch.as_tensor(cam.lidar_to_image, dtype=torch.float32) for cam in frame.cameras])
         g = self.model(images.to(self.device), l2i[None].to(self.device))[0]
-        return EncodedFrame(g.detach().to("cpu"), self.empty_weight, vision_only=True)
+        return EncodedFrame(g.detach().to("cpu"), self.empty_weight, vision_only=True,
+                            radius_sigmas=self.radius_sigmas)
 
 
 def make_encoder(name: str, scenario, *, grid: VoxelGrid, max_gaussians: int):

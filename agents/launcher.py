@@ -227,7 +227,8 @@ def _run(launch: Launch, make_config, port: int, progress: bool) -> None:
 
     t0_wall_ns = None
     agent_config = replace(config, data=resolved.data_root, scenario=resolved.scenario, split=resolved.split,
-                           frames=resolved.n_frames, listen=(), connect=(launch.endpoint,))
+                           frames=resolved.n_frames, listen=(), connect=(launch.endpoint,),
+                           encoder=resolved.encoder, fusion=resolved.fusion)
     base = config_to_argv(agent_config)
     if config.clock == "realtime":
         t0_wall_ns = time.time_ns() + int(15e9)  # room for every process to start and load

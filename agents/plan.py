@@ -19,6 +19,25 @@ class ResolvedRun:
     egos: tuple[str, ...]
     n_frames: int
     default_data: bool
+    encoder: str  # "auto" resolved: oracle or learned
+    fusion: str  # "auto" resolved: single, zero-shot or learned
+
+
+def resolve_models(encoder: str, fusion: str) -> tuple[str, str]:
+    """`auto` means the trained model where the shipped checkpoint has it."""
+    from vogs_cp.agents.training import CheckpointError, load_checkpoint
+
+    if encoder != "auto" and fusion != "auto":
+        return encoder, fusion
+    try:
+        ckpt = load_checkpoint(None)
+    except CheckpointError:
+        ckpt = {}
+    if encoder == "auto":
+        encoder = "learned" if "encoder" in ckpt else "oracle"
+    if fusion == "auto":
+        fusion = "learned" if "fusion" in ckpt and encoder == "learned" else "zero-shot"
+    return encoder, fusion
 
 
 def resolve_run(config: RunConfig) -> ResolvedRun:
@@ -51,7 +70,8 @@ def resolve_run(config: RunConfig) -> ResolvedRun:
         if unknown:
             raise ConfigError(f"--ego: {', '.join(unknown)} not among the CAVs of {scenario.name} ({', '.join(cavs)})")
     n_frames = len(scenario.timestamps) if config.frames is None else min(config.frames, len(scenario.timestamps))
-    return ResolvedRun(str(root), scenario.name, scenario.split, cavs, egos, n_frames, default_data)
+    encoder, fusion = resolve_models(config.encoder, config.fusion)
+    return ResolvedRun(str(root), scenario.name, scenario.split, cavs, egos, n_frames, default_data, encoder, fusion)
 
 
 def _id_order(cav: str) -> tuple[int, int | str]:

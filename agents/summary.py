@@ -60,11 +60,13 @@ def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s
         "config": config.to_json(),
         "resolved": {"data": resolved.data_root, "scenario": resolved.scenario, "split": resolved.split,
                      "cavs": list(resolved.cavs), "egos": list(resolved.egos), "frames": resolved.n_frames,
-                     "default_data": resolved.default_data},
+                     "default_data": resolved.default_data, "encoder": resolved.encoder,
+                     "fusion": resolved.fusion},
         "versions": _versions(version),
         "seed": config.seed,
-        "encoder": config.encoder,
-        "vision_only": config.encoder == "learned",
+        "encoder": resolved.encoder,
+        "fusion": resolved.fusion,
+        "vision_only": resolved.encoder == "learned",
         "frames": n_frames,
         "rows": len(rows),
         "iou": scores["iou"],
@@ -98,7 +100,7 @@ def format_summary(summary: dict) -> str:
     status = summary["packets_by_status"]
     lines = [
         f"run {summary['run_id']}: {summary['frames']} frames, scenario {summary['resolved']['scenario']}, "
-        f"egos {', '.join(summary['resolved']['egos'])}, encoder {summary['encoder']}"
+        f"egos {', '.join(summary['resolved']['egos'])}, encoder {summary['encoder']}, fusion {summary['fusion']}"
         + ("" if summary["vision_only"] else " (oracle: LiDAR-fitted upper bound, not vision-only)"),
         f"  mean per message       {summary['mean_bytes_per_message'] / 1e6:8.4f} MB, "
         f"{summary['mean_gaussians_per_message']:.0f} Gaussians",
