@@ -90,7 +90,8 @@ class Runner:
         log_path = self.tmp_path / f"{name}.log"
         with open(log_path, "wb") as handle:
             proc = subprocess.Popen(
-                run_argv("--out", str(out), "--quiet", "--rerun", "none", *args),
+                run_argv("--out", str(out), "--quiet", "--rerun", "none", "--encoder", "oracle", "--fusion", "zero-shot",
+                         *args),
                 stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                 env=run_env(self.cache_home),
             )
