@@ -139,3 +139,20 @@ def test_sigint_stops_every_process(runner):
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=60) == 130
     assert runner.leftover_pids(out) == []
+
+
+def test_learned_encoder_runs_from_the_shipped_checkpoint(runner):
+    from vogs_cp.agents.training import load_checkpoint, shipped_checkpoint
+
+    if shipped_checkpoint() is None:
+        pytest.skip("no checkpoint shipped in this build")
+    anchors = load_checkpoint(None)["encoder_config"]["num_gaussians"]
+    result = runner.run("--frames", "2", "--encoder", "learned", name="learned")
+    assert_ok(result)
+    rows = result.rows()
+    assert [r["frame"] for r in rows] == [0, 1]
+    assert all(0 < r["n_gaussians_ego"] <= anchors for r in rows)
+    assert all(r["iou_single"] is not None for r in rows)
+    summary = result.summary()
+    assert summary["encoder"] == "learned" and summary["vision_only"] is True
+    assert summary["packets_by_status"]["fused"] == 2 * (len(summary["resolved"]["cavs"]) - 1)
