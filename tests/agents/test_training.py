@@ -51,7 +51,7 @@ def test_checkpoint_round_trip_with_weights_only(tmp_path) -> None:
     raw = torch.load(path, weights_only=True)  # plain tensors and JSON-able values only
     assert raw["history"]["single"]["metrics"]["loss_last50"] == 1.5
     enc = load_encoder(path)
-    assert not enc.training and float(enc.empty_weight) == 7.5
+    assert not enc.training and float(enc.empty_weight.detach()) == 7.5
     for name, value in ckpt["encoder"].items():
         assert torch.equal(enc.state_dict()[name], value), name
     fusion = load_fusion(path)
