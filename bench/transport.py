@@ -357,7 +357,8 @@ def realtime_factor(args: argparse.Namespace) -> list[dict]:
     from vogs_cp.agents.launcher import launch_run
 
     with tempfile.TemporaryDirectory(prefix="vogs-bench-") as tmp:
-        out = launch_run(RunConfig(frames=args.frames, out=tmp, rerun="none"), progress=False)
+        config = RunConfig(frames=args.frames, out=tmp, rerun="none", encoder="oracle", fusion="zero-shot")
+        out = launch_run(config, progress=False)
         summary = json_.loads((Path(out) / "summary.json").read_text())
     return [{"metric": "realtime_factor", "value": summary["realtime_factor"], "unit": "sim_s/wall_s",
              "frames": summary["frames"], "cavs": len(summary["resolved"]["cavs"]), "encoder": "oracle",

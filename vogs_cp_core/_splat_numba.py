@@ -10,6 +10,7 @@ does not depend on the thread count. Channels are padded to 16 floats (one 64-by
 from __future__ import annotations
 
 import math
+import os
 
 import numba
 import numpy as np
@@ -18,6 +19,13 @@ from torch import Tensor
 
 from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
 from vogs_cp_core.grid import VoxelGrid
+
+# numba's default OpenMP layer loads a second OpenMP runtime beside torch's; once it has run, every
+# later torch op in the process ran about 100x slower here (a metric update: 0.3 ms -> 40 ms), and
+# the kernel itself 10x slower. The workqueue layer has no OpenMP. It must not be entered from two
+# threads at once, which this project never does. A user's NUMBA_THREADING_LAYER still wins.
+if "NUMBA_THREADING_LAYER" not in os.environ:
+    numba.config.THREADING_LAYER = "workqueue"
 
 LANES = 16  # padded channel count of the accumulator
 f32 = np.float32
