@@ -37,6 +37,7 @@ class OracleEncoder:
         self.scenario = scenario
         self.grid = grid
         self.max_gaussians = max_gaussians
+        self._cell: float | None = None  # the cell of the previous frame, tried first
 
     def encode(self, frame) -> EncodedFrame:
         from vogs_cp.scenarios import load_semantic_points
@@ -49,7 +50,9 @@ class OracleEncoder:
             range_max=self.grid.range_max,
             max_gaussians=self.max_gaussians,
             voxel_size=min(self.grid.voxel_size),
+            start_cell=self._cell,
         )
+        self._cell = cell
         # The empty weight makes a voxel occupied where its Gaussians' summed density passes about
         # 0.2-0.45 (the empty Gaussian's own density is about 0.9 inside the grid).
         return EncodedFrame(g, EMPTY_WEIGHT_BY_CELL[cell], vision_only=False)

@@ -28,6 +28,7 @@ START_TIMEOUT_S = 120.0
 FRAME_TIMEOUT_S = 300.0
 STOP_TIMEOUT_S = 10.0
 LOG_TAIL_LINES = 20
+LOOKAHEAD = 1  # frames the clock may run ahead of the slowest ego
 OUTPUTS = ("frames.jsonl", "summary.json", "links.jsonl", "tx.jsonl", "run.json", "scene.rrd", "egos", "logs", "keys",
            "rrd")
 
@@ -277,13 +278,27 @@ def _run(launch: Launch, make_config, port: int, progress: bool) -> None:
               what=f"agents {', '.join(sorted(set(resolved.cavs) - alive))} to start", on_event=on_event)
     bar = _progress(resolved.n_frames, progress)
     t_first = time.monotonic()
-    for frame in range(resolved.n_frames):
-        if config.clock == "virtual":
-            launch.bus.put("clock", protocol.encode(protocol.Clock(frame, frame * 100_000_000)))
-        _wait_for(launch, lambda f=frame: set(resolved.egos) <= done.get(f, set()), timeout_s=FRAME_TIMEOUT_S,
+    finished = 0  # frames every ego has closed
+
+    def wait_done(frame: int) -> None:
+        nonlocal finished
+        _wait_for(launch, lambda: set(resolved.egos) <= done.get(frame, set()), timeout_s=FRAME_TIMEOUT_S,
                   what=f"the ego(s) to finish frame {frame}", on_event=on_event)
         done.pop(frame, None)
+        finished += 1
         bar.update(1)
+
+    for frame in range(resolved.n_frames):
+        # Senders may run LOOKAHEAD frames ahead of the ego: they encode frame t + 1 while the ego
+        # closes frame t. Each agent still handles its frames in order and a sender waits for the
+        # ego's frame beacon (sent only after the ego closed the frame before), so the run stays
+        # deterministic.
+        if frame - LOOKAHEAD - 1 >= finished:
+            wait_done(finished)
+        if config.clock == "virtual":
+            launch.bus.put("clock", protocol.encode(protocol.Clock(frame, frame * 100_000_000)))
+    while finished < resolved.n_frames:
+        wait_done(finished)
     bar.close()
     launch.frames_wall_s = time.monotonic() - t_first
     deadline = time.monotonic() + 60.0

@@ -93,12 +93,14 @@ def fit_gaussians_adaptive(
     max_gaussians: int,
     voxel_size: float = 0.4,
     min_scale: float = 0.2,
+    start_cell: float | None = None,
 ) -> tuple[Gaussians, float]:
     """Fit at the finest cell of CELL_SIZES whose group count stays within ``max_gaussians``.
 
     The Gaussian count then follows the asked-for size (never over it), as a learned encoder's P
     anchors do. Opacity is scaled by (cell / voxel)^2, since about (voxel / cell)^2 groups cover one
-    voxel's face. Returns the Gaussians and the cell size used (see EMPTY_WEIGHT_BY_CELL).
+    voxel's face. Returns the Gaussians and the cell size used (see EMPTY_WEIGHT_BY_CELL). With
+    ``start_cell`` (the previous frame's), that cell is used whenever its count stays within the limit.
     """
 
     def fit(cell: float) -> Gaussians:
@@ -107,6 +109,11 @@ def fit_gaussians_adaptive(
             max_gaussians=max_gaussians, opacity=min(1.0, (cell / voxel_size) ** 2),
         )
 
+    if start_cell is not None:
+        # A stream of similar frames: the last frame's cell usually fits again, which saves a fit.
+        g = fit(start_cell)
+        if len(g) < max_gaussians:
+            return g, start_cell
     coarsest = CELL_SIZES[0]
     g = fit(coarsest)
     n0 = max(len(g), 1)

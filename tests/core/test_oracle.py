@@ -37,3 +37,13 @@ def test_adaptive_follows_the_asked_count_and_never_exceeds_it():
     assert len(large) > len(small) and cell_large < cell_small
     assert cell_small in CELL_SIZES and cell_large in CELL_SIZES
     torch.testing.assert_close(large.opacities, torch.full_like(large.opacities, (cell_large / 0.4) ** 2))
+
+
+def test_start_cell_is_kept_while_it_fits():
+    gen = torch.Generator().manual_seed(2)
+    pts = torch.rand(20_000, 3, generator=gen) * torch.tensor([40.0, 40.0, 0.05]) - torch.tensor([20.0, 20.0, 1.9])
+    labels = torch.full((20_000,), 5)
+    g, cell = fit_gaussians_adaptive(pts, labels, max_gaussians=30_000, start_cell=0.4, **RANGE)
+    assert cell == 0.4 and len(g) < 30_000
+    g, cell = fit_gaussians_adaptive(pts, labels, max_gaussians=3_000, start_cell=0.1, **RANGE)
+    assert cell != 0.1 and len(g) <= 3_000
