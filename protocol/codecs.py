@@ -38,10 +38,12 @@ checks to the values a receiver will see, so a packet that encodes also decodes.
 from __future__ import annotations
 
 import math
+import struct
 import threading
 import warnings
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import torch
 import zstandard
@@ -243,10 +245,36 @@ def _decode_float(buf, offset: int, n: int, codec: str, roi_min, roi_max) -> Gau
 
 # ---------------------------------------------------------------------------------------------
 # compact
+#
+# Three numba kernels, each one pass over the Gaussians: _nb_prepare (checks, quantised means,
+# Morton codes, log-scale range), _nb_pack (records in byte planes, in sending order) and
+# _nb_unpack (records -> float fields, checking every code; a non-zero status names the defect).
+
+_MEAN_LEVELS = 65535.0
+_STATUS = {
+    1: ("rotation", "compact rotation codes have bits set beyond their width"),
+    2: ("rotation", "compact rotation codes do not describe unit quaternions"),
+    3: ("semantics", "compact semantic class padding is not zero"),
+    4: ("semantics", f"compact semantic class index beyond {NUM_CLASSES - 1}"),
+    5: ("semantics", "compact top-k semantic classes repeat within a Gaussian"),
+    6: ("semantics", "compact top-k semantic probabilities are not in descending order"),
+    7: ("length", "compact Morton differences overflow 48 bits"),
+    8: ("roi", "compact quantised means lie outside the ROI"),
+}
 
 
-def _part1by2(v: np.ndarray) -> np.ndarray:
-    """Spread the 16 low bits of v (uint64) to every third bit."""
+def mean_step(roi_min, roi_max) -> tuple[float, np.ndarray]:
+    """The quantisation step of means (m, the same on every axis) and the largest code per axis [3]."""
+    extent = np.asarray(roi_max, dtype=np.float64) - np.asarray(roi_min, dtype=np.float64)
+    step = float(extent.max()) / _MEAN_LEVELS
+    if not step > 0:
+        return 1.0, np.zeros(3, dtype=np.int64)
+    return step, np.minimum(np.ceil(extent / step - 1e-9), _MEAN_LEVELS).astype(np.int64)
+
+
+@numba.njit(cache=True, nogil=True)
+def _spread(v):
+    """The 16 low bits of v (uint64) to every third bit."""
     v = v & np.uint64(0xFFFF)
     v = (v | (v << np.uint64(16))) & np.uint64(0x0000FF0000FF)
     v = (v | (v << np.uint64(8))) & np.uint64(0x00F00F00F00F)
@@ -255,7 +283,8 @@ def _part1by2(v: np.ndarray) -> np.ndarray:
     return v
 
 
-def _compact1by2(v: np.ndarray) -> np.ndarray:
+@numba.njit(cache=True, nogil=True)
+def _gather(v):
     v = v & np.uint64(0x249249249249)
     v = (v | (v >> np.uint64(2))) & np.uint64(0x0C30C30C30C3)
     v = (v | (v >> np.uint64(4))) & np.uint64(0x00F00F00F00F)
@@ -264,23 +293,199 @@ def _compact1by2(v: np.ndarray) -> np.ndarray:
     return v
 
 
-def _quantise_means(means: np.ndarray, roi_min, roi_max) -> np.ndarray:
-    """means [P,3] -> uint16 [P,3] over the ROI."""
-    lo, hi = np.asarray(roi_min), np.asarray(roi_max)
-    u = np.clip((means.astype(np.float64) - lo) / (hi - lo), 0.0, 1.0)
-    return np.rint(u * 65535.0).astype(np.uint16)
+@numba.njit(cache=True, nogil=True)
+def _nb_prepare(means, scales, rotations, opacities, semantics, lo, hi, tol, norm_tol, step, qmax, q, codes):
+    # means [P,3], scales [P,3], rotations [P,4], opacities [P], semantics [P,C] float32;
+    # lo, hi, tol [3] float64, qmax [3] int64 -> q [P,3] uint16, codes [P] uint64.
+    # Returns (ok, smallest log scale, largest log scale); every comparison is written so that NaN fails it.
+    n = means.shape[0]
+    lmin, lmax = np.inf, -np.inf
+    ok = True
+    r_lo, r_hi = (1.0 - norm_tol) ** 2, (1.0 + norm_tol) ** 2
+    log_lo, log_hi = math.log(SCALE_MIN_M), math.log(SCALE_MAX_M)
+    for i in range(n):
+        code = np.uint64(0)
+        for a in range(3):
+            m = np.float64(means[i, a])
+            if not (m >= lo[a] - tol[a] and m <= hi[a] + tol[a]):
+                ok = False
+            v = np.rint((m - lo[a]) / step)
+            v = min(max(v, 0.0), np.float64(qmax[a])) if v == v else 0.0
+            q[i, a] = np.uint16(v)
+            code |= _spread(np.uint64(q[i, a])) << np.uint64(a)
+            s = np.float64(scales[i, a])
+            if not (s >= SCALE_MIN_M and s <= SCALE_MAX_M):
+                ok = False
+            else:
+                ls = math.log(s)
+                lmin = min(lmin, max(ls, log_lo))
+                lmax = max(lmax, min(ls, log_hi))
+        codes[i] = code
+        sq = 0.0
+        for c in range(4):
+            sq += np.float64(rotations[i, c]) * np.float64(rotations[i, c])
+        if not (sq >= r_lo and sq <= r_hi):
+            ok = False
+        o = opacities[i]
+        if not (o >= 0.0 and o <= 1.0):
+            ok = False
+        for c in range(semantics.shape[1]):
+            p = semantics[i, c]
+            if not (p >= 0.0 and p <= 1.0):
+                ok = False
+    return ok, lmin, lmax
 
 
-def _morton(q: np.ndarray) -> np.ndarray:
-    """q uint16 [P,3] -> 48-bit Morton codes uint64 [P]."""
-    q = q.astype(np.uint64)
-    return _part1by2(q[:, 0]) | (_part1by2(q[:, 1]) << np.uint64(1)) | (_part1by2(q[:, 2]) << np.uint64(2))
+@numba.njit(cache=True, nogil=True)
+def _nb_pack(order, q, codes, scales, rotations, opacities, semantics, lmin, span, bits, k, sort, planes):
+    # order [P] int64 (sending order), q [P,3] uint16, codes [P] uint64 -> planes [R, P] uint8.
+    n = order.shape[0]
+    levels = (1 << bits) - 1
+    rot_bytes = (2 + 3 * bits + 7) // 8
+    class_bytes = (k + 1) // 2
+    n_ch = semantics.shape[1]
+    prev = np.uint64(0)
+    taken = np.zeros(n_ch, dtype=np.bool_)
+    for i in range(n):
+        j = order[i]
+        if sort:
+            d = codes[j] - prev
+            prev = codes[j]
+            for b in range(6):
+                planes[b, i] = np.uint8((d >> np.uint64(8 * b)) & np.uint64(0xFF))
+        else:
+            for a in range(3):
+                planes[2 * a, i] = np.uint8(q[j, a] & 0xFF)
+                planes[2 * a + 1, i] = np.uint8(q[j, a] >> 8)
+        for a in range(3):
+            v = np.rint((math.log(np.float64(scales[j, a])) - lmin) / span * 255.0) if span > 0 else 0.0
+            planes[6 + a, i] = np.uint8(min(max(v, 0.0), 255.0))
+        # rotation: smallest three
+        w0, w1, w2, w3 = (np.float64(rotations[j, 0]), np.float64(rotations[j, 1]),
+                          np.float64(rotations[j, 2]), np.float64(rotations[j, 3]))  # fmt: skip
+        norm = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2 + w3 * w3)
+        comp = (w0 / norm, w1 / norm, w2 / norm, w3 / norm)
+        big = 0
+        for c in range(1, 4):
+            if abs(comp[c]) > abs(comp[big]):
+                big = c
+        sign = -1.0 if comp[big] < 0 else 1.0
+        rcode = np.uint32(big)
+        slot = 0
+        for c in range(4):
+            if c == big:
+                continue
+            x = min(max(sign * comp[c] / _INV_SQRT2, -1.0), 1.0)
+            v = np.uint32(np.rint((x + 1.0) * 0.5 * levels))
+            rcode |= v << np.uint32(2 + slot * bits)
+            slot += 1
+        for b in range(rot_bytes):
+            planes[9 + b, i] = np.uint8((rcode >> np.uint32(8 * b)) & np.uint32(0xFF))
+        col = 9 + rot_bytes
+        planes[col, i] = np.uint8(np.rint(np.float64(opacities[j]) * 255.0))
+        col += 1
+        for c in range(class_bytes):
+            planes[col + c, i] = 0
+        taken[:] = False
+        for t in range(k):
+            best = -1
+            for c in range(n_ch):
+                if not taken[c] and (best < 0 or semantics[j, c] > semantics[j, best]):
+                    best = c
+            taken[best] = True
+            planes[col + t // 2, i] |= np.uint8(best << (4 * (t % 2)))
+            planes[col + class_bytes + t, i] = np.uint8(np.rint(np.float64(semantics[j, best]) * 255.0))
+
+
+@numba.njit(cache=True, nogil=True)
+def _nb_unpack(planes, lo, hi, step, qmax, lmin, lstep, bits, k, sort, means, scales, rotations, opacities, semantics):
+    # planes [R, P] uint8 -> means [P,3], scales [P,3], rotations [P,4], opacities [P], semantics [P,C]
+    # float32 (semantics zeroed by the caller). Returns 0, or the first defect's code (see _STATUS).
+    n = planes.shape[1]
+    levels = (1 << bits) - 1
+    rot_bytes = (2 + 3 * bits + 7) // 8
+    class_bytes = (k + 1) // 2
+    total = np.uint64(0)
+    limit = np.uint64(1 << 48)
+    for i in range(n):
+        if sort:
+            d = np.uint64(0)
+            for b in range(6):
+                d |= np.uint64(planes[b, i]) << np.uint64(8 * b)
+            total += d
+            if total < d or total >= limit:  # a wrap or beyond 48 bits
+                return 7
+        for a in range(3):
+            if sort:
+                qa = np.int64(_gather(total >> np.uint64(a)))
+            else:
+                qa = np.int64(planes[2 * a, i]) | (np.int64(planes[2 * a + 1, i]) << 8)
+            if qa > qmax[a]:
+                return 8
+            means[i, a] = np.float32(min(lo[a] + qa * step, hi[a]))
+            s = math.exp(lmin + np.float64(planes[6 + a, i]) * lstep)
+            scales[i, a] = np.float32(min(max(s, SCALE_MIN_M), SCALE_MAX_M))
+        rcode = np.uint32(0)
+        for b in range(rot_bytes):
+            rcode |= np.uint32(planes[9 + b, i]) << np.uint32(8 * b)
+        if rcode >> np.uint32(2 + 3 * bits):
+            return 1
+        big = np.int64(rcode & np.uint32(3))
+        s0 = (np.float64((rcode >> np.uint32(2)) & np.uint32(levels)) / levels * 2.0 - 1.0) * _INV_SQRT2
+        s1 = (np.float64((rcode >> np.uint32(2 + bits)) & np.uint32(levels)) / levels * 2.0 - 1.0) * _INV_SQRT2
+        s2 = (np.float64((rcode >> np.uint32(2 + 2 * bits)) & np.uint32(levels)) / levels * 2.0 - 1.0) * _INV_SQRT2
+        sumsq = s0 * s0 + s1 * s1 + s2 * s2
+        if sumsq > 0.76:
+            return 2
+        lg = math.sqrt(1.0 - sumsq)
+        norm = math.sqrt(sumsq + lg * lg)
+        smalls = (s0, s1, s2)
+        slot = 0
+        comp = [0.0, 0.0, 0.0, 0.0]
+        for c in range(4):
+            if c == big:
+                comp[c] = lg / norm
+            else:
+                comp[c] = smalls[slot] / norm
+                slot += 1
+        flip = -1.0 if comp[0] < 0 else 1.0
+        for c in range(4):
+            rotations[i, c] = np.float32(flip * comp[c])
+        col = 9 + rot_bytes
+        opacities[i] = np.float32(planes[col, i]) / np.float32(255.0)
+        col += 1
+        if k % 2 == 1 and planes[col + class_bytes - 1, i] >> 4:
+            return 3
+        prev_p = 256
+        for t in range(k):
+            cls = (planes[col + t // 2, i] >> (4 * (t % 2))) & 0x0F
+            if cls >= semantics.shape[1]:
+                return 4
+            p = planes[col + class_bytes + t, i]
+            if p > prev_p:
+                return 6
+            prev_p = p
+            for u in range(t):
+                if cls == ((planes[col + u // 2, i] >> (4 * (u % 2))) & 0x0F):
+                    return 5
+            semantics[i, cls] = np.float32(p) / np.float32(255.0)
+    return 0
 
 
 def compact_order(means: torch.Tensor | np.ndarray, roi_min, roi_max) -> np.ndarray:
     """The order [P] in which ``compact`` with sort=True sends Gaussians (Morton order of the means)."""
     m = means.detach().cpu().numpy() if isinstance(means, torch.Tensor) else np.asarray(means)
-    return _morton_sort(_morton(_quantise_means(m, roi_min, roi_max)))
+    m = np.ascontiguousarray(m, dtype=np.float32).reshape(-1, 3)
+    step, qmax = mean_step(roi_min, roi_max)
+    lo, hi = np.asarray(roi_min, dtype=np.float64), np.asarray(roi_max, dtype=np.float64)
+    n = len(m)
+    q, codes = np.empty((n, 3), dtype=np.uint16), np.empty(n, dtype=np.uint64)
+    ones = np.ones((n, 3), dtype=np.float32)
+    unit = np.zeros((n, 4), dtype=np.float32)
+    unit[:, 0] = 1.0
+    _nb_prepare(m, ones, unit, np.ones(n, dtype=np.float32), np.ones((n, 1), dtype=np.float32),
+                lo, hi, np.zeros(3), 1e-3, step, qmax, q, codes)  # fmt: skip
+    return _morton_sort(codes)
 
 
 _local = threading.local()
@@ -295,87 +500,57 @@ def _compressor(level: int) -> zstandard.ZstdCompressor:
     return cache[level]
 
 
-def _encode_compact(g: Gaussians, opts: dict, roi_min, roi_max) -> tuple[dict, bytes]:
+def _decompressor() -> zstandard.ZstdDecompressor:
+    d = getattr(_local, "decompressor", None)
+    if d is None:
+        d = _local.decompressor = zstandard.ZstdDecompressor()
+    return d
+
+
+def _encode_compact(g: Gaussians, opts: dict, roi_min, roi_max) -> tuple[dict, bytes | list]:
     layout = CompactLayout(opts["top_k"], opts["rotation_bits"])
-    fields = _fields_numpy(g)
-    validate_fields(fields, roi_min, roi_max, codec="compact")
-    means, scales, rotations, opacities, semantics = fields
+    means, scales, rotations, opacities, semantics = _fields_numpy(g)
     n = len(means)
-    q_means = _quantise_means(means, roi_min, roi_max)  # [P, 3] uint16
-    if opts["sort"] and n:
-        codes = _morton(q_means)
-        order = _morton_sort(codes)
-        codes = codes[order]
-        means_u64 = np.diff(codes, prepend=np.uint64(0))  # [P], < 2^48
-        scales, rotations, opacities, semantics = (
-            scales[order],
-            rotations[order],
-            opacities[order],
-            semantics[order],
-        )
-        mean_bytes = means_u64.astype("<u8").view(np.uint8).reshape(n, 8)[:, :6]
-    else:
-        mean_bytes = q_means.astype("<u2").view(np.uint8).reshape(n, 6)
-
-    log_s = np.log(scales.astype(np.float64))
-    lmin = float(log_s.min()) if n else 0.0
-    lmax = float(log_s.max()) if n else 0.0
-    span = lmax - lmin
-    q_scales = np.rint((log_s - lmin) / span * 255.0) if span > 0 else np.zeros_like(log_s)
-
-    records = np.empty((n, layout.record_bytes), dtype=np.uint8)
-    col = 0
-    records[:, col : col + 6] = mean_bytes
-    col += 6
-    records[:, col : col + 3] = q_scales.astype(np.uint8)
-    col += 3
-    rb = layout.rotation_bytes
-    records[:, col : col + rb] = (
-        _pack_rotations(rotations, layout.rotation_bits).view(np.uint8).reshape(n, 4)[:, :rb]
+    lo, hi = np.asarray(roi_min, dtype=np.float64), np.asarray(roi_max, dtype=np.float64)
+    tol = np.maximum(np.abs(lo), np.abs(hi)) * 1e-6 + 1e-5
+    step, qmax = mean_step(roi_min, roi_max)
+    q, codes = np.empty((n, 3), dtype=np.uint16), np.empty(n, dtype=np.uint64)
+    ok, lmin, lmax = _nb_prepare(
+        means, scales, rotations, opacities, semantics, lo, hi, tol, 1e-3, step, qmax, q, codes
     )
-    col += rb
-    records[:, col] = np.rint(opacities.astype(np.float64) * 255.0).astype(np.uint8)
-    col += 1
-    k = layout.top_k
-    top, probs = _top_k(semantics, k)  # [P, k] each, descending
-    nibbles = np.zeros((n, 2 * layout.class_bytes), dtype=np.uint8)
-    nibbles[:, :k] = top
-    records[:, col : col + layout.class_bytes] = nibbles[:, 0::2] | (nibbles[:, 1::2] << 4)
-    col += layout.class_bytes
-    records[:, col : col + k] = np.rint(probs.astype(np.float64) * 255.0).astype(np.uint8)
-
-    raw = np.ascontiguousarray(records.T).tobytes()  # byte planes
-    use_zstd = False
-    payload = raw
-    if opts["zstd"] and n:
-        packed = _compressor(opts["zstd_level"]).compress(raw)
-        if len(packed) < len(raw):
-            payload, use_zstd = packed, True
+    if not ok:
+        _diagnose((means, scales, rotations, opacities, semantics), roi_min, roi_max, tol, 1e-3)
+    if not n:
+        lmin = lmax = 0.0
+    order = _morton_sort(codes) if opts["sort"] and n else np.arange(n, dtype=np.int64)
+    planes = np.empty((layout.record_bytes, n), dtype=np.uint8)
+    _nb_pack(order, q, codes, scales, rotations, opacities, semantics, lmin, lmax - lmin,
+             layout.rotation_bits, layout.top_k, bool(opts["sort"]), planes)  # fmt: skip
     params = {
-        "top_k": k,
+        "top_k": layout.top_k,
         "rotation_bits": layout.rotation_bits,
-        "zstd": use_zstd,
+        "zstd": False,
         "sorted": bool(opts["sort"]),
-        "log_scale_min": lmin,
-        "log_scale_max": lmax,
+        "log_scale_min": float(lmin),
+        "log_scale_max": float(lmax),
     }
-    return params, payload
-
-
-def _top_k(semantics: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """The k largest channels [P, k] and their values [P, k], descending, ties to the lower channel."""
-    if k > 3:
-        top = np.argsort(-semantics, axis=1, kind="stable")[:, :k]
-        return top, np.take_along_axis(semantics, top, axis=1)
-    work = semantics.copy()
-    rows = np.arange(len(work))
-    top = np.empty((len(work), k), dtype=np.int64)
-    probs = np.empty((len(work), k), dtype=semantics.dtype)
-    for j in range(k):
-        top[:, j] = work.argmax(axis=1)
-        probs[:, j] = work[rows, top[:, j]]
-        work[rows, top[:, j]] = -1.0
-    return top, probs
+    if not (opts["zstd"] and n):
+        return params, [planes.reshape(-1)]
+    # zstd: each byte plane in its own frame (one entropy table per plane), each preceded by its
+    # uint32 length; a plane that zstd would not shrink travels raw (length == n).
+    compressor = _compressor(opts["zstd_level"])
+    parts: list = []
+    total = 0
+    for plane in planes:
+        packed = compressor.compress(plane.data)
+        part = packed if len(packed) < n else plane
+        parts.append(struct.pack("<I", len(part)))
+        parts.append(part)
+        total += 4 + len(part)
+    if total >= planes.size:
+        return params, [planes.reshape(-1)]
+    params["zstd"] = True
+    return params, parts
 
 
 def _morton_sort(codes: np.ndarray) -> np.ndarray:
@@ -385,48 +560,6 @@ def _morton_sort(codes: np.ndarray) -> np.ndarray:
         return np.argsort(codes, kind="stable")
     keyed = np.sort((codes << np.uint64(16)) | np.arange(n, dtype=np.uint64))
     return (keyed & np.uint64(0xFFFF)).astype(np.int64)
-
-
-def _pack_rotations(q: np.ndarray, bits: int) -> np.ndarray:
-    """Unit quaternions [P,4] -> smallest-three codes uint32 [P] (little-endian bytes)."""
-    q = q.astype(np.float64)
-    q = q / np.linalg.norm(q, axis=1, keepdims=True)
-    big = np.argmax(np.abs(q), axis=1)  # [P]
-    sign = np.where(np.take_along_axis(q, big[:, None], axis=1) < 0, -1.0, 1.0)
-    q = q * sign
-    others = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])[big]  # [P, 3]
-    small = np.take_along_axis(q, others, axis=1)  # [P, 3] in [-1/sqrt2, 1/sqrt2]
-    levels = (1 << bits) - 1
-    v = np.rint((np.clip(small / _INV_SQRT2, -1.0, 1.0) + 1.0) * 0.5 * levels).astype(np.uint32)
-    code = big.astype(np.uint32)
-    for i in range(3):
-        code |= v[:, i] << np.uint32(2 + i * bits)
-    return code.astype("<u4")
-
-
-def _unpack_rotations(code: np.ndarray, bits: int) -> np.ndarray:
-    """Smallest-three codes uint32 [P] -> unit quaternions float32 [P,4] with w >= 0."""
-    n = len(code)
-    if n and (code >> np.uint32(2 + 3 * bits)).any():
-        raise ProtocolError(
-            reason="rotation", message="compact rotation codes have bits set beyond their width"
-        )
-    levels = (1 << bits) - 1
-    big = (code & np.uint32(3)).astype(np.int64)
-    small = np.stack([(code >> np.uint32(2 + i * bits)) & np.uint32(levels) for i in range(3)], axis=1)
-    small = (small.astype(np.float64) / levels * 2.0 - 1.0) * _INV_SQRT2  # [P, 3]
-    sumsq = (small**2).sum(axis=1)
-    if (sumsq > 0.76).any():
-        raise ProtocolError(
-            reason="rotation", message="compact rotation codes do not describe unit quaternions"
-        )
-    q = np.empty((n, 4), dtype=np.float64)
-    np.put_along_axis(q, big[:, None], np.sqrt(1.0 - sumsq)[:, None], axis=1)
-    others = np.array([[1, 2, 3], [0, 2, 3], [0, 1, 3], [0, 1, 2]])[big]
-    np.put_along_axis(q, others, small, axis=1)
-    q /= np.linalg.norm(q, axis=1, keepdims=True)
-    q = np.where(q[:, :1] < 0, -q, q)
-    return q.astype(np.float32)
 
 
 def _check_compact_params(params: dict) -> tuple[CompactLayout, bool, bool, float, float]:
@@ -454,99 +587,72 @@ def _check_compact_params(params: dict) -> tuple[CompactLayout, bool, bool, floa
     return CompactLayout(k, bits), params["zstd"], params["sorted"], lmin, lmax
 
 
-def _decompress(payload, expected: int) -> bytes:
-    try:
-        size = zstandard.frame_content_size(payload)
-    except zstandard.ZstdError as exc:
-        raise ProtocolError(reason="zstd", message=f"compact payload is not a zstd frame: {exc}") from exc
-    if size != expected:
-        raise ProtocolError(
-            reason="zstd", message=f"zstd frame holds {size} bytes, the header's count needs {expected}"
-        )
-    try:
-        raw = zstandard.ZstdDecompressor().decompress(payload, max_output_size=expected)
-    except zstandard.ZstdError as exc:
-        raise ProtocolError(reason="zstd", message=f"compact payload does not decompress: {exc}") from exc
-    if len(raw) != expected:
-        raise ProtocolError(reason="zstd", message=f"zstd frame gave {len(raw)} bytes, expected {expected}")
-    return raw
+def _decompress_planes(payload, n: int, n_planes: int) -> np.ndarray:
+    """The per-plane frames of a zstd compact payload -> planes [R, n] uint8."""
+    planes = np.empty((n_planes, n), dtype=np.uint8)
+    view = memoryview(payload)
+    at = 0
+    decompressor = _decompressor()
+    for b in range(n_planes):
+        if at + 4 > len(view):
+            raise ProtocolError(reason="length", message=f"compact payload ends before plane {b}")
+        size = int.from_bytes(view[at : at + 4], "little")
+        at += 4
+        if size > n or at + size > len(view):
+            raise ProtocolError(
+                reason="length", message=f"compact plane {b} claims {size} bytes, more than it may hold"
+            )
+        part = view[at : at + size]
+        at += size
+        if size == n:
+            planes[b] = np.frombuffer(part, dtype=np.uint8)
+            continue
+        try:
+            content = zstandard.frame_content_size(part)
+        except zstandard.ZstdError as exc:
+            raise ProtocolError(reason="zstd", message=f"compact plane {b} is not a zstd frame: {exc}") from exc
+        if content != n:
+            raise ProtocolError(
+                reason="zstd", message=f"zstd frame of plane {b} holds {content} bytes, the count needs {n}"
+            )
+        try:
+            raw = decompressor.decompress(part, max_output_size=n)
+        except zstandard.ZstdError as exc:
+            raise ProtocolError(reason="zstd", message=f"compact plane {b} does not decompress: {exc}") from exc
+        if len(raw) != n:
+            raise ProtocolError(reason="zstd", message=f"zstd frame of plane {b} gave {len(raw)} bytes, expected {n}")
+        planes[b] = np.frombuffer(raw, dtype=np.uint8)
+    if at != len(view):
+        raise ProtocolError(reason="length", message=f"compact payload has {len(view) - at} bytes after its planes")
+    return planes
 
 
 def _decode_compact(payload, n: int, params: dict, roi_min, roi_max) -> Gaussians:
     layout, zstd, sort, lmin, lmax = _check_compact_params(params)
     expected = n * layout.record_bytes
     if zstd:
-        payload = _decompress(payload, expected)
+        planes = _decompress_planes(payload, n, layout.record_bytes)
     elif len(payload) != expected:
         raise ProtocolError(
             reason="length",
             message=f"compact payload holds {len(payload)} bytes, {n} Gaussians need {expected}",
         )
-    planes = np.frombuffer(payload, dtype=np.uint8, count=expected).reshape(layout.record_bytes, n)
-    col = 0
-    if sort:
-        deltas = np.zeros(n, dtype=np.uint64)
-        for b in range(6):
-            deltas |= planes[b].astype(np.uint64) << np.uint64(8 * b)
-        codes = np.cumsum(deltas, dtype=np.uint64)
-        if n and ((codes[1:] < codes[:-1]).any() or codes[-1] >= np.uint64(1 << 48)):  # a wrap decreases
-            raise ProtocolError(reason="length", message="compact Morton differences overflow 48 bits")
-        q = np.stack([_compact1by2(codes >> np.uint64(a)) for a in range(3)], axis=1)
     else:
-        q = np.stack(
-            [
-                planes[2 * a].astype(np.uint64) | (planes[2 * a + 1].astype(np.uint64) << np.uint64(8))
-                for a in range(3)
-            ],
-            axis=1,
-        )
-    lo, hi = np.asarray(roi_min), np.asarray(roi_max)
-    means = (lo + q.astype(np.float64) / 65535.0 * (hi - lo)).astype(np.float32)
-    col = 6
-    step = (lmax - lmin) / 255.0
-    scales = np.exp(lmin + planes[col : col + 3].T.astype(np.float64) * step).astype(np.float32)
-    col += 3
-    rb = layout.rotation_bytes
-    code = np.zeros(n, dtype=np.uint32)
-    for b in range(rb):
-        code |= planes[col + b].astype(np.uint32) << np.uint32(8 * b)
-    rotations = _unpack_rotations(code, layout.rotation_bits)
-    col += rb
-    opacities = (planes[col].astype(np.float32) / np.float32(255.0)).astype(np.float32)
-    col += 1
-    semantics = _decode_semantics(planes[col : col + layout.class_bytes + layout.top_k], n, layout.top_k)
-    fields = (means, scales, rotations, opacities, semantics)
-    validate_fields(fields, roi_min, roi_max, codec="compact")
-    return _to_gaussians(fields)
-
-
-def _decode_semantics(planes: np.ndarray, n: int, k: int) -> np.ndarray:
-    class_bytes = (k + 1) // 2
-    packed = planes[:class_bytes].T  # [P, class_bytes]
-    nibbles = np.empty((n, 2 * class_bytes), dtype=np.int64)
-    nibbles[:, 0::2] = packed & 0x0F
-    nibbles[:, 1::2] = packed >> 4
-    classes = nibbles[:, :k]
-    if (nibbles[:, k:] != 0).any():
-        raise ProtocolError(reason="semantics", message="compact semantic class padding is not zero")
-    if (classes >= NUM_CLASSES).any():
-        raise ProtocolError(
-            reason="semantics", message=f"compact semantic class index beyond {NUM_CLASSES - 1}"
-        )
-    if k > 1:
-        srt = np.sort(classes, axis=1)
-        if (srt[:, 1:] == srt[:, :-1]).any():
-            raise ProtocolError(
-                reason="semantics", message="compact top-k semantic classes repeat within a Gaussian"
-            )
-    probs = planes[class_bytes : class_bytes + k].T  # [P, k] uint8
-    if k > 1 and (probs[:, 1:] > probs[:, :-1]).any():
-        raise ProtocolError(
-            reason="semantics", message="compact top-k semantic probabilities are not in descending order"
-        )
+        planes = np.frombuffer(payload, dtype=np.uint8, count=expected).reshape(layout.record_bytes, n)
+    lo, hi = np.asarray(roi_min, dtype=np.float64), np.asarray(roi_max, dtype=np.float64)
+    step, qmax = mean_step(roi_min, roi_max)
+    means, scales = np.empty((n, 3), dtype=np.float32), np.empty((n, 3), dtype=np.float32)
+    rotations, opacities = np.empty((n, 4), dtype=np.float32), np.empty(n, dtype=np.float32)
     semantics = np.zeros((n, NUM_CLASSES), dtype=np.float32)
-    np.put_along_axis(semantics, classes, probs.astype(np.float32) / np.float32(255.0), axis=1)
-    return semantics
+    status = _nb_unpack(planes, lo, hi, step, qmax, lmin, (lmax - lmin) / 255.0, layout.rotation_bits,
+                        layout.top_k, sort, means, scales, rotations, opacities, semantics)  # fmt: skip
+    if status:
+        reason, message = _STATUS[status]
+        raise ProtocolError(reason=reason, message=message)
+    fields = (means, scales, rotations, opacities, semantics)
+    if n and not (lo <= hi).all():
+        validate_fields(fields, roi_min, roi_max, codec="compact")
+    return _to_gaussians(fields)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -556,8 +662,7 @@ def _decode_semantics(planes: np.ndarray, n: int, k: int) -> np.ndarray:
 def encode_payload(g: Gaussians, *, codec: str, opts: dict, roi_min, roi_max) -> tuple[dict, list]:
     """-> (codec header parameters, payload as a list of buffers). ``opts`` from ``check_codec``."""
     if codec == "compact":
-        params, payload = _encode_compact(g, opts, roi_min, roi_max)
-        return params, [payload]
+        return _encode_compact(g, opts, roi_min, roi_max)
     return {}, _encode_float(g, codec, roi_min, roi_max)
 
 

@@ -83,7 +83,7 @@ def check_compact_bounds(
     d = out.gaussians
     extent = torch.tensor(pkt.roi_max, dtype=torch.float64) - torch.tensor(pkt.roi_min, dtype=torch.float64)
     mean_err = (d.means.double() - g.means.double()).abs()
-    assert torch.all(mean_err <= extent / 65535 / 2 + 1e-5 + 1e-6 * extent)
+    assert torch.all(mean_err <= extent.max() / 65535 / 2 + 1e-5 + 1e-6 * extent.max())  # one step on every axis
     log_s = g.scales.double().log()
     step = (log_s.max() - log_s.min()) / 255
     assert torch.all((d.scales.double().log() - log_s).abs() <= step / 2 + 1e-6)
