@@ -272,6 +272,12 @@ def mean_step(roi_min, roi_max) -> tuple[float, np.ndarray]:
     return step, np.minimum(np.ceil(extent / step - 1e-9), _MEAN_LEVELS).astype(np.int64)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _round(x):
+    """x to the nearest integer, halves up."""
+    return math.floor(x + 0.5)
+
+
 @numba.njit(cache=True, nogil=True)
 def _spread(v):
     """The 16 low bits of v (uint64) to every third bit."""
@@ -294,9 +300,9 @@ def _gather(v):
 
 
 @numba.njit(cache=True, nogil=True)
-def _nb_prepare(means, scales, rotations, opacities, semantics, lo, hi, tol, norm_tol, step, qmax, q, codes):
+def _nb_prepare(means, scales, rotations, opacities, semantics, lo, hi, tol, norm_tol, step, qmax, q, codes, log_s):
     # means [P,3], scales [P,3], rotations [P,4], opacities [P], semantics [P,C] float32;
-    # lo, hi, tol [3] float64, qmax [3] int64 -> q [P,3] uint16, codes [P] uint64.
+    # lo, hi, tol [3] float64, qmax [3] int64 -> q [P,3] uint16, codes [P] uint64, log_s [P,3] float64.
     # Returns (ok, smallest log scale, largest log scale); every comparison is written so that NaN fails it.
     n = means.shape[0]
     lmin, lmax = np.inf, -np.inf
@@ -309,15 +315,17 @@ def _nb_prepare(means, scales, rotations, opacities, semantics, lo, hi, tol, nor
             m = np.float64(means[i, a])
             if not (m >= lo[a] - tol[a] and m <= hi[a] + tol[a]):
                 ok = False
-            v = np.rint((m - lo[a]) / step)
+            v = _round((m - lo[a]) / step)
             v = min(max(v, 0.0), np.float64(qmax[a])) if v == v else 0.0
             q[i, a] = np.uint16(v)
             code |= _spread(np.uint64(q[i, a])) << np.uint64(a)
             s = np.float64(scales[i, a])
             if not (s >= SCALE_MIN_M and s <= SCALE_MAX_M):
                 ok = False
+                log_s[i, a] = 0.0
             else:
                 ls = math.log(s)
+                log_s[i, a] = ls
                 lmin = min(lmin, max(ls, log_lo))
                 lmax = max(lmax, min(ls, log_hi))
         codes[i] = code
@@ -337,15 +345,68 @@ def _nb_prepare(means, scales, rotations, opacities, semantics, lo, hi, tol, nor
 
 
 @numba.njit(cache=True, nogil=True)
-def _nb_pack(order, q, codes, scales, rotations, opacities, semantics, lmin, span, bits, k, sort, planes):
-    # order [P] int64 (sending order), q [P,3] uint16, codes [P] uint64 -> planes [R, P] uint8.
-    n = order.shape[0]
+def _nb_records(log_s, rotations, opacities, semantics, lmin, span, bits, k, rec):
+    # log_s [P,3] float64, rotations [P,4], opacities [P], semantics [P,C] float32 -> rec [P, R - 6]
+    # uint8: every record but its mean bytes, in input order (streaming reads; _nb_planes reorders).
+    n = rec.shape[0]
     levels = (1 << bits) - 1
     rot_bytes = (2 + 3 * bits + 7) // 8
     class_bytes = (k + 1) // 2
     n_ch = semantics.shape[1]
+    top_v = np.empty(k, dtype=np.float32)
+    top_c = np.empty(k, dtype=np.int64)
+    for i in range(n):
+        for a in range(3):
+            v = _round((log_s[i, a] - lmin) / span * 255.0) if span > 0 else 0.0
+            rec[i, a] = np.uint8(min(max(v, 0.0), 255.0))
+        # rotation: smallest three
+        big = 0
+        best_abs = abs(rotations[i, 0])
+        norm = 0.0
+        for c in range(4):
+            x = np.float64(rotations[i, c])
+            norm += x * x
+            if abs(rotations[i, c]) > best_abs:
+                big, best_abs = c, abs(rotations[i, c])
+        scale = (-1.0 if rotations[i, big] < 0 else 1.0) / (math.sqrt(norm) * _INV_SQRT2)
+        rcode = np.uint32(big)
+        shift = 2
+        for c in range(4):
+            if c != big:
+                x = min(max(np.float64(rotations[i, c]) * scale, -1.0), 1.0)
+                rcode |= np.uint32(_round((x + 1.0) * 0.5 * levels)) << np.uint32(shift)
+                shift += bits
+        for b in range(rot_bytes):
+            rec[i, 3 + b] = np.uint8((rcode >> np.uint32(8 * b)) & np.uint32(0xFF))
+        col = 3 + rot_bytes
+        rec[i, col] = np.uint8(_round(np.float64(opacities[i]) * 255.0))
+        col += 1
+        for c in range(class_bytes):
+            rec[i, col + c] = 0
+        # top k in one pass: a channel enters the descending list only when strictly larger, so
+        # ties keep the lower channel first
+        n_top = 0
+        for c in range(n_ch):
+            v = semantics[i, c]
+            if n_top == k and not v > top_v[k - 1]:
+                continue
+            at = min(n_top, k - 1)
+            while at > 0 and v > top_v[at - 1]:
+                top_v[at], top_c[at] = top_v[at - 1], top_c[at - 1]
+                at -= 1
+            top_v[at], top_c[at] = v, c
+            n_top = min(n_top + 1, k)
+        for t in range(k):
+            rec[i, col + t // 2] |= np.uint8(top_c[t] << (4 * (t % 2)))
+            rec[i, col + class_bytes + t] = np.uint8(_round(np.float64(top_v[t]) * 255.0))
+
+
+@numba.njit(cache=True, nogil=True)
+def _nb_planes(order, q, codes, rec, sort, planes):
+    # order [P] int64, q [P,3] uint16, codes [P] uint64, rec [P, R - 6] uint8 -> planes [R, P] uint8
+    # in sending order; sorted: the means as differences of consecutive Morton codes.
+    n, width = rec.shape
     prev = np.uint64(0)
-    taken = np.zeros(n_ch, dtype=np.bool_)
     for i in range(n):
         j = order[i]
         if sort:
@@ -357,50 +418,15 @@ def _nb_pack(order, q, codes, scales, rotations, opacities, semantics, lmin, spa
             for a in range(3):
                 planes[2 * a, i] = np.uint8(q[j, a] & 0xFF)
                 planes[2 * a + 1, i] = np.uint8(q[j, a] >> 8)
-        for a in range(3):
-            v = np.rint((math.log(np.float64(scales[j, a])) - lmin) / span * 255.0) if span > 0 else 0.0
-            planes[6 + a, i] = np.uint8(min(max(v, 0.0), 255.0))
-        # rotation: smallest three
-        w0, w1, w2, w3 = (np.float64(rotations[j, 0]), np.float64(rotations[j, 1]),
-                          np.float64(rotations[j, 2]), np.float64(rotations[j, 3]))  # fmt: skip
-        norm = math.sqrt(w0 * w0 + w1 * w1 + w2 * w2 + w3 * w3)
-        comp = (w0 / norm, w1 / norm, w2 / norm, w3 / norm)
-        big = 0
-        for c in range(1, 4):
-            if abs(comp[c]) > abs(comp[big]):
-                big = c
-        sign = -1.0 if comp[big] < 0 else 1.0
-        rcode = np.uint32(big)
-        slot = 0
-        for c in range(4):
-            if c == big:
-                continue
-            x = min(max(sign * comp[c] / _INV_SQRT2, -1.0), 1.0)
-            v = np.uint32(np.rint((x + 1.0) * 0.5 * levels))
-            rcode |= v << np.uint32(2 + slot * bits)
-            slot += 1
-        for b in range(rot_bytes):
-            planes[9 + b, i] = np.uint8((rcode >> np.uint32(8 * b)) & np.uint32(0xFF))
-        col = 9 + rot_bytes
-        planes[col, i] = np.uint8(np.rint(np.float64(opacities[j]) * 255.0))
-        col += 1
-        for c in range(class_bytes):
-            planes[col + c, i] = 0
-        taken[:] = False
-        for t in range(k):
-            best = -1
-            for c in range(n_ch):
-                if not taken[c] and (best < 0 or semantics[j, c] > semantics[j, best]):
-                    best = c
-            taken[best] = True
-            planes[col + t // 2, i] |= np.uint8(best << (4 * (t % 2)))
-            planes[col + class_bytes + t, i] = np.uint8(np.rint(np.float64(semantics[j, best]) * 255.0))
+        for b in range(width):
+            planes[6 + b, i] = rec[j, b]
 
 
 @numba.njit(cache=True, nogil=True)
-def _nb_unpack(planes, lo, hi, step, qmax, lmin, lstep, bits, k, sort, means, scales, rotations, opacities, semantics):
+def _nb_unpack(planes, lo, hi, step, qmax, scale_of, bits, k, sort, means, scales, rotations, opacities, semantics):
     # planes [R, P] uint8 -> means [P,3], scales [P,3], rotations [P,4], opacities [P], semantics [P,C]
-    # float32 (semantics zeroed by the caller). Returns 0, or the first defect's code (see _STATUS).
+    # float32 (semantics zeroed by the caller); scale_of [256] float32, the scale of each code.
+    # Returns 0, or the first defect's code (see _STATUS).
     n = planes.shape[1]
     levels = (1 << bits) - 1
     rot_bytes = (2 + 3 * bits + 7) // 8
@@ -423,8 +449,7 @@ def _nb_unpack(planes, lo, hi, step, qmax, lmin, lstep, bits, k, sort, means, sc
             if qa > qmax[a]:
                 return 8
             means[i, a] = np.float32(min(lo[a] + qa * step, hi[a]))
-            s = math.exp(lmin + np.float64(planes[6 + a, i]) * lstep)
-            scales[i, a] = np.float32(min(max(s, SCALE_MIN_M), SCALE_MAX_M))
+            scales[i, a] = scale_of[planes[6 + a, i]]
         rcode = np.uint32(0)
         for b in range(rot_bytes):
             rcode |= np.uint32(planes[9 + b, i]) << np.uint32(8 * b)
@@ -438,19 +463,21 @@ def _nb_unpack(planes, lo, hi, step, qmax, lmin, lstep, bits, k, sort, means, sc
         if sumsq > 0.76:
             return 2
         lg = math.sqrt(1.0 - sumsq)
-        norm = math.sqrt(sumsq + lg * lg)
-        smalls = (s0, s1, s2)
-        slot = 0
-        comp = [0.0, 0.0, 0.0, 0.0]
-        for c in range(4):
-            if c == big:
-                comp[c] = lg / norm
-            else:
-                comp[c] = smalls[slot] / norm
-                slot += 1
-        flip = -1.0 if comp[0] < 0 else 1.0
-        for c in range(4):
-            rotations[i, c] = np.float32(flip * comp[c])
+        inv = 1.0 / math.sqrt(sumsq + lg * lg)
+        if big == 0:
+            c0, c1, c2, c3 = lg, s0, s1, s2
+        elif big == 1:
+            c0, c1, c2, c3 = s0, lg, s1, s2
+        elif big == 2:
+            c0, c1, c2, c3 = s0, s1, lg, s2
+        else:
+            c0, c1, c2, c3 = s0, s1, s2, lg
+        if c0 < 0:
+            inv = -inv
+        rotations[i, 0] = np.float32(c0 * inv)
+        rotations[i, 1] = np.float32(c1 * inv)
+        rotations[i, 2] = np.float32(c2 * inv)
+        rotations[i, 3] = np.float32(c3 * inv)
         col = 9 + rot_bytes
         opacities[i] = np.float32(planes[col, i]) / np.float32(255.0)
         col += 1
@@ -484,7 +511,7 @@ def compact_order(means: torch.Tensor | np.ndarray, roi_min, roi_max) -> np.ndar
     unit = np.zeros((n, 4), dtype=np.float32)
     unit[:, 0] = 1.0
     _nb_prepare(m, ones, unit, np.ones(n, dtype=np.float32), np.ones((n, 1), dtype=np.float32),
-                lo, hi, np.zeros(3), 1e-3, step, qmax, q, codes)  # fmt: skip
+                lo, hi, np.zeros(3), 1e-3, step, qmax, q, codes, ones.astype(np.float64))  # fmt: skip
     return _morton_sort(codes)
 
 
@@ -515,17 +542,19 @@ def _encode_compact(g: Gaussians, opts: dict, roi_min, roi_max) -> tuple[dict, b
     tol = np.maximum(np.abs(lo), np.abs(hi)) * 1e-6 + 1e-5
     step, qmax = mean_step(roi_min, roi_max)
     q, codes = np.empty((n, 3), dtype=np.uint16), np.empty(n, dtype=np.uint64)
+    log_s = np.empty((n, 3), dtype=np.float64)
     ok, lmin, lmax = _nb_prepare(
-        means, scales, rotations, opacities, semantics, lo, hi, tol, 1e-3, step, qmax, q, codes
+        means, scales, rotations, opacities, semantics, lo, hi, tol, 1e-3, step, qmax, q, codes, log_s
     )
     if not ok:
         _diagnose((means, scales, rotations, opacities, semantics), roi_min, roi_max, tol, 1e-3)
     if not n:
         lmin = lmax = 0.0
     order = _morton_sort(codes) if opts["sort"] and n else np.arange(n, dtype=np.int64)
+    rec = np.empty((n, layout.record_bytes - 6), dtype=np.uint8)
+    _nb_records(log_s, rotations, opacities, semantics, lmin, lmax - lmin, layout.rotation_bits, layout.top_k, rec)
     planes = np.empty((layout.record_bytes, n), dtype=np.uint8)
-    _nb_pack(order, q, codes, scales, rotations, opacities, semantics, lmin, lmax - lmin,
-             layout.rotation_bits, layout.top_k, bool(opts["sort"]), planes)  # fmt: skip
+    _nb_planes(order, q, codes, rec, bool(opts["sort"]), planes)
     params = {
         "top_k": layout.top_k,
         "rotation_bits": layout.rotation_bits,
@@ -644,7 +673,9 @@ def _decode_compact(payload, n: int, params: dict, roi_min, roi_max) -> Gaussian
     means, scales = np.empty((n, 3), dtype=np.float32), np.empty((n, 3), dtype=np.float32)
     rotations, opacities = np.empty((n, 4), dtype=np.float32), np.empty(n, dtype=np.float32)
     semantics = np.zeros((n, NUM_CLASSES), dtype=np.float32)
-    status = _nb_unpack(planes, lo, hi, step, qmax, lmin, (lmax - lmin) / 255.0, layout.rotation_bits,
+    scale_of = np.exp(lmin + np.arange(256) * ((lmax - lmin) / 255.0))
+    scale_of = np.clip(scale_of, SCALE_MIN_M, SCALE_MAX_M).astype(np.float32)
+    status = _nb_unpack(planes, lo, hi, step, qmax, scale_of, layout.rotation_bits,
                         layout.top_k, sort, means, scales, rotations, opacities, semantics)  # fmt: skip
     if status:
         reason, message = _STATUS[status]
