@@ -13,26 +13,34 @@ checks to the values a receiver will see, so a packet that encodes also decodes.
 ``f16`` (48 bytes per Gaussian) the same planes as float16; relative error <= 2^-11 per value
     (means: <= 2^-11 |m|, about 10 mm at 20 m).
 
-``compact`` (16 bytes per Gaussian before zstd with the defaults top_k=2, rotation_bits=7)
+``compact`` (17 bytes per Gaussian before zstd with the defaults top_k=2, rotation_bits=8)
     A record per Gaussian, stored byte-plane by byte-plane (plane b holds byte b of every record),
     quantised relative to the packet's ROI, then optionally zstd-compressed (``zstd=True``, the
-    default; the raw planes are kept when zstd would not shrink them). Error bounds:
+    default): each plane in its own zstd frame, preceded by its uint32 length, so that each plane
+    gets its own entropy table (a plane zstd would not shrink travels raw, length == n; the whole
+    payload travels raw when that is smaller). Error bounds:
 
-    - means: 3 x uint16 over the ROI extent, error <= extent / 65535 / 2 per axis (0.31 mm over
-      40 m). With ``sort=True`` (default: when zstd is on) the Gaussians are reordered along the
-      Morton curve of the quantised means and the 48-bit Morton codes are sent as differences,
-      which zstd compresses; the decoded set is then in Morton order, not the input's order
-      (see ``compact_order``).
+    - means: 3 x uint16 with one step on every axis, step = (largest ROI extent) / 65535, so the
+      error is <= step / 2 on every axis (0.31 mm over a 40 m ROI; a shorter axis, e.g. 3.2 m of
+      height, uses only the codes up to ceil(extent / step)). With ``sort=True`` (default: when
+      zstd is on) the Gaussians are reordered along the Morton curve of the quantised means and
+      the 48-bit Morton codes are sent as differences, which zstd compresses; the decoded set is
+      then in Morton order, not the input's order (see ``compact_order``).
     - scales: log-quantised to uint8 between the packet's smallest and largest scale: relative
       error <= exp(step / 2) - 1 with step = ln(s_max / s_min) / 255 (1.0 % over [0.01, 1.8] m).
-    - rotations: smallest three of the four components with b = ``rotation_bits`` bits each plus
-      the 2-bit index of the largest (7 bits: 3 bytes). Component error <= sqrt(2) / (2^b - 1) / 2;
-      the rotation angle error is <= 4 asin(e / 2) with e = sqrt(3 d^2 + (2 sqrt(3/4) sqrt(3) d)^2),
-      d the component bound: 2.3 degrees for b = 7, 0.28 degrees for b = 10.
+    - rotations: smallest three of the four components with b = ``rotation_bits`` bits each,
+      then the 2-bit index of the largest (8 bits: 4 bytes, one byte plane per component). Component
+      error <= sqrt(2) / (2^b - 1) / 2; the rotation angle error is <= 4 asin(e / 2) with
+      e = sqrt(3 d^2 + (2 sqrt(3/4) sqrt(3) d)^2), d the component bound: 2.3 degrees for b = 7,
+      1.1 degrees for b = 8, 0.28 degrees for b = 10.
     - opacities: uint8, error <= 1 / 510.
     - semantics: the ``top_k`` largest channels as 4-bit class indices and uint8 probabilities
       (error <= 1 / 510 each); every other channel decodes as 0 (error <= the k-th largest value).
       Each Gaussian's largest channel survives exactly, up to ties within 1 / 255.
+
+    Encoding and decoding are numba kernels, one pass over the Gaussians each (no Python loop
+    over Gaussians); decoding checks every code (Morton range, quantised means inside the ROI,
+    rotation code width and norm, class indices, repeats and order) and raises ``ProtocolError``.
 """
 
 from __future__ import annotations
@@ -57,7 +65,7 @@ SCALE_MAX_M = 100.0
 MAX_GAUSSIANS = 1 << 21  # bound on n before anything is allocated
 _FIELD_WIDTHS = (3, 3, 4, 1, NUM_CLASSES)  # floats per Gaussian in each plane
 _FLOAT_BYTES = {"f32": 4, "f16": 2}
-_COMPACT_DEFAULTS = {"top_k": 2, "rotation_bits": 7, "zstd": True, "zstd_level": 3, "sort": None}
+_COMPACT_DEFAULTS = {"top_k": 2, "rotation_bits": 8, "zstd": True, "zstd_level": 3, "sort": None}
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 _LITTLE_ENDIAN = np.little_endian
 
@@ -369,8 +377,8 @@ def _nb_records(log_s, rotations, opacities, semantics, lmin, span, bits, k, rec
             if abs(rotations[i, c]) > best_abs:
                 big, best_abs = c, abs(rotations[i, c])
         scale = (-1.0 if rotations[i, big] < 0 else 1.0) / (math.sqrt(norm) * _INV_SQRT2)
-        rcode = np.uint32(big)
-        shift = 2
+        rcode = np.uint32(big) << np.uint32(3 * bits)  # the index above the three components
+        shift = 0
         for c in range(4):
             if c != big:
                 x = min(max(np.float64(rotations[i, c]) * scale, -1.0), 1.0)
@@ -455,10 +463,10 @@ def _nb_unpack(planes, lo, hi, step, qmax, scale_of, bits, k, sort, means, scale
             rcode |= np.uint32(planes[9 + b, i]) << np.uint32(8 * b)
         if rcode >> np.uint32(2 + 3 * bits):
             return 1
-        big = np.int64(rcode & np.uint32(3))
-        s0 = (np.float64((rcode >> np.uint32(2)) & np.uint32(levels)) / levels * 2.0 - 1.0) * _INV_SQRT2
-        s1 = (np.float64((rcode >> np.uint32(2 + bits)) & np.uint32(levels)) / levels * 2.0 - 1.0) * _INV_SQRT2
-        s2 = (np.float64((rcode >> np.uint32(2 + 2 * bits)) & np.uint32(levels)) / levels * 2.0 - 1.0) * _INV_SQRT2
+        big = np.int64(rcode >> np.uint32(3 * bits))
+        s0 = (np.float64(rcode & np.uint32(levels)) / levels * 2.0 - 1.0) * _INV_SQRT2
+        s1 = (np.float64((rcode >> np.uint32(bits)) & np.uint32(levels)) / levels * 2.0 - 1.0) * _INV_SQRT2
+        s2 = (np.float64((rcode >> np.uint32(2 * bits)) & np.uint32(levels)) / levels * 2.0 - 1.0) * _INV_SQRT2
         sumsq = s0 * s0 + s1 * s1 + s2 * s2
         if sumsq > 0.76:
             return 2

@@ -72,7 +72,7 @@ def test_packets_round_trip_within_codec_bounds(pkt, codec, zstd):
 
 
 def check_compact_bounds(
-    pkt: GaussianPacket, out: GaussianPacket, *, sorted_: bool, top_k: int = 2, bits: int = 7
+    pkt: GaussianPacket, out: GaussianPacket, *, sorted_: bool, top_k: int = 2, bits: int = 8
 ):
     """The error bounds stated in the codecs module docstring."""
     g = pkt.gaussians
@@ -121,8 +121,8 @@ def test_byte_sizes_of_codecs():
     assert bytes_per_gaussian("f32") == 96
     assert bytes_per_gaussian("f16") == 48
     assert (
-        bytes_per_gaussian("compact") == 16
-    )  # 6 means + 3 scales + 3 rotation + 1 opacity + 1 classes + 2 probs
+        bytes_per_gaussian("compact") == 17
+    )  # 6 means + 3 scales + 4 rotation + 1 opacity + 1 classes + 2 probs
     assert bytes_per_gaussian("compact", top_k=3, rotation_bits=10) == 6 + 3 + 4 + 1 + 2 + 3
 
 
