@@ -307,16 +307,18 @@ def _gather(v):
     return v
 
 
-@numba.njit(cache=True, nogil=True)
-def _nb_prepare(means, scales, rotations, opacities, semantics, lo, hi, tol, norm_tol, step, qmax, q, codes, log_s):
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _nb_prepare(means, scales, rotations, opacities, semantics, lo, hi, tol, norm_tol, step, qmax, bits, k, q, codes, rec):
     # means [P,3], scales [P,3], rotations [P,4], opacities [P], semantics [P,C] float32;
-    # lo, hi, tol [3] float64, qmax [3] int64 -> q [P,3] uint16, codes [P] uint64, log_s [P,3] float64.
-    # Returns (ok, smallest log scale, largest log scale); every comparison is written so that NaN fails it.
+    # lo, hi, tol [3] float64, qmax [3] int64 -> q [P,3] uint16, codes [P] uint64, rec [P, R - 9]
+    # uint8 (the records but means and scales, in input order: streaming reads).
+    # Returns (ok, smallest scale, largest scale); every comparison is written so that NaN fails it.
     n = means.shape[0]
-    lmin, lmax = np.inf, -np.inf
+    smin, smax = np.inf, -np.inf
     ok = True
     r_lo, r_hi = (1.0 - norm_tol) ** 2, (1.0 + norm_tol) ** 2
-    log_lo, log_hi = math.log(SCALE_MIN_M), math.log(SCALE_MAX_M)
+    top_v = np.empty(k, dtype=np.float32)
+    top_c = np.empty(k, dtype=np.int64)
     for i in range(n):
         code = np.uint64(0)
         for a in range(3):
@@ -330,12 +332,9 @@ def _nb_prepare(means, scales, rotations, opacities, semantics, lo, hi, tol, nor
             s = np.float64(scales[i, a])
             if not (s >= SCALE_MIN_M and s <= SCALE_MAX_M):
                 ok = False
-                log_s[i, a] = 0.0
             else:
-                ls = math.log(s)
-                log_s[i, a] = ls
-                lmin = min(lmin, max(ls, log_lo))
-                lmax = max(lmax, min(ls, log_hi))
+                smin = min(smin, s)
+                smax = max(smax, s)
         codes[i] = code
         sq = 0.0
         for c in range(4):
@@ -349,70 +348,78 @@ def _nb_prepare(means, scales, rotations, opacities, semantics, lo, hi, tol, nor
             p = semantics[i, c]
             if not (p >= 0.0 and p <= 1.0):
                 ok = False
-    return ok, lmin, lmax
+        _record_rest(i, rotations, opacities, semantics, bits, k, rec, top_v, top_c)
+    return ok, smin, smax
 
 
-@numba.njit(cache=True, nogil=True)
-def _nb_records(log_s, rotations, opacities, semantics, lmin, span, bits, k, rec):
-    # log_s [P,3] float64, rotations [P,4], opacities [P], semantics [P,C] float32 -> rec [P, R - 6]
-    # uint8: every record but its mean bytes, in input order (streaming reads; _nb_planes reorders).
-    n = rec.shape[0]
+@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+def _record_rest(i, rotations, opacities, semantics, bits, k, rec, top_v, top_c):
+    # row i of rec [P, R - 9] uint8: rotation code bytes, opacity, class nibbles, probabilities.
     levels = (1 << bits) - 1
     rot_bytes = (2 + 3 * bits + 7) // 8
     class_bytes = (k + 1) // 2
     n_ch = semantics.shape[1]
-    top_v = np.empty(k, dtype=np.float32)
-    top_c = np.empty(k, dtype=np.int64)
-    for i in range(n):
-        for a in range(3):
-            v = _round((log_s[i, a] - lmin) / span * 255.0) if span > 0 else 0.0
-            rec[i, a] = np.uint8(min(max(v, 0.0), 255.0))
-        # rotation: smallest three
-        big = 0
-        best_abs = abs(rotations[i, 0])
-        norm = 0.0
-        for c in range(4):
-            x = np.float64(rotations[i, c])
-            norm += x * x
-            if abs(rotations[i, c]) > best_abs:
-                big, best_abs = c, abs(rotations[i, c])
-        scale = (-1.0 if rotations[i, big] < 0 else 1.0) / (math.sqrt(norm) * _INV_SQRT2)
-        rcode = np.uint32(big) << np.uint32(3 * bits)  # the index above the three components
-        shift = 0
-        for c in range(4):
-            if c != big:
-                x = min(max(np.float64(rotations[i, c]) * scale, -1.0), 1.0)
-                rcode |= np.uint32(_round((x + 1.0) * 0.5 * levels)) << np.uint32(shift)
-                shift += bits
-        for b in range(rot_bytes):
-            rec[i, 3 + b] = np.uint8((rcode >> np.uint32(8 * b)) & np.uint32(0xFF))
-        col = 3 + rot_bytes
-        rec[i, col] = np.uint8(_round(np.float64(opacities[i]) * 255.0))
-        col += 1
-        for c in range(class_bytes):
-            rec[i, col + c] = 0
-        # top k in one pass: a channel enters the descending list only when strictly larger, so
-        # ties keep the lower channel first
-        n_top = 0
-        for c in range(n_ch):
+    # rotation: smallest three
+    big = 0
+    best_abs = abs(rotations[i, 0])
+    norm = 0.0
+    for c in range(4):
+        x = np.float64(rotations[i, c])
+        norm += x * x
+        if abs(rotations[i, c]) > best_abs:
+            big, best_abs = c, abs(rotations[i, c])
+    scale = (-1.0 if rotations[i, big] < 0 else 1.0) / (math.sqrt(norm) * _INV_SQRT2)
+    rcode = np.uint32(big) << np.uint32(3 * bits)  # the index above the three components
+    shift = 0
+    for c in range(4):
+        if c != big:
+            x = min(max(np.float64(rotations[i, c]) * scale, -1.0), 1.0)
+            rcode |= np.uint32(_round((x + 1.0) * 0.5 * levels)) << np.uint32(shift)
+            shift += bits
+    for b in range(rot_bytes):
+        rec[i, b] = np.uint8((rcode >> np.uint32(8 * b)) & np.uint32(0xFF))
+    col = rot_bytes
+    rec[i, col] = np.uint8(_round(np.float64(opacities[i]) * 255.0))
+    col += 1
+    # top k in one pass: a channel enters the descending list only when strictly larger, so
+    # ties keep the lower channel first
+    if k <= 2:  # in registers (the default)
+        c1, v1, c2, v2 = 0, semantics[i, 0], 0, np.float32(-np.inf)
+        for c in range(1, n_ch):
             v = semantics[i, c]
-            if n_top == k and not v > top_v[k - 1]:
-                continue
-            at = min(n_top, k - 1)
-            while at > 0 and v > top_v[at - 1]:
-                top_v[at], top_c[at] = top_v[at - 1], top_c[at - 1]
-                at -= 1
-            top_v[at], top_c[at] = v, c
-            n_top = min(n_top + 1, k)
-        for t in range(k):
-            rec[i, col + t // 2] |= np.uint8(top_c[t] << (4 * (t % 2)))
-            rec[i, col + class_bytes + t] = np.uint8(_round(np.float64(top_v[t]) * 255.0))
+            if v > v1:
+                c2, v2, c1, v1 = c1, v1, c, v
+            elif v > v2:
+                c2, v2 = c, v
+        rec[i, col] = np.uint8(c1 | (c2 << 4)) if k == 2 else np.uint8(c1)
+        rec[i, col + 1] = np.uint8(_round(np.float64(v1) * 255.0))
+        if k == 2:
+            rec[i, col + 2] = np.uint8(_round(np.float64(v2) * 255.0))
+        return
+    for c in range(class_bytes):
+        rec[i, col + c] = 0
+    n_top = 0
+    for c in range(n_ch):
+        v = semantics[i, c]
+        if n_top == k and not v > top_v[k - 1]:
+            continue
+        at = min(n_top, k - 1)
+        while at > 0 and v > top_v[at - 1]:
+            top_v[at], top_c[at] = top_v[at - 1], top_c[at - 1]
+            at -= 1
+        top_v[at], top_c[at] = v, c
+        n_top = min(n_top + 1, k)
+    for t in range(k):
+        rec[i, col + t // 2] |= np.uint8(top_c[t] << (4 * (t % 2)))
+        rec[i, col + class_bytes + t] = np.uint8(_round(np.float64(top_v[t]) * 255.0))
 
 
-@numba.njit(cache=True, nogil=True)
-def _nb_planes(order, q, codes, rec, sort, planes):
-    # order [P] int64, q [P,3] uint16, codes [P] uint64, rec [P, R - 6] uint8 -> planes [R, P] uint8
-    # in sending order; sorted: the means as differences of consecutive Morton codes.
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _nb_planes(order, q, codes, scales, bounds, rec, sort, planes):
+    # order [P] int64, q [P,3] uint16, codes [P] uint64, scales [P,3] float32, rec [P, R - 9] uint8
+    # -> planes [R, P] uint8 in sending order; sorted: the means as differences of consecutive
+    # Morton codes. A scale's code is the number of bounds [255] (increasing: the log-space
+    # midpoints between codes) below it, found by a binary search: log-rounding without a log.
     n, width = rec.shape
     prev = np.uint64(0)
     for i in range(n):
@@ -426,11 +433,18 @@ def _nb_planes(order, q, codes, rec, sort, planes):
             for a in range(3):
                 planes[2 * a, i] = np.uint8(q[j, a] & 0xFF)
                 planes[2 * a + 1, i] = np.uint8(q[j, a] >> 8)
+        for a in range(3):
+            s = np.float64(scales[j, a])
+            v = 0
+            for half in (128, 64, 32, 16, 8, 4, 2, 1):
+                if v + half <= 255 and s > bounds[v + half - 1]:
+                    v += half
+            planes[6 + a, i] = np.uint8(v)
         for b in range(width):
-            planes[6 + b, i] = rec[j, b]
+            planes[9 + b, i] = rec[j, b]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _nb_unpack(planes, lo, hi, step, qmax, scale_of, bits, k, sort, means, scales, rotations, opacities, semantics):
     # planes [R, P] uint8 -> means [P,3], scales [P,3], rotations [P,4], opacities [P], semantics [P,C]
     # float32 (semantics zeroed by the caller); scale_of [256] float32, the scale of each code.
@@ -519,7 +533,7 @@ def compact_order(means: torch.Tensor | np.ndarray, roi_min, roi_max) -> np.ndar
     unit = np.zeros((n, 4), dtype=np.float32)
     unit[:, 0] = 1.0
     _nb_prepare(m, ones, unit, np.ones(n, dtype=np.float32), np.ones((n, 1), dtype=np.float32),
-                lo, hi, np.zeros(3), 1e-3, step, qmax, q, codes, ones.astype(np.float64))  # fmt: skip
+                lo, hi, np.zeros(3), 1e-3, step, qmax, 8, 1, q, codes, np.empty((n, 7), dtype=np.uint8))  # fmt: skip
     return _morton_sort(codes)
 
 
@@ -550,19 +564,19 @@ def _encode_compact(g: Gaussians, opts: dict, roi_min, roi_max) -> tuple[dict, b
     tol = np.maximum(np.abs(lo), np.abs(hi)) * 1e-6 + 1e-5
     step, qmax = mean_step(roi_min, roi_max)
     q, codes = np.empty((n, 3), dtype=np.uint16), np.empty(n, dtype=np.uint64)
-    log_s = np.empty((n, 3), dtype=np.float64)
-    ok, lmin, lmax = _nb_prepare(
-        means, scales, rotations, opacities, semantics, lo, hi, tol, 1e-3, step, qmax, q, codes, log_s
-    )
+    rec = np.empty((n, layout.record_bytes - 9), dtype=np.uint8)
+    ok, smin, smax = _nb_prepare(means, scales, rotations, opacities, semantics, lo, hi, tol, 1e-3, step, qmax,
+                                 layout.rotation_bits, layout.top_k, q, codes, rec)  # fmt: skip
     if not ok:
         _diagnose((means, scales, rotations, opacities, semantics), roi_min, roi_max, tol, 1e-3)
-    if not n:
-        lmin = lmax = 0.0
+    lmin, lmax = (math.log(smin), math.log(smax)) if n else (0.0, 0.0)
     order = _morton_sort(codes) if opts["sort"] and n else np.arange(n, dtype=np.int64)
-    rec = np.empty((n, layout.record_bytes - 6), dtype=np.uint8)
-    _nb_records(log_s, rotations, opacities, semantics, lmin, lmax - lmin, layout.rotation_bits, layout.top_k, rec)
     planes = np.empty((layout.record_bytes, n), dtype=np.uint8)
-    _nb_planes(order, q, codes, rec, bool(opts["sort"]), planes)
+    if lmax > lmin:
+        bounds = np.exp(lmin + (np.arange(255) + 0.5) * ((lmax - lmin) / 255.0))  # [255]
+    else:
+        bounds = np.full(255, np.inf)
+    _nb_planes(order, q, codes, scales, bounds, rec, bool(opts["sort"]), planes)
     params = {
         "top_k": layout.top_k,
         "rotation_bits": layout.rotation_bits,
