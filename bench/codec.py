@@ -5,7 +5,11 @@ per-field reconstruction error and voxel agreement after splatting. Prints JSON 
 
 Data sets: ``scene``, Gaussians on the surfaces of a synthetic street (road, sidewalks, walls,
 vehicles, poles, trees) with surface-aligned flat scales and confident semantics, the structure a
-trained encoder produces (synthetic: no trained weights are shipped); ``uniform``, everything uniformly random (the incompressible worst case).
+trained encoder produces (synthetic); ``uniform``, everything uniformly random (the incompressible
+worst case); ``oracle`` and ``learned``, what the real encoders send on the default scenario
+(``vogs_cp.scenarios.default_scenario()``, generated on first use): frame 0 of a non-ego CAV, its
+oracle (LiDAR-fitted, at most --n Gaussians) or learned (shipped checkpoint) Gaussians moved into
+the ego's frame and culled to the ego's ROI, as an agent sends them.
 """
 
 from __future__ import annotations
@@ -121,6 +125,35 @@ def uniform_gaussians(n: int, *, seed: int = 0) -> Gaussians:
     )
 
 
+def encoder_gaussians(encoder: str, n: int) -> Gaussians:
+    """The Gaussians a non-ego CAV of the default scenario sends the ego at frame 0 (ego frame, culled)."""
+    from vogs_cp.agents.encoders import LearnedEncoder, OracleEncoder
+    from vogs_cp.scenarios import default_scenario, load_frame, open_dataset
+    from vogs_cp_core import cull_to_roi, relative_transform, transform_gaussians
+
+    scenario = open_dataset(default_scenario(progress=False)).scenarios[0]
+    sender = next(c for c in scenario.cav_ids if c != scenario.ego_id)
+    stamp = scenario.timestamps[0]
+    if encoder == "oracle":
+        enc = OracleEncoder(scenario, grid=GRID, max_gaussians=n)
+        frame = load_frame(scenario, sender, stamp, images=False)
+    else:
+        enc = LearnedEncoder()
+        frame = load_frame(scenario, sender, stamp, image_size=enc.image_size)
+    ego = load_frame(scenario, scenario.ego_id, stamp, images=False)
+    g = enc.encode(frame).gaussians
+    moved = transform_gaussians(g, relative_transform(frame.lidar_to_world, ego.lidar_to_world))
+    return cull_to_roi(moved, ROI_MIN, ROI_MAX)[0]
+
+
+def data_gaussians(data: str, n: int) -> Gaussians:
+    if data == "scene":
+        return scene_gaussians(n, seed=0)
+    if data == "uniform":
+        return uniform_gaussians(n, seed=0)
+    return encoder_gaussians(data, n)
+
+
 def best_time(fn, repeats: int) -> float:
     fn()
     times = []
@@ -154,19 +187,19 @@ def run(n: int, repeats: int, data_sets: list[str], agreement: bool) -> None:
     registry = KeyRegistry({"641": signer.public_key})
     variants = [("f32", {}), ("f16", {}), ("compact", {"zstd": True}), ("compact", {"zstd": False})]
     for data in data_sets:
-        g = (scene_gaussians if data == "scene" else uniform_gaussians)(n, seed=0)
+        g = data_gaussians(data, n)
         pkt = GaussianPacket("641", "650", 1, 1, 100_000_000, np.eye(4), ROI_MIN, ROI_MAX, g)
         reference_logits = logits_of(g) if agreement else None
         for codec, options in variants:
-            ctx = {"codec": codec, "data": data, "n": n, **options}
+            ctx = {"codec": codec, "data": data, "n": len(g), **options}
             signed = encode(pkt, codec=codec, signer=signer, **options)
-            emit("codec_bytes_per_gaussian", len(signed) / n, "B", **ctx, signed=True)
+            emit("codec_bytes_per_gaussian", len(signed) / len(g), "B", **ctx, signed=True)
             unsigned = encode(pkt, codec=codec, **options)
             t_enc = best_time(lambda: encode(pkt, codec=codec, **options), repeats)  # noqa: B023
             t_dec = best_time(lambda: decode(unsigned), repeats)  # noqa: B023
-            emit("codec_encode_gaussians_per_s", n / t_enc, "1/s", **ctx, threads=1)
-            emit("codec_decode_gaussians_per_s", n / t_dec, "1/s", **ctx, threads=1)
-            emit("codec_encode_decode_gaussians_per_s", n / (t_enc + t_dec), "1/s", **ctx, threads=1)
+            emit("codec_encode_gaussians_per_s", len(g) / t_enc, "1/s", **ctx, threads=1)
+            emit("codec_decode_gaussians_per_s", len(g) / t_dec, "1/s", **ctx, threads=1)
+            emit("codec_encode_decode_gaussians_per_s", len(g) / (t_enc + t_dec), "1/s", **ctx, threads=1)
             t_sign = best_time(lambda: signer.sign(unsigned), repeats)  # noqa: B023
             seq = iter(range(2, 10**6))
             msgs = [encode(GaussianPacket("641", "650", 1, next(seq), 100_000_000, np.eye(4), ROI_MIN, ROI_MAX, g[:0]),
@@ -205,7 +238,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=25_600)
     parser.add_argument("--repeats", type=int, default=5)
-    parser.add_argument("--data", nargs="+", choices=("scene", "uniform"), default=["scene", "uniform"])
+    parser.add_argument("--data", nargs="+", choices=("scene", "uniform", "oracle", "learned"),
+                        default=["scene", "uniform", "oracle", "learned"])  # fmt: skip
     parser.add_argument("--no-agreement", action="store_true", help="skip splatting (faster)")
     args = parser.parse_args()
     assert set(CODECS) == {"f32", "f16", "compact"}

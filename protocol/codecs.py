@@ -605,12 +605,35 @@ def _encode_compact(g: Gaussians, opts: dict, roi_min, roi_max) -> tuple[dict, b
 
 
 def _morton_sort(codes: np.ndarray) -> np.ndarray:
-    """A stable argsort of 48-bit codes; below 2^16 items, one sort of (code, index) words."""
-    n = len(codes)
-    if n > 1 << 16:
-        return np.argsort(codes, kind="stable")
-    keyed = np.sort((codes << np.uint64(16)) | np.arange(n, dtype=np.uint64))
-    return (keyed & np.uint64(0xFFFF)).astype(np.int64)
+    """A stable argsort [P] int64 of 48-bit codes [P] uint64."""
+    return _nb_radix_order(codes)
+
+
+@numba.njit(cache=True, nogil=True)
+def _nb_radix_order(codes):
+    # least significant digit first, four 12-bit digits; a digit all codes share costs one count
+    n = codes.shape[0]
+    order, keys = np.arange(n), codes.copy()
+    order_b, keys_b = np.empty(n, dtype=np.int64), np.empty(n, dtype=codes.dtype)
+    count = np.empty(4097, dtype=np.int64)
+    for p in range(4):
+        shift = np.uint64(12 * p)
+        count[:] = 0
+        for i in range(n):
+            count[np.int64((keys[i] >> shift) & np.uint64(0xFFF)) + 1] += 1
+        if count.max() == n:
+            continue
+        for d in range(4096):
+            count[d + 1] += count[d]
+        for i in range(n):
+            d = np.int64((keys[i] >> shift) & np.uint64(0xFFF))
+            at = count[d]
+            count[d] = at + 1
+            order_b[at] = order[i]
+            keys_b[at] = keys[i]
+        order, order_b = order_b, order
+        keys, keys_b = keys_b, keys
+    return order
 
 
 def _check_compact_params(params: dict) -> tuple[CompactLayout, bool, bool, float, float]:
