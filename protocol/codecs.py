@@ -65,7 +65,7 @@ SCALE_MAX_M = 100.0
 MAX_GAUSSIANS = 1 << 21  # bound on n before anything is allocated
 _FIELD_WIDTHS = (3, 3, 4, 1, NUM_CLASSES)  # floats per Gaussian in each plane
 _FLOAT_BYTES = {"f32": 4, "f16": 2}
-_COMPACT_DEFAULTS = {"top_k": 2, "rotation_bits": 8, "zstd": True, "zstd_level": 3, "sort": None}
+_COMPACT_DEFAULTS = {"top_k": 2, "rotation_bits": 8, "zstd": True, "zstd_level": 1, "sort": None}
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 _LITTLE_ENDIAN = np.little_endian
 
