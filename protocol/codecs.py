@@ -308,9 +308,10 @@ def _gather(v):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _nb_prepare(means, scales, rotations, opacities, semantics, lo, hi, tol, norm_tol, step, qmax, bits, k, q, codes, rec):
+def _nb_prepare(means, scales, rotations, opacities, semantics, sem_bits, lo, hi, tol, norm_tol, step, qmax, bits, k, q, codes, rec):
     # means [P,3], scales [P,3], rotations [P,4], opacities [P], semantics [P,C] float32;
-    # lo, hi, tol [3] float64, qmax [3] int64 -> q [P,3] uint16, codes [P] uint64, rec [P, R - 9]
+    # sem_bits [P,C] int32 (the semantics' bits), lo, hi, tol [3] float64, qmax [3] int64
+    # -> q [P,3] uint16, codes [P] uint64, rec [P, R - 9]
     # uint8 (the records but means and scales, in input order: streaming reads).
     # Returns (ok, smallest scale, largest scale); every comparison is written so that NaN fails it.
     n = means.shape[0]
@@ -348,12 +349,12 @@ def _nb_prepare(means, scales, rotations, opacities, semantics, lo, hi, tol, nor
             p = semantics[i, c]
             if not (p >= 0.0 and p <= 1.0):
                 ok = False
-        _record_rest(i, rotations, opacities, semantics, bits, k, rec, top_v, top_c)
+        _record_rest(i, rotations, opacities, semantics, sem_bits, bits, k, rec, top_v, top_c)
     return ok, smin, smax
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _record_rest(i, rotations, opacities, semantics, bits, k, rec, top_v, top_c):
+def _record_rest(i, rotations, opacities, semantics, sem_bits, bits, k, rec, top_v, top_c):
     # row i of rec [P, R - 9] uint8: rotation code bytes, opacity, class nibbles, probabilities.
     levels = (1 << bits) - 1
     rot_bytes = (2 + 3 * bits + 7) // 8
@@ -383,18 +384,19 @@ def _record_rest(i, rotations, opacities, semantics, bits, k, rec, top_v, top_c)
     col += 1
     # top k in one pass: a channel enters the descending list only when strictly larger, so
     # ties keep the lower channel first
-    if k <= 2:  # in registers (the default)
-        c1, v1, c2, v2 = 0, semantics[i, 0], 0, np.float32(-np.inf)
+    if k <= 2:  # branch-free (the default): keys (value bits, 15 - channel) order as (value, -channel),
+        # since float32 bits of values >= 0 order as the values (-0.0 counted as 0)
+        m1 = (np.int64(max(sem_bits[i, 0], 0)) << 4) | 15
+        m2 = np.int64(-1)
         for c in range(1, n_ch):
-            v = semantics[i, c]
-            if v > v1:
-                c2, v2, c1, v1 = c1, v1, c, v
-            elif v > v2:
-                c2, v2 = c, v
+            key = (np.int64(max(sem_bits[i, c], 0)) << 4) | (15 - c)
+            m2 = max(m2, min(m1, key))
+            m1 = max(m1, key)
+        c1, c2 = 15 - (m1 & 15), 15 - (m2 & 15)
         rec[i, col] = np.uint8(c1 | (c2 << 4)) if k == 2 else np.uint8(c1)
-        rec[i, col + 1] = np.uint8(_round(np.float64(v1) * 255.0))
+        rec[i, col + 1] = np.uint8(_round(np.float64(semantics[i, c1]) * 255.0))
         if k == 2:
-            rec[i, col + 2] = np.uint8(_round(np.float64(v2) * 255.0))
+            rec[i, col + 2] = np.uint8(_round(np.float64(semantics[i, c2]) * 255.0))
         return
     for c in range(class_bytes):
         rec[i, col + c] = 0
@@ -532,7 +534,8 @@ def compact_order(means: torch.Tensor | np.ndarray, roi_min, roi_max) -> np.ndar
     ones = np.ones((n, 3), dtype=np.float32)
     unit = np.zeros((n, 4), dtype=np.float32)
     unit[:, 0] = 1.0
-    _nb_prepare(m, ones, unit, np.ones(n, dtype=np.float32), np.ones((n, 1), dtype=np.float32),
+    sem = np.ones((n, 1), dtype=np.float32)
+    _nb_prepare(m, ones, unit, np.ones(n, dtype=np.float32), sem, sem.view(np.int32),
                 lo, hi, np.zeros(3), 1e-3, step, qmax, 8, 1, q, codes, np.empty((n, 7), dtype=np.uint8))  # fmt: skip
     return _morton_sort(codes)
 
@@ -565,8 +568,8 @@ def _encode_compact(g: Gaussians, opts: dict, roi_min, roi_max) -> tuple[dict, b
     step, qmax = mean_step(roi_min, roi_max)
     q, codes = np.empty((n, 3), dtype=np.uint16), np.empty(n, dtype=np.uint64)
     rec = np.empty((n, layout.record_bytes - 9), dtype=np.uint8)
-    ok, smin, smax = _nb_prepare(means, scales, rotations, opacities, semantics, lo, hi, tol, 1e-3, step, qmax,
-                                 layout.rotation_bits, layout.top_k, q, codes, rec)  # fmt: skip
+    ok, smin, smax = _nb_prepare(means, scales, rotations, opacities, semantics, semantics.view(np.int32), lo, hi,
+                                 tol, 1e-3, step, qmax, layout.rotation_bits, layout.top_k, q, codes, rec)  # fmt: skip
     if not ok:
         _diagnose((means, scales, rotations, opacities, semantics), roi_min, roi_max, tol, 1e-3)
     lmin, lmax = (math.log(smin), math.log(smax)) if n else (0.0, 0.0)

@@ -164,6 +164,26 @@ def test_compact_keeps_each_gaussians_argmax_class():
     assert torch.equal(out.semantics.argmax(1)[clear], g.semantics.argmax(1)[clear])
 
 
+@pytest.mark.parametrize("top_k", [1, 2, 3])
+def test_compact_top_k_ties_and_negative_zero(top_k):
+    """Ties go to the lower channel, -0.0 counts as 0, and a one-hot row keeps distinct classes."""
+    g = random_gaussians(4, seed=2)
+    sem = torch.zeros(4, 13)
+    sem[0, 3] = 1.0  # one-hot, every other channel 0
+    sem[1] = -0.0
+    sem[1, 7] = 0.5  # one-hot among negative zeros
+    sem[2, 9], sem[2, 4], sem[2, 11] = 0.25, 0.25, 0.25  # a three-way tie
+    sem[3, 12], sem[3, 0], sem[3, 6] = 0.75, 0.5, 0.5
+    g = type(g)(g.means, g.scales, g.rotations, g.opacities, sem)
+    out = decode(encode(packet(g), codec="compact", zstd=False, sort=False, top_k=top_k)).gaussians.semantics
+    assert out[0].argmax() == 3 and out[0, 3] == 1.0
+    assert out[1].argmax() == 7 and abs(out[1, 7] - 0.5) <= 1 / 510 + 1e-6
+    expect_tie = [4, 9, 11][:top_k]  # the lowest channels of the tie
+    assert torch.nonzero(out[2]).flatten().tolist() == expect_tie
+    assert out[3].argmax() == 12 and bool(out[3, 0] > 0) == (top_k >= 2) and bool(out[3, 6] > 0) == (top_k >= 3)
+    assert torch.all((out > 0).sum(dim=1)[2:] == top_k)
+
+
 def test_beacon_pose_is_float64_numpy_from_torch():
     from vogs_cp.protocol import PoseBeacon
     from vogs_cp_core import pose_to_matrix
