@@ -146,8 +146,8 @@ def assemble(kind_code: int, header: dict, payload: list, n_gaussians: int, *, s
 def encode(message: Message, *, codec: str = "f32", signer: Signer | None = None, **codec_options) -> bytes:
     """Message -> bytes on the wire. ``codec`` and its options apply to GaussianPackets only.
 
-    compact options: top_k (1-13, default 2), rotation_bits (4-10, default 7), zstd (default
-    True), zstd_level (default 3), sort (default: as zstd). With a signer, the message is signed
+    compact options: top_k (1-13, default 2), rotation_bits (4-10, default 8), zstd (default
+    True), zstd_level (default 1), sort (default: as zstd). With a signer, the message is signed
     and carries the signer's id; a message that speaks for an agent must be signed by it.
     """
     header = _header_of(message)
