@@ -15,7 +15,8 @@ from dataclasses import dataclass, field
 import torch
 
 from vogs_cp import protocol
-from vogs_cp_core import Gaussians, VoxelGrid, transform_gaussians
+from vogs_cp.agents.fusion import zero_shot
+from vogs_cp_core import EMPTY_CHANNEL, Gaussians, VoxelGrid, transform_gaussians
 from vogs_cp_core.metrics import OccupancyMetric
 from vogs_cp_core.splat import EmptyGaussian, logits_to_labels, splat
 
@@ -103,9 +104,20 @@ class EgoFrameCloser:
         tic = time.perf_counter()
         empty = EmptyGaussian(weight=empty_weight)
         with torch.no_grad():
-            labels_fused = logits_to_labels(splat(fused, self.grid, empty=empty, radius_sigmas=radius_sigmas))
-            labels_single = labels_fused if fused is own else logits_to_labels(
-                splat(own, self.grid, empty=empty, radius_sigmas=radius_sigmas))
+            own_logits = splat(own, self.grid, empty=empty, radius_sigmas=radius_sigmas)
+            labels_single = logits_to_labels(own_logits)
+            if fused is own:
+                labels_fused = labels_single
+            elif self.fuse is zero_shot:
+                # Splatting is additive and stacking keeps every Gaussian, so the stacked scene's
+                # logits are the ego's plus the received ones' (which add nothing to the empty
+                # channel when the empty Gaussian is on): one splat of the received set instead of
+                # a second splat of everything.
+                extra = splat(Gaussians.cat(received), self.grid, radius_sigmas=radius_sigmas)
+                extra[..., EMPTY_CHANNEL] = 0
+                labels_fused = logits_to_labels(own_logits + extra)
+            else:
+                labels_fused = logits_to_labels(splat(fused, self.grid, empty=empty, radius_sigmas=radius_sigmas))
         timings["splat_wall_ms"] = (time.perf_counter() - tic) * 1e3
         self.last_received, self.last_fused, self.last_labels = by_sender, fused, labels_fused
 

@@ -98,3 +98,25 @@ def test_signed_packets_verify_and_forgeries_are_rejected():
                           protocol.LinkOutcome("1", 1, len(forged), "delivered", "", 1.0)])
     assert [e["status"] for e in row["rx"]] == ["fused", "rejected"]
     assert row["rx"][1]["reason"] == "signature"
+
+
+def test_stacked_logits_shortcut_equals_splatting_the_stacked_set():
+    from vogs_cp_core.splat import EmptyGaussian, logits_to_labels, splat
+
+    gen = torch.Generator().manual_seed(5)
+
+    def random_set(n):
+        sem = torch.softmax(torch.randn(n, 13, generator=gen) * 3, 1)
+        sem[:, 12] = 0
+        lo, hi = torch.tensor(GRID.range_min), torch.tensor(GRID.range_max)
+        return Gaussians(lo + torch.rand(n, 3, generator=gen) * (hi - lo), torch.rand(n, 3, generator=gen) * 0.4 + 0.1,
+                         torch.nn.functional.normalize(torch.randn(n, 4, generator=gen), dim=1),
+                         torch.rand(n, generator=gen), sem)
+
+    own, other = random_set(300), random_set(200)
+    c = closer()
+    data = packet("1", 0, other)
+    close(c, own=own, arrived=[ArrivedPacket("1", 0, data)],
+          outcomes=[protocol.LinkOutcome("1", 0, len(data), "delivered", "", 0.0)])
+    expected = logits_to_labels(splat(Gaussians.cat([own, other]), GRID, empty=EmptyGaussian(weight=0.4)))
+    assert (c.last_labels != expected).float().mean() < 1e-3  # float32 sums in another order: rare ties
