@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import rerun as rr
 import torch
-from conftest import child_env
+from proc_helpers import child_env
 from rerun.chunk import RrdReader
 
 from vogs_cp.agents import viz

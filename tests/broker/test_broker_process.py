@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 import zenoh
-from conftest import vogs_cp_argv, wait_until
+from proc_helpers import vogs_cp_argv, wait_until
 
 from vogs_cp import protocol
 from vogs_cp.broker.channel import ChannelModel, preset
