@@ -89,7 +89,6 @@ class VehicleAgent:
         self.encoder = make_encoder(encoder_name, self.scenario, grid=self.grid, max_gaussians=config.max_gaussians)
         self.signer, self.verifier = self._load_keys()
         self.beacons: dict[tuple[str, int], protocol.PoseBeacon] = {}
-        self.alive: set[str] = set()
         self.departed: set[str] = set()  # peers whose liveliness token vanished: not waited for again
         self.ticks: set[int] = set()
         self.arrived: dict[int, list[ArrivedPacket]] = {}
@@ -157,10 +156,7 @@ class VehicleAgent:
             return
         if event.kind == "alive":
             agent = keys.parse("alive", event.key)["agent"]
-            if event.joined:
-                self.alive.add(agent)
-            else:
-                self.alive.discard(agent)
+            if not event.joined:
                 self.departed.add(agent)
             return
         try:

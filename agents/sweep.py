@@ -523,11 +523,12 @@ def _preamble(outcomes: Sequence[PointOutcome]) -> str:
     config, resolved = first.get("config", {}), first.get("resolved", {})
     where = "the embedded default scenario" if resolved.get("default_data") else f"`{resolved.get('data')}`"
     text = (f"{len(outcomes)} virtual-clock runs of {where} (scenario `{resolved.get('scenario')}`, "
-            f"{first.get('frames')} frames, encoder `{config.get('encoder')}`, fusion `{config.get('fusion')}`, "
+            f"{first.get('frames')} frames, encoder `{first.get('encoder', config.get('encoder'))}`, "
+            f"fusion `{first.get('fusion', config.get('fusion'))}`, "
             f"channel `{config.get('channel')}`). IoU and mIoU in percent, accumulated over the run against the "
             "collaborative ground truth; *single* is the ego's own Gaussians alone. MB / message: mean encoded "
             "packet size on the wire (header and signature included).")
-    if config.get("encoder") == "oracle":
+    if first.get("encoder", config.get("encoder")) == "oracle":
         text += " The oracle encoder fits Gaussians to LiDAR: an upper bound, not vision-only."
     if failed:
         text += f" {failed} point(s) failed."

@@ -353,3 +353,13 @@ def test_real_sweep_interrupted_then_resumed(tmp_path, tiny_town, zenoh_shm_guar
         assert data[:8] == PNG_MAGIC and len(data) > 5000
     assert not (out / "miou_vs_pose_noise.png").exists()
     assert not zenoh_shm_guard.new_files(), "the sweep left /dev/shm/*.zenoh files behind"
+
+
+def test_markdown_names_the_encoder_the_run_resolved_not_auto(tmp_path):
+    from vogs_cp.agents.sweep import write_markdown
+
+    (point,) = expand_grid(RunConfig(), {"codecs": ("f32",)}, out=tmp_path)
+    summary = {**_summary(point, miou=40.0, mb=0.25), "encoder": "oracle", "fusion": "zero-shot"}
+    assert summary["config"]["encoder"] == "auto"
+    text = write_markdown([PointOutcome(point, "ran", summary, tmp_path / "a.log")], tmp_path / "s.md").read_text()
+    assert "encoder `oracle`" in text and "fusion `zero-shot`" in text and "not vision-only" in text
