@@ -9,10 +9,14 @@ from __future__ import annotations
 
 import logging
 import math
+import os
 import re
+import tempfile
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
+import msgpack
 import numpy as np
 import torch
 import yaml
@@ -196,8 +200,46 @@ class CavFrame:
     vehicles: tuple[Vehicle, ...]
 
 
-def read_yaml(path: Path) -> dict:
-    """A frame's YAML as a dict; ScenarioError when missing, unparsable or not a mapping."""
+YAML_CACHE_DIR_NAME = ".vogs_yaml"  # per scenario: msgpack copies of its frame YAMLs
+_YAML_MEMORY: OrderedDict[tuple[str, int, int], dict] = OrderedDict()
+_YAML_MEMORY_SIZE = 256
+
+
+def read_yaml(path: Path, *, cache_dir: Path | None = None) -> dict:
+    """A frame's YAML as a dict; ScenarioError when missing, unparsable or not a mapping.
+
+    PyYAML builds its objects in Python (about 14 ms for an OPV2V frame file, most of a live agent's
+    frame budget), so parsed files are kept in memory and, with ``cache_dir``, as msgpack files there
+    (0.1 ms to read), keyed by the YAML's size and modification time: an edited YAML is parsed again.
+    The caller must not modify the returned dict.
+    """
+    try:
+        st = path.stat()
+    except OSError as exc:
+        raise ScenarioError(f"{path}: cannot read YAML ({exc.strerror or exc})") from None
+    key = (str(path), st.st_size, st.st_mtime_ns)
+    if key in _YAML_MEMORY:
+        _YAML_MEMORY.move_to_end(key)
+        return _YAML_MEMORY[key]
+    cache_file = None if cache_dir is None else cache_dir / f"{path.parent.name}_{path.stem}.msgpack"
+    data = _read_yaml_cache(cache_file, key[1:]) if cache_file is not None else None
+    if data is None:
+        data = _parse_yaml(path)
+        if cache_file is not None:
+            _write_yaml_cache(cache_file, key[1:], data)
+    _YAML_MEMORY[key] = data
+    while len(_YAML_MEMORY) > _YAML_MEMORY_SIZE:
+        _YAML_MEMORY.popitem(last=False)
+    return data
+
+
+def clear_yaml_memory() -> None:
+    """Forget the YAMLs and poses parsed in this process (the msgpack files stay)."""
+    _YAML_MEMORY.clear()
+    _POSE_CACHE.clear()
+
+
+def _parse_yaml(path: Path) -> dict:
     try:
         text = path.read_text()
     except OSError as exc:
@@ -210,6 +252,37 @@ def read_yaml(path: Path) -> dict:
     if not isinstance(data, dict):
         raise ScenarioError(f"{path}: corrupt YAML (top level is {type(data).__name__}, not a mapping)")
     return data
+
+
+def _read_yaml_cache(cache_file: Path, signature: tuple[int, int]) -> dict | None:
+    """The cached dict when the cache file is there, readable and made from this version of the YAML."""
+    try:
+        record = msgpack.unpackb(cache_file.read_bytes(), strict_map_key=False)
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, msgpack.UnpackException) as exc:
+        log.warning("ignoring unreadable YAML cache %s: %s", cache_file, exc)
+        return None
+    if not isinstance(record, dict) or record.get("signature") != list(signature):
+        return None
+    data = record.get("data")
+    return data if isinstance(data, dict) else None
+
+
+def _write_yaml_cache(cache_file: Path, signature: tuple[int, int], data: dict) -> None:
+    """Atomic write (temp file + rename); YAML msgpack cannot hold, or a read-only dataset, goes uncached."""
+    try:
+        payload = msgpack.packb({"signature": list(signature), "data": data})
+    except (TypeError, ValueError, OverflowError):
+        return
+    try:
+        cache_file.parent.mkdir(exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=cache_file.parent, prefix=".tmp-", suffix=".msgpack")
+        with os.fdopen(fd, "wb") as f:
+            f.write(payload)
+        os.replace(tmp, cache_file)
+    except OSError as exc:
+        log.debug("cannot write YAML cache %s: %s", cache_file, exc)
 
 
 def _floats(data: dict, key: str, shape: tuple[int, ...], path: Path) -> np.ndarray:
@@ -299,7 +372,7 @@ def load_frame(
     cav_dir = scenario.cav_path(cav_id)
     index = scenario.frame_index(timestamp)
     yaml_path = cav_dir / f"{timestamp}.yaml"
-    data = read_yaml(yaml_path)
+    data = read_yaml(yaml_path, cache_dir=scenario.path / YAML_CACHE_DIR_NAME)
     pose = _floats(data, "lidar_pose", (6,), yaml_path)
     speed = data.get("ego_speed", 0.0)
     if not isinstance(speed, int | float) or not math.isfinite(speed):
@@ -335,5 +408,6 @@ def load_lidar_pose(scenario: Scenario, cav_id: str, timestamp: str) -> torch.Te
     if key not in _POSE_CACHE:
         if len(_POSE_CACHE) > 4096:
             _POSE_CACHE.clear()
-        _POSE_CACHE[key] = pose_to_matrix(_floats(read_yaml(yaml_path), "lidar_pose", (6,), yaml_path).tolist())
+        data = read_yaml(yaml_path, cache_dir=scenario.path / YAML_CACHE_DIR_NAME)
+        _POSE_CACHE[key] = pose_to_matrix(_floats(data, "lidar_pose", (6,), yaml_path).tolist())
     return _POSE_CACHE[key].clone()

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 
 from vogs_cp.scenarios.classes import EMPTY_LABEL, NUM_LABELS, carla_tags_to_classes
-from vogs_cp.scenarios.dataset import COMM_RANGE_M, Scenario, load_lidar_pose
+from vogs_cp.scenarios.dataset import COMM_RANGE_M, Scenario, clear_yaml_memory, load_lidar_pose
 from vogs_cp.scenarios.errors import ScenarioError
 from vogs_cp.scenarios.pcd import read_pcd
 from vogs_cp_core import VoxelGrid, relative_transform
@@ -151,7 +151,9 @@ def _write_cache(path: Path, labels: np.ndarray, signature: str) -> None:
 
 
 def clear_memory_cache() -> None:
+    """Forget the GT grids, YAMLs and poses kept in this process (the disk caches stay)."""
     _memory.clear()
+    clear_yaml_memory()
 
 
 def ego_gt(scenario: Scenario, ego_id: str, timestamp: str, grid: VoxelGrid = DEFAULT_GRID) -> torch.Tensor:

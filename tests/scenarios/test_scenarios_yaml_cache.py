@@ -1,0 +1,78 @@
+"""The frame-YAML cache: msgpack copies beside the scenario, invalidated by edits, never trusted blindly."""
+
+from __future__ import annotations
+
+import os
+import time
+
+import opv2v_fixture as fx
+import pytest
+
+from vogs_cp.scenarios import ScenarioError, clear_memory_cache, load_frame, open_dataset
+from vogs_cp.scenarios.dataset import YAML_CACHE_DIR_NAME, load_lidar_pose
+
+TS = fx.TIMESTAMPS[0]
+
+
+def _scenario(root):
+    return open_dataset(root).scenarios[0]
+
+
+def _touch_later(path):
+    later = time.time_ns() + 10_000_000
+    os.utime(path, ns=(later, later))
+
+
+def test_cached_frame_equals_parsed_frame(mini):
+    s = _scenario(mini)
+    parsed = load_frame(s, "650", TS, images=False)
+    cache = s.path / YAML_CACHE_DIR_NAME / f"650_{TS}.msgpack"
+    assert cache.is_file()
+    clear_memory_cache()  # the next read comes from the msgpack file
+    cached = load_frame(s, "650", TS, images=False)
+    assert cached.lidar_pose == parsed.lidar_pose and cached.vehicles == parsed.vehicles
+    assert [c.intrinsic.tolist() for c in cached.cameras] == [c.intrinsic.tolist() for c in parsed.cameras]
+    assert (cached.lidar_to_world == parsed.lidar_to_world).all()
+    # The scenario listing does not take the cache folder for a CAV.
+    assert YAML_CACHE_DIR_NAME not in _scenario(mini).cav_ids
+
+
+def test_edited_yaml_is_parsed_again(mini):
+    s = _scenario(mini)
+    before = load_lidar_pose(s, "650", TS)
+    path = s.cav_path("650") / f"{TS}.yaml"
+    path.write_text(path.read_text().replace("lidar_pose: [20.0, 20.0, 1.9,", "lidar_pose: [21.5, 20.0, 1.9,"))
+    _touch_later(path)
+    after = load_lidar_pose(s, "650", TS)
+    assert float(after[0, 3]) == pytest.approx(21.5)
+    assert float(before[0, 3]) == pytest.approx(20.0)
+    clear_memory_cache()
+    assert float(load_lidar_pose(s, "650", TS)[0, 3]) == pytest.approx(21.5)  # the rewritten cache
+
+
+def test_corrupt_cache_file_is_ignored(mini, caplog):
+    s = _scenario(mini)
+    expected = load_frame(s, "641", TS, images=False).lidar_pose
+    (s.path / YAML_CACHE_DIR_NAME / f"641_{TS}.msgpack").write_bytes(b"\xc1 not msgpack")
+    clear_memory_cache()
+    assert load_frame(s, "641", TS, images=False).lidar_pose == expected
+    assert "ignoring unreadable YAML cache" in caplog.text
+
+
+def test_corrupt_yaml_still_fails_after_a_good_read(mini):
+    s = _scenario(mini)
+    load_frame(s, "650", TS, images=False)
+    path = s.cav_path("650") / f"{TS}.yaml"
+    path.write_text("lidar_pose: [1, 2\n")
+    _touch_later(path)
+    with pytest.raises(ScenarioError, match="corrupt YAML") as info:
+        load_frame(s, "650", TS, images=False)
+    assert str(path) in str(info.value)
+
+
+def test_unwritable_cache_place_reads_without_a_cache(mini):
+    s = _scenario(mini)
+    (s.path / YAML_CACHE_DIR_NAME).write_text("a file where the cache folder would go")
+    frame = load_frame(s, "650", TS, images=False)
+    assert frame.cav_id == "650"
+    assert (s.path / YAML_CACHE_DIR_NAME).is_file()
