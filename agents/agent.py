@@ -139,6 +139,10 @@ class VehicleAgent:
         return signer, verifier
 
     def start(self) -> None:
+        # Compiled kernels load before the agent says it is alive, so the run's clock leaves them out.
+        self.encoder.warm_up()
+        if self.closer is not None:
+            self.closer.warm_up()
         self.bus.subscribe("beacon")
         if self.config.clock == "virtual":
             self.bus.subscribe("clock")

@@ -72,6 +72,14 @@ class EgoFrameCloser:
     last_fused: Gaussians | None = None
     last_labels: torch.Tensor | None = None
 
+    def warm_up(self) -> None:
+        """Load the compiled splat and metric kernels now, not inside the first frame."""
+        from vogs_cp_core._splat_numba import warm_up as warm_up_splat
+
+        warm_up_splat()
+        labels = torch.full((1, 1, 2), 13, dtype=torch.uint8)
+        OccupancyMetric().update(labels, labels)
+
     def close(
         self,
         *,

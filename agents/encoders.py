@@ -39,6 +39,12 @@ class OracleEncoder:
         self.max_gaussians = max_gaussians
         self._cell: float | None = None  # the cell of the previous frame, tried first
 
+    def warm_up(self) -> None:
+        """Load the compiled fit kernels now (about a second), not inside the first frame."""
+        points = torch.tensor([[0.1, 0.1, 0.1], [0.2, 0.3, 0.1], [0.3, 0.2, 0.15]], dtype=torch.float64)
+        fit_gaussians_adaptive(points, torch.tensor([5, 5, 5]), range_min=self.grid.range_min,
+                               range_max=self.grid.range_max, max_gaussians=self.max_gaussians)
+
     def encode(self, frame) -> EncodedFrame:
         from vogs_cp.scenarios import load_semantic_points
 
@@ -80,6 +86,9 @@ class LearnedEncoder:
         self.empty_weight = float(self.model.empty_weight.detach())
         self.radius_sigmas = splat_radius(ckpt)
         self.image_size = tuple(ckpt["encoder_config"]["image_size"])  # (W, H) the encoder was trained at
+
+    def warm_up(self) -> None:
+        """Nothing to compile: the network runs eagerly."""
 
     @torch.no_grad()
     def encode(self, frame) -> EncodedFrame:

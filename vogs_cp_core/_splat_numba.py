@@ -29,6 +29,7 @@ if "NUMBA_THREADING_LAYER" not in os.environ:
 
 LANES = 16  # padded channel count of the accumulator
 f32 = np.float32
+f64 = np.float64
 half, two, four = f32(0.5), f32(2.0), f32(4.0)
 
 
@@ -77,8 +78,47 @@ def kernel(means, prec, coef, opac, lo, hi, vmin, vsize, q_max, truncate, log_ch
     return out
 
 
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def prepare(means, scales, rots, opac, sem, vmin, vsize, shape, radius_sigmas, probabilistic, lo, hi, prec, coef):
+    """Per Gaussian, in float64: the clipped cube bounds lo, hi [P, 3] (as splat.cube_bounds), the
+    precision entries prec [P, 6] (as splat.precision6) and the pair coefficients coef [P, 16] (as
+    splat.pair_coefficients); the torch versions of these took longer than the kernel itself."""
+    n = means.shape[0]
+    for i in range(n):
+        w, x, y, z = f64(rots[i, 0]), f64(rots[i, 1]), f64(rots[i, 2]), f64(rots[i, 3])
+        norm = max(math.sqrt(w * w + x * x + y * y + z * z), 1e-12)
+        w, x, y, z = w / norm, x / norm, y / norm, z / norm
+        r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+        r10, r11, r12 = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+        r20, r21, r22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+        sx, sy, sz = f64(scales[i, 0]), f64(scales[i, 1]), f64(scales[i, 2])
+        ix, iy, iz = 1.0 / (sx * sx), 1.0 / (sy * sy), 1.0 / (sz * sz)
+        # Sigma^-1 = R diag(s^-2) R^T
+        prec[i, 0] = r00 * r00 * ix + r01 * r01 * iy + r02 * r02 * iz
+        prec[i, 1] = r00 * r10 * ix + r01 * r11 * iy + r02 * r12 * iz
+        prec[i, 2] = r00 * r20 * ix + r01 * r21 * iy + r02 * r22 * iz
+        prec[i, 3] = r10 * r10 * ix + r11 * r11 * iy + r12 * r12 * iz
+        prec[i, 4] = r10 * r20 * ix + r11 * r21 * iy + r12 * r22 * iz
+        prec[i, 5] = r20 * r20 * ix + r21 * r21 * iy + r22 * r22 * iz
+        reach = radius_sigmas * max(sx, max(sy, sz))
+        for a in range(3):
+            centre = int(math.floor((f64(means[i, a]) - vmin[a]) / vsize[a]))
+            radius = int(math.ceil(reach / vsize[a]))
+            lo[i, a] = max(centre - radius, 0)
+            hi[i, a] = min(centre + radius, shape[a] - 1)
+        a_i = f64(opac[i])
+        if probabilistic:
+            prior = a_i / (sx * sy * sz)
+            for k in range(12):
+                coef[i, k] = prior * f64(sem[i, k])
+            coef[i, 12] = prior
+        else:
+            for k in range(sem.shape[1]):
+                coef[i, k] = a_i * f64(sem[i, k])
+
+
 def warm_up() -> None:
-    """Compile (or load from the cache) the kernel, so that timings leave the JIT out."""
+    """Compile (or load from the cache) the kernels, so that timings leave the JIT out."""
     g = Gaussians(
         torch.zeros(1, 3),
         torch.full((1, 3), 0.5),
@@ -95,7 +135,7 @@ def accumulate_numba(
     g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, mode: str, support: str
 ) -> Tensor:
     """The backend sums [X, Y, Z, K] of vogs_cp_core.splat.finish, computed by the compiled kernel."""
-    from vogs_cp_core.splat import OCCUPANCY_CLAMP, cube_bounds, pair_coefficients, precision6
+    from vogs_cp_core.splat import OCCUPANCY_CLAMP
 
     channels = NUM_CLASSES + (1 if mode == "probabilistic" else 0)
     nx, ny, nz = grid.shape
@@ -103,25 +143,30 @@ def accumulate_numba(
     if len(g):
         with torch.no_grad():
             g = g.detach().to(dtype=torch.float32)
-            lo, hi = cube_bounds(g, grid, radius_sigmas)  # [P, 3] each
-            # Gaussians that are neighbours in the grid run one after the other (cache locality)
-            order = torch.argsort((lo[:, 0] * ny + lo[:, 1]) * nz + lo[:, 2])
-            prec = precision6(g.to(dtype=torch.float64))  # [P, 6]
-            coef = torch.zeros(len(g), LANES, dtype=torch.float32)
-            coef[:, :NUM_CLASSES] = pair_coefficients(g.to(dtype=torch.float64), mode).float()
+            means, scales, rots = _np(g.means), _np(g.scales), _np(g.rotations)
+            opac, sem = _np(g.opacities), _np(g.semantics)
+        n = means.shape[0]
+        lo, hi = np.empty((n, 3), dtype=np.int32), np.empty((n, 3), dtype=np.int32)
+        prec, coef = np.empty((n, 6), dtype=np.float64), np.zeros((n, LANES), dtype=np.float64)
+        vmin = np.asarray(grid.range_min, dtype=np.float64)
+        vsize = np.asarray(grid.voxel_size, dtype=np.float64)
+        prepare(means, scales, rots, opac, sem, vmin, vsize, np.asarray(grid.shape, dtype=np.int64),
+                float(radius_sigmas), mode == "probabilistic", lo, hi, prec, coef)
+        # Gaussians that are neighbours in the grid run one after the other (cache locality)
+        order = np.argsort((lo[:, 0].astype(np.int64) * ny + lo[:, 1]) * nz + lo[:, 2], kind="stable")
         threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
         numba.set_num_threads(threads)
         n_slabs = 1 if threads == 1 else min(nx, 4 * threads)
         slabs = np.linspace(0, nx, n_slabs + 1).round().astype(np.int64)
         kernel(
-            _np(g.means[order]),
-            _np(prec[order].float()),
-            _np(coef[order]),
-            _np(g.opacities[order]),
-            _np(lo[order].int()),
-            _np(hi[order].int()),
-            np.asarray(grid.range_min, dtype=np.float32),
-            np.asarray(grid.voxel_size, dtype=np.float32),
+            means[order],
+            prec[order].astype(np.float32),
+            coef[order].astype(np.float32),
+            opac[order],
+            lo[order],
+            hi[order],
+            vmin.astype(np.float32),
+            vsize.astype(np.float32),
             np.float32(radius_sigmas**2),
             support == "ellipsoid",
             NUM_CLASSES if mode == "probabilistic" else -1,
@@ -129,7 +174,7 @@ def accumulate_numba(
             slabs,
             out,
         )
-    return torch.from_numpy(out[..., :channels].copy())
+    return torch.from_numpy(out)[..., :channels]
 
 
 def _np(t: Tensor) -> np.ndarray:

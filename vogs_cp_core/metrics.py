@@ -49,6 +49,7 @@ class OccupancyMetric:
         self.ignore_label = ignore_label
         self.empty_label = empty_label
         self._size = num_classes + 1  # rows/columns 0..num_classes; row and column 0 stay unused
+        self.fast = True  # CPU inputs take the compiled kernel (see update)
         self.reset()
 
     @property
@@ -110,7 +111,16 @@ class OccupancyMetric:
         return metric
 
     def update(self, pred_labels: Tensor, gt_labels: Tensor) -> None:
-        """Add one frame (or a batch): pred_labels, gt_labels [..., X, Y, Z] integer labels."""
+        """Add one frame (or a batch): pred_labels, gt_labels [..., X, Y, Z] integer labels.
+
+        CPU tensors go through a compiled one-pass kernel (vogs_cp_core._metrics_numba); others, or
+        any tensor with ``fast=False`` set on the instance, through the torch ops below. Both give the
+        same counts and the same errors.
+        """
+        self._check_types(pred_labels, gt_labels)
+        if self.fast and pred_labels.device.type == "cpu" and gt_labels.device.type == "cpu":
+            self._update_numba(pred_labels, gt_labels)
+            return
         pred, gt = self._check(pred_labels, gt_labels)
         valid = gt != self.ignore_label  # [..., X, Y, Z]
         pairs = gt[valid] * self._size + pred[valid]
@@ -151,7 +161,20 @@ class OccupancyMetric:
         bev_scores = {name: _iou_from_counts(bev, code) for code, name in enumerate(BEV_CLASSES, start=1)}
         return {"iou": iou, "miou": miou, "per_class": per_class, "bev": bev_scores, "absent": absent}
 
-    def _check(self, pred_labels: Tensor, gt_labels: Tensor) -> tuple[Tensor, Tensor]:
+    def _update_numba(self, pred_labels: Tensor, gt_labels: Tensor) -> None:
+        from vogs_cp_core._metrics_numba import confusion_update
+
+        nz = gt_labels.shape[-1]
+        pred = pred_labels.detach().contiguous().numpy().reshape(-1, nz)
+        gt = gt_labels.detach().contiguous().numpy().reshape(-1, nz)
+        confusion, bev = self._confusion.numpy(), self._bev.numpy()  # updated in place, all or nothing
+        bad, _, _ = confusion_update(pred, gt, self.ignore_label, self.num_classes, VEHICLE_LABEL, ROAD_LABEL,
+                                         confusion, bev)
+        if bad:
+            self._check(pred_labels, gt_labels)  # raises the torch path's error (GT checked first)
+            raise AssertionError("the compiled metric found a bad label that the torch check did not")
+
+    def _check_types(self, pred_labels: Tensor, gt_labels: Tensor) -> None:
         for name, value in (("pred_labels", pred_labels), ("gt_labels", gt_labels)):
             if not isinstance(value, Tensor):
                 raise TypeError(
@@ -168,6 +191,8 @@ class OccupancyMetric:
                 f"OccupancyMetric.update pred_labels {list(pred_labels.shape)} and gt_labels "
                 f"{list(gt_labels.shape)} differ in shape"
             )
+
+    def _check(self, pred_labels: Tensor, gt_labels: Tensor) -> tuple[Tensor, Tensor]:
         pred, gt = pred_labels.long(), gt_labels.long()
         gt_bad = (gt != self.ignore_label) & ((gt < 1) | (gt > self.num_classes))
         if gt_bad.any():

@@ -7,6 +7,7 @@ covariance are the group's, with scales floored so that a Gaussian covers its vo
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -26,13 +27,19 @@ def fit_gaussians_to_points(
     max_gaussians: int = 25_600,
     confidence: float = 0.9,
     opacity: float = 1.0,
+    backend: str = "numba",
 ) -> Gaussians:
     """One Gaussian per occupied (cell, label) pair of the points inside [range_min, range_max).
+
+    ``backend``: "numba" (compiled, the default) or "torch" (the reference); they agree to float64
+    rounding, up to the sign of eigenvectors (the same covariance).
 
     Semantics put ``confidence`` on the label's channel and spread the rest over the other 11
     classes (the empty channel stays 0). When more than ``max_gaussians`` groups exist, the ones
     with the most points are kept.
     """
+    if backend not in ("numba", "torch"):
+        raise ValueError(f"backend must be 'numba' or 'torch', got {backend!r}")
     points = points.to(torch.float64)
     labels = labels.to(torch.long)
     lo = torch.tensor(range_min, dtype=torch.float64)
@@ -44,19 +51,9 @@ def fit_gaussians_to_points(
     cells = torch.floor((points - lo) / cell_size).long()  # [N, 3]
     dims = torch.ceil((hi - lo) / cell_size).long() + 1
     key = ((cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]) * NUM_CLASSES + labels
-    groups, inverse, counts = torch.unique(key, return_inverse=True, return_counts=True)  # [G], [N], [G]
+    moments = _moments_numba if backend == "numba" else _moments_torch
+    groups, counts, eigval, eigvec, means = moments(points, key)
     g = groups.shape[0]
-    sums = torch.zeros(g, 3, dtype=torch.float64).index_add_(0, inverse, points)
-    outer = torch.zeros(g, 3, 3, dtype=torch.float64).index_add_(
-        0, inverse, points.unsqueeze(2) * points.unsqueeze(1)
-    )
-    n = counts.to(torch.float64)
-    means = sums / n[:, None]  # [G, 3]
-    cov = outer / n[:, None, None] - means.unsqueeze(2) * means.unsqueeze(1)  # [G, 3, 3]
-    eigval, eigvec = torch.linalg.eigh(cov)  # ascending, [G, 3], [G, 3, 3]
-    # A right-handed frame, so the columns are a rotation matrix.
-    flip = torch.linalg.det(eigvec) < 0
-    eigvec[flip, :, 0] = -eigvec[flip, :, 0]
     scales = eigval.clamp_min(0).sqrt().clamp(min_scale, max_scale)
     rotations = r2q(eigvec)
     group_label = groups % NUM_CLASSES  # [G]
@@ -77,6 +74,35 @@ def fit_gaussians_to_points(
     )
 
 
+def _moments_torch(points: Tensor, key: Tensor):
+    """Groups of equal key -> (keys [G], counts [G], eigenvalues [G, 3], right-handed eigenvectors [G, 3, 3], means)."""
+    groups, inverse, counts = torch.unique(key, return_inverse=True, return_counts=True)  # [G], [N], [G]
+    g = groups.shape[0]
+    sums = torch.zeros(g, 3, dtype=torch.float64).index_add_(0, inverse, points)
+    outer = torch.zeros(g, 3, 3, dtype=torch.float64).index_add_(
+        0, inverse, points.unsqueeze(2) * points.unsqueeze(1)
+    )
+    n = counts.to(torch.float64)
+    means = sums / n[:, None]  # [G, 3]
+    cov = outer / n[:, None, None] - means.unsqueeze(2) * means.unsqueeze(1)  # [G, 3, 3]
+    eigval, eigvec = torch.linalg.eigh(cov)  # ascending, [G, 3], [G, 3, 3]
+    # A right-handed frame, so the columns are a rotation matrix.
+    flip = torch.linalg.det(eigvec) < 0
+    eigvec[flip, :, 0] = -eigvec[flip, :, 0]
+    return groups, counts, eigval, eigvec, means
+
+
+def _moments_numba(points: Tensor, key: Tensor):
+    from vogs_cp_core._oracle_numba import group_moments, sym3_eigh
+
+    key_np = key.numpy()
+    order = np.argsort(key_np, kind="stable")
+    groups, counts, means, cov = group_moments(np.ascontiguousarray(points.numpy()[order]), key_np[order])
+    eigval, eigvec = sym3_eigh(cov)
+    return (torch.from_numpy(groups), torch.from_numpy(counts), torch.from_numpy(eigval),
+            torch.from_numpy(eigvec), torch.from_numpy(means))
+
+
 CELL_SIZES = (0.4, 0.3, 0.2, 0.15, 0.1)
 # The empty Gaussian's weight that gives the oracle its best IoU at each cell size (measured on the
 # synthetic town: finer cells overlap more, so their summed density is higher).
@@ -94,6 +120,7 @@ def fit_gaussians_adaptive(
     voxel_size: float = 0.4,
     min_scale: float = 0.2,
     start_cell: float | None = None,
+    backend: str = "numba",
 ) -> tuple[Gaussians, float]:
     """Fit at the finest cell of CELL_SIZES whose group count stays within ``max_gaussians``.
 
@@ -106,7 +133,7 @@ def fit_gaussians_adaptive(
     def fit(cell: float) -> Gaussians:
         return fit_gaussians_to_points(
             points, labels, range_min=range_min, range_max=range_max, cell_size=cell, min_scale=min_scale,
-            max_gaussians=max_gaussians, opacity=min(1.0, (cell / voxel_size) ** 2),
+            max_gaussians=max_gaussians, opacity=min(1.0, (cell / voxel_size) ** 2), backend=backend,
         )
 
     if start_cell is not None:

@@ -35,6 +35,7 @@ requires grad and the dtype is float32, else torch).
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import math
 from collections.abc import Iterator
@@ -174,10 +175,18 @@ def finish(acc: Tensor, grid: VoxelGrid, *, mode: Mode, empty: EmptyGaussian | N
 def empty_density(
     empty: EmptyGaussian, grid: VoxelGrid, *, dtype: torch.dtype, device: torch.device | str
 ) -> Tensor:
-    """a_e exp(-1/2 (x - m_e)^T diag(s_e)^-2 (x - m_e)) at every voxel centre -> [X, Y, Z]."""
-    d = grid.centres(dtype=dtype, device=device) - torch.tensor(empty.mean, dtype=dtype, device=device)
-    z = d / torch.tensor(empty.scale, dtype=dtype, device=device)  # [X, Y, Z, 3]
-    return empty.opacity * torch.exp(-0.5 * (z * z).sum(dim=-1))
+    """a_e exp(-1/2 (x - m_e)^T diag(s_e)^-2 (x - m_e)) at every voxel centre -> [X, Y, Z].
+
+    Computed once per (empty Gaussian, grid, dtype, device) and shared: do not modify the result in place.
+    """
+    return _empty_density(tuple(empty.mean), tuple(empty.scale), float(empty.opacity), grid, dtype, str(device))
+
+
+@functools.lru_cache(maxsize=8)
+def _empty_density(mean, scale, opacity, grid: VoxelGrid, dtype: torch.dtype, device: str) -> Tensor:
+    d = grid.centres(dtype=dtype, device=device) - torch.tensor(mean, dtype=dtype, device=device)
+    z = d / torch.tensor(scale, dtype=dtype, device=device)  # [X, Y, Z, 3]
+    return opacity * torch.exp(-0.5 * (z * z).sum(dim=-1))
 
 
 def pair_coefficients(g: Gaussians, mode: Mode) -> Tensor:

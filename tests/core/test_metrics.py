@@ -179,8 +179,38 @@ def test_random_case_matches_a_brute_force_count():
         (torch.ones(1, 1, 2, dtype=torch.long), torch.full((1, 1, 2), 14), ValueError, "gt_labels holds 14"),
     ],
 )
-def test_bad_inputs_are_named(pred, gt, error, message):
+@pytest.mark.parametrize("fast", [True, False], ids=["compiled", "torch"])
+def test_bad_inputs_are_named(pred, gt, error, message, fast):
+    metric = OccupancyMetric()
+    metric.fast = fast
     with pytest.raises(error, match=message):
+        metric.update(pred, gt)
+    assert int(metric.confusion.sum()) == 0 and int(metric.bev_confusion.sum()) == 0  # nothing half-added
+
+
+@pytest.mark.parametrize("dtype", [torch.uint8, torch.int32, torch.int64])
+def test_compiled_and_torch_updates_count_the_same(dtype):
+    gen = torch.Generator().manual_seed(4)
+    fast, slow = OccupancyMetric(), OccupancyMetric()
+    slow.fast = False
+    for shape in ((20, 18, 16), (2, 9, 7, 5)):
+        gt = torch.randint(0, 14, shape, generator=gen)
+        gt[..., :3][gt[..., :3] > 6] = 8  # vehicles low in some columns: BEV precedence matters
+        pred = torch.randint(1, 14, shape, generator=gen)
+        pred[gt == 0] = 0  # outside the mask anything goes, even 0
+        for metric in (fast, slow):
+            metric.update(pred.to(dtype), gt.to(dtype))
+    assert torch.equal(fast.confusion, slow.confusion)
+    assert torch.equal(fast.bev_confusion, slow.bev_confusion)
+    assert int(fast.bev_confusion.sum()) > 0
+
+
+def test_compiled_update_reports_the_gt_error_first_like_torch():
+    pred = torch.ones(1, 1, 4, dtype=torch.long)
+    gt = torch.ones(1, 1, 4, dtype=torch.long)
+    pred[0, 0, 0] = 0  # a bad prediction early in flat order ...
+    gt[0, 0, 3] = 20  # ... and a bad GT later: the GT is named, as the torch path does
+    with pytest.raises(ValueError, match="gt_labels holds 20"):
         OccupancyMetric().update(pred, gt)
 
 

@@ -47,3 +47,30 @@ def test_start_cell_is_kept_while_it_fits():
     assert cell == 0.4 and len(g) < 30_000
     g, cell = fit_gaussians_adaptive(pts, labels, max_gaussians=3_000, start_cell=0.1, **RANGE)
     assert cell != 0.1 and len(g) <= 3_000
+
+
+def test_numba_and_torch_backends_agree():
+    gen = torch.Generator().manual_seed(3)
+    # Planar patches (ground, walls) plus scattered points: flat, thin and degenerate groups.
+    ground = torch.rand(20_000, 3, generator=gen, dtype=torch.float64) * torch.tensor([30.0, 30.0, 0.02])
+    wall = torch.rand(8_000, 3, generator=gen, dtype=torch.float64) * torch.tensor([0.05, 12.0, 2.5])
+    pts = torch.cat((ground - torch.tensor([15.0, 15.0, 1.9]), wall + torch.tensor([4.0, -6.0, -1.8]),
+                     torch.tensor([[1.0, 1.0, 0.0]] * 3, dtype=torch.float64)))
+    labels = torch.cat((torch.full((20_000,), 7), torch.full((8_000,), 2), torch.tensor([0, 13, 4])))
+    for cell in (0.4, 0.15):
+        a = fit_gaussians_to_points(pts, labels, cell_size=cell, max_gaussians=5_000, backend="numba", **RANGE)
+        b = fit_gaussians_to_points(pts, labels, cell_size=cell, max_gaussians=5_000, backend="torch", **RANGE)
+        assert len(a) == len(b) > 100
+        torch.testing.assert_close(a.means, b.means, atol=1e-5, rtol=0)
+        torch.testing.assert_close(a.scales, b.scales, atol=1e-4, rtol=1e-4)
+        torch.testing.assert_close(covariances(a), covariances(b), atol=1e-4, rtol=1e-3)
+        assert torch.equal(a.semantics, b.semantics) and torch.equal(a.opacities, b.opacities)
+        # Unit quaternions with w >= 0: proper rotations, whatever the eigenvector signs.
+        torch.testing.assert_close(a.rotations.norm(dim=1), torch.ones(len(a)), atol=1e-5, rtol=0)
+
+
+def test_unknown_backend_is_refused():
+    import pytest
+
+    with pytest.raises(ValueError, match="backend"):
+        fit_gaussians_to_points(torch.zeros(1, 3), torch.ones(1), backend="cuda", **RANGE)
