@@ -3,8 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import os
+from pathlib import Path
 
 from vogs_cp.agents.config import add_run_arguments, config_from_args
+
+# Set to a folder, every agent of a run writes its cProfile statistics there as agent-<cav>.prof
+# (read them with `python -m pstats`): how the time of a live run divides between the processes.
+PROFILE_ENV = "VOGS_CP_PROFILE_DIR"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,8 +28,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def _agent_rerun(config) -> str:
     """`--rerun save` (the run's default) means <out>/scene.rrd."""
-    from pathlib import Path
-
     return f"save:{Path(config.out) / 'scene.rrd'}" if config.rerun == "save" else config.rerun
 
 
@@ -56,4 +60,16 @@ def main(args: argparse.Namespace) -> int:
     )
     zenoh_config = make_config(mode="client", listen=config.listen or None, connect=config.connect or None,
                                config_file=config.zenoh_config)
-    return run_agent(config, plan, zenoh_config)
+    profile_dir = os.environ.get(PROFILE_ENV)
+    if not profile_dir:
+        return run_agent(config, plan, zenoh_config)
+    import cProfile
+
+    profiler = cProfile.Profile()
+    profiler.enable()
+    try:
+        return run_agent(config, plan, zenoh_config)
+    finally:
+        profiler.disable()
+        Path(profile_dir).mkdir(parents=True, exist_ok=True)
+        profiler.dump_stats(Path(profile_dir) / f"agent-{args.cav}.prof")

@@ -16,9 +16,9 @@ import torch
 
 from vogs_cp import protocol
 from vogs_cp.agents.fusion import zero_shot
-from vogs_cp_core import EMPTY_CHANNEL, Gaussians, VoxelGrid, transform_gaussians
+from vogs_cp_core import Gaussians, VoxelGrid, transform_gaussians
 from vogs_cp_core.metrics import OccupancyMetric
-from vogs_cp_core.splat import EmptyGaussian, logits_to_labels, splat
+from vogs_cp_core.splat import EmptyGaussian, splat_labels
 
 STATUSES = ("fused", "late", "lost", "rejected", "out_of_range")
 
@@ -74,10 +74,10 @@ class EgoFrameCloser:
 
     def warm_up(self) -> None:
         """Load the compiled splat and metric kernels now, not inside the first frame."""
-        from vogs_cp_core._splat_numba import warm_up as warm_up_splat
-
-        warm_up_splat()
-        labels = torch.full((1, 1, 2), 13, dtype=torch.uint8)
+        g = Gaussians(torch.zeros(1, 3), torch.full((1, 3), 0.5), torch.tensor([[1.0, 0, 0, 0]]), torch.ones(1),
+                      torch.ones(1, 13))
+        tiny = VoxelGrid((-1, -1, -1), (1, 1, 1), (2, 2, 2))
+        _, labels = splat_labels(g, tiny, empty=EmptyGaussian(weight=1.0), stacked_with=g)
         OccupancyMetric().update(labels, labels)
 
     def close(
@@ -111,21 +111,17 @@ class EgoFrameCloser:
 
         tic = time.perf_counter()
         empty = EmptyGaussian(weight=empty_weight)
-        with torch.no_grad():
-            own_logits = splat(own, self.grid, empty=empty, radius_sigmas=radius_sigmas)
-            labels_single = logits_to_labels(own_logits)
-            if fused is own:
-                labels_fused = labels_single
-            elif self.fuse is zero_shot:
-                # Splatting is additive and stacking keeps every Gaussian, so the stacked scene's
-                # logits are the ego's plus the received ones' (which add nothing to the empty
-                # channel when the empty Gaussian is on): one splat of the received set instead of
-                # a second splat of everything.
-                extra = splat(Gaussians.cat(received), self.grid, radius_sigmas=radius_sigmas)
-                extra[..., EMPTY_CHANNEL] = 0
-                labels_fused = logits_to_labels(own_logits + extra)
-            else:
-                labels_fused = logits_to_labels(splat(fused, self.grid, empty=empty, radius_sigmas=radius_sigmas))
+        if fused is own:
+            labels_single, _ = splat_labels(own, self.grid, empty=empty, radius_sigmas=radius_sigmas)
+            labels_fused = labels_single
+        elif self.fuse is zero_shot:
+            # Splatting is additive and stacking keeps every Gaussian: the stacked scene's labels come
+            # from the ego's sums plus the received ones', one accumulation of each set.
+            labels_single, labels_fused = splat_labels(own, self.grid, empty=empty, radius_sigmas=radius_sigmas,
+                                                       stacked_with=Gaussians.cat(received))
+        else:
+            labels_single, _ = splat_labels(own, self.grid, empty=empty, radius_sigmas=radius_sigmas)
+            labels_fused, _ = splat_labels(fused, self.grid, empty=empty, radius_sigmas=radius_sigmas)
         timings["splat_wall_ms"] = (time.perf_counter() - tic) * 1e3
         self.last_received, self.last_fused, self.last_labels = by_sender, fused, labels_fused
 

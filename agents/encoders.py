@@ -41,8 +41,9 @@ class OracleEncoder:
 
     def warm_up(self) -> None:
         """Load the compiled fit kernels now (about a second), not inside the first frame."""
-        points = torch.tensor([[0.1, 0.1, 0.1], [0.2, 0.3, 0.1], [0.3, 0.2, 0.15]], dtype=torch.float64)
-        fit_gaussians_adaptive(points, torch.tensor([5, 5, 5]), range_min=self.grid.range_min,
+        # The dtypes of encode's arrays (float32 points, uint8 labels): numba compiles one version per dtype.
+        points = torch.tensor([[0.1, 0.1, 0.1], [0.2, 0.3, 0.1], [0.3, 0.2, 0.15]], dtype=torch.float32)
+        fit_gaussians_adaptive(points, torch.tensor([5, 5, 5], dtype=torch.uint8), range_min=self.grid.range_min,
                                range_max=self.grid.range_max, max_gaussians=self.max_gaussians)
 
     def encode(self, frame) -> EncodedFrame:
@@ -51,7 +52,7 @@ class OracleEncoder:
         xyz, labels = load_semantic_points(self.scenario, frame.cav_id, frame.timestamp)
         g, cell = fit_gaussians_adaptive(
             torch.from_numpy(xyz),
-            torch.from_numpy(labels.astype("int64")),
+            torch.from_numpy(labels),  # uint8
             range_min=self.grid.range_min,
             range_max=self.grid.range_max,
             max_gaussians=self.max_gaussians,

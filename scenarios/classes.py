@@ -68,6 +68,8 @@ for _tag, _cls in CARLA_TO_CLASS.items():
 def carla_tags_to_classes(tags: np.ndarray) -> np.ndarray:
     """CARLA tags (any integer dtype, [N]) -> project classes uint8 [N]; tags outside 0..255 map to 0."""
     tags = np.asarray(tags)
+    if tags.dtype == np.uint8:  # colour channels: every value is a LUT index
+        return _LUT[tags]
     inside = (tags >= 0) & (tags < 256)
     out = np.zeros(tags.shape, dtype=np.uint8)
     out[inside] = _LUT[tags[inside].astype(np.int64)]

@@ -50,6 +50,8 @@ def load_semantic_points(scenario: Scenario, cav_id: str, timestamp: str) -> tup
     if cloud.colors is None:
         raise ScenarioError(f"{path}: PCD has no colour field (rgb, rgba or r g b), so no CARLA tags")
     finite = np.isfinite(cloud.points).all(axis=1)
+    if finite.all():  # the usual case: no copies
+        return cloud.points, carla_tags_to_classes(cloud.colors[:, 2])
     return cloud.points[finite], carla_tags_to_classes(cloud.colors[finite, 2])
 
 

@@ -25,7 +25,7 @@ from vogs_cp_core.rotations import (
     relative_transform,
     rigid_inverse,
 )
-from vogs_cp_core.splat import EmptyGaussian, count_pairs, logits_to_labels, splat
+from vogs_cp_core.splat import EmptyGaussian, count_pairs, logits_to_labels, splat, splat_labels
 
 __all__ = [
     "CrossAgentFusion",
@@ -59,6 +59,7 @@ __all__ = [
     "relative_transform",
     "rigid_inverse",
     "splat",
+    "splat_labels",
     "transform_gaussians",
     "weighted_cross_entropy",
 ]

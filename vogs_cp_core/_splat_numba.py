@@ -134,47 +134,82 @@ def warm_up() -> None:
 def accumulate_numba(
     g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, mode: str, support: str
 ) -> Tensor:
-    """The backend sums [X, Y, Z, K] of vogs_cp_core.splat.finish, computed by the compiled kernel."""
+    """The backend sums [X, Y, Z, K] of vogs_cp_core.splat.finish, computed by the compiled kernel
+    (a strided view of the 16-lane accumulator)."""
+    channels = NUM_CLASSES + (1 if mode == "probabilistic" else 0)
+    return torch.from_numpy(accumulate_lanes(g, grid, radius_sigmas=radius_sigmas, mode=mode, support=support))[
+        ..., :channels
+    ]
+
+
+def accumulate_lanes(
+    g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, mode: str, support: str
+) -> np.ndarray:
+    """The kernel's accumulator [X, Y, Z, 16] float32 (channels past K stay 0)."""
     from vogs_cp_core.splat import OCCUPANCY_CLAMP
 
-    channels = NUM_CLASSES + (1 if mode == "probabilistic" else 0)
     nx, ny, nz = grid.shape
     out = np.zeros((nx, ny, nz, LANES), dtype=np.float32)
-    if len(g):
-        with torch.no_grad():
-            g = g.detach().to(dtype=torch.float32)
-            means, scales, rots = _np(g.means), _np(g.scales), _np(g.rotations)
-            opac, sem = _np(g.opacities), _np(g.semantics)
-        n = means.shape[0]
-        lo, hi = np.empty((n, 3), dtype=np.int32), np.empty((n, 3), dtype=np.int32)
-        prec, coef = np.empty((n, 6), dtype=np.float64), np.zeros((n, LANES), dtype=np.float64)
-        vmin = np.asarray(grid.range_min, dtype=np.float64)
-        vsize = np.asarray(grid.voxel_size, dtype=np.float64)
-        prepare(means, scales, rots, opac, sem, vmin, vsize, np.asarray(grid.shape, dtype=np.int64),
-                float(radius_sigmas), mode == "probabilistic", lo, hi, prec, coef)
-        # Gaussians that are neighbours in the grid run one after the other (cache locality)
-        order = np.argsort((lo[:, 0].astype(np.int64) * ny + lo[:, 1]) * nz + lo[:, 2], kind="stable")
-        threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
-        numba.set_num_threads(threads)
-        n_slabs = 1 if threads == 1 else min(nx, 4 * threads)
-        slabs = np.linspace(0, nx, n_slabs + 1).round().astype(np.int64)
-        kernel(
-            means[order],
-            prec[order].astype(np.float32),
-            coef[order].astype(np.float32),
-            opac[order],
-            lo[order],
-            hi[order],
-            vmin.astype(np.float32),
-            vsize.astype(np.float32),
-            np.float32(radius_sigmas**2),
-            support == "ellipsoid",
-            NUM_CLASSES if mode == "probabilistic" else -1,
-            np.float32(OCCUPANCY_CLAMP),
-            slabs,
-            out,
-        )
-    return torch.from_numpy(out)[..., :channels]
+    if not len(g):
+        return out
+    with torch.no_grad():
+        g = g.detach().to(dtype=torch.float32)
+        means, scales, rots = _np(g.means), _np(g.scales), _np(g.rotations)
+        opac, sem = _np(g.opacities), _np(g.semantics)
+    n = means.shape[0]
+    lo, hi = np.empty((n, 3), dtype=np.int32), np.empty((n, 3), dtype=np.int32)
+    prec, coef = np.empty((n, 6), dtype=np.float64), np.zeros((n, LANES), dtype=np.float64)
+    vmin = np.asarray(grid.range_min, dtype=np.float64)
+    vsize = np.asarray(grid.voxel_size, dtype=np.float64)
+    prepare(means, scales, rots, opac, sem, vmin, vsize, np.asarray(grid.shape, dtype=np.int64),
+            float(radius_sigmas), mode == "probabilistic", lo, hi, prec, coef)
+    # Gaussians that are neighbours in the grid run one after the other (cache locality)
+    order = np.argsort((lo[:, 0].astype(np.int64) * ny + lo[:, 1]) * nz + lo[:, 2], kind="stable")
+    threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
+    numba.set_num_threads(threads)
+    n_slabs = 1 if threads == 1 else min(nx, 4 * threads)
+    slabs = np.linspace(0, nx, n_slabs + 1).round().astype(np.int64)
+    kernel(
+        means[order],
+        prec[order].astype(np.float32),
+        coef[order].astype(np.float32),
+        opac[order],
+        lo[order],
+        hi[order],
+        vmin.astype(np.float32),
+        vsize.astype(np.float32),
+        np.float32(radius_sigmas**2),
+        support == "ellipsoid",
+        NUM_CLASSES if mode == "probabilistic" else -1,
+        np.float32(OCCUPANCY_CLAMP),
+        slabs,
+        out,
+    )
+    return out
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def labels_from_sums(a, b, has_b, empty_vals, use_empty, empty_channel, n_channels, out_a, out_b):
+    """Argmax labels (channel + 1, first maximum wins, as torch.argmax) of the additive logits a
+    [X, Y, Z, 16] and, with has_b, of a + b; with use_empty, channel empty_channel is empty_vals
+    [X, Y, Z] in both, else the sums."""
+    nx, ny, nz = out_a.shape
+    for x in range(nx):
+        for y in range(ny):
+            for z in range(nz):
+                best_a, best_b = -np.inf, -np.inf
+                arg_a, arg_b = 0, 0
+                for k in range(n_channels):
+                    va = a[x, y, z, k]
+                    vb = va + b[x, y, z, k] if has_b else va
+                    if use_empty and k == empty_channel:
+                        va = vb = empty_vals[x, y, z]
+                    if va > best_a:
+                        best_a, arg_a = va, k
+                    if vb > best_b:
+                        best_b, arg_b = vb, k
+                out_a[x, y, z] = arg_a + 1
+                out_b[x, y, z] = arg_b + 1
 
 
 def _np(t: Tensor) -> np.ndarray:

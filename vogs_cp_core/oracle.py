@@ -40,22 +40,15 @@ def fit_gaussians_to_points(
     """
     if backend not in ("numba", "torch"):
         raise ValueError(f"backend must be 'numba' or 'torch', got {backend!r}")
-    points = points.to(torch.float64)
-    labels = labels.to(torch.long)
-    lo = torch.tensor(range_min, dtype=torch.float64)
-    hi = torch.tensor(range_max, dtype=torch.float64)
-    keep = ((points >= lo) & (points < hi)).all(dim=1) & (labels >= 1) & (labels <= NUM_CLASSES - 1)
-    points, labels = points[keep], labels[keep]
-    if points.shape[0] == 0:
+    if backend == "numba":
+        fitted = _fit_numba(points, labels, range_min, range_max, cell_size)
+    else:
+        fitted = _fit_torch(points, labels, range_min, range_max, cell_size)
+    if fitted is None:
         return Gaussians.empty()
-    cells = torch.floor((points - lo) / cell_size).long()  # [N, 3]
-    dims = torch.ceil((hi - lo) / cell_size).long() + 1
-    key = ((cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]) * NUM_CLASSES + labels
-    moments = _moments_numba if backend == "numba" else _moments_torch
-    groups, counts, eigval, eigvec, means = moments(points, key)
+    groups, counts, eigval, rotations, means = fitted
     g = groups.shape[0]
     scales = eigval.clamp_min(0).sqrt().clamp(min_scale, max_scale)
-    rotations = r2q(eigvec)
     group_label = groups % NUM_CLASSES  # [G]
     if g > max_gaussians:
         order = torch.argsort(counts, descending=True, stable=True)[:max_gaussians]
@@ -74,8 +67,20 @@ def fit_gaussians_to_points(
     )
 
 
-def _moments_torch(points: Tensor, key: Tensor):
-    """Groups of equal key -> (keys [G], counts [G], eigenvalues [G, 3], right-handed eigenvectors [G, 3, 3], means)."""
+def _fit_torch(points: Tensor, labels: Tensor, range_min, range_max, cell_size: float):
+    """The reference: groups of equal (cell, label) key -> (keys [G], counts [G], eigenvalues [G, 3]
+    ascending, rotations [G, 4] of the eigenvectors, means [G, 3]), or None without points."""
+    points = points.to(torch.float64)
+    labels = labels.to(torch.long)
+    lo = torch.tensor(range_min, dtype=torch.float64)
+    hi = torch.tensor(range_max, dtype=torch.float64)
+    keep = ((points >= lo) & (points < hi)).all(dim=1) & (labels >= 1) & (labels <= NUM_CLASSES - 1)
+    points, labels = points[keep], labels[keep]
+    if points.shape[0] == 0:
+        return None
+    cells = torch.floor((points - lo) / cell_size).long()  # [N, 3]
+    dims = torch.ceil((hi - lo) / cell_size).long() + 1
+    key = ((cells[:, 0] * dims[1] + cells[:, 1]) * dims[2] + cells[:, 2]) * NUM_CLASSES + labels
     groups, inverse, counts = torch.unique(key, return_inverse=True, return_counts=True)  # [G], [N], [G]
     g = groups.shape[0]
     sums = torch.zeros(g, 3, dtype=torch.float64).index_add_(0, inverse, points)
@@ -89,18 +94,28 @@ def _moments_torch(points: Tensor, key: Tensor):
     # A right-handed frame, so the columns are a rotation matrix.
     flip = torch.linalg.det(eigvec) < 0
     eigvec[flip, :, 0] = -eigvec[flip, :, 0]
-    return groups, counts, eigval, eigvec, means
+    return groups, counts, eigval, r2q(eigvec), means
 
 
-def _moments_numba(points: Tensor, key: Tensor):
-    from vogs_cp_core._oracle_numba import group_moments, sym3_eigh
+def _fit_numba(points: Tensor, labels: Tensor, range_min, range_max, cell_size: float):
+    """The compiled path of _fit_torch (same outputs up to float64 rounding and eigenvector signs)."""
+    from vogs_cp_core._oracle_numba import cell_keys, group_moments, matrix_to_quaternion, sym3_eigh
 
-    key_np = key.numpy()
-    order = np.argsort(key_np, kind="stable")
-    groups, counts, means, cov = group_moments(np.ascontiguousarray(points.numpy()[order]), key_np[order])
+    pts = np.ascontiguousarray(points.detach().cpu().numpy())
+    lab = np.ascontiguousarray(labels.detach().cpu().numpy())
+    lo = np.asarray(range_min, dtype=np.float64)
+    hi = np.asarray(range_max, dtype=np.float64)
+    dims = (np.ceil((hi - lo) / cell_size) + 1).astype(np.int64)
+    key, rows = cell_keys(pts, lab, lo, hi, float(cell_size), dims, NUM_CLASSES)
+    if key.shape[0] == 0:
+        return None
+    order = np.argsort(key, kind="stable")
+    rows = rows[order]
+    groups, counts, means, cov = group_moments(pts[rows].astype(np.float64), key[order])
     eigval, eigvec = sym3_eigh(cov)
+    rotations = matrix_to_quaternion(eigvec)
     return (torch.from_numpy(groups), torch.from_numpy(counts), torch.from_numpy(eigval),
-            torch.from_numpy(eigvec), torch.from_numpy(means))
+            torch.from_numpy(rotations), torch.from_numpy(means))
 
 
 CELL_SIZES = (0.4, 0.3, 0.2, 0.15, 0.1)

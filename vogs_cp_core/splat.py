@@ -43,6 +43,7 @@ from dataclasses import dataclass
 from functools import partial
 from typing import Literal
 
+import numpy as np
 import torch
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
@@ -114,6 +115,54 @@ def splat(
     else:
         acc = _accumulate_torch(g, grid, radius_sigmas=radius_sigmas, mode=mode, support=support)
     return finish(acc, grid, mode=mode, empty=empty)
+
+
+def splat_labels(
+    g: Gaussians,
+    grid: VoxelGrid,
+    *,
+    radius_sigmas: float = 3.0,
+    empty: EmptyGaussian | None = None,
+    stacked_with: Gaussians | None = None,
+    support: Support = "ellipsoid",
+) -> tuple[Tensor, Tensor | None]:
+    """Labels uint8 [X, Y, Z] of the additive splat of g, and (with ``stacked_with``) of g stacked
+    with those Gaussians, splatted with the same empty Gaussian: (labels of g, labels of the stack or None).
+
+    The same labels as ``logits_to_labels(splat(...))`` of g and of ``Gaussians.cat([g, stacked_with])``
+    up to float summation order. On the CPU without grad, each set is accumulated once by the compiled
+    kernel and both argmaxes come from one pass over the sums (the ego's zero-shot fusion, which needs
+    the single-agent and the stacked labels each frame).
+    """
+    sets = [g] if stacked_with is None else [g, stacked_with]
+    fast = all(_choose_backend(s, empty, "auto") == "numba" for s in sets) and (
+        empty is None or not isinstance(empty.weight, Tensor) or not empty.weight.requires_grad
+    )
+    if not fast:
+        with torch.no_grad():
+            single = logits_to_labels(splat(g, grid, radius_sigmas=radius_sigmas, empty=empty, support=support))
+            if stacked_with is None:
+                return single, None
+            both = Gaussians.cat([g, stacked_with.to(g.device, g.dtype)])
+            return single, logits_to_labels(
+                splat(both, grid, radius_sigmas=radius_sigmas, empty=empty, support=support)
+            )
+    _check_args(g, grid, radius_sigmas=radius_sigmas, empty=empty, mode="additive", backend="numba", support=support)
+    from vogs_cp_core._splat_numba import accumulate_lanes, labels_from_sums
+
+    kw = dict(radius_sigmas=radius_sigmas, mode="additive", support=support)
+    a = accumulate_lanes(g, grid, **kw)
+    b = accumulate_lanes(stacked_with, grid, **kw) if stacked_with is not None else a
+    if empty is not None:
+        dens = empty_density(empty, grid, dtype=torch.float32, device="cpu")
+        empty_vals = (torch.as_tensor(empty.weight, dtype=torch.float32).reshape(()) * dens).numpy()
+    else:
+        empty_vals = np.zeros(grid.shape, dtype=np.float32)
+    out_a = np.empty(grid.shape, dtype=np.uint8)
+    out_b = np.empty(grid.shape, dtype=np.uint8)
+    labels_from_sums(a, b, stacked_with is not None, empty_vals, empty is not None, EMPTY_CHANNEL, NUM_CLASSES,
+                     out_a, out_b)
+    return torch.from_numpy(out_a), (torch.from_numpy(out_b) if stacked_with is not None else None)
 
 
 def logits_to_labels(logits: Tensor) -> Tensor:

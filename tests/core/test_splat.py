@@ -257,3 +257,26 @@ def test_torch_backend_on_cuda_equals_the_cpu_reference(mode):
     torch.testing.assert_close(out.cpu(), ref)
     out.sum().backward()
     assert all(t.grad is not None and torch.isfinite(t.grad).all() for t in leaves)
+
+
+@pytest.mark.parametrize("with_empty", [True, False])
+def test_splat_labels_equal_the_argmax_of_the_splats(with_empty):
+    from vogs_cp_core import splat_labels
+
+    own = random_gaussians(60, seed=21, dtype=torch.float32)
+    other = random_gaussians(40, seed=22, dtype=torch.float32)
+    empty = EmptyGaussian(weight=0.3) if with_empty else None
+    single, stacked = splat_labels(own, GRID, empty=empty, stacked_with=other)
+    assert single.dtype == torch.uint8 and single.shape == GRID.shape
+    expected_single = logits_to_labels(splat(own, GRID, empty=empty, backend="numba"))
+    logits_both = splat(own, GRID, empty=empty, backend="numba") + splat(other, GRID, backend="numba")
+    if with_empty:
+        logits_both[..., 12] = splat(own, GRID, empty=empty, backend="numba")[..., 12]
+    assert torch.equal(single, expected_single)
+    assert torch.equal(stacked, logits_to_labels(logits_both))
+    # The torch path (float64 here) gives the same labels as the compiled one.
+    single64, stacked64 = splat_labels(own.to(dtype=torch.float64), GRID, empty=empty,
+                                       stacked_with=other.to(dtype=torch.float64))
+    assert (single64 == single).float().mean() > 0.999 and (stacked64 == stacked).float().mean() > 0.999
+    alone, none = splat_labels(own, GRID, empty=empty)
+    assert none is None and torch.equal(alone, single)
