@@ -10,6 +10,7 @@ import os
 import signal
 import time
 import zlib
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -95,7 +96,11 @@ class VehicleAgent:
         self.flushes: dict[int, protocol.Flush] = {}
         self.seq = 0
         self.closed_poses: dict[int, torch.Tensor] = {}  # frames the ego has closed -> its pose then
-        self.granted: dict[str, int] = {}
+        self.granted: dict[str, int] = {}  # the allowances of this ego's latest beacon
+        self._beaconed: dict[int, torch.Tensor] = {}  # frames whose beacon went out early -> the pose claimed
+        # One worker thread encodes (the compiled kernels and torch release the GIL), one frame ahead.
+        self._encoder_thread = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"encode-{plan.cav}")
+        self._encoding: dict[int, Future] = {}
         self.last_use: dict[str, tuple[int, int]] = {}  # sender -> (bytes it sent, bytes granted) last frame
         self.stop = False
         self.out = Path(config.out)
@@ -224,31 +229,19 @@ class VehicleAgent:
         return 0
 
     def frame(self, index: int, timestamp: str) -> None:
-        from vogs_cp.scenarios import load_frame
+        from vogs_cp.scenarios import load_lidar_pose
 
-        frame = load_frame(self.scenario, self.cav, timestamp, image_size=self.encoder.image_size,
-                           images=self.encoder.needs_images or self.viz is not None)
         t_capture_ns = index * FRAME_PERIOD_NS
-        sigma_m, sigma_deg = self.config.pose_noise
-        pose = noisy_pose(frame.lidar_to_world, sigma_m=sigma_m, sigma_deg=sigma_deg,
-                          seed=self.config.seed, cav=self.cav, frame=index)
-        others = [p for p in self.plan.peers if p != self.cav and p not in self.departed]
-        allowance = {}
-        if self.is_ego and self.config.budget is not None and others:
-            allowance = split_budget(self.config.budget, others, self.last_use)
-        self.granted = allowance
-        beacon = protocol.PoseBeacon(self.cav, index, t_capture_ns, pose.numpy(), self.grid.range_min,
-                                     self.grid.range_max, allowance)
-        self.bus.put("beacon", protocol.encode(beacon), agent=self.cav)
+        pose = self._beaconed.pop(index, None)
+        if pose is None:
+            pose = self._send_beacon(index, load_lidar_pose(self.scenario, self.cav, timestamp))
+        self._encode_ahead(index)
+        frame, encoded, encode_ms = self._encoding.pop(index).result()
         if self.viz is not None:
             self.viz.log_agent(self.cav, frame=index, t_sim_ns=t_capture_ns, pose=pose, roi_min=self.grid.range_min,
                                roi_max=self.grid.range_max,
                                cameras=[(c.name, c.image, c.intrinsic, c.camera_to_lidar) for c in frame.cameras
                                         if c.image is not None])
-
-        tic = time.perf_counter()
-        encoded = self.encoder.encode(frame)
-        encode_ms = (time.perf_counter() - tic) * 1e3
 
         receivers = [e for e in self.plan.egos if e != self.cav]
         self._wait(lambda: all((r, index) in self.beacons or r in self.departed for r in receivers),
@@ -263,9 +256,68 @@ class VehicleAgent:
                 counters[f"bytes_to/{receiver}"] = n_bytes
         self.bus.put("stats", protocol.encode(protocol.Stats(self.cav, index, "sender", counters)), agent=self.cav)
 
-        if self.closer is not None:
+        if self.closer is None:
+            self._encode_next_ahead(index)
+        else:
             self._close_ego_frame(index, timestamp, t_capture_ns, pose, encoded, encode_ms)
         self._forget(index)
+
+    # -- encoding one frame ahead ----------------------------------------------------------------
+    def _load_and_encode(self, index: int):
+        from vogs_cp.scenarios import load_frame
+
+        frame = load_frame(self.scenario, self.cav, self.timestamps[index], image_size=self.encoder.image_size,
+                           images=self.encoder.needs_images or self.viz is not None)
+        tic = time.perf_counter()
+        encoded = self.encoder.encode(frame)
+        return frame, encoded, (time.perf_counter() - tic) * 1e3
+
+    def _encode_ahead(self, index: int) -> None:
+        if index < len(self.timestamps) and index not in self._encoding:
+            self._encoding[index] = self._encoder_thread.submit(self._load_and_encode, index)
+
+    def _encode_next_ahead(self, index: int) -> None:
+        """Start encoding frame index + 1 on the encoder thread once its capture time has come (its
+        tick, or its wall time): it then overlaps this process's packaging or splatting of frame
+        `index`. One worker encodes the frames in order, so an encoder's state (the oracle's cell)
+        evolves as it would inline."""
+        nxt = index + 1
+        if self.config.clock == "virtual" and nxt not in self.ticks:
+            return
+        if self.config.clock == "realtime" and time.time_ns() < self._wall_of(nxt):
+            return
+        self._encode_ahead(nxt)
+
+    def _send_beacon(self, index: int, true_pose: torch.Tensor) -> torch.Tensor:
+        """Publish this agent's frame-`index` beacon (an ego's carries the allowances) -> the pose it claims."""
+        sigma_m, sigma_deg = self.config.pose_noise
+        pose = noisy_pose(true_pose, sigma_m=sigma_m, sigma_deg=sigma_deg, seed=self.config.seed, cav=self.cav,
+                          frame=index)
+        others = [p for p in self.plan.peers if p != self.cav and p not in self.departed]
+        allowance = {}
+        if self.is_ego and self.config.budget is not None and others:
+            allowance = split_budget(self.config.budget, others, self.last_use)
+        self.granted = allowance
+        beacon = protocol.PoseBeacon(self.cav, index, index * FRAME_PERIOD_NS, pose.numpy(), self.grid.range_min,
+                                     self.grid.range_max, allowance)
+        self.bus.put("beacon", protocol.encode(beacon), agent=self.cav)
+        return pose
+
+    def _beacon_next_early(self, index: int) -> None:
+        """An ego that holds the flush of frame `index` knows all that its frame-(index + 1) beacon
+        depends on (its pose, and for allowances what each sender used in frame `index`): publishing
+        it now, before the splat and score of frame `index`, lets the senders package frame index + 1
+        meanwhile. The beacon's content is what it would be later, so runs stay deterministic."""
+        from vogs_cp.scenarios import load_lidar_pose
+
+        nxt = index + 1
+        if nxt >= len(self.timestamps) or nxt in self._beaconed:
+            return
+        if self.config.clock == "virtual" and nxt not in self.ticks:
+            return
+        if self.config.clock == "realtime" and time.time_ns() < self._wall_of(nxt):
+            return
+        self._beaconed[nxt] = self._send_beacon(nxt, load_lidar_pose(self.scenario, self.cav, self.timestamps[nxt]))
 
     def _send(self, index, t_capture_ns, pose, gaussians, beacon_r) -> int | None:
         receiver_pose = torch.tensor(np.array(beacon_r.pose), dtype=torch.float64)
@@ -311,6 +363,13 @@ class VehicleAgent:
             wanted = {(o.sender, o.seq) for o in flush.outcomes if o.status == "delivered"}
             self._wait(lambda: wanted <= {(p.sender, p.seq) for p in self.arrived.get(index, [])},
                        timeout_s=2.0, what=f"delivered packets of frame {index}", fatal=False)
+            # What each sender used of its allowance: the packets delivered and received (fused, late or
+            # rejected alike), known before decoding.
+            got = {(p.sender, p.seq): len(p.data) for p in self.arrived.get(index, [])}
+            self.last_use = {o.sender: (got[(o.sender, o.seq)], self.granted[o.sender]) for o in flush.outcomes
+                             if o.status == "delivered" and (o.sender, o.seq) in got and o.sender in self.granted}
+            self._beacon_next_early(index)
+            self._encode_next_ahead(index)
         peer_poses = {
             sender: torch.tensor(np.array(b.pose), dtype=torch.float64)
             for (sender, f), b in self.beacons.items()
@@ -329,9 +388,10 @@ class VehicleAgent:
             gt_collab=collaborative_gt(self.scenario, self.cav, timestamp, self.grid, range_m=self.config.comm_range_m),
             gt_ego=ego_gt(self.scenario, self.cav, timestamp, self.grid),
         )
-        self.last_use = {e["sender"]: (e["bytes"], self.granted[e["sender"]]) for e in row["rx"]
-                         if e["sender"] in self.granted and e["status"] in ("fused", "late", "rejected")
-                         and "from_frame" not in e}
+        if flush is None:  # real-time clock, closed at the deadline: what arrived is what was used
+            self.last_use = {e["sender"]: (e["bytes"], self.granted[e["sender"]]) for e in row["rx"]
+                             if e["sender"] in self.granted and e["status"] in ("fused", "late", "rejected")
+                             and "from_frame" not in e}
         self.closed_poses = {index: pose}
         row["timestamp"] = timestamp
         row["encode_wall_ms"] = round(encode_ms, 3)
@@ -407,6 +467,8 @@ def run_agent(config: RunConfig, plan: AgentPlan, zenoh_config) -> int:
             return 0
         raise exc
     finally:
-        if agent is not None and agent.viz is not None:
-            agent.viz.close()
+        if agent is not None:
+            agent._encoder_thread.shutdown(wait=True, cancel_futures=True)
+            if agent.viz is not None:
+                agent.viz.close()
         bus.close()

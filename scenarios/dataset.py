@@ -12,6 +12,7 @@ import math
 import os
 import re
 import tempfile
+import threading
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
@@ -203,6 +204,7 @@ class CavFrame:
 YAML_CACHE_DIR_NAME = ".vogs_yaml"  # per scenario: msgpack copies of its frame YAMLs
 _YAML_MEMORY: OrderedDict[tuple[str, int, int], dict] = OrderedDict()
 _YAML_MEMORY_SIZE = 256
+_MEMORY_LOCK = threading.Lock()  # an agent reads frames on its encoder thread and poses on its main thread
 
 
 def read_yaml(path: Path, *, cache_dir: Path | None = None) -> dict:
@@ -218,25 +220,28 @@ def read_yaml(path: Path, *, cache_dir: Path | None = None) -> dict:
     except OSError as exc:
         raise ScenarioError(f"{path}: cannot read YAML ({exc.strerror or exc})") from None
     key = (str(path), st.st_size, st.st_mtime_ns)
-    if key in _YAML_MEMORY:
-        _YAML_MEMORY.move_to_end(key)
-        return _YAML_MEMORY[key]
+    with _MEMORY_LOCK:
+        if key in _YAML_MEMORY:
+            _YAML_MEMORY.move_to_end(key)
+            return _YAML_MEMORY[key]
     cache_file = None if cache_dir is None else cache_dir / f"{path.parent.name}_{path.stem}.msgpack"
     data = _read_yaml_cache(cache_file, key[1:]) if cache_file is not None else None
     if data is None:
         data = _parse_yaml(path)
         if cache_file is not None:
             _write_yaml_cache(cache_file, key[1:], data)
-    _YAML_MEMORY[key] = data
-    while len(_YAML_MEMORY) > _YAML_MEMORY_SIZE:
-        _YAML_MEMORY.popitem(last=False)
+    with _MEMORY_LOCK:
+        _YAML_MEMORY[key] = data
+        while len(_YAML_MEMORY) > _YAML_MEMORY_SIZE:
+            _YAML_MEMORY.popitem(last=False)
     return data
 
 
 def clear_yaml_memory() -> None:
     """Forget the YAMLs and poses parsed in this process (the msgpack files stay)."""
-    _YAML_MEMORY.clear()
-    _POSE_CACHE.clear()
+    with _MEMORY_LOCK:
+        _YAML_MEMORY.clear()
+        _POSE_CACHE.clear()
 
 
 def _parse_yaml(path: Path) -> dict:
@@ -405,9 +410,13 @@ def load_lidar_pose(scenario: Scenario, cav_id: str, timestamp: str) -> torch.Te
     except OSError:
         raise ScenarioError(f"{yaml_path}: YAML is missing") from None
     key = (str(yaml_path), st.st_mtime_ns, st.st_size)
-    if key not in _POSE_CACHE:
-        if len(_POSE_CACHE) > 4096:
-            _POSE_CACHE.clear()
+    with _MEMORY_LOCK:
+        pose = _POSE_CACHE.get(key)
+    if pose is None:
         data = read_yaml(yaml_path, cache_dir=scenario.path / YAML_CACHE_DIR_NAME)
-        _POSE_CACHE[key] = pose_to_matrix(_floats(data, "lidar_pose", (6,), yaml_path).tolist())
-    return _POSE_CACHE[key].clone()
+        pose = pose_to_matrix(_floats(data, "lidar_pose", (6,), yaml_path).tolist())
+        with _MEMORY_LOCK:
+            if len(_POSE_CACHE) > 4096:
+                _POSE_CACHE.clear()
+            _POSE_CACHE[key] = pose
+    return pose.clone()
