@@ -236,7 +236,7 @@ class VehicleAgent:
         if pose is None:
             pose = self._send_beacon(index, load_lidar_pose(self.scenario, self.cav, timestamp))
         self._encode_ahead(index)
-        frame, encoded, encode_ms = self._encoding.pop(index).result()
+        frame, encoded, encode_ms, own_sums = self._encoding.pop(index).result()
         if self.viz is not None:
             self.viz.log_agent(self.cav, frame=index, t_sim_ns=t_capture_ns, pose=pose, roi_min=self.grid.range_min,
                                roi_max=self.grid.range_max,
@@ -259,7 +259,7 @@ class VehicleAgent:
         if self.closer is None:
             self._encode_next_ahead(index)
         else:
-            self._close_ego_frame(index, timestamp, t_capture_ns, pose, encoded, encode_ms)
+            self._close_ego_frame(index, timestamp, t_capture_ns, pose, encoded, encode_ms, own_sums)
         self._forget(index)
 
     # -- encoding one frame ahead ----------------------------------------------------------------
@@ -270,7 +270,13 @@ class VehicleAgent:
                            images=self.encoder.needs_images or self.viz is not None)
         tic = time.perf_counter()
         encoded = self.encoder.encode(frame)
-        return frame, encoded, (time.perf_counter() - tic) * 1e3
+        encode_ms = (time.perf_counter() - tic) * 1e3
+        own_sums = None
+        if self.closer is not None:  # an ego's own splat does not wait for what arrives
+            tic = time.perf_counter()
+            own_sums = (self.closer.own_sums(encoded.gaussians, encoded.radius_sigmas),
+                        (time.perf_counter() - tic) * 1e3)
+        return frame, encoded, encode_ms, own_sums
 
     def _encode_ahead(self, index: int) -> None:
         if index < len(self.timestamps) and index not in self._encoding:
@@ -344,7 +350,7 @@ class VehicleAgent:
         self.seq += 1
         return len(data)
 
-    def _close_ego_frame(self, index, timestamp, t_capture_ns, pose, encoded, encode_ms) -> None:
+    def _close_ego_frame(self, index, timestamp, t_capture_ns, pose, encoded, encode_ms, own_sums) -> None:
         from vogs_cp.scenarios import collaborative_gt, ego_gt
 
         if self.config.clock == "virtual":
@@ -387,6 +393,7 @@ class VehicleAgent:
             peer_poses=peer_poses,
             gt_collab=collaborative_gt(self.scenario, self.cav, timestamp, self.grid, range_m=self.config.comm_range_m),
             gt_ego=ego_gt(self.scenario, self.cav, timestamp, self.grid),
+            own_sums=own_sums[0],
         )
         if flush is None:  # real-time clock, closed at the deadline: what arrived is what was used
             self.last_use = {e["sender"]: (e["bytes"], self.granted[e["sender"]]) for e in row["rx"]
@@ -395,6 +402,7 @@ class VehicleAgent:
         self.closed_poses = {index: pose}
         row["timestamp"] = timestamp
         row["encode_wall_ms"] = round(encode_ms, 3)
+        row["own_splat_wall_ms"] = round(own_sums[1], 3)  # on the encoder thread, beside the frame before
         if self.viz is not None:
             self._log_ego_frame(index, t_capture_ns, row)
         _append_line(self.rows_path, row)

@@ -18,7 +18,7 @@ from vogs_cp import protocol
 from vogs_cp.agents.fusion import zero_shot
 from vogs_cp_core import Gaussians, VoxelGrid, transform_gaussians
 from vogs_cp_core.metrics import OccupancyMetric
-from vogs_cp_core.splat import EmptyGaussian, splat_labels
+from vogs_cp_core.splat import EmptyGaussian, labels_of_sums, splat, splat_labels
 
 STATUSES = ("fused", "late", "lost", "rejected", "out_of_range")
 
@@ -80,6 +80,12 @@ class EgoFrameCloser:
         _, labels = splat_labels(g, tiny, empty=EmptyGaussian(weight=1.0), stacked_with=g)
         OccupancyMetric().update(labels, labels)
 
+    def own_sums(self, gaussians: Gaussians, radius_sigmas: float) -> torch.Tensor:
+        """The additive splat sums [X, Y, Z, 13] of a set (no empty Gaussian): what close() needs of the
+        ego's own Gaussians, so an agent may compute them ahead (they do not depend on what arrives)."""
+        with torch.no_grad():
+            return splat(gaussians, self.grid, radius_sigmas=radius_sigmas)
+
     def close(
         self,
         *,
@@ -94,6 +100,7 @@ class EgoFrameCloser:
         peer_poses: dict[str, torch.Tensor],  # sender -> [4, 4] world pose from its frame-t beacon
         gt_collab: torch.Tensor,  # uint8 [X, Y, Z]
         gt_ego: torch.Tensor,  # uint8 [X, Y, Z]
+        own_sums: torch.Tensor | None = None,  # self.own_sums(own, radius_sigmas), if computed already
     ) -> dict:
         timings: dict[str, float] = {}
         tic = time.perf_counter()
@@ -111,16 +118,18 @@ class EgoFrameCloser:
 
         tic = time.perf_counter()
         empty = EmptyGaussian(weight=empty_weight)
+        if own_sums is None:
+            own_sums = self.own_sums(own, radius_sigmas)
         if fused is own:
-            labels_single, _ = splat_labels(own, self.grid, empty=empty, radius_sigmas=radius_sigmas)
+            labels_single, _ = labels_of_sums(own_sums, self.grid, empty=empty)
             labels_fused = labels_single
         elif self.fuse is zero_shot:
             # Splatting is additive and stacking keeps every Gaussian: the stacked scene's labels come
-            # from the ego's sums plus the received ones', one accumulation of each set.
-            labels_single, labels_fused = splat_labels(own, self.grid, empty=empty, radius_sigmas=radius_sigmas,
-                                                       stacked_with=Gaussians.cat(received))
+            # from the ego's sums plus the received ones'.
+            extra = self.own_sums(Gaussians.cat(received), radius_sigmas)
+            labels_single, labels_fused = labels_of_sums(own_sums, self.grid, empty=empty, extra=extra)
         else:
-            labels_single, _ = splat_labels(own, self.grid, empty=empty, radius_sigmas=radius_sigmas)
+            labels_single, _ = labels_of_sums(own_sums, self.grid, empty=empty)
             labels_fused, _ = splat_labels(fused, self.grid, empty=empty, radius_sigmas=radius_sigmas)
         timings["splat_wall_ms"] = (time.perf_counter() - tic) * 1e3
         self.last_received, self.last_fused, self.last_labels = by_sender, fused, labels_fused

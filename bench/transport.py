@@ -10,7 +10,8 @@
 - ``ego_frame_ms`` (decode, fuse, splat, score and total): the ego's per-frame work, in process on
   one thread, for 25,600 ego Gaussians plus 3 signed f32 packets of 8,000 Gaussians each.
 - ``realtime_factor``: simulated seconds per wall second of the default `vogs-cp run` (oracle
-  encoder, virtual clock, no recording), over its frames (process start-up excluded).
+  encoder, virtual clock, no recording), over its frames (process start-up excluded): the median of
+  ``--runs`` runs; ``realtime_factor_recording`` is the same with the Rerun recording on.
 
 Figures are wall-clock measurements on a shared machine: compare within one run, not across runs.
 ``MEASUREMENTS`` lists the benchmark functions; each takes the parsed arguments and returns metric dicts.
@@ -350,19 +351,33 @@ def ego_frame_ms(args: argparse.Namespace) -> list[dict]:
 
 
 def realtime_factor(args: argparse.Namespace) -> list[dict]:
+    """The default run (oracle encoder, virtual clock) --runs times; the median and the spread.
+
+    Also the same run with the default Rerun recording on (``--rerun save``), which reads and logs the
+    camera images of every agent: the figure a user sees on the first command of the README.
+    """
     import json as json_
     import tempfile
 
     from vogs_cp.agents.config import RunConfig
     from vogs_cp.agents.launcher import launch_run
 
-    with tempfile.TemporaryDirectory(prefix="vogs-bench-") as tmp:
-        config = RunConfig(frames=args.frames, out=tmp, rerun="none", encoder="oracle", fusion="zero-shot")
-        out = launch_run(config, progress=False)
-        summary = json_.loads((Path(out) / "summary.json").read_text())
-    return [{"metric": "realtime_factor", "value": summary["realtime_factor"], "unit": "sim_s/wall_s",
-             "frames": summary["frames"], "cavs": len(summary["resolved"]["cavs"]), "encoder": "oracle",
-             "clock": "virtual", "frames_wall_s": summary["frames_wall_s"], "goal": 1.0, "cores": os.cpu_count()}]
+    rows = []
+    for rerun in ("none", "save"):
+        factors, frames, cavs = [], None, None
+        for _ in range(args.runs):
+            with tempfile.TemporaryDirectory(prefix="vogs-bench-") as tmp:
+                config = RunConfig(frames=args.frames, out=tmp, rerun=rerun, encoder="oracle", fusion="zero-shot")
+                out = launch_run(config, progress=False)
+                summary = json_.loads((Path(out) / "summary.json").read_text())
+            factors.append(summary["realtime_factor"])
+            frames, cavs = summary["frames"], len(summary["resolved"]["cavs"])
+        rows.append({"metric": "realtime_factor" if rerun == "none" else "realtime_factor_recording",
+                     "value": round(statistics.median(factors), 4), "min": min(factors), "max": max(factors),
+                     "runs": len(factors), "unit": "sim_s/wall_s", "frames": frames, "cavs": cavs,
+                     "encoder": "oracle", "clock": "virtual", "rerun": rerun,
+                     "goal": 1.0 if rerun == "none" else None, "cores": os.cpu_count()})
+    return rows
 
 
 MEASUREMENTS: list[Callable[[argparse.Namespace], list[dict]]] = [
@@ -375,6 +390,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", help="run only the measurement with this function name")
     parser.add_argument("--n", type=int, default=50, help="packets per scored path (default 50)")
     parser.add_argument("--frames", type=int, default=20, help="frames of the realtime_factor run (default 20)")
+    parser.add_argument("--runs", type=int, default=5, help="runs of the realtime_factor measurement (default 5)")
     parser.add_argument("--sender", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
     parser.add_argument("--mode", default="latency", help=argparse.SUPPRESS)

@@ -25,7 +25,14 @@ from vogs_cp_core.rotations import (
     relative_transform,
     rigid_inverse,
 )
-from vogs_cp_core.splat import EmptyGaussian, count_pairs, logits_to_labels, splat, splat_labels
+from vogs_cp_core.splat import (
+    EmptyGaussian,
+    count_pairs,
+    labels_of_sums,
+    logits_to_labels,
+    splat,
+    splat_labels,
+)
 
 __all__ = [
     "CrossAgentFusion",
@@ -45,6 +52,7 @@ __all__ = [
     "covariances",
     "cull_to_roi",
     "count_pairs",
+    "labels_of_sums",
     "logits_to_labels",
     "lovasz_softmax",
     "occupancy_loss",

@@ -23,7 +23,9 @@ from vogs_cp_core.grid import VoxelGrid
 # numba's default OpenMP layer loads a second OpenMP runtime beside torch's; once it has run, every
 # later torch op in the process ran about 100x slower here (a metric update: 0.3 ms -> 40 ms), and
 # the kernel itself 10x slower. The workqueue layer has no OpenMP. It must not be entered from two
-# threads at once, which this project never does. A user's NUMBA_THREADING_LAYER still wins.
+# threads at once: with one thread (torch.get_num_threads() == 1, as in every agent process) the
+# serial kernel runs, which any number of Python threads may call. A user's NUMBA_THREADING_LAYER
+# still wins.
 if "NUMBA_THREADING_LAYER" not in os.environ:
     numba.config.THREADING_LAYER = "workqueue"
 
@@ -33,48 +35,62 @@ f64 = np.float64
 half, two, four = f32(0.5), f32(2.0), f32(4.0)
 
 
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def _slab(x0, x1, means, prec, coef, opac, lo, hi, vmin, vsize, q_max, truncate, log_channel, clamp, out):
+    # The sums of every Gaussian over the voxels with x in [x0, x1].
+    n = means.shape[0]
+    for i in range(n):
+        xa, xb = max(lo[i, 0], x0), min(hi[i, 0], x1)
+        if xa > xb:
+            continue
+        mx, my, mz = means[i, 0], means[i, 1], means[i, 2]
+        pxx, pxy, pxz = prec[i, 0], prec[i, 1], prec[i, 2]
+        pyy, pyz, pzz = prec[i, 3], prec[i, 4], prec[i, 5]
+        inv_2a = half / pzz
+        for x in range(xa, xb + 1):
+            dx = vmin[0] + (f32(x) + half) * vsize[0] - mx
+            for y in range(lo[i, 1], hi[i, 1] + 1):
+                dy = vmin[1] + (f32(y) + half) * vsize[1] - my
+                b = two * (pxz * dx + pyz * dy)
+                c = pxx * dx * dx + two * pxy * dx * dy + pyy * dy * dy
+                za, zb = lo[i, 2], hi[i, 2]
+                if truncate:
+                    disc = b * b - four * pzz * (c - q_max)
+                    if disc < 0:
+                        continue
+                    root = math.sqrt(disc)
+                    # dz = vmin + (z + 1/2) size - mz inside [(-b - root), (-b + root)] / (2 pzz)
+                    z_lo = ((-b - root) * inv_2a + mz - vmin[2]) / vsize[2] - half
+                    z_hi = ((-b + root) * inv_2a + mz - vmin[2]) / vsize[2] - half
+                    za = max(za, int(math.floor(z_lo)))
+                    zb = min(zb, int(math.ceil(z_hi)))
+                for z in range(za, zb + 1):
+                    dz = vmin[2] + (f32(z) + half) * vsize[2] - mz
+                    q = c + dz * (b + pzz * dz)
+                    if truncate and q > q_max:
+                        continue
+                    w = f32(math.exp(-half * q))
+                    for k in range(16):
+                        out[x, y, z, k] += w * coef[i, k]
+                    if log_channel >= 0:
+                        out[x, y, z, log_channel] += f32(math.log1p(-min(opac[i] * w, clamp)))
+
+
 @numba.njit(cache=True, parallel=True, nogil=True, boundscheck=False)
 def kernel(means, prec, coef, opac, lo, hi, vmin, vsize, q_max, truncate, log_channel, clamp, slabs, out):
     # means [P, 3], prec [P, 6] (xx xy xz yy yz zz), coef [P, 16], opac [P] float32;
     # lo, hi [P, 3] int32 inclusive cube bounds; slabs [S + 1] int64 x boundaries; out [X, Y, Z, 16].
-    n = means.shape[0]
     for s in numba.prange(slabs.shape[0] - 1):
-        x0, x1 = slabs[s], slabs[s + 1] - 1
-        for i in range(n):
-            xa, xb = max(lo[i, 0], x0), min(hi[i, 0], x1)
-            if xa > xb:
-                continue
-            mx, my, mz = means[i, 0], means[i, 1], means[i, 2]
-            pxx, pxy, pxz = prec[i, 0], prec[i, 1], prec[i, 2]
-            pyy, pyz, pzz = prec[i, 3], prec[i, 4], prec[i, 5]
-            inv_2a = half / pzz
-            for x in range(xa, xb + 1):
-                dx = vmin[0] + (f32(x) + half) * vsize[0] - mx
-                for y in range(lo[i, 1], hi[i, 1] + 1):
-                    dy = vmin[1] + (f32(y) + half) * vsize[1] - my
-                    b = two * (pxz * dx + pyz * dy)
-                    c = pxx * dx * dx + two * pxy * dx * dy + pyy * dy * dy
-                    za, zb = lo[i, 2], hi[i, 2]
-                    if truncate:
-                        disc = b * b - four * pzz * (c - q_max)
-                        if disc < 0:
-                            continue
-                        root = math.sqrt(disc)
-                        # dz = vmin + (z + 1/2) size - mz inside [(-b - root), (-b + root)] / (2 pzz)
-                        z_lo = ((-b - root) * inv_2a + mz - vmin[2]) / vsize[2] - half
-                        z_hi = ((-b + root) * inv_2a + mz - vmin[2]) / vsize[2] - half
-                        za = max(za, int(math.floor(z_lo)))
-                        zb = min(zb, int(math.ceil(z_hi)))
-                    for z in range(za, zb + 1):
-                        dz = vmin[2] + (f32(z) + half) * vsize[2] - mz
-                        q = c + dz * (b + pzz * dz)
-                        if truncate and q > q_max:
-                            continue
-                        w = f32(math.exp(-half * q))
-                        for k in range(16):
-                            out[x, y, z, k] += w * coef[i, k]
-                        if log_channel >= 0:
-                            out[x, y, z, log_channel] += f32(math.log1p(-min(opac[i] * w, clamp)))
+        _slab(slabs[s], slabs[s + 1] - 1, means, prec, coef, opac, lo, hi, vmin, vsize, q_max, truncate,
+              log_channel, clamp, out)
+    return out
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def kernel_serial(means, prec, coef, opac, lo, hi, vmin, vsize, q_max, truncate, log_channel, clamp, slabs, out):
+    # The one-thread kernel: no threading layer, so two Python threads may run it at once.
+    _slab(slabs[0], slabs[-1] - 1, means, prec, coef, opac, lo, hi, vmin, vsize, q_max, truncate, log_channel,
+          clamp, out)
     return out
 
 
@@ -169,7 +185,7 @@ def accumulate_lanes(
     numba.set_num_threads(threads)
     n_slabs = 1 if threads == 1 else min(nx, 4 * threads)
     slabs = np.linspace(0, nx, n_slabs + 1).round().astype(np.int64)
-    kernel(
+    (kernel_serial if threads == 1 else kernel)(
         means[order],
         prec[order].astype(np.float32),
         coef[order].astype(np.float32),

@@ -130,39 +130,54 @@ def splat_labels(
     with those Gaussians, splatted with the same empty Gaussian: (labels of g, labels of the stack or None).
 
     The same labels as ``logits_to_labels(splat(...))`` of g and of ``Gaussians.cat([g, stacked_with])``
-    up to float summation order. On the CPU without grad, each set is accumulated once by the compiled
-    kernel and both argmaxes come from one pass over the sums (the ego's zero-shot fusion, which needs
-    the single-agent and the stacked labels each frame).
+    up to float summation order: each set is accumulated once (``splat`` without an empty Gaussian
+    gives those sums) and ``labels_of_sums`` takes both argmaxes (the ego's zero-shot fusion needs the
+    single-agent and the stacked labels each frame).
     """
-    sets = [g] if stacked_with is None else [g, stacked_with]
-    fast = all(_choose_backend(s, empty, "auto") == "numba" for s in sets) and (
-        empty is None or not isinstance(empty.weight, Tensor) or not empty.weight.requires_grad
-    )
-    if not fast:
-        with torch.no_grad():
-            single = logits_to_labels(splat(g, grid, radius_sigmas=radius_sigmas, empty=empty, support=support))
-            if stacked_with is None:
-                return single, None
-            both = Gaussians.cat([g, stacked_with.to(g.device, g.dtype)])
-            return single, logits_to_labels(
-                splat(both, grid, radius_sigmas=radius_sigmas, empty=empty, support=support)
-            )
-    _check_args(g, grid, radius_sigmas=radius_sigmas, empty=empty, mode="additive", backend="numba", support=support)
-    from vogs_cp_core._splat_numba import accumulate_lanes, labels_from_sums
+    kw = dict(radius_sigmas=radius_sigmas, support=support)
+    with torch.no_grad():
+        sums = splat(g.detach(), grid, **kw)
+        extra = None if stacked_with is None else splat(stacked_with.detach().to(g.device, g.dtype), grid, **kw)
+    return labels_of_sums(sums, grid, empty=empty, extra=extra)
 
-    kw = dict(radius_sigmas=radius_sigmas, mode="additive", support=support)
-    a = accumulate_lanes(g, grid, **kw)
-    b = accumulate_lanes(stacked_with, grid, **kw) if stacked_with is not None else a
+
+def labels_of_sums(
+    sums: Tensor, grid: VoxelGrid, *, empty: EmptyGaussian | None = None, extra: Tensor | None = None
+) -> tuple[Tensor, Tensor | None]:
+    """Additive splat sums [X, Y, Z, 13] (``splat`` without an empty Gaussian) -> (labels of sums, labels
+    of sums + extra or None), uint8 [X, Y, Z]; with ``empty``, its density replaces channel 12 in both.
+
+    Float32 CPU sums take one compiled pass (first maximum wins, as torch.argmax); others the torch ops.
+    """
+    if sums.shape != (*grid.shape, NUM_CLASSES) or (extra is not None and extra.shape != sums.shape):
+        raise ValueError(f"sums must be [{', '.join(map(str, grid.shape))}, {NUM_CLASSES}] (and extra the same), "
+                         f"got {list(sums.shape)} and {None if extra is None else list(extra.shape)}")
+    empty_vals = None
     if empty is not None:
-        dens = empty_density(empty, grid, dtype=torch.float32, device="cpu")
-        empty_vals = (torch.as_tensor(empty.weight, dtype=torch.float32).reshape(()) * dens).numpy()
-    else:
-        empty_vals = np.zeros(grid.shape, dtype=np.float32)
+        dens = empty_density(empty, grid, dtype=sums.dtype, device=sums.device)
+        empty_vals = torch.as_tensor(empty.weight, dtype=sums.dtype, device=sums.device).detach().reshape(()) * dens
+    compiled = sums.device.type == "cpu" and sums.dtype == torch.float32 and (
+        extra is None or (extra.device.type == "cpu" and extra.dtype == torch.float32)
+    )
+    if not compiled or importlib.util.find_spec("numba") is None:
+        logits = sums.clone()
+        if empty_vals is not None:
+            logits[..., EMPTY_CHANNEL] = empty_vals
+        stacked = None
+        if extra is not None:
+            stacked = sums + extra
+            if empty_vals is not None:
+                stacked[..., EMPTY_CHANNEL] = empty_vals
+        return logits_to_labels(logits), None if stacked is None else logits_to_labels(stacked)
+    from vogs_cp_core._splat_numba import labels_from_sums
+
     out_a = np.empty(grid.shape, dtype=np.uint8)
     out_b = np.empty(grid.shape, dtype=np.uint8)
-    labels_from_sums(a, b, stacked_with is not None, empty_vals, empty is not None, EMPTY_CHANNEL, NUM_CLASSES,
-                     out_a, out_b)
-    return torch.from_numpy(out_a), (torch.from_numpy(out_b) if stacked_with is not None else None)
+    vals = empty_vals.numpy() if empty_vals is not None else np.zeros(grid.shape, dtype=np.float32)
+    a = sums.detach().numpy()
+    labels_from_sums(a, a if extra is None else extra.detach().numpy(), extra is not None, vals,
+                     empty_vals is not None, EMPTY_CHANNEL, NUM_CLASSES, out_a, out_b)
+    return torch.from_numpy(out_a), (torch.from_numpy(out_b) if extra is not None else None)
 
 
 def logits_to_labels(logits: Tensor) -> Tensor:
