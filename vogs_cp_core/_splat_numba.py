@@ -9,8 +9,10 @@ does not depend on the thread count. Channels are padded to 16 floats (one 64-by
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
+import threading
 
 import numba
 import numpy as np
@@ -30,6 +32,7 @@ if "NUMBA_THREADING_LAYER" not in os.environ:
     numba.config.THREADING_LAYER = "workqueue"
 
 LANES = 16  # padded channel count of the accumulator
+_PARALLEL_LOCK = threading.Lock()  # the workqueue layer runs one parallel kernel at a time
 f32 = np.float32
 f64 = np.float64
 half, two, four = f32(0.5), f32(2.0), f32(4.0)
@@ -185,22 +188,24 @@ def accumulate_lanes(
     numba.set_num_threads(threads)
     n_slabs = 1 if threads == 1 else min(nx, 4 * threads)
     slabs = np.linspace(0, nx, n_slabs + 1).round().astype(np.int64)
-    (kernel_serial if threads == 1 else kernel)(
-        means[order],
-        prec[order].astype(np.float32),
-        coef[order].astype(np.float32),
-        opac[order],
-        lo[order],
-        hi[order],
-        vmin.astype(np.float32),
-        vsize.astype(np.float32),
-        np.float32(radius_sigmas**2),
-        support == "ellipsoid",
-        NUM_CLASSES if mode == "probabilistic" else -1,
-        np.float32(OCCUPANCY_CLAMP),
-        slabs,
-        out,
-    )
+    run = kernel_serial if threads == 1 else kernel
+    with contextlib.nullcontext() if threads == 1 else _PARALLEL_LOCK:
+        run(
+            means[order],
+            prec[order].astype(np.float32),
+            coef[order].astype(np.float32),
+            opac[order],
+            lo[order],
+            hi[order],
+            vmin.astype(np.float32),
+            vsize.astype(np.float32),
+            np.float32(radius_sigmas**2),
+            support == "ellipsoid",
+            NUM_CLASSES if mode == "probabilistic" else -1,
+            np.float32(OCCUPANCY_CLAMP),
+            slabs,
+            out,
+        )
     return out
 
 

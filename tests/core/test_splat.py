@@ -280,3 +280,20 @@ def test_splat_labels_equal_the_argmax_of_the_splats(with_empty):
     assert (single64 == single).float().mean() > 0.999 and (stacked64 == stacked).float().mean() > 0.999
     alone, none = splat_labels(own, GRID, empty=empty)
     assert none is None and torch.equal(alone, single)
+
+
+@pytest.mark.parametrize("threads", [1, 2])
+def test_numba_splat_from_two_python_threads_at_once(threads):
+    """An agent splats on its encoder thread and its main thread at the same time."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    g = random_gaussians(300, seed=31, dtype=torch.float32)
+    before = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        expected = splat(g, GRID, backend="numba")
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            results = list(pool.map(lambda _: splat(g, GRID, backend="numba"), range(8)))
+    finally:
+        torch.set_num_threads(before)
+    assert all(torch.equal(r, expected) for r in results)
