@@ -274,12 +274,12 @@ class VehicleAgent:
         own_sums = None
         if self.closer is not None:  # an ego's own splat does not wait for what arrives
             tic = time.perf_counter()
-            own_sums = (self.closer.own_sums(encoded.gaussians, encoded.radius_sigmas),
+            own_sums = (self.closer.sums(encoded.gaussians, encoded.radius_sigmas),
                         (time.perf_counter() - tic) * 1e3)
         return frame, encoded, encode_ms, own_sums
 
     def _encode_ahead(self, index: int) -> None:
-        if index < len(self.timestamps) and index not in self._encoding:
+        if index not in self._encoding:
             self._encoding[index] = self._encoder_thread.submit(self._load_and_encode, index)
 
     def _encode_next_ahead(self, index: int) -> None:
@@ -287,12 +287,16 @@ class VehicleAgent:
         tick, or its wall time): it then overlaps this process's packaging or splatting of frame
         `index`. One worker encodes the frames in order, so an encoder's state (the oracle's cell)
         evolves as it would inline."""
-        nxt = index + 1
-        if self.config.clock == "virtual" and nxt not in self.ticks:
-            return
-        if self.config.clock == "realtime" and time.time_ns() < self._wall_of(nxt):
-            return
-        self._encode_ahead(nxt)
+        if self._has_begun(index + 1):
+            self._encode_ahead(index + 1)
+
+    def _has_begun(self, index: int) -> bool:
+        """Whether frame `index` has been captured: its tick is here (virtual clock), or its wall time."""
+        if index >= len(self.timestamps):
+            return False
+        if self.config.clock == "virtual":
+            return index in self.ticks
+        return time.time_ns() >= self._wall_of(index)
 
     def _send_beacon(self, index: int, true_pose: torch.Tensor) -> torch.Tensor:
         """Publish this agent's frame-`index` beacon (an ego's carries the allowances) -> the pose it claims."""
@@ -317,11 +321,7 @@ class VehicleAgent:
         from vogs_cp.scenarios import load_lidar_pose
 
         nxt = index + 1
-        if nxt >= len(self.timestamps) or nxt in self._beaconed:
-            return
-        if self.config.clock == "virtual" and nxt not in self.ticks:
-            return
-        if self.config.clock == "realtime" and time.time_ns() < self._wall_of(nxt):
+        if nxt in self._beaconed or not self._has_begun(nxt):
             return
         self._beaconed[nxt] = self._send_beacon(nxt, load_lidar_pose(self.scenario, self.cav, self.timestamps[nxt]))
 

@@ -80,9 +80,9 @@ class EgoFrameCloser:
         _, labels = splat_labels(g, tiny, empty=EmptyGaussian(weight=1.0), stacked_with=g)
         OccupancyMetric().update(labels, labels)
 
-    def own_sums(self, gaussians: Gaussians, radius_sigmas: float) -> torch.Tensor:
-        """The additive splat sums [X, Y, Z, 13] of a set (no empty Gaussian): what close() needs of the
-        ego's own Gaussians, so an agent may compute them ahead (they do not depend on what arrives)."""
+    def sums(self, gaussians: Gaussians, radius_sigmas: float) -> torch.Tensor:
+        """The additive splat sums [X, Y, Z, 13] of a set (no empty Gaussian). close() needs those of the
+        ego's own Gaussians, which an agent may compute ahead (they do not depend on what arrives)."""
         with torch.no_grad():
             return splat(gaussians, self.grid, radius_sigmas=radius_sigmas)
 
@@ -100,7 +100,7 @@ class EgoFrameCloser:
         peer_poses: dict[str, torch.Tensor],  # sender -> [4, 4] world pose from its frame-t beacon
         gt_collab: torch.Tensor,  # uint8 [X, Y, Z]
         gt_ego: torch.Tensor,  # uint8 [X, Y, Z]
-        own_sums: torch.Tensor | None = None,  # self.own_sums(own, radius_sigmas), if computed already
+        own_sums: torch.Tensor | None = None,  # self.sums(own, radius_sigmas), if computed already
     ) -> dict:
         timings: dict[str, float] = {}
         tic = time.perf_counter()
@@ -119,14 +119,14 @@ class EgoFrameCloser:
         tic = time.perf_counter()
         empty = EmptyGaussian(weight=empty_weight)
         if own_sums is None:
-            own_sums = self.own_sums(own, radius_sigmas)
+            own_sums = self.sums(own, radius_sigmas)
         if fused is own:
             labels_single, _ = labels_of_sums(own_sums, self.grid, empty=empty)
             labels_fused = labels_single
         elif self.fuse is zero_shot:
             # Splatting is additive and stacking keeps every Gaussian: the stacked scene's labels come
             # from the ego's sums plus the received ones'.
-            extra = self.own_sums(Gaussians.cat(received), radius_sigmas)
+            extra = self.sums(Gaussians.cat(received), radius_sigmas)
             labels_single, labels_fused = labels_of_sums(own_sums, self.grid, empty=empty, extra=extra)
         else:
             labels_single, _ = labels_of_sums(own_sums, self.grid, empty=empty)

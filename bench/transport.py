@@ -9,6 +9,8 @@
 - ``broker_packets_per_s``: 100 kB packets put back to back through the broker.
 - ``ego_frame_ms`` (decode, fuse, splat, score and total): the ego's per-frame work, in process on
   one thread, for 25,600 ego Gaussians plus 3 signed f32 packets of 8,000 Gaussians each.
+- ``agent_frame_ms``: a frame YAML parsed by PyYAML vs read from the msgpack cache, and the oracle
+  fit's torch reference vs its compiled backend (with ``agent_frame_speedup`` ratios).
 - ``realtime_factor``: simulated seconds per wall second of the default `vogs-cp run` (oracle
   encoder, virtual clock, no recording), over its frames (process start-up excluded): the median of
   ``--runs`` runs; ``realtime_factor_recording`` is the same with the Rerun recording on.
@@ -380,8 +382,54 @@ def realtime_factor(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+def agent_frame_ms(args: argparse.Namespace) -> list[dict]:
+    """What an agent's frame reads and fits, on the default scenario's first CAV, one thread: parsing a
+    frame YAML with PyYAML against the msgpack cache, and the oracle fit's torch reference against
+    its compiled backend (medians over the scenario's frames, each run in this process)."""
+    import torch
+
+    from vogs_cp.scenarios import load_semantic_points, open_dataset
+    from vogs_cp.scenarios.dataset import YAML_CACHE_DIR_NAME, _parse_yaml, clear_yaml_memory, read_yaml
+    from vogs_cp.scenarios.default import default_scenario
+    from vogs_cp_core import VoxelGrid
+    from vogs_cp_core.oracle import fit_gaussians_to_points
+
+    torch.set_num_threads(1)
+    scenario = open_dataset(default_scenario(progress=False)).scenarios[0]
+    cav, grid = scenario.cav_ids[0], VoxelGrid()
+    paths = [scenario.cav_path(cav) / f"{ts}.yaml" for ts in scenario.timestamps]
+
+    def timed(fn, *fn_args, **fn_kwargs) -> float:
+        tic = time.perf_counter()
+        fn(*fn_args, **fn_kwargs)
+        return (time.perf_counter() - tic) * 1e3
+
+    samples: dict[str, list[float]] = {"yaml_pyyaml": [], "yaml_msgpack_cache": [], "oracle_fit_torch": [],
+                                       "oracle_fit_numba": []}
+    clouds = [load_semantic_points(scenario, cav, ts) for ts in scenario.timestamps]
+    fit = dict(range_min=grid.range_min, range_max=grid.range_max, cell_size=0.15, max_gaussians=25_600)
+    fit_gaussians_to_points(torch.from_numpy(clouds[0][0]), torch.from_numpy(clouds[0][1]), **fit)  # compile
+    cache_dir = scenario.path / YAML_CACHE_DIR_NAME
+    for path, (xyz, labels) in zip(paths, clouds):
+        samples["yaml_pyyaml"].append(timed(_parse_yaml, path))
+        read_yaml(path, cache_dir=cache_dir)  # writes the cache if missing
+        clear_yaml_memory()
+        samples["yaml_msgpack_cache"].append(timed(read_yaml, path, cache_dir=cache_dir))
+        pts, lab = torch.from_numpy(xyz), torch.from_numpy(labels)
+        for backend in ("torch", "numba"):
+            samples[f"oracle_fit_{backend}"].append(timed(fit_gaussians_to_points, pts, lab, backend=backend, **fit))
+    context = {"points": int(statistics.median(len(c[0]) for c in clouds)), "frames": len(paths), "threads": 1,
+               "cores": os.cpu_count()}
+    rows = [{"metric": "agent_frame_ms", "phase": k, "value": round(statistics.median(v), 3), "unit": "ms", **context}
+            for k, v in samples.items()]
+    for slow, fast in (("yaml_pyyaml", "yaml_msgpack_cache"), ("oracle_fit_torch", "oracle_fit_numba")):
+        rows.append({"metric": "agent_frame_speedup", "phase": fast, "baseline": slow, "unit": "x",
+                     "value": round(statistics.median(samples[slow]) / statistics.median(samples[fast]), 2)})
+    return rows
+
+
 MEASUREMENTS: list[Callable[[argparse.Namespace], list[dict]]] = [
-    broker_added_latency, broker_packets_per_s, ego_frame_ms, realtime_factor,
+    broker_added_latency, broker_packets_per_s, ego_frame_ms, agent_frame_ms, realtime_factor,
 ]
 
 

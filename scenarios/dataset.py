@@ -238,10 +238,9 @@ def read_yaml(path: Path, *, cache_dir: Path | None = None) -> dict:
 
 
 def clear_yaml_memory() -> None:
-    """Forget the YAMLs and poses parsed in this process (the msgpack files stay)."""
+    """Forget the YAMLs parsed in this process (the msgpack files stay)."""
     with _MEMORY_LOCK:
         _YAML_MEMORY.clear()
-        _POSE_CACHE.clear()
 
 
 def _parse_yaml(path: Path) -> dict:
@@ -398,25 +397,11 @@ def load_frame(
     )
 
 
-_POSE_CACHE: dict[tuple[str, int, int], torch.Tensor] = {}
-
-
 def load_lidar_pose(scenario: Scenario, cav_id: str, timestamp: str) -> torch.Tensor:
-    """Only the LiDAR pose [4, 4] float64 of one CAV at `timestamp` (no images read; cached per file state)."""
+    """Only the LiDAR pose [4, 4] float64 of one CAV at `timestamp` (no images read; the YAML cached)."""
     yaml_path = scenario.cav_path(cav_id) / f"{timestamp}.yaml"
     scenario.frame_index(timestamp)
-    try:
-        st = yaml_path.stat()
-    except OSError:
-        raise ScenarioError(f"{yaml_path}: YAML is missing") from None
-    key = (str(yaml_path), st.st_mtime_ns, st.st_size)
-    with _MEMORY_LOCK:
-        pose = _POSE_CACHE.get(key)
-    if pose is None:
-        data = read_yaml(yaml_path, cache_dir=scenario.path / YAML_CACHE_DIR_NAME)
-        pose = pose_to_matrix(_floats(data, "lidar_pose", (6,), yaml_path).tolist())
-        with _MEMORY_LOCK:
-            if len(_POSE_CACHE) > 4096:
-                _POSE_CACHE.clear()
-            _POSE_CACHE[key] = pose
-    return pose.clone()
+    if not yaml_path.is_file():
+        raise ScenarioError(f"{yaml_path}: YAML is missing")
+    data = read_yaml(yaml_path, cache_dir=scenario.path / YAML_CACHE_DIR_NAME)
+    return pose_to_matrix(_floats(data, "lidar_pose", (6,), yaml_path).tolist())

@@ -153,7 +153,7 @@ def _write_cache(path: Path, labels: np.ndarray, signature: str) -> None:
 
 
 def clear_memory_cache() -> None:
-    """Forget the GT grids, YAMLs and poses kept in this process (the disk caches stay)."""
+    """Forget the GT grids and YAMLs kept in this process (the disk caches stay)."""
     _memory.clear()
     clear_yaml_memory()
 

@@ -35,12 +35,11 @@ requires grad and the dtype is float32, else torch).
 
 from __future__ import annotations
 
-import functools
 import importlib.util
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
-from functools import partial
+from functools import lru_cache, partial
 from typing import Literal
 
 import numpy as np
@@ -152,31 +151,24 @@ def labels_of_sums(
     if sums.shape != (*grid.shape, NUM_CLASSES) or (extra is not None and extra.shape != sums.shape):
         raise ValueError(f"sums must be [{', '.join(map(str, grid.shape))}, {NUM_CLASSES}] (and extra the same), "
                          f"got {list(sums.shape)} and {None if extra is None else list(extra.shape)}")
-    empty_vals = None
-    if empty is not None:
-        dens = empty_density(empty, grid, dtype=sums.dtype, device=sums.device)
-        empty_vals = torch.as_tensor(empty.weight, dtype=sums.dtype, device=sums.device).detach().reshape(()) * dens
     compiled = sums.device.type == "cpu" and sums.dtype == torch.float32 and (
         extra is None or (extra.device.type == "cpu" and extra.dtype == torch.float32)
     )
     if not compiled or importlib.util.find_spec("numba") is None:
-        logits = sums.clone()
-        if empty_vals is not None:
-            logits[..., EMPTY_CHANNEL] = empty_vals
-        stacked = None
-        if extra is not None:
-            stacked = sums + extra
-            if empty_vals is not None:
-                stacked[..., EMPTY_CHANNEL] = empty_vals
-        return logits_to_labels(logits), None if stacked is None else logits_to_labels(stacked)
+        stacked = None if extra is None else logits_to_labels(finish(sums + extra, grid, mode="additive", empty=empty))
+        return logits_to_labels(finish(sums, grid, mode="additive", empty=empty)), stacked
     from vogs_cp_core._splat_numba import labels_from_sums
 
     out_a = np.empty(grid.shape, dtype=np.uint8)
     out_b = np.empty(grid.shape, dtype=np.uint8)
-    vals = empty_vals.numpy() if empty_vals is not None else np.zeros(grid.shape, dtype=np.float32)
+    if empty is not None:  # the channel finish() would write
+        weight = torch.as_tensor(empty.weight, dtype=torch.float32).detach().reshape(())
+        vals = (weight * empty_density(empty, grid, dtype=torch.float32, device="cpu")).numpy()
+    else:
+        vals = np.zeros(grid.shape, dtype=np.float32)
     a = sums.detach().numpy()
     labels_from_sums(a, a if extra is None else extra.detach().numpy(), extra is not None, vals,
-                     empty_vals is not None, EMPTY_CHANNEL, NUM_CLASSES, out_a, out_b)
+                     empty is not None, EMPTY_CHANNEL, NUM_CLASSES, out_a, out_b)
     return torch.from_numpy(out_a), (torch.from_numpy(out_b) if extra is not None else None)
 
 
@@ -246,7 +238,7 @@ def empty_density(
     return _empty_density(tuple(empty.mean), tuple(empty.scale), float(empty.opacity), grid, dtype, str(device))
 
 
-@functools.lru_cache(maxsize=8)
+@lru_cache(maxsize=8)
 def _empty_density(mean, scale, opacity, grid: VoxelGrid, dtype: torch.dtype, device: str) -> Tensor:
     d = grid.centres(dtype=dtype, device=device) - torch.tensor(mean, dtype=dtype, device=device)
     z = d / torch.tensor(scale, dtype=dtype, device=device)  # [X, Y, Z, 3]
