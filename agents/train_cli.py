@@ -38,7 +38,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="single: the image-to-Gaussian encoder; collab: fusion, from the single checkpoint")
     parser.add_argument("--data", required=True, help="dataset root (OPV2V layout; its train split is used)")
     parser.add_argument("--out", required=True, help="checkpoint to write (its optimiser state goes to OUT.state.pt)")
-    parser.add_argument("--init", help="collab stage: the single-agent checkpoint to start from")
+    parser.add_argument("--init", help="collab stage: the single-agent checkpoint to start from; single stage: fine-tune its "
+                             "encoder (fresh optimiser and schedule)")
     parser.add_argument("--fusion", choices=("learned", "naive"), default="learned",
                         help="collab stage: the learned fusion module, or stacking trained end to end (naive)")
     parser.add_argument("--resume", action="store_true", help="continue the run whose checkpoint is --out")

@@ -33,7 +33,7 @@ from vogs_cp_core import Gaussians, VoxelGrid, cull_to_roi, relative_transform, 
 from vogs_cp_core.encoder import EncoderConfig, GaussianEncoder
 from vogs_cp_core.fusion import CrossAgentFusion, fuse_variant
 from vogs_cp_core.losses import occupancy_loss
-from vogs_cp_core.splat import EmptyGaussian, splat
+from vogs_cp_core.splat import EmptyGaussian, SplatPairs, finish, pair_coefficients, splat, support_pairs
 
 log = logging.getLogger(__name__)
 
@@ -111,6 +111,9 @@ def fusion_from_checkpoint(ckpt: dict) -> CrossAgentFusion:
 def _fusion_kwargs(cfg: dict) -> dict:
     out = dict(cfg)
     out["extent"] = tuple(out["extent"])
+    # checkpoints from before these options had the first version's module
+    out.setdefault("semantic_proposal", "uniform")
+    out.setdefault("refine_unmatched", False)
     return out
 
 
@@ -360,8 +363,8 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> dict:
         if cfg.init is None:
             raise VogsCpError("--stage collab starts from the single-agent checkpoint: pass --init CKPT")
         base = load_checkpoint(cfg.init)
-    else:
-        base = None
+    else:  # single: from scratch, or fine-tuning the encoder of --init (on new data, with a fresh schedule)
+        base = load_checkpoint(cfg.init) if cfg.init is not None else None
     if cfg.stage == "single":
         return _train_single(cfg, base=base, state=state, grid=grid, device=device)
     return _train_collab(cfg, base=base, state=state, grid=grid, device=device)
@@ -369,6 +372,8 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> dict:
 
 def _log_stage(ckpt: dict, cfg: TrainConfig, metrics: dict) -> None:
     name = cfg.stage if cfg.stage == "single" else f"collab-{cfg.fusion}"
+    if cfg.stage == "single" and cfg.init is not None:
+        name = "single-finetune"  # the run --init came from keeps its own entry
     ckpt.setdefault("history", {})[name] = {"config": cfg.to_dict(), "metrics": metrics}
 
 
@@ -434,7 +439,8 @@ def _train_single(cfg: TrainConfig, *, base: dict | None, state: dict | None, gr
         "format": CHECKPOINT_FORMAT,
         "encoder_config": enc_cfg.to_dict(),
         "splat": {"radius_sigmas": cfg.radius_sigmas},
-        "history": dict(base.get("history", {})) if base else {},
+        # the collab entries of a base belong to its fusion, which this checkpoint does not carry
+        "history": {k: v for k, v in base.get("history", {}).items() if k.startswith("single")} if base else {},
     }
 
     def save(metrics: dict) -> None:
@@ -481,9 +487,19 @@ def _train_collab(cfg: TrainConfig, *, base: dict, state: dict | None, grid: Vox
 
 
 def _learned_fusion_setup(cfg, base, samples, grid, device, radius_sigmas):
-    """The encoder stays frozen at its single-agent weights: its Gaussians are computed once."""
+    """The encoder stays frozen at its single-agent weights: its Gaussians are computed once, and so is
+    everything the fusion does not change. Which Gaussians the module touches depends on the means alone
+    (``CrossAgentFusion.plan``), so each frame's plan and the additive splat sums of its fixed part (the
+    ego Gaussians without a neighbour, and the unmatched received ones unless the module refines them)
+    are cached; a step splats only what the module outputs. The loss is the same as splatting the fused
+    set whole (tested)."""
     encoder = encoder_from_checkpoint(base).to(device)
     empty = EmptyGaussian(weight=float(encoder.empty_weight.detach()))
+    fusion = CrossAgentFusion()
+    if "fusion" in base and "fusion_config" in base:
+        fusion = CrossAgentFusion(**_fusion_kwargs(base["fusion_config"]))
+        fusion.load_state_dict(base["fusion"])
+    fusion.to(device).train()
     per_cav: dict[int, Gaussians] = {}  # one forward per CAV frame, shared by the samples that hold it
     cached = []
     with torch.no_grad():
@@ -491,24 +507,45 @@ def _learned_fusion_setup(cfg, base, samples, grid, device, radius_sigmas):
             todo = [c for c in (s.ego, *s.others) if id(c) not in per_cav]
             if todo:
                 per_cav.update(zip((id(c) for c in todo), encode(encoder, todo, device)))
-            received = received_in_ego_frame([per_cav[id(c)] for c in s.others], s.others, s.ego, grid)
-            cached.append((per_cav[id(s.ego)], Gaussians.cat(received)))
-    fusion = CrossAgentFusion().to(device).train()
-    if "fusion" in base and "fusion_config" in base:
-        fusion = CrossAgentFusion(**_fusion_kwargs(base["fusion_config"])).to(device)
-        fusion.load_state_dict(base["fusion"])
-        fusion.train()
+            ego = per_cav[id(s.ego)]
+            received = Gaussians.cat(received_in_ego_frame([per_cav[id(c)] for c in s.others], s.others, s.ego, grid))
+            cached.append(_fusion_frame(fusion, ego, received, grid, radius_sigmas))
 
     def micro_loss(batch: list[int]) -> Tensor:
         total = 0.0
         for i in batch:
-            ego, received = cached[i]
-            fused = fusion(ego, received)
-            logits = splat(fused, grid, empty=empty, radius_sigmas=radius_sigmas, backend="torch")
+            logits = fused_logits(fusion, *cached[i], grid=grid, empty=empty, radius_sigmas=radius_sigmas)
             total = total + occupancy_loss(logits, samples[i].gt_collab.to(device))
         return total / len(batch)
 
     return fusion, micro_loss
+
+
+def _fusion_frame(fusion: CrossAgentFusion, ego: Gaussians, received: Gaussians, grid: VoxelGrid,
+                  radius_sigmas: float) -> tuple:
+    """(ego, received, plan, fixed sums [X, Y, Z, 13], support pairs of the refined unmatched received
+    Gaussians or None) of one training frame; see fused_logits."""
+    plan = fusion.plan(ego, received)
+    fixed = [ego[~plan.changed]]
+    pairs = None
+    if fusion.keep_unmatched and fusion.refine_unmatched:  # geometry kept: their sums are linear in a c
+        pairs = support_pairs(received[~plan.matched], grid, radius_sigmas=radius_sigmas)
+    elif fusion.keep_unmatched:
+        fixed.append(received[~plan.matched])
+    sums = splat(Gaussians.cat(fixed), grid, radius_sigmas=radius_sigmas)
+    return ego, received, plan, sums, pairs
+
+
+def fused_logits(fusion: CrossAgentFusion, ego: Gaussians, received: Gaussians, plan, fixed_sums: Tensor,
+                 unmatched_pairs: SplatPairs | None, *, grid: VoxelGrid, empty: EmptyGaussian,
+                 radius_sigmas: float) -> Tensor:
+    """The logits of fusion(ego, received) from a cached plan, the sums of the part it leaves fixed and the
+    support pairs of the unmatched received Gaussians it refines (their geometry is fixed)."""
+    _, refined, extra = fusion.refine_parts(ego, received, plan)
+    sums = fixed_sums + splat(refined, grid, radius_sigmas=radius_sigmas, backend="torch")
+    if unmatched_pairs is not None and extra is not None:
+        sums = sums + unmatched_pairs.sums(pair_coefficients(extra, "additive"), grid)
+    return finish(sums, grid, mode="additive", empty=empty)
 
 
 def _naive_setup(cfg, base, samples, grid, device, radius_sigmas):

@@ -42,6 +42,7 @@ DEFAULT_IMAGE_SIZE = (400, 300)
 DEFAULT_SPLITS: Mapping[str, int] = {"train": 1, "validate": 1, "test": 1}
 SPLIT_CODES = {"train": 0, "validate": 1, "test": 2}
 MAX_CAVS = 7
+MAX_FRAME_STEP = 50
 DEFAULT_LIDAR = LidarSpec()
 FIRST_TIMESTAMP = 68  # OPV2V's recordings start a little after spawn and step by 2 (20 Hz sim, 10 Hz saved)
 VEHICLE_LIST_RANGE_M = 120.0
@@ -127,13 +128,13 @@ def _write_cav_frame(town: Town, *, cav: Track, frame: int, folder: Path, image_
                                                     sort_keys=False))
 
 
-def _protocol(*, seed: int, split: str, index: int, n_cavs: int, n_frames: int, image_size, lidar: LidarSpec,
-              has_bridge: bool) -> dict:
+def _protocol(*, seed: int, split: str, index: int, n_cavs: int, n_frames: int, frame_step: int, image_size,
+              lidar: LidarSpec, has_bridge: bool) -> dict:
     return {
         "description": "vogs-cp synthetic town in the OPV2V layout",
         "generator": {"name": "vogs-cp", "version": GENERATOR_VERSION, "seed": seed, "split": split, "index": index},
         "world": {"fixed_delta_seconds": 0.1, "town": "synthetic", "bridge": has_bridge},
-        "scenario": {"cavs": n_cavs, "frames": n_frames},
+        "scenario": {"cavs": n_cavs, "frames": n_frames, "frame_step": frame_step},
         "sensor": {
             "camera": {"fov": CAMERA_FOV_DEG, "image_size_x": image_size[0], "image_size_y": image_size[1],
                        "positions": [list(m) for m in CAMERA_MOUNTS]},
@@ -144,11 +145,13 @@ def _protocol(*, seed: int, split: str, index: int, n_cavs: int, n_frames: int, 
     }
 
 
-def _check(*, n_cavs: int, n_frames: int, splits: Mapping[str, int], image_size) -> None:
+def _check(*, n_cavs: int, n_frames: int, frame_step: int, splits: Mapping[str, int], image_size) -> None:
     if not 1 <= n_cavs <= MAX_CAVS:
         raise ScenarioError(f"generate: --cavs must be 1..{MAX_CAVS}, got {n_cavs}")
     if n_frames < 1:
         raise ScenarioError(f"generate: --frames must be at least 1, got {n_frames}")
+    if not 1 <= frame_step <= MAX_FRAME_STEP:
+        raise ScenarioError(f"generate: --frame-step must be 1..{MAX_FRAME_STEP}, got {frame_step}")
     if not splits or any(int(v) < 0 for v in splits.values()) or sum(splits.values()) < 1:
         raise ScenarioError(f"generate: scenarios per split must be non-negative and not all zero, got {dict(splits)}")
     w, h = image_size
@@ -192,6 +195,7 @@ def generate_town(
     seed: int,
     n_cavs: int = 3,
     n_frames: int = 20,
+    frame_step: int = 1,
     splits: Mapping[str, int] = DEFAULT_SPLITS,
     image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
     progress: bool = True,
@@ -201,11 +205,15 @@ def generate_town(
     """Write ``out_dir/<split>/<scenario>/...`` for `splits` {split: number of scenarios}; -> scenario folders.
 
     Even-indexed scenarios of each split have an overpass (bridge). The lowest CAV id is the ego.
+    `frame_step` > 1 writes every frame_step-th frame of a drive (frame_step * 0.1 s apart), so that a
+    few frames per scenario span the whole approach to the intersection, where the CAVs close in on each
+    other, rather than its first half second; frame k keeps its timestamp on the 10 Hz clock either way.
     Frames are rendered by `workers` processes (default: `default_workers()`); the output does not
     depend on how many.
     """
     image_size = (int(image_size[0]), int(image_size[1]))
-    _check(n_cavs=n_cavs, n_frames=n_frames, splits=splits, image_size=image_size)
+    _check(n_cavs=n_cavs, n_frames=n_frames, frame_step=frame_step, splits=splits, image_size=image_size)
+    frames = list(range(0, n_frames * frame_step, frame_step))  # simulated 10 Hz frames written
     workers = default_workers() if workers is None else max(1, int(workers))
     out = Path(out_dir)
     jobs = [(split, i) for split, count in splits.items() for i in range(int(count))]
@@ -215,23 +223,24 @@ def generate_town(
             seed_words = (int(seed), _split_code(split), index)
             has_bridge = index % 2 == 0
             cav_ids = _cav_ids(seed_words, n_cavs)
-            town = build_town(seed_words, n_cavs=n_cavs, n_frames=n_frames, has_bridge=has_bridge, cav_ids=cav_ids)
+            town = build_town(seed_words, n_cavs=n_cavs, n_frames=frames[-1] + 1, has_bridge=has_bridge,
+                              cav_ids=cav_ids)
             folder = out / split / scenario_name(seed, split, index)
             for cav in (tr for tr in town.tracks if tr.is_cav):
                 (folder / cav.vehicle_id).mkdir(parents=True, exist_ok=True)
             protocol = _protocol(seed=seed, split=split, index=index, n_cavs=n_cavs, n_frames=n_frames,
-                                 image_size=image_size, lidar=lidar, has_bridge=has_bridge)
+                                 frame_step=frame_step, image_size=image_size, lidar=lidar, has_bridge=has_bridge)
             (folder / "data_protocol.yaml").write_text(yaml.dump(protocol, Dumper=yaml.CSafeDumper, sort_keys=False))
             state = {"town": town, "seed_words": seed_words, "folder": folder, "image_size": image_size,
                      "lidar": lidar}
             if workers == 1 or n_frames == 1:
-                for frame in range(n_frames):
+                for frame in frames:
                     bar.update(_render_frame(frame, state))
             else:
                 ctx = multiprocessing.get_context("fork")
                 with ProcessPoolExecutor(max_workers=min(workers, n_frames), mp_context=ctx,
                                          initializer=_init_worker, initargs=(state,)) as pool:
-                    for done in pool.map(_render_frame, range(n_frames)):
+                    for done in pool.map(_render_frame, frames):
                         bar.update(done)
             log.info("wrote %s (%d CAVs, %d frames)", folder, n_cavs, n_frames)
             written.append(folder)

@@ -37,6 +37,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--cavs", type=int, default=3, help="CAVs per scenario (1-7)")
     parser.add_argument("--frames", type=int, default=20, help="frames per scenario at 10 Hz")
+    parser.add_argument("--frame-step", type=int, default=1,
+                        help="write every N-th 10 Hz frame, so few frames span a longer drive (default 1)")
     parser.add_argument("--scenarios-per-split", default="1", help="N, or train=N,validate=N,test=N")
     parser.add_argument("--image-size", default=f"{DEFAULT_IMAGE_SIZE[0]}x{DEFAULT_IMAGE_SIZE[1]}", help="WxH")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -44,7 +46,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    folders = generate_town(args.out, seed=args.seed, n_cavs=args.cavs, n_frames=args.frames,
+    folders = generate_town(args.out, seed=args.seed, n_cavs=args.cavs, n_frames=args.frames, frame_step=args.frame_step,
                             splits=parse_splits(args.scenarios_per_split), image_size=parse_size(args.image_size),
                             progress=not args.no_progress)
     for folder in folders:

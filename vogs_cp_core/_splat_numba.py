@@ -136,6 +136,70 @@ def prepare(means, scales, rots, opac, sem, vmin, vsize, shape, radius_sigmas, p
                 coef[i, k] = a_i * f64(sem[i, k])
 
 
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def _pairs(means, prec, lo, hi, vmin, vsize, q_max, truncate, shape, fill, start, gi_out, vox_out):
+    # Pass 1 (fill False): start[i + 1] = the pair count of Gaussian i. Pass 2: write gi_out, vox_out
+    # from start[i]. The voxels and the test are those of _slab, so the pairs are the kernel's.
+    ny, nz = shape[1], shape[2]
+    for i in range(means.shape[0]):
+        mx, my, mz = means[i, 0], means[i, 1], means[i, 2]
+        pxx, pxy, pxz = prec[i, 0], prec[i, 1], prec[i, 2]
+        pyy, pyz, pzz = prec[i, 3], prec[i, 4], prec[i, 5]
+        inv_2a = half / pzz
+        k = start[i] if fill else 0
+        for x in range(lo[i, 0], hi[i, 0] + 1):
+            dx = vmin[0] + (f32(x) + half) * vsize[0] - mx
+            for y in range(lo[i, 1], hi[i, 1] + 1):
+                dy = vmin[1] + (f32(y) + half) * vsize[1] - my
+                b = two * (pxz * dx + pyz * dy)
+                c = pxx * dx * dx + two * pxy * dx * dy + pyy * dy * dy
+                za, zb = lo[i, 2], hi[i, 2]
+                if truncate:
+                    disc = b * b - four * pzz * (c - q_max)
+                    if disc < 0:
+                        continue
+                    root = math.sqrt(disc)
+                    z_lo = ((-b - root) * inv_2a + mz - vmin[2]) / vsize[2] - half
+                    z_hi = ((-b + root) * inv_2a + mz - vmin[2]) / vsize[2] - half
+                    za = max(za, int(math.floor(z_lo)))
+                    zb = min(zb, int(math.ceil(z_hi)))
+                for z in range(za, zb + 1):
+                    dz = vmin[2] + (f32(z) + half) * vsize[2] - mz
+                    if truncate and c + dz * (b + pzz * dz) > q_max:
+                        continue
+                    if fill:
+                        gi_out[k] = i
+                        vox_out[k] = (x * ny + y) * nz + z
+                    k += 1
+        if not fill:
+            start[i + 1] = k
+
+
+def support_pairs(g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, support: str) -> tuple[Tensor, Tensor]:
+    """(gaussian index [N], flat voxel index [N]) int64 of every support pair, the numba kernel's pairs,
+    grouped by Gaussian: what the torch backend differentiates through, found without dense cubes."""
+    n = len(g)
+    with torch.no_grad():
+        g = g.detach().to(dtype=torch.float32)
+        means, scales, rots = _np(g.means), _np(g.scales), _np(g.rotations)
+        opac, sem = _np(g.opacities), _np(g.semantics)
+    lo, hi = np.empty((n, 3), dtype=np.int32), np.empty((n, 3), dtype=np.int32)
+    prec, coef = np.empty((n, 6), dtype=np.float64), np.zeros((n, LANES), dtype=np.float64)
+    vmin = np.asarray(grid.range_min, dtype=np.float64)
+    vsize = np.asarray(grid.voxel_size, dtype=np.float64)
+    shape = np.asarray(grid.shape, dtype=np.int64)
+    prepare(means, scales, rots, opac, sem, vmin, vsize, shape, float(radius_sigmas), False, lo, hi, prec, coef)
+    args = (means, prec.astype(np.float32), lo, hi, vmin.astype(np.float32), vsize.astype(np.float32),
+            np.float32(radius_sigmas**2), support == "ellipsoid", shape)
+    start = np.zeros(n + 1, dtype=np.int64)
+    none = np.zeros(0, dtype=np.int64)
+    _pairs(*args, False, start, none, none)
+    np.cumsum(start, out=start)
+    gi, vox = np.empty(start[-1], dtype=np.int64), np.empty(start[-1], dtype=np.int64)
+    _pairs(*args, True, start, gi, vox)
+    return torch.from_numpy(gi), torch.from_numpy(vox)
+
+
 def warm_up() -> None:
     """Compile (or load from the cache) the kernels, so that timings leave the JIT out."""
     g = Gaussians(

@@ -7,13 +7,22 @@ are pooled over the neighbours (mean or attention), then
     m^ = m + mean(dm),  s^ = s*,  r^ = r*,  a^ = a*,  c^ = alpha c + (1 - alpha) c*,
     alpha = conf(c) / (conf(c) + conf(c*)),  conf(v) = max(v / (1^T v + eps)).
 
-Only ego Gaussians with at least one neighbour change. The proposal heads are residual around the ego
-Gaussian and start at zero, so an untrained module leaves geometry and opacity as they were.
+Only ego Gaussians with at least one neighbour change. The proposal heads start at zero and are residual:
+geometry and opacity around the ego Gaussian, the class semantics c* around the neighbour's own
+(``semantic_proposal="neighbour"``), so an untrained module keeps the ego's geometry and blends the ego's
+and its neighbours' semantics by confidence. (``"uniform"``, the first version, proposed
+SEMANTIC_SCALE softplus(dc), which starts uniform and dilutes a confident ego Gaussian.)
 
 Received Gaussians with no ego Gaussian within rho carry information the ego has not seen at all (the
-occluded regions that make collaboration worth it); they are appended unchanged, as in stacking. Received
-Gaussians that do have an ego partner are absorbed into it. ``keep_unmatched=False`` returns the refined
-ego set alone, as the paper's figure describes.
+occluded regions that make collaboration worth it); they are kept, as in stacking. The paper leaves them
+out of its update rules; here (``refine_unmatched=True``, an extension) a per-Gaussian head reads their
+own f_ego features and corrects their opacity and class semantics, residual and zero-initialised, so an
+untrained module appends them unchanged; geometry stays as sent. Received Gaussians that do have an ego
+partner are absorbed into it. ``keep_unmatched=False`` returns the refined ego set alone, as the paper's
+figure describes.
+
+Which Gaussians change depends on the means alone: ``plan`` computes it once, and a frozen encoder's
+plan can be reused over training steps (``fuse(..., plan=...)``, ``refine_parts``).
 """
 
 from __future__ import annotations
@@ -25,16 +34,32 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from vogs_cp_core.encoder import SEMANTIC_SCALE
+from vogs_cp_core.encoder import SEMANTIC_SCALE, _inverse_softplus
 from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
-from vogs_cp_core.neighbors import has_neighbor, radius_neighbors
+from vogs_cp_core.neighbors import Neighbourhood, has_neighbor, radius_neighbors
 from vogs_cp_core.rotations import quat_canonical, quat_normalize
 
 FUSION_VARIANTS = ("single", "zero-shot", "naive", "learned")
+SEMANTIC_PROPOSALS = ("neighbour", "uniform")
 SCALE_MIN, SCALE_MAX = 0.01, 1.8
 _EGO_DIM = 3 + 3 + 4 + 1 + NUM_CLASSES  # 24
 _REL_DIM = 3 + 3 + 1 + 1 + NUM_CLASSES  # 21
 _PROPOSAL_DIM = 3 + 3 + 4 + 1 + (NUM_CLASSES - 1)  # 23: dm, s, r, a, 12 class logits
+_UNMATCHED_DIM = 1 + (NUM_CLASSES - 1)  # 13: da, 12 class logits
+
+
+@dataclass(frozen=True)
+class FusionPlan:
+    """Who meets whom: hood [N, K] ego -> received within rho, matched [M] received with an ego Gaussian
+    within rho. Depends on the means only."""
+
+    hood: Neighbourhood
+    matched: Tensor  # [M] bool
+
+    @property
+    def changed(self) -> Tensor:
+        """[N] bool: ego Gaussians with at least one neighbour."""
+        return self.hood.mask.any(dim=1)
 
 
 @dataclass(frozen=True)
@@ -71,12 +96,17 @@ class CrossAgentFusion(nn.Module):
         pooling: Literal["attention", "mean"] = "attention",
         extent: tuple[float, float, float] = (20.0, 20.0, 1.6),
         keep_unmatched: bool = True,
+        semantic_proposal: Literal["neighbour", "uniform"] = "neighbour",
+        refine_unmatched: bool = True,
     ) -> None:
         super().__init__()
         if pooling not in ("attention", "mean"):
             raise ValueError(f"pooling must be 'attention' or 'mean', got {pooling!r}")
+        if semantic_proposal not in SEMANTIC_PROPOSALS:
+            raise ValueError(f"semantic_proposal must be one of {SEMANTIC_PROPOSALS}, got {semantic_proposal!r}")
         self.radius, self.max_neighbors, self.pooling = float(radius), int(max_neighbors), pooling
         self.keep_unmatched = keep_unmatched
+        self.semantic_proposal, self.refine_unmatched = semantic_proposal, bool(refine_unmatched)
         self.attn_dim = attn_dim
         self.register_buffer("extent", torch.tensor(extent, dtype=torch.float32), persistent=False)
         self.mlp = nn.Sequential(
@@ -90,6 +120,10 @@ class CrossAgentFusion(nn.Module):
         nn.init.zeros_(self.mlp[-1].bias)
         self.query = nn.Linear(_EGO_DIM, attn_dim)
         self.key = nn.Linear(_REL_DIM, attn_dim)
+        if self.refine_unmatched:
+            self.unmatched = nn.Sequential(nn.Linear(_EGO_DIM, hidden), nn.ReLU(), nn.Linear(hidden, _UNMATCHED_DIM))
+            nn.init.zeros_(self.unmatched[-1].weight)
+            nn.init.zeros_(self.unmatched[-1].bias)
 
     def config(self) -> dict:
         return {
@@ -100,6 +134,8 @@ class CrossAgentFusion(nn.Module):
             "pooling": self.pooling,
             "extent": [float(v) for v in self.extent.tolist()],
             "keep_unmatched": self.keep_unmatched,
+            "semantic_proposal": self.semantic_proposal,
+            "refine_unmatched": self.refine_unmatched,
         }
 
     def _ego_features(self, g: Gaussians) -> Tensor:
@@ -121,25 +157,55 @@ class CrossAgentFusion(nn.Module):
     def forward(self, ego: Gaussians, received: Gaussians) -> Gaussians:
         return self.fuse(ego, received).gaussians
 
-    def fuse(self, ego: Gaussians, received: Gaussians) -> FusionOutput:
-        """Fuse received [M] into ego [N]; see FusionOutput."""
-        n, k = len(ego), self.max_neighbors
-        hood = radius_neighbors(ego.means, received.means, radius=self.radius, max_neighbors=k)
-        changed = hood.mask.any(dim=1)  # [N]
-        weights = torch.zeros(n, k, dtype=ego.dtype, device=ego.device)
+    def plan(self, ego: Gaussians, received: Gaussians) -> FusionPlan:
+        """The neighbourhoods of this pair of sets (module docstring)."""
+        hood = radius_neighbors(ego.means, received.means, radius=self.radius, max_neighbors=self.max_neighbors)
+        matched = has_neighbor(received.means, ego.means, radius=self.radius)  # [M]
+        return FusionPlan(hood, matched)
+
+    def fuse(self, ego: Gaussians, received: Gaussians, *, plan: FusionPlan | None = None) -> FusionOutput:
+        """Fuse received [M] into ego [N]; see FusionOutput. plan: this pair's ``plan``, if already known."""
+        plan = self.plan(ego, received) if plan is None else plan
+        hood, changed = plan.hood, plan.changed
+        weights, refined, extra = self.refine_parts(ego, received, plan)
+        rows = changed.nonzero().squeeze(1)
         out = ego
-        rows = changed.nonzero().squeeze(1)  # [Na]
         if rows.numel() > 0:
-            w, refined = self._refine(ego[rows], received, hood.index[rows], hood.mask[rows])
-            weights = weights.index_put((rows,), w)
             out = Gaussians(*(t.index_put((rows,), r) for t, r in zip(ego.as_tuple(), refined.as_tuple())))
-        n_appended = 0
-        if self.keep_unmatched and len(received) > 0:
-            matched = has_neighbor(received.means, ego.means, radius=self.radius)  # [M]
-            extra = received[~matched]
-            n_appended = len(extra)
+        if extra is not None:
             out = Gaussians.cat([out, extra])
+        n_appended = 0 if extra is None else len(extra)
         return FusionOutput(out, changed, hood.index, weights, n_appended)
+
+    def refine_parts(
+        self, ego: Gaussians, received: Gaussians, plan: FusionPlan
+    ) -> tuple[Tensor, Gaussians, Gaussians | None]:
+        """What the fusion computes: (pooling weights [N, K], the refined ego Gaussians that have a neighbour
+        [Na] in the order of ``plan.changed.nonzero()``, the kept unmatched received ones or None). The ego
+        Gaussians without a neighbour are the rest of the fused set, as given."""
+        n, k = len(ego), self.max_neighbors
+        changed = plan.changed
+        weights = torch.zeros(n, k, dtype=ego.dtype, device=ego.device)
+        rows = changed.nonzero().squeeze(1)  # [Na]
+        refined = ego[rows]
+        if rows.numel() > 0:
+            w, refined = self._refine(ego[rows], received, plan.hood.index[rows], plan.hood.mask[rows])
+            weights = weights.index_put((rows,), w)
+        extra = None
+        if self.keep_unmatched and len(received) > 0:
+            extra = received[~plan.matched]
+            if self.refine_unmatched and len(extra) > 0:
+                extra = self._refine_unmatched(extra)
+        return weights, refined, extra
+
+    def _refine_unmatched(self, g: Gaussians) -> Gaussians:
+        """Opacity and class semantics of received Gaussians without an ego partner, residual (geometry kept)."""
+        da, dc = self.unmatched(self._ego_features(g)).split((1, NUM_CLASSES - 1), dim=-1)
+        opacities = torch.sigmoid(torch.logit(g.opacities.clamp(1e-4, 1 - 1e-4)) + da.squeeze(-1))
+        c_cls = SEMANTIC_SCALE * torch.nn.functional.softplus(
+            _inverse_softplus(g.semantics[:, : NUM_CLASSES - 1] / SEMANTIC_SCALE) + dc)
+        semantics = torch.cat((c_cls, g.semantics[:, NUM_CLASSES - 1:]), dim=-1)
+        return Gaussians(g.means, g.scales, g.rotations, opacities, semantics)
 
     def _refine(self, ego: Gaussians, received: Gaussians, index: Tensor, mask: Tensor) -> tuple[Tensor, Gaussians]:
         """ego [Na], neighbour index/mask [Na, K] into received (each row has >= 1) -> (weights [Na, K], refined [Na]).
@@ -168,6 +234,8 @@ class CrossAgentFusion(nn.Module):
         s_star = (e_scales * torch.exp(torch.tanh(ds))).clamp(SCALE_MIN, SCALE_MAX)  # [V, 3]
         r_star = quat_normalize(e_rots + dr)  # [V, 4]
         a_star = torch.sigmoid(torch.logit(e_opa.clamp(1e-4, 1 - 1e-4))[:, None] + da)  # [V, 1]
+        if self.semantic_proposal == "neighbour":  # residual around the neighbour's class semantics
+            dc = dc + _inverse_softplus(nb.semantics[:, : NUM_CLASSES - 1] / SEMANTIC_SCALE)
         c_cls = SEMANTIC_SCALE * torch.nn.functional.softplus(dc)  # [V, 12], the encoder's scale
         c_star = torch.cat((c_cls, torch.zeros_like(c_cls[:, :1])), dim=-1)  # [V, 13], empty channel 0
 

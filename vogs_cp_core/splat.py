@@ -172,6 +172,50 @@ def labels_of_sums(
     return torch.from_numpy(out_a), (torch.from_numpy(out_b) if extra is not None else None)
 
 
+@dataclass(frozen=True)
+class SplatPairs:
+    """The support pairs of a set whose geometry is fixed: Gaussian gi [N] (int32), flat voxel vox [N]
+    (int32), g_i(x) w [N]. The additive sums of such a set are linear in each Gaussian's coefficients
+    a_i c_i, so they can be recomputed for new opacities and semantics without the geometry."""
+
+    gi: Tensor  # [N]
+    vox: Tensor  # [N]
+    w: Tensor  # [N]
+    num_gaussians: int
+
+    def sums(self, coefficients: Tensor, grid: VoxelGrid) -> Tensor:
+        """coefficients [P, 13] (a_i c_i, differentiable) -> additive sums [X, Y, Z, 13]."""
+        if coefficients.shape != (self.num_gaussians, NUM_CLASSES):
+            raise ValueError(f"coefficients must be [{self.num_gaussians}, {NUM_CLASSES}], got {list(coefficients.shape)}")
+        contrib = self.w.to(coefficients.dtype).unsqueeze(-1) * coefficients.index_select(0, self.gi)  # [N, 13]
+        acc = coefficients.new_zeros(grid.num_voxels, NUM_CLASSES).index_add(0, self.vox, contrib)
+        return acc.reshape(*grid.shape, NUM_CLASSES)
+
+
+@torch.no_grad()
+def support_pairs(
+    g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float = 3.0, support: Support = "ellipsoid"
+) -> SplatPairs:
+    """The pairs and weights of g's additive splat: ``support_pairs(g, ...).sums(pair_coefficients(g,
+    "additive"), grid)`` equals ``splat(g, grid)`` up to summation order."""
+    _check_args(g, grid, radius_sigmas=radius_sigmas, empty=None, mode="additive", backend="torch", support=support)
+    q_max = radius_sigmas**2 if support == "ellipsoid" else math.inf
+    vmin = torch.tensor(grid.range_min, dtype=g.dtype, device=g.device)
+    vsize = torch.tensor(grid.voxel_size, dtype=g.dtype, device=g.device)
+    _, ny, nz = grid.shape
+    prec = precision6(g.detach())
+    parts = []
+    for gi, vox in _support_pairs(g, grid, radius_sigmas, q_max):
+        idx = torch.stack((vox // (ny * nz), (vox // nz) % ny, vox % nz), dim=-1)  # [N, 3]
+        d = vmin + (idx.to(g.dtype) + 0.5) * vsize - g.means.detach().index_select(0, gi)
+        parts.append((gi.int(), vox.int(), torch.exp(-0.5 * _quadratic(d, prec.index_select(0, gi)))))
+    if not parts:
+        empty_i = torch.zeros(0, dtype=torch.int32, device=g.device)
+        return SplatPairs(empty_i, empty_i, g.means.new_zeros(0), len(g))
+    gi, vox, w = (torch.cat(t) for t in zip(*parts))
+    return SplatPairs(gi, vox, w, len(g))
+
+
 def logits_to_labels(logits: Tensor) -> Tensor:
     """logits [X, Y, Z, 13] -> labels uint8 [X, Y, Z] in 1..13 (argmax channel + 1)."""
     if logits.dim() != 4 or logits.shape[-1] != NUM_CLASSES:
@@ -325,11 +369,21 @@ def _support_pairs(
 ) -> Iterator[tuple[Tensor, Tensor]]:
     """Yield (gaussian index [N], flat voxel index [N]) of the pairs in the support, chunk by chunk.
 
+    Float32 on the CPU with numba: the compiled pair finder of the numba kernel (its pairs exactly; it
+    solves each column's z range instead of testing whole cubes; 5-10x faster here). Otherwise:
+
     Gaussians with one cube radius share one offset table [M, 3], so a chunk is a dense [p, M] block
     (out-of-grid cells masked) evaluated by broadcasting, without per-pair gathers. (No yield inside
     torch.no_grad: it would switch grad off in the caller too.)
     """
     g = g.detach()
+    if g.device.type == "cpu" and g.dtype == torch.float32 and importlib.util.find_spec("numba") is not None:
+        from vogs_cp_core._splat_numba import support_pairs as numba_pairs
+
+        gi, vox = numba_pairs(g, grid, radius_sigmas=radius_sigmas, support="cube" if q_max == math.inf else "ellipsoid")
+        for first in range(0, gi.numel(), PAIRS_PER_CHUNK):
+            yield gi[first:first + PAIRS_PER_CHUNK], vox[first:first + PAIRS_PER_CHUNK]
+        return
     centre_idx, radius = _mean_voxel_and_radius(g, grid, radius_sigmas)  # [P, 3] each
     with torch.no_grad():
         prec = precision6(g)  # [P, 6]

@@ -162,3 +162,48 @@ def test_train_resume_collab_and_eval_end_to_end(tmp_path) -> None:
     assert cli_main(["eval", "--data", str(data), "--ckpt", str(tmp_path / "c.pt"), "--out", str(out)]) == 0
     assert "| mIoU |" in out.with_suffix(".md").read_text()
     assert json.loads(out.with_suffix(".json").read_text())["frames"] == len(samples)
+
+
+@pytest.mark.parametrize("refine_unmatched", [True, False])
+def test_cached_fusion_frame_gives_the_logits_of_the_whole_fused_set(refine_unmatched) -> None:
+    """The learned stage's shortcut (fixed part splatted once, refined unmatched Gaussians through their
+    support pairs) equals splatting fusion(ego, received), in value and in gradient."""
+    from vogs_cp.agents.training import _fusion_frame, fused_logits
+    from vogs_cp_core import Gaussians, VoxelGrid, random_quaternions
+    from vogs_cp_core.splat import EmptyGaussian, splat
+
+    grid = VoxelGrid((-3.0, -3.0, -1.2), (3.0, 3.0, 1.2), (15, 15, 6))
+    gen = torch.Generator().manual_seed(3)
+
+    def gaussians(n: int, shift: float) -> Gaussians:
+        sem = torch.rand(n, 13, generator=gen) * 5
+        sem[:, 12] = 0
+        return Gaussians((torch.rand(n, 3, generator=gen) - 0.5) * 5 + shift, torch.rand(n, 3, generator=gen) * 0.4 + 0.1,
+                         random_quaternions(n, generator=gen), torch.rand(n, generator=gen), sem)
+
+    ego, received = gaussians(120, 0.0), gaussians(150, 1.5)
+    torch.manual_seed(0)
+    fusion = CrossAgentFusion(refine_unmatched=refine_unmatched)
+    with torch.no_grad():
+        for p in fusion.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+    empty = EmptyGaussian(weight=4.0)
+    frame = _fusion_frame(fusion, ego, received, grid, 3.0)
+    fast = fused_logits(fusion, *frame, grid=grid, empty=empty, radius_sigmas=3.0)
+    full = splat(fusion(ego, received), grid, empty=empty, radius_sigmas=3.0, backend="torch")
+    torch.testing.assert_close(fast, full, atol=1e-4, rtol=1e-4)
+    grads = []
+    for logits in (fast, full):
+        fusion.zero_grad()
+        (logits.softmax(-1)[..., 4].sum()).backward()
+        grads.append(torch.cat([p.grad.flatten() for p in fusion.parameters() if p.grad is not None]))
+    torch.testing.assert_close(grads[0], grads[1], atol=1e-4, rtol=1e-3)
+
+
+def test_fusion_checkpoints_from_before_the_options_load_as_the_first_version() -> None:
+    ckpt = _checkpoint()
+    old = CrossAgentFusion(pooling="mean", hidden=16, semantic_proposal="uniform", refine_unmatched=False)
+    ckpt["fusion"] = old.state_dict()
+    ckpt["fusion_config"] = {k: v for k, v in old.config().items() if k not in ("semantic_proposal", "refine_unmatched")}
+    module = fusion_from_checkpoint(ckpt)
+    assert module.semantic_proposal == "uniform" and not module.refine_unmatched

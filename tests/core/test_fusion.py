@@ -135,7 +135,7 @@ def test_confidence_blend_hand_computed() -> None:
         torch.zeros(1, 3), torch.full((1, 3), 0.2), torch.tensor([[1.0, 0, 0, 0]]), torch.ones(1), torch.zeros(1, 13)
     )
     ego.semantics[0, 0] = 1.0  # conf 1
-    fused = CrossAgentFusion()(ego, ego)  # untrained: c* = 10 softplus(0) on 12 classes, conf 1/12
+    fused = CrossAgentFusion(semantic_proposal="uniform")(ego, ego)  # untrained: c* = 10 softplus(0), conf 1/12
     alpha = 1.0 / (1.0 + 1.0 / 12.0)
     expected = alpha * ego.semantics[0] + (1 - alpha) * torch.cat((torch.full((12,), 6.931472), torch.zeros(1)))
     assert torch.allclose(fused.semantics[0], expected, atol=1e-5)
@@ -150,3 +150,51 @@ def test_variants() -> None:
         fuse_variant("learned", ego, [other])
     with pytest.raises(ValueError, match="unknown fusion variant 'late'"):
         fuse_variant("late", ego, [other])
+
+
+def test_untrained_neighbour_proposal_blends_ego_and_neighbour_semantics_by_confidence() -> None:
+    ego = Gaussians(
+        torch.zeros(1, 3), torch.full((1, 3), 0.2), torch.tensor([[1.0, 0, 0, 0]]), torch.ones(1), torch.zeros(1, 13)
+    )
+    ego.semantics[0, 0] = 4.0  # conf 1
+    other = Gaussians(ego.means + 0.1, ego.scales, ego.rotations, ego.opacities, torch.zeros(1, 13))
+    other.semantics[0, 3] = 6.0  # conf 1: alpha = 1/2
+    fused = CrossAgentFusion()(ego, other)  # c* starts at the neighbour's semantics (floored at 1e-3)
+    expected = 0.5 * ego.semantics[0] + 0.5 * other.semantics[0]
+    assert len(fused) == 1
+    assert torch.allclose(fused.semantics[0], expected, atol=2e-2)
+    assert int(fused.semantics[0, :12].argmax()) == 3  # a tie broken towards the larger evidence
+
+
+def test_a_cached_plan_gives_the_same_fusion() -> None:
+    ego = _gaussians(150, seed=15, box=3.0)
+    received = _gaussians(400, seed=16, box=3.5)
+    module = _trained_like()
+    plan = module.plan(ego, received)
+    a, b = module.fuse(ego, received), module.fuse(ego, received, plan=plan)
+    assert torch.equal(a.changed, plan.changed) and a.n_appended == int((~plan.matched).sum()) == b.n_appended
+    for x, y in zip(a.gaussians.as_tuple(), b.gaussians.as_tuple()):
+        assert torch.equal(x, y)
+
+
+def test_unmatched_head_starts_as_stacking_and_never_moves_geometry() -> None:
+    ego = _gaussians(20, seed=17, box=2.0)
+    far = _gaussians(9, seed=18, box=2.0)
+    far = Gaussians(far.means + 100.0, *far.as_tuple()[1:])
+    fresh = CrossAgentFusion()(ego, far)[20:]
+    assert torch.allclose(fresh.opacities, far.opacities, atol=1e-5)
+    assert torch.allclose(fresh.semantics, far.semantics.clamp_min(1e-3) * (far.semantics > 0), atol=2e-3)
+    module = CrossAgentFusion()
+    with torch.no_grad():
+        module.unmatched[-1].weight.normal_(0.0, 0.5)
+        module.unmatched[-1].bias.normal_(0.0, 0.5)
+    moved = module(ego, far)[20:]
+    assert torch.equal(moved.means, far.means) and torch.equal(moved.scales, far.scales)
+    assert torch.equal(moved.rotations, far.rotations)
+    assert not torch.allclose(moved.opacities, far.opacities, atol=1e-2)
+    assert ((moved.opacities > 0) & (moved.opacities < 1)).all() and (moved.semantics >= 0).all()
+    assert torch.equal(moved.semantics[:, 12], far.semantics[:, 12])
+    plain = CrossAgentFusion(refine_unmatched=False)
+    assert not hasattr(plain, "unmatched") and torch.equal(plain(ego, far)[20:].opacities, far.opacities)
+    with pytest.raises(ValueError, match="semantic_proposal must be one of"):
+        CrossAgentFusion(semantic_proposal="prior")

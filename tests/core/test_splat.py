@@ -297,3 +297,28 @@ def test_numba_splat_from_two_python_threads_at_once(threads):
     finally:
         torch.set_num_threads(before)
     assert all(torch.equal(r, expected) for r in results)
+
+
+def test_numba_pair_finder_equals_the_dense_torch_pairs_and_pair_sums_equal_splat(monkeypatch):
+    import importlib
+
+    splat_module = importlib.import_module("vogs_cp_core.splat")
+    g = random_gaussians(60, seed=7, dtype=torch.float32, margin=0.6)
+    compiled = set()
+    for gi, vox in splat_module._support_pairs(g, GRID, 3.0, 9.0):
+        compiled |= set(zip(gi.tolist(), vox.tolist()))
+    real_find_spec = splat_module.importlib.util.find_spec
+    monkeypatch.setattr(splat_module.importlib.util, "find_spec",
+                        lambda name, *a: None if name == "numba" else real_find_spec(name, *a))
+    dense = set()
+    for gi, vox in splat_module._support_pairs(g, GRID, 3.0, 9.0):
+        dense |= set(zip(gi.tolist(), vox.tolist()))
+    monkeypatch.undo()
+    # the same pairs but for a voxel centre within float rounding of the 3-sigma surface
+    assert len(compiled ^ dense) <= 2 and len(compiled) > 500
+    pairs = splat_module.support_pairs(g, GRID)
+    assert pairs.gi.numel() == len(compiled)
+    coef = splat_module.pair_coefficients(g, "additive")
+    torch.testing.assert_close(pairs.sums(coef, GRID), splat(g, GRID, backend="numba"), atol=1e-5, rtol=1e-5)
+    with pytest.raises(ValueError, match=r"coefficients must be \[60, 13\]"):
+        pairs.sums(coef[:5], GRID)
