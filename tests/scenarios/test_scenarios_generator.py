@@ -114,7 +114,8 @@ def test_collaboration_matters_in_the_default_town(tmp_path):
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [({"n_cavs": 8}, "--cavs must be 1..7"), ({"n_frames": 0}, "--frames must be at least 1"),
-     ({"splits": {"train": 0}}, "not all zero"), ({"image_size": (15, 12)}, "image size 15x12")],
+     ({"splits": {"train": 0}}, "not all zero"), ({"image_size": (15, 12)}, "image size 15x12"),
+     ({"frame_step": 0}, "--frame-step must be 1..50")],
 )
 def test_bad_generator_arguments(tmp_path, kwargs, match):
     args = {"seed": 1, "n_cavs": 2, "n_frames": 1, "splits": {"train": 1}, "progress": False, **kwargs}
@@ -131,3 +132,21 @@ def test_generate_cli(tmp_path, capsys):
     assert [s.split for s in open_dataset(out).scenarios] == ["validate"]
     assert cli_main(["generate", "--out", str(out), "--image-size", "big"]) == 2
     assert "--image-size 'big': expected WxH" in capsys.readouterr().err
+
+
+def test_frame_step_writes_every_nth_frame_of_the_same_drive(small, tmp_path):
+    sparse = tmp_path / "sparse"
+    generate_town(sparse, seed=5, n_cavs=2, n_frames=2, frame_step=3, splits={"train": 1}, image_size=(48, 36),
+                  progress=False, lidar=SMALL_LIDAR, workers=1)
+    dense = tmp_path / "dense"
+    generate_town(dense, seed=5, n_cavs=2, n_frames=4, splits={"train": 1}, image_size=(48, 36),
+                  progress=False, lidar=SMALL_LIDAR, workers=1)
+    a, b = open_dataset(sparse).scenarios[0], open_dataset(dense).scenarios[0]
+    assert list(a.timestamps) == [b.timestamps[0], b.timestamps[3]]  # 0.3 s apart on the 10 Hz clock
+    for cav in a.cav_ids:
+        for ts in a.timestamps:
+            pa, pb = (load_frame(s, cav, ts, images=False).lidar_to_world for s in (a, b))
+            assert np.allclose(np.asarray(pa), np.asarray(pb))
+    for ts in a.timestamps:  # the frames themselves are the same
+        name = f"{ts}_semantic.pcd"
+        assert filecmp.cmp(a.path / a.cav_ids[0] / name, b.path / b.cav_ids[0] / name, shallow=False)
