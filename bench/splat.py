@@ -4,6 +4,9 @@ Seeded Gaussians on the default OPV2V grid (means uniform in the grid, scales lo
 [0.08, 0.6] m, random rotations, radius_sigmas 3). Pairs are the cube pairs inside the grid
 (``count_pairs``), the same unit for every backend and support, so figures compare as ratios.
 The reference runs on a subsample of the Gaussians and is scaled by that subsample's own pair count.
+The torch backend's forward + backward is timed twice, with its pairs found by the compiled finder
+(``pair_finder: numba``, the default on the CPU) and by its own dense-cube search (``torch``), and
+``torch_backward_speedup_of_compiled_pairs`` is their ratio.
 
     .venv/bin/python bench/splat.py [--quick]
 """
@@ -11,6 +14,7 @@ The reference runs on a subsample of the Gaussians and is scaled by that subsamp
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import math
 import os
@@ -24,6 +28,8 @@ import torch
 from vogs_cp_core import Gaussians, VoxelGrid, random_quaternions
 from vogs_cp_core._splat_numba import warm_up
 from vogs_cp_core.splat import count_pairs, splat
+
+splat_module = importlib.import_module("vogs_cp_core.splat")  # the package exports the function as `splat`
 
 RADIUS_SIGMAS = 3.0
 
@@ -99,7 +105,13 @@ def main(*, quick: bool) -> None:
                 subsample=subsample,
             )
             seconds = median_seconds(partial(forward_and_backward, g, grid, "torch"), slow_repeats)
-            emit("splat_backward_pairs_per_s", pairs, seconds, **context, backend="torch")
+            emit("splat_backward_pairs_per_s", pairs, seconds, **context, backend="torch", pair_finder="numba")
+            splat_module.COMPILED_PAIRS = False  # the torch backend's own dense-cube pair search
+            dense = median_seconds(partial(forward_and_backward, g, grid, "torch"), slow_repeats)
+            splat_module.COMPILED_PAIRS = True
+            emit("splat_backward_pairs_per_s", pairs, dense, **context, backend="torch", pair_finder="torch")
+            print(json.dumps({"metric": "torch_backward_speedup_of_compiled_pairs", "value": round(dense / seconds, 2),
+                              "unit": "x", **context}), flush=True)
             seconds = median_seconds(partial(forward_and_backward, sub, grid, "reference"), slow_repeats)
             emit(
                 "splat_backward_pairs_per_s",

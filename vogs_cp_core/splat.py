@@ -61,6 +61,7 @@ BACKENDS = ("auto", "torch", "reference", "numba")
 SUPPORTS = ("ellipsoid", "cube")
 OCCUPANCY_CLAMP = 1.0 - 1e-6  # keeps log(1 - a g) finite where a Gaussian of opacity 1 peaks
 PAIRS_PER_CHUNK = 1 << 21  # bounds the torch backend's per-chunk temporaries (about 100 B per pair)
+COMPILED_PAIRS = True  # the torch backend finds its pairs with numba where it can (_support_pairs)
 
 
 @dataclass(frozen=True)
@@ -377,7 +378,8 @@ def _support_pairs(
     torch.no_grad: it would switch grad off in the caller too.)
     """
     g = g.detach()
-    if g.device.type == "cpu" and g.dtype == torch.float32 and importlib.util.find_spec("numba") is not None:
+    compiled = COMPILED_PAIRS and g.device.type == "cpu" and g.dtype == torch.float32
+    if compiled and importlib.util.find_spec("numba") is not None:
         from vogs_cp_core._splat_numba import support_pairs as numba_pairs
 
         gi, vox = numba_pairs(g, grid, radius_sigmas=radius_sigmas, support="cube" if q_max == math.inf else "ellipsoid")

@@ -307,9 +307,7 @@ def test_numba_pair_finder_equals_the_dense_torch_pairs_and_pair_sums_equal_spla
     compiled = set()
     for gi, vox in splat_module._support_pairs(g, GRID, 3.0, 9.0):
         compiled |= set(zip(gi.tolist(), vox.tolist()))
-    real_find_spec = splat_module.importlib.util.find_spec
-    monkeypatch.setattr(splat_module.importlib.util, "find_spec",
-                        lambda name, *a: None if name == "numba" else real_find_spec(name, *a))
+    monkeypatch.setattr(splat_module, "COMPILED_PAIRS", False)
     dense = set()
     for gi, vox in splat_module._support_pairs(g, GRID, 3.0, 9.0):
         dense |= set(zip(gi.tolist(), vox.tolist()))
