@@ -38,6 +38,22 @@ f64 = np.float64
 half, two, four = f32(0.5), f32(2.0), f32(4.0)
 
 
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+def _z_range(b, c, pzz, inv_2a, mz, za, zb, vmin_z, vsize_z, q_max, truncate):
+    # The z range of a column's cube [za, zb] that can lie inside the ellipsoid q(z) = c + dz (b + pzz dz)
+    # <= q_max (empty, za > zb, when none does): dz = vmin + (z + 1/2) size - mz inside
+    # [(-b - root), (-b + root)] / (2 pzz).
+    if not truncate:
+        return za, zb
+    disc = b * b - four * pzz * (c - q_max)
+    if disc < 0:
+        return 1, 0
+    root = math.sqrt(disc)
+    z_lo = ((-b - root) * inv_2a + mz - vmin_z) / vsize_z - half
+    z_hi = ((-b + root) * inv_2a + mz - vmin_z) / vsize_z - half
+    return max(za, int(math.floor(z_lo))), min(zb, int(math.ceil(z_hi)))
+
+
 @numba.njit(cache=True, nogil=True, boundscheck=False)
 def _slab(x0, x1, means, prec, coef, opac, lo, hi, vmin, vsize, q_max, truncate, log_channel, clamp, out):
     # The sums of every Gaussian over the voxels with x in [x0, x1].
@@ -56,17 +72,7 @@ def _slab(x0, x1, means, prec, coef, opac, lo, hi, vmin, vsize, q_max, truncate,
                 dy = vmin[1] + (f32(y) + half) * vsize[1] - my
                 b = two * (pxz * dx + pyz * dy)
                 c = pxx * dx * dx + two * pxy * dx * dy + pyy * dy * dy
-                za, zb = lo[i, 2], hi[i, 2]
-                if truncate:
-                    disc = b * b - four * pzz * (c - q_max)
-                    if disc < 0:
-                        continue
-                    root = math.sqrt(disc)
-                    # dz = vmin + (z + 1/2) size - mz inside [(-b - root), (-b + root)] / (2 pzz)
-                    z_lo = ((-b - root) * inv_2a + mz - vmin[2]) / vsize[2] - half
-                    z_hi = ((-b + root) * inv_2a + mz - vmin[2]) / vsize[2] - half
-                    za = max(za, int(math.floor(z_lo)))
-                    zb = min(zb, int(math.ceil(z_hi)))
+                za, zb = _z_range(b, c, pzz, inv_2a, mz, lo[i, 2], hi[i, 2], vmin[2], vsize[2], q_max, truncate)
                 for z in range(za, zb + 1):
                     dz = vmin[2] + (f32(z) + half) * vsize[2] - mz
                     q = c + dz * (b + pzz * dz)
@@ -153,16 +159,7 @@ def _pairs(means, prec, lo, hi, vmin, vsize, q_max, truncate, shape, fill, start
                 dy = vmin[1] + (f32(y) + half) * vsize[1] - my
                 b = two * (pxz * dx + pyz * dy)
                 c = pxx * dx * dx + two * pxy * dx * dy + pyy * dy * dy
-                za, zb = lo[i, 2], hi[i, 2]
-                if truncate:
-                    disc = b * b - four * pzz * (c - q_max)
-                    if disc < 0:
-                        continue
-                    root = math.sqrt(disc)
-                    z_lo = ((-b - root) * inv_2a + mz - vmin[2]) / vsize[2] - half
-                    z_hi = ((-b + root) * inv_2a + mz - vmin[2]) / vsize[2] - half
-                    za = max(za, int(math.floor(z_lo)))
-                    zb = min(zb, int(math.ceil(z_hi)))
+                za, zb = _z_range(b, c, pzz, inv_2a, mz, lo[i, 2], hi[i, 2], vmin[2], vsize[2], q_max, truncate)
                 for z in range(za, zb + 1):
                     dz = vmin[2] + (f32(z) + half) * vsize[2] - mz
                     if truncate and c + dz * (b + pzz * dz) > q_max:
