@@ -177,7 +177,7 @@ class _RefineBlock(nn.Module):
         scales = SCALE_MIN + span * torch.sigmoid(_inverse_sigmoid((scales - SCALE_MIN) / span) + d_scale)
         rots = quat_normalize(rots + d_rot)
         opa = torch.sigmoid(_inverse_sigmoid(opa) + d_opa.squeeze(-1))
-        sem_cls = SEMANTIC_SCALE * F.softplus(sem_logits + _inverse_softplus(sem[..., :12] / SEMANTIC_SCALE))
+        sem_cls = refine_semantics(sem[..., :12], sem_logits)
         sem = torch.cat((sem_cls, torch.zeros_like(sem_cls[..., :1])), dim=-1)  # [B, P, 13]
         return feat, (means, scales, rots, opa, sem)
 
@@ -185,6 +185,13 @@ class _RefineBlock(nn.Module):
 def _inverse_softplus(y: Tensor) -> Tensor:
     y = y.clamp_min(1e-4)
     return y + torch.log(-torch.expm1(-y))
+
+
+def refine_semantics(sem_cls: Tensor, delta: Tensor) -> Tensor:
+    """Class semantics [..., 12] moved by delta [..., 12] in the encoder's softplus space:
+    SEMANTIC_SCALE softplus(softplus^-1(sem_cls / SEMANTIC_SCALE) + delta); delta 0 keeps them (floored at
+    1e-3). The encoder's refinement blocks and the fusion's residual heads share it."""
+    return SEMANTIC_SCALE * F.softplus(_inverse_softplus(sem_cls / SEMANTIC_SCALE) + delta)
 
 
 class GaussianEncoder(nn.Module):

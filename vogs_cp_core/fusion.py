@@ -34,7 +34,7 @@ from typing import Literal
 import torch
 from torch import Tensor, nn
 
-from vogs_cp_core.encoder import SEMANTIC_SCALE, _inverse_softplus
+from vogs_cp_core.encoder import SEMANTIC_SCALE, refine_semantics
 from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
 from vogs_cp_core.neighbors import Neighbourhood, has_neighbor, radius_neighbors
 from vogs_cp_core.rotations import quat_canonical, quat_normalize
@@ -202,8 +202,7 @@ class CrossAgentFusion(nn.Module):
         """Opacity and class semantics of received Gaussians without an ego partner, residual (geometry kept)."""
         da, dc = self.unmatched(self._ego_features(g)).split((1, NUM_CLASSES - 1), dim=-1)
         opacities = torch.sigmoid(torch.logit(g.opacities.clamp(1e-4, 1 - 1e-4)) + da.squeeze(-1))
-        c_cls = SEMANTIC_SCALE * torch.nn.functional.softplus(
-            _inverse_softplus(g.semantics[:, : NUM_CLASSES - 1] / SEMANTIC_SCALE) + dc)
+        c_cls = refine_semantics(g.semantics[:, : NUM_CLASSES - 1], dc)
         semantics = torch.cat((c_cls, g.semantics[:, NUM_CLASSES - 1:]), dim=-1)
         return Gaussians(g.means, g.scales, g.rotations, opacities, semantics)
 
@@ -234,9 +233,10 @@ class CrossAgentFusion(nn.Module):
         s_star = (e_scales * torch.exp(torch.tanh(ds))).clamp(SCALE_MIN, SCALE_MAX)  # [V, 3]
         r_star = quat_normalize(e_rots + dr)  # [V, 4]
         a_star = torch.sigmoid(torch.logit(e_opa.clamp(1e-4, 1 - 1e-4))[:, None] + da)  # [V, 1]
-        if self.semantic_proposal == "neighbour":  # residual around the neighbour's class semantics
-            dc = dc + _inverse_softplus(nb.semantics[:, : NUM_CLASSES - 1] / SEMANTIC_SCALE)
-        c_cls = SEMANTIC_SCALE * torch.nn.functional.softplus(dc)  # [V, 12], the encoder's scale
+        if self.semantic_proposal == "neighbour":  # [V, 12], residual around the neighbour's class semantics
+            c_cls = refine_semantics(nb.semantics[:, : NUM_CLASSES - 1], dc)
+        else:
+            c_cls = SEMANTIC_SCALE * torch.nn.functional.softplus(dc)  # the encoder's scale
         c_star = torch.cat((c_cls, torch.zeros_like(c_cls[:, :1])), dim=-1)  # [V, 13], empty channel 0
 
         def pool(x: Tensor) -> Tensor:  # [V, D] -> [Na, D], weighted sum over each row's pairs

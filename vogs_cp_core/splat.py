@@ -201,15 +201,10 @@ def support_pairs(
     "additive"), grid)`` equals ``splat(g, grid)`` up to summation order."""
     _check_args(g, grid, radius_sigmas=radius_sigmas, empty=None, mode="additive", backend="torch", support=support)
     q_max = radius_sigmas**2 if support == "ellipsoid" else math.inf
-    vmin = torch.tensor(grid.range_min, dtype=g.dtype, device=g.device)
-    vsize = torch.tensor(grid.voxel_size, dtype=g.dtype, device=g.device)
-    _, ny, nz = grid.shape
-    prec = precision6(g.detach())
-    parts = []
-    for gi, vox in _support_pairs(g, grid, radius_sigmas, q_max):
-        idx = torch.stack((vox // (ny * nz), (vox // nz) % ny, vox % nz), dim=-1)  # [N, 3]
-        d = vmin + (idx.to(g.dtype) + 0.5) * vsize - g.means.detach().index_select(0, gi)
-        parts.append((gi.int(), vox.int(), torch.exp(-0.5 * _quadratic(d, prec.index_select(0, gi)))))
+    g = g.detach()
+    prec = precision6(g)
+    parts = [(gi.int(), vox.int(), _pair_weights(g.means, prec, grid, gi, vox))
+             for gi, vox in _support_pairs(g, grid, radius_sigmas, q_max)]
     if not parts:
         empty_i = torch.zeros(0, dtype=torch.int32, device=g.device)
         return SplatPairs(empty_i, empty_i, g.means.new_zeros(0), len(g))
@@ -457,17 +452,22 @@ def _accumulate_torch(
 def _pair_sums(*fields: Tensor, grid: VoxelGrid, mode: Mode, gi: Tensor, vox: Tensor) -> Tensor:
     """Sums over the pairs (gaussian gi [N], voxel vox [N]) of the Gaussians given by their fields -> [V, K]."""
     g = Gaussians(*fields)
-    vmin = torch.tensor(grid.range_min, dtype=g.dtype, device=g.device)
-    vsize = torch.tensor(grid.voxel_size, dtype=g.dtype, device=g.device)
-    _, ny, nz = grid.shape
-    idx = torch.stack((vox // (ny * nz), (vox // nz) % ny, vox % nz), dim=-1)  # [N, 3]
-    d = vmin + (idx.to(g.dtype) + 0.5) * vsize - g.means.index_select(0, gi)  # [N, 3]
-    w = torch.exp(-0.5 * _quadratic(d, precision6(g).index_select(0, gi)))  # [N]
+    w = _pair_weights(g.means, precision6(g), grid, gi, vox)  # [N]
     contrib = w.unsqueeze(-1) * pair_coefficients(g, mode).index_select(0, gi)  # [N, 13]
     if mode == "probabilistic":
         t = (g.opacities.index_select(0, gi) * w).clamp(max=OCCUPANCY_CLAMP)  # [N]
         contrib = torch.cat((contrib, torch.log1p(-t).unsqueeze(-1)), dim=-1)  # [N, 14]
     return g.means.new_zeros(grid.num_voxels, contrib.shape[-1]).index_add(0, vox, contrib)
+
+
+def _pair_weights(means: Tensor, prec6: Tensor, grid: VoxelGrid, gi: Tensor, vox: Tensor) -> Tensor:
+    """g_i(x) = exp(-q_i(x) / 2) of the pairs (gaussian gi [N], flat voxel vox [N]) -> [N] (differentiable)."""
+    vmin = torch.tensor(grid.range_min, dtype=means.dtype, device=means.device)
+    vsize = torch.tensor(grid.voxel_size, dtype=means.dtype, device=means.device)
+    _, ny, nz = grid.shape
+    idx = torch.stack((vox // (ny * nz), (vox // nz) % ny, vox % nz), dim=-1)  # [N, 3]
+    d = vmin + (idx.to(means.dtype) + 0.5) * vsize - means.index_select(0, gi)  # [N, 3]
+    return torch.exp(-0.5 * _quadratic(d, prec6.index_select(0, gi)))
 
 
 def _accumulate_reference(
