@@ -153,6 +153,16 @@ def test_train_resume_collab_and_eval_end_to_end(tmp_path) -> None:
     assert {"encoder", "fusion", "naive_encoder"} <= set(ckpt)
     assert set(ckpt["history"]) == {"single", "collab-learned", "collab-naive"}
 
+    # --init on the single stage fine-tunes that encoder; the base's own entry stays, its fusion does not
+    tuned = dataclasses.replace(single, init=str(tmp_path / "c.pt"), out=str(tmp_path / "f.pt"), steps=1)
+    train(tuned)
+    fine = load_checkpoint(tmp_path / "f.pt")
+    assert set(fine["history"]) == {"single", "single-finetune"} and "fusion" not in fine
+    assert fine["history"]["single"]["metrics"]["steps"] == 3
+    moved = [not torch.equal(fine["encoder"][k], ckpt["encoder"][k]) for k in ckpt["encoder"]]
+    assert any(moved)  # one step from the base's weights, not from a fresh initialisation
+    assert all(float((fine["encoder"][k].float() - v.float()).abs().max()) < 0.05 for k, v in ckpt["encoder"].items())
+
     samples = load_samples(data, split="test", image_size=(64, 48), grid=VoxelGrid(), egos="dataset")
     results = evaluate(ckpt, samples)
     assert set(results) == {*VARIANTS, "single (ego GT)"}
