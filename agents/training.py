@@ -509,7 +509,7 @@ def _learned_fusion_setup(cfg, base, samples, grid, device, radius_sigmas):
                 per_cav.update(zip((id(c) for c in todo), encode(encoder, todo, device)))
             ego = per_cav[id(s.ego)]
             received = Gaussians.cat(received_in_ego_frame([per_cav[id(c)] for c in s.others], s.others, s.ego, grid))
-            cached.append(_fusion_frame(fusion, ego, received, grid, radius_sigmas))
+            cached.append(cache_fusion_frame(fusion, ego, received, grid, radius_sigmas))
 
     def micro_loss(batch: list[int]) -> Tensor:
         total = 0.0
@@ -521,7 +521,7 @@ def _learned_fusion_setup(cfg, base, samples, grid, device, radius_sigmas):
     return fusion, micro_loss
 
 
-def _fusion_frame(fusion: CrossAgentFusion, ego: Gaussians, received: Gaussians, grid: VoxelGrid,
+def cache_fusion_frame(fusion: CrossAgentFusion, ego: Gaussians, received: Gaussians, grid: VoxelGrid,
                   radius_sigmas: float) -> tuple:
     """(ego, received, plan, fixed sums [X, Y, Z, 13], support pairs of the refined unmatched received
     Gaussians or None) of one training frame; see fused_logits."""

@@ -1,4 +1,6 @@
-"""Benchmarks of the learned model: encoder forward per CAV frame and cross-agent fusion forward.
+"""Benchmarks of the learned model: encoder forward per CAV frame, cross-agent fusion forward, and one
+fusion training step (loss forward + backward) through the learned stage's cached frame against splatting
+the whole fused set.
 
 Prints one JSON object per line: {"metric", "value", "unit", ...context}. Figures depend on the load of
 the machine; compare them as ratios within one run.
@@ -89,6 +91,47 @@ def main() -> None:
         print(json.dumps({"metric": "fusion_forward_ms", "value": round(ms, 1), "unit": "ms", "threads": threads,
                           "cores": cores, "n_ego": 25_600, "n_received": 36_000, "ego_with_neighbours": changed,
                           "radius_m": fusion.radius, "max_neighbors": fusion.max_neighbors}))
+
+    _fusion_train_step(thread_counts, cores, args.repeats)
+
+
+def _fusion_train_step(thread_counts: list[int], cores: int, repeats: int) -> None:
+    """Loss forward + backward of one frame (6,400 ego + 2 x 6,400 received Gaussians, the shipped size)."""
+    from vogs_cp.agents.training import cache_fusion_frame, fused_logits
+    from vogs_cp_core import VoxelGrid
+    from vogs_cp_core.losses import occupancy_loss
+    from vogs_cp_core.splat import EmptyGaussian, splat
+
+    grid, empty = VoxelGrid(), EmptyGaussian(weight=10.0)
+    ego = _random_gaussians(6_400, seed=11)
+    received = Gaussians.cat([_random_gaussians(6_400, seed=12 + i) for i in range(2)])
+    labels = torch.randint(1, 14, grid.shape, generator=torch.Generator().manual_seed(0), dtype=torch.uint8)
+    torch.manual_seed(0)
+    fusion = CrossAgentFusion()
+    with torch.no_grad():  # non-zero heads, as after training
+        for head in (fusion.mlp[-1], fusion.unmatched[-1]):
+            head.weight.normal_(0.0, 0.05)
+    frame = cache_fusion_frame(fusion, ego, received, grid, 3.0)
+
+    def cached() -> None:
+        fusion.zero_grad()
+        occupancy_loss(fused_logits(fusion, *frame, grid=grid, empty=empty, radius_sigmas=3.0), labels).backward()
+
+    def whole() -> None:
+        fusion.zero_grad()
+        occupancy_loss(splat(fusion(ego, received), grid, empty=empty, backend="torch"), labels).backward()
+
+    for threads in thread_counts:
+        torch.set_num_threads(threads)
+        ms_cached, ms_whole = _median_ms(cached, repeats), _median_ms(whole, repeats)
+        context = {"threads": threads, "cores": cores, "n_ego": 6_400, "n_received": 12_800,
+                   "ego_with_neighbours": int(frame[2].changed.sum()), "unmatched": int((~frame[2].matched).sum())}
+        print(json.dumps({"metric": "fusion_train_step_ms", "value": round(ms_cached, 1), "unit": "ms",
+                          "path": "cached frame", **context}))
+        print(json.dumps({"metric": "fusion_train_step_ms", "value": round(ms_whole, 1), "unit": "ms",
+                          "path": "whole fused set", **context}))
+        print(json.dumps({"metric": "fusion_train_step_speedup", "value": round(ms_whole / ms_cached, 2),
+                          "unit": "x", **context}))
 
 
 if __name__ == "__main__":

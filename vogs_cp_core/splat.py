@@ -366,7 +366,7 @@ def _support_pairs(
     """Yield (gaussian index [N], flat voxel index [N]) of the pairs in the support, chunk by chunk.
 
     Float32 on the CPU with numba: the compiled pair finder of the numba kernel (its pairs exactly; it
-    solves each column's z range instead of testing whole cubes; 5-10x faster here). Otherwise:
+    solves each column's z range instead of testing whole cubes; forward + backward 3.3-4.2x faster in bench/splat.py). Otherwise:
 
     Gaussians with one cube radius share one offset table [M, 3], so a chunk is a dense [p, M] block
     (out-of-grid cells masked) evaluated by broadcasting, without per-pair gathers. (No yield inside

@@ -178,7 +178,7 @@ def test_train_resume_collab_and_eval_end_to_end(tmp_path) -> None:
 def test_cached_fusion_frame_gives_the_logits_of_the_whole_fused_set(refine_unmatched) -> None:
     """The learned stage's shortcut (fixed part splatted once, refined unmatched Gaussians through their
     support pairs) equals splatting fusion(ego, received), in value and in gradient."""
-    from vogs_cp.agents.training import _fusion_frame, fused_logits
+    from vogs_cp.agents.training import cache_fusion_frame, fused_logits
     from vogs_cp_core import Gaussians, VoxelGrid, random_quaternions
     from vogs_cp_core.splat import EmptyGaussian, splat
 
@@ -198,7 +198,7 @@ def test_cached_fusion_frame_gives_the_logits_of_the_whole_fused_set(refine_unma
         for p in fusion.parameters():
             p.add_(torch.randn_like(p) * 0.05)
     empty = EmptyGaussian(weight=4.0)
-    frame = _fusion_frame(fusion, ego, received, grid, 3.0)
+    frame = cache_fusion_frame(fusion, ego, received, grid, 3.0)
     fast = fused_logits(fusion, *frame, grid=grid, empty=empty, radius_sigmas=3.0)
     full = splat(fusion(ego, received), grid, empty=empty, radius_sigmas=3.0, backend="torch")
     torch.testing.assert_close(fast, full, atol=1e-4, rtol=1e-4)
