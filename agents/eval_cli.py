@@ -103,6 +103,9 @@ def to_markdown(results: dict, *, title: str) -> str:
     for name, key in rows:
         lines.append("| " + " | ".join([name, *(_fmt(results[v][key]) for v in ours),
                                          *(_fmt(PAPER[v][key]) for v in paper)]) + " |")
+    for name, key in (("Occupancy precision", "precision"), ("Occupancy recall", "recall")):
+        cells = [_fmt(results[v].get(key)) for v in ours]
+        lines.append("| " + " | ".join([name, *cells, *([""] * len(paper))]) + " |")
     for i, (label, name) in enumerate(zip(CLASS_LABELS, CLASS_NAMES)):
         cells = [_fmt(results[v]["per_class"].get(label)) for v in ours]
         lines.append("| " + " | ".join([name, *cells, *(_fmt(PAPER[v]["per_class"][i]) for v in paper)]) + " |")

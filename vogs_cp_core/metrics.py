@@ -136,7 +136,8 @@ class OccupancyMetric:
     def compute(self) -> dict[str, Any]:
         """Scores in percent over everything seen since the last reset.
 
-        Returns {"iou": geometric IoU or None, "miou": mean over present classes or None,
+        Returns {"iou": geometric IoU or None, "precision", "recall": of occupied vs empty (or None),
+        "miou": mean over present classes or None,
         "per_class": {label: IoU or None} for labels 1..num_classes-1, "bev": {"vehicle", "road",
         "other": IoU or None}, "absent": [labels absent from GT and prediction]}.
         """
@@ -159,7 +160,8 @@ class OccupancyMetric:
 
         bev = self._bev.double()
         bev_scores = {name: _iou_from_counts(bev, code) for code, name in enumerate(BEV_CLASSES, start=1)}
-        return {"iou": iou, "miou": miou, "per_class": per_class, "bev": bev_scores, "absent": absent}
+        return {"iou": iou, "precision": _ratio(tp, tp + fp), "recall": _ratio(tp, tp + fn), "miou": miou,
+                "per_class": per_class, "bev": bev_scores, "absent": absent}
 
     def _update_numba(self, pred_labels: Tensor, gt_labels: Tensor) -> None:
         from vogs_cp_core._metrics_numba import confusion_update

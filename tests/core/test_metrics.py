@@ -49,7 +49,9 @@ def test_two_frames_hand_computed_per_class_and_miou():
 
 def test_two_frames_hand_computed_geometric_iou():
     # occupied (1..12) vs empty (13): TP 3 + 3, FP (A 13 -> 5, B 13 -> 7) 2, FN (B 3 -> 13) 1
-    assert _two_frame_metric().compute()["iou"] == pytest.approx(100.0 * 6 / 9)
+    scores = _two_frame_metric().compute()
+    assert scores["iou"] == pytest.approx(100.0 * 6 / 9)
+    assert scores["precision"] == pytest.approx(100.0 * 6 / 8) and scores["recall"] == pytest.approx(100.0 * 6 / 7)
 
 
 def test_two_frames_hand_computed_bev():
