@@ -1,15 +1,28 @@
-"""Settings of a run: one frozen dataclass, filled from a TOML run file and then from flags."""
+"""Settings of a run: one frozen dataclass, filled from a TOML run file and then from flags.
+
+One flag table (``SETTINGS``) serves every place a setting travels: the flags of `vogs-cp run` and
+`vogs-cp agent`, the TOML run file, the argv a child process is started with, the broker's argv
+(the settings marked ``to_broker``), and the value parser of each `vogs-cp sweep` axis. The config is
+validated once, in ``RunConfig.__post_init__``, wherever it is built, so the launcher and the agents
+it starts cannot disagree on what is valid.
+"""
 
 from __future__ import annotations
 
 import argparse
 import re
 import tomllib
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
+from vogs_cp.broker.channel import PRESETS
+from vogs_cp.broker.schedule import CLOCKS
 from vogs_cp.errors import VogsCpError
+from vogs_cp.protocol.budget import POLICIES
+from vogs_cp.protocol.codecs import CODECS
+from vogs_cp.scenarios import COMM_RANGE_M
 
 
 class ConfigError(VogsCpError):
@@ -35,9 +48,23 @@ def parse_bytes(text: str | int | float, *, name: str = "--budget") -> int:
     return int(round(float(match.group(1)) * _UNITS[unit]))
 
 
+def parse_pose_noise(text: str, *, name: str = "--pose-noise") -> tuple[float, float]:
+    """'0.2' -> (0.2, 0.2) (m and degrees alike), '0.2:0.5' or '0.2,0.5' -> (0.2, 0.5): sigmas on x, y and yaw.
+
+    A sweep's list of values is comma-separated, so there one value reads 'M' or 'M:DEG'.
+    """
+    parts = re.split(r"[:,]", str(text))
+    try:
+        values = [float(v) for v in parts]
+    except ValueError:
+        values = []
+    if len(values) not in (1, 2) or min(values) < 0:
+        raise ConfigError(f"{name}: {text!r} is not 'M' or 'M:DEG' with non-negative sigmas (e.g. 0.2 or 0.2:0.5)")
+    return (values[0], values[-1])
+
+
 ENCODERS = ("auto", "oracle", "learned")
 FUSIONS = ("auto", "single", "zero-shot", "learned")
-CLOCKS = ("virtual", "realtime")
 
 
 @dataclass(frozen=True)
@@ -62,7 +89,7 @@ class RunConfig:
     jitter_ms: float | None = None
     loss: float | None = None
     range_m: float | None = None  # channel range cutoff
-    comm_range_m: float = 70.0  # OpenCOOD's communication range between CAVs
+    comm_range_m: float = COMM_RANGE_M  # OpenCOOD's communication range between CAVs
     queue_age_ms: float | None = None
     shared_medium: bool = False
     clock: str = "virtual"
@@ -79,13 +106,16 @@ class RunConfig:
     zenoh_config: str | None = None
 
     def __post_init__(self) -> None:
-        def choice(name: str, value: str, options: tuple[str, ...]) -> None:
+        def choice(name: str, value: str, options) -> None:
             if value not in options:
                 raise ConfigError(f"--{name.replace('_', '-')}: {value!r} is not one of {', '.join(options)}")
 
         choice("encoder", self.encoder, ENCODERS)
         choice("fusion", self.fusion, FUSIONS)
         choice("clock", self.clock, CLOCKS)
+        choice("codec", self.codec, CODECS)
+        choice("selection", self.selection, POLICIES)
+        choice("channel", self.channel, tuple(PRESETS))
         for name in ("frames", "cavs"):
             value = getattr(self, name)
             if value is not None and value < 1:
@@ -97,7 +127,7 @@ class RunConfig:
         if self.deadline_ms <= 0:
             raise ConfigError(f"--deadline must be positive (ms), got {self.deadline_ms}")
         if len(self.pose_noise) != 2 or min(self.pose_noise) < 0:
-            raise ConfigError(f"--pose-noise takes two non-negative sigmas 'M,DEG', got {self.pose_noise}")
+            raise ConfigError(f"--pose-noise takes two non-negative sigmas 'M:DEG', got {self.pose_noise}")
         if self.loss is not None and not 0.0 <= self.loss <= 1.0:
             raise ConfigError(f"--loss is a probability in [0, 1], got {self.loss}")
 
@@ -105,84 +135,91 @@ class RunConfig:
         return asdict(self)
 
 
-def _pose_noise(text: str) -> tuple[float, float]:
-    try:
-        parts = [float(v) for v in str(text).split(",")]
-    except ValueError:
-        raise ConfigError(f"--pose-noise: {text!r} is not 'M' or 'M,DEG' (e.g. 0.2,0.2)") from None
-    if len(parts) == 1:
-        parts = parts * 2
-    if len(parts) != 2:
-        raise ConfigError(f"--pose-noise: {text!r} is not 'M' or 'M,DEG' (e.g. 0.2,0.2)")
-    return (parts[0], parts[1])
+@dataclass(frozen=True)
+class Setting:
+    """One flag of the table: the RunConfig field it sets, how its text reads, and where it travels."""
+
+    flag: str
+    field: str
+    parse: Callable[[str], Any]  # text -> value; raises ConfigError (or ValueError / TypeError)
+    help: str
+    to_broker: bool = False  # the broker takes the same flag with the same value
 
 
-# flag -> (field, type, help); the TOML run file uses the field names.
-_FLAGS: dict[str, tuple[str, Any, str]] = {
-    "--data": ("data", str, "dataset root in the OPV2V layout (default: the embedded synthetic town)"),
-    "--scenario": ("scenario", str, "scenario name (default: the first)"),
-    "--split": ("split", str, "split holding the scenario (train, validate, test)"),
-    "--frames": ("frames", int, "number of frames to run (default: all)"),
-    "--ego": ("ego", str, "ego CAV id, a comma list, or 'all' (default: the scenario's ego)"),
-    "--cavs": ("cavs", int, "use only the first K CAVs"),
-    "--encoder": ("encoder", str, f"image-to-Gaussian encoder: {', '.join(ENCODERS)}"),
-    "--fusion": ("fusion", str, f"fusion at the ego: {', '.join(FUSIONS)}"),
-    "--codec": ("codec", str, "wire codec: f32, f16, compact"),
-    "--budget": ("budget", parse_bytes, "bytes per frame an ego accepts from all senders (300KB, 20KiB, 1MB)"),
-    "--selection": ("selection", str, "budgeted selection policy: confidence, random, stratified"),
-    "--max-gaussians": ("max_gaussians", int, "Gaussians per agent and frame (default 25600)"),
-    "--channel": ("channel", str, "channel preset: ideal, dsrc, dsrc-27, cv2x"),
-    "--rate": ("rate_bps", float, "link rate in bit/s (overrides the preset)"),
-    "--latency": ("latency_ms", float, "base latency in ms"),
-    "--jitter": ("jitter_ms", float, "latency jitter in ms"),
-    "--loss": ("loss", float, "packet loss probability"),
-    "--range": ("range_m", float, "channel range cutoff in m"),
-    "--comm-range": ("comm_range_m", float, "communication range between CAVs in m (default 70)"),
-    "--queue-age": ("queue_age_ms", float, "maximum age of a queued packet in ms"),
-    "--clock": ("clock", str, "virtual (deterministic) or realtime"),
-    "--speed": ("speed", float, "real-time clock speed factor"),
-    "--deadline": ("deadline_ms", float, "fusion deadline after capture in ms (default one frame, 100)"),
-    "--pose-noise": ("pose_noise", _pose_noise, "pose noise sigmas 'M,DEG' on x, y and yaw"),
-    "--seed": ("seed", int, "seed of every random choice"),
-    "--out": ("out", str, "output folder (default runs/latest)"),
-    "--rerun": ("rerun", str, "save (to <out>/scene.rrd), save:PATH.rrd, spawn, serve[:PORT], none"),
-    "--zenoh-config": ("zenoh_config", str, "Zenoh JSON5 config file"),
+def _named(parse: Callable[..., Any], flag: str) -> Callable[[str], Any]:
+    return lambda text: parse(text, name=flag)
+
+
+SETTINGS: tuple[Setting, ...] = (
+    Setting("--data", "data", str, "dataset root in the OPV2V layout (default: the embedded synthetic town)"),
+    Setting("--scenario", "scenario", str, "scenario name (default: the first)"),
+    Setting("--split", "split", str, "split holding the scenario (train, validate, test)"),
+    Setting("--frames", "frames", int, "number of frames to run (default: all)"),
+    Setting("--ego", "ego", str, "ego CAV id, a comma list, or 'all' (default: the scenario's ego)"),
+    Setting("--cavs", "cavs", int, "use only the first K CAVs"),
+    Setting("--encoder", "encoder", str, f"image-to-Gaussian encoder: {', '.join(ENCODERS)}"),
+    Setting("--fusion", "fusion", str, f"fusion at the ego: {', '.join(FUSIONS)}"),
+    Setting("--codec", "codec", str, f"wire codec: {', '.join(CODECS)}"),
+    Setting("--budget", "budget", _named(parse_bytes, "--budget"),
+            "bytes per frame an ego accepts from all senders (300KB, 20KiB, 1MB)"),
+    Setting("--selection", "selection", str, f"budgeted selection policy: {', '.join(POLICIES)}"),
+    Setting("--max-gaussians", "max_gaussians", int, "Gaussians per agent and frame (default 25600)"),
+    Setting("--channel", "channel", str, f"channel preset: {', '.join(PRESETS)}", to_broker=True),
+    Setting("--rate", "rate_bps", float, "link rate in bit/s (overrides the preset)", to_broker=True),
+    Setting("--latency", "latency_ms", float, "base latency in ms", to_broker=True),
+    Setting("--jitter", "jitter_ms", float, "latency jitter in ms", to_broker=True),
+    Setting("--loss", "loss", float, "packet loss probability", to_broker=True),
+    Setting("--range", "range_m", float, "channel range cutoff in m", to_broker=True),
+    Setting("--comm-range", "comm_range_m", float, f"communication range between CAVs in m (default {COMM_RANGE_M:g})"),
+    Setting("--queue-age", "queue_age_ms", float, "maximum age of a queued packet in ms", to_broker=True),
+    Setting("--clock", "clock", str, "virtual (deterministic) or realtime", to_broker=True),
+    Setting("--speed", "speed", float, "real-time clock speed factor", to_broker=True),
+    Setting("--deadline", "deadline_ms", float, "fusion deadline after capture in ms (default one frame, 100)"),
+    Setting("--pose-noise", "pose_noise", _named(parse_pose_noise, "--pose-noise"),
+            "pose noise sigmas 'M:DEG' (or 'M,DEG') on x, y and yaw"),
+    Setting("--seed", "seed", int, "seed of every random choice", to_broker=True),
+    Setting("--out", "out", str, "output folder (default runs/latest)"),
+    Setting("--rerun", "rerun", str, "save (to <out>/scene.rrd), save:PATH.rrd, spawn, serve[:PORT], none"),
+    Setting("--zenoh-config", "zenoh_config", str, "Zenoh JSON5 config file", to_broker=True),
+)
+SETTINGS_BY_FIELD: dict[str, Setting] = {s.field: s for s in SETTINGS}
+# switch -> (field, the value it sets, help)
+SWITCHES: dict[str, tuple[str, bool, str]] = {
+    "--shared-medium": ("shared_medium", True, "senders within range share one channel rate"),
+    "--latency-compensation": ("latency_compensation", True, "use late packets in the next frame, ego-motion compensated"),
+    "--no-sign": ("sign", False, "switch Ed25519 signatures off"),
 }
-_SWITCHES = {
-    "--shared-medium": ("shared_medium", "senders within range share one channel rate"),
-    "--latency-compensation": ("latency_compensation", "use late packets in the next frame, ego-motion compensated"),
-    "--no-sign": ("sign", "switch Ed25519 signatures off"),
-}
+_BROKER_SWITCHES = ("--shared-medium",)
+_ENDPOINTS = ("listen", "connect")
 
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", help="TOML run file with the same settings (flags override it)")
-    for flag, (name, _, text) in _FLAGS.items():
-        parser.add_argument(flag, dest=name, default=None, help=text)
-    for flag, (name, text) in _SWITCHES.items():
-        parser.add_argument(flag, dest=name, action="store_const", const=flag != "--no-sign", default=None,
-                            help=text)
+    for s in SETTINGS:
+        parser.add_argument(s.flag, dest=s.field, default=None, help=s.help)
+    for flag, (name, value, text) in SWITCHES.items():
+        parser.add_argument(flag, dest=name, action="store_const", const=value, default=None, help=text)
     parser.add_argument("--listen", action="append", default=None, help="Zenoh endpoint the router listens on")
     parser.add_argument("--connect", action="append", default=None, help="Zenoh endpoint to connect to")
 
 
-def _coerce(name: str, value: Any, flag: str) -> Any:
-    known = {f.name: f for f in fields(RunConfig)}
-    if name not in known:
+def parse_setting(name: str, value: Any, *, where: str | None = None) -> Any:
+    """A value of field ``name`` from a flag's text or a run file's value; errors name ``where`` (or the flag)."""
+    if name not in {f.name for f in fields(RunConfig)}:
         raise ConfigError(f"unknown setting {name!r} in the run file")
-    for flag_name, (field_name, kind, _) in _FLAGS.items():
-        if field_name == name:
-            try:
-                return kind(value) if not isinstance(value, list) else kind(",".join(map(str, value)))
-            except ConfigError:
-                raise
-            except (TypeError, ValueError):
-                raise ConfigError(f"{flag or flag_name}: {value!r} is not a valid value") from None
-    if name in ("listen", "connect"):
+    setting = SETTINGS_BY_FIELD.get(name)
+    if setting is not None:
+        try:
+            return setting.parse(",".join(map(str, value)) if isinstance(value, list) else value)
+        except ConfigError:
+            raise
+        except (TypeError, ValueError):
+            raise ConfigError(f"{where or setting.flag}: {value!r} is not a valid value") from None
+    if name in _ENDPOINTS:
         return tuple(value if isinstance(value, list) else [value])
     if isinstance(value, bool):
         return value
-    raise ConfigError(f"{flag or name}: {value!r} is not a valid value")
+    raise ConfigError(f"{where or name}: {value!r} is not a valid value")
 
 
 def load_run_file(path: str | Path) -> dict[str, Any]:
@@ -194,41 +231,71 @@ def load_run_file(path: str | Path) -> dict[str, Any]:
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"run file {path} is not valid TOML: {exc}") from None
     table = data.get("run", data)
-    return {name.replace("-", "_"): _coerce(name.replace("-", "_"), v, f"{path}: {name}") for name, v in table.items()}
+    return {name.replace("-", "_"): parse_setting(name.replace("-", "_"), v, where=f"{path}: {name}")
+            for name, v in table.items()}
 
 
 def config_from_args(args: argparse.Namespace) -> RunConfig:
     values: dict[str, Any] = load_run_file(args.config) if getattr(args, "config", None) else {}
-    for flag, (name, _, _) in _FLAGS.items():
-        raw = getattr(args, name, None)
+    for s in SETTINGS:
+        raw = getattr(args, s.field, None)
         if raw is not None:
-            values[name] = _coerce(name, raw, flag)
-    for _, (name, _) in _SWITCHES.items():
+            values[s.field] = parse_setting(s.field, raw)
+    for name, _, _ in SWITCHES.values():
         raw = getattr(args, name, None)
         if raw is not None:
             values[name] = raw
-    for name in ("listen", "connect"):
+    for name in _ENDPOINTS:
         if getattr(args, name, None):
             values[name] = tuple(getattr(args, name))
     return replace(RunConfig(), **values) if values else RunConfig()
+
+
+def _flag_text(value: Any) -> str:
+    return ":".join(map(str, value)) if isinstance(value, tuple) else str(value)
 
 
 def config_to_argv(config: RunConfig) -> list[str]:
     """Flags that rebuild ``config`` in a child process (settings left at their defaults are omitted)."""
     default = RunConfig()
     argv: list[str] = []
-    for flag, (name, _, _) in _FLAGS.items():
-        value = getattr(config, name)
-        if value is None or value == getattr(default, name):
-            continue
-        argv += [flag, ",".join(map(str, value)) if isinstance(value, tuple) else str(value)]
-    for flag, (name, _) in _SWITCHES.items():
+    for s in SETTINGS:
+        value = getattr(config, s.field)
+        if value is not None and value != getattr(default, s.field):
+            argv += [s.flag, _flag_text(value)]
+    for flag, (name, _, _) in SWITCHES.items():
         if getattr(config, name) != getattr(default, name):
             argv.append(flag)
-    for name in ("listen", "connect"):
+    for name in _ENDPOINTS:
         for endpoint in getattr(config, name):
             argv += [f"--{name}", endpoint]
     return argv
 
 
-__all__ = ["ConfigError", "RunConfig", "add_run_arguments", "config_from_args", "config_to_argv", "parse_bytes"]
+def broker_argv(config: RunConfig) -> list[str]:
+    """The settings of ``config`` that the broker takes (``to_broker``), as its flags; unset ones are omitted."""
+    argv: list[str] = []
+    for s in SETTINGS:
+        value = getattr(config, s.field)
+        if s.to_broker and value is not None:
+            argv += [s.flag, _flag_text(value)]
+    for flag in _BROKER_SWITCHES:
+        name, value, _ = SWITCHES[flag]
+        if getattr(config, name) == value:
+            argv.append(flag)
+    return argv
+
+
+__all__ = [
+    "SETTINGS",
+    "ConfigError",
+    "RunConfig",
+    "Setting",
+    "add_run_arguments",
+    "broker_argv",
+    "config_from_args",
+    "config_to_argv",
+    "parse_bytes",
+    "parse_pose_noise",
+    "parse_setting",
+]

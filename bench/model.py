@@ -100,7 +100,7 @@ def _fusion_train_step(thread_counts: list[int], cores: int, repeats: int) -> No
     from vogs_cp.agents.training import cache_fusion_frame, fused_logits
     from vogs_cp_core import VoxelGrid
     from vogs_cp_core.losses import occupancy_loss
-    from vogs_cp_core.splat import EmptyGaussian, splat
+    from vogs_cp_core.splatting import EmptyGaussian, splat
 
     grid, empty = VoxelGrid(), EmptyGaussian(weight=10.0)
     ego = _random_gaussians(6_400, seed=11)

@@ -14,7 +14,6 @@ The torch backend's forward + backward is timed twice, with its pairs found by t
 from __future__ import annotations
 
 import argparse
-import importlib
 import json
 import math
 import os
@@ -27,9 +26,8 @@ import torch
 
 from vogs_cp_core import Gaussians, VoxelGrid, random_quaternions
 from vogs_cp_core._splat_numba import warm_up
-from vogs_cp_core.splat import count_pairs, splat
+from vogs_cp_core.splatting import count_pairs, splat
 
-splat_module = importlib.import_module("vogs_cp_core.splat")  # the package exports the function as `splat`
 
 RADIUS_SIGMAS = 3.0
 
@@ -56,9 +54,9 @@ def median_seconds(fn: Callable[[], object], repeats: int) -> float:
     return statistics.median(times)
 
 
-def forward_and_backward(g: Gaussians, grid: VoxelGrid, backend: str) -> None:
+def forward_and_backward(g: Gaussians, grid: VoxelGrid, backend: str, *, pair_finder: str = "auto") -> None:
     leaves = [t.detach().clone().requires_grad_(True) for t in g.as_tuple()]
-    out = splat(Gaussians(*leaves), grid, radius_sigmas=RADIUS_SIGMAS, backend=backend)
+    out = splat(Gaussians(*leaves), grid, radius_sigmas=RADIUS_SIGMAS, backend=backend, pair_finder=pair_finder)
     out.sum().backward()
 
 
@@ -106,9 +104,8 @@ def main(*, quick: bool) -> None:
             )
             seconds = median_seconds(partial(forward_and_backward, g, grid, "torch"), slow_repeats)
             emit("splat_backward_pairs_per_s", pairs, seconds, **context, backend="torch", pair_finder="numba")
-            splat_module.COMPILED_PAIRS = False  # the torch backend's own dense-cube pair search
-            dense = median_seconds(partial(forward_and_backward, g, grid, "torch"), slow_repeats)
-            splat_module.COMPILED_PAIRS = True
+            # the torch backend's own dense-cube pair search
+            dense = median_seconds(partial(forward_and_backward, g, grid, "torch", pair_finder="dense"), slow_repeats)
             emit("splat_backward_pairs_per_s", pairs, dense, **context, backend="torch", pair_finder="torch")
             print(json.dumps({"metric": "torch_backward_speedup_of_compiled_pairs", "value": round(dense / seconds, 2),
                               "unit": "x", **context}), flush=True)

@@ -306,10 +306,7 @@ class Broker:
                 receiver=receiver,
                 frame=flush.frame,
                 t_flush_ns=flush.t_flush_ns,
-                outcomes=tuple(
-                    protocol.LinkOutcome(o.sender, o.seq, o.bytes, o.status, o.reason or "", o.latency_ms)
-                    for o in outcomes
-                ),
+                outcomes=tuple(outcomes),
             )
             self._put(keys.key("flush", run=run, dst=receiver), protocol.encode(message))
         frame_total = LinkStats()

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 
 from vogs_cp.broker.channel import ChannelModel, Fate
 from vogs_cp.broker.link_stats import LinkStats
+from vogs_cp.protocol import LinkOutcome
 
 log = logging.getLogger(__name__)
 
@@ -41,18 +42,6 @@ class TxPacket:
 
 
 @dataclass(frozen=True)
-class Outcome:
-    """The fate of one packet as a receiver's Flush reports it (mirrors protocol.LinkOutcome)."""
-
-    sender: str
-    seq: int
-    bytes: int
-    status: str  # "delivered" | "lost"
-    reason: str | None
-    latency_ms: float | None
-
-
-@dataclass(frozen=True)
 class Delivery:
     due_ns: int | None
     packet: TxPacket
@@ -65,7 +54,7 @@ class FrameFlush:
     due_ns: int | None
     frame: int
     t_flush_ns: int
-    outcomes: dict[str, tuple[Outcome, ...]]  # receiver -> its packets' outcomes, by (sender, seq)
+    outcomes: dict[str, tuple[LinkOutcome, ...]]  # receiver -> its packets' outcomes, by (sender, seq)
     links: dict[tuple[str, str], LinkStats]  # (sender, receiver) -> this frame's counters
 
 
@@ -75,7 +64,7 @@ Action = Delivery | FrameFlush
 @dataclass
 class _Frame:
     packets: list[TxPacket] = field(default_factory=list)  # virtual: buffered until complete
-    outcomes: list[tuple[str, Outcome]] = field(default_factory=list)  # (receiver, outcome)
+    outcomes: list[tuple[str, LinkOutcome]] = field(default_factory=list)  # (receiver, outcome)
     links: dict[tuple[str, str], LinkStats] = field(default_factory=lambda: defaultdict(LinkStats))
     beacon_agents: set[str] = field(default_factory=set)
     senders_done: set[str] = field(default_factory=set)
@@ -204,7 +193,7 @@ class FrameScheduler:
         state.outcomes.append(
             (
                 packet.receiver,
-                Outcome(packet.sender, packet.seq, n_bytes, fate.status, fate.reason, fate.latency_ms),
+                LinkOutcome(packet.sender, packet.seq, n_bytes, fate.status, fate.reason or "", fate.latency_ms),
             )
         )
         state.t_last_ns = max(state.t_last_ns, t_send_ns)

@@ -69,9 +69,6 @@ _COMPACT_DEFAULTS = {"top_k": 2, "rotation_bits": 8, "zstd": True, "zstd_level":
 _INV_SQRT2 = 1.0 / math.sqrt(2.0)
 _LITTLE_ENDIAN = np.little_endian
 
-# Decoded f32 tensors share the (immutable) input buffer; torch warns about that once per process.
-warnings.filterwarnings("ignore", message="The given NumPy array is not writable", module=__name__)
-
 
 @dataclass(frozen=True)
 class CompactLayout:
@@ -213,8 +210,16 @@ def _fields_numpy(g: Gaussians) -> tuple[np.ndarray, ...]:
     return tuple(np.ascontiguousarray(t.detach().to("cpu", torch.float32).numpy()) for t in g.as_tuple())
 
 
+def _tensors(fields) -> list[torch.Tensor]:
+    """Zero-copy tensors of numpy arrays; views of the received bytes are read-only by design, which
+    torch warns about (the warning is silenced here only, not for the process)."""
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
+        return [torch.from_numpy(a) for a in fields]
+
+
 def _to_gaussians(fields: tuple[np.ndarray, ...]) -> Gaussians:
-    return Gaussians(*(torch.from_numpy(a) for a in fields))
+    return Gaussians(*_tensors(fields))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -241,10 +246,7 @@ def _decode_float(buf, offset: int, n: int, codec: str, roi_min, roi_max) -> Gau
         if not arr.flags.aligned or not dtype.isnative:
             arr = arr.astype(dtype.newbyteorder("="))
         fields.append(arr.reshape(n, width) if width > 1 else arr)
-    with warnings.catch_warnings():
-        # Zero-copy views of the received bytes are read-only by design; torch warns about that.
-        warnings.filterwarnings("ignore", message="The given NumPy array is not writable")
-        tensors = [torch.from_numpy(a) for a in fields]
+    tensors = _tensors(fields)
     if codec == "f16":
         tensors = [t.float() for t in tensors]
     validate_fields(tuple(t.numpy() for t in tensors), roi_min, roi_max, codec=codec)

@@ -9,7 +9,10 @@ import re
 from dataclasses import dataclass
 
 ROOT = "vogs"
-_ID = re.compile(r"^-?[A-Za-z0-9_.]+$")  # agent and run ids: no '/', '*', '$', '#', '?'
+# Agent and run ids (a CAV's folder name such as "641", "-1" for a roadside unit): no '/', '*', '$', '#',
+# '?', which Zenoh key expressions reserve. The messages check their ids against this one pattern.
+ID_PATTERN = re.compile(r"^-?[A-Za-z0-9_.]{1,64}$")
+ID_RULE = "1-64 letters, digits, '_', '.', with an optional leading '-'"
 
 
 @dataclass(frozen=True)
@@ -38,8 +41,8 @@ REGISTRY: dict[str, KeySpec] = {
 
 
 def check_id(kind: str, value: str) -> str:
-    if not isinstance(value, str) or not _ID.match(value):
-        raise ValueError(f"{kind} id {value!r} must be letters, digits, '_', '.' or a leading '-'")
+    if not isinstance(value, str) or not ID_PATTERN.match(value):
+        raise ValueError(f"{kind} id {value!r} must be {ID_RULE}")
     return value
 
 

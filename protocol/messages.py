@@ -16,9 +16,9 @@ import numpy as np
 import torch
 
 from vogs_cp.protocol.errors import ProtocolError
+from vogs_cp.protocol.keys import ID_PATTERN, ID_RULE
 from vogs_cp_core import Gaussians
 
-_ID = re.compile(r"^-?[A-Za-z0-9_.]{1,64}$")  # as protocol.keys: no '/', '*', '$', '#', '?'
 _SLUG = re.compile(r"^[a-z0-9_]{0,32}$")
 MAX_INT64 = (1 << 63) - 1
 
@@ -28,8 +28,8 @@ def _fail(message: str) -> ProtocolError:
 
 
 def check_agent_id(name: str, value: Any) -> str:
-    if not isinstance(value, str) or not _ID.match(value):
-        raise _fail(f"{name} {value!r} must be an agent id (1-64 letters, digits, '_', '.', leading '-')")
+    if not isinstance(value, str) or not ID_PATTERN.match(value):
+        raise _fail(f"{name} {value!r} must be an agent id ({ID_RULE})")
     return value
 
 

@@ -1,28 +1,10 @@
-"""Semantic classes: CARLA semantic tags -> the project's 13 labels (DESIGN.md, ground-truth facts)."""
+"""Semantic classes: CARLA semantic tags -> the project's labels (docs/DESIGN.md, "Classes")."""
 
 from __future__ import annotations
 
 import numpy as np
 
-EMPTY_LABEL = 13
-NUM_LABELS = 14  # 0 unknown, 1..12 classes, 13 empty
-
-CLASS_NAMES: dict[int, str] = {
-    0: "unknown",
-    1: "building",
-    2: "fence",
-    3: "terrain",
-    4: "pole",
-    5: "road",
-    6: "sidewalk",
-    7: "vegetation",
-    8: "vehicles",
-    9: "wall",
-    10: "guard rail",
-    11: "traffic sign",
-    12: "bridge",
-    13: "empty",
-}
+from vogs_cp_core.gaussians import CLASS_NAMES, EMPTY_LABEL, NUM_LABELS  # noqa: F401 - the label set, re-exported
 
 # CARLA tag -> project class; every tag not listed is 0 (unknown).
 CARLA_TO_CLASS: dict[int, int] = {

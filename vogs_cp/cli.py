@@ -15,15 +15,15 @@ from vogs_cp import __version__
 from vogs_cp.errors import VogsCpError
 
 COMMANDS: dict[str, tuple[str, str]] = {
-    "run": ("vogs_cp.agents.run_cli", "replay a scenario as live agents (broker + one process per CAV)"),
-    "agent": ("vogs_cp.agents.agent_cli", "one vehicle process (normally started by `run`)"),
+    "run": ("vogs_cp.agents.cli.run", "replay a scenario as live agents (broker + one process per CAV)"),
+    "agent": ("vogs_cp.agents.cli.agent", "one vehicle process (normally started by `run`)"),
     "broker": ("vogs_cp.broker.cli", "the Zenoh router and V2X channel process"),
     "generate": ("vogs_cp.scenarios.generate_cli", "write a synthetic town in the OPV2V on-disk format"),
     "inspect": ("vogs_cp.scenarios.inspect_cli", "summarise an OPV2V / Semantic-OPV2V dataset folder"),
-    "train": ("vogs_cp.agents.train_cli", "train the vision encoder or the cross-agent fusion"),
-    "eval": ("vogs_cp.agents.eval_cli", "evaluate single, zero-shot, naive and learned fusion"),
-    "sweep": ("vogs_cp.agents.sweep_cli", "grid of virtual-clock runs over budgets, codecs, channels"),
-    "view": ("vogs_cp.agents.view_cli", "open a saved Rerun recording of a run"),
+    "train": ("vogs_cp.agents.cli.train", "train the vision encoder or the cross-agent fusion"),
+    "eval": ("vogs_cp.agents.cli.eval", "evaluate single, zero-shot, naive and learned fusion"),
+    "sweep": ("vogs_cp.agents.cli.sweep", "grid of virtual-clock runs over budgets, codecs, channels"),
+    "view": ("vogs_cp.agents.cli.view", "open a saved Rerun recording of a run"),
 }
 
 

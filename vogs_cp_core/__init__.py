@@ -2,7 +2,15 @@
 
 from vogs_cp_core.encoder import EncoderConfig, GaussianEncoder
 from vogs_cp_core.fusion import CrossAgentFusion, fuse_variant
-from vogs_cp_core.gaussians import EMPTY_CHANNEL, EMPTY_LABEL, FLOATS_PER_GAUSSIAN, NUM_CLASSES, Gaussians
+from vogs_cp_core.gaussians import (
+    CLASS_NAMES,
+    EMPTY_CHANNEL,
+    EMPTY_LABEL,
+    FLOATS_PER_GAUSSIAN,
+    NUM_CLASSES,
+    NUM_LABELS,
+    Gaussians,
+)
 from vogs_cp_core.geometry import covariances, cull_to_roi, transform_gaussians
 from vogs_cp_core.grid import VoxelGrid
 from vogs_cp_core.losses import (
@@ -25,7 +33,7 @@ from vogs_cp_core.rotations import (
     relative_transform,
     rigid_inverse,
 )
-from vogs_cp_core.splat import (
+from vogs_cp_core.splatting import (
     EmptyGaussian,
     count_pairs,
     labels_of_sums,
@@ -40,10 +48,12 @@ __all__ = [
     "GaussianEncoder",
     "fuse_variant",
     "radius_neighbors",
+    "CLASS_NAMES",
     "EMPTY_CHANNEL",
     "EMPTY_LABEL",
     "FLOATS_PER_GAUSSIAN",
     "NUM_CLASSES",
+    "NUM_LABELS",
     "REFERENCE_CLASS_WEIGHTS",
     "OccupancyMetric",
     "EmptyGaussian",

@@ -1,6 +1,6 @@
 """The compiled forward kernel of splatting (numba, float32, CPU, no autograd).
 
-Same sums as the torch backend of vogs_cp_core.splat, computed by a loop that, for each Gaussian and
+Same sums as the torch backend of vogs_cp_core.splatting, computed by a loop that, for each Gaussian and
 each (x, y) column of its cube, solves the quadratic q(z) <= radius_sigmas^2 for the z range inside the
 ellipsoid and evaluates exp only there. The grid is split into x slabs, one task per slab, so threads
 never write to the same voxel; inside a voxel the Gaussians always add up in one order, so the result
@@ -22,14 +22,22 @@ from torch import Tensor
 from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
 from vogs_cp_core.grid import VoxelGrid
 
-# numba's default OpenMP layer loads a second OpenMP runtime beside torch's; once it has run, every
-# later torch op in the process ran about 100x slower here (a metric update: 0.3 ms -> 40 ms), and
-# the kernel itself 10x slower. The workqueue layer has no OpenMP. It must not be entered from two
-# threads at once: with one thread (torch.get_num_threads() == 1, as in every agent process) the
-# serial kernel runs, which any number of Python threads may call. A user's NUMBA_THREADING_LAYER
-# still wins.
-if "NUMBA_THREADING_LAYER" not in os.environ:
-    numba.config.THREADING_LAYER = "workqueue"
+
+
+def use_workqueue_threading() -> None:
+    """Select numba's workqueue threading layer; called before the first parallel kernel runs.
+
+    numba's default OpenMP layer loads a second OpenMP runtime beside torch's; once it has run, every
+    later torch op in the process ran about 100x slower here (a metric update: 0.3 ms -> 40 ms), and
+    the kernel itself 10x slower. The workqueue layer has no OpenMP. It must not be entered from two
+    threads at once: with one thread (torch.get_num_threads() == 1, as in every agent process) the
+    serial kernel runs, which any number of Python threads may call. numba fixes its layer when the
+    first parallel kernel launches, so choosing it here (not at import) still takes effect. A user's
+    NUMBA_THREADING_LAYER wins.
+    """
+    if "NUMBA_THREADING_LAYER" not in os.environ:
+        numba.config.THREADING_LAYER = "workqueue"
+
 
 LANES = 16  # padded channel count of the accumulator
 _PARALLEL_LOCK = threading.Lock()  # the workqueue layer runs one parallel kernel at a time
@@ -214,7 +222,7 @@ def warm_up() -> None:
 def accumulate_numba(
     g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, mode: str, support: str
 ) -> Tensor:
-    """The backend sums [X, Y, Z, K] of vogs_cp_core.splat.finish, computed by the compiled kernel
+    """The backend sums [X, Y, Z, K] of vogs_cp_core.splatting.finish, computed by the compiled kernel
     (a strided view of the 16-lane accumulator)."""
     channels = NUM_CLASSES + (1 if mode == "probabilistic" else 0)
     return torch.from_numpy(accumulate_lanes(g, grid, radius_sigmas=radius_sigmas, mode=mode, support=support))[
@@ -226,7 +234,7 @@ def accumulate_lanes(
     g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, mode: str, support: str
 ) -> np.ndarray:
     """The kernel's accumulator [X, Y, Z, 16] float32 (channels past K stay 0)."""
-    from vogs_cp_core.splat import OCCUPANCY_CLAMP
+    from vogs_cp_core.splatting import OCCUPANCY_CLAMP
 
     nx, ny, nz = grid.shape
     out = np.zeros((nx, ny, nz, LANES), dtype=np.float32)
@@ -250,6 +258,8 @@ def accumulate_lanes(
     n_slabs = 1 if threads == 1 else min(nx, 4 * threads)
     slabs = np.linspace(0, nx, n_slabs + 1).round().astype(np.int64)
     run = kernel_serial if threads == 1 else kernel
+    if threads > 1:
+        use_workqueue_threading()
     with contextlib.nullcontext() if threads == 1 else _PARALLEL_LOCK:
         run(
             means[order],

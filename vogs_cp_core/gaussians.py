@@ -9,6 +9,12 @@ from torch import Tensor
 
 NUM_CLASSES = 13  # 12 semantic classes plus empty; channel k is label k + 1
 EMPTY_LABEL = 13
+NUM_LABELS = 14  # 0 unknown (masked out of loss and metrics), 1..12 classes, 13 empty
+# Label k's name (docs/DESIGN.md, "Classes"); the semantic LiDAR's CARLA tags map onto these in scenarios.
+CLASS_NAMES: tuple[str, ...] = (
+    "unknown", "building", "fence", "terrain", "pole", "road", "sidewalk", "vegetation", "vehicles", "wall",
+    "guard rail", "traffic sign", "bridge", "empty",
+)  # fmt: skip
 EMPTY_CHANNEL = EMPTY_LABEL - 1
 FLOATS_PER_GAUSSIAN = 3 + 3 + 4 + 1 + NUM_CLASSES  # 24, the paper's accounting
 

@@ -101,7 +101,7 @@ def test_signed_packets_verify_and_forgeries_are_rejected():
 
 
 def test_stacked_logits_shortcut_equals_splatting_the_stacked_set():
-    from vogs_cp_core.splat import EmptyGaussian, logits_to_labels, splat
+    from vogs_cp_core.splatting import EmptyGaussian, logits_to_labels, splat
 
     gen = torch.Generator().manual_seed(5)
 

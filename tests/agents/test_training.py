@@ -180,7 +180,7 @@ def test_cached_fusion_frame_gives_the_logits_of_the_whole_fused_set(refine_unma
     support pairs) equals splatting fusion(ego, received), in value and in gradient."""
     from vogs_cp.agents.training import cache_fusion_frame, fused_logits
     from vogs_cp_core import Gaussians, VoxelGrid, random_quaternions
-    from vogs_cp_core.splat import EmptyGaussian, splat
+    from vogs_cp_core.splatting import EmptyGaussian, splat
 
     grid = VoxelGrid((-3.0, -3.0, -1.2), (3.0, 3.0, 1.2), (15, 15, 6))
     gen = torch.Generator().manual_seed(3)

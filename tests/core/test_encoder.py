@@ -10,7 +10,7 @@ import torch
 from vogs_cp_core import VoxelGrid
 from vogs_cp_core.encoder import EncoderConfig, GaussianEncoder
 from vogs_cp_core.losses import occupancy_loss
-from vogs_cp_core.splat import EmptyGaussian, splat
+from vogs_cp_core.splatting import EmptyGaussian, splat
 
 # UE4 camera axes (x forward, y right, z up) -> OpenCV (x right, y down, z forward).
 UE4_TO_OPENCV = torch.tensor([[0.0, 1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])

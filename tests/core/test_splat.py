@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from vogs_cp_core import Gaussians, VoxelGrid, random_quaternions, transform_gaussians
-from vogs_cp_core.splat import EmptyGaussian, count_pairs, logits_to_labels, splat
+from vogs_cp_core.splatting import EmptyGaussian, count_pairs, logits_to_labels, splat
 
 # 10 x 10 x 6 voxels of 0.4 m, symmetric about the origin in x and y (a 90 degree yaw maps it onto itself)
 GRID = VoxelGrid((-2.0, -2.0, -1.2), (2.0, 2.0, 1.2), (10, 10, 6))
@@ -299,24 +299,19 @@ def test_numba_splat_from_two_python_threads_at_once(threads):
     assert all(torch.equal(r, expected) for r in results)
 
 
-def test_numba_pair_finder_equals_the_dense_torch_pairs_and_pair_sums_equal_splat(monkeypatch):
-    import importlib
+def test_numba_pair_finder_equals_the_dense_torch_pairs_and_pair_sums_equal_splat():
+    from vogs_cp_core import splatting
 
-    splat_module = importlib.import_module("vogs_cp_core.splat")
     g = random_gaussians(60, seed=7, dtype=torch.float32, margin=0.6)
-    compiled = set()
-    for gi, vox in splat_module._support_pairs(g, GRID, 3.0, 9.0):
-        compiled |= set(zip(gi.tolist(), vox.tolist()))
-    monkeypatch.setattr(splat_module, "COMPILED_PAIRS", False)
-    dense = set()
-    for gi, vox in splat_module._support_pairs(g, GRID, 3.0, 9.0):
-        dense |= set(zip(gi.tolist(), vox.tolist()))
-    monkeypatch.undo()
+    compiled, dense = set(), set()
+    for finder, found in (("compiled", compiled), ("dense", dense)):
+        for gi, vox in splatting._support_pairs(g, GRID, 3.0, 9.0, finder):
+            found |= set(zip(gi.tolist(), vox.tolist()))
     # the same pairs but for a voxel centre within float rounding of the 3-sigma surface
     assert len(compiled ^ dense) <= 2 and len(compiled) > 500
-    pairs = splat_module.support_pairs(g, GRID)
+    pairs = splatting.support_pairs(g, GRID)
     assert pairs.gi.numel() == len(compiled)
-    coef = splat_module.pair_coefficients(g, "additive")
+    coef = splatting.pair_coefficients(g, "additive")
     torch.testing.assert_close(pairs.sums(coef, GRID), splat(g, GRID, backend="numba"), atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError, match=r"coefficients must be \[60, 13\]"):
         pairs.sums(coef[:5], GRID)

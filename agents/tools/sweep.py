@@ -3,7 +3,8 @@
 The grid is the product of the swept axes (`AXES`); each point is one `RunConfig` whose output folder
 is `<sweep>/points/<slug>`. A point whose `summary.json` holds the same configuration is reused, so
 an interrupted sweep resumes where it stopped. `sweep.jsonl` records what each invocation did to each
-point (`start`, `ran`, `reused`, `failed`); `write_report` writes `sweep.csv`, `sweep.md` and the plots.
+point (`start`, `ran`, `reused`, `failed`); ``agents.tools.report`` writes `sweep.csv`, `sweep.md` and
+the plots. Each axis reads its values with the run's own parser of that setting (``agents.config``).
 """
 
 from __future__ import annotations
@@ -24,7 +25,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from vogs_cp.agents.config import ConfigError, RunConfig, config_to_argv, parse_bytes
+from vogs_cp.agents.config import ConfigError, RunConfig, config_to_argv, parse_bytes, parse_pose_noise
+from vogs_cp.agents.launch.children import child_env, log_tail, spawn, stop_processes
+from vogs_cp.agents.records import RecordError, RunSummary, read_summary
 from vogs_cp.errors import VogsCpError
 from vogs_cp.protocol.codecs import CODECS
 
@@ -32,7 +35,6 @@ log = logging.getLogger(__name__)
 
 POLL_S = 0.2
 STOP_TIMEOUT_S = 30.0  # a stopped `vogs-cp run` first stops its own broker and agents
-LOG_TAIL_LINES = 20
 SWEEP_LOG = "sweep.jsonl"
 _IGNORED_FIELDS = ("out", "rerun")  # where a point writes does not change what it measures
 
@@ -122,13 +124,10 @@ def _parse_latency(text: str, flag: str) -> float:
 
 
 def _parse_pose_noise(text: str, flag: str) -> tuple[float, float]:
-    parts = text.split(":")
-    if len(parts) > 2:
-        raise SweepError(f"{flag}: {text!r} is not 'M' or 'M:DEG' (e.g. 0.2 or 0.2:0.5)")
-    values = [_number(p, flag) for p in parts]
-    if min(values) < 0:
-        raise SweepError(f"{flag}: {text!r} must not be negative")
-    return (values[0], values[-1])
+    try:
+        return parse_pose_noise(text, name=flag)
+    except ConfigError as exc:
+        raise SweepError(str(exc)) from None
 
 
 def _format_pose_noise(value: tuple[float, float]) -> str:
@@ -237,7 +236,7 @@ def expand_grid(base: RunConfig, axes: Mapping[str, Sequence[Any]], *, out: str 
 class PointOutcome:
     point: SweepPoint
     status: str  # "ran", "reused" or "failed"
-    summary: dict | None  # the point's summary.json (None when it failed)
+    summary: RunSummary | None  # the point's summary.json (None when it failed)
     log_path: Path
     returncode: int | None = None
     wall_s: float | None = None
@@ -249,29 +248,21 @@ def _comparable(config: Mapping[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in plain.items() if k not in _IGNORED_FIELDS}
 
 
-def finished_summary(point: SweepPoint) -> dict | None:
+def finished_summary(point: SweepPoint) -> RunSummary | None:
     """The point's summary.json if a finished run with the same configuration left it, else None."""
-    path = Path(point.config.out) / "summary.json"
     try:
-        summary = json.loads(path.read_text())
-    except (OSError, ValueError):
+        summary = read_summary(Path(point.config.out))
+    except RecordError:
         return None
-    if not isinstance(summary, dict) or not isinstance(summary.get("config"), dict):
+    if not isinstance(summary.config, dict):
         return None
-    return summary if _comparable(summary["config"]) == _comparable(point.config.to_json()) else None
+    return summary if _comparable(summary.config) == _comparable(point.config.to_json()) else None
 
 
 def point_argv(point: SweepPoint) -> list[str]:
     """The `python -m vogs_cp run ...` command of one point."""
     return [sys.executable, "-m", "vogs_cp", "run", *config_to_argv(point.config), "--quiet",
             "--log-level", "WARNING"]
-
-
-def _tail(path: Path, lines: int = LOG_TAIL_LINES) -> str:
-    try:
-        return "\n".join(path.read_text(errors="replace").splitlines()[-lines:])
-    except OSError:
-        return "(no log)"
 
 
 @dataclass
@@ -284,10 +275,7 @@ class _Running:
 
 def _start(point: SweepPoint, *, log_dir: Path, env: Mapping[str, str]) -> _Running:
     log_path = log_dir / f"{point.slug}.log"
-    with open(log_path, "wb") as handle:
-        # Its own session: a terminal's Ctrl-C reaches only the sweep, which stops each run in turn.
-        proc = subprocess.Popen(point_argv(point), stdout=handle, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env=dict(env), start_new_session=True)
+    proc = spawn(point_argv(point)[3:], log_path=log_path, env=env)
     return _Running(point, proc, log_path, time.monotonic())
 
 
@@ -304,19 +292,12 @@ def _kill_run_tree(out: Path) -> None:
 
 
 def _stop(running: Sequence[_Running]) -> None:
-    for job in running:
-        if job.proc.poll() is None:
-            with contextlib.suppress(ProcessLookupError):
-                job.proc.send_signal(signal.SIGINT)  # the launcher stops its broker and agents on SIGINT
-    deadline = time.monotonic() + STOP_TIMEOUT_S
-    for job in running:
-        try:
-            job.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            log.warning("point %s did not stop on SIGINT; killing it", job.point.slug)
-            job.proc.kill()
-            job.proc.wait()
-            _kill_run_tree(Path(job.point.config.out))
+    """SIGINT to each point's launcher, which stops its own broker and agents; SIGKILL after the grace period."""
+    by_slug = {job.point.slug: job for job in running}
+    killed = stop_processes([(slug, job.proc) for slug, job in by_slug.items()], sig=signal.SIGINT,
+                            timeout_s=STOP_TIMEOUT_S, group=False)
+    for slug in killed:
+        _kill_run_tree(Path(by_slug[slug].point.config.out))
 
 
 @contextlib.contextmanager
@@ -333,14 +314,6 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
-
-
-def child_env(base: Mapping[str, str] | None = None) -> dict[str, str]:
-    """The environment of a point's run: one math thread per process unless the caller set one."""
-    env = dict(os.environ if base is None else base)
-    env.setdefault("OMP_NUM_THREADS", "1")
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
 
 
 def default_jobs() -> int:
@@ -426,220 +399,10 @@ def _finish(job: _Running) -> PointOutcome:
     summary = finished_summary(job.point) if code == 0 else None
     if summary is not None:
         return PointOutcome(job.point, "ran", summary, job.log_path, code, wall_s)
-    tail = _tail(job.log_path)
+    tail = log_tail(job.log_path)
     why = f"exit code {code}" if code != 0 else "no summary.json with its configuration"
     log.warning("sweep point %s failed (%s); the last lines of %s:\n%s", job.point.slug, why, job.log_path, tail)
     return PointOutcome(job.point, "failed", None, job.log_path, code, wall_s, tail)
-
-
-# --- report -----------------------------------------------------------------------------------------------
-
-METRIC_COLUMNS = ("iou", "miou", "iou_single", "miou_single", "mb_per_message", "gaussians_per_message",
-                  "packets_fused", "packets_late", "packets_lost", "packets_rejected", "packets_out_of_range",
-                  "realtime_factor")
-PACKET_STATUSES = ("fused", "late", "lost", "rejected", "out_of_range")
-PLOT_FILES = {"mb": "miou_vs_mb.png", "latency": "miou_vs_latency.png", "pose_noise": "miou_vs_pose_noise.png"}
-
-
-def point_row(outcome: PointOutcome) -> dict[str, Any]:
-    """One CSV row: the point's swept values, its status and its whole-run scores (empty when it failed)."""
-    row: dict[str, Any] = {"point": outcome.point.slug}
-    for name, value in outcome.point.values:
-        row.update(AXES_BY_NAME[name].columns(value))
-    row["status"] = "failed" if outcome.summary is None else "ok"
-    summary = outcome.summary or {}
-    packets = summary.get("packets_by_status", {})
-    metrics = {
-        "iou": summary.get("iou"),
-        "miou": summary.get("miou"),
-        "iou_single": summary.get("iou_single"),
-        "miou_single": summary.get("miou_single"),
-        "mb_per_message": None if outcome.summary is None else summary.get("mean_bytes_per_message", 0.0) / 1e6,
-        "gaussians_per_message": summary.get("mean_gaussians_per_message"),
-        **{f"packets_{s}": packets.get(s) for s in PACKET_STATUSES},
-        "realtime_factor": summary.get("realtime_factor"),
-    }
-    row.update({k: "" if v is None else v for k, v in metrics.items()})
-    return row
-
-
-def write_csv(outcomes: Sequence[PointOutcome], path: str | Path) -> Path:
-    import csv
-
-    rows = [point_row(o) for o in outcomes]
-    columns = list(rows[0]) if rows else ["point", "status", *METRIC_COLUMNS]
-    path = Path(path)
-    with open(path, "w", newline="") as handle:
-        writer = csv.DictWriter(handle, fieldnames=columns, lineterminator="\n")
-        writer.writeheader()
-        writer.writerows(rows)
-    return path
-
-
-def _cell(value: Any, digits: int) -> str:
-    return "n/a" if value is None or value == "" else f"{value:.{digits}f}"
-
-
-def markdown_table(outcomes: Sequence[PointOutcome]) -> str:
-    """A markdown table of the points: swept values, MB and Gaussians per message, IoU and mIoU (percent)."""
-    names = [name for name, _ in outcomes[0].point.values] if outcomes else []
-    head = [AXES_BY_NAME[n].label for n in names] + ["MB / message", "Gaussians / message", "IoU", "mIoU",
-                                                      "IoU single", "mIoU single", "fused", "late", "lost",
-                                                      "real-time factor"]
-    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(names) + ["---:"] * (len(head) - len(names))) + "|"]
-    for outcome in outcomes:
-        cells = [_display(n, v) for n, v in outcome.point.values]
-        s = outcome.summary
-        if s is None:
-            cells += ["failed"] + [""] * (len(head) - len(names) - 1)
-        else:
-            packets = s.get("packets_by_status", {})
-            cells += [f"{s['mean_bytes_per_message'] / 1e6:.4f}", f"{s['mean_gaussians_per_message']:.0f}",
-                      _cell(s.get("iou"), 2), _cell(s.get("miou"), 2), _cell(s.get("iou_single"), 2),
-                      _cell(s.get("miou_single"), 2), *(str(packets.get(k, 0)) for k in ("fused", "late", "lost")),
-                      _cell(s.get("realtime_factor"), 3)]
-        lines.append("| " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def _display(name: str, value: Any) -> str:
-    if name == "budgets":
-        return "none" if value is None else f"{value / 1000:g} kB"
-    if name == "rates":
-        return f"{value / 1e6:g} Mbit/s"
-    if name == "pose_noise":
-        return f"{value[0]:g} m, {value[1]:g} deg"
-    if name == "latencies":
-        return f"{value:g}"
-    return str(value)
-
-
-def _preamble(outcomes: Sequence[PointOutcome]) -> str:
-    done = [o.summary for o in outcomes if o.summary is not None]
-    failed = sum(o.summary is None for o in outcomes)
-    if not done:
-        return f"All {len(outcomes)} points failed."
-    first = done[0]
-    config, resolved = first.get("config", {}), first.get("resolved", {})
-    where = "the embedded default scenario" if resolved.get("default_data") else f"`{resolved.get('data')}`"
-    text = (f"{len(outcomes)} virtual-clock runs of {where} (scenario `{resolved.get('scenario')}`, "
-            f"{first.get('frames')} frames, encoder `{first.get('encoder', config.get('encoder'))}`, "
-            f"fusion `{first.get('fusion', config.get('fusion'))}`, "
-            f"channel `{config.get('channel')}`). IoU and mIoU in percent, accumulated over the run against the "
-            "collaborative ground truth; *single* is the ego's own Gaussians alone. MB / message: mean encoded "
-            "packet size on the wire (header and signature included).")
-    if first.get("encoder", config.get("encoder")) == "oracle":
-        text += " The oracle encoder fits Gaussians to LiDAR: an upper bound, not vision-only."
-    if failed:
-        text += f" {failed} point(s) failed."
-    return text
-
-
-def write_markdown(outcomes: Sequence[PointOutcome], path: str | Path, *, command: str | None = None) -> Path:
-    path = Path(path)
-    made_by = f"Made by `{command}`.\n\n" if command else ""
-    path.write_text(f"{made_by}{_preamble(outcomes)}\n\n{markdown_table(outcomes)}\n")
-    return path
-
-
-def _short(name: str, value: Any) -> str:
-    """A swept value as a legend reads it: 'f16', '6400 Gaussians', '50 ms', '2 agents'."""
-    if name == "budgets":
-        return "no budget" if value is None else f"budget {value / 1000:g} kB"
-    if name == "gaussians":
-        return f"{value} Gaussians"
-    if name == "latencies":
-        return f"{value:g} ms"
-    if name == "pose_noise":
-        return f"pose noise {value[0]:g} m, {value[1]:g} deg"
-    if name == "agents":
-        return f"{value} agents"
-    return _display(name, value)
-
-
-def _series_label(values: Sequence[tuple[str, Any]]) -> str:
-    return ", ".join(_short(n, v) for n, v in values) or "collaborative"
-
-
-def _plot(outcomes: Sequence[PointOutcome], *, path: Path, x_of: Callable[[PointOutcome], float],
-          grouped_by: Callable[[PointOutcome], tuple[tuple[str, Any], ...]], xlabel: str, title: str,
-          note_of: Callable[[PointOutcome], str] = lambda o: "") -> Path:
-    """mIoU of each series against x (solid), and the ego alone (dashed: one grey line when it is the same for all).
-
-    ``note_of`` labels each point (the swept values that move it along x but do not name its series).
-    """
-    from matplotlib.figure import Figure
-
-    groups: dict[tuple, list[PointOutcome]] = {}
-    for outcome in outcomes:
-        if outcome.summary is not None and outcome.summary.get("miou") is not None:
-            groups.setdefault(grouped_by(outcome), []).append(outcome)
-    singles = [o.summary.get("miou_single") for members in groups.values() for o in members]
-    known = [v for v in singles if v is not None]
-    one_single = bool(known) and max(known) - min(known) < 0.05
-    fig = Figure(figsize=(6.4, 4.2), dpi=100)
-    ax = fig.add_subplot()
-    for index, (key, members) in enumerate(groups.items()):
-        colour = f"C{index % 10}"
-        members = sorted(members, key=x_of)
-        xs = [x_of(o) for o in members]
-        ys = [o.summary["miou"] for o in members]
-        ax.plot(xs, ys, "o-", color=colour, label=_series_label(key))
-        for x, y, outcome in zip(xs, ys, members, strict=True):
-            if note := note_of(outcome):
-                ax.annotate(note, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7, color=colour)
-        own = [o.summary.get("miou_single") for o in members]
-        if not one_single and all(v is not None for v in own):
-            ax.plot(xs, own, "x--", color=colour, alpha=0.6, label=f"{_series_label(key)}: ego alone")
-    if one_single:
-        ax.axhline(sum(known) / len(known), color="0.4", linestyle="--", label="ego alone")
-    ax.set_xlabel(xlabel)
-    ax.set_ylabel("mIoU (%)")
-    ax.set_title(title)
-    ax.grid(True, alpha=0.3)
-    if groups:
-        ax.legend(fontsize=7, loc="best")
-    fig.tight_layout()
-    fig.savefig(path, format="png")
-    return path
-
-
-def write_plots(outcomes: Sequence[PointOutcome], *, out: str | Path, axes: Mapping[str, Sequence[Any]]) -> list[Path]:
-    """The plots whose parameter was swept with more than one value (the files of PLOT_FILES)."""
-    out = Path(out)
-    many = {name for name, values in axes.items() if len(values) > 1}
-
-    def others(excluded: set[str], *, lead: Callable[[PointOutcome], tuple] = lambda o: ()):
-        # one series per combination of the other axes that take more than one value
-        return lambda o: lead(o) + tuple((n, v) for n, v in o.point.values if n in many and n not in excluded)
-
-    written = []
-    if many & {"budgets", "codecs", "gaussians"}:
-        written.append(_plot(
-            outcomes, path=out / PLOT_FILES["mb"], x_of=lambda o: o.summary["mean_bytes_per_message"] / 1e6,
-            grouped_by=others({"budgets", "gaussians", "codecs"}, lead=lambda o: (("codecs", o.point.config.codec),)),
-            xlabel="MB per message",
-            title="mIoU against communication volume" + (" (labels: Gaussians per agent)" if "gaussians" in many else ""),
-            note_of=lambda o: ", ".join(str(v) if n == "gaussians" else _short(n, v) for n, v in o.point.values
-                                        if n in many and n in ("budgets", "gaussians"))))
-    if "latencies" in many:
-        written.append(_plot(
-            outcomes, path=out / PLOT_FILES["latency"], x_of=lambda o: o.point.value("latencies"),
-            grouped_by=others({"latencies"}), xlabel="link latency (ms)", title="mIoU against latency"))
-    if "pose_noise" in many:
-        written.append(_plot(
-            outcomes, path=out / PLOT_FILES["pose_noise"], x_of=lambda o: o.point.value("pose_noise")[0],
-            grouped_by=others({"pose_noise"}), xlabel="pose-noise sigma (m; yaw in deg)",
-            title="mIoU against pose noise"))
-    return written
-
-
-def write_report(outcomes: Sequence[PointOutcome], *, out: str | Path, axes: Mapping[str, Sequence[Any]],
-                 command: str | None = None) -> list[Path]:
-    """sweep.csv, sweep.md (headed by ``command`` when given) and the plots; -> the files written."""
-    out = Path(out)
-    return [write_csv(outcomes, out / "sweep.csv"), write_markdown(outcomes, out / "sweep.md", command=command),
-            *write_plots(outcomes, out=out, axes=axes)]
 
 
 __all__ = [
@@ -649,18 +412,11 @@ __all__ = [
     "PointOutcome",
     "SweepError",
     "SweepPoint",
-    "child_env",
     "default_jobs",
     "expand_grid",
     "finished_summary",
-    "markdown_table",
     "parse_axis",
     "point_argv",
-    "point_row",
     "point_slug",
     "run_sweep",
-    "write_csv",
-    "write_markdown",
-    "write_plots",
-    "write_report",
 ]

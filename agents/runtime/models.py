@@ -1,8 +1,9 @@
-"""Pluggable image-to-Gaussian encoders of a vehicle agent.
+"""The models a vehicle runs: one encoder factory (``make_encoder``) and one fusion dispatcher (``Fusion``).
 
-`oracle` fits Gaussians to the CAV's own semantic LiDAR points: an upper bound on what a camera
-encoder can send, and not vision-only. `learned` runs the shipped VOGS-CP vision encoder on the
-CAV's four camera images.
+Encoders: `oracle` fits Gaussians to the CAV's own semantic LiDAR points: an upper bound on what a
+camera encoder can send, and not vision-only. `learned` runs the shipped VOGS-CP vision encoder on
+the CAV's four camera images. Fusion: `single`, `zero-shot` (stacking) or `learned` (the shipped
+cross-agent fusion module), all through ``vogs_cp_core.fuse_variant``.
 """
 
 from __future__ import annotations
@@ -11,8 +12,16 @@ from dataclasses import dataclass
 
 import torch
 
+from vogs_cp.agents.checkpoints import (
+    CheckpointError,
+    encoder_from_checkpoint,
+    load_checkpoint,
+    load_fusion,
+    splat_radius,
+)
 from vogs_cp.errors import VogsCpError
-from vogs_cp_core import Gaussians, VoxelGrid
+from vogs_cp_core import Gaussians, VoxelGrid, fuse_variant
+from vogs_cp_core.fusion import CrossAgentFusion
 from vogs_cp_core.oracle import EMPTY_WEIGHT_BY_CELL, fit_gaussians_adaptive
 
 
@@ -70,13 +79,6 @@ class LearnedEncoder:
     needs_images = True
 
     def __init__(self, *, checkpoint: str | None = None, device: str = "cpu") -> None:
-        from vogs_cp.agents.training import (
-            CheckpointError,
-            encoder_from_checkpoint,
-            load_checkpoint,
-            splat_radius,
-        )
-
         try:
             ckpt = load_checkpoint(checkpoint)
             self.model = encoder_from_checkpoint(ckpt)
@@ -109,3 +111,34 @@ def make_encoder(name: str, scenario, *, grid: VoxelGrid, max_gaussians: int):
     if name == "learned":
         return LearnedEncoder()
     raise EncoderError(f"--encoder: unknown encoder {name!r} (oracle, learned)")
+
+
+@dataclass(frozen=True)
+class Fusion:
+    """The ego's fusion: its own Gaussians and the received sets (in the ego frame) -> one set."""
+
+    variant: str  # "single", "zero-shot" or "learned"
+    module: CrossAgentFusion | None = None  # the learned variant's
+
+    @property
+    def stacks(self) -> bool:
+        """Zero-shot keeps every Gaussian as it is: the stacked scene's splat is the sum of the sets' splats."""
+        return self.variant == "zero-shot"
+
+    def __call__(self, own: Gaussians, received: list[Gaussians]) -> Gaussians:
+        with torch.no_grad():
+            return fuse_variant(self.variant, own, [g.to(own.device, own.dtype) for g in received], fusion=self.module)
+
+
+FUSIONS = ("single", "zero-shot", "learned")
+
+
+def make_fusion(variant: str) -> Fusion:
+    if variant not in FUSIONS:
+        raise VogsCpError(f"--fusion: unknown mode {variant!r} ({', '.join(FUSIONS)})")
+    if variant != "learned":
+        return Fusion(variant)
+    try:
+        return Fusion(variant, load_fusion(None).eval())
+    except CheckpointError as exc:
+        raise VogsCpError(f"--fusion learned needs a trained checkpoint: {exc}") from None

@@ -1,25 +1,24 @@
-"""`vogs-cp eval`: score single, zero-shot, naive and learned fusion on a split, as the paper's Table 1.
+"""Score single, zero-shot, naive and learned fusion on a split, as the paper's Table 1 (`vogs-cp eval`).
 
 Every variant is scored on the collaborative ground truth of the dataset's ego (the same voxels for all,
 so the columns compare); "single (ego GT)" is the single-agent model on the ego's own GT, the
-single-agent setting of the paper. Writes OUT.md and OUT.json.
+single-agent setting of the paper.
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 from pathlib import Path
 
 import torch
 
+from vogs_cp_core import CLASS_NAMES
+
 log = logging.getLogger(__name__)
 
 VARIANTS = ("single", "zero-shot", "naive", "learned")
 CLASS_LABELS = tuple(range(1, 13))
-CLASS_NAMES = ("Building", "Fence", "Terrain", "Pole", "Road", "Sidewalk", "Vegetation", "Vehicles", "Wall",
-               "Guard rail", "Traffic sign", "Bridge")
 # The paper's Table 1 (Semantic-OPV2V): GSFormer single agent, then zero-shot, naive and learned fusion.
 PAPER = {
     "single": {"iou": 67.76, "miou": 29.20, "per_class": (3.84, 14.10, 68.97, 5.94, 79.37, 70.55, 12.54, 49.25, 30.79, 15.01, 0.0, 0.0)},
@@ -30,30 +29,14 @@ PAPER = {
 PAPER_BEV_LEARNED = {"vehicle": 75.30, "road": 84.96, "other": 80.19}  # up to 7 agents
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--data", required=True, help="dataset root (OPV2V layout)")
-    parser.add_argument("--split", default="test", help="split to evaluate (default test)")
-    parser.add_argument("--ckpt", help="checkpoint (default: the shipped one)")
-    parser.add_argument("--out", help="write OUT.md and OUT.json (default ./eval-<split>)")
-    parser.add_argument("--max-frames", type=int, help="evaluate at most this many frames (evenly spaced)")
-    parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
-    parser.add_argument("--threads", type=int, help="torch CPU threads")
-    parser.add_argument("--log-level", default="INFO")
-
-
 @torch.no_grad()
 def evaluate(ckpt: dict, samples: list, *, device: str = "cpu") -> dict:
     """Scores of every variant the checkpoint supports over the samples -> {name: OccupancyMetric.compute()}."""
-    from vogs_cp.agents.training import (
-        encode,
-        encoder_from_checkpoint,
-        fusion_from_checkpoint,
-        received_in_ego_frame,
-        splat_radius,
-    )
+    from vogs_cp.agents.checkpoints import encoder_from_checkpoint, fusion_from_checkpoint, splat_radius
+    from vogs_cp.agents.tools.training import encode, received_in_ego_frame
     from vogs_cp_core import OccupancyMetric, VoxelGrid, logits_to_labels, splat
     from vogs_cp_core.fusion import fuse_variant
-    from vogs_cp_core.splat import EmptyGaussian
+    from vogs_cp_core.splatting import EmptyGaussian
 
     grid = VoxelGrid()
     radius = splat_radius(ckpt)
@@ -106,7 +89,8 @@ def to_markdown(results: dict, *, title: str) -> str:
     for name, key in (("Occupancy precision", "precision"), ("Occupancy recall", "recall")):
         cells = [_fmt(results[v].get(key)) for v in ours]
         lines.append("| " + " | ".join([name, *cells, *([""] * len(paper))]) + " |")
-    for i, (label, name) in enumerate(zip(CLASS_LABELS, CLASS_NAMES)):
+    for i, label in enumerate(CLASS_LABELS):
+        name = CLASS_NAMES[label].capitalize()
         cells = [_fmt(results[v]["per_class"].get(label)) for v in ours]
         lines.append("| " + " | ".join([name, *cells, *(_fmt(PAPER[v]["per_class"][i]) for v in paper)]) + " |")
     for key in ("vehicle", "road", "other"):
@@ -118,27 +102,30 @@ def to_markdown(results: dict, *, title: str) -> str:
     return "\n".join(lines) + "\n"
 
 
-def main(args: argparse.Namespace) -> int:
-    from vogs_cp.agents.train_cli import resolve_device
-    from vogs_cp.agents.training import encoder_from_checkpoint, load_checkpoint, load_samples
+
+
+def evaluate_split(data: str | Path, *, split: str, ckpt_path: str | None, device: str,
+                   max_frames: int | None = None) -> tuple[str, dict]:
+    """Table 1 of a checkpoint (None: the shipped one) on one split -> (markdown, the JSON payload)."""
+    from vogs_cp.agents.checkpoints import encoder_from_checkpoint, load_checkpoint
+    from vogs_cp.agents.tools.training import load_samples
     from vogs_cp_core import VoxelGrid
 
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    device = resolve_device(args.device)
-    ckpt = load_checkpoint(args.ckpt)
+    ckpt = load_checkpoint(ckpt_path)
     image_size = encoder_from_checkpoint(ckpt).cfg.image_size
-    samples = load_samples(args.data, split=args.split, image_size=image_size, grid=VoxelGrid(), egos="dataset",
-                           max_frames=args.max_frames)
+    samples = load_samples(data, split=split, image_size=image_size, grid=VoxelGrid(), egos="dataset",
+                           max_frames=max_frames)
     results = evaluate(ckpt, samples, device=device)
-    out = Path(args.out or f"eval-{args.split}")
-    title = f"{args.data} split {args.split}: {len(samples)} ego frames, checkpoint {args.ckpt or 'shipped'}"
-    md = to_markdown(results, title=title)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.with_suffix(".md").write_text(md)
-    payload = {"data": str(args.data), "split": args.split, "frames": len(samples), "ckpt": args.ckpt or "shipped",
+    title = f"{data} split {split}: {len(samples)} ego frames, checkpoint {ckpt_path or 'shipped'}"
+    payload = {"data": str(data), "split": split, "frames": len(samples), "ckpt": ckpt_path or "shipped",
                "results": results, "paper": PAPER}
-    out.with_suffix(".json").write_text(json.dumps(payload, indent=2, default=str) + "\n")
-    print(md)
-    log.info("wrote %s and %s", out.with_suffix(".md"), out.with_suffix(".json"))
-    return 0
+    return to_markdown(results, title=title), payload
+
+
+def write_evaluation(out: Path, markdown: str, payload: dict) -> tuple[Path, Path]:
+    """OUT.md and OUT.json."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    md_path, json_path = out.with_suffix(".md"), out.with_suffix(".json")
+    md_path.write_text(markdown)
+    json_path.write_text(json.dumps(payload, indent=2, default=str) + "\n")
+    return md_path, json_path

@@ -5,22 +5,9 @@ from __future__ import annotations
 import argparse
 import logging
 
-import torch
-
 from vogs_cp.errors import VogsCpError
 
 log = logging.getLogger(__name__)
-
-
-def resolve_device(name: str) -> str:
-    """auto -> cuda when available, else cpu; an explicit cuda without one is an error."""
-    if name == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise VogsCpError(f"--device {name}: no CUDA device is available in this build")
-    if name != "cpu" and not name.startswith("cuda"):
-        raise VogsCpError(f"--device must be auto, cpu or cuda[:N], got {name!r}")
-    return name
 
 
 def _image_size(text: str) -> tuple[int, int]:
@@ -63,7 +50,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from vogs_cp.agents.training import TrainConfig, train
+    import torch
+
+    from vogs_cp.agents.checkpoints import resolve_device
+    from vogs_cp.agents.tools.training import TrainConfig, train
 
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -8,7 +8,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from vogs_cp.agents.config import RunConfig, load_run_file
-from vogs_cp.agents.sweep import AXES, SweepError, default_jobs, parse_axis
+from vogs_cp.agents.tools.sweep import AXES, SweepError, default_jobs, parse_axis
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -58,7 +58,7 @@ def sweep_axes(args: argparse.Namespace) -> dict[str, tuple]:
 
 def _check_agents(base: RunConfig, axes: dict[str, tuple]) -> None:
     """Resolve the scenario once (generating the default one here, not in J runs at once)."""
-    from vogs_cp.agents.plan import resolve_run
+    from vogs_cp.agents.launch.resolve import resolve_run
 
     resolved = resolve_run(replace(base, cavs=None))
     available = len(resolved.cavs)
@@ -83,7 +83,8 @@ def _command_line(args: argparse.Namespace) -> str:
 def main(args: argparse.Namespace) -> int:
     from tqdm.contrib.logging import logging_redirect_tqdm
 
-    from vogs_cp.agents.sweep import expand_grid, run_sweep, write_report
+    from vogs_cp.agents.tools.report import write_report
+    from vogs_cp.agents.tools.sweep import expand_grid, run_sweep
 
     axes = sweep_axes(args)
     jobs = _whole(args.jobs, "--jobs", minimum=1)

@@ -1,10 +1,10 @@
-"""A Zenoh session for one vogs-cp process: cached publishers, subscriptions delivered to one
-thread-safe inbox, liveliness.
+"""The Zenoh session of one vogs-cp process (a context manager): cached publishers, subscriptions
+delivered to one thread-safe queue of events, liveliness.
 
 By default zenoh-python runs each subscriber's callbacks on a thread of its own, so samples of two
 subscriptions can overtake each other (a flush before the packets the broker sent ahead of it).
 The callbacks here are direct (``indirect=False``): they run on the thread that reads the one
-link to the router, in arrival order, and only append to the inbox; all work happens on the
+link to the router, in arrival order, and only append to the event queue; all work happens on the
 process's own thread.
 """
 
@@ -36,7 +36,7 @@ class Bus:
     def __init__(self, config: zenoh.Config, *, run: str) -> None:
         self.run = run
         self.session = zenoh.open(config)
-        self.inbox: queue.Queue[Event] = queue.Queue()
+        self._events: queue.Queue[Event] = queue.Queue()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list = []
         self._tokens: list = []
@@ -47,7 +47,7 @@ class Bus:
         expr = keys.wildcard(name, run=self.run, **fixed)
 
         def on_sample(sample: zenoh.Sample) -> None:
-            self.inbox.put(Event(name, str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+            self._events.put(Event(name, str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
 
         handler = zenoh.handlers.Callback(on_sample, indirect=False)
         self._subscribers.append(self.session.declare_subscriber(expr, handler))
@@ -57,7 +57,7 @@ class Bus:
 
         def on_token(sample: zenoh.Sample) -> None:
             joined = sample.kind == zenoh.SampleKind.PUT
-            self.inbox.put(Event("alive", str(sample.key_expr), b"", time.time_ns(), joined))
+            self._events.put(Event("alive", str(sample.key_expr), b"", time.time_ns(), joined))
 
         handler = zenoh.handlers.Callback(on_token, indirect=False)
         self._subscribers.append(self.session.liveliness().declare_subscriber(expr, handler, history=True))
@@ -74,11 +74,21 @@ class Bus:
                 self._publishers[key] = pub
         pub.put(bytes(data))
 
+    def has_events(self) -> bool:
+        """Whether events are waiting (received, not yet taken by next_event)."""
+        return not self._events.empty()
+
     def next_event(self, timeout_s: float | None) -> Event | None:
         try:
-            return self.inbox.get(timeout=timeout_s)
+            return self._events.get(timeout=timeout_s)
         except queue.Empty:
             return None
+
+    def __enter__(self) -> Bus:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def close(self) -> None:
         if self._closed:

@@ -26,14 +26,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zenoh-shm", action="store_true", help=argparse.SUPPRESS)
 
 
-def _agent_rerun(config) -> str:
-    """`--rerun save` (the run's default) means <out>/scene.rrd."""
-    return f"save:{Path(config.out) / 'scene.rrd'}" if config.rerun == "save" else config.rerun
-
-
 def main(args: argparse.Namespace) -> int:
-    from vogs_cp.agents.agent import AgentPlan, run_agent
-    from vogs_cp.agents.plan import resolve_run
+    from vogs_cp.agents.config import ConfigError
+    from vogs_cp.agents.launch.resolve import resolve_run
+    from vogs_cp.agents.recording import resolve_rerun
+    from vogs_cp.agents.runtime.agent import AgentSetup, run_agent
     from vogs_cp.broker.zenoh_config import make_config
 
     config = config_from_args(args)
@@ -41,10 +38,8 @@ def main(args: argparse.Namespace) -> int:
     peers = tuple(args.peers.split(",")) if args.peers else resolved.cavs
     egos = tuple(args.egos.split(",")) if args.egos else resolved.egos
     if args.cav not in peers:
-        from vogs_cp.agents.config import ConfigError
-
         raise ConfigError(f"--cav: {args.cav} is not a CAV of the run ({', '.join(peers)})")
-    plan = AgentPlan(
+    setup = AgentSetup(
         cav=args.cav,
         run_id=args.run_id,
         data_root=resolved.data_root,
@@ -55,20 +50,20 @@ def main(args: argparse.Namespace) -> int:
         peers=peers,
         keys_dir=args.keys,
         t0_wall_ns=args.t0_wall_ns,
-        rerun=_agent_rerun(config),
+        rerun=resolve_rerun(config.rerun, config.out),
         recording_id=args.recording_id,
     )
     zenoh_config = make_config(mode="client", listen=config.listen or None, connect=config.connect or None,
                                config_file=config.zenoh_config)
     profile_dir = os.environ.get(PROFILE_ENV)
     if not profile_dir:
-        return run_agent(config, plan, zenoh_config)
+        return run_agent(config, setup, zenoh_config)
     import cProfile
 
     profiler = cProfile.Profile()
     profiler.enable()
     try:
-        return run_agent(config, plan, zenoh_config)
+        return run_agent(config, setup, zenoh_config)
     finally:
         profiler.disable()
         Path(profile_dir).mkdir(parents=True, exist_ok=True)

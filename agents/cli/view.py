@@ -7,9 +7,8 @@ import shlex
 import subprocess
 from pathlib import Path
 
-from vogs_cp.agents.viz import RerunError, finish_recording, parts_dir, rerun_env, view_command
-
-SCENE_FILE = "scene.rrd"
+from vogs_cp.agents.recording import SCENE_FILE, rerun_env, view_command
+from vogs_cp.agents.tools.viewer import resolve_recording
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,21 +21,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--telemetry", action="store_true", help="let the Rerun viewer send its usage analytics"
     )
-
-
-def resolve_recording(run_dir: Path) -> Path:
-    """The .rrd to open: RUN_DIR itself when it is an .rrd file, else RUN_DIR/scene.rrd.
-
-    A run that was stopped before merging its per-process parts is merged here first.
-    """
-    path = run_dir if run_dir.suffix == ".rrd" else run_dir / SCENE_FILE
-    if not path.is_file() and parts_dir(path).is_dir():
-        finish_recording(path)
-    if not path.is_file():
-        raise RerunError(
-            f"no Rerun recording at {path} (run `vogs-cp run` with --rerun save:... or the default)"
-        )
-    return path
 
 
 def main(args: argparse.Namespace) -> int:

@@ -1,10 +1,11 @@
-"""Resolve a RunConfig against the dataset: which scenario, which CAVs, which egos, how many frames."""
+"""Resolve a RunConfig against the dataset: which scenario, which CAVs, which egos, how many frames, which models."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
 
+from vogs_cp.agents.checkpoints import resolve_models
 from vogs_cp.agents.config import ConfigError, RunConfig
 
 MAX_AGENTS = 7
@@ -21,23 +22,6 @@ class ResolvedRun:
     default_data: bool
     encoder: str  # "auto" resolved: oracle or learned
     fusion: str  # "auto" resolved: single, zero-shot or learned
-
-
-def resolve_models(encoder: str, fusion: str) -> tuple[str, str]:
-    """`auto` means the trained model where the shipped checkpoint has it."""
-    from vogs_cp.agents.training import CheckpointError, load_checkpoint
-
-    if encoder != "auto" and fusion != "auto":
-        return encoder, fusion
-    try:
-        ckpt = load_checkpoint(None)
-    except CheckpointError:
-        ckpt = {}
-    if encoder == "auto":
-        encoder = "learned" if "encoder" in ckpt else "oracle"
-    if fusion == "auto":
-        fusion = "learned" if "fusion" in ckpt and encoder == "learned" else "zero-shot"
-    return encoder, fusion
 
 
 def resolve_run(config: RunConfig) -> ResolvedRun:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
@@ -17,15 +16,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from vogs_cp.agents.launcher import launch_run
-    from vogs_cp.agents.summary import format_summary
+    from vogs_cp.agents.launch.launcher import launch_run
+    from vogs_cp.agents.launch.summary import format_summary
+    from vogs_cp.agents.recording import SCENE_FILE
+    from vogs_cp.agents.records import read_summary
 
-    config = config_from_args(args)
-    out = launch_run(config, progress=not args.quiet)
-    summary = json.loads((Path(out) / "summary.json").read_text())
-    print(format_summary(summary))
+    out = launch_run(config_from_args(args), progress=not args.quiet)
+    print(format_summary(read_summary(out)))
     print(f"  outputs               {out}/frames.jsonl, {out}/summary.json")
-    scene = Path(out) / "scene.rrd"
+    scene = Path(out) / SCENE_FILE
     if scene.exists():
         print(f"  recording             {scene}  (open it with: vogs-cp view {out})")
     sys.stdout.flush()

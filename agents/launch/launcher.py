@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import shutil
 import signal
 import socket
@@ -15,19 +14,30 @@ import uuid
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from vogs_cp import __version__, protocol
-from vogs_cp.agents.bus import Bus
-from vogs_cp.agents.config import RunConfig, config_to_argv
-from vogs_cp.agents.plan import ResolvedRun, resolve_run
+from vogs_cp import protocol
+from vogs_cp.agents.config import RunConfig, broker_argv, config_to_argv
+from vogs_cp.agents.launch.children import log_tail, spawn, stop_processes
+from vogs_cp.agents.launch.resolve import ResolvedRun, resolve_run
+from vogs_cp.agents.launch.summary import build_summary
+from vogs_cp.agents.recording import (
+    SCENE_FILE,
+    finish_recording,
+    parse_rerun_spec,
+    resolve_rerun,
+    start_rerun_service,
+)
+from vogs_cp.agents.records import write_summary
+from vogs_cp.agents.runtime.session import Bus
 from vogs_cp.errors import VogsCpError
 from vogs_cp.protocol import keys
+from vogs_cp.scenarios import FRAME_PERIOD_NS
 
 log = logging.getLogger(__name__)
 
 START_TIMEOUT_S = 120.0
 FRAME_TIMEOUT_S = 300.0
 STOP_TIMEOUT_S = 10.0
-LOG_TAIL_LINES = 20
+REALTIME_START_S = 15.0  # real-time clock: frame 0 this long after launch, room for every process to load
 LOOKAHEAD = 1  # frames the clock may run ahead of the slowest ego
 OUTPUTS = ("frames.jsonl", "summary.json", "links.jsonl", "tx.jsonl", "run.json", "scene.rrd", "egos", "logs", "keys",
            "rrd")
@@ -46,11 +56,7 @@ class Child:
     reported: bool = False
 
     def tail(self) -> str:
-        try:
-            lines = self.log_path.read_text(errors="replace").splitlines()
-        except OSError:
-            return "(no log)"
-        return "\n".join(lines[-LOG_TAIL_LINES:])
+        return log_tail(self.log_path)
 
 
 @dataclass
@@ -97,8 +103,7 @@ def _write_keys(out: Path, agents: tuple[str, ...]) -> Path:
     registry = protocol.KeyRegistry()
     for agent in agents:
         private, public = protocol.generate_keypair()
-        signer = protocol.Signer(agent, private)
-        signer.save(keys_dir / f"{agent}.key")
+        protocol.Signer(agent, private).save(keys_dir / f"{agent}.key")
         registry.add(agent, public)
     registry.save(keys_dir / "registry.json")
     return keys_dir
@@ -106,12 +111,7 @@ def _write_keys(out: Path, agents: tuple[str, ...]) -> Path:
 
 def _start(launch: Launch, name: str, argv: list[str], *, critical: bool) -> Child:
     log_path = launch.out / "logs" / f"{name}.log"
-    handle = open(log_path, "wb")  # noqa: SIM115 - handed to the child
-    env = dict(os.environ, PYTHONUNBUFFERED="1", OMP_NUM_THREADS=os.environ.get("OMP_NUM_THREADS", "1"))
-    proc = subprocess.Popen([sys.executable, "-m", "vogs_cp", *argv], stdout=handle, stderr=subprocess.STDOUT,
-                            stdin=subprocess.DEVNULL, env=env, start_new_session=True)
-    handle.close()
-    child = Child(name, proc, log_path, critical)
+    child = Child(name, spawn(argv, log_path=log_path), log_path, critical)
     launch.children[name] = child
     return child
 
@@ -133,24 +133,9 @@ def _check_children(launch: Launch) -> None:
 
 
 def _stop_all(launch: Launch) -> None:
-    alive = [c for c in launch.children.values() if c.proc.poll() is None]
-    agents_first = sorted(alive, key=lambda c: c.name == "broker")
-    for child in agents_first:
-        try:
-            os.killpg(child.proc.pid, signal.SIGTERM)
-        except ProcessLookupError:
-            continue
-    deadline = time.monotonic() + STOP_TIMEOUT_S
-    for child in agents_first:
-        try:
-            child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-        except subprocess.TimeoutExpired:
-            log.warning("%s did not stop on SIGTERM; killing it", child.name)
-            try:
-                os.killpg(child.proc.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            child.proc.wait()
+    """Agents first, the broker last: SIGTERM to each process group, SIGKILL after the grace period."""
+    ordered = sorted(launch.children.values(), key=lambda c: c.name == "broker")
+    stop_processes([(c.name, c.proc) for c in ordered], sig=signal.SIGTERM, timeout_s=STOP_TIMEOUT_S)
 
 
 def _wait_for(launch: Launch, ready, *, timeout_s: float, what: str, on_event) -> None:
@@ -169,11 +154,9 @@ def _wait_for(launch: Launch, ready, *, timeout_s: float, what: str, on_event) -
 
 def launch_run(config: RunConfig, *, progress: bool = True) -> Path:
     """Run a whole scenario; returns the output folder (frames.jsonl, summary.json, ...)."""
-    from vogs_cp.agents.agent_cli import _agent_rerun
-    from vogs_cp.agents.viz import finish_recording, parse_rerun_spec, start_rerun_service
-    from vogs_cp.broker.zenoh_config import free_port, loopback_endpoint, make_config
+    from vogs_cp.broker.zenoh_config import free_port, loopback_endpoint
 
-    rerun_spec = parse_rerun_spec(_agent_rerun(config))
+    rerun_spec = parse_rerun_spec(resolve_rerun(config.rerun, config.out))
     resolved = resolve_run(config)
     out = Path(config.out)
     _prepare_out(out)
@@ -191,7 +174,7 @@ def launch_run(config: RunConfig, *, progress: bool = True) -> Path:
     service = None
     try:
         service = start_rerun_service(rerun_spec, log_path=out / "logs" / "rerun.log")
-        _run(launch, make_config, port, progress)
+        _run(launch, progress)
     finally:
         if launch.bus is not None:
             launch.bus.close()
@@ -199,40 +182,41 @@ def launch_run(config: RunConfig, *, progress: bool = True) -> Path:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         if rerun_spec.mode != "none":
-            finish_recording(rerun_spec.path if rerun_spec.mode == "save" else out / "scene.rrd")
+            finish_recording(rerun_spec.path if rerun_spec.mode == "save" else out / SCENE_FILE)
         if service is not None and rerun_spec.mode == "serve":
             service.stop()
     if launch.stopping:
         raise KeyboardInterrupt
-    _write_summary(launch, wall_s=time.time() - wall_start, frames_wall_s=launch.frames_wall_s)
+    summary = build_summary(out, config=config, resolved=resolved, wall_s=time.time() - wall_start,
+                            frames_wall_s=launch.frames_wall_s, run_id=launch.run_id, departed=launch.departed)
+    write_summary(out, summary)
     return out
 
 
-def _run(launch: Launch, make_config, port: int, progress: bool) -> None:
-    config, resolved, out = launch.config, launch.resolved, launch.out
-    keys_dir = _write_keys(out, resolved.cavs) if config.sign else None
-    broker_argv = ["broker", "--run", launch.run_id, "--clock", config.clock, "--channel", config.channel,
-                   "--seed", str(config.seed), "--out", str(out), "--listen", launch.endpoint,
-                   "--speed", str(config.speed)]
-    for flag, value in (("--rate", config.rate_bps), ("--latency", config.latency_ms), ("--jitter", config.jitter_ms),
-                        ("--loss", config.loss), ("--range", config.range_m), ("--queue-age", config.queue_age_ms)):
-        if value is not None:
-            broker_argv += [flag, str(value)]
-    if config.shared_medium:
-        broker_argv.append("--shared-medium")
-    if config.zenoh_config:
-        broker_argv += ["--zenoh-config", config.zenoh_config]
-    broker = _start(launch, "broker", broker_argv, critical=True)
+def _run(launch: Launch, progress: bool) -> None:
+    keys_dir = _write_keys(launch.out, launch.resolved.cavs) if launch.config.sign else None
+    _start_broker(launch)
+    _start_agents(launch, keys_dir)
+    _write_run_json(launch)
+    _drive(launch, progress)
+
+
+def _start_broker(launch: Launch) -> None:
+    config = launch.config
+    argv = ["broker", "--run", launch.run_id, "--out", str(launch.out), "--listen", launch.endpoint,
+            *broker_argv(config)]
+    broker = _start(launch, "broker", argv, critical=True)
     host = "127.0.0.1" if "127.0.0.1" in launch.endpoint else launch.endpoint.split("/")[-1].rsplit(":", 1)[0]
     _wait_port(host, int(launch.endpoint.rsplit(":", 1)[1]), timeout_s=START_TIMEOUT_S, child=broker)
 
-    t0_wall_ns = None
+
+def _start_agents(launch: Launch, keys_dir: Path | None) -> None:
+    config, resolved = launch.config, launch.resolved
     agent_config = replace(config, data=resolved.data_root, scenario=resolved.scenario, split=resolved.split,
                            frames=resolved.n_frames, listen=(), connect=(launch.endpoint,),
                            encoder=resolved.encoder, fusion=resolved.fusion)
     base = config_to_argv(agent_config)
-    if config.clock == "realtime":
-        t0_wall_ns = time.time_ns() + int(15e9)  # room for every process to start and load
+    t0_wall_ns = time.time_ns() + int(REALTIME_START_S * 1e9) if config.clock == "realtime" else None
     for cav in resolved.cavs:
         argv = ["agent", "--cav", cav, "--run-id", launch.run_id, "--egos", ",".join(resolved.egos),
                 "--peers", ",".join(resolved.cavs), "--recording-id", launch.run_id, *base]
@@ -241,50 +225,66 @@ def _run(launch: Launch, make_config, port: int, progress: bool) -> None:
         if t0_wall_ns is not None:
             argv += ["--t0-wall-ns", str(t0_wall_ns)]
         _start(launch, cav, argv, critical=cav in resolved.egos)
+
+
+def _write_run_json(launch: Launch) -> None:
+    resolved = launch.resolved
     run_json = {
         "run_id": launch.run_id,
         "zenoh_endpoint": launch.endpoint,
         "egos": list(resolved.egos),
         "ego": resolved.egos[0],
         "agents": {name: c.proc.pid for name, c in launch.children.items() if name != "broker"},
-        "broker_pid": broker.proc.pid,
+        "broker_pid": launch.children["broker"].proc.pid,
         "data": resolved.data_root,
         "scenario": resolved.scenario,
         "split": resolved.split,
         "frames": resolved.n_frames,
-        "clock": config.clock,
+        "clock": launch.config.clock,
     }
-    (out / "run.json").write_text(json.dumps(run_json, indent=2))
+    (launch.out / "run.json").write_text(json.dumps(run_json, indent=2))
 
-    launch.bus = Bus(make_config(mode="client", connect=[launch.endpoint]), run=launch.run_id)
-    alive: set[str] = set()
-    done: dict[int, set[str]] = {}
 
-    def on_event(event) -> None:
+class _Progress:
+    """What the launcher hears on the bus: which agents are alive, which egos finished which frame."""
+
+    def __init__(self) -> None:
+        self.alive: set[str] = set()
+        self.done: dict[int, set[str]] = {}
+
+    def on_event(self, event) -> None:
         if event.kind == "alive":
             agent = keys.parse("alive", event.key)["agent"]
-            (alive.add if event.joined else alive.discard)(agent)
+            (self.alive.add if event.joined else self.alive.discard)(agent)
         elif event.kind == "stats":
             try:
                 message = protocol.decode(event.payload)
             except protocol.ProtocolError:
                 return
             if isinstance(message, protocol.Stats) and message.role == "ego":
-                done.setdefault(message.frame, set()).add(message.agent)
+                self.done.setdefault(message.frame, set()).add(message.agent)
 
+
+def _drive(launch: Launch, progress: bool) -> None:
+    """Wait for every agent, then tick the frames (virtual clock) and wait for the egos to close them."""
+    from vogs_cp.broker.zenoh_config import make_config
+
+    resolved = launch.resolved
+    launch.bus = Bus(make_config(mode="client", connect=[launch.endpoint]), run=launch.run_id)
+    heard = _Progress()
     launch.bus.subscribe("stats")
     launch.bus.watch_alive()
-    _wait_for(launch, lambda: set(resolved.cavs) <= alive, timeout_s=START_TIMEOUT_S,
-              what=f"agents {', '.join(sorted(set(resolved.cavs) - alive))} to start", on_event=on_event)
-    bar = _progress(resolved.n_frames, progress)
+    _wait_for(launch, lambda: set(resolved.cavs) <= heard.alive, timeout_s=START_TIMEOUT_S,
+              what=f"agents {', '.join(sorted(set(resolved.cavs) - heard.alive))} to start", on_event=heard.on_event)
+    bar = _progress_bar(resolved.n_frames, progress)
     t_first = time.monotonic()
     finished = 0  # frames every ego has closed
 
     def wait_done(frame: int) -> None:
         nonlocal finished
-        _wait_for(launch, lambda: set(resolved.egos) <= done.get(frame, set()), timeout_s=FRAME_TIMEOUT_S,
-                  what=f"the ego(s) to finish frame {frame}", on_event=on_event)
-        done.pop(frame, None)
+        _wait_for(launch, lambda: set(resolved.egos) <= heard.done.get(frame, set()), timeout_s=FRAME_TIMEOUT_S,
+                  what=f"the ego(s) to finish frame {frame}", on_event=heard.on_event)
+        heard.done.pop(frame, None)
         finished += 1
         bar.update(1)
 
@@ -295,32 +295,28 @@ def _run(launch: Launch, make_config, port: int, progress: bool) -> None:
         # deterministic.
         if frame - LOOKAHEAD - 1 >= finished:
             wait_done(finished)
-        if config.clock == "virtual":
-            launch.bus.put("clock", protocol.encode(protocol.Clock(frame, frame * 100_000_000)))
+        if launch.config.clock == "virtual":
+            launch.bus.put("clock", protocol.encode(protocol.Clock(frame, frame * FRAME_PERIOD_NS)))
     while finished < resolved.n_frames:
         wait_done(finished)
     bar.close()
     launch.frames_wall_s = time.monotonic() - t_first
-    deadline = time.monotonic() + 60.0
-    for name in resolved.cavs:
+    _wait_agents_exit(launch)
+    _check_children(launch)
+
+
+def _wait_agents_exit(launch: Launch, timeout_s: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    for name in launch.resolved.cavs:
         child = launch.children[name]
         if child.proc.poll() is None:
             try:
                 child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 log.warning("agent %s did not exit after the last frame", name)
-    _check_children(launch)
 
 
-def _progress(total: int, enabled: bool):
+def _progress_bar(total: int, enabled: bool):
     from tqdm import tqdm
 
     return tqdm(total=total, desc="frames", unit="frame", disable=not enabled, file=sys.stderr)
-
-
-def _write_summary(launch: Launch, *, wall_s: float, frames_wall_s: float | None) -> None:
-    from vogs_cp.agents.summary import build_summary
-
-    summary = build_summary(launch.out, config=launch.config, resolved=launch.resolved, wall_s=wall_s,
-                            frames_wall_s=frames_wall_s, run_id=launch.run_id, departed=launch.departed, version=__version__)
-    (launch.out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))

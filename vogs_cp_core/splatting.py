@@ -35,7 +35,6 @@ requires grad and the dtype is float32, else torch).
 
 from __future__ import annotations
 
-import importlib.util
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -54,6 +53,7 @@ from vogs_cp_core.rotations import q2r
 
 Mode = Literal["additive", "probabilistic"]
 Backend = Literal["auto", "torch", "reference", "numba"]
+PairFinder = Literal["auto", "compiled", "dense"]
 Support = Literal["ellipsoid", "cube"]
 
 MODES = ("additive", "probabilistic")
@@ -61,7 +61,7 @@ BACKENDS = ("auto", "torch", "reference", "numba")
 SUPPORTS = ("ellipsoid", "cube")
 OCCUPANCY_CLAMP = 1.0 - 1e-6  # keeps log(1 - a g) finite where a Gaussian of opacity 1 peaks
 PAIRS_PER_CHUNK = 1 << 21  # bounds the torch backend's per-chunk temporaries (about 100 B per pair)
-COMPILED_PAIRS = True  # the torch backend finds its pairs with numba where it can (_support_pairs)
+PAIR_FINDERS = ("auto", "compiled", "dense")  # how the torch backend finds its Gaussian-voxel pairs
 
 
 @dataclass(frozen=True)
@@ -100,10 +100,17 @@ def splat(
     mode: Mode = "additive",
     backend: Backend = "auto",
     support: Support = "ellipsoid",
+    pair_finder: PairFinder = "auto",
 ) -> Tensor:
-    """Splat Gaussians into the grid -> logits [X, Y, Z, 13] in g's dtype and device (module docstring)."""
+    """Splat Gaussians into the grid -> logits [X, Y, Z, 13] in g's dtype and device (module docstring).
+
+    ``pair_finder`` (torch backend only): "compiled" finds the Gaussian-voxel pairs with the numba
+    kernel's pair finder (float32 CPU), "dense" with torch over whole cubes (any device), "auto" the
+    compiled one where it can run.
+    """
     _check_args(
-        g, grid, radius_sigmas=radius_sigmas, empty=empty, mode=mode, backend=backend, support=support
+        g, grid, radius_sigmas=radius_sigmas, empty=empty, mode=mode, backend=backend, support=support,
+        pair_finder=pair_finder,
     )
     chosen = _choose_backend(g, empty, backend)
     if chosen == "numba":
@@ -113,7 +120,8 @@ def splat(
     elif chosen == "reference":
         acc = _accumulate_reference(g, grid, radius_sigmas=radius_sigmas, mode=mode, support=support)
     else:
-        acc = _accumulate_torch(g, grid, radius_sigmas=radius_sigmas, mode=mode, support=support)
+        acc = _accumulate_torch(g, grid, radius_sigmas=radius_sigmas, mode=mode, support=support,
+                                pair_finder=pair_finder)
     return finish(acc, grid, mode=mode, empty=empty)
 
 
@@ -155,7 +163,7 @@ def labels_of_sums(
     compiled = sums.device.type == "cpu" and sums.dtype == torch.float32 and (
         extra is None or (extra.device.type == "cpu" and extra.dtype == torch.float32)
     )
-    if not compiled or importlib.util.find_spec("numba") is None:
+    if not compiled:
         stacked = None if extra is None else logits_to_labels(finish(sums + extra, grid, mode="additive", empty=empty))
         return logits_to_labels(finish(sums, grid, mode="additive", empty=empty)), stacked
     from vogs_cp_core._splat_numba import labels_from_sums
@@ -195,16 +203,18 @@ class SplatPairs:
 
 @torch.no_grad()
 def support_pairs(
-    g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float = 3.0, support: Support = "ellipsoid"
+    g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float = 3.0, support: Support = "ellipsoid",
+    pair_finder: PairFinder = "auto",
 ) -> SplatPairs:
     """The pairs and weights of g's additive splat: ``support_pairs(g, ...).sums(pair_coefficients(g,
     "additive"), grid)`` equals ``splat(g, grid)`` up to summation order."""
-    _check_args(g, grid, radius_sigmas=radius_sigmas, empty=None, mode="additive", backend="torch", support=support)
+    _check_args(g, grid, radius_sigmas=radius_sigmas, empty=None, mode="additive", backend="torch", support=support,
+                pair_finder=pair_finder)
     q_max = radius_sigmas**2 if support == "ellipsoid" else math.inf
     g = g.detach()
     prec = precision6(g)
     parts = [(gi.int(), vox.int(), _pair_weights(g.means, prec, grid, gi, vox))
-             for gi, vox in _support_pairs(g, grid, radius_sigmas, q_max)]
+             for gi, vox in _support_pairs(g, grid, radius_sigmas, q_max, pair_finder)]
     if not parts:
         empty_i = torch.zeros(0, dtype=torch.int32, device=g.device)
         return SplatPairs(empty_i, empty_i, g.means.new_zeros(0), len(g))
@@ -303,6 +313,7 @@ def _check_args(
     mode: str,
     backend: str,
     support: str,
+    pair_finder: str = "auto",
 ) -> None:
     if not isinstance(g, Gaussians):
         raise TypeError(f"splat needs Gaussians, got {type(g).__name__}")
@@ -314,6 +325,10 @@ def _check_args(
         raise ValueError(f"splat backend must be one of {BACKENDS}, got {backend!r}")
     if support not in SUPPORTS:
         raise ValueError(f"splat support must be one of {SUPPORTS}, got {support!r}")
+    if pair_finder not in PAIR_FINDERS:
+        raise ValueError(f"splat pair_finder must be one of {PAIR_FINDERS}, got {pair_finder!r}")
+    if pair_finder == "compiled" and not (g.device.type == "cpu" and g.dtype == torch.float32):
+        raise ValueError(f"splat pair_finder 'compiled' needs float32 CPU Gaussians, got {g.dtype} on {g.device}")
     if not (radius_sigmas > 0 and math.isfinite(radius_sigmas)):
         raise ValueError(f"splat radius_sigmas must be positive and finite, got {radius_sigmas}")
     if empty is not None and mode == "probabilistic":
@@ -344,8 +359,7 @@ def _choose_backend(g: Gaussians, empty: EmptyGaussian | None, backend: str) -> 
     if backend != "auto":
         return backend
     if not grad and g.device.type == "cpu" and g.dtype == torch.float32:
-        if importlib.util.find_spec("numba") is not None:
-            return "numba"
+        return "numba"
     return "torch"
 
 
@@ -361,7 +375,7 @@ def _mean_voxel_and_radius(g: Gaussians, grid: VoxelGrid, radius_sigmas: float) 
 
 
 def _support_pairs(
-    g: Gaussians, grid: VoxelGrid, radius_sigmas: float, q_max: float
+    g: Gaussians, grid: VoxelGrid, radius_sigmas: float, q_max: float, pair_finder: PairFinder = "auto"
 ) -> Iterator[tuple[Tensor, Tensor]]:
     """Yield (gaussian index [N], flat voxel index [N]) of the pairs in the support, chunk by chunk.
 
@@ -373,8 +387,10 @@ def _support_pairs(
     torch.no_grad: it would switch grad off in the caller too.)
     """
     g = g.detach()
-    compiled = COMPILED_PAIRS and g.device.type == "cpu" and g.dtype == torch.float32
-    if compiled and importlib.util.find_spec("numba") is not None:
+    compiled = pair_finder == "compiled" or (
+        pair_finder == "auto" and g.device.type == "cpu" and g.dtype == torch.float32
+    )
+    if compiled:
         from vogs_cp_core._splat_numba import support_pairs as numba_pairs
 
         gi, vox = numba_pairs(g, grid, radius_sigmas=radius_sigmas, support="cube" if q_max == math.inf else "ellipsoid")
@@ -435,7 +451,8 @@ def _quadratic(d: Tensor, p6: Tensor) -> Tensor:
 
 
 def _accumulate_torch(
-    g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, mode: Mode, support: Support
+    g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, mode: Mode, support: Support,
+    pair_finder: PairFinder = "auto",
 ) -> Tensor:
     """Vectorised local aggregation, chunked; under autograd each chunk's sums are recomputed in
     backward from the saved pair indices, so memory stays bounded by one chunk plus 16 B per pair."""
@@ -443,7 +460,7 @@ def _accumulate_torch(
     acc = g.means.new_zeros(grid.num_voxels, channels)  # [V, K]
     q_max = radius_sigmas**2 if support == "ellipsoid" else math.inf
     grad = _requires_grad(g, None)
-    for gi, vox in _support_pairs(g, grid, radius_sigmas, q_max):
+    for gi, vox in _support_pairs(g, grid, radius_sigmas, q_max, pair_finder):
         run = partial(_pair_sums, grid=grid, mode=mode, gi=gi, vox=vox)
         acc = acc + (checkpoint(run, *g.as_tuple(), use_reentrant=False) if grad else run(*g.as_tuple()))
     return acc.reshape(*grid.shape, channels)

@@ -11,6 +11,7 @@ of the grants never exceeds the budget.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
 
 SLACK_BYTES = 96  # one f32 Gaussian: a packet within this of its allowance was cut by it
 
@@ -47,3 +48,23 @@ def split_budget(
         return grants
     share = (budget - total_satisfied) // len(hungry)
     return {**satisfied, **{p: share for p in hungry}}
+
+
+@dataclass
+class AllowanceBook:
+    """An ego's allowances: what it granted in its latest beacon, and what each sender used of its grant
+    in the last closed frame (``split_budget``'s ``last``)."""
+
+    budget: int | None  # bytes per frame; None: no budget, no allowances
+    granted: dict[str, int] = field(default_factory=dict)
+    last_use: dict[str, tuple[int, int]] = field(default_factory=dict)  # sender -> (bytes sent, bytes granted)
+
+    def grant(self, peers: Sequence[str]) -> dict[str, int]:
+        """The allowances of the next beacon, to the peers still in the run."""
+        self.granted = split_budget(self.budget, peers, self.last_use) if self.budget is not None and peers else {}
+        return self.granted
+
+    def book_delivered(self, delivered: Mapping[str, int]) -> None:
+        """sender -> bytes of its packet that the broker delivered and that arrived (fused, late or rejected
+        alike: known before decoding)."""
+        self.last_use = {s: (n, self.granted[s]) for s, n in delivered.items() if s in self.granted}

@@ -1,16 +1,7 @@
-"""Training of the vision encoder and the cross-agent fusion, checkpoints, and the loaders the agents call.
+"""Training of the vision encoder (--stage single) and the cross-agent fusion (--stage collab).
 
-A checkpoint is one ``torch.save`` of plain tensors and JSON-able values, so that it loads with
-``torch.load(weights_only=True)``:
-
-    {"format": 1,
-     "encoder_config": {...}, "encoder": state_dict,        # single-agent stage (also zero-shot)
-     "naive_encoder": state_dict,                            # collab stage, --fusion naive (stacking)
-     "fusion_config": {...}, "fusion": state_dict,           # collab stage, --fusion learned
-     "splat": {"radius_sigmas": r},
-     "history": {stage: {"config": {...}, "metrics": {...}}}}
-
-The optimiser state for ``--resume`` lives beside it in ``<out>.state.pt`` and is not shipped.
+Checkpoints are read and written through ``agents.checkpoints`` (format in its docstring). The
+optimiser state for ``--resume`` lives beside a checkpoint in ``<out>.state.pt`` and is not shipped.
 """
 
 from __future__ import annotations
@@ -28,107 +19,25 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
+from vogs_cp.agents.checkpoints import (
+    CHECKPOINT_FORMAT,
+    encoder_from_checkpoint,
+    fusion_kwargs,
+    load_checkpoint,
+    save_checkpoint,
+    splat_radius,
+)
 from vogs_cp.errors import VogsCpError
 from vogs_cp_core import Gaussians, VoxelGrid, cull_to_roi, relative_transform, transform_gaussians
 from vogs_cp_core.encoder import EncoderConfig, GaussianEncoder
 from vogs_cp_core.fusion import CrossAgentFusion, fuse_variant
 from vogs_cp_core.losses import occupancy_loss
-from vogs_cp_core.splat import EmptyGaussian, SplatPairs, finish, pair_coefficients, splat, support_pairs
+from vogs_cp_core.splatting import EmptyGaussian, SplatPairs, finish, pair_coefficients, splat, support_pairs
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT_FORMAT = 1
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-SHIPPED_NAME = "vogs_cp.pt"
 STAGES = ("single", "collab")
 COLLAB_FUSIONS = ("learned", "naive")
-
-
-class CheckpointError(VogsCpError):
-    """A checkpoint file is missing, unreadable or lacks the part asked for."""
-
-
-class MissingCheckpointError(CheckpointError, FileNotFoundError):
-    """No checkpoint at the given path, or none shipped."""
-
-
-# --------------------------------------------------------------------------- checkpoints and loaders
-
-
-def shipped_checkpoint() -> Path | None:
-    """The checkpoint shipped in the package (agents/weights/vogs_cp.pt), or None if there is none."""
-    path = WEIGHTS_DIR / SHIPPED_NAME
-    return path if path.is_file() else None
-
-
-def load_checkpoint(path: str | Path | None = None) -> dict:
-    """Read a checkpoint with torch.load(weights_only=True); path None means the shipped one."""
-    if path is None:
-        path = shipped_checkpoint()
-        if path is None:
-            raise MissingCheckpointError(f"no checkpoint shipped in {WEIGHTS_DIR} (train one with `vogs-cp train`)")
-    path = Path(path)
-    if not path.is_file():
-        raise MissingCheckpointError(f"{path}: no such checkpoint file")
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises several types for truncated or foreign files
-        raise CheckpointError(f"{path}: not a readable vogs-cp checkpoint ({type(exc).__name__}: {exc})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT or "encoder" not in ckpt:
-        raise CheckpointError(f"{path}: not a vogs-cp checkpoint of format {CHECKPOINT_FORMAT}")
-    return ckpt
-
-
-def save_checkpoint(path: str | Path, ckpt: dict) -> None:
-    """Write atomically (a killed run never leaves a half-written checkpoint)."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(ckpt, tmp)
-    tmp.replace(path)
-
-
-def encoder_from_checkpoint(ckpt: dict, *, variant: str = "single") -> GaussianEncoder:
-    """The encoder of one variant: "single" (also zero-shot and learned) or "naive"."""
-    key = {"single": "encoder", "zero-shot": "encoder", "learned": "encoder", "naive": "naive_encoder"}.get(variant)
-    if key is None:
-        raise CheckpointError(f"unknown encoder variant {variant!r} (single, zero-shot, naive, learned)")
-    if key not in ckpt:
-        raise CheckpointError(f"the checkpoint has no {key!r} (train it with `vogs-cp train --stage collab --fusion naive`)")
-    model = GaussianEncoder(EncoderConfig.from_dict(ckpt["encoder_config"]))
-    model.load_state_dict({k: v.float() for k, v in ckpt[key].items()})
-    return model.eval()
-
-
-def fusion_from_checkpoint(ckpt: dict) -> CrossAgentFusion:
-    if "fusion" not in ckpt:
-        raise CheckpointError("the checkpoint has no learned fusion (train it with `vogs-cp train --stage collab`)")
-    module = CrossAgentFusion(**_fusion_kwargs(ckpt["fusion_config"]))
-    module.load_state_dict({k: v.float() for k, v in ckpt["fusion"].items()})
-    return module.eval()
-
-
-def _fusion_kwargs(cfg: dict) -> dict:
-    out = dict(cfg)
-    out["extent"] = tuple(out["extent"])
-    # checkpoints from before these options had the first version's module
-    out.setdefault("semantic_proposal", "uniform")
-    out.setdefault("refine_unmatched", False)
-    return out
-
-
-def load_encoder(path: str | Path | None = None, *, variant: str = "single", device: str = "cpu") -> GaussianEncoder:
-    """The trained encoder (eval mode); path None loads the shipped checkpoint."""
-    return encoder_from_checkpoint(load_checkpoint(path), variant=variant).to(device)
-
-
-def load_fusion(path: str | Path | None = None, *, device: str = "cpu") -> CrossAgentFusion:
-    """The trained cross-agent fusion (eval mode); path None loads the shipped checkpoint."""
-    return fusion_from_checkpoint(load_checkpoint(path)).to(device)
-
-
-def splat_radius(ckpt: dict) -> float:
-    return float(ckpt.get("splat", {}).get("radius_sigmas", 3.0))
 
 
 # --------------------------------------------------------------------------- data
@@ -497,7 +406,7 @@ def _learned_fusion_setup(cfg, base, samples, grid, device, radius_sigmas):
     empty = EmptyGaussian(weight=float(encoder.empty_weight.detach()))
     fusion = CrossAgentFusion()
     if "fusion" in base and "fusion_config" in base:
-        fusion = CrossAgentFusion(**_fusion_kwargs(base["fusion_config"]))
+        fusion = CrossAgentFusion(**fusion_kwargs(base["fusion_config"]))
         fusion.load_state_dict(base["fusion"])
     fusion.to(device).train()
     per_cav: dict[int, Gaussians] = {}  # one forward per CAV frame, shared by the samples that hold it

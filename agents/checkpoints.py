@@ -1,0 +1,141 @@
+"""The shipped weights: find, load and save checkpoints, build the encoder and the fusion module from one.
+
+A checkpoint is one ``torch.save`` of plain tensors and JSON-able values, so that it loads with
+``torch.load(weights_only=True)``:
+
+    {"format": 1,
+     "encoder_config": {...}, "encoder": state_dict,        # single-agent stage (also zero-shot)
+     "naive_encoder": state_dict,                            # collab stage, --fusion naive (stacking)
+     "fusion_config": {...}, "fusion": state_dict,           # collab stage, --fusion learned
+     "splat": {"radius_sigmas": r},
+     "history": {stage: {"config": {...}, "metrics": {...}}}}
+
+The vehicle runtime, the evaluation and the trainer all load weights through this module; the
+trainer (``agents.tools.training``) writes them.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from vogs_cp.errors import VogsCpError
+from vogs_cp_core.encoder import EncoderConfig, GaussianEncoder
+from vogs_cp_core.fusion import CrossAgentFusion
+
+CHECKPOINT_FORMAT = 1
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+SHIPPED_NAME = "vogs_cp.pt"
+
+
+class CheckpointError(VogsCpError):
+    """A checkpoint file is missing, unreadable or lacks the part asked for."""
+
+
+class MissingCheckpointError(CheckpointError, FileNotFoundError):
+    """No checkpoint at the given path, or none shipped."""
+
+
+def shipped_checkpoint() -> Path | None:
+    """The checkpoint shipped in the package (agents/weights/vogs_cp.pt), or None if there is none."""
+    path = WEIGHTS_DIR / SHIPPED_NAME
+    return path if path.is_file() else None
+
+
+def load_checkpoint(path: str | Path | None = None) -> dict:
+    """Read a checkpoint with torch.load(weights_only=True); path None means the shipped one."""
+    if path is None:
+        path = shipped_checkpoint()
+        if path is None:
+            raise MissingCheckpointError(f"no checkpoint shipped in {WEIGHTS_DIR} (train one with `vogs-cp train`)")
+    path = Path(path)
+    if not path.is_file():
+        raise MissingCheckpointError(f"{path}: no such checkpoint file")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises several types for truncated or foreign files
+        raise CheckpointError(f"{path}: not a readable vogs-cp checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT or "encoder" not in ckpt:
+        raise CheckpointError(f"{path}: not a vogs-cp checkpoint of format {CHECKPOINT_FORMAT}")
+    return ckpt
+
+
+def save_checkpoint(path: str | Path, ckpt: dict) -> None:
+    """Write atomically (a killed run never leaves a half-written checkpoint)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(ckpt, tmp)
+    tmp.replace(path)
+
+
+def encoder_from_checkpoint(ckpt: dict, *, variant: str = "single") -> GaussianEncoder:
+    """The encoder of one variant: "single" (also zero-shot and learned) or "naive"."""
+    key = {"single": "encoder", "zero-shot": "encoder", "learned": "encoder", "naive": "naive_encoder"}.get(variant)
+    if key is None:
+        raise CheckpointError(f"unknown encoder variant {variant!r} (single, zero-shot, naive, learned)")
+    if key not in ckpt:
+        raise CheckpointError(f"the checkpoint has no {key!r} (train it with `vogs-cp train --stage collab --fusion naive`)")
+    model = GaussianEncoder(EncoderConfig.from_dict(ckpt["encoder_config"]))
+    model.load_state_dict({k: v.float() for k, v in ckpt[key].items()})
+    return model.eval()
+
+
+def fusion_from_checkpoint(ckpt: dict) -> CrossAgentFusion:
+    if "fusion" not in ckpt:
+        raise CheckpointError("the checkpoint has no learned fusion (train it with `vogs-cp train --stage collab`)")
+    module = CrossAgentFusion(**fusion_kwargs(ckpt["fusion_config"]))
+    module.load_state_dict({k: v.float() for k, v in ckpt["fusion"].items()})
+    return module.eval()
+
+
+def fusion_kwargs(cfg: dict) -> dict:
+    """CrossAgentFusion's keyword arguments from a checkpoint's ``fusion_config``."""
+    out = dict(cfg)
+    out["extent"] = tuple(out["extent"])
+    # checkpoints from before these options had the first version's module
+    out.setdefault("semantic_proposal", "uniform")
+    out.setdefault("refine_unmatched", False)
+    return out
+
+
+def load_encoder(path: str | Path | None = None, *, variant: str = "single", device: str = "cpu") -> GaussianEncoder:
+    """The trained encoder (eval mode); path None loads the shipped checkpoint."""
+    return encoder_from_checkpoint(load_checkpoint(path), variant=variant).to(device)
+
+
+def load_fusion(path: str | Path | None = None, *, device: str = "cpu") -> CrossAgentFusion:
+    """The trained cross-agent fusion (eval mode); path None loads the shipped checkpoint."""
+    return fusion_from_checkpoint(load_checkpoint(path)).to(device)
+
+
+def splat_radius(ckpt: dict) -> float:
+    """The splat truncation (in standard deviations) the checkpoint was trained with."""
+    return float(ckpt.get("splat", {}).get("radius_sigmas", 3.0))
+
+
+def resolve_models(encoder: str, fusion: str) -> tuple[str, str]:
+    """`auto` means the trained model where the shipped checkpoint has it."""
+    if encoder != "auto" and fusion != "auto":
+        return encoder, fusion
+    try:
+        ckpt = load_checkpoint(None)
+    except CheckpointError:
+        ckpt = {}
+    if encoder == "auto":
+        encoder = "learned" if "encoder" in ckpt else "oracle"
+    if fusion == "auto":
+        fusion = "learned" if "fusion" in ckpt and encoder == "learned" else "zero-shot"
+    return encoder, fusion
+
+
+def resolve_device(name: str) -> str:
+    """auto -> cuda when available, else cpu; an explicit cuda without one is an error."""
+    if name == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise VogsCpError(f"--device {name}: no CUDA device is available in this build")
+    if name != "cpu" and not name.startswith("cuda"):
+        raise VogsCpError(f"--device must be auto, cpu or cuda[:N], got {name!r}")
+    return name

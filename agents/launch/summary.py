@@ -1,0 +1,96 @@
+"""The run's summary: its configuration, versions, and scores accumulated over every ego, and the table
+`vogs-cp run` prints at the end."""
+
+from __future__ import annotations
+
+import platform
+from pathlib import Path
+
+from vogs_cp import __version__
+from vogs_cp.agents.config import RunConfig
+from vogs_cp.agents.launch.resolve import ResolvedRun
+from vogs_cp.agents.records import RunSummary, RxTotals, Scores, read_ego_parts, read_rows
+from vogs_cp.scenarios import FRAME_PERIOD_NS
+from vogs_cp_core.metrics import OccupancyMetric
+
+
+def versions() -> dict[str, str]:
+    import msgpack
+    import numpy
+    import torch
+    import zenoh
+
+    return {
+        "vogs_cp": __version__,
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "numpy": numpy.__version__,
+        "msgpack": ".".join(map(str, msgpack.version)),
+        "zenoh": getattr(zenoh, "__version__", "1.x"),
+    }
+
+
+def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s: float,
+                  frames_wall_s: float | None, run_id: str, departed: list[str]) -> RunSummary:
+    """The egos' parts merged exactly (metric states), the packets of every row (``RxTotals``)."""
+    rows = read_rows(out)
+    parts = read_ego_parts(out)
+    collab, single = OccupancyMetric(), OccupancyMetric()
+    for part in parts:
+        collab.merge(OccupancyMetric.from_state(part.metric_state["collab"]))
+        single.merge(OccupancyMetric.from_state(part.metric_state["single"]))
+    scores, scores_single = Scores.of(collab.compute()), Scores.of(single.compute())
+    totals = RxTotals.of_rows(rows)
+    n_frames = len({row.frame for row in rows})
+    frame_period_s = FRAME_PERIOD_NS / 1e9
+    return RunSummary(
+        run_id=run_id,
+        config=config.to_json(),
+        resolved={"data": resolved.data_root, "scenario": resolved.scenario, "split": resolved.split,
+                  "cavs": list(resolved.cavs), "egos": list(resolved.egos), "frames": resolved.n_frames,
+                  "default_data": resolved.default_data, "encoder": resolved.encoder, "fusion": resolved.fusion},
+        versions=versions(),
+        seed=config.seed,
+        encoder=resolved.encoder,
+        fusion=resolved.fusion,
+        vision_only=resolved.encoder == "learned",
+        frames=n_frames,
+        rows=len(rows),
+        iou=scores.iou,
+        miou=scores.miou,
+        iou_single=scores_single.iou,
+        miou_single=scores_single.miou,
+        per_class=scores.per_class,
+        per_class_single=scores_single.per_class,
+        bev=scores.bev,
+        absent_classes=scores.absent_classes,
+        **totals.to_json(),
+        departed_agents=list(departed),
+        egos={part.ego: part.public_json() for part in parts},
+        wall_s=round(wall_s, 3),
+        frames_wall_s=None if frames_wall_s is None else round(frames_wall_s, 3),
+        realtime_factor=round(n_frames * frame_period_s / frames_wall_s, 4) if frames_wall_s else None,
+    )
+
+
+def format_summary(summary: RunSummary) -> str:
+    """The table `vogs-cp run` prints at the end."""
+
+    def pct(value) -> str:
+        return "  n/a" if value is None else f"{value:6.2f}"
+
+    s = summary
+    lines = [
+        f"run {s.run_id}: {s.frames} frames, scenario {s.resolved['scenario']}, egos {', '.join(s.resolved['egos'])}, "
+        f"encoder {s.encoder}, fusion {s.fusion}"
+        + ("" if s.vision_only else " (oracle: LiDAR-fitted upper bound, not vision-only)"),
+        f"  mean per message       {s.mean_bytes_per_message / 1e6:8.4f} MB, {s.mean_gaussians_per_message:.0f} Gaussians",
+        "                          IoU    mIoU",
+        f"  single                {pct(s.iou_single)}  {pct(s.miou_single)}",
+        f"  collaborative         {pct(s.iou)}  {pct(s.miou)}",
+        "  packets               " + ", ".join(f"{k} {v}" for k, v in s.packets_by_status.items()),
+        f"  real-time factor      {s.realtime_factor}  ({s.frames_wall_s} s for the frames, {s.wall_s:.1f} s in all)",
+    ]
+    if s.departed_agents:
+        lines.append(f"  agents that left      {', '.join(s.departed_agents)}")
+    return "\n".join(lines)

@@ -1,0 +1,360 @@
+"""The records a run writes, written and read only through this module.
+
+- ``FrameRow``: one line of ``<out>/frames.jsonl`` per ego frame, with one ``RxEntry`` per sender;
+- ``TxRecord``: one line of ``<out>/tx.jsonl`` per packet an agent sent;
+- ``EgoPart``: ``<out>/egos/<ego>.json``, what one ego accumulated (its metric state included, so the
+  launcher can merge the egos of a run exactly);
+- ``RunSummary``: ``<out>/summary.json``.
+
+``RxTotals.of_rows`` is the one aggregation of the packets of many rows (counts by status and reason,
+the mean size of a message): the ego's part and the run's summary both take it, and the sweep's table
+reads it back from the summaries. Every record round-trips through ``to_json`` / ``from_json``; fields
+that hold a wall-clock time end in ``_wall_ms`` or ``_wall_s`` (docs/DESIGN.md, "Outputs").
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import Counter
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field, fields
+from enum import StrEnum
+from pathlib import Path
+from typing import Any, ClassVar
+
+from vogs_cp.errors import VogsCpError
+
+FRAMES_FILE = "frames.jsonl"
+TX_FILE = "tx.jsonl"
+SUMMARY_FILE = "summary.json"
+EGOS_DIR = "egos"
+
+
+class RecordError(VogsCpError):
+    """A record file that cannot be read back: the message names the file and the field."""
+
+
+class PacketStatus(StrEnum):
+    """What became of one sender's packet at an ego in one frame."""
+
+    FUSED = "fused"  # decoded, verified, in time: fused with the ego's own Gaussians
+    LATE = "late"  # arrived after the fusion deadline
+    LOST = "lost"  # the channel lost it (reason: loss, queue_age, range, ...) or it never arrived (missing)
+    REJECTED = "rejected"  # it arrived but failed to decode or verify (reason: the ProtocolError's)
+    OUT_OF_RANGE = "out_of_range"  # the sender was beyond the communication range: nothing was sent
+
+
+PACKET_STATUSES: tuple[str, ...] = tuple(s.value for s in PacketStatus)
+
+
+class _Record:
+    """JSON round trip of a frozen dataclass: optional fields (``_OMIT_WHEN_NONE``) are left out when None."""
+
+    _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ()
+
+    def to_json(self) -> dict[str, Any]:
+        out = {}
+        for f in fields(self):  # type: ignore[arg-type]
+            value = getattr(self, f.name)
+            if value is None and f.name in self._OMIT_WHEN_NONE:
+                continue
+            out[f.name] = _plain(value)
+        return out
+
+    @classmethod
+    def from_json(cls, data: Mapping[str, Any], *, where: str = "record"):
+        if not isinstance(data, Mapping):
+            raise RecordError(f"{where}: expected a JSON object, got {type(data).__name__}")
+        known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise RecordError(f"{where}: unknown field(s) {', '.join(unknown)} in a {cls.__name__}")
+        missing = [f.name for f in fields(cls) if f.name not in data and f.name not in cls._OMIT_WHEN_NONE]  # type: ignore[arg-type]
+        if missing:
+            raise RecordError(f"{where}: a {cls.__name__} lacks the field(s) {', '.join(missing)}")
+        return cls(**{k: cls._field_from_json(k, v) for k, v in data.items()})
+
+    @classmethod
+    def _field_from_json(cls, name: str, value: Any) -> Any:
+        return value
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, _Record):
+        return value.to_json()
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, StrEnum):
+        return value.value
+    return value
+
+
+@dataclass(frozen=True)
+class RxEntry(_Record):
+    """One sender's packet at an ego in one frame (a row's ``rx`` list)."""
+
+    sender: str
+    bytes: int  # the encoded packet on the wire, header and signature included (0: nothing sent)
+    n_gaussians: int | None  # None until decoded (lost, rejected, not arrived)
+    latency_ms: float | None  # the channel model's (virtual clock) or the wall clock's (real-time)
+    status: str  # a PacketStatus
+    reason: str | None = None  # why lost or rejected
+    from_frame: int | None = None  # a late packet of that earlier frame, used in this one (compensation)
+    distance_m: float | None = None  # out_of_range: the distance between the two CAVs
+
+    _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ("reason", "from_frame", "distance_m")
+
+    def __post_init__(self) -> None:
+        if self.status not in PACKET_STATUSES:
+            raise RecordError(f"rx entry of {self.sender}: status {self.status!r} is not one of {PACKET_STATUSES}")
+
+    @property
+    def is_message(self) -> bool:
+        """A packet of this frame that was decoded (fused or late): what the per-message means count."""
+        return self.n_gaussians is not None and self.status in (PacketStatus.FUSED, PacketStatus.LATE) \
+            and self.from_frame is None
+
+
+@dataclass(frozen=True)
+class FrameRow(_Record):
+    """One ego frame: what arrived, what was fused, the scores against the collaborative GT, timings."""
+
+    frame: int
+    t_capture_ns: int
+    ego: str
+    timestamp: str  # the dataset's timestamp of the frame
+    rx: tuple[RxEntry, ...]
+    rx_bytes: int  # bytes of the packets fused
+    n_gaussians_ego: int
+    n_gaussians_fused: int
+    iou: float | None  # fused scene vs collaborative GT, percent
+    miou: float | None
+    iou_single: float | None  # the ego's own Gaussians vs collaborative GT
+    miou_single: float | None
+    iou_ego_gt: float | None  # fused scene vs the ego's own GT
+    miou_ego_gt: float | None
+    encode_wall_ms: float
+    own_splat_wall_ms: float  # the ego's own splat, on the encoder thread
+    decode_wall_ms: float
+    fuse_wall_ms: float
+    splat_wall_ms: float
+    score_wall_ms: float
+
+    @classmethod
+    def _field_from_json(cls, name: str, value: Any) -> Any:
+        if name == "rx":
+            return tuple(RxEntry.from_json(e, where=f"rx entry {i}") for i, e in enumerate(value))
+        return value
+
+    def fused_entries(self) -> list[RxEntry]:
+        """The packets of this frame that were fused (a held late packet of an earlier frame not included)."""
+        return [e for e in self.rx if e.status == PacketStatus.FUSED and e.from_frame is None]
+
+
+@dataclass(frozen=True)
+class TxRecord(_Record):
+    """One packet an agent sent (a line of tx.jsonl)."""
+
+    sender: str
+    receiver: str
+    frame: int
+    seq: int
+    bytes: int  # on the wire
+    n_gaussians: int  # in the packet
+    n_gaussians_in_roi: int  # in the receiver's ROI before the budget's selection
+    codec: str
+
+
+@dataclass(frozen=True)
+class RxTotals(_Record):
+    """Packets of many rows: counts by status and reason, and the mean message (bytes and Gaussians)."""
+
+    packets_by_status: dict[str, int]
+    rejected_by_reason: dict[str, int]
+    lost_by_reason: dict[str, int]
+    mean_bytes_per_message: float
+    mean_gaussians_per_message: float
+
+    @classmethod
+    def of_rows(cls, rows: Iterable[FrameRow], *, malformed: Mapping[str, int] | None = None) -> RxTotals:
+        """``malformed``: rx messages that failed before they could join a row, by reason (counted as rejected)."""
+        entries = [e for row in rows for e in row.rx]
+        status = Counter(e.status for e in entries)
+        rejected = Counter(e.reason or "" for e in entries if e.status == PacketStatus.REJECTED)
+        rejected.update(malformed or {})
+        lost = Counter(e.reason or "loss" for e in entries if e.status == PacketStatus.LOST)
+        messages = [e for e in entries if e.is_message]
+        n = len(messages)
+        return cls(
+            packets_by_status={s: int(status.get(s, 0)) for s in PACKET_STATUSES},
+            rejected_by_reason=dict(rejected),
+            lost_by_reason=dict(lost),
+            mean_bytes_per_message=sum(e.bytes for e in messages) / n if n else 0.0,
+            mean_gaussians_per_message=sum(e.n_gaussians for e in messages) / n if n else 0.0,
+        )
+
+
+@dataclass(frozen=True)
+class Scores(_Record):
+    """Accumulated scores of one metric (``OccupancyMetric.compute``) as summaries carry them."""
+
+    iou: float | None
+    miou: float | None
+    per_class: dict[str, float | None]  # label ("1".."12") -> IoU, None where absent
+    bev: dict[str, float | None]
+    absent_classes: list[int]
+
+    @classmethod
+    def of(cls, computed: Mapping[str, Any]) -> Scores:
+        return cls(computed["iou"], computed["miou"], {str(k): v for k, v in computed["per_class"].items()},
+                   dict(computed.get("bev") or {}), list(computed.get("absent") or []))
+
+
+@dataclass(frozen=True)
+class EgoPart(_Record):
+    """What one ego accumulated over the run (``egos/<ego>.json``)."""
+
+    ego: str
+    iou: float | None
+    miou: float | None
+    iou_single: float | None
+    miou_single: float | None
+    iou_ego_gt: float | None
+    miou_ego_gt: float | None
+    per_class: dict[str, float | None]
+    per_class_single: dict[str, float | None]
+    bev: dict[str, float | None]
+    absent_classes: list[int]
+    packets_by_status: dict[str, int]
+    rejected_by_reason: dict[str, int]
+    lost_by_reason: dict[str, int]
+    mean_bytes_per_message: float
+    mean_gaussians_per_message: float
+    metric_state: dict[str, Any] = field(repr=False)  # {"collab": ..., "single": ...} OccupancyMetric states
+
+    @classmethod
+    def build(cls, ego: str, *, collab: Scores, single: Scores, ego_gt: Scores, totals: RxTotals,
+              metric_state: dict[str, Any]) -> EgoPart:
+        return cls(ego=ego, iou=collab.iou, miou=collab.miou, iou_single=single.iou, miou_single=single.miou,
+                   iou_ego_gt=ego_gt.iou, miou_ego_gt=ego_gt.miou, per_class=collab.per_class,
+                   per_class_single=single.per_class, bev=collab.bev, absent_classes=collab.absent_classes,
+                   **totals.to_json(), metric_state=metric_state)
+
+    def public_json(self) -> dict[str, Any]:
+        """As the run summary lists it (no metric state)."""
+        out = self.to_json()
+        del out["metric_state"]
+        return out
+
+
+@dataclass(frozen=True)
+class RunSummary(_Record):
+    """The whole run (``summary.json``): its configuration, versions, and scores accumulated over all egos."""
+
+    run_id: str
+    config: dict[str, Any]  # the RunConfig as given (raw values such as "auto" or null)
+    resolved: dict[str, Any]  # what the launcher resolved them to (scenario, CAVs, egos, encoder, fusion)
+    versions: dict[str, str]
+    seed: int
+    encoder: str
+    fusion: str
+    vision_only: bool
+    frames: int
+    rows: int
+    iou: float | None
+    miou: float | None
+    iou_single: float | None
+    miou_single: float | None
+    per_class: dict[str, float | None]
+    per_class_single: dict[str, float | None]
+    bev: dict[str, float | None]
+    absent_classes: list[int]
+    packets_by_status: dict[str, int]
+    rejected_by_reason: dict[str, int]
+    lost_by_reason: dict[str, int]
+    mean_bytes_per_message: float
+    mean_gaussians_per_message: float
+    departed_agents: list[str]
+    egos: dict[str, dict[str, Any]]  # ego -> its EgoPart without the metric state
+    wall_s: float
+    frames_wall_s: float | None
+    realtime_factor: float | None  # simulated seconds per wall second over the frames themselves
+
+
+# --------------------------------------------------------------------------------------------- files
+
+
+def append_line(path: Path, record: _Record) -> None:
+    """Append one JSON line with a single write, so lines of several processes never interleave."""
+    line = (json.dumps(record.to_json(), sort_keys=True) + "\n").encode()
+    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    try:
+        os.write(fd, line)
+    finally:
+        os.close(fd)
+
+
+def _read_lines(path: Path, kind: type[_Record]) -> list:
+    if not path.exists():
+        return []
+    records = []
+    for number, line in enumerate(path.read_text().splitlines(), start=1):
+        if not line.strip():
+            continue
+        try:
+            data = json.loads(line)
+        except ValueError as exc:
+            raise RecordError(f"{path}:{number}: not a JSON line ({exc})") from None
+        records.append(kind.from_json(data, where=f"{path}:{number}"))
+    return records
+
+
+def read_rows(out: Path) -> list[FrameRow]:
+    return _read_lines(Path(out) / FRAMES_FILE, FrameRow)
+
+
+def read_tx(out: Path) -> list[TxRecord]:
+    return _read_lines(Path(out) / TX_FILE, TxRecord)
+
+
+def write_json(path: Path, record: _Record) -> None:
+    """Write atomically: a reader never sees half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(record.to_json(), indent=2, sort_keys=True))
+    tmp.replace(path)
+
+
+def _read_json(path: Path, kind: type[_Record]):
+    try:
+        data = json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise RecordError(f"{path}: cannot read ({exc.strerror or exc})") from None
+    except ValueError as exc:
+        raise RecordError(f"{path}: not JSON ({exc})") from None
+    return kind.from_json(data, where=str(path))
+
+
+def write_ego_part(out: Path, part: EgoPart) -> Path:
+    path = Path(out) / EGOS_DIR / f"{part.ego}.json"
+    write_json(path, part)
+    return path
+
+
+def read_ego_parts(out: Path) -> list[EgoPart]:
+    return [_read_json(p, EgoPart) for p in sorted((Path(out) / EGOS_DIR).glob("*.json"))]
+
+
+def write_summary(out: Path, summary: RunSummary) -> Path:
+    path = Path(out) / SUMMARY_FILE
+    write_json(path, summary)
+    return path
+
+
+def read_summary(path: Path) -> RunSummary:
+    """``path``: a summary.json or the run folder holding it."""
+    path = Path(path)
+    return _read_json(path / SUMMARY_FILE if path.is_dir() else path, RunSummary)

@@ -1,0 +1,320 @@
+"""One vehicle process: replay its CAV, beacon, encode, package and send; as an ego also receive,
+fuse, splat, score and log (docs/RUNTIME.md gives the frame protocol).
+
+The parts: ``Inbox`` (what arrived), ``FramePacer`` (when frames happen), ``EncodeAhead`` (encoding
+on a worker thread), ``Sender`` (beacon and packets), ``AllowanceBook`` and ``EgoFrameCloser`` (the
+ego's frame). ``VehicleAgent`` only waits for events and passes them between those parts and Zenoh.
+"""
+
+from __future__ import annotations
+
+import logging
+import signal
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from vogs_cp import protocol
+from vogs_cp.agents.checkpoints import resolve_models
+from vogs_cp.agents.config import RunConfig
+from vogs_cp.agents.records import FRAMES_FILE, TX_FILE, FrameRow, PacketStatus, append_line, write_ego_part
+from vogs_cp.agents.runtime.allowance import AllowanceBook
+from vogs_cp.agents.runtime.ego import Arrivals, EgoFrameCloser, OwnFrame
+from vogs_cp.agents.runtime.encoding import EncodeAhead
+from vogs_cp.agents.runtime.inbox import Inbox
+from vogs_cp.agents.runtime.models import make_encoder, make_fusion
+from vogs_cp.agents.runtime.pacing import VIRTUAL, FramePacer
+from vogs_cp.agents.runtime.scene import open_scene_logger
+from vogs_cp.agents.runtime.sender import Sender, beacon_pose
+from vogs_cp.agents.runtime.session import Bus
+from vogs_cp.errors import VogsCpError
+from vogs_cp_core import VoxelGrid
+
+log = logging.getLogger(__name__)
+
+BEACON_WAIT_S = 30.0
+FLUSH_WAIT_S = 120.0
+TICK_WAIT_S = 600.0
+DELIVERED_WAIT_S = 2.0  # packets the broker delivered before its flush: in order on one link, never fatal
+
+
+class AgentError(VogsCpError):
+    """The agent cannot go on (its scenario, its peers or its link failed)."""
+
+
+@dataclass(frozen=True)
+class AgentSetup:
+    """What the launcher decided for one agent of a run."""
+
+    cav: str
+    run_id: str
+    data_root: str
+    scenario: str
+    split: str
+    n_frames: int
+    egos: tuple[str, ...]
+    peers: tuple[str, ...]  # every CAV of the run, self included
+    keys_dir: str | None  # signing keys: <dir>/<cav>.key and <dir>/registry.json
+    t0_wall_ns: int | None = None  # real-time clock: wall time of frame 0
+    rerun: str = "none"  # a resolved --rerun spec: save:PATH.rrd, spawn:PORT, serve:PORT, none
+    recording_id: str | None = None  # every process of the run logs into this Rerun recording
+
+
+def load_keys(config: RunConfig, setup: AgentSetup) -> tuple[protocol.Signer | None, protocol.Verifier | None]:
+    """This agent's signer, and for an ego the verifier of the run's key registry."""
+    if not config.sign or setup.keys_dir is None:
+        return None, None
+    keys_dir = Path(setup.keys_dir)
+    registry = protocol.KeyRegistry.load(keys_dir / "registry.json")
+    signer = protocol.Signer.load(setup.cav, keys_dir / f"{setup.cav}.key")
+    return signer, (protocol.Verifier(registry) if setup.cav in setup.egos else None)
+
+
+class VehicleAgent:
+    def __init__(self, config: RunConfig, setup: AgentSetup, bus: Bus) -> None:
+        from vogs_cp.scenarios import open_dataset
+
+        if config.clock != VIRTUAL and setup.t0_wall_ns is None:
+            raise AgentError(f"agent {setup.cav}: --clock {config.clock} needs --t0-wall-ns (frame 0's wall time)")
+        self.config, self.setup, self.bus, self.cav = config, setup, bus, setup.cav
+        self.out = Path(config.out)
+        self.grid = VoxelGrid()
+        self.scenario = open_dataset(setup.data_root).scenario(setup.scenario, split=setup.split)
+        self.timestamps = self.scenario.timestamps[: setup.n_frames]
+        self.pacer = FramePacer(config.clock, len(self.timestamps), config.speed, setup.t0_wall_ns)
+        self.inbox = Inbox(latency_ms=self.pacer.latency_ms)
+        encoder_name, fusion_name = resolve_models(config.encoder, config.fusion)
+        self.encoder = make_encoder(encoder_name, self.scenario, grid=self.grid, max_gaussians=config.max_gaussians)
+        signer, verifier = load_keys(config, setup)
+        self.sender = Sender(self.cav, self.grid, config.codec, config.selection, config.seed, config.comm_range_m,
+                             config.pose_noise, signer)
+        is_ego = self.cav in setup.egos
+        self.allowances = AllowanceBook(config.budget if is_ego else None)
+        self.closer = EgoFrameCloser(self.cav, self.grid, make_fusion(fusion_name), config.deadline_ms,
+                                     config.latency_compensation, verifier, config.comm_range_m) if is_ego else None
+        self.viz = open_scene_logger(setup.rerun, recording_id=setup.recording_id or setup.run_id,
+                                     process_name=self.cav, out=self.out, grid=self.grid,
+                                     ego=self.cav if self.cav == setup.egos[0] else None)
+        self.encoding = EncodeAhead(load=self._load_frame, encoder=self.encoder,
+                                    sums=self.closer.sums if self.closer else None, name=self.cav)
+        self.beaconed: dict[int, torch.Tensor] = {}  # frames whose beacon went out early -> the pose claimed
+        self.closed_pose: torch.Tensor | None = None  # the ego's pose in its last closed frame
+        self.stop = False
+
+    def _load_frame(self, index: int):
+        from vogs_cp.scenarios import load_frame
+
+        return load_frame(self.scenario, self.cav, self.timestamps[index], image_size=self.encoder.image_size,
+                          images=self.encoder.needs_images or self.viz is not None)
+
+    # -- events -------------------------------------------------------------------------------
+    def start(self) -> None:
+        # Compiled kernels load before the agent says it is alive, so the run's clock leaves them out.
+        self.encoder.warm_up()
+        if self.closer is not None:
+            self.closer.warm_up()
+        self.bus.subscribe("beacon")
+        if self.config.clock == VIRTUAL:
+            self.bus.subscribe("clock")
+        if self.closer is not None:
+            self.bus.subscribe("rx", dst=self.cav)
+            self.bus.subscribe("flush", dst=self.cav)
+        self.bus.watch_alive()
+        self.bus.declare_alive(self.cav)
+
+    def _pump(self, timeout_s: float) -> None:
+        """Handle one event (or none within the timeout)."""
+        event = self.bus.next_event(timeout_s)
+        if event is None:
+            return
+        self.inbox.add(event)
+        for frame, packet in self.inbox.take_late():
+            self.closer.hold_late_arrival(frame=frame, ego_pose=self.closed_pose, packet=packet)
+
+    def _wait(self, ready: Callable[[], bool], *, timeout_s: float, what: str, fatal: bool = True) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while not ready():
+            if self.stop:
+                raise AgentError("stopped")
+            left = deadline - time.monotonic()
+            if left <= 0:
+                if fatal:
+                    raise AgentError(f"agent {self.cav}: no {what} within {timeout_s:.0f} s")
+                return False
+            self._pump(min(left, 0.5))
+        return True
+
+    def _has_begun(self, index: int) -> bool:
+        return self.pacer.has_begun(index, ticks=self.inbox.ticks, now_wall_ns=time.time_ns())
+
+    # -- one frame ----------------------------------------------------------------------------
+    def run(self) -> int:
+        self.start()
+        self.out.mkdir(parents=True, exist_ok=True)
+        for index, timestamp in enumerate(self.timestamps):
+            if self.config.clock == VIRTUAL:
+                self._wait(lambda i=index: i in self.inbox.ticks, timeout_s=TICK_WAIT_S, what=f"clock tick {index}")
+            else:
+                while (delay := (self.pacer.wall_ns(index) - time.time_ns()) / 1e9) > 0:
+                    self._pump(min(delay, 0.05))
+            self.frame(index, timestamp)
+        if self.closer is not None:
+            write_ego_part(self.out, self.closer.part(malformed=self.inbox.malformed))
+        if self.viz is not None:
+            self.viz.close()
+        return 0
+
+    def frame(self, index: int, timestamp: str) -> None:
+        pose = self.beaconed.pop(index, None)
+        if pose is None:
+            pose = self._send_beacon(index)
+        cav_frame, own = self.encoding.result(index)
+        if self.viz is not None:
+            self.viz.log_agent(self.cav, frame=index, t_sim_ns=self.pacer.t_capture_ns(index), pose=pose,
+                               roi_min=self.grid.range_min, roi_max=self.grid.range_max,
+                               cameras=[(c.name, c.image, c.intrinsic, c.camera_to_lidar) for c in cav_frame.cameras
+                                        if c.image is not None])
+        self._send_packets(index, pose, own)
+        if self.closer is None:
+            self._encode_next_ahead(index)
+        else:
+            self._close_ego_frame(index, timestamp, pose, own)
+        self.inbox.forget_before(index)
+
+    def _send_beacon(self, index: int) -> torch.Tensor:
+        """Publish this agent's frame-``index`` beacon (an ego's carries the allowances) -> the pose it claims."""
+        from vogs_cp.scenarios import load_lidar_pose
+
+        peers = [p for p in self.setup.peers if p != self.cav and p not in self.inbox.departed]
+        true_pose = load_lidar_pose(self.scenario, self.cav, self.timestamps[index])
+        beacon = self.sender.beacon(index, true_pose, self.allowances.grant(peers))
+        self.bus.put("beacon", protocol.encode(beacon), agent=self.cav)
+        return beacon_pose(beacon)
+
+    def _send_packets(self, index: int, pose: torch.Tensor, own: OwnFrame) -> None:
+        """One packet per ego in range, once their beacons are here; then "sent everything" to the broker."""
+        receivers = sorted(e for e in self.setup.egos if e != self.cav)
+        self._wait(lambda: self.inbox.has_beacons(receivers, index), timeout_s=BEACON_WAIT_S,
+                   what=f"beacons of frame {index}", fatal=False)
+        counters: dict[str, float] = {"encode_wall_ms": own.encode_wall_ms, "n_gaussians": len(own.gaussians)}
+        for receiver in receivers:
+            beacon = self.inbox.beacons.get((receiver, index))
+            outgoing = None if beacon is None else self.sender.package(index, pose, own.gaussians, beacon)
+            if outgoing is None:
+                continue
+            self.bus.put("tx", outgoing.data, src=self.cav, dst=outgoing.receiver)
+            append_line(self.out / TX_FILE, outgoing.record)
+            counters[f"bytes_to/{receiver}"] = outgoing.record.bytes
+        self.bus.put("stats", protocol.encode(protocol.Stats(self.cav, index, "sender", counters)), agent=self.cav)
+
+    def _encode_next_ahead(self, index: int) -> None:
+        """Start encoding frame index + 1 once its capture time has come (its tick, or its wall time)."""
+        if self._has_begun(index + 1):
+            self.encoding.start(index + 1)
+
+    def _beacon_next_early(self, index: int) -> None:
+        """An ego that holds the flush of frame ``index`` knows all that its frame-(index + 1) beacon
+        depends on (its pose, and for allowances what each sender used in frame ``index``): publishing
+        it now, before the splat and score of frame ``index``, lets the senders package frame index + 1
+        meanwhile. The beacon's content is what it would be later, so runs stay deterministic."""
+        nxt = index + 1
+        if nxt not in self.beaconed and self._has_begun(nxt):
+            self.beaconed[nxt] = self._send_beacon(nxt)
+
+    # -- the ego's side of a frame ------------------------------------------------------------------
+    def _await_flush(self, index: int) -> protocol.Flush | None:
+        """The broker's flush of ``index``; under the real-time clock None if it missed the deadline."""
+        if self.config.clock == VIRTUAL:
+            self._wait(lambda: index in self.inbox.flushes, timeout_s=FLUSH_WAIT_S, what=f"flush of frame {index}")
+        else:
+            deadline_ns = self.pacer.deadline_wall_ns(index, self.config.deadline_ms)
+            while index not in self.inbox.flushes and (left := (deadline_ns - time.time_ns()) / 1e9) > 0:
+                self._pump(min(left, 0.02))
+            # What is already queued was received (its latency counts from its arrival stamp), even
+            # when this process runs behind the wall clock.
+            while self.bus.has_events():
+                self._pump(0.0)
+        return self.inbox.flushes.get(index)
+
+    def _take_flush(self, index: int, flush: protocol.Flush) -> None:
+        """Wait for the packets the flush says were delivered, book what each sender used of its
+        allowance, and start frame index + 1 early (beacon and encoding)."""
+        delivered = [(o.sender, o.seq) for o in flush.outcomes if o.status == "delivered"]
+        self._wait(lambda: set(delivered) <= {(p.sender, p.seq) for p in self.inbox.packets(index)},
+                   timeout_s=DELIVERED_WAIT_S, what=f"delivered packets of frame {index}", fatal=False)
+        got = {(p.sender, p.seq): len(p.data) for p in self.inbox.packets(index)}
+        self.allowances.book_delivered({s: got[(s, q)] for s, q in delivered if (s, q) in got})
+        self._beacon_next_early(index)
+        self._encode_next_ahead(index)
+
+    def _close_ego_frame(self, index: int, timestamp: str, pose: torch.Tensor, own: OwnFrame) -> None:
+        from vogs_cp.scenarios import collaborative_gt, ego_gt
+
+        flush = self._await_flush(index)
+        if flush is not None:
+            self._take_flush(index, flush)
+        peers = {s: beacon_pose(b) for s, b in self.inbox.beacons_of(index).items() if s != self.cav}
+        arrivals = Arrivals(self.inbox.packets(index), list(flush.outcomes) if flush is not None else None, peers)
+        row = self.closer.close(
+            frame=index, timestamp=timestamp, t_capture_ns=self.pacer.t_capture_ns(index), ego_pose=pose, own=own,
+            arrivals=arrivals,
+            gt_collab=collaborative_gt(self.scenario, self.cav, timestamp, self.grid, range_m=self.config.comm_range_m),
+            gt_ego=ego_gt(self.scenario, self.cav, timestamp, self.grid),
+        )
+        if flush is None:  # real-time clock, closed at the deadline: what arrived is what was used
+            used = (PacketStatus.FUSED, PacketStatus.LATE, PacketStatus.REJECTED)
+            self.allowances.book_delivered({e.sender: e.bytes for e in row.rx
+                                            if e.status in used and e.from_frame is None})
+        self.inbox.closed_frame, self.closed_pose = index, pose
+        if self.viz is not None:
+            self._log_ego_frame(row)
+        append_line(self.out / FRAMES_FILE, row)
+        counters = {"rx_bytes": row.rx_bytes, "n_gaussians_fused": row.n_gaussians_fused}
+        self.bus.put("stats", protocol.encode(protocol.Stats(self.cav, index, "ego", counters)), agent=self.cav)
+
+    def _log_ego_frame(self, row: FrameRow) -> None:
+        from vogs_cp.scenarios import collaborative_gt
+
+        at = dict(frame=row.frame, t_sim_ns=row.t_capture_ns)
+        for sender, gaussians in self.closer.last_received.items():
+            self.viz.log_gaussians(f"world/{self.cav}/received/{sender}", gaussians, **at)
+        if self.closer.last_fused is not None:
+            self.viz.log_gaussians(f"world/{self.cav}/fused", self.closer.last_fused, **at)
+        gt = collaborative_gt(self.scenario, self.cav, row.timestamp, self.grid, range_m=self.config.comm_range_m)
+        self.viz.log_occupancy(self.cav, pred_labels=self.closer.last_labels, gt_labels=gt, grid=self.grid, **at)
+        self.viz.log_metrics(
+            self.cav,
+            bytes_by_sender={e.sender: e.bytes for e in row.rx if e.sender != self.cav},
+            latency_ms_by_sender={e.sender: e.latency_ms for e in row.fused_entries()},
+            iou=row.iou, miou=row.miou, **at,
+        )
+
+    def close(self) -> None:
+        self.encoding.shutdown()
+        if self.viz is not None:
+            self.viz.close()
+
+
+def run_agent(config: RunConfig, setup: AgentSetup, zenoh_config) -> int:
+    agent = None
+
+    def on_signal(signum, _frame):
+        if agent is not None:
+            agent.stop = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    with Bus(zenoh_config, run=setup.run_id) as bus:
+        try:
+            agent = VehicleAgent(config, setup, bus)
+            return agent.run()
+        except AgentError:
+            if agent is not None and agent.stop:
+                return 0
+            raise
+        finally:
+            if agent is not None:
+                agent.close()

@@ -1,0 +1,250 @@
+"""The ego role's per-frame work, free of Zenoh: classify what arrived, fuse, splat, score, make the row.
+
+The vehicle hands a closed frame to ``EgoFrameCloser.close``: its own Gaussians, the raw packets that
+arrived for the frame and the broker's outcomes; it gets back the frame's ``FrameRow``. The closer
+keeps the run's totals (metrics, rows) for the ego's part of the summary (``part``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import torch
+
+from vogs_cp import protocol
+from vogs_cp.agents.records import EgoPart, FrameRow, PacketStatus, RxEntry, RxTotals, Scores
+from vogs_cp.agents.runtime.inbox import ArrivedPacket
+from vogs_cp.agents.runtime.models import Fusion
+from vogs_cp.agents.runtime.sender import planar_distance_m
+from vogs_cp.scenarios import COMM_RANGE_M
+from vogs_cp_core import Gaussians, VoxelGrid, transform_gaussians
+from vogs_cp_core.metrics import OccupancyMetric
+from vogs_cp_core.splatting import EmptyGaussian, labels_of_sums, splat, splat_labels
+
+
+@dataclass(frozen=True)
+class OwnFrame:
+    """The ego's own side of a frame, known before anything arrives."""
+
+    gaussians: Gaussians  # in the ego's LiDAR frame
+    empty_weight: float  # of the empty Gaussian the encoder was trained with
+    radius_sigmas: float  # the splat truncation the encoder was trained with
+    sums: torch.Tensor | None = None  # EgoFrameCloser.sums(gaussians, radius_sigmas), if computed ahead
+    encode_wall_ms: float = 0.0
+    own_splat_wall_ms: float = 0.0
+
+
+@dataclass(frozen=True)
+class Arrivals:
+    """What arrived for a frame and the broker's word on it."""
+
+    packets: list[ArrivedPacket]
+    outcomes: list[protocol.LinkOutcome] | None  # the broker's flush; None: not there by the deadline
+    peer_poses: dict[str, torch.Tensor]  # sender -> [4, 4] world pose from its beacon of the frame
+
+
+@dataclass
+class _Held:
+    """A late packet kept for the next frame (latency compensation)."""
+
+    sender: str
+    frame: int
+    n_bytes: int
+    ego_pose: torch.Tensor  # [4, 4] the ego's world pose at the packet's frame
+    gaussians: Gaussians
+
+
+def _rounded(value: float | None) -> float | None:
+    return None if value is None or (isinstance(value, float) and math.isnan(value)) else round(float(value), 6)
+
+
+def _scores(metric: OccupancyMetric) -> tuple[float | None, float | None]:
+    result = metric.compute()
+    return _rounded(result["iou"]), _rounded(result["miou"])
+
+
+@dataclass
+class EgoFrameCloser:
+    ego: str
+    grid: VoxelGrid
+    fusion: Fusion
+    deadline_ms: float = 100.0
+    latency_compensation: bool = False
+    verifier: protocol.Verifier | None = None
+    comm_range_m: float = COMM_RANGE_M
+    collab: OccupancyMetric = field(default_factory=OccupancyMetric)
+    single: OccupancyMetric = field(default_factory=OccupancyMetric)
+    ego_gt: OccupancyMetric = field(default_factory=OccupancyMetric)
+    rows: list[FrameRow] = field(default_factory=list)
+    rejected_late: Counter = field(default_factory=Counter)  # late packets of a closed frame that failed to decode
+    _held: list[_Held] = field(default_factory=list)
+    # What the last closed frame held, for the viewer: sender -> Gaussians fused, the fused set, labels.
+    last_received: dict[str, Gaussians] = field(default_factory=dict)
+    last_fused: Gaussians | None = None
+    last_labels: torch.Tensor | None = None
+
+    def warm_up(self) -> None:
+        """Load the compiled splat and metric kernels now, not inside the first frame."""
+        g = Gaussians(torch.zeros(1, 3), torch.full((1, 3), 0.5), torch.tensor([[1.0, 0, 0, 0]]), torch.ones(1),
+                      torch.ones(1, 13))
+        tiny = VoxelGrid((-1, -1, -1), (1, 1, 1), (2, 2, 2))
+        _, labels = splat_labels(g, tiny, empty=EmptyGaussian(weight=1.0), stacked_with=g)
+        OccupancyMetric().update(labels, labels)
+
+    def sums(self, gaussians: Gaussians, radius_sigmas: float) -> torch.Tensor:
+        """The additive splat sums [X, Y, Z, 13] of a set (no empty Gaussian). close() needs those of the
+        ego's own Gaussians, which a vehicle may compute ahead (they do not depend on what arrives)."""
+        with torch.no_grad():
+            return splat(gaussians, self.grid, radius_sigmas=radius_sigmas)
+
+    def close(self, *, frame: int, timestamp: str, t_capture_ns: int, ego_pose: torch.Tensor, own: OwnFrame,
+              arrivals: Arrivals, gt_collab: torch.Tensor, gt_ego: torch.Tensor) -> FrameRow:
+        """One frame's row. ego_pose: [4, 4] the ego's own (possibly noisy) world pose; gt_*: uint8 [X, Y, Z]."""
+        tic = time.perf_counter()
+        rx, by_sender = self._classify(frame, ego_pose, arrivals)
+        held_now = self._take_held(frame, ego_pose)
+        received = list(by_sender.values()) + [g for _, g in held_now]
+        rx += [RxEntry(h.sender, h.n_bytes, len(moved), None, PacketStatus.FUSED, from_frame=h.frame)
+               for h, moved in held_now]
+        decode_ms = (time.perf_counter() - tic) * 1e3
+
+        tic = time.perf_counter()
+        fused = self.fusion(own.gaussians, received) if received else own.gaussians
+        fuse_ms = (time.perf_counter() - tic) * 1e3
+
+        tic = time.perf_counter()
+        labels_single, labels_fused = self._labels(own, received, fused)
+        splat_ms = (time.perf_counter() - tic) * 1e3
+        self.last_received, self.last_fused, self.last_labels = by_sender, fused, labels_fused
+
+        tic = time.perf_counter()
+        (iou, miou), (iou_s, miou_s), (iou_e, miou_e) = (
+            self._score(pred, gt, total) for pred, gt, total in (
+                (labels_fused, gt_collab, self.collab), (labels_single, gt_collab, self.single),
+                (labels_fused, gt_ego, self.ego_gt)))
+        score_ms = (time.perf_counter() - tic) * 1e3
+
+        row = FrameRow(
+            frame=frame, t_capture_ns=int(t_capture_ns), ego=self.ego, timestamp=timestamp, rx=tuple(rx),
+            rx_bytes=sum(e.bytes for e in rx if e.status == PacketStatus.FUSED),
+            n_gaussians_ego=len(own.gaussians), n_gaussians_fused=len(fused),
+            iou=iou, miou=miou, iou_single=iou_s, miou_single=miou_s, iou_ego_gt=iou_e, miou_ego_gt=miou_e,
+            encode_wall_ms=round(own.encode_wall_ms, 3), own_splat_wall_ms=round(own.own_splat_wall_ms, 3),
+            decode_wall_ms=decode_ms, fuse_wall_ms=fuse_ms, splat_wall_ms=splat_ms, score_wall_ms=score_ms,
+        )
+        self.rows.append(row)
+        return row
+
+    def _labels(self, own: OwnFrame, received: list[Gaussians], fused: Gaussians) -> tuple[torch.Tensor, torch.Tensor]:
+        """(labels of the ego alone, labels of the fused scene), uint8 [X, Y, Z]."""
+        empty = EmptyGaussian(weight=own.empty_weight)
+        own_sums = own.sums if own.sums is not None else self.sums(own.gaussians, own.radius_sigmas)
+        if fused is own.gaussians:
+            labels_single, _ = labels_of_sums(own_sums, self.grid, empty=empty)
+            return labels_single, labels_single
+        if self.fusion.stacks:
+            # Splatting is additive and stacking keeps every Gaussian: the stacked scene's labels come
+            # from the ego's sums plus the received ones'.
+            extra = self.sums(Gaussians.cat(received), own.radius_sigmas)
+            labels_single, labels_fused = labels_of_sums(own_sums, self.grid, empty=empty, extra=extra)
+            return labels_single, labels_fused
+        labels_single, _ = labels_of_sums(own_sums, self.grid, empty=empty)
+        labels_fused, _ = splat_labels(fused, self.grid, empty=empty, radius_sigmas=own.radius_sigmas)
+        return labels_single, labels_fused
+
+    @staticmethod
+    def _score(pred: torch.Tensor, gt: torch.Tensor, total: OccupancyMetric) -> tuple[float | None, float | None]:
+        frame_metric = OccupancyMetric()
+        frame_metric.update(pred, gt)
+        total.merge(frame_metric)
+        return _scores(frame_metric)
+
+    def _classify(self, frame: int, ego_pose: torch.Tensor,
+                  arrivals: Arrivals) -> tuple[list[RxEntry], dict[str, Gaussians]]:
+        """One entry per packet the broker reported (or, without a flush, that arrived), then one per
+        peer that sent nothing: out of range, or (real-time clock, no flush) late by the deadline."""
+        by_key = {(p.sender, p.seq): p for p in arrivals.packets}
+        outcomes = arrivals.outcomes
+        if outcomes is None:  # real-time clock, flush not there by the deadline
+            outcomes = [protocol.LinkOutcome(p.sender, p.seq, len(p.data), "delivered", "", p.latency_ms or 0.0)
+                        for p in arrivals.packets]
+        rx: list[RxEntry] = []
+        received: dict[str, Gaussians] = {}
+        for out in sorted(outcomes, key=lambda o: (o.sender, o.seq)):
+            entry, gaussians = self._entry(frame, ego_pose, out, by_key.pop((out.sender, out.seq), None))
+            rx.append(entry)
+            if gaussians is not None:
+                received[out.sender] = gaussians
+        reported = {o.sender for o in outcomes}
+        for sender, pose in sorted(arrivals.peer_poses.items()):
+            if sender in reported or sender == self.ego:
+                continue
+            distance = planar_distance_m(pose, ego_pose)
+            if distance > self.comm_range_m:
+                rx.append(RxEntry(sender, 0, 0, None, PacketStatus.OUT_OF_RANGE, distance_m=round(distance, 3)))
+            elif arrivals.outcomes is None:  # in range, but nothing had arrived by the deadline
+                rx.append(RxEntry(sender, 0, None, None, PacketStatus.LATE, reason="deadline"))
+        return rx, received
+
+    def _entry(self, frame: int, ego_pose: torch.Tensor, out: protocol.LinkOutcome,
+               packet: ArrivedPacket | None) -> tuple[RxEntry, Gaussians | None]:
+        """One packet's entry, and its Gaussians when they are to be fused."""
+        latency = round(float(out.latency_ms), 6) if out.latency_ms is not None else None
+        if out.status != "delivered":
+            return RxEntry(out.sender, int(out.bytes), None, latency, PacketStatus.LOST, out.reason or "loss"), None
+        if packet is None:
+            return RxEntry(out.sender, int(out.bytes), None, latency, PacketStatus.LOST, "missing"), None
+        n_bytes = len(packet.data)
+        if packet.latency_ms is not None:  # real-time clock: the wall clock's word, not the model's
+            latency = round(float(packet.latency_ms), 6)
+        try:
+            message = self._decode(packet)
+        except protocol.ProtocolError as exc:
+            return RxEntry(out.sender, n_bytes, None, latency, PacketStatus.REJECTED, exc.reason), None
+        n = len(message.gaussians)
+        if latency is not None and latency > self.deadline_ms:
+            if self.latency_compensation:
+                self._held.append(_Held(out.sender, frame, n_bytes, ego_pose.clone(), message.gaussians))
+            return RxEntry(out.sender, n_bytes, n, latency, PacketStatus.LATE), None
+        return RxEntry(out.sender, n_bytes, n, latency, PacketStatus.FUSED), message.gaussians
+
+    def _decode(self, packet: ArrivedPacket) -> protocol.GaussianPacket:
+        message = protocol.decode(packet.data, verifier=self.verifier)
+        if not isinstance(message, protocol.GaussianPacket) or message.receiver != self.ego:
+            raise protocol.ProtocolError("not a Gaussian packet for this ego", reason="wrong_receiver")
+        return message
+
+    def hold_late_arrival(self, *, frame: int, ego_pose: torch.Tensor, packet: ArrivedPacket) -> None:
+        """A packet of an already closed frame (real-time clock): kept for the next frame when latency
+        compensation is on, dropped otherwise."""
+        if not self.latency_compensation:
+            return
+        try:
+            message = self._decode(packet)
+        except protocol.ProtocolError as exc:
+            self.rejected_late[exc.reason] += 1
+            return
+        self._held.append(_Held(packet.sender, frame, len(packet.data), ego_pose.clone(), message.gaussians))
+
+    def _take_held(self, frame: int, ego_pose: torch.Tensor) -> list[tuple[_Held, Gaussians]]:
+        """Late packets of the previous frame, moved from the ego's old frame into its current one."""
+        ready = [h for h in self._held if h.frame == frame - 1]
+        self._held = [h for h in self._held if h.frame >= frame]
+        out = []
+        for h in ready:
+            motion = torch.linalg.inv(ego_pose.double()) @ h.ego_pose.double()
+            out.append((h, transform_gaussians(h.gaussians, motion)))
+        return out
+
+    def part(self, *, malformed: Counter | None = None) -> EgoPart:
+        """What this ego accumulated over the run; ``malformed``: rx messages its inbox dropped, by reason."""
+        dropped = Counter(malformed or {})
+        dropped.update(self.rejected_late)
+        return EgoPart.build(
+            self.ego, collab=Scores.of(self.collab.compute()), single=Scores.of(self.single.compute()),
+            ego_gt=Scores.of(self.ego_gt.compute()), totals=RxTotals.of_rows(self.rows, malformed=dropped),
+            metric_state={"collab": self.collab.state_dict(), "single": self.single.state_dict()},
+        )

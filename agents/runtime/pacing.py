@@ -1,0 +1,53 @@
+"""When a vehicle's frames happen: the virtual clock's ticks or the wall clock (pure; the caller gives the time).
+
+Frame t is captured at ``t * FRAME_PERIOD_NS`` of simulated time. Under the virtual clock it begins when
+the launcher's tick t has arrived; under the real-time clock at ``t0_wall_ns + t * period / speed`` on
+the wall clock, and latencies are measured on the wall clock and scaled back to simulated time.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Container
+from dataclasses import dataclass
+
+from vogs_cp.broker.schedule import REALTIME, VIRTUAL
+from vogs_cp.scenarios import FRAME_PERIOD_NS
+
+
+@dataclass(frozen=True)
+class FramePacer:
+    clock: str  # "virtual" or "realtime"
+    n_frames: int
+    speed: float = 1.0
+    t0_wall_ns: int | None = None  # real-time clock: wall time of frame 0
+
+    def __post_init__(self) -> None:
+        if self.clock == REALTIME and self.t0_wall_ns is None:
+            raise ValueError("the real-time clock needs t0_wall_ns, the wall time of frame 0")
+
+    @staticmethod
+    def t_capture_ns(frame: int) -> int:
+        return frame * FRAME_PERIOD_NS
+
+    def wall_ns(self, frame: int) -> int:
+        """Real-time clock: when frame ``frame`` is captured on the wall clock (ns since the epoch)."""
+        return int(self.t0_wall_ns + frame * FRAME_PERIOD_NS / self.speed)
+
+    def has_begun(self, frame: int, *, ticks: Container[int], now_wall_ns: int) -> bool:
+        """Whether frame ``frame`` has been captured: its tick is here (virtual clock), or its wall time."""
+        if frame >= self.n_frames:
+            return False
+        if self.clock == VIRTUAL:
+            return frame in ticks
+        return now_wall_ns >= self.wall_ns(frame)
+
+    def latency_ms(self, frame: int, t_arrival_wall_ns: int) -> float | None:
+        """Real-time clock: simulated ms from frame ``frame``'s capture to an arrival; None under the virtual
+        clock, where the broker's channel model says the latency."""
+        if self.clock != REALTIME:
+            return None
+        return (t_arrival_wall_ns - self.wall_ns(frame)) / 1e6 * self.speed
+
+    def deadline_wall_ns(self, frame: int, deadline_ms: float) -> int:
+        """Real-time clock: the wall time at which the ego closes frame ``frame`` whatever has arrived."""
+        return self.wall_ns(frame) + int(deadline_ms * 1e6 / self.speed)

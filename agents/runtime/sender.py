@@ -1,0 +1,102 @@
+"""The sending side of a vehicle, without Zenoh: its beacon, and one packet per receiver.
+
+A packet for receiver i (docs/DESIGN.md, "Data flow"): nothing beyond the communication range; else
+the sender's Gaussians moved into i's frame with T_ij from the two beacon poses, culled to i's ROI,
+selected to fit the allowance i granted (if any), encoded with the run's codec and signed.
+"""
+
+from __future__ import annotations
+
+import math
+import zlib
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from vogs_cp import protocol
+from vogs_cp.agents.records import TxRecord
+from vogs_cp.agents.runtime.pacing import FramePacer
+from vogs_cp_core import Gaussians, VoxelGrid, cull_to_roi, relative_transform, transform_gaussians
+
+
+def noisy_pose(pose: torch.Tensor, *, sigma_m: float, sigma_deg: float, seed: int, cav: str, frame: int) -> torch.Tensor:
+    """The pose an agent believes it has: true pose plus Gaussian noise on x, y and yaw (as HEAL)."""
+    if sigma_m == 0 and sigma_deg == 0:
+        return pose.clone()
+    rng = np.random.default_rng([seed, zlib.crc32(cav.encode()), frame])
+    dx, dy = rng.normal(0.0, sigma_m, size=2)
+    dyaw = math.radians(rng.normal(0.0, sigma_deg))
+    c, s = math.cos(dyaw), math.sin(dyaw)
+    delta = torch.eye(4, dtype=torch.float64)
+    delta[:2, :2] = torch.tensor([[c, -s], [s, c]], dtype=torch.float64)
+    delta[0, 3], delta[1, 3] = dx, dy
+    out = pose.double().clone()
+    out[:3, :3] = delta[:3, :3] @ out[:3, :3]
+    out[:2, 3] += delta[:2, 3]
+    return out
+
+
+def beacon_pose(beacon: protocol.PoseBeacon) -> torch.Tensor:
+    """The [4, 4] float64 world pose a beacon claims."""
+    return torch.tensor(np.array(beacon.pose), dtype=torch.float64)
+
+
+def planar_distance_m(a: torch.Tensor, b: torch.Tensor) -> float:
+    """2-D distance between the positions of two [4, 4] poses, as OpenCOOD measures communication range."""
+    return float(torch.linalg.norm(a[:2, 3] - b[:2, 3]))
+
+
+@dataclass(frozen=True)
+class Outgoing:
+    """One packet ready to publish on ``tx/<sender>/<receiver>``, and its line of tx.jsonl."""
+
+    receiver: str
+    data: bytes
+    record: TxRecord
+
+
+@dataclass
+class Sender:
+    cav: str
+    grid: VoxelGrid  # this vehicle's ROI is its grid
+    codec: str
+    selection: str
+    seed: int
+    comm_range_m: float
+    pose_noise: tuple[float, float]  # sigma in m (x, y) and degrees (yaw)
+    signer: protocol.Signer | None = None
+    seq: int = 0
+
+    def beacon(self, frame: int, true_pose: torch.Tensor, allowance: dict[str, int]) -> protocol.PoseBeacon:
+        """This vehicle's beacon of ``frame``: the pose it believes it has (``noisy_pose``), its ROI, and
+        for an ego the byte allowance of each sender."""
+        sigma_m, sigma_deg = self.pose_noise
+        pose = noisy_pose(true_pose, sigma_m=sigma_m, sigma_deg=sigma_deg, seed=self.seed, cav=self.cav, frame=frame)
+        return protocol.PoseBeacon(self.cav, frame, FramePacer.t_capture_ns(frame), pose.numpy(),
+                                   self.grid.range_min, self.grid.range_max, allowance)
+
+    def package(self, frame: int, pose: torch.Tensor, gaussians: Gaussians,
+                receiver: protocol.PoseBeacon) -> Outgoing | None:
+        """The packet of ``frame`` for the receiver of ``receiver`` (its beacon), or None when out of range."""
+        receiver_pose = beacon_pose(receiver)
+        if planar_distance_m(receiver_pose, pose) > self.comm_range_m:
+            return None
+        moved = transform_gaussians(gaussians, relative_transform(pose, receiver_pose))
+        culled, _ = cull_to_roi(moved, receiver.roi_min, receiver.roi_max)
+        n_in_roi = len(culled)
+        allowance = receiver.allowance_bytes.get(self.cav)
+        fields = dict(sender=self.cav, receiver=receiver.sender, frame=frame, seq=self.seq,
+                      t_capture_ns=FramePacer.t_capture_ns(frame), sender_pose=pose.numpy(),
+                      roi_min=tuple(receiver.roi_min), roi_max=tuple(receiver.roi_max))
+        if allowance is not None:
+            culled, _ = protocol.select_for_budget(
+                culled, int(allowance), self.codec, self.selection,
+                packet=fields, signed=self.signer is not None, seed=self.seed + frame,
+            )
+        data = protocol.encode(protocol.GaussianPacket(gaussians=culled, **fields), codec=self.codec,
+                               signer=self.signer)
+        record = TxRecord(sender=self.cav, receiver=receiver.sender, frame=frame, seq=self.seq, bytes=len(data),
+                          n_gaussians=len(culled), n_gaussians_in_roi=n_in_roi, codec=self.codec)
+        self.seq += 1
+        return Outgoing(receiver.sender, data, record)

@@ -1,0 +1,217 @@
+"""The report of a sweep: `sweep.csv` (one row per point), `sweep.md` (the table, headed by the command)
+and the PNG plots (mIoU against MB per message, latency, pose noise) of the axes swept with several values."""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from vogs_cp.agents.records import PACKET_STATUSES
+from vogs_cp.agents.tools.sweep import AXES_BY_NAME, PointOutcome
+
+METRIC_COLUMNS = ("iou", "miou", "iou_single", "miou_single", "mb_per_message", "gaussians_per_message",
+                  "packets_fused", "packets_late", "packets_lost", "packets_rejected", "packets_out_of_range",
+                  "realtime_factor")
+PLOT_FILES = {"mb": "miou_vs_mb.png", "latency": "miou_vs_latency.png", "pose_noise": "miou_vs_pose_noise.png"}
+
+
+def point_row(outcome: PointOutcome) -> dict[str, Any]:
+    """One CSV row: the point's swept values, its status and its whole-run scores (empty when it failed)."""
+    row: dict[str, Any] = {"point": outcome.point.slug}
+    for name, value in outcome.point.values:
+        row.update(AXES_BY_NAME[name].columns(value))
+    s = outcome.summary
+    row["status"] = "failed" if s is None else "ok"
+    packets = {} if s is None else s.packets_by_status
+    metrics = {
+        "iou": None if s is None else s.iou,
+        "miou": None if s is None else s.miou,
+        "iou_single": None if s is None else s.iou_single,
+        "miou_single": None if s is None else s.miou_single,
+        "mb_per_message": None if s is None else s.mean_bytes_per_message / 1e6,
+        "gaussians_per_message": None if s is None else s.mean_gaussians_per_message,
+        **{f"packets_{status}": packets.get(status) for status in PACKET_STATUSES},
+        "realtime_factor": None if s is None else s.realtime_factor,
+    }
+    row.update({k: "" if v is None else v for k, v in metrics.items()})
+    return row
+
+
+def write_csv(outcomes: Sequence[PointOutcome], path: str | Path) -> Path:
+    import csv
+
+    rows = [point_row(o) for o in outcomes]
+    columns = list(rows[0]) if rows else ["point", "status", *METRIC_COLUMNS]
+    path = Path(path)
+    with open(path, "w", newline="") as handle:
+        writer = csv.DictWriter(handle, fieldnames=columns, lineterminator="\n")
+        writer.writeheader()
+        writer.writerows(rows)
+    return path
+
+
+def _cell(value: Any, digits: int) -> str:
+    return "n/a" if value is None or value == "" else f"{value:.{digits}f}"
+
+
+def markdown_table(outcomes: Sequence[PointOutcome]) -> str:
+    """A markdown table of the points: swept values, MB and Gaussians per message, IoU and mIoU (percent)."""
+    names = [name for name, _ in outcomes[0].point.values] if outcomes else []
+    head = [AXES_BY_NAME[n].label for n in names] + ["MB / message", "Gaussians / message", "IoU", "mIoU",
+                                                      "IoU single", "mIoU single", "fused", "late", "lost",
+                                                      "real-time factor"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(names) + ["---:"] * (len(head) - len(names))) + "|"]
+    for outcome in outcomes:
+        cells = [_display(n, v) for n, v in outcome.point.values]
+        s = outcome.summary
+        if s is None:
+            cells += ["failed"] + [""] * (len(head) - len(names) - 1)
+        else:
+            cells += [f"{s.mean_bytes_per_message / 1e6:.4f}", f"{s.mean_gaussians_per_message:.0f}",
+                      _cell(s.iou, 2), _cell(s.miou, 2), _cell(s.iou_single, 2), _cell(s.miou_single, 2),
+                      *(str(s.packets_by_status.get(k, 0)) for k in ("fused", "late", "lost")),
+                      _cell(s.realtime_factor, 3)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def _display(name: str, value: Any) -> str:
+    if name == "budgets":
+        return "none" if value is None else f"{value / 1000:g} kB"
+    if name == "rates":
+        return f"{value / 1e6:g} Mbit/s"
+    if name == "pose_noise":
+        return f"{value[0]:g} m, {value[1]:g} deg"
+    if name == "latencies":
+        return f"{value:g}"
+    return str(value)
+
+
+def _preamble(outcomes: Sequence[PointOutcome]) -> str:
+    done = [o.summary for o in outcomes if o.summary is not None]
+    failed = sum(o.summary is None for o in outcomes)
+    if not done:
+        return f"All {len(outcomes)} points failed."
+    first = done[0]
+    config, resolved = first.config, first.resolved
+    where = "the embedded default scenario" if resolved.get("default_data") else f"`{resolved.get('data')}`"
+    text = (f"{len(outcomes)} virtual-clock runs of {where} (scenario `{resolved.get('scenario')}`, "
+            f"{first.frames} frames, encoder `{first.encoder}`, fusion `{first.fusion}`, "
+            f"channel `{config.get('channel')}`). IoU and mIoU in percent, accumulated over the run against the "
+            "collaborative ground truth; *single* is the ego's own Gaussians alone. MB / message: mean encoded "
+            "packet size on the wire (header and signature included).")
+    if first.encoder == "oracle":
+        text += " The oracle encoder fits Gaussians to LiDAR: an upper bound, not vision-only."
+    if failed:
+        text += f" {failed} point(s) failed."
+    return text
+
+
+def write_markdown(outcomes: Sequence[PointOutcome], path: str | Path, *, command: str | None = None) -> Path:
+    path = Path(path)
+    made_by = f"Made by `{command}`.\n\n" if command else ""
+    path.write_text(f"{made_by}{_preamble(outcomes)}\n\n{markdown_table(outcomes)}\n")
+    return path
+
+
+def _short(name: str, value: Any) -> str:
+    """A swept value as a legend reads it: 'f16', '6400 Gaussians', '50 ms', '2 agents'."""
+    if name == "budgets":
+        return "no budget" if value is None else f"budget {value / 1000:g} kB"
+    if name == "gaussians":
+        return f"{value} Gaussians"
+    if name == "latencies":
+        return f"{value:g} ms"
+    if name == "pose_noise":
+        return f"pose noise {value[0]:g} m, {value[1]:g} deg"
+    if name == "agents":
+        return f"{value} agents"
+    return _display(name, value)
+
+
+def _series_label(values: Sequence[tuple[str, Any]]) -> str:
+    return ", ".join(_short(n, v) for n, v in values) or "collaborative"
+
+
+def _plot(outcomes: Sequence[PointOutcome], *, path: Path, x_of: Callable[[PointOutcome], float],
+          grouped_by: Callable[[PointOutcome], tuple[tuple[str, Any], ...]], xlabel: str, title: str,
+          note_of: Callable[[PointOutcome], str] = lambda o: "") -> Path:
+    """mIoU of each series against x (solid), and the ego alone (dashed: one grey line when it is the same for all).
+
+    ``note_of`` labels each point (the swept values that move it along x but do not name its series).
+    """
+    from matplotlib.figure import Figure
+
+    groups: dict[tuple, list[PointOutcome]] = {}
+    for outcome in outcomes:
+        if outcome.summary is not None and outcome.summary.miou is not None:
+            groups.setdefault(grouped_by(outcome), []).append(outcome)
+    singles = [o.summary.miou_single for members in groups.values() for o in members]
+    known = [v for v in singles if v is not None]
+    one_single = bool(known) and max(known) - min(known) < 0.05
+    fig = Figure(figsize=(6.4, 4.2), dpi=100)
+    ax = fig.add_subplot()
+    for index, (key, members) in enumerate(groups.items()):
+        colour = f"C{index % 10}"
+        members = sorted(members, key=x_of)
+        xs = [x_of(o) for o in members]
+        ys = [o.summary.miou for o in members]
+        ax.plot(xs, ys, "o-", color=colour, label=_series_label(key))
+        for x, y, outcome in zip(xs, ys, members, strict=True):
+            if note := note_of(outcome):
+                ax.annotate(note, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7, color=colour)
+        own = [o.summary.miou_single for o in members]
+        if not one_single and all(v is not None for v in own):
+            ax.plot(xs, own, "x--", color=colour, alpha=0.6, label=f"{_series_label(key)}: ego alone")
+    if one_single:
+        ax.axhline(sum(known) / len(known), color="0.4", linestyle="--", label="ego alone")
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("mIoU (%)")
+    ax.set_title(title)
+    ax.grid(True, alpha=0.3)
+    if groups:
+        ax.legend(fontsize=7, loc="best")
+    fig.tight_layout()
+    fig.savefig(path, format="png")
+    return path
+
+
+def write_plots(outcomes: Sequence[PointOutcome], *, out: str | Path, axes: Mapping[str, Sequence[Any]]) -> list[Path]:
+    """The plots whose parameter was swept with more than one value (the files of PLOT_FILES)."""
+    out = Path(out)
+    many = {name for name, values in axes.items() if len(values) > 1}
+
+    def others(excluded: set[str], *, lead: Callable[[PointOutcome], tuple] = lambda o: ()):
+        # one series per combination of the other axes that take more than one value
+        return lambda o: lead(o) + tuple((n, v) for n, v in o.point.values if n in many and n not in excluded)
+
+    written = []
+    if many & {"budgets", "codecs", "gaussians"}:
+        written.append(_plot(
+            outcomes, path=out / PLOT_FILES["mb"], x_of=lambda o: o.summary.mean_bytes_per_message / 1e6,
+            grouped_by=others({"budgets", "gaussians", "codecs"}, lead=lambda o: (("codecs", o.point.config.codec),)),
+            xlabel="MB per message",
+            title="mIoU against communication volume" + (" (labels: Gaussians per agent)" if "gaussians" in many else ""),
+            note_of=lambda o: ", ".join(str(v) if n == "gaussians" else _short(n, v) for n, v in o.point.values
+                                        if n in many and n in ("budgets", "gaussians"))))
+    if "latencies" in many:
+        written.append(_plot(
+            outcomes, path=out / PLOT_FILES["latency"], x_of=lambda o: o.point.value("latencies"),
+            grouped_by=others({"latencies"}), xlabel="link latency (ms)", title="mIoU against latency"))
+    if "pose_noise" in many:
+        written.append(_plot(
+            outcomes, path=out / PLOT_FILES["pose_noise"], x_of=lambda o: o.point.value("pose_noise")[0],
+            grouped_by=others({"pose_noise"}), xlabel="pose-noise sigma (m; yaw in deg)",
+            title="mIoU against pose noise"))
+    return written
+
+
+def write_report(outcomes: Sequence[PointOutcome], *, out: str | Path, axes: Mapping[str, Sequence[Any]],
+                 command: str | None = None) -> list[Path]:
+    """sweep.csv, sweep.md (headed by ``command`` when given) and the plots; -> the files written."""
+    out = Path(out)
+    return [write_csv(outcomes, out / "sweep.csv"), write_markdown(outcomes, out / "sweep.md", command=command),
+            *write_plots(outcomes, out=out, axes=axes)]
+
+
