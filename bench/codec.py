@@ -127,7 +127,7 @@ def uniform_gaussians(n: int, *, seed: int = 0) -> Gaussians:
 
 def encoder_gaussians(encoder: str, n: int) -> Gaussians:
     """The Gaussians a non-ego CAV of the default scenario sends the ego at frame 0 (ego frame, culled)."""
-    from vogs_cp.agents.encoders import LearnedEncoder, OracleEncoder
+    from vogs_cp.agents.runtime.models import LearnedEncoder, OracleEncoder
     from vogs_cp.scenarios import default_scenario, load_frame, open_dataset
     from vogs_cp_core import cull_to_roi, relative_transform, transform_gaussians
 

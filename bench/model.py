@@ -48,7 +48,7 @@ def _median_ms(fn, repeats: int) -> float:
 
 
 def _encoder() -> tuple[GaussianEncoder, str]:
-    from vogs_cp.agents.training import load_encoder, shipped_checkpoint
+    from vogs_cp.agents.checkpoints import load_encoder, shipped_checkpoint
 
     if shipped_checkpoint() is not None:
         return load_encoder(), "shipped"
@@ -97,7 +97,7 @@ def main() -> None:
 
 def _fusion_train_step(thread_counts: list[int], cores: int, repeats: int) -> None:
     """Loss forward + backward of one frame (6,400 ego + 2 x 6,400 received Gaussians, the shipped size)."""
-    from vogs_cp.agents.training import cache_fusion_frame, fused_logits
+    from vogs_cp.agents.tools.training import cache_fusion_frame, fused_logits
     from vogs_cp_core import VoxelGrid
     from vogs_cp_core.losses import occupancy_loss
     from vogs_cp_core.splatting import EmptyGaussian, splat

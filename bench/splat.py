@@ -28,7 +28,6 @@ from vogs_cp_core import Gaussians, VoxelGrid, random_quaternions
 from vogs_cp_core._splat_numba import warm_up
 from vogs_cp_core.splatting import count_pairs, splat
 
-
 RADIUS_SIGMAS = 3.0
 
 

@@ -307,8 +307,9 @@ def ego_frame_ms(args: argparse.Namespace) -> list[dict]:
     import torch
 
     from vogs_cp import protocol
-    from vogs_cp.agents.ego import ArrivedPacket, EgoFrameCloser
-    from vogs_cp.agents.fusion import zero_shot
+    from vogs_cp.agents.runtime.ego import Arrivals, EgoFrameCloser, OwnFrame
+    from vogs_cp.agents.runtime.inbox import ArrivedPacket
+    from vogs_cp.agents.runtime.models import Fusion
     from vogs_cp_core import VoxelGrid
 
     torch.set_num_threads(1)
@@ -325,7 +326,7 @@ def ego_frame_ms(args: argparse.Namespace) -> list[dict]:
     phases = ("decode_wall_ms", "fuse_wall_ms", "splat_wall_ms", "score_wall_ms")
     samples: dict[str, list[float]] = {k: [] for k in phases}
     repeats = max(3, args.n // 10)
-    closer = EgoFrameCloser(ego="0", grid=grid, fuse=zero_shot, verifier=protocol.Verifier(registry))
+    closer = EgoFrameCloser(ego="0", grid=grid, fusion=Fusion("zero-shot"), verifier=protocol.Verifier(registry))
     for frame in range(repeats + 1):
         arrived, outcomes = [], []
         for index, (sender, signer) in enumerate(signers.items()):
@@ -335,13 +336,14 @@ def ego_frame_ms(args: argparse.Namespace) -> list[dict]:
             data = protocol.encode(packet, codec="f32", signer=signer)
             arrived.append(ArrivedPacket(sender, frame, data))
             outcomes.append(protocol.LinkOutcome(sender, frame, len(data), "delivered", "", 1.0))
-        row = closer.close(frame=frame, t_capture_ns=frame * 100_000_000, ego_pose=pose, own=own, empty_weight=0.4,
-                           arrived=arrived, outcomes=outcomes, peer_poses={}, gt_collab=gt, gt_ego=gt)
-        assert row["n_gaussians_fused"] == 25_600 + 3 * 8_000
+        row = closer.close(frame=frame, timestamp=f"{frame:06d}", t_capture_ns=frame * 100_000_000, ego_pose=pose,
+                           own=OwnFrame(own, empty_weight=0.4, radius_sigmas=3.0),
+                           arrivals=Arrivals(arrived, outcomes, {}), gt_collab=gt, gt_ego=gt)
+        assert row.n_gaussians_fused == 25_600 + 3 * 8_000
         if frame == 0:
             continue  # JIT compilation and first-touch allocations
         for k in phases:
-            samples[k].append(row[k])
+            samples[k].append(getattr(row, k))
     context = {"n_ego": 25_600, "senders": 3, "n_per_sender": 8_000, "codec": "f32", "signed": True,
                "threads": 1, "repeats": repeats, "cores": os.cpu_count()}
     rows = [{"metric": "ego_frame_ms", "phase": k.removesuffix("_wall_ms"), "value": round(statistics.median(v), 3),
@@ -362,7 +364,7 @@ def realtime_factor(args: argparse.Namespace) -> list[dict]:
     import tempfile
 
     from vogs_cp.agents.config import RunConfig
-    from vogs_cp.agents.launcher import launch_run
+    from vogs_cp.agents.launch.launcher import launch_run
 
     rows = []
     for rerun in ("none", "save"):

@@ -28,6 +28,7 @@ from vogs_cp.agents.recording import (
 )
 from vogs_cp.agents.records import write_summary
 from vogs_cp.agents.runtime.session import Bus
+from vogs_cp.broker.schedule import REALTIME, VIRTUAL
 from vogs_cp.errors import VogsCpError
 from vogs_cp.protocol import keys
 from vogs_cp.scenarios import FRAME_PERIOD_NS
@@ -216,7 +217,7 @@ def _start_agents(launch: Launch, keys_dir: Path | None) -> None:
                            frames=resolved.n_frames, listen=(), connect=(launch.endpoint,),
                            encoder=resolved.encoder, fusion=resolved.fusion)
     base = config_to_argv(agent_config)
-    t0_wall_ns = time.time_ns() + int(REALTIME_START_S * 1e9) if config.clock == "realtime" else None
+    t0_wall_ns = time.time_ns() + int(REALTIME_START_S * 1e9) if config.clock == REALTIME else None
     for cav in resolved.cavs:
         argv = ["agent", "--cav", cav, "--run-id", launch.run_id, "--egos", ",".join(resolved.egos),
                 "--peers", ",".join(resolved.cavs), "--recording-id", launch.run_id, *base]
@@ -295,7 +296,7 @@ def _drive(launch: Launch, progress: bool) -> None:
         # deterministic.
         if frame - LOOKAHEAD - 1 >= finished:
             wait_done(finished)
-        if launch.config.clock == "virtual":
+        if launch.config.clock == VIRTUAL:
             launch.bus.put("clock", protocol.encode(protocol.Clock(frame, frame * FRAME_PERIOD_NS)))
     while finished < resolved.n_frames:
         wait_done(finished)

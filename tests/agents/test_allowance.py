@@ -1,7 +1,7 @@
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vogs_cp.agents.allowance import SLACK_BYTES, split_budget
+from vogs_cp.agents.runtime.allowance import SLACK_BYTES, split_budget
 
 
 def test_first_frame_is_an_equal_split():

@@ -3,8 +3,9 @@
 import torch
 
 from vogs_cp import protocol
-from vogs_cp.agents.ego import ArrivedPacket, EgoFrameCloser
-from vogs_cp.agents.fusion import zero_shot
+from vogs_cp.agents.runtime.ego import Arrivals, EgoFrameCloser, OwnFrame
+from vogs_cp.agents.runtime.inbox import ArrivedPacket
+from vogs_cp.agents.runtime.models import Fusion
 from vogs_cp_core import Gaussians, VoxelGrid
 
 GRID = VoxelGrid(range_min=(-4.0, -4.0, -0.8), range_max=(4.0, 4.0, 0.8), shape=(20, 20, 4))
@@ -25,14 +26,15 @@ def packet(sender: str, seq: int, g: Gaussians, *, frame: int = 0, signer=None) 
 
 
 def closer(**kw) -> EgoFrameCloser:
-    return EgoFrameCloser(ego="0", grid=GRID, fuse=zero_shot, **kw)
+    return EgoFrameCloser(ego="0", grid=GRID, fusion=Fusion("zero-shot"), **kw)
 
 
-def close(c, *, frame=0, own=None, arrived=(), outcomes=(), peers=None, pose=None):
-    gt = torch.full(GRID.shape, 13, dtype=torch.uint8)
-    return c.close(frame=frame, t_capture_ns=frame * 100_000_000, ego_pose=torch.eye(4, dtype=torch.float64) if pose is None else pose,
-                   own=blob(-2.0, 1) if own is None else own, empty_weight=0.4, arrived=list(arrived),
-                   outcomes=list(outcomes), peer_poses=peers or {}, gt_collab=gt, gt_ego=gt)
+def close(c, *, frame=0, own=None, arrived=(), outcomes=(), peers=None, pose=None, gt=None):
+    gt = torch.full(GRID.shape, 13, dtype=torch.uint8) if gt is None else gt
+    own = OwnFrame(blob(-2.0, 1) if own is None else own, empty_weight=0.4, radius_sigmas=3.0)
+    return c.close(frame=frame, timestamp=f"{frame:06d}", t_capture_ns=frame * 100_000_000,
+                   ego_pose=torch.eye(4, dtype=torch.float64) if pose is None else pose, own=own,
+                   arrivals=Arrivals(list(arrived), list(outcomes), peers or {}), gt_collab=gt, gt_ego=gt)
 
 
 def test_statuses_and_bytes_follow_the_outcomes():
@@ -48,14 +50,14 @@ def test_statuses_and_bytes_follow_the_outcomes():
                   protocol.LinkOutcome("4", 0, 999, "lost", "queue_age", None)],
         peers={"5": far},
     )
-    by = {e["sender"]: e for e in row["rx"]}
-    assert by["1"]["status"] == "fused" and by["1"]["bytes"] == len(good) and by["1"]["n_gaussians"] == 4
-    assert by["2"]["status"] == "late" and by["2"]["latency_ms"] == 140.0
-    assert by["3"]["status"] == "rejected" and by["3"]["reason"] == "bad_magic"
-    assert by["4"]["status"] == "lost" and by["4"]["reason"] == "queue_age"
-    assert by["5"]["status"] == "out_of_range" and by["5"]["bytes"] == 0
-    assert row["rx_bytes"] == len(good)
-    assert row["n_gaussians_fused"] == row["n_gaussians_ego"] + 4
+    by = {e.sender: e for e in row.rx}
+    assert by["1"].status == "fused" and by["1"].bytes == len(good) and by["1"].n_gaussians == 4
+    assert by["2"].status == "late" and by["2"].latency_ms == 140.0
+    assert by["3"].status == "rejected" and by["3"].reason == "bad_magic"
+    assert by["4"].status == "lost" and by["4"].reason == "queue_age"
+    assert by["5"].status == "out_of_range" and by["5"].bytes == 0 and by["5"].distance_m == 500.0
+    assert row.rx_bytes == len(good)
+    assert row.n_gaussians_fused == row.n_gaussians_ego + 4
 
 
 def test_fused_scene_scores_at_least_as_well_when_the_neighbour_adds_what_the_ego_misses():
@@ -64,12 +66,11 @@ def test_fused_scene_scores_at_least_as_well_when_the_neighbour_adds_what_the_eg
     gt[5, 10, 2] = 1  # the ego's own blob at x=-2
     gt[15, 10, 2] = 8  # the neighbour's car at x=2
     data = packet("1", 0, blob(2.0, 8))
-    row = c.close(frame=0, t_capture_ns=0, ego_pose=torch.eye(4, dtype=torch.float64), own=blob(-2.0, 1),
-                  empty_weight=0.4, arrived=[ArrivedPacket("1", 0, data)],
-                  outcomes=[protocol.LinkOutcome("1", 0, len(data), "delivered", "", 0.0)], peer_poses={},
-                  gt_collab=gt, gt_ego=gt)
-    assert row["iou"] > row["iou_single"]
-    assert c.summary()["packets_by_status"]["fused"] == 1
+    row = close(c, arrived=[ArrivedPacket("1", 0, data)],
+                outcomes=[protocol.LinkOutcome("1", 0, len(data), "delivered", "", 0.0)], gt=gt)
+    assert row.iou > row.iou_single
+    part = c.part()
+    assert part.packets_by_status["fused"] == 1 and part.mean_bytes_per_message == len(data)
 
 
 def test_a_late_packet_is_compensated_into_the_next_frame():
@@ -80,8 +81,9 @@ def test_a_late_packet_is_compensated_into_the_next_frame():
     moved = torch.eye(4, dtype=torch.float64)
     moved[0, 3] = 1.0  # the ego drove 1 m forward: old points are 1 m further back in its new frame
     row = close(c, frame=1, pose=moved)
-    held = [e for e in row["rx"] if e.get("from_frame") == 0]
-    assert held and held[0]["status"] == "fused" and held[0]["n_gaussians"] == 4
+    held = [e for e in row.rx if e.from_frame == 0]
+    assert held and held[0].status == "fused" and held[0].n_gaussians == 4
+    assert row.fused_entries() == []  # a held packet is not a message of this frame
     torch.testing.assert_close(c.last_fused.means[-4:, 0], blob(1.0, 8).means[:, 0] - 1.0)
 
 
@@ -96,8 +98,8 @@ def test_signed_packets_verify_and_forgeries_are_rejected():
                 arrived=[ArrivedPacket("1", 0, good), ArrivedPacket("1", 1, forged)],
                 outcomes=[protocol.LinkOutcome("1", 0, len(good), "delivered", "", 1.0),
                           protocol.LinkOutcome("1", 1, len(forged), "delivered", "", 1.0)])
-    assert [e["status"] for e in row["rx"]] == ["fused", "rejected"]
-    assert row["rx"][1]["reason"] == "signature"
+    assert [e.status for e in row.rx] == ["fused", "rejected"]
+    assert row.rx[1].reason == "signature"
 
 
 def test_stacked_logits_shortcut_equals_splatting_the_stacked_set():

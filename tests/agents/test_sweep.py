@@ -21,18 +21,17 @@ import pytest
 
 from vogs_cp import cli
 from vogs_cp.agents.config import RunConfig, add_run_arguments, config_from_args
-from vogs_cp.agents.sweep import (
+from vogs_cp.agents.records import RunSummary
+from vogs_cp.agents.tools.report import markdown_table, point_row, write_markdown, write_report
+from vogs_cp.agents.tools.sweep import (
     PointOutcome,
     SweepError,
     expand_grid,
     finished_summary,
-    markdown_table,
     parse_axis,
     point_argv,
-    point_row,
     point_slug,
     run_sweep,
-    write_report,
 )
 
 SWEEP_TIMEOUT_S = 240.0
@@ -133,36 +132,49 @@ def test_point_argv_rebuilds_the_point_config(tmp_path):
         assert config_from_args(parser.parse_args(argv[4:])) == point.config
 
 
+def made_up_summary(config: dict, **fields) -> RunSummary:
+    """A whole summary.json record with made-up figures (``fields`` override them)."""
+    values = dict(
+        run_id="r0", config=config, resolved={"scenario": "s", "default_data": True}, versions={}, seed=0,
+        encoder="learned", fusion="learned", vision_only=True, frames=2, rows=2, iou=50.0, miou=40.0,
+        iou_single=30.0, miou_single=20.0, per_class={}, per_class_single={}, bev={}, absent_classes=[],
+        packets_by_status={"fused": 4, "late": 1, "lost": 0, "rejected": 0, "out_of_range": 0},
+        rejected_by_reason={}, lost_by_reason={}, mean_bytes_per_message=250_000.0,
+        mean_gaussians_per_message=1000.0, departed_agents=[], egos={}, wall_s=1.0, frames_wall_s=0.4,
+        realtime_factor=0.5)
+    return RunSummary(**{**values, **fields})
+
+
 def _write_summary(point, config: dict, **fields) -> None:
     out = Path(point.config.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "summary.json").write_text(json.dumps({"config": config, **fields}))
+    (out / "summary.json").write_text(json.dumps(made_up_summary(config, **fields).to_json()))
 
 
 def test_a_point_is_finished_only_with_its_own_config(tmp_path):
     point, other = expand_grid(RunConfig(frames=2), {"codecs": ("f32", "f16")}, out=tmp_path)
     assert finished_summary(point) is None
     _write_summary(point, point.config.to_json(), miou=40.0)
-    assert finished_summary(point)["miou"] == 40.0
+    assert finished_summary(point).miou == 40.0
     # a moved sweep folder still resumes: out and rerun do not change what a run measures
     _write_summary(point, dict(point.config.to_json(), out="/elsewhere", rerun="save"), miou=41.0)
-    assert finished_summary(point)["miou"] == 41.0
+    assert finished_summary(point).miou == 41.0
     _write_summary(point, other.config.to_json(), miou=42.0)
     assert finished_summary(point) is None
     _write_summary(point, dict(point.config.to_json(), frames=3))
     assert finished_summary(point) is None
     (Path(point.config.out) / "summary.json").write_text("{not json")
     assert finished_summary(point) is None
+    (Path(point.config.out) / "summary.json").write_text(json.dumps({"config": point.config.to_json()}))
+    assert finished_summary(point) is None  # a summary that lacks its figures is no finished run
 
 
 # --- report (from made-up summaries) -----------------------------------------------------------------------
 
 
-def _summary(point, *, miou: float, mb: float) -> dict:
-    return {"config": point.config.to_json(), "iou": miou + 10, "miou": miou, "iou_single": 30.0,
-            "miou_single": 20.0, "mean_bytes_per_message": mb * 1e6, "mean_gaussians_per_message": 1000.0,
-            "packets_by_status": {"fused": 4, "late": 1, "lost": 0, "rejected": 0, "out_of_range": 0},
-            "realtime_factor": 0.5, "frames": 2, "resolved": {"scenario": "s", "default_data": True}}
+def _summary(point, *, miou: float, mb: float, **fields) -> RunSummary:
+    return made_up_summary(point.config.to_json(), iou=miou + 10, miou=miou, mean_bytes_per_message=mb * 1e6,
+                           **fields)
 
 
 def test_report_rows_table_and_only_the_swept_plots(tmp_path):
@@ -234,7 +246,7 @@ def test_failed_points_are_reported_and_the_sweep_goes_on(tmp_path, tiny_town, c
     """Both points fail fast (no such scenario): each is tried, reported with its log tail, and listed as failed."""
     base = RunConfig(data=str(tiny_town), scenario="nowhere", frames=1)
     points = expand_grid(base, {"codecs": ("f32", "f16")}, out=tmp_path)
-    with caplog.at_level("WARNING", logger="vogs_cp.agents.sweep"):
+    with caplog.at_level("WARNING", logger="vogs_cp.agents.tools.sweep"):
         outcomes = run_sweep(points, out=tmp_path, jobs=1, progress=False,
                              env=dict(os.environ, XDG_CACHE_HOME=str(tmp_path / "cache")))
     assert [o.status for o in outcomes] == ["failed", "failed"]
@@ -356,10 +368,8 @@ def test_real_sweep_interrupted_then_resumed(tmp_path, tiny_town, zenoh_shm_guar
 
 
 def test_markdown_names_the_encoder_the_run_resolved_not_auto(tmp_path):
-    from vogs_cp.agents.sweep import write_markdown
-
     (point,) = expand_grid(RunConfig(), {"codecs": ("f32",)}, out=tmp_path)
-    summary = {**_summary(point, miou=40.0, mb=0.25), "encoder": "oracle", "fusion": "zero-shot"}
-    assert summary["config"]["encoder"] == "auto"
+    summary = _summary(point, miou=40.0, mb=0.25, encoder="oracle", fusion="zero-shot")
+    assert summary.config["encoder"] == "auto"
     text = write_markdown([PointOutcome(point, "ran", summary, tmp_path / "a.log")], tmp_path / "s.md").read_text()
     assert "encoder `oracle`" in text and "fusion `zero-shot`" in text and "not vision-only" in text

@@ -5,21 +5,19 @@ from __future__ import annotations
 import pytest
 import torch
 
-from vogs_cp.agents import training
-from vogs_cp.agents.training import (
+from vogs_cp.agents import checkpoints
+from vogs_cp.agents.checkpoints import (
     CHECKPOINT_FORMAT,
     CheckpointError,
     MissingCheckpointError,
-    TrainConfig,
-    Trainer,
     encoder_from_checkpoint,
     fusion_from_checkpoint,
     load_checkpoint,
     load_encoder,
     load_fusion,
-    lr_factor,
     save_checkpoint,
 )
+from vogs_cp.agents.tools.training import TrainConfig, Trainer, lr_factor
 from vogs_cp_core.encoder import EncoderConfig, GaussianEncoder
 from vogs_cp_core.fusion import CrossAgentFusion
 
@@ -64,8 +62,8 @@ def test_checkpoint_round_trip_with_weights_only(tmp_path) -> None:
 
 
 def test_missing_and_foreign_checkpoints_are_typed_errors(tmp_path, monkeypatch) -> None:
-    monkeypatch.setattr(training, "WEIGHTS_DIR", tmp_path / "none")
-    assert training.shipped_checkpoint() is None
+    monkeypatch.setattr(checkpoints, "WEIGHTS_DIR", tmp_path / "none")
+    assert checkpoints.shipped_checkpoint() is None
     with pytest.raises(MissingCheckpointError, match="no checkpoint shipped"):
         load_encoder()
     with pytest.raises(FileNotFoundError):  # the agents catch this to explain --encoder learned
@@ -87,7 +85,7 @@ def test_missing_and_foreign_checkpoints_are_typed_errors(tmp_path, monkeypatch)
 
 
 def test_shipped_checkpoint_loads_when_present() -> None:
-    path = training.shipped_checkpoint()
+    path = checkpoints.shipped_checkpoint()
     if path is None:
         pytest.skip("no checkpoint shipped in this build")
     assert path.stat().st_size <= 10 * 1024 * 1024
@@ -128,8 +126,8 @@ def test_train_resume_collab_and_eval_end_to_end(tmp_path) -> None:
     import dataclasses
     import json
 
-    from vogs_cp.agents.eval_cli import VARIANTS, evaluate
-    from vogs_cp.agents.training import load_samples, train
+    from vogs_cp.agents.tools.evaluate import VARIANTS, evaluate
+    from vogs_cp.agents.tools.training import load_samples, train
     from vogs_cp.cli import main as cli_main
     from vogs_cp.scenarios.generate import generate_town
     from vogs_cp_core import VoxelGrid
@@ -166,8 +164,23 @@ def test_train_resume_collab_and_eval_end_to_end(tmp_path) -> None:
     samples = load_samples(data, split="test", image_size=(64, 48), grid=VoxelGrid(), egos="dataset")
     results = evaluate(ckpt, samples)
     assert set(results) == {*VARIANTS, "single (ego GT)"}
-    for scores in results.values():
-        assert scores["iou"] is None or 0.0 <= scores["iou"] <= 100.0
+    # the single and zero-shot columns, recomputed here from the encoder and the splat alone
+    from vogs_cp.agents.tools.training import encode, received_in_ego_frame
+    from vogs_cp_core import Gaussians, OccupancyMetric, logits_to_labels, splat
+    from vogs_cp_core.splatting import EmptyGaussian
+
+    encoder = encoder_from_checkpoint(ckpt)
+    empty = EmptyGaussian(weight=float(encoder.empty_weight.detach()))
+    single, stacked, single_ego = OccupancyMetric(), OccupancyMetric(), OccupancyMetric()
+    for s in samples:
+        ego, *others = encode(encoder, [s.ego, *s.others], torch.device("cpu"))
+        received = received_in_ego_frame(others, s.others, s.ego, VoxelGrid())
+        labels = logits_to_labels(splat(ego, VoxelGrid(), empty=empty))
+        single.update(labels, s.gt_collab)
+        single_ego.update(labels, s.gt_ego)
+        stacked.update(logits_to_labels(splat(Gaussians.cat([ego, *received]), VoxelGrid(), empty=empty)), s.gt_collab)
+    assert results["single"] == single.compute() and results["single (ego GT)"] == single_ego.compute()
+    assert results["zero-shot"] == stacked.compute()
     out = tmp_path / "table"
     assert cli_main(["eval", "--data", str(data), "--ckpt", str(tmp_path / "c.pt"), "--out", str(out)]) == 0
     assert "| mIoU |" in out.with_suffix(".md").read_text()
@@ -178,7 +191,7 @@ def test_train_resume_collab_and_eval_end_to_end(tmp_path) -> None:
 def test_cached_fusion_frame_gives_the_logits_of_the_whole_fused_set(refine_unmatched) -> None:
     """The learned stage's shortcut (fixed part splatted once, refined unmatched Gaussians through their
     support pairs) equals splatting fusion(ego, received), in value and in gradient."""
-    from vogs_cp.agents.training import cache_fusion_frame, fused_logits
+    from vogs_cp.agents.tools.training import cache_fusion_frame, fused_logits
     from vogs_cp_core import Gaussians, VoxelGrid, random_quaternions
     from vogs_cp_core.splatting import EmptyGaussian, splat
 

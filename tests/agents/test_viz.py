@@ -17,21 +17,19 @@ import torch
 from proc_helpers import child_env
 from rerun.chunk import RrdReader
 
-from vogs_cp.agents import viz
-from vogs_cp.agents.viz import (
-    CLASS_COLORS,
-    CLASS_NAMES,
+from vogs_cp.agents import recording as viz
+from vogs_cp.agents.recording import (
     RerunError,
     RerunSpec,
     RerunSpecError,
-    SceneLogger,
     finish_recording,
     parse_rerun_spec,
     part_path,
     start_rerun_service,
 )
+from vogs_cp.agents.runtime.scene import CLASS_COLORS, SceneLogger
 from vogs_cp.cli import main as cli_main
-from vogs_cp_core import Gaussians, VoxelGrid
+from vogs_cp_core import CLASS_NAMES, Gaussians, VoxelGrid
 
 FRAMES = (0, 1, 2)
 PERIOD_NS = 100_000_000

@@ -142,7 +142,7 @@ def test_sigint_stops_every_process(runner):
 
 
 def test_learned_encoder_runs_from_the_shipped_checkpoint(runner):
-    from vogs_cp.agents.training import load_checkpoint, shipped_checkpoint
+    from vogs_cp.agents.checkpoints import load_checkpoint, shipped_checkpoint
 
     if shipped_checkpoint() is None:
         pytest.skip("no checkpoint shipped in this build")
