@@ -1,6 +1,6 @@
 """Ground-truth semantic occupancy from semantic LiDAR: the ego's own and the collaborative one.
 
-Per DESIGN.md: points inside the grid, each voxel takes the majority label of its points (ties go to
+Per docs/DESIGN.md ("Ground truth"): points inside the grid, each voxel takes the majority label of its points (ties go to
 the smaller label), voxels without points are 13 (empty). Collaborative GT: the points of every CAV
 within communication range of the ego (2-D distance between LiDAR poses), moved into the ego's LiDAR
 frame, voxelised the same way. Results are cached in memory (LRU) and on disk next to the data

@@ -42,7 +42,7 @@ def _counts(labels: torch.Tensor) -> dict[str, int]:
 
 
 def summarise(data: str, *, frame: str | None = None, range_m: float = COMM_RANGE_M) -> dict:
-    """The inspect JSON object (DESIGN.md) plus pairwise distances and the occupied-voxel ratio."""
+    """The inspect JSON object (docs/DESIGN.md, "Commands") plus pairwise distances and the occupied-voxel ratio."""
     ds = open_dataset(data)
     scenario, cav, ts = _pick_frame(ds, frame)
     gt_e = ego_gt(scenario, cav, ts)

@@ -16,8 +16,9 @@ def test_a_satisfied_neighbour_gets_its_demand_and_the_rest_goes_to_the_hungry()
 
 def test_everyone_satisfied_shares_the_spare():
     grants = split_budget(10_000, ["a", "b"], {"a": (100, 5_000), "b": (200, 5_000)})
-    assert sum(grants.values()) <= 10_000
-    assert grants["a"] >= 100 and grants["b"] >= 200
+    demand_a, demand_b = int(100 * 1.25) + SLACK_BYTES, int(200 * 1.25) + SLACK_BYTES  # 221, 346
+    spare_each = (10_000 - demand_a - demand_b) // 2  # 4716: what the demands leave, split equally
+    assert grants == {"a": demand_a + spare_each, "b": demand_b + spare_each}
 
 
 @settings(max_examples=300, deadline=None)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import random
 import struct
+from collections import Counter
 
 import msgpack
 import numpy as np
@@ -50,8 +51,20 @@ VALID = {
 }
 
 
+CASES: Counter = Counter()  # fuzzing test -> inputs it checked (in this session)
+_running = {"test": ""}
+
+
+@pytest.fixture(autouse=True)
+def _name_the_running_test(request):
+    _running["test"] = request.node.originalname
+    yield
+    _running["test"] = ""
+
+
 def only_protocol_errors(data: bytes, *, verify: bool = False) -> bool:
     """Peek and decode; True if decode accepted. Any exception but ProtocolError fails the test."""
+    CASES[_running["test"]] += 1
     try:
         peek_header(data)
     except ProtocolError as exc:
@@ -161,9 +174,14 @@ def test_payload_counts_are_bounded_before_allocation():
     assert info.value.reason == "length"
 
 
-def test_the_suite_fuzzes_at_least_ten_thousand_cases():
-    truncations = sum(len(v) for v in VALID.values())
-    signed_flips = sum(len(VALID[k]) * 8 for k in ("compact_zstd_signed", "beacon_signed", "f32_signed"))
-    unsigned_flips = sum(min(600, len(VALID[k]) * 8) for k in ("compact_raw", "f16", "flush", "stats"))
-    random_inputs, hypothesis_headers = 2 * 2500, 2 * 700
-    assert truncations + signed_flips + unsigned_flips + random_inputs + hypothesis_headers >= 10_000
+FUZZERS = ("test_every_truncation_is_rejected", "test_every_bit_flip_of_signed_messages_is_rejected_when_verifying",
+           "test_bit_flips_of_unsigned_messages_raise_only_protocol_errors",
+           "test_random_bytes_and_random_bodies_behind_a_valid_prefix", "test_wrong_shape_msgpack_headers",
+           "test_valid_headers_with_one_field_replaced")
+
+
+def test_the_suite_fuzzed_at_least_ten_thousand_cases():
+    """Counts the inputs the fuzzing tests above really checked (this test runs after them, in file order)."""
+    if any(CASES[name] == 0 for name in FUZZERS):
+        pytest.skip("counts the fuzzing tests of this module; some did not run in this session")
+    assert sum(CASES[name] for name in FUZZERS) >= 10_000, dict(CASES)

@@ -111,10 +111,9 @@ def test_f32_payload_is_96_bytes_per_gaussian_and_decodes_zero_copy():
     out = decode(large)
     buf = np.frombuffer(large, dtype=np.uint8)
     start, end = buf.ctypes.data, buf.ctypes.data + len(large)
-    for t in out.gaussians.as_tuple():
-        assert start <= t.data_ptr() < end  # shares the message buffer
-        assert torch.equal(t, t)
-    assert torch.equal(out.gaussians.semantics, g.semantics)
+    for decoded, sent in zip(out.gaussians.as_tuple(), g.as_tuple(), strict=True):
+        assert start <= decoded.data_ptr() < end  # shares the message buffer
+        assert torch.equal(decoded, sent.float())  # f32 carries the float32 values exactly
 
 
 def test_byte_sizes_of_codecs():
