@@ -214,17 +214,14 @@ class Scores(_Record):
 
 
 @dataclass(frozen=True)
-class EgoPart(_Record):
-    """What one ego accumulated over the run (``egos/<ego>.json``)."""
+class Accumulated(_Record):
+    """Scores and packets accumulated over a run: what an ego's part and the run's summary both hold."""
 
-    ego: str
-    iou: float | None
+    iou: float | None  # fused scene vs collaborative GT, percent
     miou: float | None
-    iou_single: float | None
+    iou_single: float | None  # the ego's own Gaussians vs collaborative GT
     miou_single: float | None
-    iou_ego_gt: float | None
-    miou_ego_gt: float | None
-    per_class: dict[str, float | None]
+    per_class: dict[str, float | None]  # label ("1".."12") -> IoU of the fused scene, None where absent
     per_class_single: dict[str, float | None]
     bev: dict[str, float | None]
     absent_classes: list[int]
@@ -233,15 +230,23 @@ class EgoPart(_Record):
     lost_by_reason: dict[str, int]
     mean_bytes_per_message: float
     mean_gaussians_per_message: float
-    metric_state: dict[str, Any] = field(repr=False)  # {"collab": ..., "single": ...} OccupancyMetric states
 
-    @classmethod
-    def build(cls, ego: str, *, collab: Scores, single: Scores, ego_gt: Scores, totals: RxTotals,
-              metric_state: dict[str, Any]) -> EgoPart:
-        return cls(ego=ego, iou=collab.iou, miou=collab.miou, iou_single=single.iou, miou_single=single.miou,
-                   iou_ego_gt=ego_gt.iou, miou_ego_gt=ego_gt.miou, per_class=collab.per_class,
-                   per_class_single=single.per_class, bev=collab.bev, absent_classes=collab.absent_classes,
-                   **totals.to_json(), metric_state=metric_state)
+    @staticmethod
+    def fields_of(collab: Scores, single: Scores, totals: RxTotals) -> dict[str, Any]:
+        """The accumulated fields from the two metrics' scores and the packet totals."""
+        return dict(iou=collab.iou, miou=collab.miou, iou_single=single.iou, miou_single=single.miou,
+                    per_class=collab.per_class, per_class_single=single.per_class, bev=collab.bev,
+                    absent_classes=collab.absent_classes, **totals.to_json())
+
+
+@dataclass(frozen=True)
+class EgoPart(Accumulated):
+    """What one ego accumulated over the run (``egos/<ego>.json``)."""
+
+    ego: str
+    iou_ego_gt: float | None  # fused scene vs the ego's own GT
+    miou_ego_gt: float | None
+    metric_state: dict[str, Any] = field(repr=False)  # {"collab": ..., "single": ...} OccupancyMetric states
 
     def public_json(self) -> dict[str, Any]:
         """As the run summary lists it (no metric state)."""
@@ -251,7 +256,7 @@ class EgoPart(_Record):
 
 
 @dataclass(frozen=True)
-class RunSummary(_Record):
+class RunSummary(Accumulated):
     """The whole run (``summary.json``): its configuration, versions, and scores accumulated over all egos."""
 
     run_id: str
@@ -264,19 +269,6 @@ class RunSummary(_Record):
     vision_only: bool
     frames: int
     rows: int
-    iou: float | None
-    miou: float | None
-    iou_single: float | None
-    miou_single: float | None
-    per_class: dict[str, float | None]
-    per_class_single: dict[str, float | None]
-    bev: dict[str, float | None]
-    absent_classes: list[int]
-    packets_by_status: dict[str, int]
-    rejected_by_reason: dict[str, int]
-    lost_by_reason: dict[str, int]
-    mean_bytes_per_message: float
-    mean_gaussians_per_message: float
     departed_agents: list[str]
     egos: dict[str, dict[str, Any]]  # ego -> its EgoPart without the metric state
     wall_s: float

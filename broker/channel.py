@@ -130,31 +130,15 @@ class ChannelConfig:
 # Ranges and PDR curves: DSRC reaches some 300 m in urban line of sight; C-V2X mode 4 somewhat further.
 # The simulator's senders only address receivers within 70 m (as OpenCOOD), so at the presets'
 # settings loss is rare unless the user moves the midpoint in. Queue age: one frame period.
-_DSRC = LinkParams(
-    rate_bps=6e6,
-    latency_ms=2.0,
-    jitter_ms=1.0,
-    pdr_midpoint_m=300.0,
-    pdr_slope_per_m=0.03,
-    range_m=500.0,
-    queue_age_ms=100.0,
-)
+_DSRC = LinkParams(rate_bps=6e6, latency_ms=2.0, jitter_ms=1.0, pdr_midpoint_m=300.0, pdr_slope_per_m=0.03,
+                   range_m=500.0, queue_age_ms=100.0)
+_CV2X = LinkParams(rate_bps=20e6, latency_ms=20.0, jitter_ms=5.0, pdr_midpoint_m=400.0, pdr_slope_per_m=0.025,
+                   range_m=600.0, queue_age_ms=100.0)
 PRESETS: dict[str, ChannelConfig] = {
     "ideal": ChannelConfig("ideal", LinkParams()),
     "dsrc": ChannelConfig("dsrc", _DSRC),
     "dsrc-27": ChannelConfig("dsrc-27", replace(_DSRC, rate_bps=27e6)),  # OpenCOOD's V2X-ViT setting
-    "cv2x": ChannelConfig(
-        "cv2x",
-        LinkParams(
-            rate_bps=20e6,
-            latency_ms=20.0,
-            jitter_ms=5.0,
-            pdr_midpoint_m=400.0,
-            pdr_slope_per_m=0.025,
-            range_m=600.0,
-            queue_age_ms=100.0,
-        ),
-    ),
+    "cv2x": ChannelConfig("cv2x", _CV2X),
 }
 
 

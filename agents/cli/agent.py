@@ -39,20 +39,10 @@ def main(args: argparse.Namespace) -> int:
     egos = tuple(args.egos.split(",")) if args.egos else resolved.egos
     if args.cav not in peers:
         raise ConfigError(f"--cav: {args.cav} is not a CAV of the run ({', '.join(peers)})")
-    setup = AgentSetup(
-        cav=args.cav,
-        run_id=args.run_id,
-        data_root=resolved.data_root,
-        scenario=resolved.scenario,
-        split=resolved.split,
-        n_frames=resolved.n_frames,
-        egos=egos,
-        peers=peers,
-        keys_dir=args.keys,
-        t0_wall_ns=args.t0_wall_ns,
-        rerun=resolve_rerun(config.rerun, config.out),
-        recording_id=args.recording_id,
-    )
+    setup = AgentSetup(cav=args.cav, run_id=args.run_id, data_root=resolved.data_root, scenario=resolved.scenario,
+                       split=resolved.split, n_frames=resolved.n_frames, egos=egos, peers=peers, keys_dir=args.keys,
+                       t0_wall_ns=args.t0_wall_ns, rerun=resolve_rerun(config.rerun, config.out),
+                       recording_id=args.recording_id)
     zenoh_config = make_config(mode="client", listen=config.listen or None, connect=config.connect or None,
                                config_file=config.zenoh_config)
     profile_dir = os.environ.get(PROFILE_ENV)

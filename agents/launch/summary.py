@@ -40,37 +40,23 @@ def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s
         collab.merge(OccupancyMetric.from_state(part.metric_state["collab"]))
         single.merge(OccupancyMetric.from_state(part.metric_state["single"]))
     scores, scores_single = Scores.of(collab.compute()), Scores.of(single.compute())
-    totals = RxTotals.of_rows(rows)
     n_frames = len({row.frame for row in rows})
     frame_period_s = FRAME_PERIOD_NS / 1e9
     return RunSummary(
-        run_id=run_id,
-        config=config.to_json(),
-        resolved={"data": resolved.data_root, "scenario": resolved.scenario, "split": resolved.split,
-                  "cavs": list(resolved.cavs), "egos": list(resolved.egos), "frames": resolved.n_frames,
-                  "default_data": resolved.default_data, "encoder": resolved.encoder, "fusion": resolved.fusion},
-        versions=versions(),
-        seed=config.seed,
-        encoder=resolved.encoder,
-        fusion=resolved.fusion,
-        vision_only=resolved.encoder == "learned",
-        frames=n_frames,
-        rows=len(rows),
-        iou=scores.iou,
-        miou=scores.miou,
-        iou_single=scores_single.iou,
-        miou_single=scores_single.miou,
-        per_class=scores.per_class,
-        per_class_single=scores_single.per_class,
-        bev=scores.bev,
-        absent_classes=scores.absent_classes,
-        **totals.to_json(),
-        departed_agents=list(departed),
-        egos={part.ego: part.public_json() for part in parts},
-        wall_s=round(wall_s, 3),
+        **RunSummary.fields_of(scores, scores_single, RxTotals.of_rows(rows)),
+        run_id=run_id, config=config.to_json(), resolved=_resolved_json(resolved), versions=versions(),
+        seed=config.seed, encoder=resolved.encoder, fusion=resolved.fusion, vision_only=resolved.encoder == "learned",
+        frames=n_frames, rows=len(rows), departed_agents=list(departed),
+        egos={part.ego: part.public_json() for part in parts}, wall_s=round(wall_s, 3),
         frames_wall_s=None if frames_wall_s is None else round(frames_wall_s, 3),
         realtime_factor=round(n_frames * frame_period_s / frames_wall_s, 4) if frames_wall_s else None,
     )
+
+
+def _resolved_json(resolved: ResolvedRun) -> dict:
+    return {"data": resolved.data_root, "scenario": resolved.scenario, "split": resolved.split,
+            "cavs": list(resolved.cavs), "egos": list(resolved.egos), "frames": resolved.n_frames,
+            "default_data": resolved.default_data, "encoder": resolved.encoder, "fusion": resolved.fusion}
 
 
 def format_summary(summary: RunSummary) -> str:

@@ -243,8 +243,9 @@ class EgoFrameCloser:
         """What this ego accumulated over the run; ``malformed``: rx messages its inbox dropped, by reason."""
         dropped = Counter(malformed or {})
         dropped.update(self.rejected_late)
-        return EgoPart.build(
-            self.ego, collab=Scores.of(self.collab.compute()), single=Scores.of(self.single.compute()),
-            ego_gt=Scores.of(self.ego_gt.compute()), totals=RxTotals.of_rows(self.rows, malformed=dropped),
-            metric_state={"collab": self.collab.state_dict(), "single": self.single.state_dict()},
-        )
+        collab, single = Scores.of(self.collab.compute()), Scores.of(self.single.compute())
+        ego_gt = Scores.of(self.ego_gt.compute())
+        totals = RxTotals.of_rows(self.rows, malformed=dropped)
+        return EgoPart(**EgoPart.fields_of(collab, single, totals), ego=self.ego, iou_ego_gt=ego_gt.iou,
+                       miou_ego_gt=ego_gt.miou,
+                       metric_state={"collab": self.collab.state_dict(), "single": self.single.state_dict()})

@@ -77,15 +77,7 @@ def markdown_table(outcomes: Sequence[PointOutcome]) -> str:
 
 
 def _display(name: str, value: Any) -> str:
-    if name == "budgets":
-        return "none" if value is None else f"{value / 1000:g} kB"
-    if name == "rates":
-        return f"{value / 1e6:g} Mbit/s"
-    if name == "pose_noise":
-        return f"{value[0]:g} m, {value[1]:g} deg"
-    if name == "latencies":
-        return f"{value:g}"
-    return str(value)
+    return AXES_BY_NAME[name].cell(value)
 
 
 def _preamble(outcomes: Sequence[PointOutcome]) -> str:
@@ -117,17 +109,7 @@ def write_markdown(outcomes: Sequence[PointOutcome], path: str | Path, *, comman
 
 def _short(name: str, value: Any) -> str:
     """A swept value as a legend reads it: 'f16', '6400 Gaussians', '50 ms', '2 agents'."""
-    if name == "budgets":
-        return "no budget" if value is None else f"budget {value / 1000:g} kB"
-    if name == "gaussians":
-        return f"{value} Gaussians"
-    if name == "latencies":
-        return f"{value:g} ms"
-    if name == "pose_noise":
-        return f"pose noise {value[0]:g} m, {value[1]:g} deg"
-    if name == "agents":
-        return f"{value} agents"
-    return _display(name, value)
+    return AXES_BY_NAME[name].legend(value)
 
 
 def _series_label(values: Sequence[tuple[str, Any]]) -> str:

@@ -149,25 +149,38 @@ class Axis:
     columns: Callable[[Any], dict[str, Any]]  # value -> CSV cells
     label: str  # column / axis title in the markdown table and plots
     help: str
+    cell: Callable[[Any], str] = str  # value -> its markdown table cell
+    legend: Callable[[Any], str] = str  # value -> how a plot's legend or label names it
+
+
+def _kb(value: int) -> str:
+    return f"{value / 1000:g} kB"
+
+
+def _sigmas(value: tuple[float, float]) -> str:
+    return f"{value[0]:g} m, {value[1]:g} deg"
 
 
 AXES: tuple[Axis, ...] = (
     Axis("budgets", "--budgets", "budget", _parse_budget, _format_bytes,
          lambda v: {"budget_bytes": "" if v is None else v}, "budget",
-         "per-frame byte budgets of the ego, e.g. 20KB,300KB,none"),
+         "per-frame byte budgets of the ego, e.g. 20KB,300KB,none",
+         cell=lambda v: "none" if v is None else _kb(v), legend=lambda v: "no budget" if v is None else f"budget {_kb(v)}"),
     Axis("codecs", "--codecs", "codec", _parse_codec, str, lambda v: {"codec": v}, "codec",
          f"wire codecs, from {', '.join(CODECS)}"),
     Axis("gaussians", "--gaussians", "max_gaussians", _parse_count, str, lambda v: {"max_gaussians": v},
-         "Gaussians", "Gaussians per agent and frame, e.g. 6400,25600"),
+         "Gaussians", "Gaussians per agent and frame, e.g. 6400,25600", legend=lambda v: f"{v} Gaussians"),
     Axis("rates", "--rates", "rate_bps", _parse_rate, _format_rate, lambda v: {"rate_bps": v}, "rate",
-         "link rates in bit/s, e.g. 6M,27M"),
+         "link rates in bit/s, e.g. 6M,27M", cell=lambda v: f"{v / 1e6:g} Mbit/s", legend=lambda v: f"{v / 1e6:g} Mbit/s"),
     Axis("latencies", "--latencies", "latency_ms", _parse_latency, lambda v: f"{_compact_number(v)}ms",
-         lambda v: {"latency_ms": v}, "latency (ms)", "base link latencies in ms, e.g. 0,50,100"),
+         lambda v: {"latency_ms": v}, "latency (ms)", "base link latencies in ms, e.g. 0,50,100",
+         cell=lambda v: f"{v:g}", legend=lambda v: f"{v:g} ms"),
     Axis("pose_noise", "--pose-noise", "pose_noise", _parse_pose_noise, _format_pose_noise,
          lambda v: {"pose_noise_m": v[0], "pose_noise_deg": v[1]}, "pose noise",
-         "pose-noise sigmas, 'M' (m and degrees alike) or 'M:DEG', e.g. 0,0.2,0.5"),
+         "pose-noise sigmas, 'M' (m and degrees alike) or 'M:DEG', e.g. 0,0.2,0.5",
+         cell=_sigmas, legend=lambda v: f"pose noise {_sigmas(v)}"),
     Axis("agents", "--agents", "cavs", _parse_count, str, lambda v: {"agents": v}, "agents",
-         "numbers of CAVs taking part, e.g. 2,3"),
+         "numbers of CAVs taking part, e.g. 2,3", legend=lambda v: f"{v} agents"),
 )
 AXES_BY_NAME: dict[str, Axis] = {axis.name: axis for axis in AXES}
 _SLUG_NAMES = {"budgets": "budget", "codecs": "codec", "gaussians": "gaussians", "rates": "rate",

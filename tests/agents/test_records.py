@@ -11,6 +11,7 @@ import pytest
 
 from vogs_cp.agents import records
 from vogs_cp.agents.records import (
+    Accumulated,
     EgoPart,
     FrameRow,
     PacketStatus,
@@ -121,12 +122,20 @@ def test_a_lost_packet_without_a_reason_counts_as_loss():
     assert RxTotals.of_rows([row(0, [entry("1", PacketStatus.LOST, reason=None)])]).lost_by_reason == {"loss": 1}
 
 
-@pytest.mark.parametrize("record", [FrameRow, RxEntry, TxRecord, EgoPart, RunSummary])
-def test_docs_design_lists_exactly_the_fields_of_each_record(record):
+def documented_fields(name: str) -> list[str]:
+    """The fields docs/DESIGN.md's schema lists for record ``name`` ("the fields of `X`, then ..." expanded)."""
     text = DESIGN.read_text()
     schema = text[text.index("<!-- schema"):text.index("<!-- /schema -->")]
-    match = re.search(rf"^`{record.__name__}`: (.*?)(?:\n\n|\Z)", schema, flags=re.S | re.M)
-    assert match, f"docs/DESIGN.md has no schema paragraph for {record.__name__}"
-    # the field names are the backticked words before any parenthesis of explanation
-    listed = re.findall(r"`([a-z_]+)`", re.sub(r"\([^)]*\)", "", match.group(1)))
-    assert listed == [f.name for f in fields(record)]
+    match = re.search(rf"^`{name}`(?: \([^)]*\))?: (.*?)(?:\n\n|\Z)", schema, flags=re.S | re.M)
+    assert match, f"docs/DESIGN.md has no schema paragraph for {name}"
+    body = match.group(1)
+    inherited = re.match(r"the fields of `(\w+)`, then ", body)
+    base = documented_fields(inherited.group(1)) if inherited else []
+    body = body[inherited.end():] if inherited else body
+    # the field names are the backticked words outside the parentheses of explanation
+    return base + re.findall(r"`([a-z_]+)`", re.sub(r"\([^)]*\)", "", body))
+
+
+@pytest.mark.parametrize("record", [FrameRow, RxEntry, TxRecord, Accumulated, EgoPart, RunSummary])
+def test_docs_design_lists_exactly_the_fields_of_each_record(record):
+    assert documented_fields(record.__name__) == [f.name for f in fields(record)]
