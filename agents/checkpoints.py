@@ -16,6 +16,7 @@ trainer (``agents.tools.training``) writes them.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -115,19 +116,42 @@ def splat_radius(ckpt: dict) -> float:
     return float(ckpt.get("splat", {}).get("radius_sigmas", 3.0))
 
 
-def resolve_models(encoder: str, fusion: str) -> tuple[str, str]:
-    """`auto` means the trained model where the shipped checkpoint has it."""
-    if encoder != "auto" and fusion != "auto":
-        return encoder, fusion
-    try:
-        ckpt = load_checkpoint(None)
-    except CheckpointError:
-        ckpt = {}
+@dataclass(frozen=True)
+class ModelChoice:
+    """The models a run's `auto` settings resolve to, and what the resolution had to fall back on."""
+
+    encoder: str  # "oracle" or "learned"
+    fusion: str  # "single", "zero-shot" or "learned"
+    anchors: int | None = None  # Gaussians per frame of the learned encoder (None: not learned)
+    warnings: tuple[str, ...] = ()
+
+
+def choose_models(encoder: str, fusion: str) -> ModelChoice:
+    """`auto` means the trained model where the shipped checkpoint has it. A checkpoint that is missing or
+    does not load makes `auto` fall back on the oracle encoder and zero-shot fusion, with a warning; an
+    explicit `learned` without one is an error (raised here, before any process starts)."""
+    needs = encoder in ("auto", "learned") or fusion in ("auto", "learned")
+    ckpt, warnings = {}, []
+    if needs:
+        try:
+            ckpt = load_checkpoint(None)
+        except CheckpointError as exc:
+            if "learned" in (encoder, fusion):
+                raise CheckpointError(f"--encoder/--fusion learned needs a trained checkpoint: {exc}") from None
+            warnings.append(f"{exc}: `auto` runs the oracle encoder (LiDAR-fitted, not vision-only) and zero-shot "
+                            "fusion instead")
     if encoder == "auto":
         encoder = "learned" if "encoder" in ckpt else "oracle"
     if fusion == "auto":
         fusion = "learned" if "fusion" in ckpt and encoder == "learned" else "zero-shot"
-    return encoder, fusion
+    anchors = int(ckpt["encoder_config"]["num_gaussians"]) if encoder == "learned" else None
+    return ModelChoice(encoder, fusion, anchors, tuple(warnings))
+
+
+def resolve_models(encoder: str, fusion: str) -> tuple[str, str]:
+    """(encoder, fusion) with `auto` resolved (``choose_models``)."""
+    choice = choose_models(encoder, fusion)
+    return choice.encoder, choice.fusion
 
 
 def resolve_device(name: str) -> str:

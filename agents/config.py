@@ -1,5 +1,9 @@
 """Settings of a run: one frozen dataclass, filled from a TOML run file and then from flags.
 
+``max_gaussians`` None means the encoder's own count: 25,600 for the LiDAR oracle (the paper's setting),
+the checkpoint's anchors for the learned encoder, which keeps its N most opaque Gaussians when given
+fewer and refuses more (``agents.launch.resolve``).
+
 One flag table (``SETTINGS``) serves every place a setting travels: the flags of `vogs-cp run` and
 `vogs-cp agent`, the TOML run file, the argv a child process is started with, the broker's argv
 (the settings marked ``to_broker``), and the value parser of each `vogs-cp sweep` axis. The config is
@@ -82,7 +86,8 @@ class RunConfig:
     codec: str = "f32"
     budget: int | None = None  # bytes per frame an ego accepts from all senders together; None = unlimited
     selection: str = "confidence"
-    max_gaussians: int = 25_600
+    max_gaussians: int | None = None  # Gaussians per agent and frame; None = the encoder's own (module docstring)
+    device: str = "auto"  # where the encoder and the fusion module run: auto (CUDA when present), cpu, cuda[:N]
     channel: str = "ideal"
     rate_bps: float | None = None
     latency_ms: float | None = None
@@ -120,8 +125,10 @@ class RunConfig:
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ConfigError(f"--{name} must be at least 1, got {value}")
-        if self.max_gaussians < 1:
+        if self.max_gaussians is not None and self.max_gaussians < 1:
             raise ConfigError(f"--max-gaussians must be at least 1, got {self.max_gaussians}")
+        if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", self.device):
+            raise ConfigError(f"--device must be auto, cpu or cuda[:N], got {self.device!r}")
         if self.speed <= 0:
             raise ConfigError(f"--speed must be positive, got {self.speed}")
         if self.deadline_ms <= 0:
@@ -163,7 +170,10 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("--budget", "budget", _named(parse_bytes, "--budget"),
             "bytes per frame an ego accepts from all senders (300KB, 20KiB, 1MB)"),
     Setting("--selection", "selection", str, f"budgeted selection policy: {', '.join(POLICIES)}"),
-    Setting("--max-gaussians", "max_gaussians", int, "Gaussians per agent and frame (default 25600)"),
+    Setting("--max-gaussians", "max_gaussians", int,
+            "Gaussians per agent and frame (default: the encoder's own, 25600 for the oracle, the checkpoint's for "
+            "learned; fewer keeps the most opaque)"),
+    Setting("--device", "device", str, "where the encoder and fusion run: auto (CUDA when present), cpu, cuda[:N]"),
     Setting("--channel", "channel", str, f"channel preset: {', '.join(PRESETS)}", to_broker=True),
     Setting("--rate", "rate_bps", float, "link rate in bit/s (overrides the preset)", to_broker=True),
     Setting("--latency", "latency_ms", float, "base latency in ms", to_broker=True),

@@ -43,9 +43,19 @@ class PacketStatus(StrEnum):
     LOST = "lost"  # the channel lost it (reason: loss, queue_age, range, ...) or it never arrived (missing)
     REJECTED = "rejected"  # it arrived but failed to decode or verify (reason: the ProtocolError's)
     OUT_OF_RANGE = "out_of_range"  # the sender was beyond the communication range: nothing was sent
+    MISSING = "missing"  # an in-range peer sent nothing (reason: departed, skipped, no_beacon, no_packet)
+
+
+class FrameStatus(StrEnum):
+    """What an agent did with one of its frames."""
+
+    SCORED = "scored"  # the ego closed it: fused, splatted, scored (a sender: sent)
+    SKIPPED = "skipped"  # real-time clock: the agent was still busy with an earlier frame when it was captured
 
 
 PACKET_STATUSES: tuple[str, ...] = tuple(s.value for s in PacketStatus)
+FRAME_STATUSES: tuple[str, ...] = tuple(s.value for s in FrameStatus)
+TX_STATUSES = ("sent", "skipped")
 
 
 class _Record:
@@ -126,6 +136,10 @@ class FrameRow(_Record):
     t_capture_ns: int
     ego: str
     timestamp: str  # the dataset's timestamp of the frame
+    status: str  # a FrameStatus
+    encoder: str  # as the ego ran them: "oracle" or "learned"
+    fusion: str  # "single", "zero-shot" or "learned"
+    vision_only: bool  # the ego's Gaussians came from cameras alone (not the LiDAR oracle)
     rx: tuple[RxEntry, ...]
     rx_bytes: int  # bytes of the packets fused
     n_gaussians_ego: int
@@ -142,6 +156,24 @@ class FrameRow(_Record):
     fuse_wall_ms: float
     splat_wall_ms: float
     score_wall_ms: float
+    start_lag_wall_ms: float  # wall time from the frame's capture to the ego starting it (real-time clock; else 0)
+    reason: str | None = None  # why skipped
+
+    _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ("reason",)
+
+    def __post_init__(self) -> None:
+        if self.status not in FRAME_STATUSES:
+            raise RecordError(f"frame {self.frame} of {self.ego}: status {self.status!r} is not one of {FRAME_STATUSES}")
+
+    @classmethod
+    def skipped(cls, *, frame: int, t_capture_ns: int, ego: str, timestamp: str, reason: str, encoder: str,
+                fusion: str, vision_only: bool, start_lag_wall_ms: float) -> FrameRow:
+        """The row of a frame the ego did not work on: nothing fused, no scores."""
+        return cls(frame=frame, t_capture_ns=t_capture_ns, ego=ego, timestamp=timestamp, status=FrameStatus.SKIPPED,
+                   encoder=encoder, fusion=fusion, vision_only=vision_only, rx=(), rx_bytes=0, n_gaussians_ego=0,
+                   n_gaussians_fused=0, iou=None, miou=None, iou_single=None, miou_single=None, iou_ego_gt=None,
+                   miou_ego_gt=None, encode_wall_ms=0.0, own_splat_wall_ms=0.0, decode_wall_ms=0.0, fuse_wall_ms=0.0,
+                   splat_wall_ms=0.0, score_wall_ms=0.0, start_lag_wall_ms=start_lag_wall_ms, reason=reason)
 
     @classmethod
     def _field_from_json(cls, name: str, value: Any) -> Any:
@@ -156,16 +188,25 @@ class FrameRow(_Record):
 
 @dataclass(frozen=True)
 class TxRecord(_Record):
-    """One packet an agent sent (a line of tx.jsonl)."""
+    """One packet an agent sent, or one it skipped (a line of tx.jsonl)."""
 
     sender: str
     receiver: str
     frame: int
-    seq: int
+    seq: int | None  # None when skipped
     bytes: int  # on the wire
     n_gaussians: int  # in the packet
     n_gaussians_in_roi: int  # in the receiver's ROI before the budget's selection
     codec: str
+    status: str = "sent"  # "sent" or "skipped" (real-time clock: busy with an earlier frame)
+    start_lag_wall_ms: float = 0.0  # wall time from the frame's capture to the sender starting it (real-time clock)
+    reason: str | None = None  # why skipped
+
+    _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ("reason",)
+
+    def __post_init__(self) -> None:
+        if self.status not in TX_STATUSES:
+            raise RecordError(f"tx of {self.sender}: status {self.status!r} is not one of {TX_STATUSES}")
 
 
 @dataclass(frozen=True)
@@ -270,6 +311,9 @@ class RunSummary(Accumulated):
     frames: int
     rows: int
     departed_agents: list[str]
+    skipped_frames: dict[str, int]  # agent -> frames it skipped (real-time clock)
+    device: str  # where the encoder and the fusion module ran: "cpu" or "cuda[:N]"
+    warnings: list[str]  # what the run fell back on or could not honour (also printed on the terminal)
     egos: dict[str, dict[str, Any]]  # ego -> its EgoPart without the metric state
     wall_s: float
     frames_wall_s: float | None

@@ -159,6 +159,8 @@ def launch_run(config: RunConfig, *, progress: bool = True) -> Path:
 
     rerun_spec = parse_rerun_spec(resolve_rerun(config.rerun, config.out))
     resolved = resolve_run(config)
+    for warning in resolved.warnings:
+        log.warning("%s", warning)
     out = Path(config.out)
     _prepare_out(out)
     port = free_port()
@@ -215,7 +217,7 @@ def _start_agents(launch: Launch, keys_dir: Path | None) -> None:
     config, resolved = launch.config, launch.resolved
     agent_config = replace(config, data=resolved.data_root, scenario=resolved.scenario, split=resolved.split,
                            frames=resolved.n_frames, listen=(), connect=(launch.endpoint,),
-                           encoder=resolved.encoder, fusion=resolved.fusion)
+                           encoder=resolved.encoder, fusion=resolved.fusion, device=resolved.device)
     base = config_to_argv(agent_config)
     t0_wall_ns = time.time_ns() + int(REALTIME_START_S * 1e9) if config.clock == REALTIME else None
     for cav in resolved.cavs:

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from vogs_cp.agents.checkpoints import resolve_models
+from vogs_cp.agents.checkpoints import choose_models, resolve_device
 from vogs_cp.agents.config import ConfigError, RunConfig
 
 MAX_AGENTS = 7
@@ -22,11 +22,21 @@ class ResolvedRun:
     default_data: bool
     encoder: str  # "auto" resolved: oracle or learned
     fusion: str  # "auto" resolved: single, zero-shot or learned
+    device: str = "cpu"  # "auto" resolved: cpu or cuda[:N]
+    warnings: tuple[str, ...] = ()  # what the resolution fell back on or clamped (the terminal and summary say it)
 
 
 def resolve_run(config: RunConfig) -> ResolvedRun:
+    """Models and device first (no dataset needed, so a bad setting fails at once), then the scenario."""
     from vogs_cp.scenarios import default_scenario, open_dataset
 
+    models = choose_models(config.encoder, config.fusion)
+    if models.anchors is not None and config.max_gaussians is not None and config.max_gaussians > models.anchors:
+        raise ConfigError(f"--max-gaussians {config.max_gaussians}: the learned encoder of the shipped checkpoint "
+                          f"makes {models.anchors} Gaussians per frame; give at most {models.anchors} (the most opaque "
+                          "are kept) or use --encoder oracle")
+    device = resolve_device(config.device)
+    warnings = list(models.warnings)
     default_data = config.data is None
     root = Path(default_scenario()) if default_data else Path(config.data)
     if not root.exists():
@@ -43,6 +53,7 @@ def resolve_run(config: RunConfig) -> ResolvedRun:
     if config.cavs is not None:
         cavs = tuple(sorted(cavs, key=_id_order)[: config.cavs])
     if len(cavs) > MAX_AGENTS:
+        warnings.append(f"scenario {scenario.name} has {len(cavs)} CAVs: the run takes the first {MAX_AGENTS}")
         cavs = tuple(sorted(cavs, key=_id_order)[:MAX_AGENTS])
     if config.ego is None:
         egos = (scenario.ego_id if scenario.ego_id in cavs else sorted(cavs, key=_id_order)[0],)
@@ -54,8 +65,12 @@ def resolve_run(config: RunConfig) -> ResolvedRun:
         if unknown:
             raise ConfigError(f"--ego: {', '.join(unknown)} not among the CAVs of {scenario.name} ({', '.join(cavs)})")
     n_frames = len(scenario.timestamps) if config.frames is None else min(config.frames, len(scenario.timestamps))
-    encoder, fusion = resolve_models(config.encoder, config.fusion)
-    return ResolvedRun(str(root), scenario.name, scenario.split, cavs, egos, n_frames, default_data, encoder, fusion)
+    if config.frames is not None and config.frames > n_frames:
+        warnings.append(f"--frames {config.frames}: scenario {scenario.name} has {n_frames} frames; running all {n_frames}")
+    if len(cavs) < 2:
+        warnings.append(f"only one CAV ({cavs[0]}) takes part: nobody to collaborate with, so collaborative equals single")
+    return ResolvedRun(str(root), scenario.name, scenario.split, cavs, egos, n_frames, default_data, models.encoder,
+                       models.fusion, device, tuple(warnings))
 
 
 def _id_order(cav: str) -> tuple[int, int | str]:

@@ -9,7 +9,15 @@ from pathlib import Path
 from vogs_cp import __version__
 from vogs_cp.agents.config import RunConfig
 from vogs_cp.agents.launch.resolve import ResolvedRun
-from vogs_cp.agents.records import RunSummary, RxTotals, Scores, read_ego_parts, read_rows
+from vogs_cp.agents.records import (
+    FrameStatus,
+    RunSummary,
+    RxTotals,
+    Scores,
+    read_ego_parts,
+    read_rows,
+    read_tx,
+)
 from vogs_cp.scenarios import FRAME_PERIOD_NS
 from vogs_cp_core.metrics import OccupancyMetric
 
@@ -41,12 +49,25 @@ def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s
         single.merge(OccupancyMetric.from_state(part.metric_state["single"]))
     scores, scores_single = Scores.of(collab.compute()), Scores.of(single.compute())
     n_frames = len({row.frame for row in rows})
+    ran = {(row.encoder, row.fusion, row.vision_only) for row in rows if row.status == FrameStatus.SCORED}
+    # as the egos ran them; what the launcher resolved when no frame was scored (or, if they differ, "mixed")
+    encoder, fusion, vision_only = ran.pop() if len(ran) == 1 else (
+        (resolved.encoder, resolved.fusion, resolved.encoder == "learned") if not ran else ("mixed", "mixed", False))
+    skipped: dict[str, set[int]] = {}
+    for row in rows:
+        if row.status == FrameStatus.SKIPPED:
+            skipped.setdefault(row.ego, set()).add(row.frame)
+    for tx in read_tx(out):
+        if tx.status == "skipped":
+            skipped.setdefault(tx.sender, set()).add(tx.frame)
     frame_period_s = FRAME_PERIOD_NS / 1e9
     return RunSummary(
         **RunSummary.fields_of(scores, scores_single, RxTotals.of_rows(rows)),
         run_id=run_id, config=config.to_json(), resolved=_resolved_json(resolved), versions=versions(),
-        seed=config.seed, encoder=resolved.encoder, fusion=resolved.fusion, vision_only=resolved.encoder == "learned",
+        seed=config.seed, encoder=encoder, fusion=fusion, vision_only=vision_only,
         frames=n_frames, rows=len(rows), departed_agents=list(departed),
+        skipped_frames={agent: len(frames) for agent, frames in sorted(skipped.items())},
+        device=resolved.device, warnings=list(resolved.warnings),
         egos={part.ego: part.public_json() for part in parts}, wall_s=round(wall_s, 3),
         frames_wall_s=None if frames_wall_s is None else round(frames_wall_s, 3),
         realtime_factor=round(n_frames * frame_period_s / frames_wall_s, 4) if frames_wall_s else None,
@@ -56,7 +77,8 @@ def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s
 def _resolved_json(resolved: ResolvedRun) -> dict:
     return {"data": resolved.data_root, "scenario": resolved.scenario, "split": resolved.split,
             "cavs": list(resolved.cavs), "egos": list(resolved.egos), "frames": resolved.n_frames,
-            "default_data": resolved.default_data, "encoder": resolved.encoder, "fusion": resolved.fusion}
+            "default_data": resolved.default_data, "encoder": resolved.encoder, "fusion": resolved.fusion,
+            "device": resolved.device}
 
 
 def format_summary(summary: RunSummary) -> str:
@@ -79,4 +101,8 @@ def format_summary(summary: RunSummary) -> str:
     ]
     if s.departed_agents:
         lines.append(f"  agents that left      {', '.join(s.departed_agents)}")
+    if s.skipped_frames:
+        lines.append("  frames skipped        " + ", ".join(f"{a} {n}" for a, n in s.skipped_frames.items())
+                     + " (behind the wall clock)")
+    lines += [f"  warning               {w}" for w in s.warnings]
     return "\n".join(lines)

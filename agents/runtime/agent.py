@@ -12,15 +12,23 @@ import logging
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
 
 from vogs_cp import protocol
-from vogs_cp.agents.checkpoints import resolve_models
+from vogs_cp.agents.checkpoints import resolve_device, resolve_models
 from vogs_cp.agents.config import RunConfig
-from vogs_cp.agents.records import FRAMES_FILE, TX_FILE, FrameRow, PacketStatus, append_line, write_ego_part
+from vogs_cp.agents.records import (
+    FRAMES_FILE,
+    TX_FILE,
+    FrameRow,
+    PacketStatus,
+    TxRecord,
+    append_line,
+    write_ego_part,
+)
 from vogs_cp.agents.runtime.allowance import AllowanceBook
 from vogs_cp.agents.runtime.ego import Arrivals, EgoFrameCloser, OwnFrame
 from vogs_cp.agents.runtime.encoding import EncodeAhead
@@ -87,14 +95,17 @@ class VehicleAgent:
         self.pacer = FramePacer(config.clock, len(self.timestamps), config.speed, setup.t0_wall_ns)
         self.inbox = Inbox(latency_ms=self.pacer.latency_ms)
         encoder_name, fusion_name = resolve_models(config.encoder, config.fusion)
-        self.encoder = make_encoder(encoder_name, self.scenario, grid=self.grid, max_gaussians=config.max_gaussians)
+        device = resolve_device(config.device)
+        self.encoder = make_encoder(encoder_name, self.scenario, grid=self.grid, max_gaussians=config.max_gaussians,
+                                    device=device)
         signer, verifier = load_keys(config, setup)
         self.sender = Sender(self.cav, self.grid, config.codec, config.selection, config.seed, config.comm_range_m,
                              config.pose_noise, signer)
         is_ego = self.cav in setup.egos
         self.allowances = AllowanceBook(config.budget if is_ego else None)
-        self.closer = EgoFrameCloser(self.cav, self.grid, make_fusion(fusion_name), config.deadline_ms,
-                                     config.latency_compensation, verifier, config.comm_range_m) if is_ego else None
+        self.closer = EgoFrameCloser(self.cav, self.grid, make_fusion(fusion_name, device=device), self.encoder.name,
+                                     config.deadline_ms, config.latency_compensation, verifier,
+                                     config.comm_range_m) if is_ego else None
         self.viz = open_scene_logger(setup.rerun, recording_id=setup.recording_id or setup.run_id,
                                      process_name=self.cav, out=self.out, grid=self.grid,
                                      ego=self.cav if self.cav == setup.egos[0] else None)
@@ -102,6 +113,9 @@ class VehicleAgent:
                                     sums=self.closer.sums if self.closer else None, name=self.cav)
         self.beaconed: dict[int, torch.Tensor] = {}  # frames whose beacon went out early -> the pose claimed
         self.closed_pose: torch.Tensor | None = None  # the ego's pose in its last closed frame
+        self.current = -1  # the frame in work
+        self.skipped: set[int] = set()  # real-time clock: frames this agent skipped (announced)
+        self.skipped_rows: list[FrameRow] = []  # an ego's rows of skipped frames, written in frame order
         self.stop = False
 
     def _load_frame(self, index: int):
@@ -122,17 +136,25 @@ class VehicleAgent:
         if self.closer is not None:
             self.bus.subscribe("rx", dst=self.cav)
             self.bus.subscribe("flush", dst=self.cav)
+            self.bus.subscribe("stats")  # a sender's Stats says when it skipped a frame
         self.bus.watch_alive()
         self.bus.declare_alive(self.cav)
 
     def _pump(self, timeout_s: float) -> None:
         """Handle one event (or none within the timeout)."""
         event = self.bus.next_event(timeout_s)
+        if self.config.clock != VIRTUAL:
+            self._announce_skips()
         if event is None:
             return
         self.inbox.add(event)
         for frame, packet in self.inbox.take_late():
             self.closer.hold_late_arrival(frame=frame, ego_pose=self.closed_pose, packet=packet)
+
+    def _drain(self) -> None:
+        """Handle every event already received."""
+        while self.bus.has_events():
+            self._pump(0.0)
 
     def _wait(self, ready: Callable[[], bool], *, timeout_s: float, what: str, fatal: bool = True) -> bool:
         deadline = time.monotonic() + timeout_s
@@ -154,34 +176,99 @@ class VehicleAgent:
     def run(self) -> int:
         self.start()
         self.out.mkdir(parents=True, exist_ok=True)
-        for index, timestamp in enumerate(self.timestamps):
+        index = 0
+        while index < len(self.timestamps):
             if self.config.clock == VIRTUAL:
                 self._wait(lambda i=index: i in self.inbox.ticks, timeout_s=TICK_WAIT_S, what=f"clock tick {index}")
-            else:
-                while (delay := (self.pacer.wall_ns(index) - time.time_ns()) / 1e9) > 0:
-                    self._pump(min(delay, 0.05))
-            self.frame(index, timestamp)
+            elif (index := self._catch_up(index)) >= len(self.timestamps):
+                break
+            self.frame(index, self.timestamps[index])
+            index += 1
         if self.closer is not None:
             write_ego_part(self.out, self.closer.part(malformed=self.inbox.malformed))
         if self.viz is not None:
             self.viz.close()
         return 0
 
+    def _catch_up(self, index: int) -> int:
+        """Real-time clock: the next frame to work on. Frames captured while the last one was in work are
+        skipped up to the newest captured one (a car never queues behind the wall clock); otherwise wait
+        for frame ``index``'s capture."""
+        while index in self.skipped:
+            index += 1
+        if index >= len(self.timestamps):
+            return index
+        while (delay := (self.pacer.wall_ns(index) - time.time_ns()) / 1e9) > 0:
+            self._pump(min(delay, 0.05))
+        newest = self.pacer.newest_captured(time.time_ns())
+        for frame in range(index, newest):
+            self._skip(frame)
+        self._write_skipped_rows()
+        return max(index, newest)
+
+    def _announce_skips(self) -> None:
+        """Real-time clock, while frame ``current`` is in work: a frame with a newer one already captured is
+        skipped for sure, so say so at once (the broker and the egos then need not wait for it)."""
+        newest = self.pacer.newest_captured(time.time_ns())
+        for frame in range(self.current + 1, newest):
+            if frame not in self.skipped:
+                self._skip(frame)
+
+    def _skip(self, index: int) -> None:
+        """Record and announce a frame this agent does not work on: the broker and the egos must not wait
+        for it, and its rows say why."""
+        log.info("agent %s skips frame %d: frame %d was in work when it was captured", self.cav, index, self.current)
+        self.skipped.add(index)
+        self.encoding.discard([index])
+        lag_ms = (time.time_ns() - self.pacer.wall_ns(index)) / 1e6
+        reason = "behind: the previous frame was still in work when this one was captured"
+        for receiver in sorted(e for e in self.setup.egos if e != self.cav):
+            append_line(self.out / TX_FILE, TxRecord(self.cav, receiver, index, None, 0, 0, 0, self.config.codec,
+                                                     status="skipped", start_lag_wall_ms=round(lag_ms, 3),
+                                                     reason=reason))
+        stats = protocol.Stats(self.cav, index, "sender", {"skipped": 1.0})
+        self.bus.put("stats", protocol.encode(stats), agent=self.cav)
+        if self.closer is not None:
+            row = FrameRow.skipped(frame=index, t_capture_ns=self.pacer.t_capture_ns(index), ego=self.cav,
+                                   timestamp=self.timestamps[index], reason=reason, encoder=self.encoder.name,
+                                   fusion=self.closer.fusion.variant, vision_only=self.encoder.vision_only,
+                                   start_lag_wall_ms=round(lag_ms, 3))
+            self.skipped_rows.append(row)
+            self.bus.put("stats", protocol.encode(protocol.Stats(self.cav, index, "ego", {"skipped": 1.0})),
+                         agent=self.cav)
+
+    def _write_skipped_rows(self) -> None:
+        """The rows of frames skipped while an earlier one was in work go after that one's row."""
+        for row in sorted(self.skipped_rows, key=lambda r: r.frame):
+            self.closer.rows.append(row)
+            append_line(self.out / FRAMES_FILE, row)
+        self.skipped_rows.clear()
+
+    def _start_lag_ms(self, index: int) -> float:
+        """Real-time clock: how long after its capture this agent started frame ``index`` (0 under the virtual clock)."""
+        return 0.0 if self.config.clock == VIRTUAL else (time.time_ns() - self.pacer.wall_ns(index)) / 1e6
+
     def frame(self, index: int, timestamp: str) -> None:
+        self.current = index
+        start_lag_ms = self._start_lag_ms(index)
         pose = self.beaconed.pop(index, None)
         if pose is None:
             pose = self._send_beacon(index)
+        while not self.encoding.wait(index, timeout_s=0.01):  # events keep coming in meanwhile
+            self._drain()
+            if self.config.clock != VIRTUAL:
+                self._announce_skips()
         cav_frame, own = self.encoding.result(index)
         if self.viz is not None:
             self.viz.log_agent(self.cav, frame=index, t_sim_ns=self.pacer.t_capture_ns(index), pose=pose,
                                roi_min=self.grid.range_min, roi_max=self.grid.range_max,
                                cameras=[(c.name, c.image, c.intrinsic, c.camera_to_lidar) for c in cav_frame.cameras
                                         if c.image is not None])
-        self._send_packets(index, pose, own)
+        self._send_packets(index, pose, own, start_lag_ms)
         if self.closer is None:
             self._encode_next_ahead(index)
         else:
-            self._close_ego_frame(index, timestamp, pose, own)
+            self._close_ego_frame(index, timestamp, pose, own, start_lag_ms)
         self.inbox.forget_before(index)
 
     def _send_beacon(self, index: int) -> torch.Tensor:
@@ -194,10 +281,15 @@ class VehicleAgent:
         self.bus.put("beacon", protocol.encode(beacon), agent=self.cav)
         return beacon_pose(beacon)
 
-    def _send_packets(self, index: int, pose: torch.Tensor, own: OwnFrame) -> None:
-        """One packet per ego in range, once their beacons are here; then "sent everything" to the broker."""
+    def _send_packets(self, index: int, pose: torch.Tensor, own: OwnFrame, start_lag_ms: float) -> None:
+        """One packet per ego in range, once their beacons are here; then "sent everything" to the broker.
+        Under the real-time clock a beacon is waited for until the frame's deadline only: an ego that
+        skipped the frame sends none."""
         receivers = sorted(e for e in self.setup.egos if e != self.cav)
-        self._wait(lambda: self.inbox.has_beacons(receivers, index), timeout_s=BEACON_WAIT_S,
+        wait_s = BEACON_WAIT_S
+        if self.config.clock != VIRTUAL:
+            wait_s = max(0.0, (self.pacer.deadline_wall_ns(index, self.config.deadline_ms) - time.time_ns()) / 1e9)
+        self._wait(lambda: self.inbox.has_beacons(receivers, index), timeout_s=wait_s,
                    what=f"beacons of frame {index}", fatal=False)
         counters: dict[str, float] = {"encode_wall_ms": own.encode_wall_ms, "n_gaussians": len(own.gaussians)}
         for receiver in receivers:
@@ -206,7 +298,7 @@ class VehicleAgent:
             if outgoing is None:
                 continue
             self.bus.put("tx", outgoing.data, src=self.cav, dst=outgoing.receiver)
-            append_line(self.out / TX_FILE, outgoing.record)
+            append_line(self.out / TX_FILE, replace(outgoing.record, start_lag_wall_ms=round(start_lag_ms, 3)))
             counters[f"bytes_to/{receiver}"] = outgoing.record.bytes
         self.bus.put("stats", protocol.encode(protocol.Stats(self.cav, index, "sender", counters)), agent=self.cav)
 
@@ -235,8 +327,7 @@ class VehicleAgent:
                 self._pump(min(left, 0.02))
             # What is already queued was received (its latency counts from its arrival stamp), even
             # when this process runs behind the wall clock.
-            while self.bus.has_events():
-                self._pump(0.0)
+            self._drain()
         return self.inbox.flushes.get(index)
 
     def _take_flush(self, index: int, flush: protocol.Flush) -> None:
@@ -250,19 +341,23 @@ class VehicleAgent:
         self._beacon_next_early(index)
         self._encode_next_ahead(index)
 
-    def _close_ego_frame(self, index: int, timestamp: str, pose: torch.Tensor, own: OwnFrame) -> None:
+    def _close_ego_frame(self, index: int, timestamp: str, pose: torch.Tensor, own: OwnFrame,
+                         start_lag_ms: float) -> None:
         from vogs_cp.scenarios import collaborative_gt, ego_gt
 
         flush = self._await_flush(index)
         if flush is not None:
             self._take_flush(index, flush)
-        peers = {s: beacon_pose(b) for s, b in self.inbox.beacons_of(index).items() if s != self.cav}
-        arrivals = Arrivals(self.inbox.packets(index), list(flush.outcomes) if flush is not None else None, peers)
+        poses = {s: beacon_pose(b) for s, b in self.inbox.beacons_of(index).items() if s != self.cav}
+        arrivals = Arrivals(self.inbox.packets(index), list(flush.outcomes) if flush is not None else None, poses,
+                            peers=tuple(p for p in self.setup.peers if p != self.cav),
+                            departed=frozenset(self.inbox.departed),
+                            skipped=frozenset(self.inbox.skipped.get(index, ())))
         row = self.closer.close(
             frame=index, timestamp=timestamp, t_capture_ns=self.pacer.t_capture_ns(index), ego_pose=pose, own=own,
             arrivals=arrivals,
             gt_collab=collaborative_gt(self.scenario, self.cav, timestamp, self.grid, range_m=self.config.comm_range_m),
-            gt_ego=ego_gt(self.scenario, self.cav, timestamp, self.grid),
+            gt_ego=ego_gt(self.scenario, self.cav, timestamp, self.grid), start_lag_wall_ms=start_lag_ms,
         )
         if flush is None:  # real-time clock, closed at the deadline: what arrived is what was used
             used = (PacketStatus.FUSED, PacketStatus.LATE, PacketStatus.REJECTED)
@@ -272,6 +367,7 @@ class VehicleAgent:
         if self.viz is not None:
             self._log_ego_frame(row)
         append_line(self.out / FRAMES_FILE, row)
+        self._write_skipped_rows()
         counters = {"rx_bytes": row.rx_bytes, "n_gaussians_fused": row.n_gaussians_fused}
         self.bus.put("stats", protocol.encode(protocol.Stats(self.cav, index, "ego", counters)), agent=self.cav)
 

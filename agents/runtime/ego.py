@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import torch
 
 from vogs_cp import protocol
-from vogs_cp.agents.records import EgoPart, FrameRow, PacketStatus, RxEntry, RxTotals, Scores
+from vogs_cp.agents.records import EgoPart, FrameRow, FrameStatus, PacketStatus, RxEntry, RxTotals, Scores
 from vogs_cp.agents.runtime.inbox import ArrivedPacket
 from vogs_cp.agents.runtime.models import Fusion
 from vogs_cp.agents.runtime.sender import planar_distance_m
@@ -35,6 +35,7 @@ class OwnFrame:
     sums: torch.Tensor | None = None  # EgoFrameCloser.sums(gaussians, radius_sigmas), if computed ahead
     encode_wall_ms: float = 0.0
     own_splat_wall_ms: float = 0.0
+    vision_only: bool = False  # the Gaussians came from the cameras alone
 
 
 @dataclass(frozen=True)
@@ -44,6 +45,9 @@ class Arrivals:
     packets: list[ArrivedPacket]
     outcomes: list[protocol.LinkOutcome] | None  # the broker's flush; None: not there by the deadline
     peer_poses: dict[str, torch.Tensor]  # sender -> [4, 4] world pose from its beacon of the frame
+    peers: tuple[str, ...] = ()  # every other agent of the run: each gets an entry
+    departed: frozenset[str] = frozenset()  # peers whose liveliness token vanished
+    skipped: frozenset[str] = frozenset()  # peers that said they skipped the frame (real-time clock)
 
 
 @dataclass
@@ -71,6 +75,7 @@ class EgoFrameCloser:
     ego: str
     grid: VoxelGrid
     fusion: Fusion
+    encoder: str = "oracle"  # the name of the encoder that made the ego's Gaussians, for the rows
     deadline_ms: float = 100.0
     latency_compensation: bool = False
     verifier: protocol.Verifier | None = None
@@ -101,7 +106,8 @@ class EgoFrameCloser:
             return splat(gaussians, self.grid, radius_sigmas=radius_sigmas)
 
     def close(self, *, frame: int, timestamp: str, t_capture_ns: int, ego_pose: torch.Tensor, own: OwnFrame,
-              arrivals: Arrivals, gt_collab: torch.Tensor, gt_ego: torch.Tensor) -> FrameRow:
+              arrivals: Arrivals, gt_collab: torch.Tensor, gt_ego: torch.Tensor,
+              start_lag_wall_ms: float = 0.0) -> FrameRow:
         """One frame's row. ego_pose: [4, 4] the ego's own (possibly noisy) world pose; gt_*: uint8 [X, Y, Z]."""
         tic = time.perf_counter()
         rx, by_sender = self._classify(frame, ego_pose, arrivals)
@@ -128,12 +134,14 @@ class EgoFrameCloser:
         score_ms = (time.perf_counter() - tic) * 1e3
 
         row = FrameRow(
-            frame=frame, t_capture_ns=int(t_capture_ns), ego=self.ego, timestamp=timestamp, rx=tuple(rx),
+            frame=frame, t_capture_ns=int(t_capture_ns), ego=self.ego, timestamp=timestamp, status=FrameStatus.SCORED,
+            encoder=self.encoder, fusion=self.fusion.variant, vision_only=own.vision_only, rx=tuple(rx),
             rx_bytes=sum(e.bytes for e in rx if e.status == PacketStatus.FUSED),
             n_gaussians_ego=len(own.gaussians), n_gaussians_fused=len(fused),
             iou=iou, miou=miou, iou_single=iou_s, miou_single=miou_s, iou_ego_gt=iou_e, miou_ego_gt=miou_e,
             encode_wall_ms=round(own.encode_wall_ms, 3), own_splat_wall_ms=round(own.own_splat_wall_ms, 3),
             decode_wall_ms=decode_ms, fuse_wall_ms=fuse_ms, splat_wall_ms=splat_ms, score_wall_ms=score_ms,
+            start_lag_wall_ms=round(start_lag_wall_ms, 3),
         )
         self.rows.append(row)
         return row
@@ -165,7 +173,7 @@ class EgoFrameCloser:
     def _classify(self, frame: int, ego_pose: torch.Tensor,
                   arrivals: Arrivals) -> tuple[list[RxEntry], dict[str, Gaussians]]:
         """One entry per packet the broker reported (or, without a flush, that arrived), then one per
-        peer that sent nothing: out of range, or (real-time clock, no flush) late by the deadline."""
+        peer that sent nothing (``_absent``)."""
         by_key = {(p.sender, p.seq): p for p in arrivals.packets}
         outcomes = arrivals.outcomes
         if outcomes is None:  # real-time clock, flush not there by the deadline
@@ -179,15 +187,25 @@ class EgoFrameCloser:
             if gaussians is not None:
                 received[out.sender] = gaussians
         reported = {o.sender for o in outcomes}
-        for sender, pose in sorted(arrivals.peer_poses.items()):
-            if sender in reported or sender == self.ego:
-                continue
-            distance = planar_distance_m(pose, ego_pose)
-            if distance > self.comm_range_m:
-                rx.append(RxEntry(sender, 0, 0, None, PacketStatus.OUT_OF_RANGE, distance_m=round(distance, 3)))
-            elif arrivals.outcomes is None:  # in range, but nothing had arrived by the deadline
-                rx.append(RxEntry(sender, 0, None, None, PacketStatus.LATE, reason="deadline"))
+        peers = sorted((set(arrivals.peers) | set(arrivals.peer_poses)) - reported - {self.ego})
+        rx += [e for e in (self._absent(p, ego_pose, arrivals) for p in peers) if e is not None]
         return rx, received
+
+    def _absent(self, sender: str, ego_pose: torch.Tensor, arrivals: Arrivals) -> RxEntry | None:
+        """The entry of a peer with no packet in the frame: out of range; late (real-time clock: it sent,
+        nothing arrived by the deadline); or missing, with why (departed, skipped, no beacon, no packet)."""
+        pose = arrivals.peer_poses.get(sender)
+        if pose is not None and (distance := planar_distance_m(pose, ego_pose)) > self.comm_range_m:
+            return RxEntry(sender, 0, 0, None, PacketStatus.OUT_OF_RANGE, distance_m=round(distance, 3))
+        if sender in arrivals.departed:
+            return RxEntry(sender, 0, None, None, PacketStatus.MISSING, reason="departed")
+        if sender in arrivals.skipped:
+            return RxEntry(sender, 0, None, None, PacketStatus.MISSING, reason="skipped")
+        if pose is None:
+            return RxEntry(sender, 0, None, None, PacketStatus.MISSING, reason="no_beacon")
+        if arrivals.outcomes is None:  # real-time clock: in range, but nothing had arrived by the deadline
+            return RxEntry(sender, 0, None, None, PacketStatus.LATE, reason="deadline")
+        return RxEntry(sender, 0, None, None, PacketStatus.MISSING, reason="no_packet")
 
     def _entry(self, frame: int, ego_pose: torch.Tensor, out: protocol.LinkOutcome,
                packet: ArrivedPacket | None) -> tuple[RxEntry, Gaussians | None]:

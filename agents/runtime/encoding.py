@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 
 import torch
 
@@ -31,6 +31,11 @@ class EncodeAhead:
         if frame not in self._futures:
             self._futures[frame] = self._pool.submit(self._encode, frame)
 
+    def wait(self, frame: int, *, timeout_s: float) -> bool:
+        """Queue ``frame`` if it is not, and wait at most ``timeout_s`` for it -> whether it is done."""
+        self.start(frame)
+        return wait([self._futures[frame]], timeout=timeout_s).not_done == set()
+
     def result(self, frame: int) -> tuple[object, OwnFrame]:
         """(the dataset frame, this vehicle's own side of it); waits for the worker."""
         self.start(frame)
@@ -46,8 +51,16 @@ class EncodeAhead:
             tic = time.perf_counter()
             sums = self._sums(encoded.gaussians, encoded.radius_sigmas)
             sums_ms = (time.perf_counter() - tic) * 1e3
-        own = OwnFrame(encoded.gaussians, encoded.empty_weight, encoded.radius_sigmas, sums, encode_ms, sums_ms)
+        own = OwnFrame(encoded.gaussians, encoded.empty_weight, encoded.radius_sigmas, sums, encode_ms, sums_ms,
+                       encoded.vision_only)
         return cav_frame, own
+
+    def discard(self, frames) -> None:
+        """Drop frames that will not be used (skipped): a queued one is not encoded at all."""
+        for frame in frames:
+            future = self._futures.pop(frame, None)
+            if future is not None:
+                future.cancel()
 
     def shutdown(self) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)

@@ -39,6 +39,7 @@ class Inbox:
     flushes: dict[int, protocol.Flush] = field(default_factory=dict)
     departed: set[str] = field(default_factory=set)  # peers whose liveliness token vanished
     late: list[tuple[int, ArrivedPacket]] = field(default_factory=list)  # (frame, packet) of the closed frame
+    skipped: dict[int, set[str]] = field(default_factory=dict)  # frame -> senders whose Stats said they skipped it
     malformed: Counter = field(default_factory=Counter)  # rx messages whose header failed, by reason
     closed_frame: int | None = None  # the ego's last closed frame
 
@@ -73,6 +74,8 @@ class Inbox:
             self.ticks.add(message.frame)
         elif isinstance(message, protocol.Flush):
             self.flushes[message.frame] = message
+        elif isinstance(message, protocol.Stats) and message.role == "sender" and message.counters.get("skipped"):
+            self.skipped.setdefault(message.frame, set()).add(message.agent)
 
     def take_late(self) -> list[tuple[int, ArrivedPacket]]:
         late, self.late = self.late, []
@@ -91,6 +94,6 @@ class Inbox:
     def forget_before(self, frame: int) -> None:
         for key in [k for k in self.beacons if k[1] < frame]:
             del self.beacons[key]
-        for store in (self.arrived, self.flushes):
+        for store in (self.arrived, self.flushes, self.skipped):
             for old in [f for f in store if f < frame]:
                 del store[old]

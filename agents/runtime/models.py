@@ -24,6 +24,8 @@ from vogs_cp_core import Gaussians, VoxelGrid, fuse_variant
 from vogs_cp_core.fusion import CrossAgentFusion
 from vogs_cp_core.oracle import EMPTY_WEIGHT_BY_CELL, fit_gaussians_adaptive
 
+ORACLE_GAUSSIANS = 25_600  # the oracle's default budget per frame: the paper's setting
+
 
 class EncoderError(VogsCpError):
     """The encoder asked for cannot run (for example no trained checkpoint)."""
@@ -39,13 +41,14 @@ class EncodedFrame:
 
 class OracleEncoder:
     name = "oracle"
+    vision_only = False  # fitted to the CAV's semantic LiDAR: an upper bound on what cameras can give
     needs_images = False
     image_size = None  # images (for the viewer only) at the dataset's size
 
-    def __init__(self, scenario, *, grid: VoxelGrid, max_gaussians: int) -> None:
+    def __init__(self, scenario, *, grid: VoxelGrid, max_gaussians: int | None = None) -> None:
         self.scenario = scenario
         self.grid = grid
-        self.max_gaussians = max_gaussians
+        self.max_gaussians = ORACLE_GAUSSIANS if max_gaussians is None else max_gaussians
         self._cell: float | None = None  # the cell of the previous frame, tried first
 
     def warm_up(self) -> None:
@@ -71,19 +74,26 @@ class OracleEncoder:
         self._cell = cell
         # The empty weight makes a voxel occupied where its Gaussians' summed density passes about
         # 0.2-0.45 (the empty Gaussian's own density is about 0.9 inside the grid).
-        return EncodedFrame(g, EMPTY_WEIGHT_BY_CELL[cell], vision_only=False)
+        return EncodedFrame(g, EMPTY_WEIGHT_BY_CELL[cell], vision_only=self.vision_only)
 
 
 class LearnedEncoder:
     name = "learned"
+    vision_only = True
     needs_images = True
 
-    def __init__(self, *, checkpoint: str | None = None, device: str = "cpu") -> None:
+    def __init__(self, *, checkpoint: str | None = None, device: str = "cpu", max_gaussians: int | None = None) -> None:
+        """max_gaussians: keep the N most opaque of the checkpoint's Gaussians (None: all of them)."""
         try:
             ckpt = load_checkpoint(checkpoint)
             self.model = encoder_from_checkpoint(ckpt)
         except CheckpointError as exc:
             raise EncoderError(f"--encoder learned needs a trained checkpoint: {exc}") from None
+        anchors = self.model.cfg.num_gaussians
+        if max_gaussians is not None and max_gaussians > anchors:
+            raise EncoderError(f"--max-gaussians {max_gaussians}: the learned encoder of the checkpoint makes "
+                               f"{anchors} Gaussians per frame; give at most {anchors} (the most opaque are kept)")
+        self.max_gaussians = max_gaussians
         self.model.eval().to(device)
         self.device = device
         self.empty_weight = float(self.model.empty_weight.detach())
@@ -100,16 +110,18 @@ class LearnedEncoder:
         images = np.stack([cam.image for cam in frame.cameras])  # [4, H, W, 3] uint8
         images = torch.from_numpy(images).permute(0, 3, 1, 2).float().div(255.0)[None]  # [1, 4, 3, H, W]
         l2i = torch.stack([torch.as_tensor(cam.lidar_to_image, dtype=torch.float32) for cam in frame.cameras])
-        g = self.model(images.to(self.device), l2i[None].to(self.device))[0]
-        return EncodedFrame(g.detach().to("cpu"), self.empty_weight, vision_only=True,
-                            radius_sigmas=self.radius_sigmas)
+        g = self.model(images.to(self.device), l2i[None].to(self.device))[0].detach().to("cpu")
+        if self.max_gaussians is not None and self.max_gaussians < len(g):
+            keep = torch.topk(g.opacities, self.max_gaussians, sorted=False).indices.sort().values
+            g = g[keep]
+        return EncodedFrame(g, self.empty_weight, vision_only=self.vision_only, radius_sigmas=self.radius_sigmas)
 
 
-def make_encoder(name: str, scenario, *, grid: VoxelGrid, max_gaussians: int):
+def make_encoder(name: str, scenario, *, grid: VoxelGrid, max_gaussians: int | None = None, device: str = "cpu"):
     if name == "oracle":
         return OracleEncoder(scenario, grid=grid, max_gaussians=max_gaussians)
     if name == "learned":
-        return LearnedEncoder()
+        return LearnedEncoder(device=device, max_gaussians=max_gaussians)
     raise EncoderError(f"--encoder: unknown encoder {name!r} (oracle, learned)")
 
 
@@ -126,19 +138,25 @@ class Fusion:
         return self.variant == "zero-shot"
 
     def __call__(self, own: Gaussians, received: list[Gaussians]) -> Gaussians:
+        """The fused set, on own's device (the module runs where it was placed, ``make_fusion``)."""
+        if self.variant == "single" or not received:
+            return own
+        device = own.device if self.module is None else next(self.module.parameters()).device
         with torch.no_grad():
-            return fuse_variant(self.variant, own, [g.to(own.device, own.dtype) for g in received], fusion=self.module)
+            fused = fuse_variant(self.variant, own.to(device), [g.to(device, own.dtype) for g in received],
+                                 fusion=self.module)
+        return fused.to(own.device)
 
 
 FUSIONS = ("single", "zero-shot", "learned")
 
 
-def make_fusion(variant: str) -> Fusion:
+def make_fusion(variant: str, *, device: str = "cpu") -> Fusion:
     if variant not in FUSIONS:
         raise VogsCpError(f"--fusion: unknown mode {variant!r} ({', '.join(FUSIONS)})")
     if variant != "learned":
         return Fusion(variant)
     try:
-        return Fusion(variant, load_fusion(None).eval())
+        return Fusion(variant, load_fusion(None, device=device).eval())
     except CheckpointError as exc:
         raise VogsCpError(f"--fusion learned needs a trained checkpoint: {exc}") from None

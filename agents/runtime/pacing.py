@@ -33,6 +33,11 @@ class FramePacer:
         """Real-time clock: when frame ``frame`` is captured on the wall clock (ns since the epoch)."""
         return int(self.t0_wall_ns + frame * FRAME_PERIOD_NS / self.speed)
 
+    def newest_captured(self, now_wall_ns: int) -> int:
+        """Real-time clock: the newest frame captured by ``now_wall_ns`` (-1 before frame 0), at most the last."""
+        captured = (now_wall_ns - self.t0_wall_ns) * self.speed // FRAME_PERIOD_NS
+        return int(min(max(captured, -1), self.n_frames - 1))
+
     def has_begun(self, frame: int, *, ticks: Container[int], now_wall_ns: int) -> bool:
         """Whether frame ``frame`` has been captured: its tick is here (virtual clock), or its wall time."""
         if frame >= self.n_frames:

@@ -39,10 +39,11 @@ def entry(sender="1", status=PacketStatus.FUSED, **kw) -> RxEntry:
 
 
 def row(frame=0, rx=(), **kw) -> FrameRow:
-    values = dict(t_capture_ns=frame * 100_000_000, ego="641", timestamp=f"{frame:06d}", rx=tuple(rx), rx_bytes=0,
+    values = dict(t_capture_ns=frame * 100_000_000, ego="641", timestamp=f"{frame:06d}", status="scored",
+                  encoder="learned", fusion="learned", vision_only=True, rx=tuple(rx), rx_bytes=0,
                   n_gaussians_ego=6400, n_gaussians_fused=6410, iou=50.5, miou=None, iou_single=40.0,
                   miou_single=20.25, iou_ego_gt=60.0, miou_ego_gt=30.0, encode_wall_ms=1.0, own_splat_wall_ms=2.0,
-                  decode_wall_ms=3.0, fuse_wall_ms=4.0, splat_wall_ms=5.0, score_wall_ms=6.0)
+                  decode_wall_ms=3.0, fuse_wall_ms=4.0, splat_wall_ms=5.0, score_wall_ms=6.0, start_lag_wall_ms=7.0)
     values.update(kw)
     return FrameRow(frame=frame, **values)
 
@@ -52,16 +53,19 @@ def every_entry_kind() -> list[RxEntry]:
             entry("3", PacketStatus.REJECTED, n_gaussians=None, reason="signature"),
             entry("4", PacketStatus.LOST, n_gaussians=None, latency_ms=None, reason="queue_age"),
             entry("5", PacketStatus.OUT_OF_RANGE, bytes=0, n_gaussians=0, latency_ms=None, distance_m=81.25),
-            entry("6", bytes=500, n_gaussians=4, latency_ms=None, from_frame=2)]
+            entry("6", bytes=500, n_gaussians=4, latency_ms=None, from_frame=2),
+            entry("7", PacketStatus.MISSING, bytes=0, n_gaussians=None, latency_ms=None, reason="departed")]
 
 
 def test_a_row_with_every_field_and_entry_kind_round_trips_through_frames_jsonl(tmp_path):
-    rows = [row(0, every_entry_kind(), rx_bytes=1500), row(1, [entry("1", PacketStatus.LOST, reason=None)])]
+    skipped = FrameRow.skipped(frame=2, t_capture_ns=2, ego="641", timestamp="000002", reason="behind",
+                               encoder="learned", fusion="learned", vision_only=True, start_lag_wall_ms=12.5)
+    rows = [row(0, every_entry_kind(), rx_bytes=1500), row(1, [entry("1", PacketStatus.LOST, reason=None)]), skipped]
     for r in rows:
         append_line(tmp_path / records.FRAMES_FILE, r)
     assert read_rows(tmp_path) == rows
     line = json.loads((tmp_path / records.FRAMES_FILE).read_text().splitlines()[0])
-    assert set(line) == {f.name for f in fields(FrameRow)}
+    assert set(line) == {f.name for f in fields(FrameRow)} - {"reason"}  # reason only where skipped
     # optional entry fields appear only where they apply
     assert [sorted(e) for e in line["rx"]][0] == ["bytes", "latency_ms", "n_gaussians", "sender", "status"]
     assert line["rx"][2]["reason"] == "signature" and line["rx"][4]["distance_m"] == 81.25
@@ -69,9 +73,11 @@ def test_a_row_with_every_field_and_entry_kind_round_trips_through_frames_jsonl(
 
 
 def test_tx_part_and_summary_round_trip(tmp_path):
-    tx = TxRecord("941", "493", 3, 7, 155_944, 1620, 4000, "f32")
-    append_line(tmp_path / records.TX_FILE, tx)
-    assert read_tx(tmp_path) == [tx]
+    tx = [TxRecord("941", "493", 3, 7, 155_944, 1620, 4000, "f32", start_lag_wall_ms=3.5),
+          TxRecord("941", "493", 4, None, 0, 0, 0, "f32", status="skipped", reason="behind")]
+    for t in tx:
+        append_line(tmp_path / records.TX_FILE, t)
+    assert read_tx(tmp_path) == tx
     part = EgoPart(ego="493", iou=1.0, miou=2.0, iou_single=3.0, miou_single=4.0, iou_ego_gt=5.0, miou_ego_gt=6.0,
                    per_class={"1": 7.0, "2": None}, per_class_single={"1": 8.0}, bev={"road": 9.0},
                    absent_classes=[2], packets_by_status={"fused": 1}, rejected_by_reason={"signature": 2},
@@ -108,7 +114,8 @@ def test_bad_records_name_the_file_line_and_field(tmp_path):
 def test_rx_totals_count_every_entry_and_average_only_this_frames_messages():
     rows = [row(0, every_entry_kind()), row(1, [entry("1", bytes=3000, n_gaussians=30)])]
     totals = RxTotals.of_rows(rows, malformed={"bad_magic": 2, "signature": 1})
-    assert totals.packets_by_status == {"fused": 3, "late": 1, "lost": 1, "rejected": 1, "out_of_range": 1}
+    assert totals.packets_by_status == {"fused": 3, "late": 1, "lost": 1, "rejected": 1, "out_of_range": 1,
+                                        "missing": 1}
     assert totals.rejected_by_reason == {"signature": 2, "bad_magic": 2}
     assert totals.lost_by_reason == {"queue_age": 1}
     # messages: the fused and late packets of their own frame (1000, 1000, 3000 bytes; 10, 10, 30 Gaussians)

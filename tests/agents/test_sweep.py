@@ -140,7 +140,8 @@ def made_up_summary(config: dict, **fields) -> RunSummary:
         iou_single=30.0, miou_single=20.0, per_class={}, per_class_single={}, bev={}, absent_classes=[],
         packets_by_status={"fused": 4, "late": 1, "lost": 0, "rejected": 0, "out_of_range": 0},
         rejected_by_reason={}, lost_by_reason={}, mean_bytes_per_message=250_000.0,
-        mean_gaussians_per_message=1000.0, departed_agents=[], egos={}, wall_s=1.0, frames_wall_s=0.4,
+        mean_gaussians_per_message=1000.0, departed_agents=[], skipped_frames={}, device="cpu", warnings=[],
+        egos={}, wall_s=1.0, frames_wall_s=0.4,
         realtime_factor=0.5)
     return RunSummary(**{**values, **fields})
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 
 RUN_TIMEOUT_S = 240.0
+ORACLE = ("--encoder", "oracle", "--fusion", "zero-shot")
 
 
 def run_argv(*args: str) -> list[str]:
@@ -85,21 +86,23 @@ class Runner:
         self.tmp_path, self.cache_home, self.shm_guard = tmp_path, cache_home, shm_guard
         self.started: list[tuple[subprocess.Popen, Path]] = []
 
-    def start(self, *args: str, name: str = "run") -> tuple[subprocess.Popen, Path]:
+    def start(self, *args: str, name: str = "run", models: tuple[str, ...] = ORACLE,
+              env: dict[str, str] | None = None) -> tuple[subprocess.Popen, Path]:
+        """``models``: the encoder and fusion flags (the fast LiDAR oracle unless a test asks otherwise)."""
         out = self.tmp_path / name
         log_path = self.tmp_path / f"{name}.log"
         with open(log_path, "wb") as handle:
             proc = subprocess.Popen(
-                run_argv("--out", str(out), "--quiet", "--rerun", "none", "--encoder", "oracle", "--fusion", "zero-shot",
-                         *args),
+                run_argv("--out", str(out), "--quiet", "--rerun", "none", *models, *args),
                 stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                env=run_env(self.cache_home),
+                env={**run_env(self.cache_home), **(env or {})},
             )
         self.started.append((proc, out))
         return proc, out
 
-    def run(self, *args: str, name: str = "run", timeout_s: float = RUN_TIMEOUT_S) -> RunResult:
-        proc, out = self.start(*args, name=name)
+    def run(self, *args: str, name: str = "run", timeout_s: float = RUN_TIMEOUT_S, models: tuple[str, ...] = ORACLE,
+            env: dict[str, str] | None = None) -> RunResult:
+        proc, out = self.start(*args, name=name, models=models, env=env)
         try:
             proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:

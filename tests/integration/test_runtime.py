@@ -1,0 +1,109 @@
+"""The vehicle runtime as users run it: the documented default (learned encoder and fusion), the real-time
+clock skipping stale frames instead of drifting, and the device flag."""
+
+from __future__ import annotations
+
+import textwrap
+
+import pytest
+import torch
+
+pytestmark = pytest.mark.integration
+
+SLOW_CAV_ENV = "VOGS_CP_TEST_SLOW_CAV"  # read by this test's sitecustomize only, never by the product
+
+
+def assert_ok(result):
+    assert result.returncode == 0, result.log[-4000:]
+
+
+def slow_encoder_hook(folder, *, delay_s: float):
+    """A sitecustomize.py that makes one agent's encoder sleep: Python imports it at start-up in every child
+    process whose PYTHONPATH holds ``folder``; it acts only in the agent named by VOGS_CP_TEST_SLOW_CAV."""
+    (folder / "sitecustomize.py").write_text(textwrap.dedent(f"""
+        import os, sys, time
+        if "agent" in sys.argv and os.environ.get("{SLOW_CAV_ENV}") in sys.argv:
+            from vogs_cp.agents.runtime import models
+            fast = models.OracleEncoder.encode
+            def slow(self, frame):
+                time.sleep({delay_s})
+                return fast(self, frame)
+            models.OracleEncoder.encode = slow
+    """))
+    return {"PYTHONPATH": str(folder)}
+
+
+def test_realtime_clock_skips_stale_frames_instead_of_drifting(runner, tmp_path):
+    """One sender encodes 2.5 frame periods per frame: it skips to the newest captured frame each time, so it
+    starts every frame it works on within one period of its capture, and its skips are counted."""
+    period_ms = 100.0 / 0.5  # --speed 0.5
+    probe = runner.run("--frames", "3", name="probe")  # which agent is a sender in the default scenario
+    assert_ok(probe)
+    sender = next(c for c in probe.summary()["resolved"]["cavs"] if c not in probe.summary()["resolved"]["egos"])
+    env = slow_encoder_hook(tmp_path, delay_s=2.5 * period_ms / 1000)
+    result = runner.run("--frames", "12", "--clock", "realtime", "--speed", "0.5", name="slow",
+                        env={**env, SLOW_CAV_ENV: sender})
+    assert_ok(result)
+    rows, tx, summary = result.rows(), result.tx(), result.summary()
+    assert [r["frame"] for r in rows] == list(range(12)), "the ego writes a row for every frame, in order"
+    mine = [t for t in tx if t["sender"] == sender]
+    skipped = sorted({t["frame"] for t in mine if t["status"] == "skipped"})
+    worked = sorted({t["frame"] for t in mine if t["status"] == "sent"})
+    assert len(skipped) >= 4 and worked, (skipped, worked)
+    assert set(skipped).isdisjoint(worked) and set(skipped) | set(worked) <= set(range(12))
+    assert summary["skipped_frames"][sender] == len(skipped)
+    for t in mine:
+        if t["frame"] == 11:
+            continue  # the last frame is the newest there will ever be: it is worked on however late
+        if t["status"] == "sent":
+            assert t["start_lag_wall_ms"] < period_ms, t  # it never queues behind the wall clock
+        else:  # a skip is announced once the next frame is captured (the event loop polls every 10-50 ms)
+            assert t["start_lag_wall_ms"] < period_ms + 100.0, t
+    by_frame = {r["frame"]: r for r in rows}
+    for frame in skipped:
+        if by_frame[frame]["status"] == "skipped":
+            assert by_frame[frame]["rx"] == [] and by_frame[frame]["miou"] is None
+            continue  # the loaded ego skipped it too
+        entry = next(e for e in by_frame[frame]["rx"] if e["sender"] == sender)
+        assert entry["status"] in ("missing", "late"), entry  # the ego may close before the skip is announced
+        assert entry["status"] != "fused"
+    ego_rows = [r for r in rows if r["status"] == "scored" and r["frame"] < 11]
+    assert all(r["start_lag_wall_ms"] < period_ms for r in ego_rows)
+
+
+def test_the_documented_default_runs_the_learned_encoder_and_fusion(runner):
+    from vogs_cp.agents.checkpoints import shipped_checkpoint
+
+    if shipped_checkpoint() is None:
+        pytest.skip("no checkpoint shipped in this build: the default is the oracle")
+    result = runner.run("--frames", "3", name="default", models=())
+    assert_ok(result)
+    rows, summary = result.rows(), result.summary()
+    assert {(r["encoder"], r["fusion"], r["vision_only"]) for r in rows} == {("learned", "learned", True)}
+    assert (summary["encoder"], summary["fusion"], summary["vision_only"]) == ("learned", "learned", True)
+    assert summary["config"]["encoder"] == "auto" and summary["resolved"]["encoder"] == "learned"
+    assert summary["miou"] >= summary["miou_single"]
+    assert summary["device"] == ("cuda" if torch.cuda.is_available() else "cpu")
+
+
+def test_max_gaussians_really_changes_what_the_learned_encoder_sends(runner):
+    from vogs_cp.agents.checkpoints import load_checkpoint, shipped_checkpoint
+
+    if shipped_checkpoint() is None:
+        pytest.skip("no checkpoint shipped in this build")
+    anchors = load_checkpoint(None)["encoder_config"]["num_gaussians"]
+    result = runner.run("--frames", "1", "--max-gaussians", str(anchors // 4), name="quarter",
+                        models=("--encoder", "learned"))
+    assert_ok(result)
+    assert [r["n_gaussians_ego"] for r in result.rows()] == [anchors // 4]
+    refused = runner.run("--frames", "1", "--max-gaussians", str(anchors * 4), name="more",
+                         models=("--encoder", "learned"))
+    assert refused.returncode == 2
+    assert f"makes {anchors} Gaussians per frame" in refused.log
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (none in this build or machine)")
+def test_encoder_and_fusion_run_on_cuda(runner):
+    result = runner.run("--frames", "2", "--device", "cuda", name="cuda", models=())
+    assert_ok(result)
+    assert result.summary()["device"].startswith("cuda")
