@@ -24,6 +24,7 @@ import yaml
 from PIL import Image, UnidentifiedImageError
 
 from vogs_cp.scenarios.errors import ScenarioError
+from vogs_cp.scenarios.yaml_loader import TagRefused, load_frame_yaml
 from vogs_cp_core import pose_to_matrix
 
 log = logging.getLogger(__name__)
@@ -92,7 +93,10 @@ def read_scenario(path: Path, *, split: str = "") -> Scenario:
     per_cav = {cav: _timestamps_of(path / cav) for cav in cav_ids}
     first = per_cav[cav_ids[0]]
     if not first:
-        raise ScenarioError(f"{path / cav_ids[0]}: CAV folder holds no <timestamp>.yaml files")
+        jsons = [p for p in (path / cav_ids[0]).glob("*.json") if _is_int(p.stem)]
+        also = f"; it has {len(jsons)} <timestamp>.json files, which are not read" if jsons else ""
+        raise ScenarioError(f"{path / cav_ids[0]}: CAV folder holds no <timestamp>.yaml files "
+                            f"(expected OPV2V's <timestamp>.yaml per frame, e.g. 000068.yaml{also})")
     for cav, stamps in per_cav.items():
         if stamps != first:
             missing = sorted(set(first) - set(stamps), key=int)[:3]
@@ -243,16 +247,27 @@ def clear_yaml_memory() -> None:
         _YAML_MEMORY.clear()
 
 
+def _yaml_problem(exc: yaml.YAMLError) -> str:
+    """One line: the parser's problem and, where it knows it, the line."""
+    if isinstance(exc, yaml.MarkedYAMLError) and exc.problem:
+        mark = exc.problem_mark or exc.context_mark
+        return f"line {mark.line + 1}: {exc.problem}" if mark is not None else exc.problem
+    return str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+
+
 def _parse_yaml(path: Path) -> dict:
+    """The frame YAML through `FrameLoader` (numpy and tuple tags read as plain values, nothing executed)."""
     try:
         text = path.read_text()
-    except OSError as exc:
-        raise ScenarioError(f"{path}: cannot read YAML ({exc.strerror or exc})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        why = exc.strerror if isinstance(exc, OSError) and exc.strerror else str(exc).splitlines()[0]
+        raise ScenarioError(f"{path}: cannot read YAML ({why})") from None
     try:
-        data = yaml.load(text, Loader=yaml.CSafeLoader)
+        data = load_frame_yaml(text)
+    except TagRefused as exc:
+        raise ScenarioError(f"{path}: line {exc.line}: YAML {exc.problem}") from None
     except yaml.YAMLError as exc:
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ScenarioError(f"{path}: corrupt YAML ({first})") from None
+        raise ScenarioError(f"{path}: corrupt YAML ({_yaml_problem(exc)})") from None
     if not isinstance(data, dict):
         raise ScenarioError(f"{path}: corrupt YAML (top level is {type(data).__name__}, not a mapping)")
     return data
@@ -301,6 +316,44 @@ def _floats(data: dict, key: str, shape: tuple[int, ...], path: Path) -> np.ndar
     return arr
 
 
+def _matrix_to_pose(m: np.ndarray) -> tuple[float, float, float, float, float, float]:
+    """The inverse of pose_to_matrix (OpenCOOD's x_to_world): [4, 4] -> x, y, z, roll, yaw, pitch (degrees)."""
+    pitch = math.degrees(math.asin(max(-1.0, min(1.0, float(m[2, 0])))))
+    yaw = math.degrees(math.atan2(float(m[1, 0]), float(m[0, 0])))
+    roll = math.degrees(math.atan2(-float(m[2, 1]), float(m[2, 2])))
+    return float(m[0, 3]), float(m[1, 3]), float(m[2, 3]), roll, yaw, pitch
+
+
+_POSE_EXPECTED = ("6 numbers [x, y, z, roll, yaw, pitch] (OPV2V, V2XSet, OPV2V-H) or a 4 x 4 LiDAR-to-world "
+                  "matrix (V2V4Real)")
+
+
+def _lidar_pose(data: dict, path: Path) -> tuple[tuple[float, ...], torch.Tensor]:
+    """-> (x, y, z, roll, yaw, pitch), lidar_to_world [4, 4] float64, from either published form of the pose.
+
+    A 4 x 4 matrix is used as it is (its 6 numbers are derived from it); it must be rigid: last row
+    0 0 0 1 and a rotation block R with R^T R = I and det R = +1 to 1e-4.
+    """
+    if "lidar_pose" not in data:
+        raise ScenarioError(f"{path}: YAML has no 'lidar_pose' (expected {_POSE_EXPECTED})")
+    try:
+        arr = np.asarray(data["lidar_pose"], dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ScenarioError(f"{path}: YAML 'lidar_pose' is not numeric (expected {_POSE_EXPECTED})") from None
+    if arr.shape not in ((6,), (4, 4)) or not np.isfinite(arr).all():
+        raise ScenarioError(f"{path}: YAML 'lidar_pose' must be {_POSE_EXPECTED}, all finite, "
+                            f"got shape {list(arr.shape)}")
+    if arr.shape == (6,):
+        return tuple(float(v) for v in arr), pose_to_matrix(arr.tolist())
+    rot = arr[:3, :3]
+    rigid = (np.abs(arr[3] - [0.0, 0.0, 0.0, 1.0]).max() <= 1e-9 and np.abs(rot.T @ rot - np.eye(3)).max() <= 1e-4
+             and abs(np.linalg.det(rot) - 1.0) <= 1e-4)
+    if not rigid:
+        raise ScenarioError(f"{path}: YAML 'lidar_pose' is a 4 x 4 matrix but not a rigid transform "
+                            "(last row 0 0 0 1, orthonormal rotation with determinant +1)")
+    return _matrix_to_pose(arr), torch.from_numpy(arr.copy())
+
+
 def _vehicles(data: dict, path: Path) -> tuple[Vehicle, ...]:
     raw = data.get("vehicles") or {}
     if not isinstance(raw, dict):
@@ -327,13 +380,20 @@ def _camera(
 ) -> CameraFrame:
     cam = data.get(name)
     if not isinstance(cam, dict):
-        raise ScenarioError(f"{yaml_path}: YAML has no {name!r} mapping")
+        raise ScenarioError(
+            f"{yaml_path}: YAML has no {name!r} mapping (expected camera0..camera3, each with 'intrinsic' 3 x 3 "
+            "and 'extrinsic' 4 x 4, as OPV2V, V2XSet and OPV2V-H write them; a LiDAR-only frame such as "
+            "V2V4Real's has poses and ground truth but no cameras to replay)"
+        )
     where = Path(f"{yaml_path}#{name}")
     intrinsic = torch.from_numpy(_floats(cam, "intrinsic", (3, 3), where))
     extrinsic = torch.from_numpy(_floats(cam, "extrinsic", (4, 4), where))
     png = cav_dir / f"{timestamp}_{name}.png"
     if not png.is_file():
-        raise ScenarioError(f"{png}: camera image is missing")
+        bundle = cav_dir / f"{timestamp}_imgs.hdf5"
+        also = (f"; {bundle.name} is there, but OPV2V-H's HDF5 image bundles are not read: keep the PNGs"
+                if bundle.is_file() else "")
+        raise ScenarioError(f"{png}: camera image is missing (expected <timestamp>_{name}.png{also})")
     try:
         with Image.open(png) as im:
             width, height = im.size
@@ -377,7 +437,7 @@ def load_frame(
     index = scenario.frame_index(timestamp)
     yaml_path = cav_dir / f"{timestamp}.yaml"
     data = read_yaml(yaml_path, cache_dir=scenario.path / YAML_CACHE_DIR_NAME)
-    pose = _floats(data, "lidar_pose", (6,), yaml_path)
+    pose, lidar_to_world = _lidar_pose(data, yaml_path)
     speed = data.get("ego_speed", 0.0)
     if not isinstance(speed, int | float) or not math.isfinite(speed):
         raise ScenarioError(f"{yaml_path}: YAML 'ego_speed' is not a number")
@@ -389,8 +449,8 @@ def load_frame(
         timestamp=timestamp,
         frame_index=index,
         t_capture_ns=index * FRAME_PERIOD_NS,
-        lidar_pose=tuple(float(v) for v in pose),
-        lidar_to_world=pose_to_matrix(pose.tolist()),
+        lidar_pose=pose,
+        lidar_to_world=lidar_to_world,
         ego_speed_kmh=float(speed),
         cameras=cameras,
         vehicles=_vehicles(data, yaml_path),
@@ -404,4 +464,4 @@ def load_lidar_pose(scenario: Scenario, cav_id: str, timestamp: str) -> torch.Te
     if not yaml_path.is_file():
         raise ScenarioError(f"{yaml_path}: YAML is missing")
     data = read_yaml(yaml_path, cache_dir=scenario.path / YAML_CACHE_DIR_NAME)
-    return pose_to_matrix(_floats(data, "lidar_pose", (6,), yaml_path).tolist())
+    return _lidar_pose(data, yaml_path)[1]

@@ -162,7 +162,7 @@ def test_bad_input_names_the_file(mini, breakage):
         bad, match = folder / "650" / f"{ts}_semantic.pcd", "PCD has no colour field"
         bad.write_text(fx._header("x y z", "4 4 4", "F F F", 1, "ascii") + "1 2 3\n")
     elif breakage == "lidar_pose":
-        bad, match = folder / "650" / f"{ts}.yaml", r"'lidar_pose' must be \[6\] finite numbers"
+        bad, match = folder / "650" / f"{ts}.yaml", r"'lidar_pose' must be 6 numbers \[x, y, z, roll, yaw, pitch\].*got shape \[4\]"
         bad.write_text(bad.read_text().replace("lidar_pose: [20.0, 20.0, 1.9,", "lidar_pose: [20.0,"))
     else:
         bad, match = folder / "700", "timestamps do not match"
