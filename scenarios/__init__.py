@@ -28,7 +28,8 @@ from vogs_cp.scenarios.gt import (
     pairwise_distances,
     voxelize,
 )
-from vogs_cp.scenarios.pcd import PointCloud, lzf_decompress, pack_rgb_float, read_pcd, write_pcd
+from vogs_cp.scenarios.lzf import LzfError, lzf_decompress, lzf_decompress_reference
+from vogs_cp.scenarios.pcd import PointCloud, pack_rgb_float, read_pcd, write_pcd
 
 __all__ = [
     "CAMERA_NAMES",
@@ -39,6 +40,7 @@ __all__ = [
     "DEFAULT_SEED",
     "EMPTY_LABEL",
     "FRAME_PERIOD_NS",
+    "LzfError",
     "GENERATOR_VERSION",
     "CameraFrame",
     "CavFrame",
@@ -60,6 +62,7 @@ __all__ = [
     "load_lidar_pose",
     "load_semantic_points",
     "lzf_decompress",
+    "lzf_decompress_reference",
     "open_dataset",
     "pack_rgb_float",
     "pairwise_distances",

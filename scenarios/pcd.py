@@ -3,10 +3,16 @@
 Handles DATA ascii, binary and binary_compressed (LZF, column-major after decompression), fields of
 any PCD TYPE/SIZE/COUNT, and colour either as one packed ``rgb``/``rgba`` field (float- or uint-typed,
 0x00RRGGBB) or as separate ``r``, ``g``, ``b`` fields (uint8, or float in [0, 1] as Open3D writes them).
+
+Malformed files raise one `ScenarioError` naming the file (and, for ascii, the line), with one
+exception that follows PCL: an ascii line with more or fewer values than the header's fields is
+skipped, with one warning per file read, and every other point is still read from its own line.
 """
 
 from __future__ import annotations
 
+import itertools
+import logging
 import struct
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -15,6 +21,11 @@ from pathlib import Path
 import numpy as np
 
 from vogs_cp.scenarios.errors import ScenarioError
+from vogs_cp.scenarios.lzf import LzfError, lzf_decompress, lzf_decompress_array
+
+__all__ = ["PointCloud", "lzf_decompress", "pack_rgb_float", "read_pcd", "write_pcd"]
+
+log = logging.getLogger(__name__)
 
 _NUMPY_TYPES = {
     ("F", 4): np.float32,
@@ -40,44 +51,6 @@ class PointCloud:
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
-
-
-def lzf_decompress(data: bytes, expected_size: int) -> bytes:
-    """Decompress an LZF stream (liblzf format, as PCL writes it) of known decompressed size."""
-    out = bytearray()
-    i, n = 0, len(data)
-    while i < n:
-        ctrl = data[i]
-        i += 1
-        if ctrl < 32:
-            run = ctrl + 1
-            if i + run > n:
-                raise ValueError("LZF literal run goes past the end of the data")
-            out += data[i : i + run]
-            i += run
-            continue
-        length = ctrl >> 5
-        if length == 7:
-            if i >= n:
-                raise ValueError("LZF back-reference length byte is missing")
-            length += data[i]
-            i += 1
-        if i >= n:
-            raise ValueError("LZF back-reference offset byte is missing")
-        offset = ((ctrl & 0x1F) << 8) + data[i] + 1
-        i += 1
-        length += 2
-        start = len(out) - offset
-        if start < 0:
-            raise ValueError("LZF back-reference points before the start of the data")
-        if offset >= length:
-            out += out[start : start + length]
-        else:  # overlapping copy repeats the last `offset` bytes
-            for k in range(length):
-                out.append(out[start + k])
-    if len(out) != expected_size:
-        raise ValueError(f"LZF data decompressed to {len(out)} bytes, the header says {expected_size}")
-    return bytes(out)
 
 
 @dataclass(frozen=True)
@@ -137,47 +110,115 @@ def _record_dtype(h: _Header) -> np.dtype:
     )
 
 
-def _read_columns(h: _Header, body: bytes, path: Path) -> dict[str, np.ndarray]:
-    n = h.n_points
-    cols: dict[str, np.ndarray] = {}
+def _read_columns(h: _Header, body: bytes, path: Path, first_line: int) -> dict[str, np.ndarray]:
+    """The fields as arrays; `first_line` is the file's line number (1-based) where the data starts."""
     if h.data == "binary":
-        dtype = _record_dtype(h)
-        if len(body) < n * dtype.itemsize:
-            raise ScenarioError(f"{path}: PCD binary data holds {len(body)} bytes, {n} points need {n * dtype.itemsize}")
-        rec = np.frombuffer(body, dtype=dtype, count=n)
-        for k, name in enumerate(h.fields):
-            cols[name] = np.array(rec[f"f{k}_{name}"])
-    elif h.data == "binary_compressed":
-        if len(body) < 8:
-            raise ScenarioError(f"{path}: PCD binary_compressed data has no size header")
-        comp_size, raw_size = struct.unpack("<II", body[:8])
-        try:
-            raw = lzf_decompress(body[8 : 8 + comp_size], raw_size)
-        except ValueError as exc:
-            raise ScenarioError(f"{path}: PCD binary_compressed data is corrupt: {exc}") from None
-        offset = 0
-        for name, t, s, c in zip(h.fields, h.types, h.sizes, h.counts):
-            dt = np.dtype(_NUMPY_TYPES[(t, s)]).newbyteorder("<")
-            nbytes = n * c * s
-            if offset + nbytes > len(raw):
-                raise ScenarioError(f"{path}: PCD binary_compressed data is too short for field {name!r}")
-            arr = np.frombuffer(raw, dtype=dt, count=n * c, offset=offset)
-            cols[name] = np.array(arr.reshape(n, c) if c > 1 else arr)
-            offset += nbytes
+        return _binary_columns(h, body, path)
+    if h.data == "binary_compressed":
+        return _compressed_columns(h, body, path)
+    return _ascii_columns(h, body, path, first_line)
+
+
+def _binary_columns(h: _Header, body: bytes, path: Path) -> dict[str, np.ndarray]:
+    n = h.n_points
+    dtype = _record_dtype(h)
+    if len(body) < n * dtype.itemsize:
+        raise ScenarioError(f"{path}: PCD binary data holds {len(body)} bytes, {n} points need {n * dtype.itemsize}")
+    rec = np.frombuffer(body, dtype=dtype, count=n)
+    return {name: np.array(rec[f"f{k}_{name}"]) for k, name in enumerate(h.fields)}
+
+
+def _compressed_columns(h: _Header, body: bytes, path: Path) -> dict[str, np.ndarray]:
+    """PCL's layout: u32 compressed size, u32 decompressed size, the LZF stream, then (ignored) anything else.
+
+    The decompressed size must be exactly what POINTS records of these fields take: one column after
+    another, so any other size would misplace every column after the first.
+    """
+    n = h.n_points
+    if len(body) < 8:
+        raise ScenarioError(f"{path}: PCD binary_compressed data has no size header (8 bytes), only {len(body)}")
+    comp_size, raw_size = struct.unpack("<II", body[:8])
+    need = n * sum(c * s for s, c in zip(h.sizes, h.counts))
+    if comp_size > len(body) - 8:
+        raise ScenarioError(f"{path}: PCD binary_compressed size header says {comp_size} compressed bytes, "
+                            f"the file holds {len(body) - 8} after it (truncated?)")
+    if raw_size != need:
+        raise ScenarioError(f"{path}: PCD binary_compressed data decompresses to {raw_size} bytes (size header), "
+                            f"but POINTS {n} of these fields take {need}")
+    try:
+        raw = lzf_decompress_array(np.frombuffer(body, dtype=np.uint8, count=comp_size, offset=8), raw_size)
+    except LzfError as exc:
+        raise ScenarioError(f"{path}: PCD binary_compressed data is corrupt: {exc}") from None
+    cols: dict[str, np.ndarray] = {}
+    offset = 0
+    for name, t, s, c in zip(h.fields, h.types, h.sizes, h.counts):
+        dt = np.dtype(_NUMPY_TYPES[(t, s)]).newbyteorder("<")
+        arr = np.frombuffer(raw, dtype=dt, count=n * c, offset=offset)
+        cols[name] = np.array(arr.reshape(n, c) if c > 1 else arr)
+        offset += n * c * s
+    return cols
+
+
+_ASCII_SPACE = np.zeros(256, dtype=bool)
+_ASCII_SPACE[[9, 10, 11, 12, 13, 32]] = True  # what bytes.split() splits on
+
+
+def _ascii_table(h: _Header, body: bytes, path: Path, first_line: int) -> np.ndarray:
+    """float64 [M, sum(COUNT)]: the first POINTS non-empty lines, less those with a wrong value count."""
+    n, width = h.n_points, sum(h.counts)
+    buf = np.frombuffer(body, dtype=np.uint8)
+    newline = buf == 10
+    line_of_byte = np.cumsum(newline) - newline  # 0-based line of each byte within the data
+    comma = np.flatnonzero(buf == 44)
+    if comma.size:
+        raise ScenarioError(f"{path}: line {first_line + int(line_of_byte[comma[0]])}: PCD ascii values are "
+                            "separated by commas; PCD separates them with spaces")
+    space = _ASCII_SPACE[buf]
+    starts = ~space & np.concatenate(([True], space[:-1]))[: buf.size]
+    token_line = line_of_byte[starts]  # [T] line of each token, in order
+    per_line = np.bincount(token_line, minlength=int(newline.sum()) + 1)
+    lines = np.flatnonzero(per_line)  # non-empty lines
+    if lines.size < n:
+        raise ScenarioError(f"{path}: PCD ascii data holds {lines.size} point lines, the header's POINTS says {n}")
+    lines = lines[:n]
+    tokens = body.split()
+    bad = lines[per_line[lines] != width]
+    if bad.size == 0:
+        keep_tokens = tokens[: n * width]
     else:
-        text = body.decode("ascii", errors="replace").split()
-        width = sum(h.counts)
-        if len(text) < n * width:
-            raise ScenarioError(f"{path}: PCD ascii data holds {len(text)} values, {n} points need {n * width}")
-        table = np.array(text[: n * width], dtype=np.float64).reshape(n, width) if n else np.zeros((0, width))
-        col = 0
-        for name, t, s, c in zip(h.fields, h.types, h.sizes, h.counts):
-            vals = table[:, col : col + c]
-            col += c
-            dt = _NUMPY_TYPES[(t, s)]
-            # float-packed rgb must keep its bit pattern: go through float32, never through an integer cast
-            arr = vals.astype(dt) if t == "F" else np.rint(vals).astype(dt)
-            cols[name] = arr if c > 1 else arr[:, 0]
+        log.warning("%s: skipped %d ascii line(s) whose value count is not the header's %d (first: line %d, "
+                    "%d values), as PCL does; the other points are read from their own lines",
+                    path, bad.size, width, first_line + int(bad[0]), int(per_line[bad[0]]))
+        good_line = np.zeros(per_line.size, dtype=bool)
+        good_line[lines] = True
+        good_line[bad] = False
+        keep_tokens = list(itertools.compress(tokens, good_line[token_line].tolist()))
+    n_ok = len(keep_tokens) // width
+    try:
+        return np.array(keep_tokens, dtype=np.float64).reshape(n_ok, width)
+    except ValueError:
+        kept_lines = np.repeat(lines[per_line[lines] == width], width)
+        for k, token in enumerate(keep_tokens):
+            try:
+                float(token)
+            except ValueError:
+                text = token.decode("ascii", errors="replace")
+                raise ScenarioError(f"{path}: line {first_line + int(kept_lines[k])}: PCD ascii value {text!r} "
+                                    "is not a number") from None
+        raise
+
+
+def _ascii_columns(h: _Header, body: bytes, path: Path, first_line: int) -> dict[str, np.ndarray]:
+    table = _ascii_table(h, body, path, first_line)
+    cols: dict[str, np.ndarray] = {}
+    col = 0
+    for name, t, s, c in zip(h.fields, h.types, h.sizes, h.counts):
+        vals = table[:, col : col + c]
+        col += c
+        dt = _NUMPY_TYPES[(t, s)]
+        # float-packed rgb must keep its bit pattern: go through float32, never through an integer cast
+        arr = vals.astype(dt) if t == "F" else np.rint(vals).astype(dt)
+        cols[name] = arr if c > 1 else arr[:, 0]
     return cols
 
 
@@ -201,14 +242,20 @@ def _colors(cols: Mapping[str, np.ndarray], h: _Header) -> np.ndarray | None:
 
 
 def read_pcd(path: str | Path) -> PointCloud:
-    """Read a .pcd file; raises ScenarioError naming the file on anything malformed."""
+    """Read a .pcd file; raises ScenarioError naming the file (and the line, for ascii) on anything malformed.
+
+    An ascii line with more or fewer values than the fields need is skipped with one warning for the
+    file, as PCL does, so the cloud then holds fewer than POINTS points; a non-numeric value, commas
+    between values, fewer point lines than POINTS, binary data shorter than POINTS records, and a
+    binary_compressed size header that does not fit the file or the fields are errors.
+    """
     path = Path(path)
     try:
         raw = path.read_bytes()
     except OSError as exc:
         raise ScenarioError(f"{path}: cannot read point cloud ({exc.strerror or exc})") from None
     header, start = _parse_header(raw, path)
-    cols = _read_columns(header, raw[start:], path)
+    cols = _read_columns(header, raw[start:], path, first_line=raw.count(b"\n", 0, start) + 1)
     if not all(c in cols for c in ("x", "y", "z")):
         raise ScenarioError(f"{path}: PCD has no x, y, z fields (fields: {' '.join(header.fields)})")
     xyz = np.stack([cols["x"], cols["y"], cols["z"]], axis=-1).astype(np.float32)

@@ -8,7 +8,7 @@ import numpy as np
 import opv2v_fixture as fx
 import pytest
 
-from vogs_cp.scenarios import ScenarioError, lzf_decompress, pack_rgb_float, read_pcd, write_pcd
+from vogs_cp.scenarios import LzfError, ScenarioError, lzf_decompress, pack_rgb_float, read_pcd, write_pcd
 
 
 def test_lzf_literal_and_back_references():
@@ -28,9 +28,9 @@ def test_lzf_encoder_of_the_fixture_round_trips():
 
 
 def test_lzf_corrupt_streams_raise():
-    with pytest.raises(ValueError, match="before the start"):
+    with pytest.raises(LzfError, match="before the start"):
         lzf_decompress(bytes([1 << 5, 5]), 3)
-    with pytest.raises(ValueError, match="header says"):
+    with pytest.raises(LzfError, match="header says"):
         lzf_decompress(b"\x02abc", 4)
 
 
@@ -87,7 +87,11 @@ def test_bad_files_name_the_file(tmp_path):
         read_pcd(path)
     body = struct.pack("<II", 10, 48) + b"\x1f" + b"abc"
     path.write_bytes(fx._header("x y z rgb", "4 4 4 4", "F F F F", 3, "binary_compressed").encode() + body)
-    with pytest.raises(ScenarioError, match=r"bad\.pcd.*binary_compressed data is corrupt"):
+    with pytest.raises(ScenarioError, match=r"bad\.pcd.*size header says 10 compressed bytes, the file holds 4"):
+        read_pcd(path)
+    body = struct.pack("<II", 4, 48) + b"\x1f" + b"abc"
+    path.write_bytes(fx._header("x y z rgb", "4 4 4 4", "F F F F", 3, "binary_compressed").encode() + body)
+    with pytest.raises(ScenarioError, match=r"bad\.pcd.*binary_compressed data is corrupt: LZF literal run"):
         read_pcd(path)
     path.write_text(fx._header("a b", "4 4", "F F", 1, "ascii") + "1 2\n")
     with pytest.raises(ScenarioError, match=r"no x, y, z fields"):
