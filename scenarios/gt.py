@@ -1,10 +1,18 @@
 """Ground-truth semantic occupancy from semantic LiDAR: the ego's own and the collaborative one.
 
-Per DESIGN.md: points inside the grid, each voxel takes the majority label of its points (ties go to
-the smaller label), voxels without points are 13 (empty). Collaborative GT: the points of every CAV
-within communication range of the ego (2-D distance between LiDAR poses), moved into the ego's LiDAR
-frame, voxelised the same way. Results are cached in memory (LRU) and on disk next to the data
-(``<scenario>/.vogs_gt/*.npz``), keyed by the grid and invalidated when a source file changes.
+Points inside the grid: each voxel takes the majority label of its points (ties go to the smaller
+label). Collaborative GT: the points of every CAV within communication range of the ego (2-D distance
+between LiDAR poses), moved into the ego's LiDAR frame, voxelised the same way. Two modes say what the
+voxels without points are:
+
+- ``surface`` (the default, the project's original protocol): all of them are 13 (empty), so space behind
+  surfaces and inside objects counts as empty and label 0 (unknown) only comes from unknown CARLA tags;
+- ``observed``: each contributing CAV's rays (its LiDAR origin to each of its semantic points, see
+  scenarios/visibility.py) make the voxels they cross before their hit 13 (empty); the voxels no ray
+  reaches are 0 (unknown), which the metric masks, like Occ3D's visibility masks.
+
+Results are cached in memory (LRU) and on disk next to the data (``<scenario>/.vogs_gt/*.npz``), keyed by
+the mode and the grid and invalidated when a source file changes.
 """
 
 from __future__ import annotations
@@ -26,6 +34,7 @@ from vogs_cp.scenarios.classes import EMPTY_LABEL, NUM_LABELS, carla_tags_to_cla
 from vogs_cp.scenarios.dataset import COMM_RANGE_M, Scenario, clear_yaml_memory, load_lidar_pose
 from vogs_cp.scenarios.errors import ScenarioError
 from vogs_cp.scenarios.pcd import read_pcd
+from vogs_cp.scenarios.visibility import free_voxels, free_voxels_reference
 from vogs_cp_core import VoxelGrid, relative_transform
 
 log = logging.getLogger(__name__)
@@ -34,6 +43,8 @@ CACHE_DIR_NAME = ".vogs_gt"
 _MEMORY_CACHE_SIZE = 64
 _memory: OrderedDict[tuple, np.ndarray] = OrderedDict()
 DEFAULT_GRID = VoxelGrid()
+GT_MODES = ("surface", "observed")
+UNKNOWN_LABEL = 0
 
 
 def semantic_pcd_path(scenario: Scenario, cav_id: str, timestamp: str) -> Path:
@@ -55,8 +66,8 @@ def load_semantic_points(scenario: Scenario, cav_id: str, timestamp: str) -> tup
     return cloud.points[finite], carla_tags_to_classes(cloud.colors[finite, 2])
 
 
-def voxelize(points: np.ndarray | torch.Tensor, labels: np.ndarray | torch.Tensor, grid: VoxelGrid) -> np.ndarray:
-    """points [N, 3], labels [N] in 0..13 -> uint8 [X, Y, Z]: majority label per voxel, 13 where no point."""
+def _majority(points: np.ndarray | torch.Tensor, labels: np.ndarray | torch.Tensor, grid: VoxelGrid):
+    """-> (majority label uint8 [V], has a point bool [V]) over the flattened grid; ties to the smaller label."""
     pts = np.asarray(points.numpy() if isinstance(points, torch.Tensor) else points, dtype=np.float64)
     lab = np.asarray(labels.numpy() if isinstance(labels, torch.Tensor) else labels).astype(np.int64)
     if pts.ndim != 2 or pts.shape[1] != 3 or lab.shape != (pts.shape[0],):
@@ -70,8 +81,30 @@ def voxelize(points: np.ndarray | torch.Tensor, labels: np.ndarray | torch.Tenso
     flat = (idx[:, 0] * shape[1] + idx[:, 1]) * shape[2] + idx[:, 2]  # [M]
     n_vox = grid.num_voxels
     counts = np.bincount(flat * NUM_LABELS + lab, minlength=n_vox * NUM_LABELS).reshape(n_vox, NUM_LABELS)
-    out = counts.argmax(axis=1).astype(np.uint8)  # first maximum: ties go to the smaller label
-    out[counts.sum(axis=1) == 0] = EMPTY_LABEL
+    return counts.argmax(axis=1).astype(np.uint8), counts.sum(axis=1) > 0  # argmax: first maximum
+
+
+def voxelize(points: np.ndarray | torch.Tensor, labels: np.ndarray | torch.Tensor, grid: VoxelGrid) -> np.ndarray:
+    """points [N, 3], labels [N] in 0..13 -> uint8 [X, Y, Z]: majority label per voxel, 13 where no point."""
+    out, occupied = _majority(points, labels, grid)
+    out[~occupied] = EMPTY_LABEL
+    return out.reshape(grid.shape)
+
+
+def observed_voxelize(
+    points: np.ndarray, labels: np.ndarray, origins: np.ndarray, origin_index: np.ndarray, grid: VoxelGrid,
+    *, reference: bool = False,
+) -> np.ndarray:
+    """The observed-space labels uint8 [X, Y, Z]: hit voxels keep their majority label, voxels crossed by a ray
+    (origins [K, 3], origin_index [N]: the origin of point n's ray) before its hit are 13, the rest 0.
+
+    ``reference=True`` traverses the rays with the slow numpy oracle instead of the compiled DDA.
+    """
+    out, occupied = _majority(points, labels, grid)
+    traverse = free_voxels_reference if reference else free_voxels
+    free = traverse(origins, origin_index, np.asarray(points, dtype=np.float64), grid).reshape(-1)
+    out[~occupied] = UNKNOWN_LABEL
+    out[free & ~occupied] = EMPTY_LABEL
     return out.reshape(grid.shape)
 
 
@@ -158,15 +191,43 @@ def clear_memory_cache() -> None:
     clear_yaml_memory()
 
 
-def ego_gt(scenario: Scenario, ego_id: str, timestamp: str, grid: VoxelGrid = DEFAULT_GRID) -> torch.Tensor:
-    """The ego's own GT: torch uint8 [X, Y, Z] in 1..13 (0 where unknown points win) in its LiDAR frame."""
+def _check_mode(mode: str) -> None:
+    if mode not in GT_MODES:
+        raise ValueError(f"GT mode must be one of {', '.join(GT_MODES)}, got {mode!r}")
+
+
+def ego_gt(
+    scenario: Scenario, ego_id: str, timestamp: str, grid: VoxelGrid = DEFAULT_GRID, *, mode: str = "surface"
+) -> torch.Tensor:
+    """The ego's own GT: torch uint8 [X, Y, Z] in its LiDAR frame (see the module docstring for `mode`).
+
+    ``surface``: 1..13 (0 only where unknown points win); ``observed``: 0 where no ray of the ego reaches.
+    """
+    _check_mode(mode)
     pcd = semantic_pcd_path(scenario, ego_id, timestamp)
 
     def compute() -> np.ndarray:
-        return voxelize(*load_semantic_points(scenario, ego_id, timestamp), grid)
+        pts, lab = load_semantic_points(scenario, ego_id, timestamp)
+        if mode == "surface":
+            return voxelize(pts, lab, grid)
+        return observed_voxelize(pts, lab, np.zeros((1, 3)), np.zeros(len(pts), dtype=np.int64), grid)
 
-    return _cached(kind="ego", scenario=scenario, ego_id=ego_id, timestamp=timestamp, grid=grid, extra="",
-                   sources=[pcd], compute=compute)
+    return _cached(kind="ego" if mode == "surface" else "ego-observed", scenario=scenario, ego_id=ego_id,
+                   timestamp=timestamp, grid=grid, extra="", sources=[pcd], compute=compute)
+
+
+def _clouds_in_ego_frame(scenario: Scenario, ego_id: str, timestamp: str, cavs: Sequence[str]):
+    """Per CAV: (xyz [N, 3] f64 in the ego's LiDAR frame, labels [N], that CAV's LiDAR origin [3] there)."""
+    ego_pose = load_lidar_pose(scenario, ego_id, timestamp)
+    for cav in cavs:
+        pts, lab = load_semantic_points(scenario, cav, timestamp)
+        pts = pts.astype(np.float64)
+        origin = np.zeros(3)
+        if cav != ego_id:  # the ego's own points stay bit-exact, so ego-occupied implies collab-occupied
+            t = relative_transform(load_lidar_pose(scenario, cav, timestamp), ego_pose).numpy()
+            pts = pts @ t[:3, :3].T + t[:3, 3]
+            origin = t[:3, 3].copy()
+        yield pts, lab, origin
 
 
 def collaborative_points(
@@ -174,29 +235,40 @@ def collaborative_points(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Every in-range CAV's semantic points moved into the ego's LiDAR frame -> (xyz [N, 3] f64, labels [N])."""
     cavs = cavs_in_range(scenario, ego_id, timestamp, range_m)
-    ego_pose = load_lidar_pose(scenario, ego_id, timestamp)
-    all_pts, all_lab = [], []
-    for cav in cavs:
-        pts, lab = load_semantic_points(scenario, cav, timestamp)
-        pts = pts.astype(np.float64)
-        if cav != ego_id:  # the ego's own points stay bit-exact, so ego-occupied implies collab-occupied
-            t = relative_transform(load_lidar_pose(scenario, cav, timestamp), ego_pose).numpy()
-            pts = pts @ t[:3, :3].T + t[:3, 3]
-        all_pts.append(pts)
-        all_lab.append(lab)
-    return np.concatenate(all_pts), np.concatenate(all_lab)
+    clouds = list(_clouds_in_ego_frame(scenario, ego_id, timestamp, cavs))
+    return np.concatenate([c[0] for c in clouds]), np.concatenate([c[1] for c in clouds])
+
+
+def collaborative_rays(
+    scenario: Scenario, ego_id: str, timestamp: str, *, range_m: float = COMM_RANGE_M
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`collaborative_points` plus where each point was seen from -> (xyz [N, 3], labels [N], origins [K, 3]
+    (the in-range CAVs' LiDAR origins in the ego frame, in `cavs_in_range` order), origin_index [N])."""
+    cavs = cavs_in_range(scenario, ego_id, timestamp, range_m)
+    clouds = list(_clouds_in_ego_frame(scenario, ego_id, timestamp, cavs))
+    origin_index = np.concatenate([np.full(len(c[0]), k, dtype=np.int64) for k, c in enumerate(clouds)])
+    return (np.concatenate([c[0] for c in clouds]), np.concatenate([c[1] for c in clouds]),
+            np.stack([c[2] for c in clouds]), origin_index)
 
 
 def collaborative_gt(
-    scenario: Scenario, ego_id: str, timestamp: str, grid: VoxelGrid = DEFAULT_GRID, *, range_m: float = COMM_RANGE_M
+    scenario: Scenario, ego_id: str, timestamp: str, grid: VoxelGrid = DEFAULT_GRID, *, range_m: float = COMM_RANGE_M,
+    mode: str = "surface",
 ) -> torch.Tensor:
-    """Collaborative GT: torch uint8 [X, Y, Z], all in-range CAVs' points voxelised in the ego's frame."""
+    """Collaborative GT: torch uint8 [X, Y, Z], all in-range CAVs' points voxelised in the ego's frame.
+
+    ``mode="observed"`` casts every in-range CAV's rays from its own LiDAR (module docstring).
+    """
+    _check_mode(mode)
     cavs = cavs_in_range(scenario, ego_id, timestamp, range_m)
     sources = [semantic_pcd_path(scenario, c, timestamp) for c in cavs]
     sources += [scenario.cav_path(c) / f"{timestamp}.yaml" for c in cavs]
 
     def compute() -> np.ndarray:
-        return voxelize(*collaborative_points(scenario, ego_id, timestamp, range_m=range_m), grid)
+        if mode == "surface":
+            return voxelize(*collaborative_points(scenario, ego_id, timestamp, range_m=range_m), grid)
+        return observed_voxelize(*collaborative_rays(scenario, ego_id, timestamp, range_m=range_m), grid)
 
-    return _cached(kind="collab", scenario=scenario, ego_id=ego_id, timestamp=timestamp, grid=grid,
-                   extra=f"{range_m:g}|{','.join(cavs)}", sources=sources, compute=compute)
+    return _cached(kind="collab" if mode == "surface" else "collab-observed", scenario=scenario, ego_id=ego_id,
+                   timestamp=timestamp, grid=grid, extra=f"{range_m:g}|{','.join(cavs)}", sources=sources,
+                   compute=compute)
