@@ -19,12 +19,15 @@ from vogs_cp.scenarios.default import DEFAULT_SEED, cache_root, default_scenario
 from vogs_cp.scenarios.errors import ScenarioError
 from vogs_cp.scenarios.generate import DEFAULT_IMAGE_SIZE, GENERATOR_VERSION, generate_town
 from vogs_cp.scenarios.gt import (
+    GT_MODES,
     cavs_in_range,
     clear_memory_cache,
     collaborative_gt,
     collaborative_points,
+    collaborative_rays,
     ego_gt,
     load_semantic_points,
+    observed_voxelize,
     pairwise_distances,
     voxelize,
 )
@@ -42,6 +45,7 @@ __all__ = [
     "FRAME_PERIOD_NS",
     "LzfError",
     "GENERATOR_VERSION",
+    "GT_MODES",
     "CameraFrame",
     "CavFrame",
     "Dataset",
@@ -55,12 +59,14 @@ __all__ = [
     "clear_memory_cache",
     "collaborative_gt",
     "collaborative_points",
+    "collaborative_rays",
     "default_scenario",
     "ego_gt",
     "generate_town",
     "load_frame",
     "load_lidar_pose",
     "load_semantic_points",
+    "observed_voxelize",
     "lzf_decompress",
     "lzf_decompress_reference",
     "open_dataset",

@@ -10,7 +10,7 @@ import torch
 from vogs_cp.scenarios.classes import CLASS_NAMES, EMPTY_LABEL, NUM_LABELS
 from vogs_cp.scenarios.dataset import COMM_RANGE_M, Dataset, Scenario, open_dataset
 from vogs_cp.scenarios.errors import ScenarioError
-from vogs_cp.scenarios.gt import cavs_in_range, collaborative_gt, ego_gt, pairwise_distances
+from vogs_cp.scenarios.gt import GT_MODES, cavs_in_range, collaborative_gt, ego_gt, pairwise_distances
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -19,6 +19,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frame", help="SCENARIO/CAV/TIMESTAMP (SCENARIO may be split/name); default: the "
                                         "first timestamp of the first scenario, seen by its ego")
     parser.add_argument("--range", type=float, default=COMM_RANGE_M, help="communication range in metres")
+    parser.add_argument("--gt", choices=GT_MODES, default="surface",
+                        help="ground truth: surface (voxels without a hit are empty) or observed (empty only where "
+                             "a LiDAR ray passed, unknown 0 elsewhere)")
     parser.add_argument("--log-level", default="WARNING")
 
 
@@ -41,12 +44,12 @@ def _counts(labels: torch.Tensor) -> dict[str, int]:
     return {str(k): int(v) for k, v in enumerate(counts)}
 
 
-def summarise(data: str, *, frame: str | None = None, range_m: float = COMM_RANGE_M) -> dict:
-    """The inspect JSON object (DESIGN.md) plus pairwise distances and the occupied-voxel ratio."""
+def summarise(data: str, *, frame: str | None = None, range_m: float = COMM_RANGE_M, gt_mode: str = "surface") -> dict:
+    """The inspect JSON object plus pairwise distances, the occupied-voxel ratio and the GT mode."""
     ds = open_dataset(data)
     scenario, cav, ts = _pick_frame(ds, frame)
-    gt_e = ego_gt(scenario, cav, ts)
-    gt_c = collaborative_gt(scenario, cav, ts, range_m=range_m)
+    gt_e = ego_gt(scenario, cav, ts, mode=gt_mode)
+    gt_c = collaborative_gt(scenario, cav, ts, range_m=range_m, mode=gt_mode)
     occ_e = int(((gt_e != EMPTY_LABEL) & (gt_e != 0)).sum())
     occ_c = int(((gt_c != EMPTY_LABEL) & (gt_c != 0)).sum())
     return {
@@ -61,6 +64,7 @@ def summarise(data: str, *, frame: str | None = None, range_m: float = COMM_RANG
             "cav": cav,
             "timestamp": ts,
             "cavs_in_range": list(cavs_in_range(scenario, cav, ts, range_m)),
+            "gt_mode": gt_mode,
             "gt_ego": _counts(gt_e),
             "gt_collaborative": _counts(gt_c),
             "occupied_ego": occ_e,
@@ -77,7 +81,7 @@ def _text(summary: dict) -> str:
         lines.append(f"  {s['split'] or '-':<9} {s['name']:<28} cavs {','.join(s['cavs'])} (ego {s['ego']}), "
                      f"{s['frames']} frames")
     f = summary["frame"]
-    lines.append(f"frame {f['id']} (in range: {', '.join(f['cavs_in_range'])})")
+    lines.append(f"frame {f['id']} (in range: {', '.join(f['cavs_in_range'])}; {f['gt_mode']} GT)")
     lines.append(f"  {'label':<16} {'ego GT':>8} {'collab GT':>10}")
     for k in range(NUM_LABELS):
         e, c = f["gt_ego"][str(k)], f["gt_collaborative"][str(k)]
@@ -92,7 +96,7 @@ def _text(summary: dict) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    summary = summarise(args.data, frame=args.frame, range_m=args.range)
+    summary = summarise(args.data, frame=args.frame, range_m=args.range, gt_mode=args.gt)
     if args.json:
         print(json.dumps(summary))
     else:

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import opv2v_fixture as fx
 import pytest
 import torch
 
+from vogs_cp.cli import main as cli_main
 from vogs_cp.scenarios import (
     clear_memory_cache,
     collaborative_gt,
@@ -140,3 +143,13 @@ def test_observed_gt_is_cached_by_mode(mini):
     clear_memory_cache()
     assert torch.equal(collaborative_gt(s, "641", TS, mode="observed"), observed)  # from disk
     assert torch.equal(collaborative_gt(s, "641", TS), surface)
+
+
+def test_inspect_observed(mini, capsys):
+    assert cli_main(["inspect", "--data", str(mini), "--json", "--gt", "observed"]) == 0
+    frame = json.loads(capsys.readouterr().out)["frame"]
+    s = open_dataset(mini).scenarios[0]
+    expected = torch.bincount(collaborative_gt(s, "641", TS, mode="observed").flatten().long(), minlength=14)
+    assert frame["gt_mode"] == "observed"
+    assert [frame["gt_collaborative"][str(k)] for k in range(14)] == expected.tolist()
+    assert frame["gt_collaborative"]["0"] > 0
