@@ -383,7 +383,7 @@ def _camera(
         raise ScenarioError(
             f"{yaml_path}: YAML has no {name!r} mapping (expected camera0..camera3, each with 'intrinsic' 3 x 3 "
             "and 'extrinsic' 4 x 4, as OPV2V, V2XSet and OPV2V-H write them; a LiDAR-only frame such as "
-            "V2V4Real's has poses and ground truth but no cameras to replay)"
+            "V2V4Real's gives its pose but has no cameras to replay)"
         )
     where = Path(f"{yaml_path}#{name}")
     intrinsic = torch.from_numpy(_floats(cam, "intrinsic", (3, 3), where))

@@ -93,6 +93,9 @@ def _parse_header(raw: bytes, path: Path) -> tuple[_Header, int]:
         raise ScenarioError(f"{path}: PCD header is missing or has a bad {exc}") from None
     if not (len(fields) == len(sizes) == len(types) == len(counts)):
         raise ScenarioError(f"{path}: PCD header FIELDS, SIZE, TYPE and COUNT differ in length")
+    if n_points < 0 or any(c < 1 for c in counts):
+        raise ScenarioError(f"{path}: PCD header needs POINTS >= 0 and every COUNT >= 1, got POINTS {n_points}, "
+                            f"COUNT {' '.join(map(str, counts))}")
     for t, s, f in zip(types, sizes, fields):
         if (t, s) not in _NUMPY_TYPES:
             raise ScenarioError(f"{path}: PCD field {f!r} has unsupported TYPE {t} SIZE {s}")

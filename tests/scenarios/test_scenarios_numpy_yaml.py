@@ -18,11 +18,13 @@ from vogs_cp.scenarios import (
     clear_memory_cache,
     collaborative_gt,
     ego_gt,
+    generate_town,
     load_frame,
     load_lidar_pose,
     open_dataset,
 )
 from vogs_cp.scenarios.dataset import YAML_CACHE_DIR_NAME, read_yaml
+from vogs_cp.scenarios.render import LidarSpec
 from vogs_cp.scenarios.yaml_loader import TagRefused, load_frame_yaml
 from vogs_cp_core import pose_to_matrix
 
@@ -221,6 +223,22 @@ def test_numpy_tagged_scenario_reads_like_the_plain_one(mini, tmp_path, module):
     for gt in (ego_gt, collaborative_gt):
         assert torch.equal(gt(plain, "641", TS), gt(tagged, "641", TS))
         assert torch.equal(gt(plain, "641", TS, mode="observed"), gt(tagged, "641", TS, mode="observed"))
+
+
+def test_numpy_tagged_generated_scenario_reads_like_the_plain_one(tmp_path):
+    generate_town(tmp_path / "plain", seed=3, n_cavs=2, n_frames=2, splits={"test": 1}, image_size=(32, 24),
+                  progress=False, lidar=LidarSpec(channels=8, n_azimuth=64), workers=1)
+    shutil.copytree(tmp_path / "plain", tmp_path / "tagged")
+    plain, tagged = (open_dataset(tmp_path / name).scenarios[0] for name in ("plain", "tagged"))
+    assert rewrite_numpy_tagged(tagged.path, numpy_module="numpy.core.multiarray") == 4
+    for ts in plain.timestamps:
+        for cav in plain.cav_ids:
+            a, b = load_frame(plain, cav, ts, images=False), load_frame(tagged, cav, ts, images=False)
+            assert (a.lidar_pose, a.vehicles, a.ego_speed_kmh) == (b.lidar_pose, b.vehicles, b.ego_speed_kmh)
+            assert all(torch.equal(x.lidar_to_image, y.lidar_to_image) for x, y in zip(a.cameras, b.cameras))
+        for mode in ("surface", "observed"):
+            assert torch.equal(collaborative_gt(plain, plain.ego_id, ts, mode=mode),
+                               collaborative_gt(tagged, tagged.ego_id, ts, mode=mode))
 
 
 def test_matrix_pose_gives_the_same_transform(mini):

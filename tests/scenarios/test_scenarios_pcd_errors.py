@@ -59,6 +59,13 @@ def test_counted_fields_take_their_count(tmp_path):
     assert cloud.points.tolist() == [[1, 2, 3]] and cloud.fields["n"].tolist() == [[4, 5]]
 
 
+def test_header_counts_must_be_positive(tmp_path):
+    path = tmp_path / "h.pcd"
+    path.write_text(fx._header("x y z", "4 4 4", "F F F", 1, "ascii").replace("COUNT 1 1 1", "COUNT 1 0 1") + "1 3\n")
+    with pytest.raises(ScenarioError, match=r"h\.pcd: PCD header needs POINTS >= 0 and every COUNT >= 1"):
+        read_pcd(path)
+
+
 def test_fewer_point_lines_than_points(tmp_path):
     path = _ascii(tmp_path / "short.pcd", ["1 2 3", "4 5 6"], n=3)
     with pytest.raises(ScenarioError, match=r"short\.pcd: PCD ascii data holds 2 point lines, the header's POINTS says 3"):
