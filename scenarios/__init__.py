@@ -19,16 +19,20 @@ from vogs_cp.scenarios.default import DEFAULT_SEED, cache_root, default_scenario
 from vogs_cp.scenarios.errors import ScenarioError
 from vogs_cp.scenarios.generate import DEFAULT_IMAGE_SIZE, GENERATOR_VERSION, generate_town
 from vogs_cp.scenarios.gt import (
+    GT_MODES,
     cavs_in_range,
     clear_memory_cache,
     collaborative_gt,
     collaborative_points,
+    collaborative_rays,
     ego_gt,
     load_semantic_points,
+    observed_voxelize,
     pairwise_distances,
     voxelize,
 )
-from vogs_cp.scenarios.pcd import PointCloud, lzf_decompress, pack_rgb_float, read_pcd, write_pcd
+from vogs_cp.scenarios.lzf import LzfError, lzf_decompress, lzf_decompress_reference
+from vogs_cp.scenarios.pcd import PointCloud, pack_rgb_float, read_pcd, write_pcd
 
 __all__ = [
     "CAMERA_NAMES",
@@ -39,7 +43,9 @@ __all__ = [
     "DEFAULT_SEED",
     "EMPTY_LABEL",
     "FRAME_PERIOD_NS",
+    "LzfError",
     "GENERATOR_VERSION",
+    "GT_MODES",
     "CameraFrame",
     "CavFrame",
     "Dataset",
@@ -53,13 +59,16 @@ __all__ = [
     "clear_memory_cache",
     "collaborative_gt",
     "collaborative_points",
+    "collaborative_rays",
     "default_scenario",
     "ego_gt",
     "generate_town",
     "load_frame",
     "load_lidar_pose",
     "load_semantic_points",
+    "observed_voxelize",
     "lzf_decompress",
+    "lzf_decompress_reference",
     "open_dataset",
     "pack_rgb_float",
     "pairwise_distances",
