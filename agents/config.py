@@ -26,7 +26,7 @@ from vogs_cp.broker.schedule import CLOCKS
 from vogs_cp.errors import VogsCpError
 from vogs_cp.protocol.budget import POLICIES
 from vogs_cp.protocol.codecs import CODECS
-from vogs_cp.scenarios import COMM_RANGE_M
+from vogs_cp.scenarios import COMM_RANGE_M, GT_MODES
 
 
 class ConfigError(VogsCpError):
@@ -95,6 +95,7 @@ class RunConfig:
     loss: float | None = None
     range_m: float | None = None  # channel range cutoff
     comm_range_m: float = COMM_RANGE_M  # OpenCOOD's communication range between CAVs
+    gt: str = "surface"  # ground truth: "surface" (unobserved voxels empty) or "observed" (ray-cast visibility)
     queue_age_ms: float | None = None
     shared_medium: bool = False
     clock: str = "virtual"
@@ -121,6 +122,7 @@ class RunConfig:
         choice("codec", self.codec, CODECS)
         choice("selection", self.selection, POLICIES)
         choice("channel", self.channel, tuple(PRESETS))
+        choice("gt", self.gt, GT_MODES)
         for name in ("frames", "cavs"):
             value = getattr(self, name)
             if value is not None and value < 1:
@@ -181,6 +183,8 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("--loss", "loss", float, "packet loss probability", to_broker=True),
     Setting("--range", "range_m", float, "channel range cutoff in m", to_broker=True),
     Setting("--comm-range", "comm_range_m", float, f"communication range between CAVs in m (default {COMM_RANGE_M:g})"),
+    Setting("--gt", "gt", str, "ground truth: surface (unobserved voxels are empty; default) or observed (LiDAR "
+            "ray-cast visibility, unobserved voxels unknown and not scored)"),
     Setting("--queue-age", "queue_age_ms", float, "maximum age of a queued packet in ms", to_broker=True),
     Setting("--clock", "clock", str, "virtual (deterministic) or realtime", to_broker=True),
     Setting("--speed", "speed", float, "real-time clock speed factor", to_broker=True),

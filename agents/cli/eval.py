@@ -6,6 +6,8 @@ import argparse
 import logging
 from pathlib import Path
 
+from vogs_cp.scenarios.gt import GT_MODES
+
 log = logging.getLogger(__name__)
 
 
@@ -15,6 +17,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ckpt", help="checkpoint (default: the shipped one)")
     parser.add_argument("--out", help="write OUT.md and OUT.json (default ./eval-<split>)")
     parser.add_argument("--max-frames", type=int, help="evaluate at most this many frames (evenly spaced)")
+    parser.add_argument("--gt", choices=GT_MODES, default="surface",
+                        help="ground truth: surface (unobserved voxels are empty, the default) or observed "
+                             "(LiDAR ray-cast visibility: unobserved voxels are unknown and not scored)")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
     parser.add_argument("--threads", type=int, help="torch CPU threads")
     parser.add_argument("--log-level", default="INFO")
@@ -29,7 +34,8 @@ def main(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     markdown, payload = evaluate_split(args.data, split=args.split, ckpt_path=args.ckpt,
-                                       device=resolve_device(args.device), max_frames=args.max_frames)
+                                       device=resolve_device(args.device), max_frames=args.max_frames,
+                                       gt_mode=args.gt)
     md_path, json_path = write_evaluation(Path(args.out or f"eval-{args.split}"), markdown, payload)
     print(markdown)
     log.info("wrote %s and %s", md_path, json_path)

@@ -356,8 +356,10 @@ class VehicleAgent:
         row = self.closer.close(
             frame=index, timestamp=timestamp, t_capture_ns=self.pacer.t_capture_ns(index), ego_pose=pose, own=own,
             arrivals=arrivals,
-            gt_collab=collaborative_gt(self.scenario, self.cav, timestamp, self.grid, range_m=self.config.comm_range_m),
-            gt_ego=ego_gt(self.scenario, self.cav, timestamp, self.grid), start_lag_wall_ms=start_lag_ms,
+            gt_collab=collaborative_gt(self.scenario, self.cav, timestamp, self.grid, range_m=self.config.comm_range_m,
+                                       mode=self.config.gt),
+            gt_ego=ego_gt(self.scenario, self.cav, timestamp, self.grid, mode=self.config.gt),
+            start_lag_wall_ms=start_lag_ms,
         )
         if flush is None:  # real-time clock, closed at the deadline: what arrived is what was used
             used = (PacketStatus.FUSED, PacketStatus.LATE, PacketStatus.REJECTED)
@@ -379,7 +381,8 @@ class VehicleAgent:
             self.viz.log_gaussians(f"world/{self.cav}/received/{sender}", gaussians, **at)
         if self.closer.last_fused is not None:
             self.viz.log_gaussians(f"world/{self.cav}/fused", self.closer.last_fused, **at)
-        gt = collaborative_gt(self.scenario, self.cav, row.timestamp, self.grid, range_m=self.config.comm_range_m)
+        gt = collaborative_gt(self.scenario, self.cav, row.timestamp, self.grid, range_m=self.config.comm_range_m,
+                              mode=self.config.gt)
         self.viz.log_occupancy(self.cav, pred_labels=self.closer.last_labels, gt_labels=gt, grid=self.grid, **at)
         self.viz.log_metrics(
             self.cav,

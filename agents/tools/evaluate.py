@@ -105,7 +105,7 @@ def to_markdown(results: dict, *, title: str) -> str:
 
 
 def evaluate_split(data: str | Path, *, split: str, ckpt_path: str | None, device: str,
-                   max_frames: int | None = None) -> tuple[str, dict]:
+                   max_frames: int | None = None, gt_mode: str = "surface") -> tuple[str, dict]:
     """Table 1 of a checkpoint (None: the shipped one) on one split -> (markdown, the JSON payload)."""
     from vogs_cp.agents.checkpoints import encoder_from_checkpoint, load_checkpoint
     from vogs_cp.agents.tools.training import load_samples
@@ -114,11 +114,15 @@ def evaluate_split(data: str | Path, *, split: str, ckpt_path: str | None, devic
     ckpt = load_checkpoint(ckpt_path)
     image_size = encoder_from_checkpoint(ckpt).cfg.image_size
     samples = load_samples(data, split=split, image_size=image_size, grid=VoxelGrid(), egos="dataset",
-                           max_frames=max_frames)
+                           max_frames=max_frames, gt_mode=gt_mode)
     results = evaluate(ckpt, samples, device=device)
     title = f"{data} split {split}: {len(samples)} ego frames, checkpoint {ckpt_path or 'shipped'}"
+    if gt_mode != "surface":
+        title += f", {gt_mode}-space ground truth (unknown voxels masked)"
     payload = {"data": str(data), "split": split, "frames": len(samples), "ckpt": ckpt_path or "shipped",
                "results": results, "paper": PAPER}
+    if gt_mode != "surface":
+        payload["gt"] = gt_mode
     return to_markdown(results, title=title), payload
 
 

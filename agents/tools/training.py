@@ -85,9 +85,11 @@ def load_samples(
     grid: VoxelGrid,
     egos: str = "all",
     max_frames: int | None = None,
+    gt_mode: str = "surface",
 ) -> list[EgoSample]:
     """Every (scenario, ego, timestamp) of a split, in memory. egos: "all" CAVs take the ego role in turn
-    (training), or "dataset" (only each scenario's own ego, as OPV2V evaluates)."""
+    (training), or "dataset" (only each scenario's own ego, as OPV2V evaluates); gt_mode: the ground
+    truth's "surface" or "observed" space (scenarios.gt)."""
     from vogs_cp.scenarios.dataset import open_dataset
     from vogs_cp.scenarios.gt import cavs_in_range, collaborative_gt, ego_gt
 
@@ -119,8 +121,8 @@ def load_samples(
                 key=f"{sc.id}/{ego}/{ts}",
                 ego=cav(sc, ego, ts),
                 others=others,
-                gt_ego=ego_gt(sc, ego, ts, grid),
-                gt_collab=collaborative_gt(sc, ego, ts, grid),
+                gt_ego=ego_gt(sc, ego, ts, grid, mode=gt_mode),
+                gt_collab=collaborative_gt(sc, ego, ts, grid, mode=gt_mode),
             )
         )
     return samples
