@@ -6,6 +6,7 @@ import json
 import os
 import signal
 import time
+from pathlib import Path
 
 import pytest
 
@@ -97,9 +98,10 @@ def test_killed_sender_leaves_and_the_ego_goes_on(runner):
     assert proc.returncode == 0, log[-4000:]
     rows = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
     assert [r["frame"] for r in rows] == list(range(12))
-    senders_by_frame = [{e["sender"] for e in r["rx"]} for r in rows]
-    killed_at = next(i for i, s in enumerate(senders_by_frame) if victim not in s)
-    assert all(victim not in s for s in senders_by_frame[killed_at:])
+    # from its death on, the victim's entry says it is missing because it departed
+    statuses = [next((e["status"], e.get("reason")) for e in r["rx"] if e["sender"] == victim) for r in rows]
+    killed_at = next(i for i, s in enumerate(statuses) if s[0] != "fused")
+    assert killed_at >= 2 and all(s == ("missing", "departed") for s in statuses[killed_at + 1:]), statuses
     summary = json.loads((out / "summary.json").read_text())
     assert victim in summary["departed_agents"]
 
@@ -156,3 +158,30 @@ def test_learned_encoder_runs_from_the_shipped_checkpoint(runner):
     summary = result.summary()
     assert summary["encoder"] == "learned" and summary["vision_only"] is True
     assert summary["packets_by_status"]["fused"] == 2 * (len(summary["resolved"]["cavs"]) - 1)
+
+
+def test_numpy_tagged_yaml_runs_end_to_end_like_plain_yaml(runner, cache_home, tmp_path):
+    """A copy of the default scenario whose every frame YAML carries OpenCDA's numpy tags runs, and its
+    summary equals the plain copy's (wall times and paths aside)."""
+    import importlib.util
+    import shutil
+
+    from vogs_cp.scenarios import default_scenario
+
+    spec = importlib.util.spec_from_file_location("numpy_yaml", Path(__file__).parents[1] / "scenarios" / "numpy_yaml.py")
+    numpy_yaml = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(numpy_yaml)
+    plain = tmp_path / "plain"
+    shutil.copytree(default_scenario(cache_dir=cache_home / "vogs-cp"), plain)
+    tagged = tmp_path / "tagged"
+    shutil.copytree(plain, tagged)
+    assert numpy_yaml.rewrite_numpy_tagged(tagged, numpy_module="numpy.core.multiarray") > 0
+    frame_yaml = next(p for p in tagged.rglob("*.yaml") if p.name != "data_protocol.yaml")
+    assert "!!python/object/apply:numpy.core.multiarray" in frame_yaml.read_text()
+    results = [runner.run("--frames", "3", "--data", str(root), name=root.name) for root in (plain, tagged)]
+    for result in results:
+        assert_ok(result)
+    wall = {"run_id", "wall_s", "frames_wall_s", "realtime_factor", "config", "resolved"}
+    first, second = ({k: v for k, v in r.summary().items() if k not in wall} for r in results)
+    assert first == second
+    assert _strip_wall(results[0].rows()) == _strip_wall(results[1].rows())
