@@ -3,7 +3,8 @@
 Per scenario: a procedural town (`town.py`), 1-7 CAVs driving at 10 Hz, and per CAV and frame the YAML
 of the real format, four camera PNGs rendered with OPV2V's rig, ``<timestamp>.pcd`` (x y z intensity)
 and ``<timestamp>_semantic.pcd`` (x y z rgb, CARLA tag in the blue byte), all from one ray caster.
-Deterministic: every byte depends only on the arguments.
+Deterministic: every byte depends only on the arguments (not on the workers, nor on the sensor backend:
+the compiled one and the numpy reference write the same files).
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from vogs_cp.scenarios.dataset import CAMERA_NAMES
 from vogs_cp.scenarios.errors import ScenarioError
 from vogs_cp.scenarios.pcd import pack_rgb_float, write_pcd
 from vogs_cp.scenarios.render import (
+    BACKENDS,
     CAMERA_FOV_DEG,
     CAMERA_MOUNTS,
     LIDAR_HEIGHT_M,
@@ -31,6 +33,7 @@ from vogs_cp.scenarios.render import (
     intrinsic_for,
     render_camera,
     scan_lidar,
+    warm_up,
     yaw_pose,
 )
 from vogs_cp.scenarios.town import Town, Track, build_town
@@ -84,7 +87,7 @@ def _vehicle_entry(tr: Track, frame: int) -> dict:
 
 
 def _write_cav_frame(town: Town, *, cav: Track, frame: int, folder: Path, image_size: tuple[int, int],
-                     lidar: LidarSpec, boxes, noise_rng: np.random.Generator) -> None:
+                     lidar: LidarSpec, boxes, noise_rng: np.random.Generator, backend: str) -> None:
     own = boxes.select(boxes.obj != cav.index)
     x, y = cav.xy[frame]
     yaw = float(cav.yaw_deg[frame])
@@ -97,14 +100,14 @@ def _write_cav_frame(town: Town, *, cav: Track, frame: int, folder: Path, image_
     for name, mount in zip(CAMERA_NAMES, CAMERA_MOUNTS):
         cam_to_world = vehicle_to_world @ yaw_pose(mount[0], mount[1], mount[2], mount[4])
         image = render_camera(town, own, cam_to_world=cam_to_world, intrinsic=intrinsic, size=image_size,
-                              rng=noise_rng)
+                              rng=noise_rng, backend=backend)
         Image.fromarray(image).save(folder / f"{stamp}_{name}.png", compress_level=1)
         data[name] = {
             "cords": _pose6(cam_to_world),
             "extrinsic": (world_to_lidar @ cam_to_world).tolist(),
             "intrinsic": intrinsic.tolist(),
         }
-    xyz, tag, intensity = scan_lidar(town, own, lidar_to_world=lidar_to_world, spec=lidar)
+    xyz, tag, intensity = scan_lidar(town, own, lidar_to_world=lidar_to_world, spec=lidar, backend=backend)
     rgb = np.zeros((len(tag), 3), np.uint8)
     rgb[:, 2] = tag
     write_pcd(folder / f"{stamp}_semantic.pcd", {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2],
@@ -164,7 +167,6 @@ _WORKER_STATE: dict = {}
 
 def _init_worker(state: dict) -> None:
     _WORKER_STATE.update(state)
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 
 def _render_frame(frame: int, state: dict | None = None) -> int:
@@ -176,7 +178,8 @@ def _render_frame(frame: int, state: dict | None = None) -> int:
     for k, cav in enumerate(cavs):
         noise_rng = np.random.default_rng([*st["seed_words"], k, frame, 1])
         _write_cav_frame(town, cav=cav, frame=frame, folder=st["folder"] / cav.vehicle_id,
-                         image_size=st["image_size"], lidar=st["lidar"], boxes=boxes, noise_rng=noise_rng)
+                         image_size=st["image_size"], lidar=st["lidar"], boxes=boxes, noise_rng=noise_rng,
+                         backend=st["backend"])
     return len(cavs)
 
 
@@ -201,6 +204,7 @@ def generate_town(
     progress: bool = True,
     lidar: LidarSpec = DEFAULT_LIDAR,
     workers: int | None = None,
+    backend: str = "numba",
 ) -> list[Path]:
     """Write ``out_dir/<split>/<scenario>/...`` for `splits` {split: number of scenarios}; -> scenario folders.
 
@@ -209,10 +213,13 @@ def generate_town(
     few frames per scenario span the whole approach to the intersection, where the CAVs close in on each
     other, rather than its first half second; frame k keeps its timestamp on the 10 Hz clock either way.
     Frames are rendered by `workers` processes (default: `default_workers()`); the output does not
-    depend on how many.
+    depend on how many. `backend` picks the sensors' code: "numba" (compiled) or "numpy" (the slower
+    reference); the output does not depend on it either.
     """
     image_size = (int(image_size[0]), int(image_size[1]))
     _check(n_cavs=n_cavs, n_frames=n_frames, frame_step=frame_step, splits=splits, image_size=image_size)
+    if backend not in BACKENDS:
+        raise ScenarioError(f"generate: backend must be one of {BACKENDS}, got {backend!r}")
     frames = list(range(0, n_frames * frame_step, frame_step))  # simulated 10 Hz frames written
     workers = default_workers() if workers is None else max(1, int(workers))
     out = Path(out_dir)
@@ -232,7 +239,9 @@ def generate_town(
                                  frame_step=frame_step, image_size=image_size, lidar=lidar, has_bridge=has_bridge)
             (folder / "data_protocol.yaml").write_text(yaml.dump(protocol, Dumper=yaml.CSafeDumper, sort_keys=False))
             state = {"town": town, "seed_words": seed_words, "folder": folder, "image_size": image_size,
-                     "lidar": lidar}
+                     "lidar": lidar, "backend": backend}
+            if backend == "numba":
+                warm_up(town, size=image_size, spec=lidar)  # compile once here, not once per forked worker
             if workers == 1 or n_frames == 1:
                 for frame in frames:
                     bar.update(_render_frame(frame, state))

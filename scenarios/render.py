@@ -1,5 +1,9 @@
 """Sensors of the synthetic town: OPV2V's camera rig rendered with shading and textures, and a
-semantic spinning LiDAR, both ray-cast against the same boxes so that images and labels agree."""
+semantic spinning LiDAR, both ray-cast against the same boxes so that images and labels agree.
+
+Two backends give the same bytes: "numba" (the compiled kernels of _raycast_numba and _shade_numba,
+the default) and "numpy" (the vectorised code below, kept as the reference and test oracle).
+"""
 
 from __future__ import annotations
 
@@ -24,6 +28,9 @@ CAMERA_FOV_DEG = 100.0
 FULL_SIZE = (800, 600)
 LIDAR_HEIGHT_M = 1.9
 OPENCV_TO_UE4 = np.array([[0, 0, 1, 0], [1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=float)
+BACKENDS = ("numba", "numpy")
+CAMERA_RANGE_M = 400.0
+TEXTURE_SEED = 17
 
 
 @dataclass(frozen=True)
@@ -289,9 +296,19 @@ def _pixel_rays(width: int, height: int, fx: float, fy: float, cx: float, cy: fl
 _GAMMA = (np.linspace(0.0, 1.0, 1024) ** (1 / 1.15) * 255.0).astype(np.float32)
 
 
+def _check_backend(backend: str) -> None:
+    if backend not in BACKENDS:
+        raise ValueError(f"sensor backend must be one of {BACKENDS}, got {backend!r}")
+
+
 def render_camera(town: Town, boxes: Boxes, *, cam_to_world: np.ndarray, intrinsic: np.ndarray,
-                  size: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
-    """One camera image uint8 [H, W, 3]; `cam_to_world` [4, 4] is in UE4 camera axes (x forward)."""
+                  size: tuple[int, int], rng: np.random.Generator, backend: str = "numba") -> np.ndarray:
+    """One camera image uint8 [H, W, 3]; `cam_to_world` [4, 4] is in UE4 camera axes (x forward).
+    `backend`: "numba" or "numpy" (the reference), byte for byte the same image."""
+    _check_backend(backend)
+    if backend == "numba":
+        return _render_camera_numba(town, boxes, cam_to_world=cam_to_world, intrinsic=intrinsic, size=size,
+                                    rng=rng)
     width, height = size
     fx, fy, cx, cy = (float(v) for v in (intrinsic[0, 0], intrinsic[1, 1], intrinsic[0, 2], intrinsic[1, 2]))
     d_ue, vignette = _pixel_rays(width, height, fx, fy, cx, cy)
@@ -299,13 +316,13 @@ def render_camera(town: Town, boxes: Boxes, *, cam_to_world: np.ndarray, intrins
     origin = cam_to_world[:3, 3]
     world_to_cv = np.linalg.inv(cam_to_world @ OPENCV_TO_UE4)
     pr, pb = pinhole_pairs(boxes, world_to_cam=world_to_cv, fx=fx, fy=fy, cx=cx, cy=cy, width=width, height=height)
-    hits = cast(boxes, origin, d_world, pr, pb, max_range=400.0)
+    hits = cast(boxes, origin, d_world, pr, pb, max_range=CAMERA_RANGE_M)
     sel = hits.any
     normals, local = hit_normals(boxes, origin, d_world, hits, only=sel)
     img = _sky(d_world)
     d = d_world[sel]
     p = origin + d * hits.t[sel, None]
-    albedo, spec = _albedo(town, boxes, p, normals, local, hits.box[sel], seed=17)
+    albedo, spec = _albedo(town, boxes, p, normals, local, hits.box[sel], seed=TEXTURE_SEED)
     sun = town.sun
     diffuse = np.clip(normals @ sun, 0, None)
     sky_light = 0.32 + 0.12 * normals[:, 2]
@@ -320,13 +337,25 @@ def render_camera(town: Town, boxes: Boxes, *, cam_to_world: np.ndarray, intrins
     return np.clip(np.rint(out), 0, 255).astype(np.uint8).reshape(height, width, 3)
 
 
-def scan_lidar(town: Town, boxes: Boxes, *, lidar_to_world: np.ndarray, spec: LidarSpec) -> tuple[np.ndarray, ...]:
-    """One spin -> (xyz float32 [N, 3] in the LiDAR frame, CARLA tag uint8 [N], intensity float32 [N])."""
+@functools.lru_cache(maxsize=4)
+def _lidar_rays(spec: LidarSpec) -> tuple[np.ndarray, np.ndarray]:
+    """Ray directions of one spin in the LiDAR frame [rows * cols, 3] (row-major) and the elevations [rows]."""
     el = spec.elevations()
     az = -np.pi + (np.arange(spec.n_azimuth) + 0.5) * 2 * np.pi / spec.n_azimuth
     ce = np.cos(el)[:, None]
     d_local = np.stack([ce * np.cos(az)[None], ce * np.sin(az)[None], np.sin(el)[:, None] + 0 * az[None]],
-                       axis=-1).reshape(-1, 3)  # [rows * cols, 3]
+                       axis=-1).reshape(-1, 3)
+    return d_local, el
+
+
+def scan_lidar(town: Town, boxes: Boxes, *, lidar_to_world: np.ndarray, spec: LidarSpec,
+               backend: str = "numba") -> tuple[np.ndarray, ...]:
+    """One spin -> (xyz float32 [N, 3] in the LiDAR frame, CARLA tag uint8 [N], intensity float32 [N]).
+    `backend`: "numba" or "numpy" (the reference), the same arrays to the bit."""
+    _check_backend(backend)
+    if backend == "numba":
+        return _scan_lidar_numba(town, boxes, lidar_to_world=lidar_to_world, spec=spec)
+    d_local, el = _lidar_rays(spec)
     rot, origin = lidar_to_world[:3, :3], lidar_to_world[:3, 3]
     d_world = d_local @ rot.T
     pr, pb = spherical_pairs(boxes, world_to_sensor=np.linalg.inv(lidar_to_world), elevations=el,
@@ -344,3 +373,70 @@ def scan_lidar(town: Town, boxes: Boxes, *, lidar_to_world: np.ndarray, spec: Li
     incidence = np.abs((normals * d_world[sel]).sum(axis=1))
     intensity = (incidence * np.exp(-t / 200.0)).astype(np.float32)
     return xyz, tag, intensity
+
+
+# ---------------------------------------------------------------- the compiled backend
+
+
+@functools.lru_cache(maxsize=1)
+def _texture_kinds() -> np.ndarray:
+    """Texture kind of each material [N_MATERIALS] int64, the compiled counterpart of _TEXTURES."""
+    from vogs_cp.scenarios import _shade_numba as S
+
+    kinds = {
+        T.M_ASPHALT: S.ASPHALT, T.M_MARK_WHITE: S.MARK_WHITE, T.M_MARK_YELLOW: S.MARK_YELLOW, T.M_GRASS: S.GRASS,
+        T.M_SIDEWALK: S.SIDEWALK, T.M_FACADE: S.FACADE, T.M_HOUSE: S.HOUSE, T.M_WALL: S.WALL,
+        T.M_FENCE_WOOD: S.FENCE_WOOD, T.M_FENCE_METAL: S.FENCE_METAL, T.M_GUARDRAIL: S.GUARDRAIL, T.M_POLE: S.POLE,
+        T.M_SIGN: S.SIGN, T.M_FOLIAGE: S.FOLIAGE, T.M_HEDGE: S.HEDGE, T.M_TRUNK: S.TRUNK, T.M_PAINT: S.PAINT,
+        T.M_CABIN: S.CABIN, T.M_TYRE: S.TYRE, T.M_BRIDGE: S.BRIDGE, T.M_LIGHT_HOUSING: S.LIGHT_HOUSING,
+    }
+    assert sorted(kinds) == sorted(_TEXTURES) == list(range(T.N_MATERIALS))
+    return np.array([kinds[m] for m in range(T.N_MATERIALS)], dtype=np.int64)
+
+
+def _render_camera_numba(town: Town, boxes: Boxes, *, cam_to_world: np.ndarray, intrinsic: np.ndarray,
+                         size: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    from vogs_cp.scenarios._raycast_numba import cast_rects, pinhole_rects, rotate_rows
+    from vogs_cp.scenarios._shade_numba import shade_camera
+
+    width, height = size
+    fx, fy, cx, cy = (float(v) for v in (intrinsic[0, 0], intrinsic[1, 1], intrinsic[0, 2], intrinsic[1, 2]))
+    d_ue, vignette = _pixel_rays(width, height, fx, fy, cx, cy)
+    d_world = rotate_rows(d_ue, np.ascontiguousarray(cam_to_world[:3, :3]))
+    origin = np.ascontiguousarray(cam_to_world[:3, 3])
+    world_to_cv = np.linalg.inv(cam_to_world @ OPENCV_TO_UE4)
+    rects = pinhole_rects(boxes.centre, boxes.half, boxes.yaw, world_to_cv, fx, fy, cx, cy, width, height, 0.05)
+    t, box = cast_rects(boxes.centre, boxes.half, boxes.yaw, origin, d_world, *rects, width, CAMERA_RANGE_M)
+    noise = rng.standard_normal((width * height, 3), dtype=np.float32)  # the reference's draw, in its order
+    out = np.empty((width * height, 3), np.uint8)
+    shade_camera(d_world, t, box, origin, boxes.centre, boxes.half, boxes.yaw, boxes.material, boxes.colour,
+                 _texture_kinds(), *town.roads.kernel_arrays(), town.sun, vignette, _GAMMA, noise, TEXTURE_SEED, out)
+    return out.reshape(height, width, 3)
+
+
+def _scan_lidar_numba(town: Town, boxes: Boxes, *, lidar_to_world: np.ndarray,
+                      spec: LidarSpec) -> tuple[np.ndarray, ...]:
+    from vogs_cp.scenarios._raycast_numba import cast_rects, rotate_rows, spherical_rects
+    from vogs_cp.scenarios._shade_numba import lidar_returns
+
+    d_local, el = _lidar_rays(spec)
+    origin = np.ascontiguousarray(lidar_to_world[:3, 3])
+    d_world = rotate_rows(d_local, np.ascontiguousarray(lidar_to_world[:3, :3]))
+    rects = spherical_rects(boxes.centre, boxes.half, boxes.yaw, np.linalg.inv(lidar_to_world), el, spec.n_azimuth,
+                            spec.max_range_m)
+    t, box = cast_rects(boxes.centre, boxes.half, boxes.yaw, origin, d_world, *rects, spec.n_azimuth,
+                        spec.max_range_m)
+    return lidar_returns(d_local, d_world, t, box, origin, boxes.centre, boxes.half, boxes.yaw, boxes.tag,
+                         *town.roads.kernel_arrays())
+
+
+def warm_up(town: Town, *, size: tuple[int, int], spec: LidarSpec) -> None:
+    """Compile the numba kernels (or load them from numba's cache) and fill the ray caches in this
+    process, by rendering one camera and one spin of frame 0 and dropping them: workers forked after
+    this inherit both instead of each compiling on its own."""
+    boxes = town.boxes(0)
+    pose = yaw_pose(0.0, 0.0, LIDAR_HEIGHT_M, 0.0)
+    width, height = size
+    render_camera(town, boxes, cam_to_world=pose, intrinsic=intrinsic_for(width, height), size=size,
+                  rng=np.random.default_rng(0))
+    scan_lidar(town, boxes, lidar_to_world=pose, spec=spec)

@@ -121,6 +121,14 @@ class Roads:
         mat = np.where(white, M_MARK_WHITE, np.where(yellow, M_MARK_YELLOW, mat)).astype(np.int16)
         return tag, mat
 
+    def kernel_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`ground` as _shade_numba.ground_class takes it: cross-road xs [K], back-road ys [L], the road
+        half widths (main, cross) and the codes (road, terrain, road-line tags; asphalt, grass, white
+        and yellow mark materials)."""
+        codes = (C.TAG_ROAD, C.TAG_TERRAIN, C.TAG_ROADLINE, M_ASPHALT, M_GRASS, M_MARK_WHITE, M_MARK_YELLOW)
+        return (np.array(self.cross_xs, dtype=np.float64), np.array(self.back_ys, dtype=np.float64),
+                np.array([MAIN_HALF, CROSS_HALF]), np.array(codes, dtype=np.int64))
+
 
 @dataclass(frozen=True)
 class Track:
