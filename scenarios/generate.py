@@ -9,11 +9,14 @@ the compiled one and the numpy reference write the same files).
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import os
-from collections.abc import Mapping
+import time
+from collections.abc import Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -30,9 +33,11 @@ from vogs_cp.scenarios.render import (
     CAMERA_MOUNTS,
     LIDAR_HEIGHT_M,
     LidarSpec,
+    cast_camera,
+    cast_lidar,
     intrinsic_for,
-    render_camera,
-    scan_lidar,
+    lidar_returns,
+    shade_camera,
     warm_up,
     yaw_pose,
 )
@@ -49,6 +54,30 @@ MAX_FRAME_STEP = 50
 DEFAULT_LIDAR = LidarSpec()
 FIRST_TIMESTAMP = 68  # OPV2V's recordings start a little after spawn and step by 2 (20 Hz sim, 10 Hz saved)
 VEHICLE_LIST_RANGE_M = 120.0
+
+
+@dataclass
+class StageClock:
+    """CPU and wall seconds per stage of generation, summed over every call (bench/generate.py's profile).
+    CPU seconds are the whole process's, so threads that a library starts beside a stage count too."""
+
+    cpu_s: dict[str, float] = field(default_factory=dict)
+    wall_s: dict[str, float] = field(default_factory=dict)
+    calls: dict[str, int] = field(default_factory=dict)
+
+    @contextlib.contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        try:
+            yield
+        finally:
+            self.cpu_s[name] = self.cpu_s.get(name, 0.0) + time.process_time() - cpu0
+            self.wall_s[name] = self.wall_s.get(name, 0.0) + time.perf_counter() - wall0
+            self.calls[name] = self.calls.get(name, 0) + 1
+
+
+def _stage(clock: StageClock | None, name: str) -> contextlib.AbstractContextManager:
+    return contextlib.nullcontext() if clock is None else clock.stage(name)
 
 
 def _split_code(split: str) -> int:
@@ -87,8 +116,10 @@ def _vehicle_entry(tr: Track, frame: int) -> dict:
 
 
 def _write_cav_frame(town: Town, *, cav: Track, frame: int, folder: Path, image_size: tuple[int, int],
-                     lidar: LidarSpec, boxes, noise_rng: np.random.Generator, backend: str) -> None:
-    own = boxes.select(boxes.obj != cav.index)
+                     lidar: LidarSpec, boxes, noise_rng: np.random.Generator, backend: str,
+                     clock: StageClock | None) -> None:
+    with _stage(clock, "town build"):
+        own = boxes.select(boxes.obj != cav.index)
     x, y = cav.xy[frame]
     yaw = float(cav.yaw_deg[frame])
     vehicle_to_world = yaw_pose(float(x), float(y), 0.0, yaw)
@@ -99,20 +130,27 @@ def _write_cav_frame(town: Town, *, cav: Track, frame: int, folder: Path, image_
     data: dict = {}
     for name, mount in zip(CAMERA_NAMES, CAMERA_MOUNTS):
         cam_to_world = vehicle_to_world @ yaw_pose(mount[0], mount[1], mount[2], mount[4])
-        image = render_camera(town, own, cam_to_world=cam_to_world, intrinsic=intrinsic, size=image_size,
-                              rng=noise_rng, backend=backend)
-        Image.fromarray(image).save(folder / f"{stamp}_{name}.png", compress_level=1)
+        with _stage(clock, "camera ray cast"):
+            hits = cast_camera(own, cam_to_world=cam_to_world, intrinsic=intrinsic, size=image_size, backend=backend)
+        with _stage(clock, "camera shading"):
+            image = shade_camera(town, own, hits, rng=noise_rng, backend=backend)
+        with _stage(clock, "PNG encoding"):
+            Image.fromarray(image).save(folder / f"{stamp}_{name}.png", compress_level=1)
         data[name] = {
             "cords": _pose6(cam_to_world),
             "extrinsic": (world_to_lidar @ cam_to_world).tolist(),
             "intrinsic": intrinsic.tolist(),
         }
-    xyz, tag, intensity = scan_lidar(town, own, lidar_to_world=lidar_to_world, spec=lidar, backend=backend)
-    rgb = np.zeros((len(tag), 3), np.uint8)
-    rgb[:, 2] = tag
-    write_pcd(folder / f"{stamp}_semantic.pcd", {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2],
-                                                 "rgb": pack_rgb_float(rgb)})
-    write_pcd(folder / f"{stamp}.pcd", {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "intensity": intensity})
+    with _stage(clock, "LiDAR ray cast"):
+        scan = cast_lidar(own, lidar_to_world=lidar_to_world, spec=lidar, backend=backend)
+    with _stage(clock, "semantic LiDAR"):
+        xyz, tag, intensity = lidar_returns(town, own, scan, backend=backend)
+    with _stage(clock, "PCD writing"):
+        rgb = np.zeros((len(tag), 3), np.uint8)
+        rgb[:, 2] = tag
+        write_pcd(folder / f"{stamp}_semantic.pcd", {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2],
+                                                     "rgb": pack_rgb_float(rgb)})
+        write_pcd(folder / f"{stamp}.pcd", {"x": xyz[:, 0], "y": xyz[:, 1], "z": xyz[:, 2], "intensity": intensity})
     here = np.array([x, y])
     vehicles = {
         int(tr.vehicle_id): _vehicle_entry(tr, frame)
@@ -127,8 +165,9 @@ def _write_cav_frame(town: Town, *, cav: Track, frame: int, folder: Path, image_
         "ego_speed": float(cav.speed_kmh[frame]),
     }
     doc = {**head, **data, "vehicles": vehicles}
-    (folder / f"{stamp}.yaml").write_text(yaml.dump(doc, Dumper=yaml.CSafeDumper, default_flow_style=None,
-                                                    sort_keys=False))
+    with _stage(clock, "YAML"):
+        (folder / f"{stamp}.yaml").write_text(yaml.dump(doc, Dumper=yaml.CSafeDumper, default_flow_style=None,
+                                                        sort_keys=False))
 
 
 def _protocol(*, seed: int, split: str, index: int, n_cavs: int, n_frames: int, frame_step: int, image_size,
@@ -173,14 +212,59 @@ def _render_frame(frame: int, state: dict | None = None) -> int:
     """Write every CAV of one frame (in a worker process, or inline with `state`); -> CAV-frames written."""
     st = _WORKER_STATE if state is None else state
     town: Town = st["town"]
-    boxes = town.boxes(frame)
+    clock = st.get("clock")
+    with _stage(clock, "town build"):
+        boxes = town.boxes(frame)
     cavs = [tr for tr in town.tracks if tr.is_cav]
     for k, cav in enumerate(cavs):
         noise_rng = np.random.default_rng([*st["seed_words"], k, frame, 1])
         _write_cav_frame(town, cav=cav, frame=frame, folder=st["folder"] / cav.vehicle_id,
                          image_size=st["image_size"], lidar=st["lidar"], boxes=boxes, noise_rng=noise_rng,
-                         backend=st["backend"])
+                         backend=st["backend"], clock=clock)
     return len(cavs)
+
+
+def _scenario_state(out: Path, *, seed: int, split: str, index: int, n_cavs: int, n_frames: int, frame_step: int,
+                    image_size: tuple[int, int], lidar: LidarSpec, backend: str,
+                    clock: StageClock | None = None) -> dict:
+    """Build scenario `index` of `split`, create its folders and write its data_protocol.yaml; -> the
+    state that `_render_frame` needs."""
+    seed_words = (int(seed), _split_code(split), index)
+    has_bridge = index % 2 == 0
+    with _stage(clock, "town build"):
+        town = build_town(seed_words, n_cavs=n_cavs, n_frames=(n_frames - 1) * frame_step + 1, has_bridge=has_bridge,
+                          cav_ids=_cav_ids(seed_words, n_cavs))
+    folder = out / split / scenario_name(seed, split, index)
+    for cav in (tr for tr in town.tracks if tr.is_cav):
+        (folder / cav.vehicle_id).mkdir(parents=True, exist_ok=True)
+    protocol = _protocol(seed=seed, split=split, index=index, n_cavs=n_cavs, n_frames=n_frames,
+                         frame_step=frame_step, image_size=image_size, lidar=lidar, has_bridge=has_bridge)
+    with _stage(clock, "YAML"):
+        (folder / "data_protocol.yaml").write_text(yaml.dump(protocol, Dumper=yaml.CSafeDumper, sort_keys=False))
+    if backend == "numba":
+        with _stage(clock, "numba warm-up"):
+            warm_up(town, size=image_size, spec=lidar)  # compile once here, not once per forked worker
+    return {"town": town, "seed_words": seed_words, "folder": folder, "image_size": image_size, "lidar": lidar,
+            "backend": backend, "clock": clock}
+
+
+def write_frames(out_dir: str | Path, *, seed: int, frames: Sequence[int], n_cavs: int = 3, n_frames: int = 20,
+                 split: str = "test", index: int = 0, image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
+                 lidar: LidarSpec = DEFAULT_LIDAR, backend: str = "numba", clock: StageClock | None = None) -> Path:
+    """Write only `frames` of one `n_frames`-long scenario, in this process, byte for byte as
+    `generate_town(..., n_frames=n_frames)` writes those frames (frame_step 1); -> the scenario folder.
+    For benchmarks and spot checks of long scenarios; `clock` times every stage."""
+    image_size = (int(image_size[0]), int(image_size[1]))
+    _check(n_cavs=n_cavs, n_frames=n_frames, frame_step=1, splits={split: 1}, image_size=image_size)
+    if backend not in BACKENDS:
+        raise ScenarioError(f"generate: backend must be one of {BACKENDS}, got {backend!r}")
+    if any(not 0 <= f < n_frames for f in frames):
+        raise ScenarioError(f"generate: frames must lie in 0..{n_frames - 1}, got {list(frames)}")
+    state = _scenario_state(Path(out_dir), seed=seed, split=split, index=index, n_cavs=n_cavs, n_frames=n_frames,
+                            frame_step=1, image_size=image_size, lidar=lidar, backend=backend, clock=clock)
+    for frame in frames:
+        _render_frame(int(frame), state)
+    return state["folder"]
 
 
 def default_workers() -> int:
@@ -227,21 +311,9 @@ def generate_town(
     written = []
     with tqdm(total=len(jobs) * n_frames * n_cavs, disable=not progress, desc="generate", unit="cav-frame") as bar:
         for split, index in jobs:
-            seed_words = (int(seed), _split_code(split), index)
-            has_bridge = index % 2 == 0
-            cav_ids = _cav_ids(seed_words, n_cavs)
-            town = build_town(seed_words, n_cavs=n_cavs, n_frames=frames[-1] + 1, has_bridge=has_bridge,
-                              cav_ids=cav_ids)
-            folder = out / split / scenario_name(seed, split, index)
-            for cav in (tr for tr in town.tracks if tr.is_cav):
-                (folder / cav.vehicle_id).mkdir(parents=True, exist_ok=True)
-            protocol = _protocol(seed=seed, split=split, index=index, n_cavs=n_cavs, n_frames=n_frames,
-                                 frame_step=frame_step, image_size=image_size, lidar=lidar, has_bridge=has_bridge)
-            (folder / "data_protocol.yaml").write_text(yaml.dump(protocol, Dumper=yaml.CSafeDumper, sort_keys=False))
-            state = {"town": town, "seed_words": seed_words, "folder": folder, "image_size": image_size,
-                     "lidar": lidar, "backend": backend}
-            if backend == "numba":
-                warm_up(town, size=image_size, spec=lidar)  # compile once here, not once per forked worker
+            state = _scenario_state(out, seed=seed, split=split, index=index, n_cavs=n_cavs, n_frames=n_frames,
+                                    frame_step=frame_step, image_size=image_size, lidar=lidar, backend=backend)
+            folder = state["folder"]
             if workers == 1 or n_frames == 1:
                 for frame in frames:
                     bar.update(_render_frame(frame, state))

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from vogs_cp.scenarios import town as T
-from vogs_cp.scenarios.raycast import cast, hit_normals, pinhole_pairs, spherical_pairs
+from vogs_cp.scenarios.raycast import Hits, cast, hit_normals, pinhole_pairs, spherical_pairs
 from vogs_cp.scenarios.town import Boxes, Town
 
 # OPV2V (OpenCDA) rig, relative to the vehicle's location: x, y, z, roll, yaw, pitch.
@@ -301,22 +301,77 @@ def _check_backend(backend: str) -> None:
         raise ValueError(f"sensor backend must be one of {BACKENDS}, got {backend!r}")
 
 
+@dataclass(frozen=True)
+class CameraHits:
+    """Every pixel's ray of one camera and what it hit: origin [3], world directions dirs [R, 3] (unit,
+    R = H * W row-major), vignetting [R] and the nearest hits (t [R], box [R])."""
+
+    size: tuple[int, int]  # (width, height)
+    origin: np.ndarray
+    dirs: np.ndarray
+    vignette: np.ndarray
+    hits: Hits
+
+
+@dataclass(frozen=True)
+class LidarHits:
+    """One spin's rays and hits: origin [3], directions in the LiDAR frame d_local [R, 3] and in the
+    world d_world [R, 3] (R = channels * n_azimuth, row-major), the nearest hits (t [R], box [R])."""
+
+    origin: np.ndarray
+    d_local: np.ndarray
+    d_world: np.ndarray
+    hits: Hits
+
+
 def render_camera(town: Town, boxes: Boxes, *, cam_to_world: np.ndarray, intrinsic: np.ndarray,
                   size: tuple[int, int], rng: np.random.Generator, backend: str = "numba") -> np.ndarray:
     """One camera image uint8 [H, W, 3]; `cam_to_world` [4, 4] is in UE4 camera axes (x forward).
     `backend`: "numba" or "numpy" (the reference), byte for byte the same image."""
+    hits = cast_camera(boxes, cam_to_world=cam_to_world, intrinsic=intrinsic, size=size, backend=backend)
+    return shade_camera(town, boxes, hits, rng=rng, backend=backend)
+
+
+def cast_camera(boxes: Boxes, *, cam_to_world: np.ndarray, intrinsic: np.ndarray, size: tuple[int, int],
+                backend: str = "numba") -> CameraHits:
+    """The nearest hit of every pixel's ray (the ray-casting half of `render_camera`)."""
     _check_backend(backend)
-    if backend == "numba":
-        return _render_camera_numba(town, boxes, cam_to_world=cam_to_world, intrinsic=intrinsic, size=size,
-                                    rng=rng)
     width, height = size
     fx, fy, cx, cy = (float(v) for v in (intrinsic[0, 0], intrinsic[1, 1], intrinsic[0, 2], intrinsic[1, 2]))
     d_ue, vignette = _pixel_rays(width, height, fx, fy, cx, cy)
-    d_world = d_ue @ cam_to_world[:3, :3].T  # [R, 3]
-    origin = cam_to_world[:3, 3]
     world_to_cv = np.linalg.inv(cam_to_world @ OPENCV_TO_UE4)
-    pr, pb = pinhole_pairs(boxes, world_to_cam=world_to_cv, fx=fx, fy=fy, cx=cx, cy=cy, width=width, height=height)
-    hits = cast(boxes, origin, d_world, pr, pb, max_range=CAMERA_RANGE_M)
+    if backend == "numba":
+        from vogs_cp.scenarios._raycast_numba import cast_rects, pinhole_rects, rotate_rows
+
+        origin = np.ascontiguousarray(cam_to_world[:3, 3])
+        d_world = rotate_rows(d_ue, np.ascontiguousarray(cam_to_world[:3, :3]))
+        rects = pinhole_rects(boxes.centre, boxes.half, boxes.yaw, world_to_cv, fx, fy, cx, cy, width, height, 0.05)
+        t, box = cast_rects(boxes.centre, boxes.half, boxes.yaw, origin, d_world, *rects, width, CAMERA_RANGE_M)
+        hits = Hits(t=t, box=box, ground=np.isfinite(t) & (box < 0))
+    else:
+        d_world = d_ue @ cam_to_world[:3, :3].T  # [R, 3]
+        origin = cam_to_world[:3, 3]
+        pr, pb = pinhole_pairs(boxes, world_to_cam=world_to_cv, fx=fx, fy=fy, cx=cx, cy=cy, width=width,
+                               height=height)
+        hits = cast(boxes, origin, d_world, pr, pb, max_range=CAMERA_RANGE_M)
+    return CameraHits(size=(width, height), origin=origin, dirs=d_world, vignette=vignette, hits=hits)
+
+
+def shade_camera(town: Town, boxes: Boxes, cam: CameraHits, *, rng: np.random.Generator,
+                 backend: str = "numba") -> np.ndarray:
+    """Textures, sun, sky, fog, vignetting, gamma and sensor noise of cast rays -> uint8 [H, W, 3]."""
+    _check_backend(backend)
+    width, height = cam.size
+    if backend == "numba":
+        from vogs_cp.scenarios._shade_numba import shade_camera as shade
+
+        noise = rng.standard_normal((width * height, 3), dtype=np.float32)  # the reference's draw
+        out = np.empty((width * height, 3), np.uint8)
+        shade(cam.dirs, cam.hits.t, cam.hits.box, cam.origin, boxes.centre, boxes.half, boxes.yaw, boxes.material,
+              boxes.colour, _texture_kinds(), *town.roads.kernel_arrays(), town.sun, cam.vignette, _GAMMA, noise,
+              TEXTURE_SEED, out)
+        return out.reshape(height, width, 3)
+    hits, origin, d_world = cam.hits, cam.origin, cam.dirs
     sel = hits.any
     normals, local = hit_normals(boxes, origin, d_world, hits, only=sel)
     img = _sky(d_world)
@@ -332,7 +387,7 @@ def render_camera(town: Town, boxes: Boxes, *, cam_to_world: np.ndarray, intrins
     colour = albedo * ((sky_light + 0.78 * diffuse) * contact)[:, None] + 0.55 * highlight[:, None]
     fog = 1.0 - np.exp(-hits.t[sel] / 450.0)
     img[sel] = colour * (1 - fog[:, None]) + img[sel] * fog[:, None]
-    level = np.clip(img * vignette[:, None] * 1023.0, 0, 1023).astype(np.int32)
+    level = np.clip(img * cam.vignette[:, None] * 1023.0, 0, 1023).astype(np.int32)
     out = _GAMMA[level] + rng.standard_normal(level.shape, dtype=np.float32) * np.float32(2.5)
     return np.clip(np.rint(out), 0, 255).astype(np.uint8).reshape(height, width, 3)
 
@@ -352,15 +407,43 @@ def scan_lidar(town: Town, boxes: Boxes, *, lidar_to_world: np.ndarray, spec: Li
                backend: str = "numba") -> tuple[np.ndarray, ...]:
     """One spin -> (xyz float32 [N, 3] in the LiDAR frame, CARLA tag uint8 [N], intensity float32 [N]).
     `backend`: "numba" or "numpy" (the reference), the same arrays to the bit."""
+    return lidar_returns(town, boxes, cast_lidar(boxes, lidar_to_world=lidar_to_world, spec=spec, backend=backend),
+                         backend=backend)
+
+
+def cast_lidar(boxes: Boxes, *, lidar_to_world: np.ndarray, spec: LidarSpec, backend: str = "numba") -> LidarHits:
+    """The nearest hit of every ray of one spin (the ray-casting half of `scan_lidar`)."""
     _check_backend(backend)
-    if backend == "numba":
-        return _scan_lidar_numba(town, boxes, lidar_to_world=lidar_to_world, spec=spec)
     d_local, el = _lidar_rays(spec)
-    rot, origin = lidar_to_world[:3, :3], lidar_to_world[:3, 3]
-    d_world = d_local @ rot.T
-    pr, pb = spherical_pairs(boxes, world_to_sensor=np.linalg.inv(lidar_to_world), elevations=el,
-                             n_azimuth=spec.n_azimuth, max_range=spec.max_range_m)
-    hits = cast(boxes, origin, d_world, pr, pb, max_range=spec.max_range_m)
+    world_to_sensor = np.linalg.inv(lidar_to_world)
+    if backend == "numba":
+        from vogs_cp.scenarios._raycast_numba import cast_rects, rotate_rows, spherical_rects
+
+        origin = np.ascontiguousarray(lidar_to_world[:3, 3])
+        d_world = rotate_rows(d_local, np.ascontiguousarray(lidar_to_world[:3, :3]))
+        rects = spherical_rects(boxes.centre, boxes.half, boxes.yaw, world_to_sensor, el, spec.n_azimuth,
+                                spec.max_range_m)
+        t, box = cast_rects(boxes.centre, boxes.half, boxes.yaw, origin, d_world, *rects, spec.n_azimuth,
+                            spec.max_range_m)
+        hits = Hits(t=t, box=box, ground=np.isfinite(t) & (box < 0))
+    else:
+        rot, origin = lidar_to_world[:3, :3], lidar_to_world[:3, 3]
+        d_world = d_local @ rot.T
+        pr, pb = spherical_pairs(boxes, world_to_sensor=world_to_sensor, elevations=el, n_azimuth=spec.n_azimuth,
+                                 max_range=spec.max_range_m)
+        hits = cast(boxes, origin, d_world, pr, pb, max_range=spec.max_range_m)
+    return LidarHits(origin=origin, d_local=d_local, d_world=d_world, hits=hits)
+
+
+def lidar_returns(town: Town, boxes: Boxes, scan: LidarHits, *, backend: str = "numba") -> tuple[np.ndarray, ...]:
+    """Points, CARLA tags and intensities of the rays that hit (the semantic half of `scan_lidar`)."""
+    _check_backend(backend)
+    hits, origin, d_local, d_world = scan.hits, scan.origin, scan.d_local, scan.d_world
+    if backend == "numba":
+        from vogs_cp.scenarios._shade_numba import lidar_returns as returns
+
+        return returns(d_local, d_world, hits.t, hits.box, origin, boxes.centre, boxes.half, boxes.yaw, boxes.tag,
+                       *town.roads.kernel_arrays())
     sel = hits.any
     t = hits.t[sel]
     xyz = (d_local[sel] * t[:, None]).astype(np.float32)
@@ -375,12 +458,9 @@ def scan_lidar(town: Town, boxes: Boxes, *, lidar_to_world: np.ndarray, spec: Li
     return xyz, tag, intensity
 
 
-# ---------------------------------------------------------------- the compiled backend
-
-
 @functools.lru_cache(maxsize=1)
 def _texture_kinds() -> np.ndarray:
-    """Texture kind of each material [N_MATERIALS] int64, the compiled counterpart of _TEXTURES."""
+    """Texture kind of each material [N_MATERIALS] int64: the compiled counterpart of _TEXTURES."""
     from vogs_cp.scenarios import _shade_numba as S
 
     kinds = {
@@ -390,44 +470,9 @@ def _texture_kinds() -> np.ndarray:
         T.M_SIGN: S.SIGN, T.M_FOLIAGE: S.FOLIAGE, T.M_HEDGE: S.HEDGE, T.M_TRUNK: S.TRUNK, T.M_PAINT: S.PAINT,
         T.M_CABIN: S.CABIN, T.M_TYRE: S.TYRE, T.M_BRIDGE: S.BRIDGE, T.M_LIGHT_HOUSING: S.LIGHT_HOUSING,
     }
-    assert sorted(kinds) == sorted(_TEXTURES) == list(range(T.N_MATERIALS))
+    if sorted(kinds) != sorted(_TEXTURES) or sorted(kinds) != list(range(T.N_MATERIALS)):
+        raise RuntimeError("render: the compiled textures do not cover the same materials as _TEXTURES")
     return np.array([kinds[m] for m in range(T.N_MATERIALS)], dtype=np.int64)
-
-
-def _render_camera_numba(town: Town, boxes: Boxes, *, cam_to_world: np.ndarray, intrinsic: np.ndarray,
-                         size: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
-    from vogs_cp.scenarios._raycast_numba import cast_rects, pinhole_rects, rotate_rows
-    from vogs_cp.scenarios._shade_numba import shade_camera
-
-    width, height = size
-    fx, fy, cx, cy = (float(v) for v in (intrinsic[0, 0], intrinsic[1, 1], intrinsic[0, 2], intrinsic[1, 2]))
-    d_ue, vignette = _pixel_rays(width, height, fx, fy, cx, cy)
-    d_world = rotate_rows(d_ue, np.ascontiguousarray(cam_to_world[:3, :3]))
-    origin = np.ascontiguousarray(cam_to_world[:3, 3])
-    world_to_cv = np.linalg.inv(cam_to_world @ OPENCV_TO_UE4)
-    rects = pinhole_rects(boxes.centre, boxes.half, boxes.yaw, world_to_cv, fx, fy, cx, cy, width, height, 0.05)
-    t, box = cast_rects(boxes.centre, boxes.half, boxes.yaw, origin, d_world, *rects, width, CAMERA_RANGE_M)
-    noise = rng.standard_normal((width * height, 3), dtype=np.float32)  # the reference's draw, in its order
-    out = np.empty((width * height, 3), np.uint8)
-    shade_camera(d_world, t, box, origin, boxes.centre, boxes.half, boxes.yaw, boxes.material, boxes.colour,
-                 _texture_kinds(), *town.roads.kernel_arrays(), town.sun, vignette, _GAMMA, noise, TEXTURE_SEED, out)
-    return out.reshape(height, width, 3)
-
-
-def _scan_lidar_numba(town: Town, boxes: Boxes, *, lidar_to_world: np.ndarray,
-                      spec: LidarSpec) -> tuple[np.ndarray, ...]:
-    from vogs_cp.scenarios._raycast_numba import cast_rects, rotate_rows, spherical_rects
-    from vogs_cp.scenarios._shade_numba import lidar_returns
-
-    d_local, el = _lidar_rays(spec)
-    origin = np.ascontiguousarray(lidar_to_world[:3, 3])
-    d_world = rotate_rows(d_local, np.ascontiguousarray(lidar_to_world[:3, :3]))
-    rects = spherical_rects(boxes.centre, boxes.half, boxes.yaw, np.linalg.inv(lidar_to_world), el, spec.n_azimuth,
-                            spec.max_range_m)
-    t, box = cast_rects(boxes.centre, boxes.half, boxes.yaw, origin, d_world, *rects, spec.n_azimuth,
-                        spec.max_range_m)
-    return lidar_returns(d_local, d_world, t, box, origin, boxes.centre, boxes.half, boxes.yaw, boxes.tag,
-                         *town.roads.kernel_arrays())
 
 
 def warm_up(town: Town, *, size: tuple[int, int], spec: LidarSpec) -> None:
