@@ -43,13 +43,13 @@ def fma(typingctx, a, b, c):
     return sig, codegen
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+@numba.njit(cache=True, nogil=True, boundscheck=False)
 def rotate(x, y, z, m, k):
     # Component k of (x, y, z) @ m.T as OpenBLAS's dgemm computes it (checked bit for bit in the tests).
     return fma(z, m[k, 2], fma(y, m[k, 1], x * m[k, 0]))
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+@numba.njit(cache=True, nogil=True, boundscheck=False)
 def dot_blas(x, y, z, v):
     # (x, y, z) @ v for a vector v, as OpenBLAS's dgemv sums it: fma(z, v2, fma(x, v0, y * v1)).
     return fma(z, v[2], fma(x, v[0], y * v[1]))
@@ -65,7 +65,7 @@ def rotate_rows(v, m):
     return out
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+@numba.njit(cache=True, nogil=True, boundscheck=False)
 def _corner(centre, half, c, s, i, m, w, k):
     # Coordinate k in the sensor frame (w [4, 4]) of corner m of box i, as raycast.box_corners and the
     # reference's `corners @ w[:3, :3].T + w[:3, 3]` round it.
@@ -156,8 +156,11 @@ def spherical_rects(centre, half, yaw, world_to_sensor, elevations, n_azimuth, m
         zlo, zhi = cs[2] - half[i, 2], cs[2] + half[i, 2]
         el_hi = (math.atan2(zhi, dmin) if zhi >= 0 else math.atan2(zhi, dmax)) + 2e-3
         el_lo = (math.atan2(zlo, dmin) if zlo <= 0 else math.atan2(zlo, dmax)) - 2e-3
-        r0 = np.searchsorted(elevations, el_lo, side="left")
-        r1 = np.searchsorted(elevations, el_hi, side="right")
+        r0, r1 = 0, 0  # np.searchsorted left of el_lo and right of el_hi, in the ascending elevations
+        while r0 < elevations.shape[0] and elevations[r0] < el_lo:
+            r0 += 1
+        while r1 < elevations.shape[0] and elevations[r1] <= el_hi:
+            r1 += 1
         ac = math.atan2(cs[1], cs[0])
         lo, hi = np.inf, -np.inf
         for m in range(8):
@@ -172,7 +175,7 @@ def spherical_rects(centre, half, yaw, world_to_sensor, elevations, n_azimuth, m
     return a0, na, b0, nb
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+@numba.njit(cache=True, nogil=True, boundscheck=False)
 def _slab(d, o, h, t_near, t_far):
     # One slab of the float32 box test; numpy's `abs(d) < 1e-9` compares in float32 (NEP 50).
     if abs(d) < f32(1e-9):
@@ -189,11 +192,11 @@ def cast_rects(centre, half, yaw, origin, dirs, a0, na, b0, nb, width, max_range
     ground plane z = 0, as raycast.cast: -> (t [R] float64, inf for none; box [R] int64, -1 for ground
     or none). Ties go to the higher box index, as the reference's last-write-wins assignment does."""
     n_rays = dirs.shape[0]
-    best = np.full(n_rays, np.inf, dtype=f32)
-    box = np.full(n_rays, -1, dtype=np.int64)
+    best, box = np.empty(n_rays, f32), np.empty(n_rays, np.int64)
     lo, hi = f32(1e-3), f32(max_range)
     dx, dy, dz = np.empty(n_rays, f32), np.empty(n_rays, f32), np.empty(n_rays, f32)
     for r in range(n_rays):
+        best[r], box[r] = np.inf, -1
         dx[r], dy[r], dz[r] = f32(dirs[r, 0]), f32(dirs[r, 1]), f32(dirs[r, 2])
     for i in range(centre.shape[0]):
         if na[i] == 0 or nb[i] == 0:
@@ -224,12 +227,27 @@ def cast_rects(centre, half, yaw, origin, dirs, a0, na, b0, nb, width, max_range
     return t, box
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
-def hit_frame(centre, half, yaw, b, px, py, pz):
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def _sign(x):
+    # np.sign: +0.0 for either zero
+    return 1.0 if x > 0 else (-1.0 if x < 0 else 0.0)
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def cos_sin(yaw):
+    """yaw [B] -> (cos [B], sin [B]), for `hit_frame`."""
+    c, s = np.empty_like(yaw), np.empty_like(yaw)
+    for i in range(yaw.shape[0]):
+        c[i], s[i] = math.cos(yaw[i]), math.sin(yaw[i])
+    return c, s
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def hit_frame(centre, half, cos_yaw, sin_yaw, b, px, py, pz):
     # World normal and box-local point of hit (px, py, pz) on box b, as raycast.hit_normals:
     # -> (n0, n1, n2, l0, l1, l2, axis of the face normal in the box frame).
     qx, qy, qz = px - centre[b, 0], py - centre[b, 1], pz - centre[b, 2]
-    c, s = math.cos(yaw[b]), math.sin(yaw[b])
+    c, s = cos_yaw[b], sin_yaw[b]
     l0, l1, l2 = c * qx + s * qy, -s * qx + c * qy, qz
     r0 = abs(l0) / max(half[b, 0], 1e-6)
     r1 = abs(l1) / max(half[b, 1], 1e-6)
@@ -239,7 +257,7 @@ def hit_frame(centre, half, yaw, b, px, py, pz):
         axis = 1
     if r2 > max(r0, r1):
         axis = 2
-    m0 = np.sign(l0) if axis == 0 else 0.0
-    m1 = np.sign(l1) if axis == 1 else 0.0
-    m2 = np.sign(l2) if axis == 2 else 0.0
+    m0 = _sign(l0) if axis == 0 else 0.0
+    m1 = _sign(l1) if axis == 1 else 0.0
+    m2 = _sign(l2) if axis == 2 else 0.0
     return c * m0 - s * m1, s * m0 + c * m1, m2, l0, l1, l2, axis

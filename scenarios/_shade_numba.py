@@ -16,7 +16,7 @@ import math
 import numba
 import numpy as np
 
-from vogs_cp.scenarios._raycast_numba import dot_blas, hit_frame
+from vogs_cp.scenarios._raycast_numba import cos_sin, dot_blas, hit_frame
 
 f32 = np.float32
 
@@ -25,7 +25,7 @@ f32 = np.float32
  POLE, SIGN, FOLIAGE, HEDGE, TRUNK, PAINT, CABIN, TYRE, BRIDGE, LIGHT_HOUSING) = range(21)
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+@numba.njit(cache=True, nogil=True, boundscheck=False)
 def _hash(ix, iy, iz, seed):
     # render._hash: integer lattice (as float64) -> [0, 1), wrapping int64 arithmetic.
     h = (np.int64(ix) * 73856093) ^ (np.int64(iy) * 19349663) ^ (np.int64(iz) * 83492791)
@@ -35,12 +35,12 @@ def _hash(ix, iy, iz, seed):
     return np.float64(h & 0xFFFF) / 65535.0
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+@numba.njit(cache=True, nogil=True, boundscheck=False)
 def _noise(x, y, z, scale, seed):
     return _hash(math.floor(x / scale), math.floor(y / scale), math.floor(z / scale), seed)
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+@numba.njit(cache=True, nogil=True, boundscheck=False)
 def _smooth_noise(x, y, scale, seed):
     qx, qy = x / scale, y / scale
     ix, iy = math.floor(qx), math.floor(qy)
@@ -56,7 +56,7 @@ def _smooth_noise(x, y, scale, seed):
     return a + (b - a) * fy
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+@numba.njit(cache=True, nogil=True, boundscheck=False)
 def _frac(x):
     return x - math.floor(x)
 
@@ -70,25 +70,27 @@ def ground_class(x, y, cross_xs, back_ys, dims, codes):
     on_main = ay < main_half
     on_road = on_main
     near_cross = False
+    crossing = False  # the zebra crossings and stop lines of the cross roads
     for cx in cross_xs:
         d = abs(x - cx)
+        if d >= cross_half + 5.0:  # past the zebra crossing (cross_half + 1 .. + 4): nothing below applies
+            continue
         on_road = on_road or d < cross_half
         near_cross = near_cross or d < cross_half + 0.5
+        dx = d - (cross_half + 1.0)
+        if on_main and dx > 0 and dx < 3.0 and y % 1.2 < 0.6 and ay < 7.0:
+            crossing = True
+        if d < cross_half:
+            # np.sign(y) * (x - cx) < 0: y and x - cx of opposite signs
+            if abs(ay - (main_half + 0.6)) < 0.2 and ((y > 0 and x - cx < 0) or (y < 0 and x - cx > 0)):
+                crossing = True
+            if ay > main_half + 1.0 and abs(d - 0.0) < 0.07 and y % 6.0 < 2.5:
+                crossing = True
     for by in back_ys:
         on_road = on_road or abs(y - by) < cross_half
     main_free = on_main and not near_cross
     yellow = main_free and abs(ay - 0.2) < 0.07
-    white = main_free and ((abs(ay - 3.5) < 0.07 and x % 9.0 < 3.0) or abs(ay - 7.0) < 0.08)
-    for cx in cross_xs:
-        d = abs(x - cx)
-        dx = d - (cross_half + 1.0)
-        if on_main and dx > 0 and dx < 3.0 and y % 1.2 < 0.6 and ay < 7.0:
-            white = True
-        if d < cross_half:
-            if abs(ay - (main_half + 0.6)) < 0.2 and np.sign(y) * (x - cx) < 0:
-                white = True
-            if ay > main_half + 1.0 and abs(d - 0.0) < 0.07 and y % 6.0 < 2.5:
-                white = True
+    white = crossing or (main_free and ((abs(ay - 3.5) < 0.07 and x % 9.0 < 3.0) or abs(ay - 7.0) < 0.08))
     tag = codes[2] if white or yellow else (codes[0] if on_road else codes[1])
     mat = codes[5] if white else (codes[6] if yellow else (codes[3] if on_road else codes[4]))
     return tag, mat
@@ -240,21 +242,30 @@ def albedo_points(kind_of, material, colour, half, p, normal, local, box, cross_
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
+def _pixel(v, vignette, gamma, noise):
+    # One channel: vignetting, the 1024-level gamma table, float32 sensor noise, rounding to uint8.
+    level = np.int32(min(max(v * vignette * 1023.0, 0.0), 1023.0))
+    value = np.rint(gamma[level] + noise * f32(2.5))
+    return np.uint8(min(max(value, f32(0.0)), f32(255.0)))
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
 def shade_camera(dirs, t, box, origin, centre, half, yaw, material, colour, kind_of, cross_xs, back_ys, dims,
                  codes, sun, vignette, gamma, noise, seed, out):
     """render.render_camera after the cast: rays dirs [R, 3] (world, unit) with hits t [R], box [R];
     vignette [R], gamma [1024] float32, sensor noise [R, 3] float32 -> out [R, 3] uint8."""
+    cos_yaw, sin_yaw = cos_sin(yaw)
     for r in range(dirs.shape[0]):
         d0, d1, d2 = dirs[r, 0], dirs[r, 1], dirs[r, 2]
         up = min(max(d2, 0.0), 1.0)
         s0, s1, s2 = 0.78 * (1 - up) + 0.32 * up, 0.84 * (1 - up) + 0.52 * up, 0.9 * (1 - up) + 0.82 * up
         i0, i1, i2 = s0, s1, s2
         tr = t[r]
-        if np.isfinite(tr):
+        if math.isfinite(tr):
             px, py, pz = origin[0] + d0 * tr, origin[1] + d1 * tr, origin[2] + d2 * tr
             b = box[r]
             if b >= 0:
-                n0, n1, n2, l0, l1, l2, axis = hit_frame(centre, half, yaw, b, px, py, pz)
+                n0, n1, n2, l0, l1, l2, axis = hit_frame(centre, half, cos_yaw, sin_yaw, b, px, py, pz)
                 kind = kind_of[material[b]]
                 c0, c1, c2 = np.float64(colour[b, 0]), np.float64(colour[b, 1]), np.float64(colour[b, 2])
                 h0, h1, h2 = half[b, 0], half[b, 1], half[b, 2]
@@ -267,16 +278,17 @@ def shade_camera(dirs, t, box, origin, centre, half, yaw, material, colour, kind
             sky_light = 0.32 + 0.12 * n2
             contact = 0.72 + 0.28 * min(max(pz / 0.8, 0.0), 1.0) if abs(n2) < 0.5 else 1.0
             dn = 2 * (d0 * n0 + d1 * n1 + d2 * n2)
-            highlight = math.pow(max(dot_blas(d0 - dn * n0, d1 - dn * n1, d2 - dn * n2, sun), 0.0), 24.0) * spec
+            shine = max(dot_blas(d0 - dn * n0, d1 - dn * n1, d2 - dn * n2, sun), 0.0)
+            # pow(shine, 24) * spec is +0.0 when either is zero, as most hits are: pow is the slow part
+            highlight = math.pow(shine, 24.0) * spec if shine > 0.0 and spec > 0.0 else 0.0
             light = (sky_light + 0.78 * diffuse) * contact
             fog = 1.0 - math.exp(-tr / 450.0)
             i0 = (a0 * light + 0.55 * highlight) * (1 - fog) + s0 * fog
             i1 = (a1 * light + 0.55 * highlight) * (1 - fog) + s1 * fog
             i2 = (a2 * light + 0.55 * highlight) * (1 - fog) + s2 * fog
-        for k, v in enumerate((i0, i1, i2)):
-            level = np.int32(min(max(v * vignette[r] * 1023.0, 0.0), 1023.0))
-            value = np.rint(gamma[level] + noise[r, k] * f32(2.5))
-            out[r, k] = np.uint8(min(max(value, f32(0.0)), f32(255.0)))
+        out[r, 0] = _pixel(i0, vignette[r], gamma, noise[r, 0])
+        out[r, 1] = _pixel(i1, vignette[r], gamma, noise[r, 1])
+        out[r, 2] = _pixel(i2, vignette[r], gamma, noise[r, 2])
     return out
 
 
@@ -286,19 +298,20 @@ def lidar_returns(d_local, d_world, t, box, origin, centre, half, yaw, tag, cros
     intensity float32 [N]) of the rays that hit, in ray order."""
     n = 0
     for r in range(t.shape[0]):
-        if np.isfinite(t[r]):
+        if math.isfinite(t[r]):
             n += 1
     xyz, tags, intensity = np.empty((n, 3), f32), np.empty(n, np.uint8), np.empty(n, f32)
+    cos_yaw, sin_yaw = cos_sin(yaw)
     j = 0
     for r in range(t.shape[0]):
         tr = t[r]
-        if not np.isfinite(tr):
+        if not math.isfinite(tr):
             continue
         d0, d1, d2 = d_world[r, 0], d_world[r, 1], d_world[r, 2]
         px, py, pz = origin[0] + d0 * tr, origin[1] + d1 * tr, origin[2] + d2 * tr
         b = box[r]
         if b >= 0:
-            n0, n1, n2, _, _, _, _ = hit_frame(centre, half, yaw, b, px, py, pz)
+            n0, n1, n2, _, _, _, _ = hit_frame(centre, half, cos_yaw, sin_yaw, b, px, py, pz)
             tags[j] = tag[b]
         else:
             n0, n1, n2 = 0.0, 0.0, 1.0

@@ -59,7 +59,10 @@ VEHICLE_LIST_RANGE_M = 120.0
 @dataclass
 class StageClock:
     """CPU and wall seconds per stage of generation, summed over every call (bench/generate.py's profile).
-    CPU seconds are the whole process's, so threads that a library starts beside a stage count too."""
+    Stages: "town build" (once per scenario), "numba warm-up", then per frame "frame" (all of it) and
+    within it "frame boxes", "camera ray cast", "camera shading", "PNG encoding", "LiDAR ray cast",
+    "semantic LiDAR", "PCD writing" and "YAML". CPU seconds are the whole process's, so threads that a
+    library runs beside a stage count too."""
 
     cpu_s: dict[str, float] = field(default_factory=dict)
     wall_s: dict[str, float] = field(default_factory=dict)
@@ -118,7 +121,7 @@ def _vehicle_entry(tr: Track, frame: int) -> dict:
 def _write_cav_frame(town: Town, *, cav: Track, frame: int, folder: Path, image_size: tuple[int, int],
                      lidar: LidarSpec, boxes, noise_rng: np.random.Generator, backend: str,
                      clock: StageClock | None) -> None:
-    with _stage(clock, "town build"):
+    with _stage(clock, "frame boxes"):
         own = boxes.select(boxes.obj != cav.index)
     x, y = cav.xy[frame]
     yaw = float(cav.yaw_deg[frame])
@@ -213,14 +216,15 @@ def _render_frame(frame: int, state: dict | None = None) -> int:
     st = _WORKER_STATE if state is None else state
     town: Town = st["town"]
     clock = st.get("clock")
-    with _stage(clock, "town build"):
-        boxes = town.boxes(frame)
-    cavs = [tr for tr in town.tracks if tr.is_cav]
-    for k, cav in enumerate(cavs):
-        noise_rng = np.random.default_rng([*st["seed_words"], k, frame, 1])
-        _write_cav_frame(town, cav=cav, frame=frame, folder=st["folder"] / cav.vehicle_id,
-                         image_size=st["image_size"], lidar=st["lidar"], boxes=boxes, noise_rng=noise_rng,
-                         backend=st["backend"], clock=clock)
+    with _stage(clock, "frame"):
+        with _stage(clock, "frame boxes"):
+            boxes = town.boxes(frame)
+        cavs = [tr for tr in town.tracks if tr.is_cav]
+        for k, cav in enumerate(cavs):
+            noise_rng = np.random.default_rng([*st["seed_words"], k, frame, 1])
+            _write_cav_frame(town, cav=cav, frame=frame, folder=st["folder"] / cav.vehicle_id,
+                             image_size=st["image_size"], lidar=st["lidar"], boxes=boxes, noise_rng=noise_rng,
+                             backend=st["backend"], clock=clock)
     return len(cavs)
 
 

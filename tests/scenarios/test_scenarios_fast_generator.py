@@ -193,9 +193,10 @@ def test_write_frames_writes_generate_towns_frames_and_times_every_stage(tmp_pat
     files = _tree(folder)
     assert len(files) == 1 + 2 * 7 and all(f.name.startswith(("000072", "data_protocol")) for f in files)
     assert [f for f in files if not filecmp.cmp(folder / f, whole / f, shallow=False)] == []
-    assert set(clock.cpu_s) == {"town build", "numba warm-up", "camera ray cast", "camera shading", "PNG encoding",
-                                "LiDAR ray cast", "semantic LiDAR", "PCD writing", "YAML"}
-    assert clock.calls["camera shading"] == 2 * 4 and clock.calls["PCD writing"] == 2
+    assert set(clock.cpu_s) == {"town build", "numba warm-up", "frame", "frame boxes", "camera ray cast",
+                                "camera shading", "PNG encoding", "LiDAR ray cast", "semantic LiDAR", "PCD writing",
+                                "YAML"}
+    assert clock.calls["frame"] == 1 and clock.calls["camera shading"] == 2 * 4 and clock.calls["PCD writing"] == 2
     with pytest.raises(ScenarioError, match=r"frames must lie in 0\.\.2, got \[3\]"):
         write_frames(tmp_path / "bad", frames=[3], n_frames=3, **args)
 
