@@ -3,6 +3,9 @@
 Each sensor first bounds every box in its own ray parameterisation (pixel rectangle for a pinhole
 camera, azimuth/elevation rectangle for a spinning LiDAR), expands those rectangles into candidate
 (ray, box) pairs, runs the slab test on the pairs only, and keeps the nearest hit per ray.
+
+This is the reference of the compiled kernels in _raycast_numba (the generator's default backend),
+which find the same hits bit for bit; tests/scenarios/test_scenarios_fast_generator.py holds them equal.
 """
 
 from __future__ import annotations
