@@ -12,7 +12,7 @@ Prints JSON lines:
 - `generate_cold_start_s`: the numba kernels compiled from nothing (a subprocess with an empty cache);
 - `collab_to_ego_occupied`: collaborative / ego occupied voxels over all frames, with the minimum per frame.
 
-    .venv/bin/python bench/generate.py [--runs 3] [--quick] [--workers N] [--keep DIR]
+    .venv/bin/python bench/generate.py [--runs 3] [--reference-runs 1] [--quick] [--workers N] [--keep DIR]
 """
 
 from __future__ import annotations
@@ -21,6 +21,7 @@ import argparse
 import json
 import os
 import resource
+import shutil
 import statistics
 import subprocess
 import sys
@@ -57,16 +58,21 @@ def _generate_default(out: Path, *, workers: int, backend: str) -> tuple[float, 
     return time.perf_counter() - t0, _cpu_s() - cpu0
 
 
-def _timed_runs(*, runs: int, workers: int, backend: str, keep: Path | None) -> tuple[list[float], list[float]]:
-    walls, cpus = [], []
-    for _ in range(runs):
+def _timed_runs(*, runs: int, workers: int, backend: str, keep: Path | None = None,
+                score: bool = False) -> tuple[list[float], list[float], dict | None]:
+    """-> (wall s, CPU s) of each run, and the occupancy row of the last run's output when `score`; the
+    last output is also copied to `keep`."""
+    walls, cpus, occupancy = [], [], None
+    for k in range(runs):
         with tempfile.TemporaryDirectory() as tmp:
             wall, cpu = _generate_default(Path(tmp), workers=workers, backend=backend)
-        walls.append(wall)
-        cpus.append(cpu)
-    if keep is not None:  # the kept copy is written once more, outside the timings
-        _generate_default(keep, workers=workers, backend=backend)
-    return walls, cpus
+            walls.append(wall)
+            cpus.append(cpu)
+            if k == runs - 1:
+                occupancy = _occupancy(Path(tmp)) if score else None
+                if keep is not None:
+                    shutil.copytree(tmp, keep, dirs_exist_ok=True)
+    return walls, cpus, occupancy
 
 
 def _summary(metric: str, walls: list[float], cpus: list[float], context: dict, **extra) -> dict:
@@ -144,21 +150,17 @@ def main(*, runs: int, reference_runs: int, quick: bool, workers: int | None, ke
         for row in _stage_profile(backend="numpy", frames=[0, 10]):
             print(json.dumps(row))
     print(json.dumps(_soak([0, 250] if quick else [0, 100, 250, 499])))
-    walls, cpus = _timed_runs(runs=runs, workers=workers, backend="numba", keep=keep)
+    walls, cpus, occupancy = _timed_runs(runs=runs, workers=workers, backend="numba", keep=keep, score=True)
     context = _context(workers)
     print(json.dumps(_summary("generate_default_s", walls, cpus, context)))
     print(json.dumps({"metric": "generate_default_cpu_s", "value": round(statistics.median(cpus), 2), "unit": "s",
                       **context}))
     if reference_runs > 0:
-        ref_walls, ref_cpus = _timed_runs(runs=reference_runs, workers=workers, backend="numpy", keep=None)
+        ref_walls, ref_cpus, _ = _timed_runs(runs=reference_runs, workers=workers, backend="numpy")
         ratio = statistics.median(ref_walls) / statistics.median(walls)
         print(json.dumps(_summary("generate_default_numpy_s", ref_walls, ref_cpus, _context(workers),
                                   ratio_to_numba=round(ratio, 1))))
-    with tempfile.TemporaryDirectory() as tmp:
-        root = keep if keep is not None else Path(tmp)
-        if keep is None:
-            _generate_default(root, workers=workers, backend="numba")
-        print(json.dumps(_occupancy(root)))
+    print(json.dumps(occupancy))
 
 
 if __name__ == "__main__":
@@ -169,7 +171,7 @@ if __name__ == "__main__":
     parser.add_argument("--quick", action="store_true",
                         help="one run, fewer profiled and soak frames, no numpy reference runs")
     parser.add_argument("--workers", type=int, default=None)
-    parser.add_argument("--keep", type=Path, default=None, help="also write the scenario here and score it")
+    parser.add_argument("--keep", type=Path, default=None, help="copy the last timed run's scenario here")
     args = parser.parse_args()
     runs = 1 if args.quick and args.runs == 3 else args.runs
     reference_runs = args.reference_runs if args.reference_runs is not None else (0 if args.quick else 1)
