@@ -23,7 +23,6 @@ from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
 from vogs_cp_core.grid import VoxelGrid
 
 
-
 def use_workqueue_threading() -> None:
     """Select numba's workqueue threading layer; called before the first parallel kernel runs.
 
