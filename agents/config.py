@@ -22,11 +22,9 @@ from pathlib import Path
 from typing import Any
 
 from vogs_cp.broker.channel import PRESETS
-from vogs_cp.broker.schedule import CLOCKS
 from vogs_cp.errors import VogsCpError
-from vogs_cp.protocol.budget import POLICIES
-from vogs_cp.protocol.codecs import CODECS
-from vogs_cp.scenarios import COMM_RANGE_M, GT_MODES
+from vogs_cp.protocol.names import CLOCKS, CODECS, POLICIES
+from vogs_cp.scenarios.opv2v import COMM_RANGE_M, GT_MODES
 
 
 class ConfigError(VogsCpError):
@@ -215,6 +213,22 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         parser.add_argument(flag, dest=name, action="store_const", const=value, default=None, help=text)
     parser.add_argument("--listen", action="append", default=None, help="Zenoh endpoint the router listens on")
     parser.add_argument("--connect", action="append", default=None, help="Zenoh endpoint to connect to")
+
+
+def check_out_folder(path: str | Path) -> Path:
+    """``--out``: a folder this process can write (created if missing); a file or a read-only place is an error."""
+    import os
+
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise ConfigError(f"--out: {path} is a file, not a folder")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"--out: cannot create {path} ({exc.strerror or exc})") from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise ConfigError(f"--out: {path} is not writable")
+    return path
 
 
 def parse_setting(name: str, value: Any, *, where: str | None = None) -> Any:

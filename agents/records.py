@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any, ClassVar
 
 from vogs_cp.errors import VogsCpError
+from vogs_cp_core.gaussians import CLASS_NAMES
 
 FRAMES_FILE = "frames.jsonl"
 TX_FILE = "tx.jsonl"
@@ -244,14 +245,15 @@ class Scores(_Record):
 
     iou: float | None
     miou: float | None
-    per_class: dict[str, float | None]  # label ("1".."12") -> IoU, None where absent
+    per_class: dict[str, float | None]  # class name -> IoU in label order (building .. bridge), None where absent
     bev: dict[str, float | None]
-    absent_classes: list[int]
+    absent_classes: list[str]  # names of the classes absent from both GT and prediction
 
     @classmethod
     def of(cls, computed: Mapping[str, Any]) -> Scores:
-        return cls(computed["iou"], computed["miou"], {str(k): v for k, v in computed["per_class"].items()},
-                   dict(computed.get("bev") or {}), list(computed.get("absent") or []))
+        per_class = {CLASS_NAMES[int(k)]: v for k, v in sorted(computed["per_class"].items(), key=lambda kv: int(kv[0]))}
+        return cls(computed["iou"], computed["miou"], per_class, dict(computed.get("bev") or {}),
+                   [CLASS_NAMES[int(k)] for k in computed.get("absent") or []])
 
 
 @dataclass(frozen=True)
@@ -262,10 +264,10 @@ class Accumulated(_Record):
     miou: float | None
     iou_single: float | None  # the ego's own Gaussians vs collaborative GT
     miou_single: float | None
-    per_class: dict[str, float | None]  # label ("1".."12") -> IoU of the fused scene, None where absent
+    per_class: dict[str, float | None]  # class name -> IoU of the fused scene in label order, None where absent
     per_class_single: dict[str, float | None]
     bev: dict[str, float | None]
-    absent_classes: list[int]
+    absent_classes: list[str]
     packets_by_status: dict[str, int]
     rejected_by_reason: dict[str, int]
     lost_by_reason: dict[str, int]
@@ -318,6 +320,8 @@ class RunSummary(Accumulated):
     wall_s: float
     frames_wall_s: float | None
     realtime_factor: float | None  # simulated seconds per wall second over the frames themselves
+    complete: bool  # the run reached its last frame
+    reason: str | None  # why it stopped early (None when complete)
 
 
 # --------------------------------------------------------------------------------------------- files
@@ -360,7 +364,7 @@ def write_json(path: Path, record: _Record) -> None:
     """Write atomically: a reader never sees half a file."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(record.to_json(), indent=2, sort_keys=True))
+    tmp.write_text(json.dumps(record.to_json(), indent=2))  # in field order: per-class scores in label order
     tmp.replace(path)
 
 

@@ -21,12 +21,10 @@ from dataclasses import dataclass, field
 from vogs_cp.broker.channel import ChannelModel, Fate
 from vogs_cp.broker.link_stats import LinkStats
 from vogs_cp.protocol import LinkOutcome
+from vogs_cp.protocol.names import CLOCKS, REALTIME, VIRTUAL  # noqa: F401 - re-exported to the broker
 
 log = logging.getLogger(__name__)
 
-VIRTUAL = "virtual"
-REALTIME = "realtime"
-CLOCKS = (VIRTUAL, REALTIME)
 
 
 @dataclass(frozen=True)

@@ -3,49 +3,39 @@
 One versioned envelope (``envelope``), the message kinds (``messages``), payload codecs
 (``codecs``), Ed25519 signatures and replay checks (``signing``), exact sizes and budgeted
 selection (``budget``) and the registry of key expressions (``keys``).
+
+Names are imported on first use (``vogs_cp.lazy``): `import vogs_cp.protocol` alone loads no torch.
 """
 
-from vogs_cp.protocol.budget import POLICIES, packet_size, rank, select_for_budget
-from vogs_cp.protocol.codecs import CODECS, MAX_GAUSSIANS, bytes_per_gaussian, compact_order
-from vogs_cp.protocol.envelope import MAX_MESSAGE_BYTES, SCHEMA_VERSION, decode, encode, peek_header
-from vogs_cp.protocol.errors import ProtocolError
-from vogs_cp.protocol.messages import (
-    Clock,
-    Flush,
-    GaussianPacket,
-    LinkOutcome,
-    Message,
-    PacketHeader,
-    PoseBeacon,
-    Stats,
-)
-from vogs_cp.protocol.signing import KeyRegistry, Signer, Verifier, generate_keypair
+from vogs_cp.lazy import lazy_exports
 
-__all__ = [
-    "CODECS",
-    "MAX_GAUSSIANS",
-    "MAX_MESSAGE_BYTES",
-    "POLICIES",
-    "SCHEMA_VERSION",
-    "Clock",
-    "Flush",
-    "GaussianPacket",
-    "KeyRegistry",
-    "LinkOutcome",
-    "Message",
-    "PacketHeader",
-    "PoseBeacon",
-    "ProtocolError",
-    "Signer",
-    "Stats",
-    "Verifier",
-    "bytes_per_gaussian",
-    "compact_order",
-    "decode",
-    "encode",
-    "generate_keypair",
-    "packet_size",
-    "peek_header",
-    "rank",
-    "select_for_budget",
-]
+_EXPORTS = {
+    "POLICIES": "vogs_cp.protocol.budget",
+    "packet_size": "vogs_cp.protocol.budget",
+    "rank": "vogs_cp.protocol.budget",
+    "select_for_budget": "vogs_cp.protocol.budget",
+    "CODECS": "vogs_cp.protocol.codecs",
+    "MAX_GAUSSIANS": "vogs_cp.protocol.codecs",
+    "bytes_per_gaussian": "vogs_cp.protocol.codecs",
+    "compact_order": "vogs_cp.protocol.codecs",
+    "MAX_MESSAGE_BYTES": "vogs_cp.protocol.envelope",
+    "SCHEMA_VERSION": "vogs_cp.protocol.envelope",
+    "decode": "vogs_cp.protocol.envelope",
+    "encode": "vogs_cp.protocol.envelope",
+    "peek_header": "vogs_cp.protocol.envelope",
+    "ProtocolError": "vogs_cp.protocol.errors",
+    "Clock": "vogs_cp.protocol.messages",
+    "Flush": "vogs_cp.protocol.messages",
+    "GaussianPacket": "vogs_cp.protocol.messages",
+    "LinkOutcome": "vogs_cp.protocol.messages",
+    "Message": "vogs_cp.protocol.messages",
+    "PacketHeader": "vogs_cp.protocol.messages",
+    "PoseBeacon": "vogs_cp.protocol.messages",
+    "Stats": "vogs_cp.protocol.messages",
+    "KeyRegistry": "vogs_cp.protocol.signing",
+    "Signer": "vogs_cp.protocol.signing",
+    "Verifier": "vogs_cp.protocol.signing",
+    "generate_keypair": "vogs_cp.protocol.signing",
+}
+__getattr__, __dir__ = lazy_exports(__name__, _EXPORTS)
+__all__ = sorted(_EXPORTS)

@@ -15,10 +15,10 @@ from vogs_cp.protocol import codecs
 from vogs_cp.protocol.envelope import _header_of, assemble, encode
 from vogs_cp.protocol.errors import ProtocolError
 from vogs_cp.protocol.messages import KIND_CODES, MAX_INT64, GaussianPacket
+from vogs_cp.protocol.names import POLICIES
 from vogs_cp.protocol.signing import SIGNATURE_BYTES, Signer
 from vogs_cp_core import Gaussians
 
-POLICIES = ("confidence", "random", "stratified")
 _WORST_ID = "x" * 64
 _IDENTITY = np.eye(4)
 

@@ -57,9 +57,9 @@ import torch
 import zstandard
 
 from vogs_cp.protocol.errors import ProtocolError
+from vogs_cp.protocol.names import CODECS
 from vogs_cp_core import NUM_CLASSES, Gaussians
 
-CODECS = ("f32", "f16", "compact")
 SCALE_MIN_M = 1e-4
 SCALE_MAX_M = 100.0
 MAX_GAUSSIANS = 1 << 21  # bound on n before anything is allocated

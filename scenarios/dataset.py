@@ -24,14 +24,12 @@ import yaml
 from PIL import Image, UnidentifiedImageError
 
 from vogs_cp.scenarios.errors import ScenarioError
+from vogs_cp.scenarios.opv2v import CAMERA_NAMES, COMM_RANGE_M, FRAME_PERIOD_NS  # noqa: F401 - re-exported
 from vogs_cp.scenarios.yaml_loader import TagRefused, load_frame_yaml
 from vogs_cp_core import pose_to_matrix
 
 log = logging.getLogger(__name__)
 
-CAMERA_NAMES = ("camera0", "camera1", "camera2", "camera3")  # front, right-rear, left-rear, back
-FRAME_PERIOD_NS = 100_000_000  # OPV2V records at 10 Hz
-COMM_RANGE_M = 70.0
 
 # OpenCV camera axes (x right, y down, z forward) -> UE4 camera axes (x forward, y right, z up).
 OPENCV_TO_UE4 = torch.tensor(

@@ -7,6 +7,7 @@ import logging
 import os
 import shutil
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 from vogs_cp.scenarios.errors import ScenarioError
@@ -38,7 +39,8 @@ def _is_complete(folder: Path, stamp: dict) -> bool:
         return False
 
 
-def default_scenario(*, cache_dir: str | Path | None = None, progress: bool = True) -> Path:
+def default_scenario(*, cache_dir: str | Path | None = None, progress: bool = True,
+                     on_generate: Callable[[Path], None] | None = None) -> Path:
     """The dataset root of the default scenario (3 CAVs, 20 frames, one `test` scenario).
 
     Generated into a temporary folder beside the target and renamed into place, so two processes that
@@ -57,6 +59,8 @@ def default_scenario(*, cache_dir: str | Path | None = None, progress: bool = Tr
         raise ScenarioError(f"{parent}: cannot create the default scenario's cache folder ({exc})") from None
     try:
         log.info("generating the default scenario into %s (first use)", target)
+        if on_generate is not None:
+            on_generate(target)
         generate_town(tmp, seed=DEFAULT_SEED, n_cavs=DEFAULT_CAVS, n_frames=DEFAULT_FRAMES, splits={"test": 1},
                       image_size=DEFAULT_IMAGE_SIZE, progress=progress)
         (tmp / STAMP_FILE).write_text(json.dumps(stamp))

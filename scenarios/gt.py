@@ -33,6 +33,7 @@ import torch
 from vogs_cp.scenarios.classes import EMPTY_LABEL, NUM_LABELS, carla_tags_to_classes
 from vogs_cp.scenarios.dataset import COMM_RANGE_M, Scenario, clear_yaml_memory, load_lidar_pose
 from vogs_cp.scenarios.errors import ScenarioError
+from vogs_cp.scenarios.opv2v import GT_MODES
 from vogs_cp.scenarios.pcd import read_pcd
 from vogs_cp.scenarios.visibility import free_voxels, free_voxels_reference
 from vogs_cp_core import VoxelGrid, relative_transform
@@ -43,7 +44,6 @@ CACHE_DIR_NAME = ".vogs_gt"
 _MEMORY_CACHE_SIZE = 64
 _memory: OrderedDict[tuple, np.ndarray] = OrderedDict()
 DEFAULT_GRID = VoxelGrid()
-GT_MODES = ("surface", "observed")
 UNKNOWN_LABEL = 0
 
 

@@ -37,7 +37,10 @@ def _usage() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] in ("-h", "--help"):
+    if not argv:
+        print(f"vogs-cp: error: no command given\n\n{_usage()}", file=sys.stderr)
+        return 2
+    if argv[0] in ("-h", "--help"):
         print(_usage())
         return 0
     if argv[0] == "--version":
@@ -55,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
             raise
         print(f"vogs-cp {name}: this command is not available in this build", file=sys.stderr)
         return 2
-    parser = argparse.ArgumentParser(prog=f"vogs-cp {name}", description=text)
+    # allow_abbrev off: `--frame 2` must not silently mean `--frames 2`
+    parser = argparse.ArgumentParser(prog=f"vogs-cp {name}", description=text, allow_abbrev=False)
     module.add_arguments(parser)
     args = parser.parse_args(argv[1:])
     logging.basicConfig(

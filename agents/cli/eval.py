@@ -6,7 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
-from vogs_cp.scenarios.gt import GT_MODES
+from vogs_cp.scenarios.opv2v import GT_MODES
 
 log = logging.getLogger(__name__)
 

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from vogs_cp.agents.config import add_run_arguments, config_from_args
+from vogs_cp.agents.config import add_run_arguments, check_out_folder, config_from_args
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -16,16 +16,26 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    config = config_from_args(args)  # a bad setting fails here, before the heavy imports below
+    check_out_folder(config.out)
+
     from vogs_cp.agents.launch.launcher import launch_run
     from vogs_cp.agents.launch.summary import format_summary
     from vogs_cp.agents.recording import SCENE_FILE
     from vogs_cp.agents.records import read_summary
 
-    out = launch_run(config_from_args(args), progress=not args.quiet)
+    out = launch_run(config, progress=not args.quiet)
     print(format_summary(read_summary(out)))
-    print(f"  outputs               {out}/frames.jsonl, {out}/summary.json")
+    print(f"  outputs in {out}/: {', '.join(o for o in present_outputs(out))}")
+    print("                        (README, \"What a run does\", says what each holds)")
     scene = Path(out) / SCENE_FILE
     if scene.exists():
         print(f"  recording             {scene}  (open it with: vogs-cp view {out})")
     sys.stdout.flush()
     return 0
+
+
+def present_outputs(out: Path) -> list[str]:
+    from vogs_cp.agents.launch.launcher import OUTPUTS
+
+    return [name + ("/" if (Path(out) / name).is_dir() else "") for name in OUTPUTS if (Path(out) / name).exists()]

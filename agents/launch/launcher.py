@@ -11,6 +11,7 @@ import subprocess
 import sys
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -28,9 +29,9 @@ from vogs_cp.agents.recording import (
 )
 from vogs_cp.agents.records import write_summary
 from vogs_cp.agents.runtime.session import Bus
-from vogs_cp.broker.schedule import REALTIME, VIRTUAL
 from vogs_cp.errors import VogsCpError
 from vogs_cp.protocol import keys
+from vogs_cp.protocol.names import REALTIME, VIRTUAL
 from vogs_cp.scenarios import FRAME_PERIOD_NS
 
 log = logging.getLogger(__name__)
@@ -40,8 +41,9 @@ FRAME_TIMEOUT_S = 300.0
 STOP_TIMEOUT_S = 10.0
 REALTIME_START_S = 15.0  # real-time clock: frame 0 this long after launch, room for every process to load
 LOOKAHEAD = 1  # frames the clock may run ahead of the slowest ego
-OUTPUTS = ("frames.jsonl", "summary.json", "links.jsonl", "tx.jsonl", "run.json", "scene.rrd", "egos", "logs", "keys",
-           "rrd")
+# what a run writes into its folder (an earlier run's are removed first); README "What a run does" lists them
+OUTPUTS = ("frames.jsonl", "summary.json", "tx.jsonl", "links.jsonl", "run.json", "scene.rrd", "egos", "logs", "keys",
+           "scene.parts")
 
 
 class LaunchError(VogsCpError):
@@ -59,6 +61,11 @@ class Child:
     def tail(self) -> str:
         return log_tail(self.log_path)
 
+    def last_line(self) -> str:
+        """The last line the process wrote (its error message, or a traceback's last line)."""
+        lines = [line for line in self.tail().splitlines() if line.strip()]
+        return lines[-1].strip() if lines else "(nothing in its log)"
+
 
 @dataclass
 class Launch:
@@ -68,6 +75,7 @@ class Launch:
     run_id: str
     endpoint: str
     children: dict[str, Child] = field(default_factory=dict)
+    say: Callable[[str], None] = lambda text: None  # the stages of the run, for the terminal
     bus: Bus | None = None
     stopping: bool = False
     departed: list[str] = field(default_factory=list)
@@ -118,19 +126,28 @@ def _start(launch: Launch, name: str, argv: list[str], *, critical: bool) -> Chi
 
 
 def _check_children(launch: Launch) -> None:
-    """A critical process that exits early fails the run; an agent that fails or is killed leaves it.
+    """A process that exits with an error fails the run, with its last line; one killed by a signal is a
+    recorded fault: a sender leaves the run and the run goes on, while the broker or an ego cannot be missed.
 
-    An agent exits 0 only after its last frame, so exit code 0 is never a departure.
+    An agent exits 0 only after its last frame, so exit code 0 is never a departure (but the broker's is).
     """
     for child in launch.children.values():
         code = child.proc.poll()
         if code is None or child.reported or (code == 0 and child.name != "broker"):
             continue
         child.reported = True
+        where = f"(its log: {child.log_path})"
+        if code > 0 or child.name == "broker" and code == 0:
+            raise LaunchError(f"{_title(child.name)} failed with exit code {code}: {child.last_line()} {where}")
+        signame = signal.Signals(-code).name if -code in signal.Signals._value2member_map_ else f"signal {-code}"
         if child.critical:
-            raise LaunchError(f"{child.name} exited with code {code}; the last lines of its log:\n{child.tail()}")
-        log.warning("agent %s left the run (exit code %s); the run goes on without it", child.name, code)
+            raise LaunchError(f"{_title(child.name)} was killed by {signame} {where}")
+        log.warning("agent %s was killed by %s and left the run; the run goes on without it", child.name, signame)
         launch.departed.append(child.name)
+
+
+def _title(name: str) -> str:
+    return "the broker" if name == "broker" else f"agent {name}"
 
 
 def _stop_all(launch: Launch) -> None:
@@ -153,19 +170,25 @@ def _wait_for(launch: Launch, ready, *, timeout_s: float, what: str, on_event) -
             on_event(event)
 
 
+def _stderr(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
 def launch_run(config: RunConfig, *, progress: bool = True) -> Path:
-    """Run a whole scenario; returns the output folder (frames.jsonl, summary.json, ...)."""
+    """Run a whole scenario; returns the output folder (frames.jsonl, summary.json, ...). ``progress``:
+    say each stage on stderr (generating the default scenario, starting the processes) and show a bar."""
     from vogs_cp.broker.zenoh_config import free_port, loopback_endpoint
 
+    say = _stderr if progress else (lambda text: None)
     rerun_spec = parse_rerun_spec(resolve_rerun(config.rerun, config.out))
-    resolved = resolve_run(config)
+    resolved = resolve_run(config, say=say)
     for warning in resolved.warnings:
         log.warning("%s", warning)
     out = Path(config.out)
     _prepare_out(out)
     port = free_port()
     endpoint = config.listen[0] if config.listen else loopback_endpoint(port)
-    launch = Launch(config, resolved, out, f"r{uuid.uuid4().hex[:10]}", endpoint)
+    launch = Launch(config, resolved, out, f"r{uuid.uuid4().hex[:10]}", endpoint, say=say)
     wall_start = time.time()
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
 
@@ -174,26 +197,48 @@ def launch_run(config: RunConfig, *, progress: bool = True) -> Path:
 
     for sig in previous:
         signal.signal(sig, on_signal)
-    service = None
+    service, failure = None, None
     try:
         service = start_rerun_service(rerun_spec, log_path=out / "logs" / "rerun.log")
         _run(launch, progress)
+        if launch.stopping:
+            raise KeyboardInterrupt
+    except BaseException as exc:
+        failure = exc
+        raise
     finally:
         if launch.bus is not None:
             launch.bus.close()
         _stop_all(launch)
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-        if rerun_spec.mode != "none":
-            finish_recording(rerun_spec.path if rerun_spec.mode == "save" else out / SCENE_FILE)
-        if service is not None and rerun_spec.mode == "serve":
-            service.stop()
-    if launch.stopping:
-        raise KeyboardInterrupt
-    summary = build_summary(out, config=config, resolved=resolved, wall_s=time.time() - wall_start,
-                            frames_wall_s=launch.frames_wall_s, run_id=launch.run_id, departed=launch.departed)
-    write_summary(out, summary)
+        try:
+            if rerun_spec.mode != "none":
+                finish_recording(rerun_spec.path if rerun_spec.mode == "save" else out / SCENE_FILE)
+        finally:
+            if service is not None and rerun_spec.mode == "serve":
+                service.stop()
+            _write_final_summary(launch, failure, wall_s=time.time() - wall_start)
     return out
+
+
+def _write_final_summary(launch: Launch, failure: BaseException | None, *, wall_s: float) -> None:
+    """summary.json on every exit path: what was done, and with ``complete`` false the reason it stopped."""
+    if failure is None:
+        reason = None
+    elif isinstance(failure, KeyboardInterrupt):
+        reason = "interrupted (Ctrl-C or SIGTERM)"
+    else:
+        reason = str(failure).splitlines()[0] if str(failure) else type(failure).__name__
+    try:
+        summary = build_summary(launch.out, config=launch.config, resolved=launch.resolved, wall_s=wall_s,
+                                frames_wall_s=launch.frames_wall_s if failure is None else None,
+                                run_id=launch.run_id, departed=launch.departed, reason=reason)
+        write_summary(launch.out, summary)
+    except Exception:  # noqa: BLE001 - a broken summary must not hide why the run stopped
+        if failure is None:
+            raise
+        log.exception("could not write %s after the run stopped", launch.out / "summary.json")
 
 
 def _run(launch: Launch, progress: bool) -> None:
@@ -208,6 +253,7 @@ def _start_broker(launch: Launch) -> None:
     config = launch.config
     argv = ["broker", "--run", launch.run_id, "--out", str(launch.out), "--listen", launch.endpoint,
             *broker_argv(config)]
+    launch.say(f"starting the broker (Zenoh router and channel model `{config.channel}`) on {launch.endpoint}")
     broker = _start(launch, "broker", argv, critical=True)
     host = "127.0.0.1" if "127.0.0.1" in launch.endpoint else launch.endpoint.split("/")[-1].rsplit(":", 1)[0]
     _wait_port(host, int(launch.endpoint.rsplit(":", 1)[1]), timeout_s=START_TIMEOUT_S, child=broker)
@@ -220,6 +266,9 @@ def _start_agents(launch: Launch, keys_dir: Path | None) -> None:
                            encoder=resolved.encoder, fusion=resolved.fusion, device=resolved.device)
     base = config_to_argv(agent_config)
     t0_wall_ns = time.time_ns() + int(REALTIME_START_S * 1e9) if config.clock == REALTIME else None
+    launch.say(f"starting {len(resolved.cavs)} agents ({', '.join(resolved.cavs)}; ego {', '.join(resolved.egos)}; "
+               f"encoder {resolved.encoder}, fusion {resolved.fusion}, device {resolved.device}): loading models and "
+               "compiling kernels, 10-40 s")
     for cav in resolved.cavs:
         argv = ["agent", "--cav", cav, "--run-id", launch.run_id, "--egos", ",".join(resolved.egos),
                 "--peers", ",".join(resolved.cavs), "--recording-id", launch.run_id, *base]
@@ -277,8 +326,11 @@ def _drive(launch: Launch, progress: bool) -> None:
     heard = _Progress()
     launch.bus.subscribe("stats")
     launch.bus.watch_alive()
+    t_start = time.monotonic()
     _wait_for(launch, lambda: set(resolved.cavs) <= heard.alive, timeout_s=START_TIMEOUT_S,
               what=f"agents {', '.join(sorted(set(resolved.cavs) - heard.alive))} to start", on_event=heard.on_event)
+    launch.say(f"every agent is ready ({time.monotonic() - t_start:.0f} s): running {resolved.n_frames} frames, "
+               f"{launch.config.clock} clock")
     bar = _progress_bar(resolved.n_frames, progress)
     t_first = time.monotonic()
     finished = 0  # frames every ego has closed

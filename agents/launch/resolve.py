@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,8 +27,9 @@ class ResolvedRun:
     warnings: tuple[str, ...] = ()  # what the resolution fell back on or clamped (the terminal and summary say it)
 
 
-def resolve_run(config: RunConfig) -> ResolvedRun:
-    """Models and device first (no dataset needed, so a bad setting fails at once), then the scenario."""
+def resolve_run(config: RunConfig, *, say: Callable[[str], None] | None = None) -> ResolvedRun:
+    """Models and device first (no dataset needed, so a bad setting fails at once), then the scenario.
+    ``say``: told what takes a while (generating the default scenario on first use)."""
     from vogs_cp.scenarios import default_scenario, open_dataset
 
     models = choose_models(config.encoder, config.fusion)
@@ -38,7 +40,9 @@ def resolve_run(config: RunConfig) -> ResolvedRun:
     device = resolve_device(config.device)
     warnings = list(models.warnings)
     default_data = config.data is None
-    root = Path(default_scenario()) if default_data else Path(config.data)
+    announce = None if say is None else (
+        lambda target: say(f"generating the default scenario (once; about half a minute on 2 cores) into {target}"))
+    root = Path(default_scenario(on_generate=announce)) if default_data else Path(config.data)
     if not root.exists():
         raise ConfigError(f"--data: {root} does not exist")
     dataset = open_dataset(root)

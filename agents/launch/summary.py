@@ -21,25 +21,27 @@ from vogs_cp.agents.records import (
 from vogs_cp.scenarios import FRAME_PERIOD_NS
 from vogs_cp_core.metrics import OccupancyMetric
 
+VERSIONED = {"torch": "torch", "numpy": "numpy", "numba": "numba", "msgpack": "msgpack", "zenoh": "eclipse-zenoh",
+             "rerun": "rerun-sdk", "zstandard": "zstandard", "cryptography": "cryptography"}
+
 
 def versions() -> dict[str, str]:
-    import msgpack
-    import numpy
-    import torch
-    import zenoh
+    """The installed versions of what a run depends on, exactly (the distributions' metadata)."""
+    from importlib import metadata
 
-    return {
-        "vogs_cp": __version__,
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "numpy": numpy.__version__,
-        "msgpack": ".".join(map(str, msgpack.version)),
-        "zenoh": getattr(zenoh, "__version__", "1.x"),
-    }
+    out = {"vogs_cp": __version__, "python": platform.python_version()}
+    for name, distribution in VERSIONED.items():
+        try:
+            out[name] = metadata.version(distribution)
+        except metadata.PackageNotFoundError:
+            out[name] = "not installed"
+    return out
 
 
 def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s: float,
-                  frames_wall_s: float | None, run_id: str, departed: list[str]) -> RunSummary:
+                  frames_wall_s: float | None, run_id: str, departed: list[str],
+                  reason: str | None = None) -> RunSummary:
+    """``reason``: why the run stopped before its last frame (None: it finished; ``complete`` is true)."""
     """The egos' parts merged exactly (metric states), the packets of every row (``RxTotals``)."""
     rows = read_rows(out)
     parts = read_ego_parts(out)
@@ -69,6 +71,7 @@ def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s
         skipped_frames={agent: len(frames) for agent, frames in sorted(skipped.items())},
         device=resolved.device, warnings=list(resolved.warnings),
         egos={part.ego: part.public_json() for part in parts}, wall_s=round(wall_s, 3),
+        complete=reason is None, reason=reason,
         frames_wall_s=None if frames_wall_s is None else round(frames_wall_s, 3),
         realtime_factor=round(n_frames * frame_period_s / frames_wall_s, 4) if frames_wall_s else None,
     )
@@ -79,6 +82,17 @@ def _resolved_json(resolved: ResolvedRun) -> dict:
             "cavs": list(resolved.cavs), "egos": list(resolved.egos), "frames": resolved.n_frames,
             "default_data": resolved.default_data, "encoder": resolved.encoder, "fusion": resolved.fusion,
             "device": resolved.device}
+
+
+def _per_class_lines(s: RunSummary, per_line: int = 4) -> list[str]:
+    """IoU per class, collaborative / single, four classes a line."""
+    def cell(v) -> str:
+        return " n/a" if v is None else f"{v:4.1f}"
+
+    names = list(s.per_class)
+    cells = [f"{n} {cell(s.per_class[n])}/{cell(s.per_class_single.get(n))}" for n in names]
+    rows = [", ".join(cells[i:i + per_line]) for i in range(0, len(cells), per_line)]
+    return [f"  {'per class IoU' if i == 0 else '':<22}{row}" for i, row in enumerate(rows)]
 
 
 def format_summary(summary: RunSummary) -> str:
@@ -97,8 +111,11 @@ def format_summary(summary: RunSummary) -> str:
         f"  single                {pct(s.iou_single)}  {pct(s.miou_single)}",
         f"  collaborative         {pct(s.iou)}  {pct(s.miou)}",
         "  packets               " + ", ".join(f"{k} {v}" for k, v in s.packets_by_status.items()),
+        *_per_class_lines(s),
         f"  real-time factor      {s.realtime_factor}  ({s.frames_wall_s} s for the frames, {s.wall_s:.1f} s in all)",
     ]
+    if not s.complete:
+        lines.append(f"  INCOMPLETE            {s.reason}")
     if s.departed_agents:
         lines.append(f"  agents that left      {', '.join(s.departed_agents)}")
     if s.skipped_frames:

@@ -116,6 +116,7 @@ class VehicleAgent:
         self.current = -1  # the frame in work
         self.skipped: set[int] = set()  # real-time clock: frames this agent skipped (announced)
         self.skipped_rows: list[FrameRow] = []  # an ego's rows of skipped frames, written in frame order
+        self.sent_packets, self.sent_bytes = 0, 0
         self.stop = False
 
     def _load_frame(self, index: int):
@@ -176,6 +177,12 @@ class VehicleAgent:
     def run(self) -> int:
         self.start()
         self.out.mkdir(parents=True, exist_ok=True)
+        role = "ego" if self.closer is not None else "sender"
+        log.info("agent %s (%s) of run %s: %d frames of %s, %s clock; encoder %s%s, fusion %s; peers %s; egos %s",
+                 self.cav, role, self.setup.run_id, len(self.timestamps), self.setup.scenario, self.config.clock,
+                 self.encoder.name, f" on {self.encoder.device}" if hasattr(self.encoder, "device") else "",
+                 self.closer.fusion.variant if self.closer else "-", ", ".join(self.setup.peers),
+                 ", ".join(self.setup.egos))
         index = 0
         while index < len(self.timestamps):
             if self.config.clock == VIRTUAL:
@@ -186,6 +193,8 @@ class VehicleAgent:
             index += 1
         if self.closer is not None:
             write_ego_part(self.out, self.closer.part(malformed=self.inbox.malformed))
+        log.info("agent %s done: %d frames worked on, %d skipped; %d packets sent, %d bytes", self.cav,
+                 len(self.timestamps) - len(self.skipped), len(self.skipped), self.sent_packets, self.sent_bytes)
         if self.viz is not None:
             self.viz.close()
         return 0
@@ -300,6 +309,8 @@ class VehicleAgent:
             self.bus.put("tx", outgoing.data, src=self.cav, dst=outgoing.receiver)
             append_line(self.out / TX_FILE, replace(outgoing.record, start_lag_wall_ms=round(start_lag_ms, 3)))
             counters[f"bytes_to/{receiver}"] = outgoing.record.bytes
+            self.sent_packets += 1
+            self.sent_bytes += outgoing.record.bytes
         self.bus.put("stats", protocol.encode(protocol.Stats(self.cav, index, "sender", counters)), agent=self.cav)
 
     def _encode_next_ahead(self, index: int) -> None:
@@ -370,6 +381,8 @@ class VehicleAgent:
             self._log_ego_frame(row)
         append_line(self.out / FRAMES_FILE, row)
         self._write_skipped_rows()
+        # after every frame: a run that stops later still has this ego's scores so far
+        write_ego_part(self.out, self.closer.part(malformed=self.inbox.malformed))
         counters = {"rx_bytes": row.rx_bytes, "n_gaussians_fused": row.n_gaussians_fused}
         self.bus.put("stats", protocol.encode(protocol.Stats(self.cav, index, "ego", counters)), agent=self.cav)
 

@@ -10,8 +10,8 @@ from __future__ import annotations
 from collections.abc import Container
 from dataclasses import dataclass
 
-from vogs_cp.broker.schedule import REALTIME, VIRTUAL
-from vogs_cp.scenarios import FRAME_PERIOD_NS
+from vogs_cp.protocol.names import REALTIME, VIRTUAL
+from vogs_cp.scenarios.opv2v import FRAME_PERIOD_NS
 
 
 @dataclass(frozen=True)

@@ -29,7 +29,7 @@ from vogs_cp.agents.config import ConfigError, RunConfig, config_to_argv, parse_
 from vogs_cp.agents.launch.children import child_env, log_tail, spawn, stop_processes
 from vogs_cp.agents.records import RecordError, RunSummary, read_summary
 from vogs_cp.errors import VogsCpError
-from vogs_cp.protocol.codecs import CODECS
+from vogs_cp.protocol.names import CODECS
 
 log = logging.getLogger(__name__)
 

@@ -19,6 +19,7 @@ from vogs_cp.agents.records import (
     RunSummary,
     RxEntry,
     RxTotals,
+    Scores,
     TxRecord,
     append_line,
     read_ego_parts,
@@ -79,8 +80,8 @@ def test_tx_part_and_summary_round_trip(tmp_path):
         append_line(tmp_path / records.TX_FILE, t)
     assert read_tx(tmp_path) == tx
     part = EgoPart(ego="493", iou=1.0, miou=2.0, iou_single=3.0, miou_single=4.0, iou_ego_gt=5.0, miou_ego_gt=6.0,
-                   per_class={"1": 7.0, "2": None}, per_class_single={"1": 8.0}, bev={"road": 9.0},
-                   absent_classes=[2], packets_by_status={"fused": 1}, rejected_by_reason={"signature": 2},
+                   per_class={"building": 7.0, "fence": None}, per_class_single={"building": 8.0},
+                   bev={"road": 9.0}, absent_classes=["fence"], packets_by_status={"fused": 1}, rejected_by_reason={"signature": 2},
                    lost_by_reason={"loss": 3}, mean_bytes_per_message=10.0, mean_gaussians_per_message=11.0,
                    metric_state={"collab": {"confusion": [[1, 2]]}, "single": {}})
     write_ego_part(tmp_path, part)
@@ -123,6 +124,17 @@ def test_rx_totals_count_every_entry_and_average_only_this_frames_messages():
     assert totals.mean_gaussians_per_message == pytest.approx(50 / 3)
     empty = RxTotals.of_rows([])
     assert empty.mean_bytes_per_message == 0.0 and set(empty.packets_by_status) == set(records.PACKET_STATUSES)
+
+
+def test_scores_name_the_classes_in_label_order_and_summaries_keep_that_order(tmp_path):
+    computed = {"iou": 1.0, "miou": 2.0, "per_class": {12: 5.0, 2: None, 10: 3.0, 1: 4.0}, "bev": {"road": 1.0},
+                "absent": [2]}
+    scores = Scores.of(computed)
+    assert list(scores.per_class) == ["building", "fence", "guard rail", "bridge"]
+    assert scores.per_class["guard rail"] == 3.0 and scores.absent_classes == ["fence"]
+    values = {f.name: f"v-{f.name}" for f in fields(RunSummary)}
+    write_summary(tmp_path, RunSummary(**{**values, "per_class": scores.per_class}))
+    assert list(json.loads((tmp_path / records.SUMMARY_FILE).read_text())["per_class"]) == list(scores.per_class)
 
 
 def test_a_lost_packet_without_a_reason_counts_as_loss():
