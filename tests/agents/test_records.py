@@ -158,3 +158,16 @@ def documented_fields(name: str) -> list[str]:
 @pytest.mark.parametrize("record", [FrameRow, RxEntry, TxRecord, Accumulated, EgoPart, RunSummary])
 def test_docs_design_lists_exactly_the_fields_of_each_record(record):
     assert documented_fields(record.__name__) == [f.name for f in fields(record)]
+
+
+def test_readme_output_table_names_every_output_and_field():
+    from vogs_cp.agents.launch.launcher import OUTPUTS
+
+    readme = (DESIGN.parents[1] / "README.md").read_text()
+    section = readme[readme.index("## What a run does"):readme.index("Common flags")]
+    named = set(re.findall(r"`([a-z_<>./]+)`", section))
+    for name in OUTPUTS:
+        assert name in named or f"{name}/" in section, name
+    for record in (FrameRow, RxEntry, TxRecord, Accumulated, RunSummary):
+        missing = [f.name for f in fields(record) if f.name not in named]
+        assert missing == [], f"README's output table lacks {record.__name__} fields {missing}"
