@@ -132,13 +132,15 @@ def rerun_executable() -> Path:
     return Path(found)
 
 
+ANALYTICS_OFF = {"CI": "1", "TELEMETRY_ENABLED": "false"}  # what rerun reads as "send no analytics"
+
+
 def rerun_env(*, telemetry: bool = False) -> dict[str, str]:
     """The environment for a ``rerun`` process: analytics off (``CI=1``) unless ``telemetry``."""
     env = dict(os.environ)
     if not telemetry:
-        env["CI"] = "1"
+        env.update(ANALYTICS_OFF)
         env.pop("FORCE_RERUN_ANALYTICS", None)
-        env["TELEMETRY_ENABLED"] = "false"
     return env
 
 
@@ -190,9 +192,35 @@ def finish_recording(rrd_path: Path, *, telemetry: bool = False) -> Path | None:
     return merged
 
 
-def view_command(rrd_path: Path) -> list[str]:
-    """The command line that opens a saved recording in the native viewer."""
-    return [str(rerun_executable()), str(rrd_path)]
+def view_command(rrd_path: Path, *, web_port: int | None = None, grpc_port: int | None = None) -> list[str]:
+    """The command line that opens a saved recording: in the native viewer, or (``web_port``) served to a
+    browser as Rerun's web viewer. Every server it starts binds 127.0.0.1 (rerun's default is 0.0.0.0)."""
+    cmd = [str(rerun_executable()), str(rrd_path), "--bind", "127.0.0.1"]
+    if web_port is not None:
+        cmd += ["--serve-web", "--web-viewer-port", str(web_port), "--port", str(grpc_port or DEFAULT_PORT)]
+    return cmd
+
+
+def web_viewer_url(web_port: int, grpc_port: int) -> str:
+    """The address to open in a browser for ``view_command(..., web_port=..., grpc_port=...)``."""
+    return f"http://127.0.0.1:{web_port}?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc_port}%2Fproxy"
+
+
+def shell_line(cmd: Sequence[str], *, telemetry: bool = False) -> str:
+    """``cmd`` as a shell line with the environment ``rerun_env`` would set (analytics off unless asked)."""
+    import shlex
+
+    prefix = [] if telemetry else [f"{k}={v}" for k, v in ANALYTICS_OFF.items()]
+    return " ".join([*prefix, shlex.join(cmd)])
+
+
+def display_available() -> bool:
+    """Whether a native window can open: a Wayland or X display here (macOS and Windows always have one)."""
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return True
+    return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
 
 
 # --------------------------------------------------------------------------------------------

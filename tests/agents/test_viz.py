@@ -6,6 +6,7 @@ from __future__ import annotations
 import shlex
 import subprocess
 import sys
+import time
 import zlib
 from collections import defaultdict
 from pathlib import Path
@@ -330,11 +331,64 @@ def test_rerun_env_turns_analytics_off_unless_asked() -> None:
     assert "FORCE_RERUN_ANALYTICS" not in viz.rerun_env(telemetry=False)
 
 
-def test_view_prints_the_viewer_command(saved_scene: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_view_prints_the_viewer_command_with_its_environment(saved_scene: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert cli_main(["view", str(saved_scene.parent), "--print-command"]) == 0
-    assert capsys.readouterr().out.strip() == shlex.join([str(viz.rerun_executable()), str(saved_scene)])
-    assert cli_main(["view", str(saved_scene), "--print-command"]) == 0
-    assert capsys.readouterr().out.split()[-1] == str(saved_scene)
+    line = capsys.readouterr().out.strip()
+    assert line == "CI=1 TELEMETRY_ENABLED=false " + shlex.join(
+        [str(viz.rerun_executable()), str(saved_scene), "--bind", "127.0.0.1"])
+    assert cli_main(["view", str(saved_scene), "--print-command", "--telemetry"]) == 0
+    assert capsys.readouterr().out.split()[0] == str(viz.rerun_executable())  # analytics left to the user
+    assert cli_main(["view", str(saved_scene), "--print-command", "--web", "9095"]) == 0
+    assert "--serve-web --web-viewer-port 9095" in capsys.readouterr().out
+
+
+def test_view_without_a_display_says_what_works(saved_scene: Path, monkeypatch, capsys) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    assert cli_main(["view", str(saved_scene.parent)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("vogs-cp view: error: no display here") and "\n" not in err
+    assert "--web" in err and "--print-command" in err
+
+
+def test_view_web_serves_on_loopback_only_and_the_recording_loads(saved_scene: Path, tmp_path: Path) -> None:
+    """`vogs-cp view --web` as a user runs it: its servers listen on 127.0.0.1 alone, and a client that
+    connects to its gRPC server receives the whole recording."""
+    from vogs_cp.broker.zenoh_config import free_port
+
+    web, grpc, client_port = free_port(), free_port(), free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "vogs_cp", "view", str(saved_scene.parent), "--web", str(web),
+                             "--grpc-port", str(grpc)], env=child_env(), stdout=subprocess.PIPE,
+                            stderr=subprocess.STDOUT, text=True)
+    try:
+        first = proc.stdout.readline()
+        assert f"open http://127.0.0.1:{web}?url=" in first, first
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and not (_listening_addresses(web) and _listening_addresses(grpc)):
+            time.sleep(0.1)
+        loopback = {"0100007F", "00000000000000000000000001000000"}  # 127.0.0.1, ::1
+        assert _listening_addresses(web) and _listening_addresses(web) <= loopback
+        assert _listening_addresses(grpc) and _listening_addresses(grpc) <= loopback
+        # a second rerun saves what the server streams; it finishes its file when the server goes away
+        got = tmp_path / "got.rrd"
+        client = subprocess.Popen([str(viz.rerun_executable()), f"rerun+http://127.0.0.1:{grpc}/proxy", "--save",
+                                   str(got), "--bind", "127.0.0.1", "--port", str(client_port)],
+                                  env=viz.rerun_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        sizes, deadline = [], time.monotonic() + 30
+        while time.monotonic() < deadline and not (len(sizes) > 5 and sizes[-1] == sizes[-5] > 0):
+            time.sleep(0.2)
+            sizes.append(got.stat().st_size if got.exists() else 0)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+    try:
+        assert client.wait(timeout=30) == 0
+    finally:
+        if client.poll() is None:
+            client.kill()
+            client.wait()
+    sent = {(k[0], k[1]) for k in read_columns(saved_scene)}
+    assert sent and {(k[0], k[1]) for k in read_columns(got)} >= sent
 
 
 def test_view_of_a_run_without_recording_is_a_one_line_error(
