@@ -116,13 +116,32 @@ def _series_label(values: Sequence[tuple[str, Any]]) -> str:
     return ", ".join(_short(n, v) for n, v in values) or "collaborative"
 
 
+# Communication volumes of the paper's Table (Semantic-OPV2V): marked on the MB plot as volumes only,
+# since their mIoU was measured on other data.
+PAPER_VOLUMES_MB = {"paper, 25,600 Gaussians": 1.07, "paper, 6,400 Gaussians": 0.27, "CoHFF": 0.78}
+
+
+def _plot_title(title: str, outcomes: Sequence[PointOutcome]) -> str:
+    """The plot's title and a second line naming the encoder, fusion, scenario and frames of the runs."""
+    done = [o.summary for o in outcomes if o.summary is not None]
+    if not done:
+        return title
+    first = done[0]
+    encoders = sorted({s.encoder for s in done})
+    fusions = sorted({s.fusion for s in done})
+    oracle = " (LiDAR oracle, not vision-only)" if encoders == ["oracle"] else ""
+    return (f"{title}\nencoder {', '.join(encoders)}{oracle}, fusion {', '.join(fusions)}, "
+            f"scenario {first.resolved.get('scenario')}, {first.frames} frames")
+
+
 def _plot(outcomes: Sequence[PointOutcome], *, path: Path, x_of: Callable[[PointOutcome], float],
           grouped_by: Callable[[PointOutcome], tuple[tuple[str, Any], ...]], xlabel: str, title: str,
-          note_of: Callable[[PointOutcome], str] = lambda o: "") -> Path:
-    """mIoU of each series against x (solid), and the ego alone (dashed: one grey line when it is the same for all).
-
-    ``note_of`` labels each point (the swept values that move it along x but do not name its series).
-    """
+          note_of: Callable[[PointOutcome], str] = lambda o: "", log_x: bool = False,
+          marks: Mapping[str, float] | None = None) -> Path:
+    """mIoU of each series against x, as markers (a point per run: no line suggests values between settings
+    that were never run), and the ego alone as a horizontal line (one grey line when it is the same for all
+    series). The y axis starts at 0, so a gain reads at its true size. ``marks``: labelled x positions
+    (vertical dotted lines); ``note_of`` labels each point."""
     from matplotlib.figure import Figure
 
     groups: dict[tuple, list[PointOutcome]] = {}
@@ -132,28 +151,37 @@ def _plot(outcomes: Sequence[PointOutcome], *, path: Path, x_of: Callable[[Point
     singles = [o.summary.miou_single for members in groups.values() for o in members]
     known = [v for v in singles if v is not None]
     one_single = bool(known) and max(known) - min(known) < 0.05
-    fig = Figure(figsize=(6.4, 4.2), dpi=100)
+    fig = Figure(figsize=(7.0, 4.6), dpi=100)
     ax = fig.add_subplot()
+    top = max([o.summary.miou for m in groups.values() for o in m] + known + [1.0])
     for index, (key, members) in enumerate(groups.items()):
         colour = f"C{index % 10}"
         members = sorted(members, key=x_of)
         xs = [x_of(o) for o in members]
         ys = [o.summary.miou for o in members]
-        ax.plot(xs, ys, "o-", color=colour, label=_series_label(key))
+        ax.plot(xs, ys, "o", color=colour, label=f"{_series_label(key)}: collaborative")
         for x, y, outcome in zip(xs, ys, members, strict=True):
             if note := note_of(outcome):
                 ax.annotate(note, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7, color=colour)
-        own = [o.summary.miou_single for o in members]
-        if not one_single and all(v is not None for v in own):
-            ax.plot(xs, own, "x--", color=colour, alpha=0.6, label=f"{_series_label(key)}: ego alone")
+        own = [o.summary.miou_single for o in members if o.summary.miou_single is not None]
+        if not one_single and own:
+            ax.axhline(sum(own) / len(own), color=colour, linestyle="--", alpha=0.6,
+                       label=f"{_series_label(key)}: ego alone")
     if one_single:
-        ax.axhline(sum(known) / len(known), color="0.4", linestyle="--", label="ego alone")
+        ax.axhline(sum(known) / len(known), color="0.4", linestyle="--", label="ego alone (single agent)")
+    for label, x in (marks or {}).items():
+        ax.axvline(x, color="0.55", linestyle=":", linewidth=1)
+        ax.annotate(label, (x, top * 0.45), rotation=90, fontsize=7, color="0.35", va="bottom",
+                    textcoords="offset points", xytext=(2, 0))
+    if log_x:
+        ax.set_xscale("log")
+    ax.set_ylim(0, top * 1.12)
     ax.set_xlabel(xlabel)
     ax.set_ylabel("mIoU (%)")
-    ax.set_title(title)
-    ax.grid(True, alpha=0.3)
+    ax.set_title(_plot_title(title, outcomes), fontsize=9)
+    ax.grid(True, alpha=0.3, which="both")
     if groups:
-        ax.legend(fontsize=7, loc="best")
+        ax.legend(fontsize=7, loc="lower left")
     fig.tight_layout()
     fig.savefig(path, format="png")
     return path
@@ -173,7 +201,7 @@ def write_plots(outcomes: Sequence[PointOutcome], *, out: str | Path, axes: Mapp
         written.append(_plot(
             outcomes, path=out / PLOT_FILES["mb"], x_of=lambda o: o.summary.mean_bytes_per_message / 1e6,
             grouped_by=others({"budgets", "gaussians", "codecs"}, lead=lambda o: (("codecs", o.point.config.codec),)),
-            xlabel="MB per message",
+            xlabel="MB per message (log scale)", log_x=True, marks=PAPER_VOLUMES_MB,
             title="mIoU against communication volume" + (" (labels: Gaussians per agent)" if "gaussians" in many else ""),
             note_of=lambda o: ", ".join(str(v) if n == "gaussians" else _short(n, v) for n, v in o.point.values
                                         if n in many and n in ("budgets", "gaussians"))))
