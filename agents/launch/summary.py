@@ -102,13 +102,16 @@ def format_summary(summary: RunSummary) -> str:
         return "  n/a" if value is None else f"{value:6.2f}"
 
     s = summary
+    alone = len(s.resolved.get("cavs", ())) < 2
     lines = [
         f"run {s.run_id}: {s.frames} frames, scenario {s.resolved['scenario']}, egos {', '.join(s.resolved['egos'])}, "
         f"encoder {s.encoder}, fusion {s.fusion}"
         + ("" if s.vision_only else " (oracle: LiDAR-fitted upper bound, not vision-only)"),
+        "  mean per message          n/a (one CAV: no messages)" if alone else
         f"  mean per message       {s.mean_bytes_per_message / 1e6:8.4f} MB, {s.mean_gaussians_per_message:.0f} Gaussians",
         "                          IoU    mIoU",
         f"  single                {pct(s.iou_single)}  {pct(s.miou_single)}",
+        "  collaborative           n/a    n/a  (one CAV: nobody to collaborate with)" if alone else
         f"  collaborative         {pct(s.iou)}  {pct(s.miou)}",
         "  packets               " + ", ".join(f"{k} {v}" for k, v in s.packets_by_status.items()),
         *_per_class_lines(s),

@@ -141,6 +141,9 @@ def test_sigint_stops_every_process(runner):
     proc.send_signal(signal.SIGINT)
     assert proc.wait(timeout=60) == 130
     assert runner.leftover_pids(out) == []
+    summary = json.loads((out / "summary.json").read_text())  # written on this exit path too
+    assert summary["complete"] is False and summary["reason"].startswith("interrupted")
+    assert summary["rows"] == len((out / "frames.jsonl").read_text().splitlines())
 
 
 def test_learned_encoder_runs_from_the_shipped_checkpoint(runner):

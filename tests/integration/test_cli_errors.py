@@ -1,0 +1,96 @@
+"""A newcomer's mistakes, through the real command line: every failure says why in one line and exits
+non-zero, settings are checked before anything heavy loads, and the run says what it clamps."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import pytest
+
+pytestmark = pytest.mark.integration
+
+
+def cli(*args: str, env: dict[str, str] | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-X", "importtime", "-m", "vogs_cp", *args], capture_output=True,
+                          text=True, timeout=timeout, env={**os.environ, **(env or {})})
+
+
+def error_lines(done: subprocess.CompletedProcess) -> list[str]:
+    """stderr without -X importtime's lines."""
+    return [line for line in done.stderr.splitlines() if line.strip() and not line.startswith("import time:")]
+
+
+def imported(done: subprocess.CompletedProcess) -> set[str]:
+    return {line.split("|")[-1].strip() for line in done.stderr.splitlines() if line.startswith("import time:")}
+
+
+def test_no_command_is_an_error_with_the_usage():
+    done = cli()
+    assert done.returncode == 2
+    assert "no command given" in done.stderr and "commands:" in done.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [(("--codec", "zip"), "--codec: 'zip' is not one of f32, f16, compact"),
+     (("--channel", "wifi"), "--channel: 'wifi' is not one of ideal, dsrc, dsrc-27, cv2x"),
+     (("--selection", "best", "--budget", "20KB"), "--selection: 'best' is not one of"),
+     (("--gt", "lidar"), "--gt: 'lidar' is not one of surface, observed"),
+     (("--device", "tpu"), "--device must be auto, cpu or cuda[:N]"),
+     (("--pose-noise", "0.1:0.2:0.3"), "--pose-noise")],
+)
+def test_bad_settings_fail_at_once_in_one_line_before_torch_loads(args, message, tmp_path):
+    done = cli("run", "--out", str(tmp_path / "out"), *args)
+    assert done.returncode == 2
+    assert error_lines(done) == [error_lines(done)[0]] and message in error_lines(done)[0]
+    assert error_lines(done)[0].startswith("vogs-cp run: error:")
+    assert "torch" not in imported(done) and "zenoh" not in imported(done)
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
+
+
+def test_abbreviated_flags_are_refused():
+    done = cli("run", "--frame", "2")
+    assert done.returncode == 2 and "unrecognized arguments: --frame" in done.stderr
+
+
+def test_out_that_is_a_file_or_read_only_is_one_line(tmp_path):
+    a_file = tmp_path / "file"
+    a_file.write_text("x")
+    done = cli("run", "--out", str(a_file))
+    assert done.returncode == 2 and error_lines(done) == [f"vogs-cp run: error: --out: {a_file} is a file, not a folder"]
+    if os.geteuid() == 0:
+        return  # root writes anywhere: the read-only case cannot be made here
+    locked = tmp_path / "locked"
+    locked.mkdir(mode=0o500)
+    done = cli("run", "--out", str(locked / "run"))
+    assert done.returncode == 2 and len(error_lines(done)) == 1 and str(locked / "run") in error_lines(done)[0]
+
+
+def test_clamped_frames_and_a_lone_cav_are_said(runner):
+    result = runner.run("--frames", "1000", "--cavs", "1", name="lone")
+    assert result.returncode == 0, result.log[-3000:]
+    assert "--frames 1000: scenario" in result.log and "has 20 frames; running all 20" in result.log
+    assert "nobody to collaborate with" in result.log
+    summary = result.summary()
+    assert summary["frames"] == 20 and len(summary["warnings"]) == 2 and summary["complete"] is True
+
+
+def test_an_agent_that_fails_fails_the_run_with_its_last_line(runner, tmp_path):
+    (tmp_path / "sitecustomize.py").write_text(textwrap.dedent("""
+        import os, sys
+        if "agent" in sys.argv and os.environ.get("VOGS_CP_TEST_FAILING_CAV") in sys.argv:
+            sys.stderr.write("vogs-cp agent: error: simulated start-up failure\\n")
+            sys.stderr.flush()
+            os._exit(2)
+    """))
+    probe = runner.run("--frames", "1", name="probe")
+    sender = next(c for c in probe.summary()["resolved"]["cavs"] if c not in probe.summary()["resolved"]["egos"])
+    result = runner.run("--frames", "3", name="failing",
+                        env={"PYTHONPATH": str(tmp_path), "VOGS_CP_TEST_FAILING_CAV": sender})
+    assert result.returncode == 2
+    assert f"agent {sender} failed with exit code 2: vogs-cp agent: error: simulated start-up failure" in result.log
+    summary = result.summary()  # written all the same
+    assert summary["complete"] is False and f"agent {sender} failed" in summary["reason"]
