@@ -11,9 +11,11 @@
   one thread, for 25,600 ego Gaussians plus 3 signed f32 packets of 8,000 Gaussians each.
 - ``agent_frame_ms``: a frame YAML parsed by PyYAML vs read from the msgpack cache, and the oracle
   fit's torch reference vs its compiled backend (with ``agent_frame_speedup`` ratios).
-- ``realtime_factor``: simulated seconds per wall second of the default `vogs-cp run` (oracle
-  encoder, virtual clock, no recording), over its frames (process start-up excluded): the median of
-  ``--runs`` runs; ``realtime_factor_recording`` is the same with the Rerun recording on.
+- ``realtime_factor``: simulated seconds per wall second over the frames of a `vogs-cp run` (virtual
+  clock, no recording; process start-up excluded), the median of ``--runs`` runs, with min and max, for
+  the default run (the shipped learned encoder and fusion) and the oracle run (oracle encoder,
+  zero-shot), each named in its row; ``realtime_factor_recording`` is the same with the Rerun
+  recording on.
 
 Figures are wall-clock measurements on a shared machine: compare within one run, not across runs.
 ``MEASUREMENTS`` lists the benchmark functions; each takes the parsed arguments and returns metric dicts.
@@ -354,33 +356,46 @@ def ego_frame_ms(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
-def realtime_factor(args: argparse.Namespace) -> list[dict]:
-    """The default run (oracle encoder, virtual clock) --runs times; the median and the spread.
+REALTIME_CONFIGS = {  # name -> (encoder, fusion): the default run as users start it, and the LiDAR oracle
+    "default": ("auto", "auto"),
+    "oracle": ("oracle", "zero-shot"),
+}
 
-    Also the same run with the default Rerun recording on (``--rerun save``), which reads and logs the
-    camera images of every agent: the figure a user sees on the first command of the README.
-    """
-    import json as json_
+
+def realtime_factor(args: argparse.Namespace) -> list[dict]:
+    """The default run (the shipped learned encoder and fusion, virtual clock) and the oracle run, --runs
+    times each, round robin, without and with the default Rerun recording (``--rerun save``, which reads and
+    logs every agent's camera images, as the README's first command does): the median, min and max, and the
+    encoder and fusion the runs resolved (from their summaries)."""
     import tempfile
 
     from vogs_cp.agents.config import RunConfig
     from vogs_cp.agents.launch.launcher import launch_run
+    from vogs_cp.agents.records import read_summary
 
-    rows = []
-    for rerun in ("none", "save"):
-        factors, frames, cavs = [], None, None
-        for _ in range(args.runs):
+    cases = [(name, rerun) for name in REALTIME_CONFIGS for rerun in ("none", "save")]
+    factors: dict[tuple[str, str], list[float]] = {case: [] for case in cases}
+    ran: dict[tuple[str, str], tuple] = {}
+    for _ in range(args.runs):
+        for case in cases:
+            encoder, fusion = REALTIME_CONFIGS[case[0]]
             with tempfile.TemporaryDirectory(prefix="vogs-bench-") as tmp:
-                config = RunConfig(frames=args.frames, out=tmp, rerun=rerun, encoder="oracle", fusion="zero-shot")
-                out = launch_run(config, progress=False)
-                summary = json_.loads((Path(out) / "summary.json").read_text())
-            factors.append(summary["realtime_factor"])
-            frames, cavs = summary["frames"], len(summary["resolved"]["cavs"])
-        rows.append({"metric": "realtime_factor" if rerun == "none" else "realtime_factor_recording",
-                     "value": round(statistics.median(factors), 4), "min": min(factors), "max": max(factors),
-                     "runs": len(factors), "unit": "sim_s/wall_s", "frames": frames, "cavs": cavs,
-                     "encoder": "oracle", "clock": "virtual", "rerun": rerun,
-                     "goal": 1.0 if rerun == "none" else None, "cores": os.cpu_count()})
+                config = RunConfig(frames=args.frames, out=tmp, rerun=case[1], encoder=encoder, fusion=fusion)
+                summary = read_summary(launch_run(config, progress=False))
+            factors[case].append(summary.realtime_factor)
+            ran[case] = (summary.encoder, summary.fusion, summary.vision_only, summary.frames,
+                         len(summary.resolved["cavs"]), summary.device)
+    rows = []
+    for case in cases:
+        encoder, fusion, vision_only, frames, cavs, device = ran[case]
+        values = factors[case]
+        rows.append({"metric": "realtime_factor" if case[1] == "none" else "realtime_factor_recording",
+                     "value": round(statistics.median(values), 4), "statistic": "median", "min": min(values),
+                     "max": max(values), "runs": len(values), "unit": "sim_s/wall_s", "config": case[0],
+                     "encoder": encoder, "fusion": fusion, "vision_only": vision_only, "device": device,
+                     "frames": frames, "cavs": cavs, "clock": "virtual", "rerun": case[1],
+                     "goal": (1.0 if case[1] == "none" else 0.8) if case[0] == "default" else None,
+                     "cores": os.cpu_count()})
     return rows
 
 
