@@ -322,6 +322,8 @@ class RunSummary(Accumulated):
     realtime_factor: float | None  # simulated seconds per wall second over the frames themselves
     complete: bool  # the run reached its last frame
     reason: str | None  # why it stopped early (None when complete)
+    dropped_by_reason: dict[str, int]  # "<kind>/<reason>" -> messages refused (bad signature, wrong role, ...)
+    dropped_by_process: dict[str, dict[str, int]]  # the same for each process that refused them
 
 
 # --------------------------------------------------------------------------------------------- files

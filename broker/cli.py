@@ -67,13 +67,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, help="folder for links.jsonl (default: none written)")
     parser.add_argument("--speed", type=float, default=1.0, help="real-time clock speed factor (default 1)")
     parser.add_argument("--log-level", default="INFO", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+    parser.add_argument("--registry", type=Path, help="the run's public key registry: verify every message by role")
+    secrets = parser.add_mutually_exclusive_group()
+    secrets.add_argument("--secrets-fd", type=int, help="inherited file descriptor with the broker's credentials")
+    secrets.add_argument("--secrets-file", type=Path, help="file with the broker's credentials")
+    parser.add_argument("--zenoh-users", type=Path, help="file of user:password lines the router admits")
     add_channel_arguments(parser)
     add_zenoh_arguments(parser)
 
 
 def main(args: argparse.Namespace) -> int:
+    from vogs_cp import protocol
     from vogs_cp.broker.process import Broker, BrokerConfig, BrokerError
 
+    credentials = None
+    if args.secrets_fd is not None or args.secrets_file is not None:
+        credentials = protocol.read_credentials(fd=args.secrets_fd, path=args.secrets_file)
     config = BrokerConfig(
         run_id=args.run,
         clock=args.clock,
@@ -85,6 +94,9 @@ def main(args: argparse.Namespace) -> int:
         connect=tuple(args.connect or ()),
         zenoh_config=args.zenoh_config,
         shm=args.zenoh_shm,
+        registry=args.registry,
+        credentials=credentials,
+        zenoh_users=args.zenoh_users,
     )
     stop = threading.Event()
 

@@ -15,6 +15,7 @@ import logging
 import queue
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
@@ -24,15 +25,24 @@ import zenoh
 from vogs_cp import protocol
 from vogs_cp.broker.channel import PRESETS, ChannelConfig, ChannelModel
 from vogs_cp.broker.link_stats import LinkStats
-from vogs_cp.broker.schedule import CLOCKS, REALTIME, VIRTUAL, Delivery, FrameFlush, FrameScheduler, TxPacket
+from vogs_cp.broker.schedule import (
+    CLOCKS,
+    REALTIME,
+    VIRTUAL,
+    Delivery,
+    FrameFlush,
+    FrameScheduler,
+    OutOfWindow,
+    TxPacket,
+)
 from vogs_cp.broker.zenoh_config import make_config
 from vogs_cp.errors import VogsCpError
 from vogs_cp.protocol import keys
 
 log = logging.getLogger(__name__)
 
-BROKER_ID = "broker"  # the agent id of the broker's own Stats on stats/broker
 BROKER_ROLE = "broker"
+REALTIME_WINDOW = 50  # frames past the newest closed one the broker holds under the real-time clock
 _STOP = object()
 
 
@@ -52,6 +62,9 @@ class BrokerConfig:
     connect: tuple[str, ...] = ()
     zenoh_config: Path | None = None
     shm: bool = False
+    registry: Path | None = None  # the run's public keys: with it, every message is verified by role
+    credentials: protocol.Credentials | None = None  # the broker's key and the run's Zenoh login
+    zenoh_users: Path | None = None  # the "user:password" lines the router admits (Zenoh usrpwd)
 
     def __post_init__(self) -> None:
         try:
@@ -83,8 +96,13 @@ class Broker:
     def __init__(self, config: BrokerConfig, *, zenoh_config: zenoh.Config | None = None) -> None:
         self.config = config
         self._zenoh_config = zenoh_config
-        self.scheduler = FrameScheduler(ChannelModel(config.channel, seed=config.seed), clock=config.clock)
+        window = REALTIME_WINDOW if config.clock == REALTIME else FrameScheduler.DEFAULT_WINDOW
+        self.scheduler = FrameScheduler(ChannelModel(config.channel, seed=config.seed), clock=config.clock,
+                                        window=window)
         self.counters: dict[str, int] = {"rejected": 0, "frames_flushed": 0, "packets_forwarded": 0}
+        self.dropped: Counter = Counter()  # "<kind>/<reason>" -> messages refused
+        self.verifier = protocol.Verifier(protocol.KeyRegistry.load(config.registry)) if config.registry else None
+        self.signer = config.credentials.signer if config.credentials is not None else None
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._timers: list[tuple[int, int, object]] = []  # (due wall ns, order, action)
         self._order = itertools.count()
@@ -105,6 +123,8 @@ class Broker:
             connect=list(config.connect) or None,
             config_file=config.zenoh_config,
             shm=config.shm,
+            auth=config.credentials.zenoh_auth if config.credentials is not None else None,
+            users_file=config.zenoh_users,
         )
         if config.out is not None:
             Path(config.out).mkdir(parents=True, exist_ok=True)
@@ -234,16 +254,11 @@ class Broker:
             elif item.kind == "stats":
                 actions = self._on_stats(item)
             else:
-                agent = keys.parse("alive", item.key)["agent"]
-                if item.joined:
-                    log.info("agent %s joined", agent)
-                    self.scheduler.join(agent)
-                    actions = []
-                else:
-                    log.info("agent %s left", agent)
-                    actions = self.scheduler.leave(agent, now_ns=self._sim_ns(item.t_wall_ns))
+                actions = self._on_alive(item)
         except (protocol.ProtocolError, ValueError) as exc:
+            reason = getattr(exc, "reason", None) or ("out_of_window" if isinstance(exc, OutOfWindow) else "key")
             self.counters["rejected"] += 1
+            self.dropped[f"{item.kind}/{reason}"] += 1
             log.warning("rejected %s message on %s: %s", item.kind, item.key, exc)
             return
         for action in actions:
@@ -252,9 +267,28 @@ class Broker:
             else:
                 heapq.heappush(self._timers, (self._wall_ns(action.due_ns), next(self._order), action))
 
+    def _on_alive(self, item: _Inbound) -> list:
+        """Liveliness tokens cannot be signed: with a key registry, only the run's agents count."""
+        agent = keys.parse("alive", item.key)["agent"]
+        if self.verifier is not None and (agent not in self.verifier.registry or agent in protocol.RESERVED_IDS):
+            raise protocol.ProtocolError(f"liveliness token of {agent!r}, not an agent of the run",
+                                         reason="unknown_agent")
+        if item.joined:
+            log.info("agent %s joined", agent)
+            self.scheduler.join(agent)
+            return []
+        log.info("agent %s left", agent)
+        return self.scheduler.leave(agent, now_ns=self._sim_ns(item.t_wall_ns))
+
+    def _decode(self, item: _Inbound):
+        return protocol.decode(item.payload, verifier=self.verifier)
+
     def _on_tx(self, item: _Inbound) -> list:
         fields = keys.parse("tx", item.key)
-        header = protocol.peek_header(item.payload)
+        if self.verifier is not None:  # verified before anything is scheduled: forgeries get no outcome
+            header = protocol.verify_header(item.payload, verifier=self.verifier)
+        else:
+            header = protocol.peek_header(item.payload)
         if header.kind != "GaussianPacket" or (header.sender, header.receiver) != (
             fields["src"],
             fields["dst"],
@@ -268,7 +302,7 @@ class Broker:
         return self.scheduler.packet(packet, now_ns=self._sim_ns(item.t_wall_ns))
 
     def _on_beacon(self, item: _Inbound) -> list:
-        beacon = protocol.decode(item.payload)
+        beacon = self._decode(item)
         if not isinstance(beacon, protocol.PoseBeacon):
             raise ValueError(f"expected a PoseBeacon, got {type(beacon).__name__}")
         xy = (float(beacon.pose[0, 3]), float(beacon.pose[1, 3]))
@@ -276,10 +310,10 @@ class Broker:
         return []
 
     def _on_stats(self, item: _Inbound) -> list:
-        stats = protocol.decode(item.payload)
+        stats = self._decode(item)
         if not isinstance(stats, protocol.Stats):
             raise ValueError(f"expected a Stats, got {type(stats).__name__}")
-        if stats.agent == BROKER_ID or stats.role != "sender":
+        if stats.agent == protocol.BROKER_ID or stats.role != "sender":
             return []
         return self.scheduler.sender_done(stats.agent, frame=stats.frame, now_ns=self._sim_ns(item.t_wall_ns))
 
@@ -308,7 +342,7 @@ class Broker:
                 t_flush_ns=flush.t_flush_ns,
                 outcomes=tuple(outcomes),
             )
-            self._put(keys.key("flush", run=run, dst=receiver), protocol.encode(message))
+            self._put(keys.key("flush", run=run, dst=receiver), protocol.encode(message, signer=self.signer))
         frame_total = LinkStats()
         for (sender, receiver), stats in sorted(flush.links.items()):
             frame_total.merge(stats)
@@ -321,11 +355,12 @@ class Broker:
                     **stats.to_record(),
                 }
             )
-        counters = {**frame_total.to_record(), "links": len(flush.links), "receivers": len(flush.outcomes)}
+        counters = {**frame_total.to_record(), "links": len(flush.links), "receivers": len(flush.outcomes),
+                    **{f"dropped/{k}": float(v) for k, v in self.dropped.items()}}
         stats_message = protocol.Stats(
-            agent=BROKER_ID, frame=flush.frame, role=BROKER_ROLE, counters=counters
+            agent=protocol.BROKER_ID, frame=flush.frame, role=BROKER_ROLE, counters=counters
         )
-        self._put(keys.key("stats", run=run, agent=BROKER_ID), protocol.encode(stats_message))
+        self._put(keys.key("stats", run=run, agent=protocol.BROKER_ID), protocol.encode(stats_message, signer=self.signer))
         self.counters["frames_flushed"] += 1
 
     def _put(self, key: str, data: bytes, *, attachment: bytes | None = None) -> None:
@@ -372,4 +407,4 @@ def _run_wildcard(run: str) -> str:
     return f"{prefix}/**"
 
 
-__all__ = ["BROKER_ID", "REALTIME", "VIRTUAL", "Broker", "BrokerConfig", "BrokerError"]
+__all__ = ["REALTIME", "VIRTUAL", "Broker", "BrokerConfig", "BrokerError"]

@@ -70,14 +70,29 @@ class _Frame:
     last_due_ns: int | None = None  # real-time: when the frame's last delivery is published
 
 
-class FrameScheduler:
-    """Pure frame bookkeeping for one run. Not thread-safe: feed it from one thread."""
+class OutOfWindow(ValueError):
+    """A message of a frame too far ahead of the frames in work (or already closed)."""
 
-    def __init__(self, model: ChannelModel, *, clock: str) -> None:
+
+class FrameScheduler:
+    """Pure frame bookkeeping for one run. Not thread-safe: feed it from one thread.
+
+    Only frames up to ``window`` past the newest closed one are held (the launcher's clock runs at most
+    one frame ahead of the egos): anything of a frame further ahead is refused with ``OutOfWindow``, so
+    no sender, honest or not, can make the broker buffer without bound.
+    """
+
+    DEFAULT_WINDOW = 8
+
+    def __init__(self, model: ChannelModel, *, clock: str, window: int = DEFAULT_WINDOW) -> None:
         if clock not in CLOCKS:
             raise ValueError(f"clock {clock!r} is not one of {', '.join(CLOCKS)}")
+        if window < 1:
+            raise ValueError(f"window must be at least 1 frame, got {window}")
         self.model = model
         self.clock = clock
+        self.window = window
+        self.last_closed = -1
         self.alive: set[str] = set()
         self.totals: dict[tuple[str, str], LinkStats] = defaultdict(LinkStats)
         self.packets_after_flush = 0
@@ -94,7 +109,13 @@ class FrameScheduler:
         self.alive.discard(agent)
         return self._complete_frames(now_ns)
 
+    def check_window(self, frame: int) -> None:
+        if frame > self.last_closed + self.window:
+            raise OutOfWindow(f"frame {frame} is more than {self.window} frames past the newest closed one "
+                              f"({self.last_closed})")
+
     def beacon(self, agent: str, *, frame: int, xy: tuple[float, float], t_capture_ns: int) -> None:
+        self.check_window(frame)
         self.model.set_position(agent, xy)
         if frame not in self._closed:
             state = self._frame(frame)
@@ -112,6 +133,7 @@ class FrameScheduler:
                 packet.frame,
             )
             return []
+        self.check_window(packet.frame)
         log.debug("packet %s->%s frame %d seq %d", packet.sender, packet.receiver, packet.frame, packet.seq)
         state = self._frame(packet.frame)
         if self.clock == VIRTUAL:
@@ -131,6 +153,7 @@ class FrameScheduler:
         log.debug("sender %s done with frame %d", agent, frame)
         if frame in self._closed:
             return []
+        self.check_window(frame)
         self._frame(frame).senders_done.add(agent)
         return self._complete_frames(now_ns)
 
@@ -154,6 +177,7 @@ class FrameScheduler:
         )
         del self._frames[frame]
         self._closed.add(frame)
+        self.last_closed = max(self.last_closed, frame)
         actions: list[Action] = []
         if self.clock == VIRTUAL:
             deliveries = []

@@ -91,6 +91,8 @@ def make_config(
     connect: Sequence[str] | None = None,
     config_file: str | Path | None = None,
     shm: bool = False,
+    auth: tuple[str, str] | None = None,
+    users_file: str | Path | None = None,
 ) -> zenoh.Config:
     """A Zenoh config for one vogs-cp process.
 
@@ -100,6 +102,8 @@ def make_config(
     peer: listen on an OS-chosen loopback port).
     config_file: a Zenoh JSON5 file loaded before anything else.
     shm: enable the shared-memory transport (which creates files under /dev/shm).
+    auth: (user, password) this process presents (Zenoh's usrpwd authentication); users_file: for a router,
+    the "user:password" lines it admits: a client without them cannot even connect.
     """
     if mode not in MODES:
         raise ZenohConfigError(f"zenoh mode {mode!r} is not one of {', '.join(MODES)}")
@@ -121,6 +125,11 @@ def make_config(
         if not _set_by_file(config, defaults, key):
             _insert(config, key, False)
     _insert(config, "transport/shared_memory/enabled", bool(shm))
+    if auth is not None:
+        _insert(config, "transport/auth/usrpwd/user", auth[0])
+        _insert(config, "transport/auth/usrpwd/password", auth[1])
+    if users_file is not None:
+        _insert(config, "transport/auth/usrpwd/dictionary_file", str(users_file))
     return config
 
 

@@ -45,6 +45,7 @@ from vogs_cp.protocol.messages import (
     check_agent_id,
     check_count,
 )
+from vogs_cp.protocol.names import BROKER_ID, LAUNCHER_ID
 from vogs_cp.protocol.signing import SIGNATURE_BYTES, Signer, Verifier
 from vogs_cp_core import Gaussians
 
@@ -69,6 +70,10 @@ _HEADER_KEYS = {
 }  # fmt: skip
 _KIND_CLASSES = {code: cls for cls, code in KIND_CODES.items()}
 _EMPTY = Gaussians.empty()  # the gaussians of a packet shell whose header is checked first
+
+
+# Kinds only one identity of a run may publish (the others speak for the agent that signs them).
+ROLE_SIGNERS = {Clock: LAUNCHER_ID, Flush: BROKER_ID}
 
 
 def _align8(n: int) -> int:
@@ -381,6 +386,9 @@ def _verify(frame: _Frame, verifier: Verifier, now_ns: int | None) -> None:
         raise ProtocolError(
             reason="signer_mismatch", message=f"{frame.cls.__name__} of {identity!r} signed by {signer!r}"
         )
+    role = ROLE_SIGNERS.get(frame.cls)
+    if role is not None and signer != role:
+        raise ProtocolError(reason="wrong_role", message=f"a {frame.cls.__name__} is the {role}'s, signed by {signer!r}")
     stream, counter, t_ns = _stream(frame)
     for name, value in (("counter", counter), ("time", t_ns)):
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 0):
@@ -431,9 +439,21 @@ def decode(
 
 
 @_guard
+def verify_header(data: bytes | bytearray | memoryview, *, verifier: Verifier, now_ns: int | None = None) -> PacketHeader:
+    """The routing fields of a message whose signature (and role, replay, age) ``verifier`` accepts, without
+    decoding its payload: what the broker needs of a packet it forwards unchanged."""
+    frame = _Frame(data)
+    _verify(frame, verifier, now_ns)
+    return _routing(frame)
+
+
+@_guard
 def peek_header(data: bytes | bytearray | memoryview) -> PacketHeader:
     """The routing fields of a message, without decoding its payload or checking its signature."""
-    frame = _Frame(data)
+    return _routing(_Frame(data))
+
+
+def _routing(frame: _Frame) -> PacketHeader:
     h, cls = frame.header, frame.cls
     sender = {PoseBeacon: "sender", GaussianPacket: "sender", Stats: "agent"}.get(cls)
     receiver = {GaussianPacket: "receiver", Flush: "receiver"}.get(cls)

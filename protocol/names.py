@@ -7,3 +7,7 @@ CODECS = ("f32", "f16", "compact")  # payload codecs (protocol.codecs)
 POLICIES = ("confidence", "random", "stratified")  # budgeted selection policies (protocol.budget)
 VIRTUAL, REALTIME = "virtual", "realtime"
 CLOCKS = (VIRTUAL, REALTIME)  # the run's clocks (docs/DESIGN.md, "Clocks")
+# The identities of a run besides its agents: the launcher publishes the clock, the broker the flushes and
+# its own stats. No agent may take these ids.
+LAUNCHER_ID, BROKER_ID = "launcher", "broker"
+RESERVED_IDS = (LAUNCHER_ID, BROKER_ID)

@@ -8,6 +8,7 @@ without the signature failing.
 from __future__ import annotations
 
 import json
+import os
 import threading
 from pathlib import Path
 
@@ -58,10 +59,8 @@ class Signer:
         return self._key.sign(data)
 
     def save(self, path: str | Path) -> None:
-        """Write the private key as hex, readable by the owner only."""
-        path = Path(path)
-        path.write_text(self.private_bytes().hex() + "\n")
-        path.chmod(0o600)
+        """Write the private key as hex, readable by the owner only from its first byte (never world-readable)."""
+        write_private(Path(path), self.private_bytes().hex() + "\n")
 
     @staticmethod
     def load(agent_id: str, path: str | Path) -> Signer:
@@ -72,6 +71,16 @@ class Signer:
             raise ProtocolError(
                 reason="key_file", message=f"cannot load the private key of {agent_id!r} from {path}: {exc}"
             ) from exc
+
+
+def write_private(path: Path, text: str) -> None:
+    """Write ``text`` to a file created 0600 (an existing one is made 0600 before anything is written)."""
+    fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o600)
+    try:
+        os.fchmod(fd, 0o600)
+        os.write(fd, text.encode())
+    finally:
+        os.close(fd)
 
 
 class KeyRegistry:

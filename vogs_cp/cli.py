@@ -13,6 +13,7 @@ import sys
 
 from vogs_cp import __version__
 from vogs_cp.errors import VogsCpError
+from vogs_cp.lifeline import die_with_parent
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("vogs_cp.agents.cli.run", "replay a scenario as live agents (broker + one process per CAV)"),
@@ -36,6 +37,7 @@ def _usage() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    die_with_parent()
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv:
         print(f"vogs-cp: error: no command given\n\n{_usage()}", file=sys.stderr)

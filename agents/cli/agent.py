@@ -18,7 +18,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--run-id", required=True, help="the run's id (isolates concurrent runs)")
     parser.add_argument("--egos", help="comma list of the run's egos (default: from --ego / the scenario)")
     parser.add_argument("--peers", help="comma list of every CAV of the run (default: the scenario's)")
-    parser.add_argument("--keys", help="folder with <cav>.key and registry.json (signatures)")
+    parser.add_argument("--registry", help="the run's public key registry (<out>/keys/registry.json)")
+    secrets = parser.add_mutually_exclusive_group()
+    secrets.add_argument("--secrets-fd", type=int, help="inherited file descriptor with this agent's credentials")
+    secrets.add_argument("--secrets-file", help="this agent's credentials file (the run's private folder, see run.json)")
     parser.add_argument("--t0-wall-ns", type=int, help="real-time clock: wall time of frame 0 (ns since epoch)")
     parser.add_argument("--recording-id", help="the Rerun recording id every process of the run shares")
     parser.add_argument("--log-level", default="INFO")
@@ -27,6 +30,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    from vogs_cp import protocol
     from vogs_cp.agents.config import ConfigError
     from vogs_cp.agents.launch.resolve import resolve_run
     from vogs_cp.agents.recording import resolve_rerun
@@ -39,12 +43,17 @@ def main(args: argparse.Namespace) -> int:
     egos = tuple(args.egos.split(",")) if args.egos else resolved.egos
     if args.cav not in peers:
         raise ConfigError(f"--cav: {args.cav} is not a CAV of the run ({', '.join(peers)})")
+    credentials = None
+    if args.secrets_fd is not None or args.secrets_file is not None:
+        credentials = protocol.read_credentials(fd=args.secrets_fd, path=args.secrets_file)
     setup = AgentSetup(cav=args.cav, run_id=args.run_id, data_root=resolved.data_root, scenario=resolved.scenario,
-                       split=resolved.split, n_frames=resolved.n_frames, egos=egos, peers=peers, keys_dir=args.keys,
+                       split=resolved.split, n_frames=resolved.n_frames, egos=egos, peers=peers,
+                       registry=args.registry, credentials=credentials,
                        t0_wall_ns=args.t0_wall_ns, rerun=resolve_rerun(config.rerun, config.out),
                        recording_id=args.recording_id)
     zenoh_config = make_config(mode="client", listen=config.listen or None, connect=config.connect or None,
-                               config_file=config.zenoh_config)
+                               config_file=config.zenoh_config,
+                               auth=credentials.zenoh_auth if credentials is not None else None)
     profile_dir = os.environ.get(PROFILE_ENV)
     if not profile_dir:
         return run_agent(config, setup, zenoh_config)

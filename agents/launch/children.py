@@ -13,6 +13,8 @@ import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
+from vogs_cp.lifeline import PARENT_ENV
+
 log = logging.getLogger(__name__)
 
 LOG_TAIL_LINES = 20
@@ -27,12 +29,20 @@ def child_env(base: Mapping[str, str] | None = None) -> dict[str, str]:
     return env
 
 
-def spawn(argv: Sequence[str], *, log_path: Path, env: Mapping[str, str] | None = None) -> subprocess.Popen:
+def spawn(argv: Sequence[str], *, log_path: Path, env: Mapping[str, str] | None = None,
+          pass_fds: Sequence[int] = (), prefix: Sequence[str] = ()) -> subprocess.Popen:
     """Start ``python -m vogs_cp ARGV`` in its own session (a terminal's Ctrl-C reaches only its parent,
-    which stops its children in order), stdout and stderr to ``log_path``."""
+    which stops its children in order), stdout and stderr to ``log_path``. ``pass_fds``: descriptors the
+    child inherits (its credentials). ``prefix``: a command to run it through (``ip netns exec NS``, ``ssh
+    HOST``); without one the child dies with this process (``vogs_cp.lifeline``)."""
+    env = child_env(env)
+    if not prefix:
+        env[PARENT_ENV] = str(os.getpid())
+    python = [sys.executable] if not prefix else ["python3" if "ssh" in prefix[0] else sys.executable]
     with open(log_path, "wb") as handle:
-        return subprocess.Popen([sys.executable, "-m", "vogs_cp", *argv], stdout=handle, stderr=subprocess.STDOUT,
-                                stdin=subprocess.DEVNULL, env=child_env(env), start_new_session=True)
+        return subprocess.Popen([*prefix, *python, "-m", "vogs_cp", *argv], stdout=handle,
+                                stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
+                                start_new_session=True, pass_fds=tuple(pass_fds))
 
 
 def log_tail(path: Path, lines: int = LOG_TAIL_LINES) -> str:

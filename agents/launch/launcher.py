@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import shutil
 import signal
 import socket
@@ -75,6 +76,8 @@ class Launch:
     run_id: str
     endpoint: str
     children: dict[str, Child] = field(default_factory=dict)
+    secrets: RunSecrets | None = None
+    heard: _Progress | None = None
     say: Callable[[str], None] = lambda text: None  # the stages of the run, for the terminal
     bus: Bus | None = None
     stopping: bool = False
@@ -106,21 +109,55 @@ def _prepare_out(out: Path) -> None:
     (out / "logs").mkdir()
 
 
-def _write_keys(out: Path, agents: tuple[str, ...]) -> Path:
-    keys_dir = out / "keys"
-    keys_dir.mkdir(exist_ok=True)
-    registry = protocol.KeyRegistry()
-    for agent in agents:
-        private, public = protocol.generate_keypair()
-        protocol.Signer(agent, private).save(keys_dir / f"{agent}.key")
-        registry.add(agent, public)
-    registry.save(keys_dir / "registry.json")
-    return keys_dir
+@dataclass
+class RunSecrets:
+    """A run's credentials, in a private folder (0700, files 0600) that lives only as long as the run: each
+    process gets its own through an inherited file descriptor; only the public registry goes into <out>."""
+
+    folder: Path
+    registry: Path  # <out>/keys/registry.json, public keys only
+    zenoh_users: Path  # the router's user:password file
+    credentials: dict[str, protocol.Credentials]  # identity -> its credentials
+
+    @staticmethod
+    def create(out: Path, run_id: str, agents: tuple[str, ...]) -> RunSecrets:
+        import tempfile
+
+        from vogs_cp.protocol.credentials import new_credentials, new_zenoh_login, write_credentials
+        from vogs_cp.protocol.signing import write_private
+
+        folder = Path(tempfile.mkdtemp(prefix=f"vogs-cp-{run_id}-", dir=os.environ.get("XDG_RUNTIME_DIR")))
+        user, password = new_zenoh_login(run_id)
+        creds = {i: new_credentials(i, zenoh_user=user, zenoh_password=password)
+                 for i in (*agents, protocol.LAUNCHER_ID, protocol.BROKER_ID)}
+        registry = protocol.KeyRegistry({i: c.signer.public_key for i, c in creds.items()})
+        for identity, c in creds.items():
+            write_credentials(folder / f"{identity}.json", c)  # for `vogs-cp agent --rejoin --secrets-file`
+        users = folder / "zenoh-users.txt"
+        write_private(users, f"{user}:{password}\n")
+        (out / "keys").mkdir(exist_ok=True)
+        registry.save(out / "keys" / "registry.json")
+        return RunSecrets(folder, out / "keys" / "registry.json", users, creds)
+
+    def remove(self) -> None:
+        shutil.rmtree(self.folder, ignore_errors=True)
 
 
 def _start(launch: Launch, name: str, argv: list[str], *, critical: bool) -> Child:
+    """Start one process; with secrets, it gets its own credentials on an inherited descriptor."""
     log_path = launch.out / "logs" / f"{name}.log"
-    child = Child(name, spawn(argv, log_path=log_path), log_path, critical)
+    fds = ()
+    if launch.secrets is not None:
+        from vogs_cp.protocol.credentials import pipe_with
+
+        identity = protocol.BROKER_ID if name == "broker" else name
+        fds = (pipe_with(launch.secrets.credentials[identity].to_json()),)
+        argv = [*argv, "--registry", str(launch.secrets.registry), "--secrets-fd", str(fds[0])]
+    try:
+        child = Child(name, spawn(argv, log_path=log_path, pass_fds=fds), log_path, critical)
+    finally:
+        for fd in fds:
+            os.close(fd)
     launch.children[name] = child
     return child
 
@@ -189,6 +226,7 @@ def launch_run(config: RunConfig, *, progress: bool = True) -> Path:
     port = free_port()
     endpoint = config.listen[0] if config.listen else loopback_endpoint(port)
     launch = Launch(config, resolved, out, f"r{uuid.uuid4().hex[:10]}", endpoint, say=say)
+    launch.secrets = RunSecrets.create(out, launch.run_id, resolved.cavs) if config.sign else None
     wall_start = time.time()
     previous = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
 
@@ -210,6 +248,8 @@ def launch_run(config: RunConfig, *, progress: bool = True) -> Path:
         if launch.bus is not None:
             launch.bus.close()
         _stop_all(launch)
+        if launch.secrets is not None:
+            launch.secrets.remove()
         for sig, handler in previous.items():
             signal.signal(sig, handler)
         try:
@@ -220,6 +260,16 @@ def launch_run(config: RunConfig, *, progress: bool = True) -> Path:
                 service.stop()
             _write_final_summary(launch, failure, wall_s=time.time() - wall_start)
     return out
+
+
+def _dropped(launch: Launch) -> dict[str, dict[str, int]]:
+    """process -> "<kind>/<reason>" -> messages it refused (from their Stats; the launcher's own too)."""
+    if launch.heard is None:
+        return {}
+    dropped = dict(launch.heard.dropped)
+    if launch.heard.forged:
+        dropped[protocol.LAUNCHER_ID] = {"stats/unverified": launch.heard.forged}
+    return dropped
 
 
 def _write_final_summary(launch: Launch, failure: BaseException | None, *, wall_s: float) -> None:
@@ -233,7 +283,8 @@ def _write_final_summary(launch: Launch, failure: BaseException | None, *, wall_
     try:
         summary = build_summary(launch.out, config=launch.config, resolved=launch.resolved, wall_s=wall_s,
                                 frames_wall_s=launch.frames_wall_s if failure is None else None,
-                                run_id=launch.run_id, departed=launch.departed, reason=reason)
+                                run_id=launch.run_id, departed=launch.departed, reason=reason,
+                                dropped=_dropped(launch))
         write_summary(launch.out, summary)
     except Exception:  # noqa: BLE001 - a broken summary must not hide why the run stopped
         if failure is None:
@@ -242,9 +293,8 @@ def _write_final_summary(launch: Launch, failure: BaseException | None, *, wall_
 
 
 def _run(launch: Launch, progress: bool) -> None:
-    keys_dir = _write_keys(launch.out, launch.resolved.cavs) if launch.config.sign else None
     _start_broker(launch)
-    _start_agents(launch, keys_dir)
+    _start_agents(launch)
     _write_run_json(launch)
     _drive(launch, progress)
 
@@ -253,13 +303,15 @@ def _start_broker(launch: Launch) -> None:
     config = launch.config
     argv = ["broker", "--run", launch.run_id, "--out", str(launch.out), "--listen", launch.endpoint,
             *broker_argv(config)]
+    if launch.secrets is not None:
+        argv += ["--zenoh-users", str(launch.secrets.zenoh_users)]
     launch.say(f"starting the broker (Zenoh router and channel model `{config.channel}`) on {launch.endpoint}")
     broker = _start(launch, "broker", argv, critical=True)
     host = "127.0.0.1" if "127.0.0.1" in launch.endpoint else launch.endpoint.split("/")[-1].rsplit(":", 1)[0]
     _wait_port(host, int(launch.endpoint.rsplit(":", 1)[1]), timeout_s=START_TIMEOUT_S, child=broker)
 
 
-def _start_agents(launch: Launch, keys_dir: Path | None) -> None:
+def _start_agents(launch: Launch) -> None:
     config, resolved = launch.config, launch.resolved
     agent_config = replace(config, data=resolved.data_root, scenario=resolved.scenario, split=resolved.split,
                            frames=resolved.n_frames, listen=(), connect=(launch.endpoint,),
@@ -272,8 +324,6 @@ def _start_agents(launch: Launch, keys_dir: Path | None) -> None:
     for cav in resolved.cavs:
         argv = ["agent", "--cav", cav, "--run-id", launch.run_id, "--egos", ",".join(resolved.egos),
                 "--peers", ",".join(resolved.cavs), "--recording-id", launch.run_id, *base]
-        if keys_dir is not None:
-            argv += ["--keys", str(keys_dir)]
         if t0_wall_ns is not None:
             argv += ["--t0-wall-ns", str(t0_wall_ns)]
         _start(launch, cav, argv, critical=cav in resolved.egos)
@@ -298,11 +348,15 @@ def _write_run_json(launch: Launch) -> None:
 
 
 class _Progress:
-    """What the launcher hears on the bus: which agents are alive, which egos finished which frame."""
+    """What the launcher hears on the bus: which agents are alive, which egos finished which frame, and
+    what each process counted as dropped (its latest Stats). With a verifier only signed Stats count."""
 
-    def __init__(self) -> None:
+    def __init__(self, verifier: protocol.Verifier | None) -> None:
+        self.verifier = verifier
         self.alive: set[str] = set()
         self.done: dict[int, set[str]] = {}
+        self.dropped: dict[str, dict[str, int]] = {}  # process -> "<kind>/<reason>" -> count
+        self.forged = 0
 
     def on_event(self, event) -> None:
         if event.kind == "alive":
@@ -310,11 +364,17 @@ class _Progress:
             (self.alive.add if event.joined else self.alive.discard)(agent)
         elif event.kind == "stats":
             try:
-                message = protocol.decode(event.payload)
+                message = protocol.decode(event.payload, verifier=self.verifier)
             except protocol.ProtocolError:
+                self.forged += 1
                 return
-            if isinstance(message, protocol.Stats) and message.role == "ego":
+            if not isinstance(message, protocol.Stats):
+                return
+            if message.role == "ego":
                 self.done.setdefault(message.frame, set()).add(message.agent)
+            counts = {k.removeprefix("dropped/"): int(v) for k, v in message.counters.items() if k.startswith("dropped/")}
+            if counts:
+                self.dropped[message.agent] = counts
 
 
 def _drive(launch: Launch, progress: bool) -> None:
@@ -322,8 +382,11 @@ def _drive(launch: Launch, progress: bool) -> None:
     from vogs_cp.broker.zenoh_config import make_config
 
     resolved = launch.resolved
-    launch.bus = Bus(make_config(mode="client", connect=[launch.endpoint]), run=launch.run_id)
-    heard = _Progress()
+    mine = None if launch.secrets is None else launch.secrets.credentials[protocol.LAUNCHER_ID]
+    launch.bus = Bus(make_config(mode="client", connect=[launch.endpoint], auth=mine.zenoh_auth if mine else None),
+                     run=launch.run_id)
+    heard = launch.heard = _Progress(None if launch.secrets is None else
+                                     protocol.Verifier(protocol.KeyRegistry.load(launch.secrets.registry)))
     launch.bus.subscribe("stats")
     launch.bus.watch_alive()
     t_start = time.monotonic()
@@ -351,7 +414,8 @@ def _drive(launch: Launch, progress: bool) -> None:
         if frame - LOOKAHEAD - 1 >= finished:
             wait_done(finished)
         if launch.config.clock == VIRTUAL:
-            launch.bus.put("clock", protocol.encode(protocol.Clock(frame, frame * FRAME_PERIOD_NS)))
+            clock = protocol.Clock(frame, frame * FRAME_PERIOD_NS)
+            launch.bus.put("clock", protocol.encode(clock, signer=mine.signer if mine else None))
     while finished < resolved.n_frames:
         wait_done(finished)
     bar.close()

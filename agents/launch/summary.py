@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import platform
+from collections import Counter
 from pathlib import Path
 
 from vogs_cp import __version__
@@ -40,7 +41,7 @@ def versions() -> dict[str, str]:
 
 def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s: float,
                   frames_wall_s: float | None, run_id: str, departed: list[str],
-                  reason: str | None = None) -> RunSummary:
+                  reason: str | None = None, dropped: dict[str, dict[str, int]] | None = None) -> RunSummary:
     """``reason``: why the run stopped before its last frame (None: it finished; ``complete`` is true)."""
     """The egos' parts merged exactly (metric states), the packets of every row (``RxTotals``)."""
     rows = read_rows(out)
@@ -71,7 +72,8 @@ def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s
         skipped_frames={agent: len(frames) for agent, frames in sorted(skipped.items())},
         device=resolved.device, warnings=list(resolved.warnings),
         egos={part.ego: part.public_json() for part in parts}, wall_s=round(wall_s, 3),
-        complete=reason is None, reason=reason,
+        complete=reason is None, reason=reason, dropped_by_process=dropped or {},
+        dropped_by_reason=dict(sum((Counter(d) for d in (dropped or {}).values()), Counter())),
         frames_wall_s=None if frames_wall_s is None else round(frames_wall_s, 3),
         realtime_factor=round(n_frames * frame_period_s / frames_wall_s, 4) if frames_wall_s else None,
     )
@@ -117,6 +119,9 @@ def format_summary(summary: RunSummary) -> str:
         *_per_class_lines(s),
         f"  real-time factor      {s.realtime_factor}  ({s.frames_wall_s} s for the frames, {s.wall_s:.1f} s in all)",
     ]
+    if s.dropped_by_reason:
+        lines.append("  messages dropped      " + ", ".join(f"{k} {v}" for k, v in s.dropped_by_reason.items())
+                     + " (forged, out of window or malformed)")
     if not s.complete:
         lines.append(f"  INCOMPLETE            {s.reason}")
     if s.departed_agents:

@@ -43,6 +43,7 @@ from vogs_cp_core import VoxelGrid
 
 log = logging.getLogger(__name__)
 
+INBOX_AHEAD = {"virtual": 4, "realtime": 10}  # frames past the one in work an agent accepts messages of
 BEACON_WAIT_S = 30.0
 FLUSH_WAIT_S = 120.0
 TICK_WAIT_S = 600.0
@@ -65,20 +66,20 @@ class AgentSetup:
     n_frames: int
     egos: tuple[str, ...]
     peers: tuple[str, ...]  # every CAV of the run, self included
-    keys_dir: str | None  # signing keys: <dir>/<cav>.key and <dir>/registry.json
+    registry: str | None  # the run's public key registry (None: no signatures, --no-sign)
+    credentials: protocol.Credentials | None  # this agent's key and the run's Zenoh login
     t0_wall_ns: int | None = None  # real-time clock: wall time of frame 0
     rerun: str = "none"  # a resolved --rerun spec: save:PATH.rrd, spawn:PORT, serve:PORT, none
     recording_id: str | None = None  # every process of the run logs into this Rerun recording
 
 
 def load_keys(config: RunConfig, setup: AgentSetup) -> tuple[protocol.Signer | None, protocol.Verifier | None]:
-    """This agent's signer, and for an ego the verifier of the run's key registry."""
-    if not config.sign or setup.keys_dir is None:
+    """This agent's signer and the verifier of the run's key registry (every message it takes is checked)."""
+    if not config.sign or setup.registry is None or setup.credentials is None:
         return None, None
-    keys_dir = Path(setup.keys_dir)
-    registry = protocol.KeyRegistry.load(keys_dir / "registry.json")
-    signer = protocol.Signer.load(setup.cav, keys_dir / f"{setup.cav}.key")
-    return signer, (protocol.Verifier(registry) if setup.cav in setup.egos else None)
+    if setup.credentials.identity != setup.cav:
+        raise AgentError(f"agent {setup.cav}: the credentials given are {setup.credentials.identity}'s")
+    return setup.credentials.signer, protocol.Verifier(protocol.KeyRegistry.load(setup.registry))
 
 
 class VehicleAgent:
@@ -93,18 +94,20 @@ class VehicleAgent:
         self.scenario = open_dataset(setup.data_root).scenario(setup.scenario, split=setup.split)
         self.timestamps = self.scenario.timestamps[: setup.n_frames]
         self.pacer = FramePacer(config.clock, len(self.timestamps), config.speed, setup.t0_wall_ns)
-        self.inbox = Inbox(latency_ms=self.pacer.latency_ms)
+        signer, verifier = load_keys(config, setup)
+        self.inbox = Inbox(latency_ms=self.pacer.latency_ms, me=self.cav, verifier=verifier,
+                           ahead=INBOX_AHEAD[config.clock])
+        self.signer = signer
         encoder_name, fusion_name = resolve_models(config.encoder, config.fusion)
         device = resolve_device(config.device)
         self.encoder = make_encoder(encoder_name, self.scenario, grid=self.grid, max_gaussians=config.max_gaussians,
                                     device=device)
-        signer, verifier = load_keys(config, setup)
         self.sender = Sender(self.cav, self.grid, config.codec, config.selection, config.seed, config.comm_range_m,
                              config.pose_noise, signer)
         is_ego = self.cav in setup.egos
         self.allowances = AllowanceBook(config.budget if is_ego else None)
         self.closer = EgoFrameCloser(self.cav, self.grid, make_fusion(fusion_name, device=device), self.encoder.name,
-                                     config.deadline_ms, config.latency_compensation, verifier,
+                                     config.deadline_ms, config.latency_compensation,
                                      config.comm_range_m) if is_ego else None
         self.viz = open_scene_logger(setup.rerun, recording_id=setup.recording_id or setup.run_id,
                                      process_name=self.cav, out=self.out, grid=self.grid,
@@ -192,7 +195,7 @@ class VehicleAgent:
             self.frame(index, self.timestamps[index])
             index += 1
         if self.closer is not None:
-            write_ego_part(self.out, self.closer.part(malformed=self.inbox.malformed))
+            write_ego_part(self.out, self.closer.part())
         log.info("agent %s done: %d frames worked on, %d skipped; %d packets sent, %d bytes", self.cav,
                  len(self.timestamps) - len(self.skipped), len(self.skipped), self.sent_packets, self.sent_bytes)
         if self.viz is not None:
@@ -235,16 +238,14 @@ class VehicleAgent:
             append_line(self.out / TX_FILE, TxRecord(self.cav, receiver, index, None, 0, 0, 0, self.config.codec,
                                                      status="skipped", start_lag_wall_ms=round(lag_ms, 3),
                                                      reason=reason))
-        stats = protocol.Stats(self.cav, index, "sender", {"skipped": 1.0})
-        self.bus.put("stats", protocol.encode(stats), agent=self.cav)
+        self._put_stats(index, "sender", {"skipped": 1.0})
         if self.closer is not None:
             row = FrameRow.skipped(frame=index, t_capture_ns=self.pacer.t_capture_ns(index), ego=self.cav,
                                    timestamp=self.timestamps[index], reason=reason, encoder=self.encoder.name,
                                    fusion=self.closer.fusion.variant, vision_only=self.encoder.vision_only,
                                    start_lag_wall_ms=round(lag_ms, 3))
             self.skipped_rows.append(row)
-            self.bus.put("stats", protocol.encode(protocol.Stats(self.cav, index, "ego", {"skipped": 1.0})),
-                         agent=self.cav)
+            self._put_stats(index, "ego", {"skipped": 1.0})
 
     def _write_skipped_rows(self) -> None:
         """The rows of frames skipped while an earlier one was in work go after that one's row."""
@@ -258,12 +259,14 @@ class VehicleAgent:
         return 0.0 if self.config.clock == VIRTUAL else (time.time_ns() - self.pacer.wall_ns(index)) / 1e6
 
     def frame(self, index: int, timestamp: str) -> None:
-        self.current = index
+        self.current = self.inbox.current = index
         start_lag_ms = self._start_lag_ms(index)
         pose = self.beaconed.pop(index, None)
         if pose is None:
             pose = self._send_beacon(index)
         while not self.encoding.wait(index, timeout_s=0.01):  # events keep coming in meanwhile
+            if self.stop:
+                raise AgentError("stopped")
             self._drain()
             if self.config.clock != VIRTUAL:
                 self._announce_skips()
@@ -287,7 +290,7 @@ class VehicleAgent:
         peers = [p for p in self.setup.peers if p != self.cav and p not in self.inbox.departed]
         true_pose = load_lidar_pose(self.scenario, self.cav, self.timestamps[index])
         beacon = self.sender.beacon(index, true_pose, self.allowances.grant(peers))
-        self.bus.put("beacon", protocol.encode(beacon), agent=self.cav)
+        self.bus.put("beacon", protocol.encode(beacon, signer=self.signer), agent=self.cav)
         return beacon_pose(beacon)
 
     def _send_packets(self, index: int, pose: torch.Tensor, own: OwnFrame, start_lag_ms: float) -> None:
@@ -311,7 +314,14 @@ class VehicleAgent:
             counters[f"bytes_to/{receiver}"] = outgoing.record.bytes
             self.sent_packets += 1
             self.sent_bytes += outgoing.record.bytes
-        self.bus.put("stats", protocol.encode(protocol.Stats(self.cav, index, "sender", counters)), agent=self.cav)
+        self._put_stats(index, "sender", counters)
+
+    def _put_stats(self, frame: int, role: str, counters: dict[str, float]) -> None:
+        """Signed Stats; a sender's also carry what the inbox has dropped so far ("dropped/<kind>/<reason>")."""
+        if role == "sender":
+            counters = {**counters, **{f"dropped/{k}": float(v) for k, v in self.inbox.dropped.items()}}
+        stats = protocol.Stats(self.cav, frame, role, counters)
+        self.bus.put("stats", protocol.encode(stats, signer=self.signer), agent=self.cav)
 
     def _encode_next_ahead(self, index: int) -> None:
         """Start encoding frame index + 1 once its capture time has come (its tick, or its wall time)."""
@@ -347,7 +357,7 @@ class VehicleAgent:
         delivered = [(o.sender, o.seq) for o in flush.outcomes if o.status == "delivered"]
         self._wait(lambda: set(delivered) <= {(p.sender, p.seq) for p in self.inbox.packets(index)},
                    timeout_s=DELIVERED_WAIT_S, what=f"delivered packets of frame {index}", fatal=False)
-        got = {(p.sender, p.seq): len(p.data) for p in self.inbox.packets(index)}
+        got = {(p.sender, p.seq): p.n_bytes for p in self.inbox.packets(index)}
         self.allowances.book_delivered({s: got[(s, q)] for s, q in delivered if (s, q) in got})
         self._beacon_next_early(index)
         self._encode_next_ahead(index)
@@ -363,7 +373,8 @@ class VehicleAgent:
         arrivals = Arrivals(self.inbox.packets(index), list(flush.outcomes) if flush is not None else None, poses,
                             peers=tuple(p for p in self.setup.peers if p != self.cav),
                             departed=frozenset(self.inbox.departed),
-                            skipped=frozenset(self.inbox.skipped.get(index, ())))
+                            skipped=frozenset(self.inbox.skipped.get(index, ())),
+                            rejected=dict(self.inbox.rejected.get(index, {})))
         row = self.closer.close(
             frame=index, timestamp=timestamp, t_capture_ns=self.pacer.t_capture_ns(index), ego_pose=pose, own=own,
             arrivals=arrivals,
@@ -382,9 +393,9 @@ class VehicleAgent:
         append_line(self.out / FRAMES_FILE, row)
         self._write_skipped_rows()
         # after every frame: a run that stops later still has this ego's scores so far
-        write_ego_part(self.out, self.closer.part(malformed=self.inbox.malformed))
+        write_ego_part(self.out, self.closer.part())
         counters = {"rx_bytes": row.rx_bytes, "n_gaussians_fused": row.n_gaussians_fused}
-        self.bus.put("stats", protocol.encode(protocol.Stats(self.cav, index, "ego", counters)), agent=self.cav)
+        self._put_stats(index, "ego", counters)
 
     def _log_ego_frame(self, row: FrameRow) -> None:
         from vogs_cp.scenarios import collaborative_gt

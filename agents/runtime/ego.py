@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import math
 import time
-from collections import Counter
 from dataclasses import dataclass, field
 
 import torch
@@ -42,12 +41,13 @@ class OwnFrame:
 class Arrivals:
     """What arrived for a frame and the broker's word on it."""
 
-    packets: list[ArrivedPacket]
+    packets: list[ArrivedPacket]  # verified, addressed to this ego
     outcomes: list[protocol.LinkOutcome] | None  # the broker's flush; None: not there by the deadline
     peer_poses: dict[str, torch.Tensor]  # sender -> [4, 4] world pose from its beacon of the frame
     peers: tuple[str, ...] = ()  # every other agent of the run: each gets an entry
     departed: frozenset[str] = frozenset()  # peers whose liveliness token vanished
     skipped: frozenset[str] = frozenset()  # peers that said they skipped the frame (real-time clock)
+    rejected: dict[tuple[str, int], str] = field(default_factory=dict)  # (sender, seq) -> why its copies failed
 
 
 @dataclass
@@ -78,13 +78,11 @@ class EgoFrameCloser:
     encoder: str = "oracle"  # the name of the encoder that made the ego's Gaussians, for the rows
     deadline_ms: float = 100.0
     latency_compensation: bool = False
-    verifier: protocol.Verifier | None = None
     comm_range_m: float = COMM_RANGE_M
     collab: OccupancyMetric = field(default_factory=OccupancyMetric)
     single: OccupancyMetric = field(default_factory=OccupancyMetric)
     ego_gt: OccupancyMetric = field(default_factory=OccupancyMetric)
     rows: list[FrameRow] = field(default_factory=list)
-    rejected_late: Counter = field(default_factory=Counter)  # late packets of a closed frame that failed to decode
     _held: list[_Held] = field(default_factory=list)
     # What the last closed frame held, for the viewer: sender -> Gaussians fused, the fused set, labels.
     last_received: dict[str, Gaussians] = field(default_factory=dict)
@@ -177,12 +175,15 @@ class EgoFrameCloser:
         by_key = {(p.sender, p.seq): p for p in arrivals.packets}
         outcomes = arrivals.outcomes
         if outcomes is None:  # real-time clock, flush not there by the deadline
-            outcomes = [protocol.LinkOutcome(p.sender, p.seq, len(p.data), "delivered", "", p.latency_ms or 0.0)
+            outcomes = [protocol.LinkOutcome(p.sender, p.seq, p.n_bytes, "delivered", "", p.latency_ms or 0.0)
                         for p in arrivals.packets]
+            outcomes += [protocol.LinkOutcome(s, q, 0, "delivered", "", 0.0) for s, q in arrivals.rejected
+                         if all((p.sender, p.seq) != (s, q) for p in arrivals.packets)]
         rx: list[RxEntry] = []
         received: dict[str, Gaussians] = {}
         for out in sorted(outcomes, key=lambda o: (o.sender, o.seq)):
-            entry, gaussians = self._entry(frame, ego_pose, out, by_key.pop((out.sender, out.seq), None))
+            packet = by_key.pop((out.sender, out.seq), None)
+            entry, gaussians = self._entry(frame, ego_pose, out, packet, arrivals.rejected.get((out.sender, out.seq)))
             rx.append(entry)
             if gaussians is not None:
                 received[out.sender] = gaussians
@@ -207,21 +208,19 @@ class EgoFrameCloser:
             return RxEntry(sender, 0, None, None, PacketStatus.LATE, reason="deadline")
         return RxEntry(sender, 0, None, None, PacketStatus.MISSING, reason="no_packet")
 
-    def _entry(self, frame: int, ego_pose: torch.Tensor, out: protocol.LinkOutcome,
-               packet: ArrivedPacket | None) -> tuple[RxEntry, Gaussians | None]:
-        """One packet's entry, and its Gaussians when they are to be fused."""
+    def _entry(self, frame: int, ego_pose: torch.Tensor, out: protocol.LinkOutcome, packet: ArrivedPacket | None,
+               rejected: str | None) -> tuple[RxEntry, Gaussians | None]:
+        """One packet's entry, and its Gaussians when they are to be fused. ``rejected``: why the copies
+        that arrived under this packet's (sender, seq) failed to decode or verify, when none passed."""
         latency = round(float(out.latency_ms), 6) if out.latency_ms is not None else None
         if out.status != "delivered":
             return RxEntry(out.sender, int(out.bytes), None, latency, PacketStatus.LOST, out.reason or "loss"), None
         if packet is None:
-            return RxEntry(out.sender, int(out.bytes), None, latency, PacketStatus.LOST, "missing"), None
-        n_bytes = len(packet.data)
+            status, reason = (PacketStatus.REJECTED, rejected) if rejected else (PacketStatus.LOST, "missing")
+            return RxEntry(out.sender, int(out.bytes), None, latency, status, reason), None
+        n_bytes, message = packet.n_bytes, packet.message
         if packet.latency_ms is not None:  # real-time clock: the wall clock's word, not the model's
             latency = round(float(packet.latency_ms), 6)
-        try:
-            message = self._decode(packet)
-        except protocol.ProtocolError as exc:
-            return RxEntry(out.sender, n_bytes, None, latency, PacketStatus.REJECTED, exc.reason), None
         n = len(message.gaussians)
         if latency is not None and latency > self.deadline_ms:
             if self.latency_compensation:
@@ -229,23 +228,11 @@ class EgoFrameCloser:
             return RxEntry(out.sender, n_bytes, n, latency, PacketStatus.LATE), None
         return RxEntry(out.sender, n_bytes, n, latency, PacketStatus.FUSED), message.gaussians
 
-    def _decode(self, packet: ArrivedPacket) -> protocol.GaussianPacket:
-        message = protocol.decode(packet.data, verifier=self.verifier)
-        if not isinstance(message, protocol.GaussianPacket) or message.receiver != self.ego:
-            raise protocol.ProtocolError("not a Gaussian packet for this ego", reason="wrong_receiver")
-        return message
-
     def hold_late_arrival(self, *, frame: int, ego_pose: torch.Tensor, packet: ArrivedPacket) -> None:
         """A packet of an already closed frame (real-time clock): kept for the next frame when latency
         compensation is on, dropped otherwise."""
-        if not self.latency_compensation:
-            return
-        try:
-            message = self._decode(packet)
-        except protocol.ProtocolError as exc:
-            self.rejected_late[exc.reason] += 1
-            return
-        self._held.append(_Held(packet.sender, frame, len(packet.data), ego_pose.clone(), message.gaussians))
+        if self.latency_compensation:
+            self._held.append(_Held(packet.sender, frame, packet.n_bytes, ego_pose.clone(), packet.message.gaussians))
 
     def _take_held(self, frame: int, ego_pose: torch.Tensor) -> list[tuple[_Held, Gaussians]]:
         """Late packets of the previous frame, moved from the ego's old frame into its current one."""
@@ -257,13 +244,11 @@ class EgoFrameCloser:
             out.append((h, transform_gaussians(h.gaussians, motion)))
         return out
 
-    def part(self, *, malformed: Counter | None = None) -> EgoPart:
-        """What this ego accumulated over the run; ``malformed``: rx messages its inbox dropped, by reason."""
-        dropped = Counter(malformed or {})
-        dropped.update(self.rejected_late)
+    def part(self) -> EgoPart:
+        """What this ego accumulated over the run (messages its inbox refused are counted there, not here)."""
         collab, single = Scores.of(self.collab.compute()), Scores.of(self.single.compute())
         ego_gt = Scores.of(self.ego_gt.compute())
-        totals = RxTotals.of_rows(self.rows, malformed=dropped)
+        totals = RxTotals.of_rows(self.rows)
         return EgoPart(**EgoPart.fields_of(collab, single, totals), ego=self.ego, iou_ego_gt=ego_gt.iou,
                        miou_ego_gt=ego_gt.miou,
                        metric_state={"collab": self.collab.state_dict(), "single": self.single.state_dict()})

@@ -1,11 +1,15 @@
-"""What a vehicle has received, by frame: beacons, clock ticks, packets, flushes and departures.
+"""What a vehicle has received, by frame: beacons, clock ticks, packets, flushes, skips and departures.
 
 The vehicle's event loop hands every bus ``Event`` to ``Inbox.add`` and asks the inbox what it holds;
-``forget_before(t)`` drops what frames before t left behind. Packets (``rx``) are kept as raw bytes
-(only their header is read here): the ego decodes and verifies them when it closes their frame. A
-packet of the frame the ego closed last is set aside in ``late`` for the ego to take; one of an
-older frame is dropped. Like openpilot's ``SubMaster``, the inbox is the one place that knows what
-has arrived; it does no I/O of its own.
+``forget_before(t)`` drops what frames before t left behind. Like openpilot's ``SubMaster``, the inbox is
+the one place that knows what has arrived; it does no I/O of its own.
+
+Every message is decoded and, with a verifier, checked (signature, role, replay) before it is kept, so
+nothing unverified can displace, deduplicate or shadow a verified message: a packet that fails is only
+remembered as rejected under the (sender, seq) its header claims, for as long as no verified copy has
+come. Only frames inside a window around the frame in work are kept; anything else, and every message
+that fails, is dropped and counted in ``dropped`` ("<kind>/<reason>"). A packet of the frame the ego
+closed last is set aside in ``late`` for the ego to take; one of an older frame is dropped.
 """
 
 from __future__ import annotations
@@ -24,50 +28,78 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class ArrivedPacket:
+    """A verified Gaussian packet addressed to this ego."""
+
     sender: str
     seq: int
-    data: bytes
+    n_bytes: int  # on the wire
+    message: protocol.GaussianPacket
     latency_ms: float | None = None  # measured on the wall clock (real-time clock only)
 
 
 @dataclass
 class Inbox:
     latency_ms: Callable[[int, int], float | None]  # (frame, wall ns of arrival) -> latency, real-time only
+    me: str  # this vehicle's id: packets must be addressed to it
+    verifier: protocol.Verifier | None = None  # None: signatures are not checked (--no-sign)
+    behind: int = 2  # frames before the one in work still accepted
+    ahead: int = 4  # frames after it
+    current: int = -1  # the frame in work
     beacons: dict[tuple[str, int], protocol.PoseBeacon] = field(default_factory=dict)  # (sender, frame)
     ticks: set[int] = field(default_factory=set)
     arrived: dict[int, list[ArrivedPacket]] = field(default_factory=dict)
+    rejected: dict[int, dict[tuple[str, int], str]] = field(default_factory=dict)  # frame -> (sender, seq) -> why
     flushes: dict[int, protocol.Flush] = field(default_factory=dict)
     departed: set[str] = field(default_factory=set)  # peers whose liveliness token vanished
-    late: list[tuple[int, ArrivedPacket]] = field(default_factory=list)  # (frame, packet) of the closed frame
     skipped: dict[int, set[str]] = field(default_factory=dict)  # frame -> senders whose Stats said they skipped it
-    malformed: Counter = field(default_factory=Counter)  # rx messages whose header failed, by reason
+    late: list[tuple[int, ArrivedPacket]] = field(default_factory=list)  # (frame, packet) of the closed frame
+    dropped: Counter = field(default_factory=Counter)  # "<kind>/<reason>" -> messages refused
     closed_frame: int | None = None  # the ego's last closed frame
 
     def add(self, event: Event) -> None:
         if event.kind == "alive":
-            if not event.joined:
-                self.departed.add(keys.parse("alive", event.key)["agent"])
+            agent = keys.parse("alive", event.key)["agent"]
+            (self.departed.discard if event.joined else self.departed.add)(agent)
             return
         try:
             if event.kind == "rx":
                 self._add_packet(event)
             else:
-                self._add_message(protocol.decode(event.payload))
+                self._add_message(protocol.decode(event.payload, verifier=self.verifier))
         except protocol.ProtocolError as exc:
-            log.warning("dropping a malformed %s message on %s: %s", event.kind, event.key, exc)
-            if event.kind == "rx":
-                self.malformed[exc.reason] += 1
+            log.warning("dropping a %s message on %s: %s", event.kind, event.key, exc)
+            self.dropped[f"{event.kind}/{exc.reason}"] += 1
+
+    def _check_window(self, frame: int) -> None:
+        if not self.current - self.behind <= frame <= self.current + self.ahead:
+            raise protocol.ProtocolError(f"frame {frame} is outside [{self.current - self.behind}, "
+                                         f"{self.current + self.ahead}] around frame {self.current} in work",
+                                         reason="out_of_window")
 
     def _add_packet(self, event: Event) -> None:
-        sender = keys.parse("rx", event.key)["src"]
         header = protocol.peek_header(event.payload)
-        packet = ArrivedPacket(sender, header.seq, event.payload, self.latency_ms(header.frame, event.t_arrival_wall_ns))
-        if header.frame == self.closed_frame:
-            self.late.append((header.frame, packet))
+        self._check_window(header.frame)
+        claim = (header.sender, header.seq)
+        try:
+            message = protocol.decode(event.payload, verifier=self.verifier)
+            if not isinstance(message, protocol.GaussianPacket) or message.receiver != self.me:
+                raise protocol.ProtocolError("not a Gaussian packet for this ego", reason="wrong_receiver")
+        except protocol.ProtocolError as exc:
+            if not any((p.sender, p.seq) == claim for p in self.arrived.get(header.frame, [])):
+                self.rejected.setdefault(header.frame, {})[claim] = exc.reason
+            raise
+        packet = ArrivedPacket(message.sender, message.seq, len(event.payload), message,
+                               self.latency_ms(message.frame, event.t_arrival_wall_ns))
+        self.rejected.get(message.frame, {}).pop((message.sender, message.seq), None)
+        if message.frame == self.closed_frame:
+            self.late.append((message.frame, packet))
         else:
-            self.arrived.setdefault(header.frame, []).append(packet)
+            self.arrived.setdefault(message.frame, []).append(packet)
 
     def _add_message(self, message) -> None:
+        frame = getattr(message, "frame", None)
+        if frame is not None:
+            self._check_window(frame)
         if isinstance(message, protocol.PoseBeacon):
             self.beacons[(message.sender, message.frame)] = message
         elif isinstance(message, protocol.Clock):
@@ -94,6 +126,7 @@ class Inbox:
     def forget_before(self, frame: int) -> None:
         for key in [k for k in self.beacons if k[1] < frame]:
             del self.beacons[key]
-        for store in (self.arrived, self.flushes, self.skipped):
+        for store in (self.arrived, self.flushes, self.skipped, self.rejected):
             for old in [f for f in store if f < frame]:
                 del store[old]
+        self.ticks = {t for t in self.ticks if t >= frame}

@@ -1,0 +1,29 @@
+"""Child processes that die with their parent: a launcher killed by any signal (SIGKILL included) takes its
+broker and agents with it, instead of leaving them running on their own.
+
+The parent puts its pid into the child's environment (``PARENT_ENV``); the child's command line entry point
+calls ``die_with_parent()`` first thing: Linux's ``prctl(PR_SET_PDEATHSIG, SIGTERM)`` has the kernel send it
+SIGTERM when the parent thread dies, and the parent's pid is checked afterwards, so a parent that died
+before the call is noticed too. Elsewhere, or without the variable, it does nothing.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import os
+import signal
+import sys
+
+PARENT_ENV = "VOGS_CP_DIE_WITH"
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    parent = os.environ.pop(PARENT_ENV, None)
+    if parent is None or not sys.platform.startswith("linux"):
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0) != 0:
+        return  # not permitted here: the parent's own clean-up still stops us
+    if os.getppid() != int(parent):
+        os.kill(os.getpid(), signal.SIGTERM)  # the parent is already gone
