@@ -118,3 +118,23 @@ def test_channel_flags_build_the_preset_with_overrides():
     )
     with pytest.raises(SystemExit):
         parser.parse_args(["--channel", "wifi"])
+
+
+def test_frames_past_the_window_are_refused_so_nothing_buffers_without_bound():
+    from vogs_cp.broker.schedule import OutOfWindow
+
+    sched = FrameScheduler(ChannelModel(ChannelConfig("t", LinkParams())), clock="virtual", window=3)
+    sched.join("1")
+    for frame in (0, 1, 2, 3):  # the newest closed frame is -1: frames up to 2 are held
+        if frame <= 2:
+            assert sched.packet(_packet("1", "ego", seq=frame, frame=frame), now_ns=0) == []
+        else:
+            with pytest.raises(OutOfWindow, match="frame 3 is more than 3 frames past"):
+                sched.packet(_packet("1", "ego", seq=frame, frame=frame), now_ns=0)
+    with pytest.raises(OutOfWindow):
+        sched.beacon("1", frame=999_999, xy=(0.0, 0.0), t_capture_ns=0)
+    with pytest.raises(OutOfWindow):
+        sched.sender_done("1", frame=999_999, now_ns=0)
+    assert sched.sender_done("1", frame=0, now_ns=0)  # frame 0 closes: the window moves on
+    assert sched.packet(_packet("1", "ego", seq=9, frame=3), now_ns=0) == []
+    assert len(sched._frames) == 3  # frames 1, 2, 3: nothing of 999_999

@@ -1,0 +1,109 @@
+"""The vehicle's inbox: nothing unverified is kept or displaces what is, far frames are refused, and every
+refusal is counted by kind and reason."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from vogs_cp import protocol
+from vogs_cp.agents.runtime.inbox import Inbox
+from vogs_cp.agents.runtime.session import Event
+from vogs_cp.protocol import keys
+from vogs_cp_core import Gaussians
+
+RUN = "r1"
+ROI = ((-10.0, -10.0, -3.0), (10.0, 10.0, 1.0))
+
+
+@pytest.fixture()
+def ids():
+    signers = {i: protocol.Signer(i, protocol.generate_keypair()[0])
+               for i in ("493", "941", protocol.LAUNCHER_ID, protocol.BROKER_ID)}
+    return signers, protocol.KeyRegistry({i: s.public_key for i, s in signers.items()})
+
+
+def gaussians(n: int = 4) -> Gaussians:
+    sem = torch.zeros(n, 13)
+    sem[:, 4] = 1.0
+    return Gaussians(torch.zeros(n, 3), torch.full((n, 3), 0.3), torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+                     torch.full((n,), 0.5), sem)
+
+
+def rx(data: bytes, *, src: str = "941", dst: str = "493") -> Event:
+    return Event("rx", keys.key("rx", run=RUN, dst=dst, src=src), data, 0)
+
+
+def control(kind: str, data: bytes, **fields: str) -> Event:
+    return Event(kind, keys.key(kind, run=RUN, **fields), data, 0)
+
+
+def packet(frame: int = 0, seq: int = 0, n: int = 4) -> protocol.GaussianPacket:
+    return protocol.GaussianPacket("941", "493", frame, seq, frame * 100_000_000, np.eye(4), *ROI, gaussians(n))
+
+
+def inbox(registry) -> Inbox:
+    return Inbox(latency_ms=lambda frame, t: None, me="493", verifier=protocol.Verifier(registry))
+
+
+@pytest.mark.parametrize("forgery_first", [True, False])
+def test_a_copy_signed_with_another_key_never_displaces_the_real_packet(ids, forgery_first):
+    signers, registry = ids
+    box = inbox(registry)
+    real = protocol.encode(packet(n=4), signer=signers["941"])
+    forged = protocol.encode(packet(n=2), signer=protocol.Signer("941", protocol.generate_keypair()[0]))
+    for data in ([forged, real] if forgery_first else [real, forged]):
+        box.add(rx(data))
+    (kept,) = box.packets(0)
+    assert (kept.sender, kept.seq, len(kept.message.gaussians), kept.n_bytes) == ("941", 0, 4, len(real))
+    assert box.rejected.get(0, {}) == {}  # the claim the forgery made is gone once the real one passed
+    assert box.dropped == {"rx/signature": 1}
+
+
+def test_a_packet_whose_every_copy_fails_is_remembered_as_rejected(ids):
+    signers, registry = ids
+    box = inbox(registry)
+    box.add(rx(protocol.encode(packet(seq=5), signer=protocol.Signer("941", protocol.generate_keypair()[0]))))
+    assert box.packets(0) == [] and box.rejected[0] == {("941", 5): "signature"}
+    box.add(rx(protocol.encode(protocol.GaussianPacket("941", "650", 0, 6, 0, np.eye(4), *ROI, gaussians()),
+                               signer=signers["941"])))
+    assert box.rejected[0][("941", 6)] == "wrong_receiver"
+
+
+def test_frames_far_from_the_one_in_work_are_refused_and_memory_stays_bounded(ids):
+    signers, registry = ids
+    box = inbox(registry)
+    box.current = 3
+    for seq in range(200):
+        box.add(rx(protocol.encode(packet(frame=999_999, seq=seq, n=64), signer=signers["941"])))
+    box.add(control("beacon", protocol.encode(protocol.PoseBeacon("941", 999_999, 0, np.eye(4), *ROI),
+                                              signer=signers["941"]), agent="941"))
+    box.add(rx(protocol.encode(packet(frame=4, seq=500), signer=signers["941"])))
+    assert box.arrived.keys() == {4} and box.beacons == {} and box.rejected == {}
+    assert box.dropped == {"rx/out_of_window": 200, "beacon/out_of_window": 1}
+
+
+def test_control_messages_are_checked_by_role(ids):
+    signers, registry = ids
+    box = inbox(registry)
+    tick = protocol.Clock(1, 100_000_000)
+    flush = protocol.Flush("493", 0, 0, ())
+    box.add(control("clock", protocol.encode(tick, signer=signers["941"])))  # an agent posing as the launcher
+    box.add(control("clock", protocol.encode(tick)))  # unsigned
+    box.add(control("flush", protocol.encode(flush, signer=signers["941"]), dst="493"))
+    box.add(control("stats", protocol.encode(protocol.Stats("941", 0, "sender", {"skipped": 1.0})), agent="941"))
+    assert box.ticks == set() and box.flushes == {} and box.skipped == {}
+    assert box.dropped == {"clock/wrong_role": 1, "clock/unsigned": 1, "flush/wrong_role": 1, "stats/unsigned": 1}
+    box.add(control("clock", protocol.encode(tick, signer=signers[protocol.LAUNCHER_ID])))
+    box.add(control("flush", protocol.encode(flush, signer=signers[protocol.BROKER_ID]), dst="493"))
+    assert box.ticks == {1} and box.flushes == {0: flush}
+
+
+def test_departure_and_return_follow_the_liveliness_token():
+    box = Inbox(latency_ms=lambda frame, t: None, me="493")
+    key = keys.key("alive", run=RUN, agent="941")
+    box.add(Event("alive", key, b"", 0, joined=False))
+    assert box.departed == {"941"}
+    box.add(Event("alive", key, b"", 0, joined=True))
+    assert box.departed == set()
