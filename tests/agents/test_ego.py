@@ -25,16 +25,22 @@ def packet(sender: str, seq: int, g: Gaussians, *, frame: int = 0, signer=None) 
     return protocol.encode(msg, codec="f32", signer=signer)
 
 
+def arrived(sender: str, seq: int, data: bytes, latency_ms: float | None = None) -> ArrivedPacket:
+    """What the inbox hands over: a decoded (and, in a run, verified) packet."""
+    return ArrivedPacket(sender, seq, len(data), protocol.decode(data), latency_ms)
+
+
 def closer(**kw) -> EgoFrameCloser:
     return EgoFrameCloser(ego="0", grid=GRID, fusion=Fusion("zero-shot"), **kw)
 
 
-def close(c, *, frame=0, own=None, arrived=(), outcomes=(), peers=None, pose=None, gt=None):
+def close(c, *, frame=0, own=None, packets=(), outcomes=(), peers=None, pose=None, gt=None, rejected=None):
     gt = torch.full(GRID.shape, 13, dtype=torch.uint8) if gt is None else gt
     own = OwnFrame(blob(-2.0, 1) if own is None else own, empty_weight=0.4, radius_sigmas=3.0)
     return c.close(frame=frame, timestamp=f"{frame:06d}", t_capture_ns=frame * 100_000_000,
                    ego_pose=torch.eye(4, dtype=torch.float64) if pose is None else pose, own=own,
-                   arrivals=Arrivals(list(arrived), list(outcomes), peers or {}), gt_collab=gt, gt_ego=gt)
+                   arrivals=Arrivals(list(packets), list(outcomes), peers or {}, rejected=rejected or {}),
+                   gt_collab=gt, gt_ego=gt)
 
 
 def test_statuses_and_bytes_follow_the_outcomes():
@@ -43,7 +49,8 @@ def test_statuses_and_bytes_follow_the_outcomes():
     far[0, 3] = 500.0
     row = close(
         closer(deadline_ms=100.0),
-        arrived=[ArrivedPacket("1", 0, good), ArrivedPacket("2", 0, late), ArrivedPacket("3", 0, broken)],
+        packets=[arrived("1", 0, good), arrived("2", 0, late)],
+        rejected={("3", 0): "bad_magic"},  # the inbox could not verify what came as 3's seq 0
         outcomes=[protocol.LinkOutcome("1", 0, len(good), "delivered", "", 12.5),
                   protocol.LinkOutcome("2", 0, len(late), "delivered", "", 140.0),
                   protocol.LinkOutcome("3", 0, len(broken), "delivered", "", 1.0),
@@ -66,7 +73,7 @@ def test_fused_scene_scores_at_least_as_well_when_the_neighbour_adds_what_the_eg
     gt[5, 10, 2] = 1  # the ego's own blob at x=-2
     gt[15, 10, 2] = 8  # the neighbour's car at x=2
     data = packet("1", 0, blob(2.0, 8))
-    row = close(c, arrived=[ArrivedPacket("1", 0, data)],
+    row = close(c, packets=[arrived("1", 0, data)],
                 outcomes=[protocol.LinkOutcome("1", 0, len(data), "delivered", "", 0.0)], gt=gt)
     assert row.iou > row.iou_single
     part = c.part()
@@ -76,7 +83,7 @@ def test_fused_scene_scores_at_least_as_well_when_the_neighbour_adds_what_the_eg
 def test_a_late_packet_is_compensated_into_the_next_frame():
     c = closer(latency_compensation=True)
     data = packet("1", 0, blob(1.0, 8))
-    close(c, frame=0, arrived=[ArrivedPacket("1", 0, data)],
+    close(c, frame=0, packets=[arrived("1", 0, data)],
           outcomes=[protocol.LinkOutcome("1", 0, len(data), "delivered", "", 250.0)])
     moved = torch.eye(4, dtype=torch.float64)
     moved[0, 3] = 1.0  # the ego drove 1 m forward: old points are 1 m further back in its new frame
@@ -87,19 +94,13 @@ def test_a_late_packet_is_compensated_into_the_next_frame():
     torch.testing.assert_close(c.last_fused.means[-4:, 0], blob(1.0, 8).means[:, 0] - 1.0)
 
 
-def test_signed_packets_verify_and_forgeries_are_rejected():
-    private, public = protocol.generate_keypair()
-    registry = protocol.KeyRegistry()
-    registry.add("1", public)
-    other, _ = protocol.generate_keypair()
-    good = packet("1", 0, blob(1.0, 8), signer=protocol.Signer("1", private))
-    forged = packet("1", 1, blob(1.0, 8), signer=protocol.Signer("1", other))
-    row = close(closer(verifier=protocol.Verifier(registry)),
-                arrived=[ArrivedPacket("1", 0, good), ArrivedPacket("1", 1, forged)],
+def test_a_delivered_packet_whose_copies_all_failed_is_rejected_with_their_reason():
+    good = packet("1", 0, blob(1.0, 8))
+    row = close(closer(), packets=[arrived("1", 0, good)], rejected={("1", 1): "signature"},
                 outcomes=[protocol.LinkOutcome("1", 0, len(good), "delivered", "", 1.0),
-                          protocol.LinkOutcome("1", 1, len(forged), "delivered", "", 1.0)])
-    assert [e.status for e in row.rx] == ["fused", "rejected"]
-    assert row.rx[1].reason == "signature"
+                          protocol.LinkOutcome("1", 1, 500, "delivered", "", 1.0),
+                          protocol.LinkOutcome("1", 2, 500, "delivered", "", 1.0)])
+    assert [(e.status, e.reason) for e in row.rx] == [("fused", None), ("rejected", "signature"), ("lost", "missing")]
 
 
 def test_stacked_logits_shortcut_equals_splatting_the_stacked_set():
@@ -118,7 +119,7 @@ def test_stacked_logits_shortcut_equals_splatting_the_stacked_set():
     own, other = random_set(300), random_set(200)
     c = closer()
     data = packet("1", 0, other)
-    close(c, own=own, arrived=[ArrivedPacket("1", 0, data)],
+    close(c, own=own, packets=[arrived("1", 0, data)],
           outcomes=[protocol.LinkOutcome("1", 0, len(data), "delivered", "", 0.0)])
     expected = logits_to_labels(splat(Gaussians.cat([own, other]), GRID, empty=EmptyGaussian(weight=0.4)))
     assert (c.last_labels != expected).float().mean() < 1e-3  # float32 sums in another order: rare ties

@@ -141,7 +141,8 @@ def made_up_summary(config: dict, **fields) -> RunSummary:
         packets_by_status={"fused": 4, "late": 1, "lost": 0, "rejected": 0, "out_of_range": 0},
         rejected_by_reason={}, lost_by_reason={}, mean_bytes_per_message=250_000.0,
         mean_gaussians_per_message=1000.0, departed_agents=[], skipped_frames={}, device="cpu", warnings=[],
-        egos={}, wall_s=1.0, frames_wall_s=0.4, complete=True, reason=None,
+        egos={}, wall_s=1.0, frames_wall_s=0.4, complete=True, reason=None, dropped_by_reason={},
+        dropped_by_process={},
         realtime_factor=0.5)
     return RunSummary(**{**values, **fields})
 
