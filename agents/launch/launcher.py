@@ -343,6 +343,10 @@ def _write_run_json(launch: Launch) -> None:
         "split": resolved.split,
         "frames": resolved.n_frames,
         "clock": launch.config.clock,
+        # the run's private folder (credentials per process; removed when the run ends): what a restarted
+        # agent reads with --secrets-file, never copied into <out>
+        "secrets_dir": None if launch.secrets is None else str(launch.secrets.folder),
+        "registry": None if launch.secrets is None else str(launch.secrets.registry),
     }
     (launch.out / "run.json").write_text(json.dumps(run_json, indent=2))
 

@@ -1,0 +1,191 @@
+"""A rogue local client against a live run (virtual clock): forged control messages and packets change
+nothing and are counted; a client without the run's Zenoh login cannot connect; a flood of far-future
+frames does not grow the broker or the ego; a launcher killed with SIGKILL takes every child with it."""
+
+from __future__ import annotations
+
+import json
+import signal
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zenoh
+from test_run import _strip_wall
+
+from vogs_cp import protocol
+from vogs_cp.broker.zenoh_config import make_config
+from vogs_cp.protocol import keys
+
+pytestmark = pytest.mark.integration
+FRAMES = 10
+
+
+def wait_for_run_json(out: Path, proc, timeout_s: float = 180.0) -> dict:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if (out / "run.json").exists():
+            return json.loads((out / "run.json").read_text())
+        assert proc.poll() is None, "the run ended before it wrote run.json"
+        time.sleep(0.1)
+    raise AssertionError("no run.json")
+
+
+def rogue_session(run: dict, *, login: bool = True) -> zenoh.Session:
+    """A client on the run's router: with the run's Zenoh login (an insider without any signing key), or none."""
+    creds = protocol.read_credentials(path=Path(run["secrets_dir"]) / f"{run['ego']}.json")
+    config = make_config(mode="client", connect=[run["zenoh_endpoint"]], auth=creds.zenoh_auth if login else None)
+    config.insert_json5("connect/timeout_ms", "3000")
+    return zenoh.open(config)
+
+
+class Forger(threading.Thread):
+    """Publishes forgeries of every control kind and re-signed or tampered copies of real packets."""
+
+    def __init__(self, session: zenoh.Session, run: dict) -> None:
+        super().__init__(daemon=True)
+        self.session, self.run, self.stop = session, run, threading.Event()
+        self.rid, self.ego = run["run_id"], run["ego"]
+        self.sender = next(a for a in run["agents"] if a != self.ego)
+        self.fake = {i: protocol.Signer(i, protocol.generate_keypair()[0])
+                     for i in (self.sender, self.ego, protocol.LAUNCHER_ID, protocol.BROKER_ID)}
+        self.copied = 0
+        self._sub = session.declare_subscriber(keys.wildcard("tx", run=self.rid), self._copy)
+
+    def _put(self, name: str, data: bytes, **fields: str) -> None:
+        self.session.put(keys.key(name, run=self.rid, **fields), data)
+
+    def _copy(self, sample: zenoh.Sample) -> None:
+        """A real packet's copy re-signed with a stranger's key, on tx and straight onto rx."""
+        data = sample.payload.to_bytes()
+        message = protocol.decode(data)
+        if self.copied > 40:
+            return
+        forged = protocol.encode(message, signer=self.fake[message.sender])
+        self._put("tx", forged, src=message.sender, dst=message.receiver)
+        self._put("rx", forged, dst=message.receiver, src=message.sender)
+        tampered = bytearray(data)
+        tampered[-70] ^= 1
+        self._put("rx", bytes(tampered), dst=message.receiver, src=message.sender)
+        self.copied += 1
+
+    def run(self) -> None:
+        roi = ((-20.0, -20.0, -2.3), (20.0, 20.0, 0.9))
+        far = np.eye(4)
+        far[0, 3] = 5000.0
+        while not self.stop.is_set():
+            for frame in range(FRAMES):
+                for signer in (None, self.fake[self.sender]):
+                    stats = protocol.Stats(self.sender, frame, "sender", {})
+                    self._put("stats", protocol.encode(stats, signer=signer), agent=self.sender)
+                    done = protocol.Stats(self.ego, frame, "ego", {})
+                    self._put("stats", protocol.encode(done, signer=signer and self.fake[self.ego]), agent=self.ego)
+                flush = protocol.Flush(self.ego, frame, 0, ())
+                self._put("flush", protocol.encode(flush, signer=self.fake[protocol.BROKER_ID]), dst=self.ego)
+                beacon = protocol.PoseBeacon(self.ego, frame, frame * 100_000_000, far, *roi, {})
+                self._put("beacon", protocol.encode(beacon, signer=self.fake[self.ego]), agent=self.ego)
+                tick = protocol.Clock(frame + 1, (frame + 1) * 100_000_000)
+                self._put("clock", protocol.encode(tick, signer=self.fake[protocol.LAUNCHER_ID]))
+            time.sleep(0.05)
+
+
+def test_forgeries_change_nothing_and_are_counted(runner):
+    clean = runner.run("--frames", str(FRAMES), "--seed", "5", name="clean")
+    assert clean.returncode == 0, clean.log[-3000:]
+    proc, out = runner.start("--frames", str(FRAMES), "--seed", "5", name="attacked")
+    run = wait_for_run_json(out, proc)
+    session = rogue_session(run)
+    forger = Forger(session, run)
+    forger.start()
+    try:
+        proc.wait(timeout=240)
+    finally:
+        forger.stop.set()
+        forger.join(timeout=5)
+        session.close()
+    log = (runner.tmp_path / "attacked.log").read_text()
+    assert proc.returncode == 0, log[-3000:]
+    attacked = json.loads((out / "summary.json").read_text())
+    rows = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
+    assert _strip_wall(rows) == _strip_wall(clean.rows())
+    assert forger.copied > 0
+    dropped = attacked["dropped_by_reason"]
+    for reason in ("stats/unsigned", "stats/signature", "flush/signature", "beacon/signature", "clock/signature",
+                   "rx/signature", "tx/signature"):
+        assert dropped.get(reason, 0) > 0, (reason, dropped)
+    for key in ("iou", "miou", "packets_by_status", "mean_bytes_per_message"):
+        assert attacked[key] == clean.summary()[key]
+
+
+def test_a_client_without_the_runs_login_cannot_connect(runner):
+    proc, out = runner.start("--frames", "4", name="locked")
+    run = wait_for_run_json(out, proc)
+    with pytest.raises(zenoh.ZError):
+        rogue_session(run, login=False)
+    assert proc.wait(timeout=240) == 0
+
+
+def _rss_mb(pid: int) -> float:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) / 1024
+    raise AssertionError(f"no VmRSS for {pid}")
+
+
+def test_a_flood_of_far_future_frames_leaves_memory_flat(runner):
+    proc, out = runner.start("--frames", "40", name="flood")
+    run = wait_for_run_json(out, proc)
+    while not (out / "frames.jsonl").exists():  # the run is in its frames: every process is up
+        assert proc.poll() is None
+        time.sleep(0.1)
+    session = rogue_session(run)
+    sender = next(a for a in run["agents"] if a != run["ego"])
+    pids = {"broker": run["broker_pid"], "ego": run["agents"][run["ego"]]}
+    before = {name: _rss_mb(pid) for name, pid in pids.items()}
+    signer = protocol.Signer(sender, protocol.generate_keypair()[0])
+    gaussians = protocol_gaussians(10_000)
+    for seq in range(300):  # about 1 MB each, 300 MB in all
+        body = protocol.GaussianPacket(sender, run["ego"], 999_999, seq, 0, np.eye(4), (-20.0, -20.0, -2.3),
+                                       (20.0, 20.0, 0.9), gaussians)
+        data = protocol.encode(body, signer=signer)
+        session.put(keys.key("tx", run=run["run_id"], src=sender, dst=run["ego"]), data)
+        session.put(keys.key("rx", run=run["run_id"], dst=run["ego"], src=sender), data)
+    time.sleep(3.0)  # let both processes drain their queues
+    after = {name: _rss_mb(pid) for name, pid in pids.items() if Path(f"/proc/{pid}").exists()}
+    session.close()
+    assert proc.wait(timeout=300) == 0, (runner.tmp_path / "flood.log").read_text()[-3000:]
+    for name, mb in after.items():
+        assert mb - before[name] < 60, (name, before[name], mb)
+    dropped = json.loads((out / "summary.json").read_text())["dropped_by_reason"]
+    assert dropped.get("tx/signature", 0) + dropped.get("tx/out_of_window", 0) >= 1, dropped
+
+
+def protocol_gaussians(n: int):
+    import torch
+
+    from vogs_cp_core import Gaussians
+
+    sem = torch.zeros(n, 13)
+    sem[:, 4] = 1.0
+    return Gaussians(torch.zeros(n, 3), torch.full((n, 3), 0.3), torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+                     torch.full((n,), 0.5), sem)
+
+
+def test_killing_the_launcher_with_sigkill_stops_every_child(runner):
+    proc, out = runner.start("--frames", "20", name="orphans")
+    run = wait_for_run_json(out, proc)
+    pids = [run["broker_pid"], *run["agents"].values()]
+    proc.send_signal(signal.SIGKILL)
+    proc.wait(timeout=10)
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(runner_alive(p) for p in pids):
+        time.sleep(0.1)
+    assert [p for p in pids if runner_alive(p)] == []
+
+
+def runner_alive(pid: int) -> bool:
+    from conftest import pid_alive
+
+    return pid_alive(pid)
