@@ -335,7 +335,10 @@ class VehicleAgent:
         meanwhile. The beacon's content is what it would be later, so runs stay deterministic."""
         nxt = index + 1
         if nxt not in self.beaconed and self._has_begun(nxt):
-            self.beaconed[nxt] = self._send_beacon(nxt)
+            try:
+                self.beaconed[nxt] = self._send_beacon(nxt)
+            except VogsCpError as exc:  # a broken file of frame index + 1 must not cost frame index its row
+                log.warning("agent %s: no early beacon of frame %d (%s); it fails in its turn", self.cav, nxt, exc)
 
     # -- the ego's side of a frame ------------------------------------------------------------------
     def _await_flush(self, index: int) -> protocol.Flush | None:

@@ -46,11 +46,11 @@ class Forger(threading.Thread):
 
     def __init__(self, session: zenoh.Session, run: dict) -> None:
         super().__init__(daemon=True)
-        self.session, self.run, self.stop = session, run, threading.Event()
+        self.session, self.stop = session, threading.Event()
         self.rid, self.ego = run["run_id"], run["ego"]
         self.sender = next(a for a in run["agents"] if a != self.ego)
         self.fake = {i: protocol.Signer(i, protocol.generate_keypair()[0])
-                     for i in (self.sender, self.ego, protocol.LAUNCHER_ID, protocol.BROKER_ID)}
+                     for i in (*run["agents"], protocol.LAUNCHER_ID, protocol.BROKER_ID)}
         self.copied = 0
         self._sub = session.declare_subscriber(keys.wildcard("tx", run=self.rid), self._copy)
 
