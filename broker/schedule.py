@@ -93,6 +93,8 @@ class FrameScheduler:
         self.clock = clock
         self.window = window
         self.last_closed = -1
+        self.left: set[str] = set()  # agents whose token vanished
+        self.required_from: dict[str, int] = {}  # a rejoined agent -> the first frame it holds up
         self.alive: set[str] = set()
         self.totals: dict[tuple[str, str], LinkStats] = defaultdict(LinkStats)
         self.packets_after_flush = 0
@@ -101,12 +103,18 @@ class FrameScheduler:
 
     # --- events -------------------------------------------------------------------------------
     def join(self, agent: str) -> None:
+        """An agent's liveliness token appeared. One that comes back after it had left holds up only the
+        frames after those already under way: it rejoins from there."""
         log.debug("join %s", agent)
+        if agent in self.left:
+            self.required_from[agent] = max([self.last_closed, *self._frames]) + 1
+        self.left.discard(agent)
         self.alive.add(agent)
 
     def leave(self, agent: str, *, now_ns: int) -> list[Action]:
         """An agent left (liveliness token gone): it no longer holds up any frame."""
         self.alive.discard(agent)
+        self.left.add(agent)
         return self._complete_frames(now_ns)
 
     def check_window(self, frame: int) -> None:
@@ -167,7 +175,8 @@ class FrameScheduler:
         actions: list[Action] = []
         for frame in sorted(self._frames):
             state = self._frames[frame]
-            if state.senders_done and self.alive <= state.senders_done:
+            required = {a for a in self.alive if self.required_from.get(a, 0) <= frame}
+            if state.senders_done and required <= state.senders_done:
                 actions.extend(self._close(frame, state, now_ns))
         return actions
 

@@ -24,6 +24,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     secrets.add_argument("--secrets-file", help="this agent's credentials file (the run's private folder, see run.json)")
     parser.add_argument("--t0-wall-ns", type=int, help="real-time clock: wall time of frame 0 (ns since epoch)")
     parser.add_argument("--recording-id", help="the Rerun recording id every process of the run shares")
+    parser.add_argument("--rejoin", action="store_true",
+                        help="this agent was restarted: take up the run from the next frame (run.json's "
+                             "`rejoin` gives the whole command)")
     parser.add_argument("--log-level", default="INFO")
     add_run_arguments(parser)
     parser.add_argument("--zenoh-shm", action="store_true", help=argparse.SUPPRESS)
@@ -50,7 +53,7 @@ def main(args: argparse.Namespace) -> int:
                        split=resolved.split, n_frames=resolved.n_frames, egos=egos, peers=peers,
                        registry=args.registry, credentials=credentials,
                        t0_wall_ns=args.t0_wall_ns, rerun=resolve_rerun(config.rerun, config.out),
-                       recording_id=args.recording_id)
+                       recording_id=args.recording_id, rejoin=args.rejoin)
     zenoh_config = make_config(mode="client", listen=config.listen or None, connect=config.connect or None,
                                config_file=config.zenoh_config,
                                auth=credentials.zenoh_auth if credentials is not None else None)

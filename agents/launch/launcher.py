@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import shlex
 import shutil
 import signal
 import socket
@@ -77,6 +78,7 @@ class Launch:
     endpoint: str
     children: dict[str, Child] = field(default_factory=dict)
     secrets: RunSecrets | None = None
+    rejoin: dict[str, str] = field(default_factory=dict)  # sender -> the command that restarts it mid-run
     heard: _Progress | None = None
     say: Callable[[str], None] = lambda text: None  # the stages of the run, for the terminal
     bus: Bus | None = None
@@ -327,6 +329,10 @@ def _start_agents(launch: Launch) -> None:
         if t0_wall_ns is not None:
             argv += ["--t0-wall-ns", str(t0_wall_ns)]
         _start(launch, cav, argv, critical=cav in resolved.egos)
+        if launch.secrets is not None and cav not in resolved.egos:
+            launch.rejoin[cav] = shlex.join(["vogs-cp", *argv, "--registry", str(launch.secrets.registry),
+                                             "--secrets-file", str(launch.secrets.folder / f"{cav}.json"),
+                                             "--rejoin"])
 
 
 def _write_run_json(launch: Launch) -> None:
@@ -347,6 +353,7 @@ def _write_run_json(launch: Launch) -> None:
         # agent reads with --secrets-file, never copied into <out>
         "secrets_dir": None if launch.secrets is None else str(launch.secrets.folder),
         "registry": None if launch.secrets is None else str(launch.secrets.registry),
+        "rejoin": launch.rejoin,  # sender -> the command that brings it back after it died (a shell line)
     }
     (launch.out / "run.json").write_text(json.dumps(run_json, indent=2))
 

@@ -71,6 +71,7 @@ class AgentSetup:
     t0_wall_ns: int | None = None  # real-time clock: wall time of frame 0
     rerun: str = "none"  # a resolved --rerun spec: save:PATH.rrd, spawn:PORT, serve:PORT, none
     recording_id: str | None = None  # every process of the run logs into this Rerun recording
+    rejoin: bool = False  # a restarted agent: it takes up the run from the next frame instead of frame 0
 
 
 def load_keys(config: RunConfig, setup: AgentSetup) -> tuple[protocol.Signer | None, protocol.Verifier | None]:
@@ -186,7 +187,7 @@ class VehicleAgent:
                  self.encoder.name, f" on {self.encoder.device}" if hasattr(self.encoder, "device") else "",
                  self.closer.fusion.variant if self.closer else "-", ", ".join(self.setup.peers),
                  ", ".join(self.setup.egos))
-        index = 0
+        index = self._first_frame()
         while index < len(self.timestamps):
             if self.config.clock == VIRTUAL:
                 self._wait(lambda i=index: i in self.inbox.ticks, timeout_s=TICK_WAIT_S, what=f"clock tick {index}")
@@ -201,6 +202,23 @@ class VehicleAgent:
         if self.viz is not None:
             self.viz.close()
         return 0
+
+    def _first_frame(self) -> int:
+        """0, or for a rejoining agent the next frame the run gets to: the first tick it hears (virtual
+        clock; the ticks before it joined are gone) or the next capture (real-time clock). The frames it
+        missed are absences, which the egos' rows show (missing, departed), not skips."""
+        if not self.setup.rejoin:
+            return 0
+        if self.config.clock == VIRTUAL:
+            self.inbox.behind = self.inbox.ahead = len(self.timestamps)  # any tick of the run, until the first
+            self._wait(lambda: bool(self.inbox.ticks), timeout_s=TICK_WAIT_S, what="a clock tick to rejoin at")
+            first = min(self.inbox.ticks)
+            self.inbox.behind, self.inbox.ahead = Inbox.behind, INBOX_AHEAD[VIRTUAL]
+        else:
+            first = self.pacer.newest_captured(time.time_ns()) + 1
+        self.inbox.current = first - 1
+        log.info("agent %s rejoins the run at frame %d", self.cav, first)
+        return first
 
     def _catch_up(self, index: int) -> int:
         """Real-time clock: the next frame to work on. Frames captured while the last one was in work are

@@ -66,7 +66,6 @@ class Sender:
     comm_range_m: float
     pose_noise: tuple[float, float]  # sigma in m (x, y) and degrees (yaw)
     signer: protocol.Signer | None = None
-    seq: int = 0
 
     def beacon(self, frame: int, true_pose: torch.Tensor, allowance: dict[str, int]) -> protocol.PoseBeacon:
         """This vehicle's beacon of ``frame``: the pose it believes it has (``noisy_pose``), its ROI, and
@@ -86,7 +85,9 @@ class Sender:
         culled, _ = cull_to_roi(moved, receiver.roi_min, receiver.roi_max)
         n_in_roi = len(culled)
         allowance = receiver.allowance_bytes.get(self.cav)
-        fields = dict(sender=self.cav, receiver=receiver.sender, frame=frame, seq=self.seq,
+        # One packet per receiver and frame: its sequence number is the frame's, so a restarted sender
+        # (--rejoin) goes on where the receivers' replay windows expect it.
+        fields = dict(sender=self.cav, receiver=receiver.sender, frame=frame, seq=frame,
                       t_capture_ns=FramePacer.t_capture_ns(frame), sender_pose=pose.numpy(),
                       roi_min=tuple(receiver.roi_min), roi_max=tuple(receiver.roi_max))
         if allowance is not None:
@@ -96,7 +97,6 @@ class Sender:
             )
         data = protocol.encode(protocol.GaussianPacket(gaussians=culled, **fields), codec=self.codec,
                                signer=self.signer)
-        record = TxRecord(sender=self.cav, receiver=receiver.sender, frame=frame, seq=self.seq, bytes=len(data),
+        record = TxRecord(sender=self.cav, receiver=receiver.sender, frame=frame, seq=frame, bytes=len(data),
                           n_gaussians=len(culled), n_gaussians_in_roi=n_in_roi, codec=self.codec)
-        self.seq += 1
         return Outgoing(receiver.sender, data, record)

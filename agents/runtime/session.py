@@ -18,9 +18,14 @@ from dataclasses import dataclass
 
 import zenoh
 
+from vogs_cp.errors import VogsCpError
 from vogs_cp.protocol import keys
 
 log = logging.getLogger(__name__)
+
+
+class SessionError(VogsCpError):
+    """The process cannot join the run's Zenoh network."""
 
 
 @dataclass(frozen=True)
@@ -35,7 +40,12 @@ class Event:
 class Bus:
     def __init__(self, config: zenoh.Config, *, run: str) -> None:
         self.run = run
-        self.session = zenoh.open(config)
+        try:
+            self.session = zenoh.open(config)
+        except zenoh.ZError as exc:
+            endpoints = config.get_json("connect/endpoints")
+            raise SessionError(f"cannot reach the run's Zenoh router at {endpoints} (is the run still going, and "
+                               f"are this process's credentials the run's?): {str(exc).split(' at ')[0]}") from None
         self._events: queue.Queue[Event] = queue.Queue()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list = []

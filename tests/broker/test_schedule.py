@@ -138,3 +138,22 @@ def test_frames_past_the_window_are_refused_so_nothing_buffers_without_bound():
     assert sched.sender_done("1", frame=0, now_ns=0)  # frame 0 closes: the window moves on
     assert sched.packet(_packet("1", "ego", seq=9, frame=3), now_ns=0) == []
     assert len(sched._frames) == 3  # frames 1, 2, 3: nothing of 999_999
+
+
+def test_a_rejoining_agent_holds_up_only_the_frames_after_those_under_way():
+    sched = _scheduler()
+    for agent in ("a", "ego"):
+        sched.join(agent)
+    assert sched.sender_done("ego", frame=0, now_ns=0) == []
+    assert sched.leave("a", now_ns=0)  # a is gone: frame 0 closes without it
+    assert sched.sender_done("ego", frame=1, now_ns=0)
+    assert sched.sender_done("ego", frame=2, now_ns=0)
+    assert sched.sender_done("ego", frame=3, now_ns=0)
+    sched.packet(_packet("ego", "x", seq=1, frame=4), now_ns=0)  # frame 4 under way when a comes back
+    sched.join("a")
+    assert sched.required_from["a"] == 5
+    (flush,) = sched.sender_done("ego", frame=4, now_ns=0)[-1:]
+    assert flush.frame == 4  # a is not waited for in frame 4
+    assert sched.sender_done("ego", frame=5, now_ns=0) == []  # but from frame 5 on it is
+    (flush,) = sched.sender_done("a", frame=5, now_ns=0)[-1:]
+    assert flush.frame == 5

@@ -107,3 +107,56 @@ def test_encoder_and_fusion_run_on_cuda(runner):
     result = runner.run("--frames", "2", "--device", "cuda", name="cuda", models=())
     assert_ok(result)
     assert result.summary()["device"].startswith("cuda")
+
+
+def _rejoin_run(runner, *, clock_args: tuple[str, ...], frames: int, name: str):
+    """Kill a sender a few frames in, start it again with run.json's rejoin command, let the run finish."""
+    import json
+    import os
+    import shlex
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    proc, out = runner.start("--frames", str(frames), *clock_args, name=name)
+    deadline, victim, rejoiner = time.monotonic() + 200, None, None
+    try:
+        while time.monotonic() < deadline and proc.poll() is None:
+            rows = (out / "frames.jsonl").read_text().splitlines() if (out / "frames.jsonl").exists() else []
+            if victim is None and len(rows) >= 3:
+                run = json.loads((out / "run.json").read_text())
+                victim = next(iter(run["rejoin"]))
+                os.kill(run["agents"][victim], signal.SIGKILL)
+                killed_at = len(rows)
+            elif victim is not None and rejoiner is None and len(rows) >= killed_at + 3:
+                argv = shlex.split(run["rejoin"][victim])
+                assert argv[:2] == ["vogs-cp", "agent"]
+                with open(runner.tmp_path / f"{name}-rejoin.log", "wb") as log:
+                    rejoiner = subprocess.Popen([sys.executable, "-m", "vogs_cp", *argv[1:]], stdout=log,
+                                                stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
+            time.sleep(0.1)
+        assert proc.wait(timeout=240) == 0, (runner.tmp_path / f"{name}.log").read_text()[-3000:]
+        assert rejoiner is not None and rejoiner.wait(timeout=60) == 0, \
+            (runner.tmp_path / f"{name}-rejoin.log").read_text()[-3000:]
+    finally:
+        if rejoiner is not None and rejoiner.poll() is None:
+            rejoiner.kill()
+            rejoiner.wait()
+    rows = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
+    return victim, [next((e["status"], e.get("reason")) for e in r["rx"] if e["sender"] == victim) for r in rows]
+
+
+def test_a_killed_sender_rejoins_under_the_virtual_clock(runner):
+    victim, statuses = _rejoin_run(runner, clock_args=(), frames=20, name="rejoin-virtual")
+    away = [i for i, s in enumerate(statuses) if s == ("missing", "departed")]
+    assert statuses[0] == ("fused", None) and away, statuses
+    back = [i for i, s in enumerate(statuses) if s[0] == "fused" and i > away[-1]]
+    assert back and all(s[0] == "fused" for s in statuses[back[0]:]), statuses  # it stays back to the end
+
+
+def test_a_killed_sender_rejoins_under_the_realtime_clock(runner):
+    victim, statuses = _rejoin_run(runner, clock_args=("--clock", "realtime", "--speed", "0.1"), frames=20,
+                                   name="rejoin-realtime")
+    away = [i for i, s in enumerate(statuses) if s[0] == "missing"]
+    assert away and any(s[0] in ("fused", "late") for s in statuses[away[-1] + 1:]), statuses
