@@ -108,6 +108,7 @@ class RunConfig:
     listen: tuple[str, ...] = ()
     connect: tuple[str, ...] = ()
     zenoh_config: str | None = None
+    host_prefix: tuple[str, ...] = ()  # "NAME=COMMAND": start process NAME (a CAV id or "broker") through COMMAND
 
     def __post_init__(self) -> None:
         def choice(name: str, value: str, options) -> None:
@@ -137,6 +138,17 @@ class RunConfig:
             raise ConfigError(f"--pose-noise takes two non-negative sigmas 'M:DEG', got {self.pose_noise}")
         if self.loss is not None and not 0.0 <= self.loss <= 1.0:
             raise ConfigError(f"--loss is a probability in [0, 1], got {self.loss}")
+        for item in self.host_prefix:
+            name, sep, command = item.partition("=")
+            if not sep or not name.strip() or not command.strip():
+                raise ConfigError(f"--host-prefix: {item!r} is not NAME=COMMAND (e.g. 941='ssh host-b')")
+
+    def host_prefixes(self) -> dict[str, list[str]]:
+        """NAME -> the command words to start that process through (--host-prefix)."""
+        import shlex
+
+        return {name.strip(): shlex.split(command) for name, _, command in
+                (item.partition("=") for item in self.host_prefix)}
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -202,7 +214,7 @@ SWITCHES: dict[str, tuple[str, bool, str]] = {
     "--no-sign": ("sign", False, "switch Ed25519 signatures off"),
 }
 _BROKER_SWITCHES = ("--shared-medium",)
-_ENDPOINTS = ("listen", "connect")
+_ENDPOINTS = ("listen", "connect", "host_prefix")  # repeatable flags
 
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
@@ -213,6 +225,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         parser.add_argument(flag, dest=name, action="store_const", const=value, default=None, help=text)
     parser.add_argument("--listen", action="append", default=None, help="Zenoh endpoint the router listens on")
     parser.add_argument("--connect", action="append", default=None, help="Zenoh endpoint to connect to")
+    parser.add_argument("--host-prefix", action="append", default=None, metavar="NAME=COMMAND",
+                        help="start process NAME (a CAV id, or broker) through COMMAND, e.g. 941='ssh host-b' or "
+                             "broker='ip netns exec ns-b' (repeatable; see the README's multi-host recipe)")
 
 
 def check_out_folder(path: str | Path) -> Path:

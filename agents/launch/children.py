@@ -36,11 +36,10 @@ def spawn(argv: Sequence[str], *, log_path: Path, env: Mapping[str, str] | None 
     child inherits (its credentials). ``prefix``: a command to run it through (``ip netns exec NS``, ``ssh
     HOST``); without one the child dies with this process (``vogs_cp.lifeline``)."""
     env = child_env(env)
-    if not prefix:
+    if not prefix or list(prefix[:3]) == ["ip", "netns", "exec"]:  # these exec: the child stays ours
         env[PARENT_ENV] = str(os.getpid())
-    python = [sys.executable] if not prefix else ["python3" if "ssh" in prefix[0] else sys.executable]
     with open(log_path, "wb") as handle:
-        return subprocess.Popen([*prefix, *python, "-m", "vogs_cp", *argv], stdout=handle,
+        return subprocess.Popen([*prefix, sys.executable, "-m", "vogs_cp", *argv], stdout=handle,
                                 stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=env,
                                 start_new_session=True, pass_fds=tuple(pass_fds))
 

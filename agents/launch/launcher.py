@@ -148,15 +148,20 @@ class RunSecrets:
 def _start(launch: Launch, name: str, argv: list[str], *, critical: bool) -> Child:
     """Start one process; with secrets, it gets its own credentials on an inherited descriptor."""
     log_path = launch.out / "logs" / f"{name}.log"
+    prefix = launch.config.host_prefixes().get(name, [])
     fds = ()
     if launch.secrets is not None:
         from vogs_cp.protocol.credentials import pipe_with
 
         identity = protocol.BROKER_ID if name == "broker" else name
-        fds = (pipe_with(launch.secrets.credentials[identity].to_json()),)
-        argv = [*argv, "--registry", str(launch.secrets.registry), "--secrets-fd", str(fds[0])]
+        argv = [*argv, "--registry", str(launch.secrets.registry)]
+        if prefix:  # through ssh and the like no descriptor passes: the file, on the hosts' shared filesystem
+            argv += ["--secrets-file", str(launch.secrets.folder / f"{identity}.json")]
+        else:
+            fds = (pipe_with(launch.secrets.credentials[identity].to_json()),)
+            argv += ["--secrets-fd", str(fds[0])]
     try:
-        child = Child(name, spawn(argv, log_path=log_path, pass_fds=fds), log_path, critical)
+        child = Child(name, spawn(argv, log_path=log_path, pass_fds=fds, prefix=prefix), log_path, critical)
     finally:
         for fd in fds:
             os.close(fd)
@@ -316,7 +321,7 @@ def _start_broker(launch: Launch) -> None:
 def _start_agents(launch: Launch) -> None:
     config, resolved = launch.config, launch.resolved
     agent_config = replace(config, data=resolved.data_root, scenario=resolved.scenario, split=resolved.split,
-                           frames=resolved.n_frames, listen=(), connect=(launch.endpoint,),
+                           frames=resolved.n_frames, listen=(), connect=(launch.endpoint,), host_prefix=(),
                            encoder=resolved.encoder, fusion=resolved.fusion, device=resolved.device)
     base = config_to_argv(agent_config)
     t0_wall_ns = time.time_ns() + int(REALTIME_START_S * 1e9) if config.clock == REALTIME else None

@@ -68,6 +68,9 @@ def resolve_run(config: RunConfig, *, say: Callable[[str], None] | None = None) 
         unknown = [e for e in egos if e not in cavs]
         if unknown:
             raise ConfigError(f"--ego: {', '.join(unknown)} not among the CAVs of {scenario.name} ({', '.join(cavs)})")
+    stray = sorted(set(config.host_prefixes()) - {*cavs, "broker"})
+    if stray:
+        raise ConfigError(f"--host-prefix: {', '.join(stray)} is neither a CAV of the run ({', '.join(cavs)}) nor broker")
     n_frames = len(scenario.timestamps) if config.frames is None else min(config.frames, len(scenario.timestamps))
     if config.frames is not None and config.frames > n_frames:
         warnings.append(f"--frames {config.frames}: scenario {scenario.name} has {n_frames} frames; running all {n_frames}")
