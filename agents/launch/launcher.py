@@ -43,6 +43,7 @@ FRAME_TIMEOUT_S = 300.0
 STOP_TIMEOUT_S = 10.0
 REALTIME_START_S = 15.0  # real-time clock: frame 0 this long after launch, room for every process to load
 LOOKAHEAD = 1  # frames the clock may run ahead of the slowest ego
+SECRETS_PARENT_ENV = "VOGS_CP_SECRETS_DIR"  # where a run's private credentials folder is made (default: runtime dir)
 # what a run writes into its folder (an earlier run's are removed first); README "What a run does" lists them
 OUTPUTS = ("frames.jsonl", "summary.json", "tx.jsonl", "links.jsonl", "run.json", "scene.rrd", "egos", "logs", "keys",
            "scene.parts")
@@ -128,7 +129,8 @@ class RunSecrets:
         from vogs_cp.protocol.credentials import new_credentials, new_zenoh_login, write_credentials
         from vogs_cp.protocol.signing import write_private
 
-        folder = Path(tempfile.mkdtemp(prefix=f"vogs-cp-{run_id}-", dir=os.environ.get("XDG_RUNTIME_DIR")))
+        parent = os.environ.get(SECRETS_PARENT_ENV) or os.environ.get("XDG_RUNTIME_DIR")
+        folder = Path(tempfile.mkdtemp(prefix=f"vogs-cp-{run_id}-", dir=parent))
         user, password = new_zenoh_login(run_id)
         creds = {i: new_credentials(i, zenoh_user=user, zenoh_password=password)
                  for i in (*agents, protocol.LAUNCHER_ID, protocol.BROKER_ID)}
