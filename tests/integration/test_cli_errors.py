@@ -94,3 +94,22 @@ def test_an_agent_that_fails_fails_the_run_with_its_last_line(runner, tmp_path):
     assert f"agent {sender} failed with exit code 2: vogs-cp agent: error: simulated start-up failure" in result.log
     summary = result.summary()  # written all the same
     assert summary["complete"] is False and f"agent {sender} failed" in summary["reason"]
+
+
+def test_a_corrupt_frame_file_fails_the_run_in_one_line_and_loses_no_earlier_row(runner, cache_home, tmp_path):
+    import shutil
+
+    from vogs_cp.scenarios import default_scenario, open_dataset
+
+    data = tmp_path / "data"
+    shutil.copytree(default_scenario(cache_dir=cache_home / "vogs-cp"), data)
+    scenario = open_dataset(data).scenarios[0]
+    broken = scenario.cav_path(scenario.ego_id) / f"{scenario.timestamps[3]}.yaml"
+    broken.write_text("lidar_pose: [1, 2\n")
+    result = runner.run("--data", str(data), "--frames", "6", name="corrupt")
+    assert result.returncode == 2
+    errors = [line for line in result.log.splitlines() if "error" in line.lower()]
+    assert errors and str(broken) in errors[-1], result.log[-2000:]
+    assert [r["frame"] for r in result.rows()] == [0, 1, 2]
+    summary = result.summary()
+    assert summary["complete"] is False and summary["rows"] == 3 and summary["miou"] is not None
