@@ -57,9 +57,16 @@ def sweep_axes(args: argparse.Namespace) -> dict[str, tuple]:
 
 
 def _check_agents(base: RunConfig, axes: dict[str, tuple]) -> None:
-    """Resolve the scenario once (generating the default one here, not in J runs at once)."""
+    """Resolve the scenario once (generating the default one here, not in J runs at once), and refuse what
+    no point could run: more agents than the scenario has, more Gaussians than the learned encoder makes."""
+    from vogs_cp.agents.checkpoints import choose_models
     from vogs_cp.agents.launch.resolve import resolve_run
 
+    anchors = choose_models(base.encoder, base.fusion).anchors
+    too_many_g = [n for n in axes.get("gaussians", ()) if anchors is not None and n > anchors]
+    if too_many_g:
+        raise SweepError(f"--gaussians: {', '.join(map(str, too_many_g))} is more than the {anchors} Gaussians the "
+                         "learned encoder of the checkpoint makes per frame (fewer keep the most opaque)")
     resolved = resolve_run(replace(base, cavs=None))
     available = len(resolved.cavs)
     too_many = [n for n in axes.get("agents", ()) if n > available]

@@ -375,3 +375,16 @@ def test_markdown_names_the_encoder_the_run_resolved_not_auto(tmp_path):
     assert summary.config["encoder"] == "auto"
     text = write_markdown([PointOutcome(point, "ran", summary, tmp_path / "a.log")], tmp_path / "s.md").read_text()
     assert "encoder `oracle`" in text and "fusion `zero-shot`" in text and "not vision-only" in text
+
+
+def test_cli_refuses_more_gaussians_than_the_learned_encoder_makes(tmp_path, capsys):
+    from vogs_cp.agents.checkpoints import load_checkpoint, shipped_checkpoint
+
+    if shipped_checkpoint() is None:
+        pytest.skip("no checkpoint shipped in this build")
+    anchors = load_checkpoint(None)["encoder_config"]["num_gaussians"]
+    run_file = tmp_path / "learned.toml"
+    run_file.write_text('[run]\nencoder = "learned"\n')
+    argv = ["sweep", "--out", str(tmp_path / "s"), "--config", str(run_file), "--gaussians", f"1600,{anchors * 4}"]
+    assert cli.main(argv) == 2
+    assert f"{anchors * 4} is more than the {anchors} Gaussians" in capsys.readouterr().err
