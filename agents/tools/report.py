@@ -8,12 +8,72 @@ from pathlib import Path
 from typing import Any
 
 from vogs_cp.agents.records import PACKET_STATUSES
-from vogs_cp.agents.tools.sweep import AXES_BY_NAME, PointOutcome
+from vogs_cp.agents.tools.sweep import AXES_BY_NAME, PointOutcome, SweepPoint, point_slug
 
 METRIC_COLUMNS = ("iou", "miou", "iou_single", "miou_single", "mb_per_message", "gaussians_per_message",
                   "packets_fused", "packets_late", "packets_lost", "packets_rejected", "packets_out_of_range",
                   "realtime_factor")
 PLOT_FILES = {"mb": "miou_vs_mb.png", "latency": "miou_vs_latency.png", "pose_noise": "miou_vs_pose_noise.png"}
+
+
+def _without(values, axis: str) -> tuple:
+    return tuple((n, v) for n, v in values if n != axis)
+
+
+def accumulate_scenarios(outcomes: Sequence[PointOutcome]) -> list[PointOutcome]:
+    """One outcome per setting of the other axes, its scenarios' points merged exactly: the egos' metric
+    states (IoU and mIoU accumulated over every frame of every scenario) and every row's packets. A setting
+    with a failed scenario is failed."""
+    from dataclasses import replace
+
+    from vogs_cp.agents.records import Accumulated, RxTotals, Scores, read_ego_parts, read_rows
+    from vogs_cp_core.metrics import OccupancyMetric
+
+    groups: dict[tuple, list[PointOutcome]] = {}
+    for outcome in outcomes:
+        groups.setdefault(_without(outcome.point.values, "scenarios"), []).append(outcome)
+    merged = []
+    for values, members in groups.items():
+        point = SweepPoint(values, point_slug(values), members[0].point.config)
+        if any(m.summary is None for m in members):
+            merged.append(PointOutcome(point, "failed", None, members[0].log_path))
+            continue
+        collab, single, rows = OccupancyMetric(), OccupancyMetric(), []
+        for member in members:
+            out = Path(member.point.config.out)
+            for part in read_ego_parts(out):
+                collab.merge(OccupancyMetric.from_state(part.metric_state["collab"]))
+                single.merge(OccupancyMetric.from_state(part.metric_state["single"]))
+            rows += read_rows(out)
+        first = members[0].summary
+        summary = replace(first, **Accumulated.fields_of(Scores.of(collab.compute()), Scores.of(single.compute()),
+                                                         RxTotals.of_rows(rows)),
+                          frames=sum(m.summary.frames for m in members), rows=len(rows), realtime_factor=None,
+                          resolved={**first.resolved, "scenario": f"{len(members)} scenarios"})
+        merged.append(PointOutcome(point, "ran", summary, members[0].log_path))
+    return merged
+
+
+def against_unbudgeted(outcomes: Sequence[PointOutcome]) -> dict[str, tuple[float | None, float | None]]:
+    """slug -> (its MB per message as a share of the same setting without a budget, the share of that setting's
+    collaborative mIoU gain over single it keeps); None where there is no unbudgeted point to compare with."""
+    free = {_without(o.point.values, "budgets"): o.summary for o in outcomes
+            if dict(o.point.values).get("budgets", 0) is None and o.summary is not None}
+    shares = {}
+    for o in outcomes:
+        base = free.get(_without(o.point.values, "budgets"))
+        s = o.summary
+        if base is None or s is None or not base.mean_bytes_per_message:
+            shares[o.point.slug] = (None, None)
+            continue
+        gain, base_gain = _gain(s), _gain(base)
+        kept = None if gain is None or not base_gain else gain / base_gain
+        shares[o.point.slug] = (s.mean_bytes_per_message / base.mean_bytes_per_message, kept)
+    return shares
+
+
+def _gain(s) -> float | None:
+    return None if s.miou is None or s.miou_single is None else s.miou - s.miou_single
 
 
 def point_row(outcome: PointOutcome) -> dict[str, Any]:
@@ -41,7 +101,9 @@ def point_row(outcome: PointOutcome) -> dict[str, Any]:
 def write_csv(outcomes: Sequence[PointOutcome], path: str | Path) -> Path:
     import csv
 
-    rows = [point_row(o) for o in outcomes]
+    shares = against_unbudgeted(outcomes)
+    rows = [{**point_row(o), **dict(zip(("volume_share", "gain_kept"), ("" if v is None else v for v in shares[o.point.slug])))}
+            for o in outcomes]
     columns = list(rows[0]) if rows else ["point", "status", *METRIC_COLUMNS]
     path = Path(path)
     with open(path, "w", newline="") as handle:
@@ -60,7 +122,8 @@ def markdown_table(outcomes: Sequence[PointOutcome]) -> str:
     names = [name for name, _ in outcomes[0].point.values] if outcomes else []
     head = [AXES_BY_NAME[n].label for n in names] + ["MB / message", "Gaussians / message", "IoU", "mIoU",
                                                       "IoU single", "mIoU single", "fused", "late", "lost",
-                                                      "real-time factor"]
+                                                      "real-time factor", "volume vs no budget", "gain kept"]
+    shares = against_unbudgeted(outcomes)
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(names) + ["---:"] * (len(head) - len(names))) + "|"]
     for outcome in outcomes:
         cells = [_display(n, v) for n, v in outcome.point.values]
@@ -71,9 +134,13 @@ def markdown_table(outcomes: Sequence[PointOutcome]) -> str:
             cells += [f"{s.mean_bytes_per_message / 1e6:.4f}", f"{s.mean_gaussians_per_message:.0f}",
                       _cell(s.iou, 2), _cell(s.miou, 2), _cell(s.iou_single, 2), _cell(s.miou_single, 2),
                       *(str(s.packets_by_status.get(k, 0)) for k in ("fused", "late", "lost")),
-                      _cell(s.realtime_factor, 3)]
+                      _cell(s.realtime_factor, 3), *(_percent(v) for v in shares[outcome.point.slug])]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def _percent(value: float | None) -> str:
+    return "" if value is None else f"{100 * value:.1f} %"
 
 
 def _display(name: str, value: Any) -> str:
@@ -101,9 +168,14 @@ def _preamble(outcomes: Sequence[PointOutcome]) -> str:
 
 
 def write_markdown(outcomes: Sequence[PointOutcome], path: str | Path, *, command: str | None = None) -> Path:
+    """The table of every point; with several scenarios, first the table accumulated over them."""
     path = Path(path)
     made_by = f"Made by `{command}`.\n\n" if command else ""
-    path.write_text(f"{made_by}{_preamble(outcomes)}\n\n{markdown_table(outcomes)}\n")
+    text = f"{made_by}{_preamble(outcomes)}\n\n"
+    if len({dict(o.point.values).get("scenarios") for o in outcomes}) > 1:
+        text += ("Accumulated over the scenarios (every frame of every scenario; a setting with a failed scenario "
+                 f"is failed):\n\n{markdown_table(accumulate_scenarios(outcomes))}\n\nEach scenario:\n\n")
+    path.write_text(f"{text}{markdown_table(outcomes)}\n")
     return path
 
 
@@ -191,6 +263,8 @@ def write_plots(outcomes: Sequence[PointOutcome], *, out: str | Path, axes: Mapp
     """The plots whose parameter was swept with more than one value (the files of PLOT_FILES)."""
     out = Path(out)
     many = {name for name, values in axes.items() if len(values) > 1}
+    if "scenarios" in many:  # the plots show the settings accumulated over the scenarios
+        outcomes, many = accumulate_scenarios(outcomes), many - {"scenarios"}
 
     def others(excluded: set[str], *, lead: Callable[[PointOutcome], tuple] = lambda o: ()):
         # one series per combination of the other axes that take more than one value

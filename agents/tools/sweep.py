@@ -29,7 +29,7 @@ from vogs_cp.agents.config import ConfigError, RunConfig, config_to_argv, parse_
 from vogs_cp.agents.launch.children import child_env, log_tail, spawn, stop_processes
 from vogs_cp.agents.records import RecordError, RunSummary, read_summary
 from vogs_cp.errors import VogsCpError
-from vogs_cp.protocol.names import CODECS
+from vogs_cp.protocol.names import CODECS, POLICIES
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +82,18 @@ def _format_bytes(value: int | None) -> str:
 def _parse_codec(text: str, flag: str) -> str:
     if text not in CODECS:
         raise SweepError(f"{flag}: {text!r} is not one of {', '.join(CODECS)}")
+    return text
+
+
+def _parse_selection(text: str, flag: str) -> str:
+    if text not in POLICIES:
+        raise SweepError(f"{flag}: {text!r} is not one of {', '.join(POLICIES)}")
+    return text
+
+
+def _parse_scenario(text: str, flag: str) -> str:
+    if not re.fullmatch(r"[A-Za-z0-9_.-]+", text):
+        raise SweepError(f"{flag}: {text!r} is not a scenario folder name")
     return text
 
 
@@ -181,10 +193,15 @@ AXES: tuple[Axis, ...] = (
          cell=_sigmas, legend=lambda v: f"pose noise {_sigmas(v)}"),
     Axis("agents", "--agents", "cavs", _parse_count, str, lambda v: {"agents": v}, "agents",
          "numbers of CAVs taking part, e.g. 2,3", legend=lambda v: f"{v} agents"),
+    Axis("selections", "--selections", "selection", _parse_selection, str, lambda v: {"selection": v},
+         "selection", f"budgeted selection policies, from {', '.join(POLICIES)}", legend=lambda v: f"{v} selection"),
+    Axis("scenarios", "--scenarios", "scenario", _parse_scenario, str, lambda v: {"scenario": v}, "scenario",
+         "scenarios of --data to run each setting on (the report also accumulates over them), e.g. a,b"),
 )
 AXES_BY_NAME: dict[str, Axis] = {axis.name: axis for axis in AXES}
 _SLUG_NAMES = {"budgets": "budget", "codecs": "codec", "gaussians": "gaussians", "rates": "rate",
-               "latencies": "latency", "pose_noise": "pose", "agents": "agents"}
+               "latencies": "latency", "pose_noise": "pose", "agents": "agents", "selections": "select",
+               "scenarios": "scenario"}
 
 
 def parse_axis(name: str, text: str) -> tuple[Any, ...]:

@@ -388,3 +388,65 @@ def test_cli_refuses_more_gaussians_than_the_learned_encoder_makes(tmp_path, cap
     argv = ["sweep", "--out", str(tmp_path / "s"), "--config", str(run_file), "--gaussians", f"1600,{anchors * 4}"]
     assert cli.main(argv) == 2
     assert f"{anchors * 4} is more than the {anchors} Gaussians" in capsys.readouterr().err
+
+
+def _fake_point_files(point, *, correct: int, wrong: int, bytes_per_message: int) -> RunSummary:
+    """A point folder with an ego part (metric state of `correct` road voxels right, `wrong` wrong) and rows."""
+    import torch
+
+    from vogs_cp.agents.records import (
+        FRAMES_FILE,
+        EgoPart,
+        FrameRow,
+        RxEntry,
+        RxTotals,
+        Scores,
+        append_line,
+        write_ego_part,
+    )
+    from vogs_cp_core.metrics import OccupancyMetric
+
+    out = Path(point.config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    gt = torch.full((4, 4, 2), 13, dtype=torch.uint8)
+    gt.view(-1)[: correct + wrong] = 5
+    pred = gt.clone()
+    pred.view(-1)[correct: correct + wrong] = 13
+    collab, single = OccupancyMetric(), OccupancyMetric()
+    collab.update(pred, gt)
+    single.update(torch.full_like(gt, 13), gt)
+    entry = RxEntry("1", bytes_per_message, 10, 0.0, "fused")
+    row = FrameRow(frame=0, t_capture_ns=0, ego="0", timestamp="0", status="scored", encoder="learned",
+                   fusion="learned", vision_only=True, rx=(entry,), rx_bytes=bytes_per_message, n_gaussians_ego=1,
+                   n_gaussians_fused=11, iou=None, miou=None, iou_single=None, miou_single=None, iou_ego_gt=None,
+                   miou_ego_gt=None, encode_wall_ms=0, own_splat_wall_ms=0, decode_wall_ms=0, fuse_wall_ms=0,
+                   splat_wall_ms=0, score_wall_ms=0, start_lag_wall_ms=0)
+    append_line(out / FRAMES_FILE, row)
+    fields = EgoPart.fields_of(Scores.of(collab.compute()), Scores.of(single.compute()), RxTotals.of_rows([row]))
+    write_ego_part(out, EgoPart(**fields, ego="0", iou_ego_gt=None, miou_ego_gt=None,
+                                metric_state={"collab": collab.state_dict(), "single": single.state_dict()}))
+    return made_up_summary(point.config.to_json(), miou=collab.compute()["miou"], miou_single=0.0,
+                           mean_bytes_per_message=float(bytes_per_message), frames=1)
+
+
+def test_scenarios_accumulate_exactly_and_budgets_compare_with_no_budget(tmp_path):
+    from vogs_cp.agents.tools.report import accumulate_scenarios, against_unbudgeted
+
+    axes = {"budgets": (20_000, None), "scenarios": ("a", "b")}
+    points = expand_grid(RunConfig(), axes, out=tmp_path)
+    figures = {("a", 20_000): (6, 2, 1000), ("b", 20_000): (2, 6, 3000), ("a", None): (8, 0, 4000),
+               ("b", None): (8, 0, 8000)}
+    outcomes = []
+    for p in points:
+        correct, wrong, size = figures[(p.value("scenarios"), p.value("budgets"))]
+        summary = _fake_point_files(p, correct=correct, wrong=wrong, bytes_per_message=size)
+        outcomes.append(PointOutcome(p, "ran", summary, tmp_path / "x.log"))
+    merged = {o.point.value("budgets"): o for o in accumulate_scenarios(outcomes)}
+    # budget 20 kB over both scenarios: 8 of 16 road voxels right -> IoU 50 %; messages of 1000 and 3000 bytes
+    assert merged[20_000].summary.miou == pytest.approx(50.0)
+    assert merged[20_000].summary.mean_bytes_per_message == pytest.approx(2000.0)
+    assert merged[None].summary.miou == pytest.approx(100.0) and merged[None].summary.frames == 2
+    shares = against_unbudgeted(list(merged.values()))
+    volume, gain = shares[merged[20_000].point.slug]
+    assert volume == pytest.approx(2000 / 6000) and gain == pytest.approx(0.5)
+    assert shares[merged[None].point.slug] == pytest.approx((1.0, 1.0))
