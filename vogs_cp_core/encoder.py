@@ -14,6 +14,14 @@ opacity (sigmoid) and semantics (10 x softplus over the 12 classes; the empty ch
 Empty space is the large fixed empty Gaussian of the splatting step; its one learnable number, the weight
 of the empty channel, lives here as ``empty_weight`` (initialised at 10).
 
+Inference: ``forward(..., backend=)`` picks how the blocks sample features. "torch" is the eager
+reference above (differentiable; the training path). "numba" does keypoints, projection, validity, the
+masked softmax, bilinear sampling and the weighted sum of every Gaussian in one compiled loop
+(``_encoder_numba``; CPU, float32, forward only), within 1e-4 of "torch" on the shipped checkpoint
+(tests/core/test_encoder.py states the tolerances). "auto", the default, is "numba" on the CPU when no
+gradient can be asked for (under ``torch.no_grad()`` or with every parameter frozen), else "torch".
+``warm_up()`` compiles the kernel ahead of the first frame.
+
 Supervision: only the Gaussians of the last block are supervised, through the occupancy splatted from
 them (cross-entropy + Lovász); the earlier blocks, the anchors, the backbone and ``empty_weight`` learn
 through that one loss. Nothing is pretrained.
@@ -21,7 +29,9 @@ through that one loss. Nothing is pretrained.
 
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import asdict, dataclass
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
@@ -36,6 +46,8 @@ SCALE_MIN, SCALE_MAX = 0.01, 1.8
 # empty Gaussian's weight (about 10 at the start) within a few optimiser steps.
 SEMANTIC_SCALE = 10.0
 SUPPORTED_NUM_GAUSSIANS = (6400, 25600)
+Backend = Literal["auto", "torch", "numba"]
+BACKENDS = ("auto", "torch", "numba")
 _FIXED_OFFSETS = (
     (0.0, 0.0, 0.0), (1.0, 0.0, 0.0), (-1.0, 0.0, 0.0),
     (0.0, 1.0, 0.0), (0.0, -1.0, 0.0), (0.0, 0.0, 1.0), (0.0, 0.0, -1.0),
@@ -156,6 +168,27 @@ class _RefineBlock(nn.Module):
             out.append(acc)
         return torch.stack(out)  # [B, P, Cf]
 
+    def sample_compiled(
+        self,
+        feat: Tensor,  # [B, P, C]
+        means: Tensor,  # [B, P, 3]
+        scales: Tensor,  # [B, P, 3]
+        rots: Tensor,  # [B, P, 4]
+        packed,  # _encoder_numba.PackedLevels of the backbone's levels
+        lidar_to_image: Tensor,  # [B, N, 4, 4]
+        image_hw: tuple[int, int],
+    ) -> Tensor:
+        """``sample(feat, keypoints(feat, means, scales, rots), ...)`` by the compiled kernel -> [B, P, Cf]
+        (CPU, float32, no autograd)."""
+        from vogs_cp_core._encoder_numba import sample_features
+
+        return sample_features(
+            means=means, scales=scales, rots=rots, learned=torch.tanh(self.learned_offsets(feat)),
+            logits=self.sample_weights(feat),
+            lidar_to_image=lidar_to_image, fixed_offsets=self.fixed_offsets, levels=packed, image_hw=image_hw,
+            threads=torch.get_num_threads(),
+        )
+
     def forward(
         self,
         feat: Tensor,  # [B, P, C]
@@ -163,11 +196,16 @@ class _RefineBlock(nn.Module):
         levels: list[Tensor],
         lidar_to_image: Tensor,  # [B, N, 4, 4]
         image_hw: tuple[int, int],
+        packed=None,  # _encoder_numba.PackedLevels: sample with the compiled kernel
     ) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]:
         means, scales, rots, opa, sem = state
         feat = feat + self.param_embed(self._param_features(means, scales, rots, opa, sem))
-        points = self.keypoints(feat, means, scales, rots)
-        feat = self.norm1(feat + self.out_proj(self.sample(feat, points, levels, lidar_to_image, image_hw)))
+        if packed is None:
+            points = self.keypoints(feat, means, scales, rots)
+            sampled = self.sample(feat, points, levels, lidar_to_image, image_hw)  # [B, P, Cf]
+        else:
+            sampled = self.sample_compiled(feat, means, scales, rots, packed, lidar_to_image, image_hw)
+        feat = self.norm1(feat + self.out_proj(sampled))
         feat = self.norm2(feat + self.ffn(feat))
 
         d_mean, d_scale, d_rot, d_opa, sem_logits = self.head(feat).split((3, 3, 4, 1, 12), dim=-1)
@@ -247,7 +285,10 @@ class GaussianEncoder(nn.Module):
         rows = lidar_to_image.new_tensor([tw / w, th / h, 1.0, 1.0]).view(4, 1)
         return resized, lidar_to_image * rows
 
-    def forward(self, images: Tensor, lidar_to_image: Tensor) -> list[Gaussians]:
+    def forward(self, images: Tensor, lidar_to_image: Tensor, *, backend: Backend = "auto") -> list[Gaussians]:
+        """backend: "torch" (eager, differentiable: the reference and the training path), "numba" (the
+        refinement blocks' feature sampling by one compiled kernel; CPU, forward only) or "auto" (numba
+        on the CPU when no gradient can be asked for: under torch.no_grad(), or nothing requires grad)."""
         if images.dim() != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be [B, N, 3, H, W], got {list(images.shape)}")
         b, n, _, h, w = images.shape
@@ -258,17 +299,58 @@ class GaussianEncoder(nn.Module):
         images, lidar_to_image = self._to_trained_size(images, lidar_to_image)
         h, w = images.shape[-2:]
         levels = self.backbone(images.reshape(b * n, 3, h, w))  # per level [B * N, C, h_l, w_l]
-        levels = [
-            f.view(b, n, *f.shape[1:]).permute(0, 2, 3, 1, 4).reshape(b, f.shape[1], f.shape[2], n * f.shape[3])
-            for f in levels
-        ]  # per level [B, Cf, h_l, N * w_l]: the cameras side by side, one grid_sample for all
         feat, state = self._anchors(b)
         l2i = lidar_to_image.to(images.dtype)
+        packed = None
+        if self.choose_backend(images, backend) == "numba":
+            from vogs_cp_core._encoder_numba import pack_levels
+
+            packed = pack_levels(levels, n)
+        else:
+            levels = side_by_side(levels, n)
         for block in self.blocks:
-            feat, state = block(feat, state, levels, l2i, (h, w))
+            feat, state = block(feat, state, levels, l2i, (h, w), packed)
         means, scales, rots, opa, sem = state
         rots = quat_canonical(rots)
         return [Gaussians(means[i], scales[i], rots[i], opa[i], sem[i]) for i in range(b)]
+
+
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) the kernel that forward will run at the current
+        torch.get_num_threads(), so that a live agent's first frame leaves the JIT out."""
+        from vogs_cp_core._encoder_numba import warm_up
+
+        warm_up(threads=torch.get_num_threads())
+
+    def choose_backend(self, images: Tensor, backend: str = "auto") -> str:
+        """The backend forward(images, ..., backend=backend) runs: "torch" or "numba"."""
+        if backend not in BACKENDS:
+            raise ValueError(f"encoder backend must be one of {BACKENDS}, got {backend!r}")
+        wants_grad = torch.is_grad_enabled() and (
+            images.requires_grad or any(p.requires_grad for p in self.parameters())
+        )
+        if backend == "numba":
+            if wants_grad:
+                raise ValueError("encoder backend 'numba' is forward only: gradients are enabled, use backend "
+                                 "'torch' or torch.no_grad()")
+            if images.device.type != "cpu":
+                raise ValueError(f"encoder backend 'numba' runs on the CPU, images are on {images.device}")
+            return "numba"
+        if backend == "auto" and not wants_grad and images.device.type == "cpu" and images.dtype == torch.float32:
+            if importlib.util.find_spec("numba") is not None:
+                return "numba"
+        return "torch"
+
+
+def side_by_side(levels: list[Tensor], num_cameras: int) -> list[Tensor]:
+    """Backbone levels, each [B * N, Cf, h, w] -> each [B, Cf, h, N * w]: the cameras side by side, so
+    that one grid_sample per level serves all of them (the torch path's layout)."""
+    out = []
+    for f in levels:
+        bn, c, h, w = f.shape
+        out.append(f.view(bn // num_cameras, num_cameras, c, h, w).permute(0, 2, 3, 1, 4).reshape(
+            bn // num_cameras, c, h, num_cameras * w))
+    return out
 
 
 def _scale_to_raw(scale_m: float) -> float:

@@ -22,7 +22,10 @@ partner are absorbed into it. ``keep_unmatched=False`` returns the refined ego s
 figure describes.
 
 Which Gaussians change depends on the means alone: ``plan`` computes it once, and a frozen encoder's
-plan can be reused over training steps (``fuse(..., plan=...)``, ``refine_parts``).
+plan can be reused over training steps (``fuse(..., plan=...)``, ``refine_parts``). The plan's neighbour
+search runs compiled on the CPU (``neighbors``, backend "auto": the torch search's result to the bit,
+two thirds of the eager forward); ``backend="torch"`` keeps the reference search. Everything after
+the plan is torch, differentiable.
 """
 
 from __future__ import annotations
@@ -36,7 +39,7 @@ from torch import Tensor, nn
 
 from vogs_cp_core.encoder import SEMANTIC_SCALE, refine_semantics
 from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
-from vogs_cp_core.neighbors import Neighbourhood, has_neighbor, radius_neighbors
+from vogs_cp_core.neighbors import Backend, Neighbourhood, has_neighbor, radius_neighbors
 from vogs_cp_core.rotations import quat_canonical, quat_normalize
 
 FUSION_VARIANTS = ("single", "zero-shot", "naive", "learned")
@@ -157,15 +160,25 @@ class CrossAgentFusion(nn.Module):
     def forward(self, ego: Gaussians, received: Gaussians) -> Gaussians:
         return self.fuse(ego, received).gaussians
 
-    def plan(self, ego: Gaussians, received: Gaussians) -> FusionPlan:
-        """The neighbourhoods of this pair of sets (module docstring)."""
-        hood = radius_neighbors(ego.means, received.means, radius=self.radius, max_neighbors=self.max_neighbors)
-        matched = has_neighbor(received.means, ego.means, radius=self.radius)  # [M]
+    def warm_up(self) -> None:
+        """Compile (or load from numba's cache) the neighbour search now, not inside the first frame."""
+        from vogs_cp_core._neighbors_numba import warm_up
+
+        warm_up()
+
+    def plan(self, ego: Gaussians, received: Gaussians, *, backend: Backend = "auto") -> FusionPlan:
+        """The neighbourhoods of this pair of sets (module docstring); backend: that of the neighbour search."""
+        hood = radius_neighbors(ego.means, received.means, radius=self.radius, max_neighbors=self.max_neighbors,
+                                backend=backend)
+        matched = has_neighbor(received.means, ego.means, radius=self.radius, backend=backend)  # [M]
         return FusionPlan(hood, matched)
 
-    def fuse(self, ego: Gaussians, received: Gaussians, *, plan: FusionPlan | None = None) -> FusionOutput:
-        """Fuse received [M] into ego [N]; see FusionOutput. plan: this pair's ``plan``, if already known."""
-        plan = self.plan(ego, received) if plan is None else plan
+    def fuse(
+        self, ego: Gaussians, received: Gaussians, *, plan: FusionPlan | None = None, backend: Backend = "auto"
+    ) -> FusionOutput:
+        """Fuse received [M] into ego [N]; see FusionOutput. plan: this pair's ``plan``, if already known;
+        backend: the neighbour search's, where the plan is computed here."""
+        plan = self.plan(ego, received, backend=backend) if plan is None else plan
         hood, changed = plan.hood, plan.changed
         weights, refined, extra = self.refine_parts(ego, received, plan)
         rows = changed.nonzero().squeeze(1)

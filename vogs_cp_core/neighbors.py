@@ -4,14 +4,24 @@ Points are hashed into cubic cells of edge ``radius``; every query looks at the 
 its own, keeps candidates within ``radius`` and, where more than ``max_neighbors`` remain, the nearest
 ones. Ties are broken by a canonical order of the points (cell, then coordinates), so the result does
 not depend on the order in which the points were given.
+
+Backends: ``torch`` (the reference, any device), ``numba`` (the compiled search of
+``_neighbors_numba``: float32 on the CPU, the same result to the bit, about 15x faster at the fusion's
+sizes) and ``auto`` (numba where it applies, else torch). Nothing here is differentiable, so ``auto``
+serves training and inference alike.
 """
 
 from __future__ import annotations
 
+import importlib.util
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import Tensor
+
+Backend = Literal["auto", "torch", "numba"]
+BACKENDS = ("auto", "torch", "numba")
 
 _CELL_BITS = 20  # cells per axis up to 2^20 after the offset below: +-5e4 km at rho = 0.4 m
 _CELL_OFFSET = 1 << (_CELL_BITS - 1)
@@ -55,15 +65,22 @@ def radius_neighbors(
     *,
     radius: float,
     max_neighbors: int = 32,
+    backend: Backend = "auto",
 ) -> Neighbourhood:
     """For every query [N, 3], the points [M, 3] with ||p - q|| <= radius, at most max_neighbors, nearest first."""
-    if queries.dim() != 2 or queries.shape[-1] != 3 or points.dim() != 2 or points.shape[-1] != 3:
-        raise ValueError(
-            f"radius_neighbors needs queries [N, 3] and points [M, 3], got {list(queries.shape)} and "
-            f"{list(points.shape)}"
-        )
-    if radius <= 0 or max_neighbors < 1:
-        raise ValueError(f"radius must be > 0 and max_neighbors >= 1, got {radius} and {max_neighbors}")
+    _check_args(queries, points, radius, max_neighbors)
+    if _use_numba(queries, points, backend):
+        from vogs_cp_core._neighbors_numba import radius_search
+
+        found = radius_search(_np(queries), _np(points), radius=radius, max_neighbors=max_neighbors)
+        if found is not None:
+            index, distance = (torch.from_numpy(a) for a in found)
+            return Neighbourhood(index, distance, index >= 0)
+    return _radius_neighbors_torch(queries, points, radius=radius, max_neighbors=max_neighbors)
+
+
+def _radius_neighbors_torch(queries: Tensor, points: Tensor, *, radius: float, max_neighbors: int) -> Neighbourhood:
+    """The reference: every candidate of the 27 cells, sorted by (query, distance, canonical position)."""
     n, device = queries.shape[0], queries.device
     k = max_neighbors
     index = torch.full((n, k), -1, dtype=torch.long, device=device)
@@ -115,6 +132,49 @@ def radius_neighbors(
     return Neighbourhood(index, distance, index >= 0)
 
 
-def has_neighbor(queries: Tensor, points: Tensor, *, radius: float) -> Tensor:
+def has_neighbor(queries: Tensor, points: Tensor, *, radius: float, backend: Backend = "auto") -> Tensor:
     """Bool [N]: does query n have at least one point within radius?"""
-    return radius_neighbors(queries, points, radius=radius, max_neighbors=1).mask[:, 0]
+    _check_args(queries, points, radius, 1)
+    if _use_numba(queries, points, backend):
+        from vogs_cp_core._neighbors_numba import has_point_within
+
+        found = has_point_within(_np(queries), _np(points), radius=radius)
+        if found is not None:
+            return torch.from_numpy(found)
+    return _radius_neighbors_torch(queries, points, radius=radius, max_neighbors=1).mask[:, 0]
+
+
+def _check_args(queries: Tensor, points: Tensor, radius: float, max_neighbors: int) -> None:
+    if queries.dim() != 2 or queries.shape[-1] != 3 or points.dim() != 2 or points.shape[-1] != 3:
+        raise ValueError(
+            f"radius_neighbors needs queries [N, 3] and points [M, 3], got {list(queries.shape)} and "
+            f"{list(points.shape)}"
+        )
+    if radius <= 0 or max_neighbors < 1:
+        raise ValueError(f"radius must be > 0 and max_neighbors >= 1, got {radius} and {max_neighbors}")
+
+
+def _use_numba(queries: Tensor, points: Tensor, backend: str) -> bool:
+    """Whether the compiled search runs: backend numba (where it cannot, a ValueError), or auto where it can."""
+    if backend not in BACKENDS:
+        raise ValueError(f"radius_neighbors backend must be one of {BACKENDS}, got {backend!r}")
+    if backend == "torch":
+        return False
+    why_not = None
+    if queries.device.type != "cpu" or points.device.type != "cpu":
+        why_not = f"runs on the CPU, got {queries.device} and {points.device}"
+    elif queries.dtype != torch.float32:
+        why_not = f"needs float32 queries, got {queries.dtype}"
+    elif importlib.util.find_spec("numba") is None:
+        why_not = "needs numba installed"
+    if why_not is not None:
+        if backend == "numba":
+            raise ValueError(f"radius_neighbors backend 'numba' {why_not}")
+        return False
+    # Empty sets and non-finite coordinates (whose cells and order the torch version defines) go there.
+    return queries.shape[0] > 0 and points.shape[0] > 0 and bool(torch.isfinite(queries).all()) and bool(
+        torch.isfinite(points).all())
+
+
+def _np(t: Tensor):
+    return t.detach().to(torch.float32).contiguous().numpy()

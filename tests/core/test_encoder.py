@@ -133,3 +133,142 @@ def test_tiny_overfit_loss_halves() -> None:
         losses.append(float(loss.detach()))
     first, last = sum(losses[:5]) / 5, sum(losses[-5:]) / 5
     assert last < 0.5 * first, (first, last)
+
+
+# --------------------------------------------------------------------------- the compiled inference path
+# Tolerances of backend "numba" against eager torch, per Gaussian and field (max abs over its values).
+# Both are float32 and sum in different orders: on the 60 frames of the default scenario every Gaussian
+# stays within the tight bound (means <= 2.5e-5 m). A keypoint within rounding of an image border can be
+# valid on one path and not on the other, which moves that Gaussian by up to about a millimetre (seen on
+# 1 Gaussian of 6,400 in 1 frame of 75): at most FLIP_FRACTION of Gaussians may pass the tight bound, none
+# the loose one.
+TIGHT = {"means": 1e-4, "scales": 1e-4, "rotations": 1e-4, "opacities": 1e-5, "semantics": 2e-3}
+LOOSE = {"means": 1e-2, "scales": 1e-2, "rotations": 1e-2, "opacities": 1e-3, "semantics": 5e-2}
+FLIP_FRACTION = 1e-3
+FIELDS = ("means", "scales", "rotations", "opacities", "semantics")
+
+
+def _assert_close_to_eager(fast, eager) -> None:
+    outside = torch.zeros(len(eager), dtype=torch.bool)
+    for name, x, y in zip(FIELDS, fast.as_tuple(), eager.as_tuple()):
+        err = (x - y).abs().reshape(len(eager), -1).amax(dim=1)  # [P]
+        assert float(err.max()) <= LOOSE[name], (name, float(err.max()))
+        outside |= err > TIGHT[name]
+    assert float(outside.float().mean()) <= FLIP_FRACTION, int(outside.sum())
+
+
+def _perturb_sampling(model: GaussianEncoder) -> None:
+    """Learned offsets and sample weights far from their initial values: keypoints spread, weights peaked."""
+    gen = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for block in model.blocks:
+            for layer in (block.learned_offsets, block.sample_weights):
+                layer.weight.copy_(torch.randn(layer.weight.shape, generator=gen) * 0.5)
+                layer.bias.copy_(torch.randn(layer.bias.shape, generator=gen))
+
+
+@pytest.mark.parametrize("batch", [1, 2])
+def test_compiled_sampling_matches_the_torch_sample(batch: int) -> None:
+    from vogs_cp_core._encoder_numba import pack_levels
+    from vogs_cp_core.encoder import side_by_side
+
+    model = GaussianEncoder(small_config(num_gaussians=500, init_scale_m=1.0)).eval()
+    _perturb_sampling(model)
+    gen = torch.Generator().manual_seed(2)
+    images = torch.rand(batch, 4, 3, 48, 64, generator=gen)
+    # Cameras 30 degrees apart: views overlap and the sides are seen by none. (At a camera's edge both
+    # paths read bilinearly across into the next camera's column of the side-by-side map.)
+    l2i = rig(64, 48, yaws=(0.0, 30.0, -30.0, 180.0)).expand(batch, -1, -1, -1)
+    block = model.blocks[0]
+    with torch.no_grad():
+        levels = model.backbone(images.reshape(batch * 4, 3, 48, 64))
+        feat, (means, scales, rots, _, _) = model._anchors(batch)
+        feat = feat + torch.randn(feat.shape, generator=gen)
+        points = block.keypoints(feat, means, scales, rots)
+        eager = block.sample(feat, points, side_by_side(levels, 4), l2i, (48, 64))  # [B, P, Cf]
+        packed = pack_levels(levels, 4)
+        fast = block.sample_compiled(feat, means, scales, rots, packed, l2i, (48, 64))
+    assert fast.shape == eager.shape
+    seen = eager.abs().sum(-1) > 0
+    assert seen.float().mean() > 0.5 and not seen.all()  # some Gaussians are seen by no camera: zeros
+    assert (fast[~seen] == 0).all()
+    assert float((fast - eager).abs().max()) <= 2e-5 * float(eager.abs().max())
+
+
+def test_the_parallel_kernel_gives_the_serial_kernels_result_to_the_bit() -> None:
+    from vogs_cp_core._encoder_numba import pack_levels, sample_features
+
+    model = GaussianEncoder(small_config(num_gaussians=300)).eval()
+    _perturb_sampling(model)
+    block = model.blocks[0]
+    images = torch.rand(1, 4, 3, 48, 64, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        packed = pack_levels(model.backbone(images.reshape(4, 3, 48, 64)), 4)
+        feat, (means, scales, rots, _, _) = model._anchors(1)
+        args = dict(means=means, scales=scales, rots=rots, learned=torch.tanh(block.learned_offsets(feat)),
+                    logits=block.sample_weights(feat), lidar_to_image=rig(64, 48)[None],
+                    fixed_offsets=block.fixed_offsets, levels=packed, image_hw=(48, 64))
+        serial = sample_features(**args, threads=1)
+        assert serial.abs().sum() > 0
+        for threads in (2, 3):
+            assert torch.equal(sample_features(**args, threads=threads), serial)
+
+
+@pytest.mark.parametrize("backend", ["torch", "numba"])
+def test_invalid_projections_are_masked_on_both_backends(backend: str) -> None:
+    model = GaussianEncoder(small_config()).eval()
+    _perturb_heads(model)
+    behind = rig(64, 48)
+    behind[:, 2] = torch.tensor([0.0, 0.0, 0.0, -1.0])
+    with torch.no_grad():
+        a = model(torch.rand(1, 4, 3, 48, 64), behind[None], backend=backend)[0]
+        b = model(torch.rand(1, 4, 3, 48, 64), behind[None], backend=backend)[0]
+    for x, y in zip(a.as_tuple(), b.as_tuple()):
+        assert torch.equal(x, y)
+
+
+def test_the_shipped_encoder_on_a_real_frame_stays_within_tolerance_of_eager(town_frame) -> None:
+    from vogs_cp.agents.training import load_encoder
+
+    model = load_encoder()
+    model.warm_up()
+    for cav in town_frame.images:
+        images, l2i = town_frame.images[cav], town_frame.lidar_to_image[cav]
+        with torch.no_grad():
+            assert model.choose_backend(images) == "numba"
+            eager = model(images, l2i, backend="torch")[0]
+            fast = model(images, l2i)[0]
+        _assert_close_to_eager(fast, eager)
+
+
+def test_backend_choice() -> None:
+    model = GaussianEncoder(small_config())
+    images = torch.rand(1, 4, 3, 48, 64)
+    assert model.choose_backend(images) == "torch"  # gradients wanted: the differentiable path
+    with torch.no_grad():
+        assert model.choose_backend(images) == "numba"
+        assert model.choose_backend(images, "torch") == "torch"
+    frozen = GaussianEncoder(small_config()).requires_grad_(False)
+    assert frozen.choose_backend(images) == "numba"
+    assert frozen.choose_backend(images.requires_grad_()) == "torch"
+    with pytest.raises(ValueError, match="backend 'numba' is forward only"):
+        model(images, rig(64, 48)[None], backend="numba")
+    with pytest.raises(ValueError, match="encoder backend must be one of"):
+        model(images, rig(64, 48)[None], backend="onnx")
+    out = model(images, rig(64, 48)[None])[0]  # auto with gradients: torch, and backward works
+    out.means.sum().backward()
+    assert model.anchor_means.grad is not None and model.anchor_means.grad.abs().sum() > 0
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device: the eager path on CUDA is not tested here")
+def test_eager_on_cuda_agrees_with_the_compiled_path_on_cpu() -> None:
+    model = GaussianEncoder(small_config()).eval()
+    _perturb_heads(model)
+    _perturb_sampling(model)
+    images, l2i = torch.rand(1, 4, 3, 48, 64), rig(64, 48)[None]
+    with torch.no_grad():
+        fast = model(images, l2i, backend="numba")[0]
+        gpu = model.cuda()(images.cuda(), l2i.cuda())[0].to("cpu")
+        assert model.choose_backend(images.cuda()) == "torch"
+    for x, y in zip(fast.as_tuple(), gpu.as_tuple()):
+        assert torch.allclose(x, y, rtol=1e-3, atol=1e-3)

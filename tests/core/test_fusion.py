@@ -198,3 +198,20 @@ def test_unmatched_head_starts_as_stacking_and_never_moves_geometry() -> None:
     assert not hasattr(plain, "unmatched") and torch.equal(plain(ego, far)[20:].opacities, far.opacities)
     with pytest.raises(ValueError, match="semantic_proposal must be one of"):
         CrossAgentFusion(semantic_proposal="prior")
+
+
+def test_the_shipped_fusion_on_a_real_frame_is_the_same_with_the_compiled_search(town_fusion_inputs) -> None:
+    """The plan decides everything the search feeds: with the same neighbours in the same order, the fused
+    set is eager torch's to the bit."""
+    from vogs_cp.agents.training import load_fusion
+
+    ego, received = town_fusion_inputs
+    module = load_fusion()
+    module.warm_up()
+    with torch.no_grad():
+        eager = module.fuse(ego, received, backend="torch")
+        fast = module.fuse(ego, received)
+    assert eager.changed.sum() > 100 and eager.n_appended > 100
+    assert torch.equal(fast.neighbours, eager.neighbours) and fast.n_appended == eager.n_appended
+    for x, y in zip(fast.gaussians.as_tuple(), eager.gaussians.as_tuple()):
+        assert torch.equal(x, y)
