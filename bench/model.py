@@ -1,11 +1,22 @@
-"""Benchmarks of the learned model: encoder forward per CAV frame, cross-agent fusion forward, and one
-fusion training step (loss forward + backward) through the learned stage's cached frame against splatting
-the whole fused set.
+"""Benchmarks of the learned model on real default-scenario frames: encoder forward per CAV frame and
+cross-agent fusion forward per ego frame, eager torch against each compiled inference path, and one fusion
+training step (loss forward + backward) through the learned stage's cached frame against splatting the
+whole fused set.
+
+Candidates run round-robin (every repeat times every frame with every candidate, in turn), so the
+machine's load falls on all of them alike; each line gives its median over all (repeat, frame) samples,
+its ratio to eager torch measured in the same run and its largest output error against eager over all
+frames. Fusion inputs are formed as agents/agent.py ``_send`` forms them: every CAV's frame encoded by the
+shipped encoder, the neighbours' Gaussians moved into the ego frame and culled to its ROI.
 
 Prints one JSON object per line: {"metric", "value", "unit", ...context}. Figures depend on the load of
-the machine; compare them as ratios within one run.
+the machine (``load_avg_1m`` is in every line); compare them as ratios within one run.
 
-    python bench/model.py [--repeats 5] [--image-size 192x144]
+    python bench/model.py [--repeats 5] [--frames 3] [--quick] [--variants] [--no-train-step]
+
+--quick: one timestamp, 2 repeats, no random-set fusion, no training step. --variants: the forward time
+of untrained encoder variants (fewer blocks, a narrower FFN, a depthwise-separable backbone), to estimate
+what a model change would buy.
 """
 
 from __future__ import annotations
@@ -14,37 +25,66 @@ import argparse
 import json
 import math
 import os
+import statistics
 import time
+from collections import defaultdict
+from collections.abc import Callable
 
+import numpy as np
 import torch
+from torch import nn
 
-from vogs_cp_core import Gaussians, random_quaternions
+from vogs_cp_core import (
+    Gaussians,
+    VoxelGrid,
+    cull_to_roi,
+    random_quaternions,
+    relative_transform,
+    transform_gaussians,
+)
 from vogs_cp_core.encoder import EncoderConfig, GaussianEncoder
 from vogs_cp_core.fusion import CrossAgentFusion
 
-
-def _rig(width: int, height: int) -> torch.Tensor:
-    """OPV2V-like lidar_to_image [4, 4, 4]: cameras at yaw 0, 100, -100, 180 degrees."""
-    f = 335.6 * width / 800.0
-    k = torch.tensor([[f, 0, width / 2, 0], [0, f, height / 2, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]])
-    axes = torch.tensor([[0.0, 1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])
-    mats = []
-    for yaw in (0.0, 100.0, -100.0, 180.0):
-        c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
-        pose = torch.eye(4)
-        pose[:2, :2] = torch.tensor([[c, -s], [s, c]])
-        mats.append(k @ axes @ torch.linalg.inv(pose))
-    return torch.stack(mats)
+FIELDS = ("means", "scales", "rotations", "opacities", "semantics")
+ERROR_KEYS = ("max_abs_err_means_m", "max_abs_err_scales_m", "max_abs_err_rotations", "max_abs_err_opacities",
+              "max_abs_err_semantics")
+ENCODER_PATHS = {"eager": "torch", "numba": "numba"}  # bench name -> GaussianEncoder.forward backend
+FUSION_PATHS = {"eager": "torch", "numba": "numba"}  # bench name -> CrossAgentFusion.fuse (search) backend
 
 
-def _median_ms(fn, repeats: int) -> float:
-    fn()  # warm-up
-    times = []
+def _emit(metric: str, value: float, unit: str, **context) -> None:
+    row = {"metric": metric, "value": round(value, 2), "unit": unit, **context}
+    row.update(cores=os.cpu_count(), load_avg_1m=round(os.getloadavg()[0], 2))
+    print(json.dumps(row), flush=True)
+
+
+def _round_robin(candidates: dict[str, Callable[[object], object]], inputs: list, repeats: int) -> dict[str, float]:
+    """Median ms per call of every candidate over repeats x inputs, candidates interleaved; one untimed
+    call of each first (JIT, caches, allocator)."""
+    for fn in candidates.values():
+        fn(inputs[0])
+    times = defaultdict(list)
     for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append((time.perf_counter() - t0) * 1e3)
-    return sorted(times)[len(times) // 2]
+        for x in inputs:
+            for name, fn in candidates.items():
+                tic = time.perf_counter()
+                fn(x)
+                times[name].append((time.perf_counter() - tic) * 1e3)
+    return {name: statistics.median(t) for name, t in times.items()}
+
+
+def _max_errors(pairs: list[tuple[Gaussians, Gaussians]]) -> dict[str, float]:
+    """Largest |a - b| per field over all (candidate, eager) pairs of sets."""
+    out = dict.fromkeys(ERROR_KEYS, 0.0)
+    for a, b in pairs:
+        if len(a) != len(b):
+            return dict.fromkeys(ERROR_KEYS, math.inf)
+        for key, x, y in zip(ERROR_KEYS, a.as_tuple(), b.as_tuple()):
+            out[key] = max(out[key], float((x - y).abs().max()) if x.numel() else 0.0)
+    return {k: float(f"{v:.3g}") for k, v in out.items()}
+
+
+# --------------------------------------------------------------------------- real frames
 
 
 def _encoder() -> tuple[GaussianEncoder, str]:
@@ -53,6 +93,140 @@ def _encoder() -> tuple[GaussianEncoder, str]:
     if shipped_checkpoint() is not None:
         return load_encoder(), "shipped"
     return GaussianEncoder(EncoderConfig()).eval(), "default-config-untrained"
+
+
+def _fusion() -> tuple[CrossAgentFusion, str]:
+    from vogs_cp.agents.training import CheckpointError, load_fusion
+
+    try:
+        return load_fusion(), "shipped"
+    except (CheckpointError, FileNotFoundError):
+        return CrossAgentFusion().eval(), "untrained"
+
+
+def _frames(n_timestamps: int, image_size: tuple[int, int]) -> list[dict]:
+    """Per timestamp of the default scenario: {cav: (images [1, 4, 3, H, W], lidar_to_image [1, 4, 4, 4],
+    lidar_to_world [4, 4])}, plus the ego's id under "ego"; the timestamps spread over the drive."""
+    from vogs_cp.scenarios import default_scenario, load_frame, open_dataset
+
+    scenario = open_dataset(default_scenario(progress=False)).scenarios[0]
+    stamps = scenario.timestamps
+    picks = sorted({stamps[round(i * (len(stamps) - 1) / max(1, n_timestamps - 1))] for i in range(n_timestamps)})
+    out = []
+    for ts in picks:
+        per_cav = {"ego": scenario.ego_id}
+        for cav in scenario.cav_ids:
+            frame = load_frame(scenario, cav, ts, image_size=image_size)
+            images = torch.from_numpy(np.stack([c.image for c in frame.cameras])).permute(0, 3, 1, 2).float()
+            l2i = torch.stack([torch.as_tensor(c.lidar_to_image, dtype=torch.float32) for c in frame.cameras])
+            per_cav[cav] = (images.div(255.0)[None], l2i[None], frame.lidar_to_world)
+        out.append(per_cav)
+    return out
+
+
+def _fusion_inputs(model: GaussianEncoder, frame: dict) -> tuple[Gaussians, Gaussians]:
+    """(the ego's own Gaussians, the neighbours' moved into its frame, culled to its ROI, stacked)."""
+    grid, ego = VoxelGrid(), frame["ego"]
+    with torch.no_grad():
+        sets = {cav: (model(v[0], v[1])[0], v[2]) for cav, v in frame.items() if cav != "ego"}
+    received = []
+    for cav, (g, pose) in sets.items():
+        if cav != ego:
+            moved = transform_gaussians(g, relative_transform(pose, sets[ego][1]))
+            received.append(cull_to_roi(moved, grid.range_min, grid.range_max)[0])
+    return sets[ego][0], Gaussians.cat(received)
+
+
+def bench_encoder(model: GaussianEncoder, source: str, frames: list[dict], threads: int, repeats: int) -> None:
+    inputs = [v[:2] for f in frames for cav, v in f.items() if cav != "ego"]
+    candidates = {
+        name: (lambda x, b=backend: model(*x, backend=b)) for name, backend in ENCODER_PATHS.items()
+    }
+    with torch.no_grad():
+        ms = _round_robin(candidates, inputs, repeats)
+        outputs = {name: [model(*x, backend=b)[0] for x in inputs] for name, b in ENCODER_PATHS.items()}
+    w, h = model.cfg.image_size
+    for name in ENCODER_PATHS:
+        _emit("encoder_forward_ms", ms[name], "ms", path=name, threads=threads,
+              speedup_vs_eager=round(ms["eager"] / ms[name], 2),
+              **_max_errors(list(zip(outputs[name], outputs["eager"]))), n_frames=len(inputs), repeats=repeats,
+              n_gaussians=model.cfg.num_gaussians, cameras=model.cfg.num_cameras, image_size=f"{w}x{h}",
+              blocks=model.cfg.num_blocks, weights=source)
+
+
+def bench_encoder_stages(model: GaussianEncoder, frames: list[dict], threads: int, repeats: int) -> None:
+    """Where the numba path's time goes: forward hooks on the backbone and each block's layers, the
+    compiled sampling timed around the block's sample_compiled; "rest" is the elementwise torch work."""
+    totals: dict[str, float] = defaultdict(float)
+    stack: list[float] = []
+    stage_of = {model.backbone: "backbone + FPN"}
+    for block in model.blocks:
+        stage_of.update({block.param_embed: "param_embed MLP", block.learned_offsets: "offset + weight linears",
+                         block.sample_weights: "offset + weight linears", block.out_proj: "out_proj + norms",
+                         block.norm1: "out_proj + norms", block.norm2: "out_proj + norms", block.ffn: "FFN",
+                         block.head: "head MLP"})
+    handles = []
+    for module, stage in stage_of.items():
+        handles.append(module.register_forward_pre_hook(lambda *_: stack.append(time.perf_counter())))
+        handles.append(module.register_forward_hook(
+            lambda *_, s=stage: totals.__setitem__(s, totals[s] + time.perf_counter() - stack.pop())))
+    inner = {}
+    for block in model.blocks:
+        inner[block] = block.sample_compiled
+
+        def timed(*args, _f=inner[block], **kwargs):
+            tic = time.perf_counter()
+            try:
+                return _f(*args, **kwargs)
+            finally:
+                totals["sampling kernel (+ its 2 linears)"] += time.perf_counter() - tic
+
+        block.sample_compiled = timed
+    inputs = [v[:2] for f in frames for cav, v in f.items() if cav != "ego"]
+    try:
+        with torch.no_grad():
+            model(*inputs[0], backend="numba")
+            totals.clear()
+            tic = time.perf_counter()
+            for _ in range(repeats):
+                for x in inputs:
+                    model(*x, backend="numba")
+            whole = time.perf_counter() - tic
+    finally:
+        for h in handles:
+            h.remove()
+        for block in model.blocks:
+            del block.sample_compiled
+    n = repeats * len(inputs)
+    # The two linears run inside sample_compiled: count them there only once.
+    totals["sampling kernel (+ its 2 linears)"] -= totals["offset + weight linears"]
+    totals["rest (anchors, state updates, packing)"] = whole - sum(totals.values())
+    for stage, seconds in sorted(totals.items(), key=lambda kv: -kv[1]):
+        _emit("encoder_stage_ms", seconds / n * 1e3, "ms", stage=stage, path="numba", threads=threads,
+              share=round(seconds / whole, 3))
+
+
+def bench_fusion(fusion: CrossAgentFusion, source: str, inputs: list[tuple[Gaussians, Gaussians]], threads: int,
+                 repeats: int, *, label: str) -> None:
+    candidates = {name: (lambda x, b=backend: fusion.fuse(*x, backend=b)) for name, backend in FUSION_PATHS.items()}
+    with torch.no_grad():
+        ms = _round_robin(candidates, inputs, repeats)
+        outs = {name: [fusion.fuse(*x, backend=b) for x in inputs] for name, b in FUSION_PATHS.items()}
+        plan_ms = _round_robin({name: (lambda x, b=backend: fusion.plan(*x, backend=b))
+                                for name, backend in FUSION_PATHS.items()}, inputs, repeats)
+    eager = outs["eager"]
+    for name in FUSION_PATHS:
+        same = all(torch.equal(a.neighbours, b.neighbours) for a, b in zip(outs[name], eager))
+        _emit("fusion_forward_ms", ms[name], "ms", path=name, threads=threads, inputs=label,
+              speedup_vs_eager=round(ms["eager"] / ms[name], 2), plan_ms=round(plan_ms[name], 2),
+              same_neighbours=same, **_max_errors([(a.gaussians, b.gaussians) for a, b in zip(outs[name], eager)]),
+              n_frames=len(inputs), repeats=repeats, n_ego=round(statistics.mean(len(e) for e, _ in inputs)),
+              n_received=round(statistics.mean(len(r) for _, r in inputs)),
+              ego_with_neighbours=round(statistics.mean(int(o.changed.sum()) for o in eager)),
+              radius_m=fusion.radius, max_neighbors=fusion.max_neighbors, weights=source)
+
+
+# --------------------------------------------------------------------------- synthetic sets and variants
 
 
 def _random_gaussians(n: int, *, seed: int) -> Gaussians:
@@ -64,41 +238,76 @@ def _random_gaussians(n: int, *, seed: int) -> Gaussians:
                      torch.rand(n, generator=gen), sem)
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=5)
-    args = parser.parse_args()
-    cores = os.cpu_count() or 1
-    model, source = _encoder()
-    w, h = model.cfg.image_size
-    images, l2i = torch.rand(1, 4, 3, h, w), _rig(w, h)[None]
-    thread_counts = sorted({1, cores})
-    for threads in thread_counts:
-        torch.set_num_threads(threads)
-        with torch.no_grad():
-            ms = _median_ms(lambda: model(images, l2i), args.repeats)
-        print(json.dumps({"metric": "encoder_forward_ms", "value": round(ms, 1), "unit": "ms", "threads": threads,
-                          "cores": cores, "n_gaussians": model.cfg.num_gaussians, "cameras": 4,
-                          "image_size": f"{w}x{h}", "weights": source}))
-    ego = _random_gaussians(25_600, seed=1)
-    received = Gaussians.cat([_random_gaussians(12_000, seed=2 + i) for i in range(3)])
-    fusion = CrossAgentFusion().eval()
-    for threads in thread_counts:
-        torch.set_num_threads(threads)
-        with torch.no_grad():
-            ms = _median_ms(lambda: fusion(ego, received), args.repeats)
-            changed = int(fusion.fuse(ego, received).changed.sum())
-        print(json.dumps({"metric": "fusion_forward_ms", "value": round(ms, 1), "unit": "ms", "threads": threads,
-                          "cores": cores, "n_ego": 25_600, "n_received": 36_000, "ego_with_neighbours": changed,
-                          "radius_m": fusion.radius, "max_neighbors": fusion.max_neighbors}))
+def _depthwise_separable(backbone: nn.Module) -> None:
+    """Every 3 x 3 convolution of the backbone -> a depthwise 3 x 3 then a pointwise 1 x 1 (untrained)."""
+    for name, child in list(backbone.named_children()):
+        if isinstance(child, nn.Conv2d) and child.kernel_size == (3, 3) and child.in_channels > 3:
+            dw = nn.Conv2d(child.in_channels, child.in_channels, 3, stride=child.stride, padding=1,
+                           groups=child.in_channels, bias=False)
+            setattr(backbone, name, nn.Sequential(dw, nn.Conv2d(child.in_channels, child.out_channels, 1,
+                                                                bias=child.bias is not None)))
+        else:
+            _depthwise_separable(child)
 
-    _fusion_train_step(thread_counts, cores, args.repeats)
+
+def _variant(name: str) -> GaussianEncoder:
+    blocks = 2 if "2 blocks" in name else 3
+    model = GaussianEncoder(EncoderConfig(num_blocks=blocks)).eval()
+    if "FFN 1x" in name:
+        for block in model.blocks:
+            c = model.cfg.embed_dim
+            block.ffn = nn.Sequential(nn.Linear(c, c), nn.ReLU(inplace=True), nn.Linear(c, c))
+    if "depthwise" in name:
+        _depthwise_separable(model.backbone)
+    return model.eval()
+
+
+VARIANTS = ("default config", "2 blocks", "FFN 1x", "depthwise backbone", "2 blocks + FFN 1x",
+            "2 blocks + FFN 1x + depthwise backbone")
+
+
+def bench_variants(frames: list[dict], threads: int, repeats: int) -> None:
+    """Untrained variants' forward time on the numba path (round-robin); only the time means anything."""
+    models = {name: _variant(name) for name in VARIANTS}
+    inputs = [v[:2] for f in frames for cav, v in f.items() if cav != "ego"]
+    with torch.no_grad():
+        ms = _round_robin({n: (lambda x, m=m: m(*x, backend="numba")) for n, m in models.items()}, inputs, repeats)
+    base = ms["default config"]
+    for name, model in models.items():
+        flops = _encoder_gflop(model)
+        _emit("encoder_forward_ms", ms[name], "ms", path="numba", threads=threads, variant=name, weights="untrained",
+              ratio_to_default_config=round(ms[name] / base, 3), gflop_per_frame=round(flops, 3),
+              n_frames=len(inputs), repeats=repeats)
+
+
+def _encoder_gflop(model: GaussianEncoder) -> float:
+    """Multiply-adds x 2 of the backbone's convolutions (at the trained image size, 4 cameras) and of the
+    blocks' linear layers; the sampling is not counted."""
+    w, h = model.cfg.image_size
+    flops = 0.0
+
+    def conv_hook(module, inputs, output):
+        nonlocal flops
+        k = module.kernel_size[0] * module.kernel_size[1] * module.in_channels // module.groups
+        flops += 2.0 * output.numel() * k
+
+    handles = [m.register_forward_hook(conv_hook) for m in model.backbone.modules() if isinstance(m, nn.Conv2d)]
+    with torch.no_grad():
+        model.backbone(torch.zeros(model.cfg.num_cameras, 3, h, w))
+    for h_ in handles:
+        h_.remove()
+    p = model.cfg.num_gaussians
+    for block in model.blocks:
+        flops += sum(2.0 * p * m.in_features * m.out_features for m in block.modules() if isinstance(m, nn.Linear))
+    return flops / 1e9
+
+
+# --------------------------------------------------------------------------- training step (unchanged)
 
 
 def _fusion_train_step(thread_counts: list[int], cores: int, repeats: int) -> None:
     """Loss forward + backward of one frame (6,400 ego + 2 x 6,400 received Gaussians, the shipped size)."""
     from vogs_cp.agents.training import cache_fusion_frame, fused_logits
-    from vogs_cp_core import VoxelGrid
     from vogs_cp_core.losses import occupancy_loss
     from vogs_cp_core.splat import EmptyGaussian, splat
 
@@ -123,16 +332,48 @@ def _fusion_train_step(thread_counts: list[int], cores: int, repeats: int) -> No
 
     for threads in thread_counts:
         torch.set_num_threads(threads)
-        ms_cached, ms_whole = _median_ms(cached, repeats), _median_ms(whole, repeats)
-        context = {"threads": threads, "cores": cores, "n_ego": 6_400, "n_received": 12_800,
+        ms = _round_robin({"cached": lambda _: cached(), "whole": lambda _: whole()}, [None], repeats)
+        context = {"threads": threads, "n_ego": 6_400, "n_received": 12_800,
                    "ego_with_neighbours": int(frame[2].changed.sum()), "unmatched": int((~frame[2].matched).sum())}
-        print(json.dumps({"metric": "fusion_train_step_ms", "value": round(ms_cached, 1), "unit": "ms",
-                          "path": "cached frame", **context}))
-        print(json.dumps({"metric": "fusion_train_step_ms", "value": round(ms_whole, 1), "unit": "ms",
-                          "path": "whole fused set", **context}))
-        print(json.dumps({"metric": "fusion_train_step_speedup", "value": round(ms_whole / ms_cached, 2),
-                          "unit": "x", **context}))
+        _emit("fusion_train_step_ms", ms["cached"], "ms", path="cached frame", **context)
+        _emit("fusion_train_step_ms", ms["whole"], "ms", path="whole fused set", **context)
+        _emit("fusion_train_step_speedup", ms["whole"] / ms["cached"], "x", **context)
+
+
+def main(*, repeats: int, n_timestamps: int, quick: bool, variants: bool, train_step: bool) -> None:
+    cores = os.cpu_count() or 1
+    thread_counts = sorted({1, min(2, cores), cores})
+    model, source = _encoder()
+    fusion, fusion_source = _fusion()
+    frames = _frames(n_timestamps, model.cfg.image_size)
+    model.warm_up()
+    fusion.warm_up()
+    fusion_inputs = [_fusion_inputs(model, f) for f in frames]
+    for threads in thread_counts:
+        torch.set_num_threads(threads)
+        model.warm_up()  # the parallel kernel for threads > 1
+        bench_encoder(model, source, frames, threads, repeats)
+        bench_encoder_stages(model, frames, threads, max(1, repeats // 2))
+        bench_fusion(fusion, fusion_source, fusion_inputs, threads, repeats, label="default-scenario")
+        if not quick:
+            random_inputs = [(_random_gaussians(25_600, seed=1),
+                              Gaussians.cat([_random_gaussians(12_000, seed=2 + i) for i in range(3)]))]
+            bench_fusion(fusion, fusion_source, random_inputs, threads, repeats, label="random 25,600 + 36,000")
+        if variants:
+            bench_variants(frames, threads, repeats)
+    if train_step and not quick:
+        _fusion_train_step(thread_counts, cores, repeats)
 
 
 if __name__ == "__main__":
-    main()
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--frames", type=int, default=3, help="timestamps of the default scenario (3 CAVs each)")
+    parser.add_argument("--quick", action="store_true", help="one timestamp, 2 repeats, no random sets or training step")
+    parser.add_argument("--variants", action="store_true", help="also time untrained encoder variants")
+    parser.add_argument("--no-train-step", dest="train_step", action="store_false")
+    args = parser.parse_args()
+    if args.quick:
+        args.repeats, args.frames = min(args.repeats, 2), 1
+    main(repeats=args.repeats, n_timestamps=args.frames, quick=args.quick, variants=args.variants,
+         train_step=args.train_step)
