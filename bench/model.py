@@ -156,7 +156,8 @@ def bench_encoder(model: GaussianEncoder, source: str, frames: list[dict], threa
 
 def bench_encoder_stages(model: GaussianEncoder, frames: list[dict], threads: int, repeats: int) -> None:
     """Where the numba path's time goes: forward hooks on the backbone and each block's layers, the
-    compiled sampling timed around the block's sample_compiled; "rest" is the elementwise torch work."""
+    compiled sampling timed around the block's sample_compiled; "rest" is the elementwise torch work
+    (the first block's layers before its sampling are computed once per parameter version)."""
     totals: dict[str, float] = defaultdict(float)
     stack: list[float] = []
     stage_of = {model.backbone: "backbone + FPN"}
@@ -179,7 +180,7 @@ def bench_encoder_stages(model: GaussianEncoder, frames: list[dict], threads: in
             try:
                 return _f(*args, **kwargs)
             finally:
-                totals["sampling kernel (+ its 2 linears)"] += time.perf_counter() - tic
+                totals["sampling kernel"] += time.perf_counter() - tic
 
         block.sample_compiled = timed
     inputs = [v[:2] for f in frames for cav, v in f.items() if cav != "ego"]
@@ -198,8 +199,6 @@ def bench_encoder_stages(model: GaussianEncoder, frames: list[dict], threads: in
         for block in model.blocks:
             del block.sample_compiled
     n = repeats * len(inputs)
-    # The two linears run inside sample_compiled: count them there only once.
-    totals["sampling kernel (+ its 2 linears)"] -= totals["offset + weight linears"]
     totals["rest (anchors, state updates, packing)"] = whole - sum(totals.values())
     for stage, seconds in sorted(totals.items(), key=lambda kv: -kv[1]):
         _emit("encoder_stage_ms", seconds / n * 1e3, "ms", stage=stage, path="numba", threads=threads,

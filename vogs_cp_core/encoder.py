@@ -168,12 +168,17 @@ class _RefineBlock(nn.Module):
             out.append(acc)
         return torch.stack(out)  # [B, P, Cf]
 
+    def sampling_heads(self, feat: Tensor) -> tuple[Tensor, Tensor]:  # feat [B, P, C]
+        """What the compiled sampling reads of the feature: (tanh of the learned offsets [B, P, Kl * 3],
+        the sample-weight logits [B, P, N * L * K])."""
+        return torch.tanh(self.learned_offsets(feat)), self.sample_weights(feat)
+
     def sample_compiled(
         self,
-        feat: Tensor,  # [B, P, C]
         means: Tensor,  # [B, P, 3]
         scales: Tensor,  # [B, P, 3]
         rots: Tensor,  # [B, P, 4]
+        heads: tuple[Tensor, Tensor],  # sampling_heads(feat)
         packed,  # _encoder_numba.PackedLevels of the backbone's levels
         lidar_to_image: Tensor,  # [B, N, 4, 4]
         image_hw: tuple[int, int],
@@ -182,12 +187,15 @@ class _RefineBlock(nn.Module):
         (CPU, float32, no autograd)."""
         from vogs_cp_core._encoder_numba import sample_features
 
+        learned, logits = heads
         return sample_features(
-            means=means, scales=scales, rots=rots, learned=torch.tanh(self.learned_offsets(feat)),
-            logits=self.sample_weights(feat),
-            lidar_to_image=lidar_to_image, fixed_offsets=self.fixed_offsets, levels=packed, image_hw=image_hw,
-            threads=torch.get_num_threads(),
+            means=means, scales=scales, rots=rots, learned=learned, logits=logits, lidar_to_image=lidar_to_image,
+            fixed_offsets=self.fixed_offsets, levels=packed, image_hw=image_hw, threads=torch.get_num_threads(),
         )
+
+    def embed(self, feat: Tensor, state: tuple[Tensor, Tensor, Tensor, Tensor, Tensor]) -> Tensor:
+        """The feature [B, P, C] plus the embedding of the Gaussian's parameters."""
+        return feat + self.param_embed(self._param_features(*state))
 
     def forward(
         self,
@@ -198,13 +206,24 @@ class _RefineBlock(nn.Module):
         image_hw: tuple[int, int],
         packed=None,  # _encoder_numba.PackedLevels: sample with the compiled kernel
     ) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]:
-        means, scales, rots, opa, sem = state
-        feat = feat + self.param_embed(self._param_features(means, scales, rots, opa, sem))
+        means, scales, rots = state[:3]
+        feat = self.embed(feat, state)
         if packed is None:
             points = self.keypoints(feat, means, scales, rots)
             sampled = self.sample(feat, points, levels, lidar_to_image, image_hw)  # [B, P, Cf]
         else:
-            sampled = self.sample_compiled(feat, means, scales, rots, packed, lidar_to_image, image_hw)
+            sampled = self.sample_compiled(means, scales, rots, self.sampling_heads(feat), packed, lidar_to_image,
+                                           image_hw)
+        return self.update(feat, state, sampled)
+
+    def update(
+        self,
+        feat: Tensor,  # [B, P, C] embed's output
+        state: tuple[Tensor, Tensor, Tensor, Tensor, Tensor],
+        sampled: Tensor,  # [B, P, Cf]
+    ) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]:
+        """The sampled features -> the new feature and the refined Gaussians."""
+        means, scales, rots, opa, sem = state
         feat = self.norm1(feat + self.out_proj(sampled))
         feat = self.norm2(feat + self.ffn(feat))
 
@@ -299,21 +318,41 @@ class GaussianEncoder(nn.Module):
         images, lidar_to_image = self._to_trained_size(images, lidar_to_image)
         h, w = images.shape[-2:]
         levels = self.backbone(images.reshape(b * n, 3, h, w))  # per level [B * N, C, h_l, w_l]
-        feat, state = self._anchors(b)
         l2i = lidar_to_image.to(images.dtype)
-        packed = None
         if self.choose_backend(images, backend) == "numba":
             from vogs_cp_core._encoder_numba import pack_levels
 
             packed = pack_levels(levels, n)
+            # The first block's inputs up to its sampling depend on the parameters alone.
+            state, feat, heads = self._first_block_inputs()
+            batch = lambda t: t.expand(b, *t.shape[1:])  # noqa: E731
+            state, feat, heads = tuple(map(batch, state)), batch(feat), tuple(map(batch, heads))
+            first = self.blocks[0]
+            feat, state = first.update(feat, state, first.sample_compiled(*state[:3], heads, packed, l2i, (h, w)))
+            for block in self.blocks[1:]:
+                feat, state = block(feat, state, [], l2i, (h, w), packed)
         else:
+            feat, state = self._anchors(b)
             levels = side_by_side(levels, n)
-        for block in self.blocks:
-            feat, state = block(feat, state, levels, l2i, (h, w), packed)
+            for block in self.blocks:
+                feat, state = block(feat, state, levels, l2i, (h, w))
         means, scales, rots, opa, sem = state
         rots = quat_canonical(rots)
         return [Gaussians(means[i], scales[i], rots[i], opa[i], sem[i]) for i in range(b)]
 
+
+    def _first_block_inputs(self) -> tuple[tuple[Tensor, ...], Tensor, tuple[Tensor, Tensor]]:
+        """(the anchors' state, the first block's embedded feature [1, P, C], its sampling heads), batch 1,
+        for the compiled path: computed once and kept while no parameter changes (same storage, same
+        version counter, which every in-place update such as an optimiser step or load_state_dict bumps)."""
+        key = tuple((p.data_ptr(), p._version) for p in self.parameters())
+        cached = getattr(self, "_first_cache", None)
+        if cached is None or cached[0] != key:
+            feat, state = self._anchors(1)
+            feat = self.blocks[0].embed(feat, state)
+            cached = (key, (state, feat, self.blocks[0].sampling_heads(feat)))
+            self._first_cache = cached
+        return cached[1]
 
     def warm_up(self) -> None:
         """Compile (or load from numba's cache) the kernel that forward will run at the current

@@ -187,7 +187,7 @@ def test_compiled_sampling_matches_the_torch_sample(batch: int) -> None:
         points = block.keypoints(feat, means, scales, rots)
         eager = block.sample(feat, points, side_by_side(levels, 4), l2i, (48, 64))  # [B, P, Cf]
         packed = pack_levels(levels, 4)
-        fast = block.sample_compiled(feat, means, scales, rots, packed, l2i, (48, 64))
+        fast = block.sample_compiled(means, scales, rots, block.sampling_heads(feat), packed, l2i, (48, 64))
     assert fast.shape == eager.shape
     seen = eager.abs().sum(-1) > 0
     assert seen.float().mean() > 0.5 and not seen.all()  # some Gaussians are seen by no camera: zeros
@@ -205,8 +205,8 @@ def test_the_parallel_kernel_gives_the_serial_kernels_result_to_the_bit() -> Non
     with torch.no_grad():
         packed = pack_levels(model.backbone(images.reshape(4, 3, 48, 64)), 4)
         feat, (means, scales, rots, _, _) = model._anchors(1)
-        args = dict(means=means, scales=scales, rots=rots, learned=torch.tanh(block.learned_offsets(feat)),
-                    logits=block.sample_weights(feat), lidar_to_image=rig(64, 48)[None],
+        learned, logits = block.sampling_heads(feat)
+        args = dict(means=means, scales=scales, rots=rots, learned=learned, logits=logits, lidar_to_image=rig(64, 48)[None],
                     fixed_offsets=block.fixed_offsets, levels=packed, image_hw=(48, 64))
         serial = sample_features(**args, threads=1)
         assert serial.abs().sum() > 0
@@ -239,6 +239,23 @@ def test_the_shipped_encoder_on_a_real_frame_stays_within_tolerance_of_eager(tow
             eager = model(images, l2i, backend="torch")[0]
             fast = model(images, l2i)[0]
         _assert_close_to_eager(fast, eager)
+
+
+def test_the_compiled_path_sees_parameter_updates() -> None:
+    """It keeps the first block's image-independent inputs between calls: an optimiser step or a
+    load_state_dict must reach them."""
+    model = GaussianEncoder(small_config()).eval()
+    _perturb_heads(model)
+    _perturb_sampling(model)
+    images, l2i = torch.rand(1, 4, 3, 48, 64), rig(64, 48)[None]
+    with torch.no_grad():
+        before = model(images, l2i, backend="numba")[0]
+        model.blocks[0].param_embed[-1].bias.add_(0.5)  # in place, as an optimiser step
+        _assert_close_to_eager(model(images, l2i, backend="numba")[0], model(images, l2i, backend="torch")[0])
+        other = GaussianEncoder(small_config()).eval()
+        model.load_state_dict(other.state_dict())
+        _assert_close_to_eager(model(images, l2i, backend="numba")[0], other(images, l2i, backend="torch")[0])
+    assert not torch.allclose(before.means, model(images, l2i, backend="torch")[0].means)
 
 
 def test_backend_choice() -> None:
