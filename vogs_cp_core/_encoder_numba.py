@@ -33,34 +33,14 @@ _MIN_DEPTH, _DEPTH_CLAMP, _NORM_CLAMP = f32(0.1), f32(1e-3), f32(1e-12)
 _TASKS_PER_THREAD = 8
 # Fused multiply-adds only: no reordering of sums, no assumptions about inf or NaN.
 _FASTMATH = {"contract"}
-# exp(x) for x <= 0 (the softmax's logit - max) as Cephes' expf: x = n ln2 + r, |r| <= ln2 / 2, a degree-7
-# polynomial in r, times 2^n from a table. Inline, it is a third of libm's call (a quarter of the kernel
-# was expf); within 2 ulp of math.exp (tests/core/test_encoder.py).
-_LOG2E, _LN2_HI, _LN2_LO = f32(1.44269504088896341), f32(0.693359375), f32(-2.12194440e-4)
-_EXP_COEFFS = tuple(f32(c) for c in (1.9875691500e-4, 1.3981999507e-3, 8.3334519073e-3, 4.1665795894e-2,
-                                     1.6666665459e-1, 5.0000001201e-1))
-_POW2_NEG = np.array([2.0**-k for k in range(127)], dtype=np.float32)  # 2^-k, k = 0..126
-_EXP_MIN = f32(-87.0)  # below: 0 (exp(-87) ~ 1.6e-38 beside the largest weight, exp(0) = 1)
-
-
-@numba.njit(cache=True, nogil=True, boundscheck=False, fastmath=_FASTMATH, inline="always")
-def exp_nonpositive(x):
-    """exp(x) in float32 for x <= 0 (see _EXP_COEFFS)."""
-    if x < _EXP_MIN:
-        return _ZERO
-    n = _floor(x * _LOG2E + _HALF)
-    fn = f32(n)
-    r = (x - fn * _LN2_HI) - fn * _LN2_LO
-    c0, c1, c2, c3, c4, c5 = _EXP_COEFFS
-    poly = ((((c0 * r + c1) * r + c2) * r + c3) * r + c4) * r + c5
-    return (poly * r * r + r + _ONE) * _POW2_NEG[-n]
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
 def _floor(x):
-    # int(math.floor(x)) without numba's call into its helper library (5 % of the kernel).
+    # int(math.floor(x)) of a float32 without numba's call into its helper library (5 % of the kernel)
+    # and without a float64 comparison (another 8 %).
     t = int(x)
-    return t - 1 if x < t else t
+    return t - 1 if x < f32(t) else t
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
@@ -148,7 +128,7 @@ def _rows(p0, p1, means, scales, rots, learned, logits, l2i, fixed, fmaps, level
                 total = _ZERO
                 for i in range(n_valid):
                     for lv in range(n_levels):
-                        weights[i, lv] = exp_nonpositive(weights[i, lv] - top)
+                        weights[i, lv] = f32(math.exp(weights[i, lv] - top))
                         total += weights[i, lv]
                 for i in range(n_valid):
                     n = cam_of[i]
