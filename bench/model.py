@@ -10,7 +10,9 @@ frames. Fusion inputs are formed as agents/agent.py ``_send`` forms them: every 
 shipped encoder, the neighbours' Gaussians moved into the ego frame and culled to its ROI.
 
 Prints one JSON object per line: {"metric", "value", "unit", ...context}. Figures depend on the load of
-the machine (``load_avg_1m`` is in every line); compare them as ratios within one run.
+the machine (``load_avg_1m`` is in every line); compare them as ratios within one run. ``value`` is wall
+time; ``cpu_ms`` is the process CPU time of the same calls, which on a shared machine leaves out the time
+spent waiting for a core (still not the cache contention).
 
     python bench/model.py [--repeats 5] [--frames 3] [--quick] [--variants] [--no-train-step]
 
@@ -58,18 +60,23 @@ def _emit(metric: str, value: float, unit: str, **context) -> None:
     print(json.dumps(row), flush=True)
 
 
-def _round_robin(candidates: dict[str, Callable[[object], object]], inputs: list, repeats: int) -> dict[str, float]:
-    """Median ms per call of every candidate over repeats x inputs, candidates interleaved; one untimed
-    call of each first (JIT, caches, allocator)."""
+def _round_robin(candidates: dict[str, Callable[[object], object]], inputs: list, repeats: int,
+                 cpu: dict[str, float] | None = None) -> dict[str, float]:
+    """Median wall ms per call of every candidate over repeats x inputs, candidates interleaved; one
+    untimed call of each first (JIT, caches, allocator). cpu, if given, receives the median process CPU
+    ms per call (all threads): on a loaded machine it leaves out the time spent waiting for a core."""
     for fn in candidates.values():
         fn(inputs[0])
-    times = defaultdict(list)
+    times, cpu_times = defaultdict(list), defaultdict(list)
     for _ in range(repeats):
         for x in inputs:
             for name, fn in candidates.items():
-                tic = time.perf_counter()
+                tic, cpu_tic = time.perf_counter(), time.process_time()
                 fn(x)
                 times[name].append((time.perf_counter() - tic) * 1e3)
+                cpu_times[name].append((time.process_time() - cpu_tic) * 1e3)
+    if cpu is not None:
+        cpu.update({name: statistics.median(t) for name, t in cpu_times.items()})
     return {name: statistics.median(t) for name, t in times.items()}
 
 
@@ -143,12 +150,14 @@ def bench_encoder(model: GaussianEncoder, source: str, frames: list[dict], threa
         name: (lambda x, b=backend: model(*x, backend=b)) for name, backend in ENCODER_PATHS.items()
     }
     with torch.no_grad():
-        ms = _round_robin(candidates, inputs, repeats)
+        cpu: dict[str, float] = {}
+        ms = _round_robin(candidates, inputs, repeats, cpu)
         outputs = {name: [model(*x, backend=b)[0] for x in inputs] for name, b in ENCODER_PATHS.items()}
     w, h = model.cfg.image_size
     for name in ENCODER_PATHS:
         _emit("encoder_forward_ms", ms[name], "ms", path=name, threads=threads,
-              speedup_vs_eager=round(ms["eager"] / ms[name], 2),
+              speedup_vs_eager=round(ms["eager"] / ms[name], 2), cpu_ms=round(cpu[name], 2),
+              cpu_speedup_vs_eager=round(cpu["eager"] / cpu[name], 2),
               **_max_errors(list(zip(outputs[name], outputs["eager"]))), n_frames=len(inputs), repeats=repeats,
               n_gaussians=model.cfg.num_gaussians, cameras=model.cfg.num_cameras, image_size=f"{w}x{h}",
               blocks=model.cfg.num_blocks, weights=source)
@@ -209,7 +218,8 @@ def bench_fusion(fusion: CrossAgentFusion, source: str, inputs: list[tuple[Gauss
                  repeats: int, *, label: str) -> None:
     candidates = {name: (lambda x, b=backend: fusion.fuse(*x, backend=b)) for name, backend in FUSION_PATHS.items()}
     with torch.no_grad():
-        ms = _round_robin(candidates, inputs, repeats)
+        cpu: dict[str, float] = {}
+        ms = _round_robin(candidates, inputs, repeats, cpu)
         outs = {name: [fusion.fuse(*x, backend=b) for x in inputs] for name, b in FUSION_PATHS.items()}
         plan_ms = _round_robin({name: (lambda x, b=backend: fusion.plan(*x, backend=b))
                                 for name, backend in FUSION_PATHS.items()}, inputs, repeats)
@@ -217,7 +227,8 @@ def bench_fusion(fusion: CrossAgentFusion, source: str, inputs: list[tuple[Gauss
     for name in FUSION_PATHS:
         same = all(torch.equal(a.neighbours, b.neighbours) for a, b in zip(outs[name], eager))
         _emit("fusion_forward_ms", ms[name], "ms", path=name, threads=threads, inputs=label,
-              speedup_vs_eager=round(ms["eager"] / ms[name], 2), plan_ms=round(plan_ms[name], 2),
+              speedup_vs_eager=round(ms["eager"] / ms[name], 2), cpu_ms=round(cpu[name], 2),
+              cpu_speedup_vs_eager=round(cpu["eager"] / cpu[name], 2), plan_ms=round(plan_ms[name], 2),
               same_neighbours=same, **_max_errors([(a.gaussians, b.gaussians) for a, b in zip(outs[name], eager)]),
               n_frames=len(inputs), repeats=repeats, n_ego=round(statistics.mean(len(e) for e, _ in inputs)),
               n_received=round(statistics.mean(len(r) for _, r in inputs)),
@@ -251,7 +262,8 @@ def _depthwise_separable(backbone: nn.Module) -> None:
 
 def _variant(name: str) -> GaussianEncoder:
     blocks = 2 if "2 blocks" in name else 3
-    model = GaussianEncoder(EncoderConfig(num_blocks=blocks)).eval()
+    embed = 48 if "embed 48" in name else 64
+    model = GaussianEncoder(EncoderConfig(num_blocks=blocks, embed_dim=embed)).eval()
     if "FFN 1x" in name:
         for block in model.blocks:
             c = model.cfg.embed_dim
@@ -261,8 +273,8 @@ def _variant(name: str) -> GaussianEncoder:
     return model.eval()
 
 
-VARIANTS = ("default config", "2 blocks", "FFN 1x", "depthwise backbone", "2 blocks + FFN 1x",
-            "2 blocks + FFN 1x + depthwise backbone")
+VARIANTS = ("default config", "2 blocks", "FFN 1x", "embed 48", "depthwise backbone", "2 blocks + FFN 1x",
+            "2 blocks + FFN 1x + depthwise backbone", "2 blocks + embed 48 + depthwise backbone")
 
 
 def bench_variants(frames: list[dict], threads: int, repeats: int) -> None:
@@ -270,12 +282,15 @@ def bench_variants(frames: list[dict], threads: int, repeats: int) -> None:
     models = {name: _variant(name) for name in VARIANTS}
     inputs = [v[:2] for f in frames for cav, v in f.items() if cav != "ego"]
     with torch.no_grad():
-        ms = _round_robin({n: (lambda x, m=m: m(*x, backend="numba")) for n, m in models.items()}, inputs, repeats)
+        cpu: dict[str, float] = {}
+        ms = _round_robin({n: (lambda x, m=m: m(*x, backend="numba")) for n, m in models.items()}, inputs, repeats,
+                          cpu)
     base = ms["default config"]
     for name, model in models.items():
         flops = _encoder_gflop(model)
         _emit("encoder_forward_ms", ms[name], "ms", path="numba", threads=threads, variant=name, weights="untrained",
-              ratio_to_default_config=round(ms[name] / base, 3), gflop_per_frame=round(flops, 3),
+              ratio_to_default_config=round(ms[name] / base, 3), cpu_ms=round(cpu[name], 2),
+              cpu_ratio_to_default_config=round(cpu[name] / cpu["default config"], 3), gflop_per_frame=round(flops, 3),
               n_frames=len(inputs), repeats=repeats)
 
 
