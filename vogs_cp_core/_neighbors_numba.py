@@ -8,7 +8,8 @@ scans the points of the 3 x 3 x 3 cells around its own, keeps those within ``rad
 into a nearest-first list of at most ``max_neighbors``, equal distances in canonical order. The
 arithmetic is the torch version's: cells are floor(p / radius) in float32, and a distance is
 sqrt(fma(dz, dz, fma(dy, dy, dx * dx))) in float32, as torch's vectorised CPU norm kernel computes
-``Tensor.norm(dim=-1)`` over 3 values, so distances, ties and the ``<= radius`` test agree exactly.
+``Tensor.norm(dim=-1)`` over 3 values (its AVX2 and AVX-512 builds; checked bit for bit on 2M random
+differences), so distances, ties and the ``<= radius`` test agree exactly.
 One task per call: the search is about a millisecond at the fusion's sizes.
 """
 

@@ -17,10 +17,12 @@ of the empty channel, lives here as ``empty_weight`` (initialised at 10).
 Inference: ``forward(..., backend=)`` picks how the blocks sample features. "torch" is the eager
 reference above (differentiable; the training path). "numba" does keypoints, projection, validity, the
 masked softmax, bilinear sampling and the weighted sum of every Gaussian in one compiled loop
-(``_encoder_numba``; CPU, float32, forward only), within 1e-4 of "torch" on the shipped checkpoint
-(tests/core/test_encoder.py states the tolerances). "auto", the default, is "numba" on the CPU when no
-gradient can be asked for (under ``torch.no_grad()`` or with every parameter frozen), else "torch".
-``warm_up()`` compiles the kernel ahead of the first frame.
+(``_encoder_numba``; CPU, float32, forward only) and reuses the first block's image-independent inputs
+between frames. On the shipped checkpoint its Gaussians are within 2.5e-5 m of "torch" (60 default-scenario
+frames); a keypoint within float32 rounding of an image border may be valid on one path only, which
+moves that Gaussian by about a millimetre (tests/core/test_encoder.py states the tolerances). "auto", the
+default, is "numba" on the CPU when no gradient can be asked for (under ``torch.no_grad()`` or with every
+parameter frozen), else "torch". ``warm_up()`` compiles the kernel ahead of the first frame.
 
 Supervision: only the Gaussians of the last block are supervised, through the occupancy splatted from
 them (cross-entropy + Lovász); the earlier blocks, the anchors, the backbone and ``empty_weight`` learn
@@ -330,7 +332,7 @@ class GaussianEncoder(nn.Module):
             first = self.blocks[0]
             feat, state = first.update(feat, state, first.sample_compiled(*state[:3], heads, packed, l2i, (h, w)))
             for block in self.blocks[1:]:
-                feat, state = block(feat, state, [], l2i, (h, w), packed)
+                feat, state = block(feat, state, [], l2i, (h, w), packed)  # the torch levels unused
         else:
             feat, state = self._anchors(b)
             levels = side_by_side(levels, n)
@@ -339,7 +341,6 @@ class GaussianEncoder(nn.Module):
         means, scales, rots, opa, sem = state
         rots = quat_canonical(rots)
         return [Gaussians(means[i], scales[i], rots[i], opa[i], sem[i]) for i in range(b)]
-
 
     def _first_block_inputs(self) -> tuple[tuple[Tensor, ...], Tensor, tuple[Tensor, Tensor]]:
         """(the anchors' state, the first block's embedded feature [1, P, C], its sampling heads), batch 1,
@@ -372,8 +373,9 @@ class GaussianEncoder(nn.Module):
             if wants_grad:
                 raise ValueError("encoder backend 'numba' is forward only: gradients are enabled, use backend "
                                  "'torch' or torch.no_grad()")
-            if images.device.type != "cpu":
-                raise ValueError(f"encoder backend 'numba' runs on the CPU, images are on {images.device}")
+            if images.device.type != "cpu" or images.dtype != torch.float32:
+                raise ValueError(f"encoder backend 'numba' runs on float32 CPU images, got {images.dtype} on "
+                                 f"{images.device}")
             return "numba"
         if backend == "auto" and not wants_grad and images.device.type == "cpu" and images.dtype == torch.float32:
             if importlib.util.find_spec("numba") is not None:
