@@ -17,6 +17,7 @@ def _assert_same(queries: torch.Tensor, points: torch.Tensor, *, radius: float, 
     assert torch.equal(fast.index, ref.index)
     assert torch.equal(fast.distance, ref.distance)
     assert torch.equal(fast.mask, ref.mask)
+    assert torch.equal(fast.mask.any(dim=1), fast.mask[:, 0])  # rows fill from slot 0 (FusionPlan.changed)
     assert torch.equal(has_neighbor(points, queries, radius=radius, backend="numba"),
                        has_neighbor(points, queries, radius=radius, backend="torch"))
 
