@@ -96,6 +96,7 @@ class EgoFrameCloser:
         tiny = VoxelGrid((-1, -1, -1), (1, 1, 1), (2, 2, 2))
         _, labels = splat_labels(g, tiny, empty=EmptyGaussian(weight=1.0), stacked_with=g)
         OccupancyMetric().update(labels, labels)
+        self.fusion.warm_up()
 
     def sums(self, gaussians: Gaussians, radius_sigmas: float) -> torch.Tensor:
         """The additive splat sums [X, Y, Z, 13] of a set (no empty Gaussian). close() needs those of the

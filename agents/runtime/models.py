@@ -101,7 +101,9 @@ class LearnedEncoder:
         self.image_size = tuple(ckpt["encoder_config"]["image_size"])  # (W, H) the encoder was trained at
 
     def warm_up(self) -> None:
-        """Nothing to compile: the network runs eagerly."""
+        """Compile (or load from numba's cache) the encoder's CPU inference kernel now, not in the first frame."""
+        if self.device == "cpu":
+            self.model.warm_up()
 
     @torch.no_grad()
     def encode(self, frame) -> EncodedFrame:
@@ -131,6 +133,11 @@ class Fusion:
 
     variant: str  # "single", "zero-shot" or "learned"
     module: CrossAgentFusion | None = None  # the learned variant's
+
+    def warm_up(self) -> None:
+        """Compile the learned module's neighbour search now, not in the first frame."""
+        if self.module is not None:
+            self.module.warm_up()
 
     @property
     def stacks(self) -> bool:
