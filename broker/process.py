@@ -270,6 +270,8 @@ class Broker:
     def _on_alive(self, item: _Inbound) -> list:
         """Liveliness tokens cannot be signed: with a key registry, only the run's agents count."""
         agent = keys.parse("alive", item.key)["agent"]
+        if agent == protocol.LAUNCHER_ID:
+            return []  # the launcher's own token: it sends no frames
         if self.verifier is not None and (agent not in self.verifier.registry or agent in protocol.RESERVED_IDS):
             raise protocol.ProtocolError(f"liveliness token of {agent!r}, not an agent of the run",
                                          reason="unknown_agent")
@@ -313,6 +315,8 @@ class Broker:
         stats = self._decode(item)
         if not isinstance(stats, protocol.Stats):
             raise ValueError(f"expected a Stats, got {type(stats).__name__}")
+        if stats.role == "rejoin":
+            return self.scheduler.rejoin(stats.agent, frame=stats.frame, now_ns=self._sim_ns(item.t_wall_ns))
         if stats.agent == protocol.BROKER_ID or stats.role != "sender":
             return []
         return self.scheduler.sender_done(stats.agent, frame=stats.frame, now_ns=self._sim_ns(item.t_wall_ns))

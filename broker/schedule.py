@@ -15,6 +15,7 @@ Real-time clock: each packet meets the model on arrival, with the wall clock as 
 from __future__ import annotations
 
 import logging
+import math
 from collections import defaultdict
 from dataclasses import dataclass, field
 
@@ -103,11 +104,11 @@ class FrameScheduler:
 
     # --- events -------------------------------------------------------------------------------
     def join(self, agent: str) -> None:
-        """An agent's liveliness token appeared. One that comes back after it had left holds up only the
-        frames after those already under way: it rejoins from there."""
+        """An agent's liveliness token appeared. One that comes back after it had left holds up no frame
+        until it says from which frame on it takes the run up (``rejoin``)."""
         log.debug("join %s", agent)
         if agent in self.left:
-            self.required_from[agent] = max([self.last_closed, *self._frames]) + 1
+            self.required_from[agent] = math.inf
         self.left.discard(agent)
         self.alive.add(agent)
 
@@ -115,6 +116,12 @@ class FrameScheduler:
         """An agent left (liveliness token gone): it no longer holds up any frame."""
         self.alive.discard(agent)
         self.left.add(agent)
+        return self._complete_frames(now_ns)
+
+    def rejoin(self, agent: str, *, frame: int, now_ns: int) -> list[Action]:
+        """A returned agent takes the run up at ``frame``: it holds up that frame and the later ones."""
+        self.check_window(frame)
+        self.required_from[agent] = max(frame, self.last_closed + 1)
         return self._complete_frames(now_ns)
 
     def check_window(self, frame: int) -> None:

@@ -145,3 +145,15 @@ class ShmGuard:
             with contextlib.suppress(FileNotFoundError):
                 path.unlink()
         return removed
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # A zombie child of ours has exited; only a process still running counts.
+    with contextlib.suppress(OSError):
+        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+        return state != "Z"
+    return False

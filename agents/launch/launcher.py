@@ -407,6 +407,7 @@ def _drive(launch: Launch, progress: bool) -> None:
                                      protocol.Verifier(protocol.KeyRegistry.load(launch.secrets.registry)))
     launch.bus.subscribe("stats")
     launch.bus.watch_alive()
+    launch.bus.declare_alive(protocol.LAUNCHER_ID)  # agents on other hosts, or rejoining, stop when it goes
     t_start = time.monotonic()
     _wait_for(launch, lambda: set(resolved.cavs) <= heard.alive, timeout_s=START_TIMEOUT_S,
               what=f"agents {', '.join(sorted(set(resolved.cavs) - heard.alive))} to start", on_event=heard.on_event)

@@ -166,6 +166,9 @@ class VehicleAgent:
         while not ready():
             if self.stop:
                 raise AgentError("stopped")
+            if protocol.LAUNCHER_ID in self.inbox.departed:
+                raise AgentError(f"agent {self.cav}: the launcher left the run (it ended or died) while this agent "
+                                 f"waited for {what}")
             left = deadline - time.monotonic()
             if left <= 0:
                 if fatal:
@@ -217,6 +220,7 @@ class VehicleAgent:
         else:
             first = self.pacer.newest_captured(time.time_ns()) + 1
         self.inbox.current = first - 1
+        self._put_stats(first, "rejoin", {})  # the broker waits for this agent from this frame on
         log.info("agent %s rejoins the run at frame %d", self.cav, first)
         return first
 

@@ -150,10 +150,10 @@ def test_a_rejoining_agent_holds_up_only_the_frames_after_those_under_way():
     assert sched.sender_done("ego", frame=2, now_ns=0)
     assert sched.sender_done("ego", frame=3, now_ns=0)
     sched.packet(_packet("ego", "x", seq=1, frame=4), now_ns=0)  # frame 4 under way when a comes back
-    sched.join("a")
-    assert sched.required_from["a"] == 5
+    sched.join("a")  # its token is back: it holds nothing up until it says where it starts
     (flush,) = sched.sender_done("ego", frame=4, now_ns=0)[-1:]
-    assert flush.frame == 4  # a is not waited for in frame 4
-    assert sched.sender_done("ego", frame=5, now_ns=0) == []  # but from frame 5 on it is
+    assert flush.frame == 4
+    assert sched.rejoin("a", frame=5, now_ns=0) == []
+    assert sched.sender_done("ego", frame=5, now_ns=0) == []  # from frame 5 on it is waited for
     (flush,) = sched.sender_done("a", frame=5, now_ns=0)[-1:]
     assert flush.frame == 5

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from proc_helpers import pid_alive
 
 RUN_TIMEOUT_S = 240.0
 ORACLE = ("--encoder", "oracle", "--fusion", "zero-shot")
@@ -46,18 +47,6 @@ def cache_home(tmp_path_factory) -> Path:
         else:
             os.environ["XDG_CACHE_HOME"] = previous
     return home
-
-
-def pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    # A zombie child of ours has exited; only a process still running counts.
-    with contextlib.suppress(OSError):
-        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
-        return state != "Z"
-    return False
 
 
 @dataclass

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from proc_helpers import pid_alive
 from test_run import _strip_wall
 
 from vogs_cp import protocol
@@ -180,12 +181,6 @@ def test_killing_the_launcher_with_sigkill_stops_every_child(runner):
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=10)
     deadline = time.monotonic() + 15
-    while time.monotonic() < deadline and any(runner_alive(p) for p in pids):
+    while time.monotonic() < deadline and any(pid_alive(p) for p in pids):
         time.sleep(0.1)
-    assert [p for p in pids if runner_alive(p)] == []
-
-
-def runner_alive(pid: int) -> bool:
-    from conftest import pid_alive
-
-    return pid_alive(pid)
+    assert [p for p in pids if pid_alive(p)] == []

@@ -109,7 +109,7 @@ def test_encoder_and_fusion_run_on_cuda(runner):
     assert result.summary()["device"].startswith("cuda")
 
 
-def _rejoin_run(runner, *, clock_args: tuple[str, ...], frames: int, name: str):
+def _rejoin_run(runner, *, clock_args: tuple[str, ...], frames: int, name: str, env: dict | None = None):
     """Kill a sender a few frames in, start it again with run.json's rejoin command, let the run finish."""
     import json
     import os
@@ -119,7 +119,7 @@ def _rejoin_run(runner, *, clock_args: tuple[str, ...], frames: int, name: str):
     import sys
     import time
 
-    proc, out = runner.start("--frames", str(frames), *clock_args, name=name)
+    proc, out = runner.start("--frames", str(frames), *clock_args, name=name, env=env)
     deadline, victim, rejoiner = time.monotonic() + 200, None, None
     try:
         while time.monotonic() < deadline and proc.poll() is None:
@@ -147,8 +147,10 @@ def _rejoin_run(runner, *, clock_args: tuple[str, ...], frames: int, name: str):
     return victim, [next((e["status"], e.get("reason")) for e in r["rx"] if e["sender"] == victim) for r in rows]
 
 
-def test_a_killed_sender_rejoins_under_the_virtual_clock(runner):
-    victim, statuses = _rejoin_run(runner, clock_args=(), frames=20, name="rejoin-virtual")
+def test_a_killed_sender_rejoins_under_the_virtual_clock(runner, tmp_path):
+    # every agent of the run encodes 0.7 s a frame, so the run outlasts the restarted sender's start-up
+    env = {**slow_encoder_hook(tmp_path, delay_s=0.7), SLOW_CAV_ENV: "agent"}
+    victim, statuses = _rejoin_run(runner, clock_args=(), frames=20, name="rejoin-virtual", env=env)
     away = [i for i, s in enumerate(statuses) if s == ("missing", "departed")]
     assert statuses[0] == ("fused", None) and away, statuses
     back = [i for i, s in enumerate(statuses) if s[0] == "fused" and i > away[-1]]
