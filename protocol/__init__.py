@@ -6,7 +6,13 @@ selection (``budget``) and the registry of key expressions (``keys``).
 """
 
 from vogs_cp.protocol.budget import POLICIES, packet_size, rank, select_for_budget
-from vogs_cp.protocol.codecs import CODECS, MAX_GAUSSIANS, bytes_per_gaussian, compact_order
+from vogs_cp.protocol.codecs import (
+    CODECS,
+    MAX_GAUSSIANS,
+    bytes_per_gaussian,
+    compact_field_bits,
+    compact_order,
+)
 from vogs_cp.protocol.envelope import MAX_MESSAGE_BYTES, SCHEMA_VERSION, decode, encode, peek_header
 from vogs_cp.protocol.errors import ProtocolError
 from vogs_cp.protocol.messages import (
@@ -40,6 +46,7 @@ __all__ = [
     "Stats",
     "Verifier",
     "bytes_per_gaussian",
+    "compact_field_bits",
     "compact_order",
     "decode",
     "encode",

@@ -1,8 +1,8 @@
 """Exact packet sizes and the selection of Gaussians that fits a byte budget.
 
 Sizes count the whole message on the wire: envelope, header, payload and signature. For the
-f32, f16 and compact (zstd off) codecs the size is exactly ``fixed + n * bytes_per_gaussian``;
-with zstd it depends on the data, so ``select_for_budget`` searches the count by encoding.
+f32, f16 and compact (entropy off) codecs the size is exactly ``fixed + n * bytes_per_gaussian``;
+range-coded compact depends on the data, so ``select_for_budget`` searches the count by encoding.
 """
 
 from __future__ import annotations
@@ -16,9 +16,10 @@ from vogs_cp.protocol.envelope import _header_of, assemble, encode
 from vogs_cp.protocol.errors import ProtocolError
 from vogs_cp.protocol.messages import KIND_CODES, MAX_INT64, GaussianPacket
 from vogs_cp.protocol.signing import SIGNATURE_BYTES, Signer
+from vogs_cp.protocol.visibility import ReceiverView, lacks_order
 from vogs_cp_core import Gaussians
 
-POLICIES = ("confidence", "random", "stratified")
+POLICIES = ("confidence", "random", "stratified", "lacks")
 _WORST_ID = "x" * 64
 _IDENTITY = np.eye(4)
 
@@ -53,8 +54,9 @@ def packet_size(
 
     Exact given ``template`` (the packet's header fields: sender, receiver, frame, seq,
     t_capture_ns; its gaussians are ignored) and, when signed, ``signer_id`` (default: the
-    sender). Without a template it is an upper bound over all headers. For compact with zstd on
-    it is the size with zstd off, an upper bound too (the encoder never lets zstd grow a packet).
+    sender). Without a template it is an upper bound over all headers. For range-coded compact
+    it is the size of the raw records, an upper bound too (the encoder sends those when coding
+    would not be smaller).
     """
     opts = codecs.check_codec(codec, codec_options)
     packet = _template_or_worst(_as_template(template))
@@ -72,16 +74,29 @@ def packet_size(
     )
 
 
-def rank(gaussians: Gaussians, policy: str = "confidence", *, seed: int = 0, cell_m: float = 2.0) -> Tensor:
+def rank(
+    gaussians: Gaussians,
+    policy: str = "confidence",
+    *,
+    seed: int = 0,
+    cell_m: float = 2.0,
+    receiver_view: ReceiverView | None = None,
+) -> Tensor:
     """All indices [P] (int64) in the order a policy keeps Gaussians, most wanted first.
 
     confidence: opacity x largest semantic channel, descending (ties by index); random: a seeded
     permutation; stratified: round robin over cells of ``cell_m`` metres in a seeded order, each
-    cell giving its most confident Gaussian first, so any prefix covers space evenly.
+    cell giving its most confident Gaussian first, so any prefix covers space evenly; lacks: what
+    the receiver cannot see well itself first, by (1 - seen) x confidence (``visibility``; needs
+    ``receiver_view``, the gaussians in the receiver's frame).
     """
     n = len(gaussians)
     if policy not in POLICIES:
         raise ValueError(f"policy {policy!r} is not one of {POLICIES}")
+    if policy == "lacks":
+        if receiver_view is None:
+            raise ValueError("policy 'lacks' needs receiver_view (the receiver's cameras, visibility.camera_view)")
+        return lacks_order(gaussians, receiver_view)
     g = gaussians.detach().to("cpu")
     score = (g.opacities * g.semantics.max(dim=1).values).double().numpy() if n else np.zeros(0)
     if policy == "random":
@@ -113,6 +128,7 @@ def select_for_budget(
     signer: Signer | None = None,
     signed: bool | None = None,
     seed: int = 0,
+    receiver_view: ReceiverView | None = None,
     **codec_options,
 ) -> tuple[Gaussians, Tensor]:
     """The largest prefix (by ``policy``, see ``rank``) whose encoded packet fits ``budget_bytes``.
@@ -122,35 +138,41 @@ def select_for_budget(
     budget, and adding the next Gaussian of the ranking would: for codecs of fixed size per
     Gaussian the budget is short by less than one Gaussian's bytes. If even an empty packet does
     not fit, returns zero Gaussians (the caller should then send nothing). ``template`` gives the
-    packet's header fields (and, for compact with zstd, its ROI: required then); signing is on
+    packet's header fields (and, for range-coded compact, its ROI: required then); signing is on
     unless ``signed=False`` and no signer is given. ``packet`` is the same as ``template``, also
-    as a dict of GaussianPacket fields without ``gaussians``.
+    as a dict of GaussianPacket fields without ``gaussians``. ``receiver_view``: the receiver's
+    cameras, for the ``lacks`` policy (the gaussians must then be in the receiver's frame).
     """
     template = _as_template(template if template is not None else packet)
     is_signed = signer is not None or signed is not False
     signer_id = signer.agent_id if signer is not None else None
     opts = codecs.check_codec(codec, codec_options)
     n = len(gaussians)
-    order = rank(gaussians, policy, seed=seed)
+    order = rank(gaussians, policy, seed=seed, receiver_view=receiver_view)
     fixed = packet_size(
         0, codec=codec, template=template, signed=is_signed, signer_id=signer_id, **codec_options
     )
     per = codecs.bytes_per_gaussian(codec, **codec_options)
     count = 0 if budget_bytes < fixed else min(n, (budget_bytes - fixed) // per)
-    if codec == "compact" and opts["zstd"] and count < n and budget_bytes >= fixed:
+    if codec == "compact" and opts["entropy"] and count < n and budget_bytes >= fixed:
         if template is None:
             raise ProtocolError(
-                reason="option", message="select_for_budget with zstd needs the packet template (its ROI)"
+                reason="option", message="select_for_budget with range-coded compact needs the packet template (its ROI)"
             )
-        count = _search_zstd(
+        count = _search_coded(
             gaussians, order, count, budget_bytes, template, is_signed, signer_id, codec_options
         )
     index = torch.sort(order[:count]).values
     return gaussians[index], index
 
 
-def _search_zstd(gaussians, order, fits, budget, template, signed, signer_id, codec_options) -> int:
-    """Largest k with size(k) <= budget and size(k + 1) > budget, given size(fits) <= budget."""
+def _search_coded(gaussians, order, fits, budget, template, signed, signer_id, codec_options) -> int:
+    """Largest k with size(k) <= budget and size(k + 1) > budget, given size(fits) <= budget.
+
+    The coded size grows almost linearly with k, so each step interpolates between the two counts
+    that bracket the budget (about four encodes for 6,400 Gaussians); after two steps that land on
+    the same side it bisects instead, which bounds the encodes by twice those of a bisection.
+    """
     delta = packet_size(
         0, codec="compact", template=template, signed=signed, signer_id=signer_id, **codec_options
     )
@@ -168,24 +190,24 @@ def _search_zstd(gaussians, order, fits, budget, template, signed, signer_id, co
         return len(encode(packet, codec="compact", **codec_options)) + delta
 
     n = len(gaussians)
-    full = encoded(n)
-    if full <= budget:
+    size_hi = encoded(n)
+    if size_hi <= budget:
         return n
     lo, hi = fits, n  # size(lo) fits, size(hi) does not
-    # bracket around the count that the full set's compression ratio predicts, then bisect
-    fixed = encoded(0)
-    guess = int((budget - fixed) / max(full - fixed, 1) * n)
-    for factor in (0.98, 1.02):
-        k = min(max(int(guess * factor), lo + 1), hi - 1)
-        if lo < k < hi:
-            if encoded(k) <= budget:
-                lo = k
-            else:
-                hi = k
+    size_lo = encoded(lo)
+    side, streak = None, 0
     while hi - lo > 1:
-        mid = (lo + hi) // 2
-        if encoded(mid) <= budget:
-            lo = mid
+        if streak >= 2:
+            k = (lo + hi) // 2
         else:
-            hi = mid
+            k = lo + int((budget - size_lo) / max(size_hi - size_lo, 1) * (hi - lo))
+            k = min(max(k, lo + 1), hi - 1)
+        size = encoded(k)
+        fits_k = size <= budget
+        streak = streak + 1 if fits_k == side else 1
+        side = fits_k
+        if fits_k:
+            lo, size_lo = k, size
+        else:
+            hi, size_hi = k, size
     return lo

@@ -2,8 +2,8 @@
 
     .venv/bin/python tests/protocol/make_golden.py
 
-A change of the wire format then shows as a failing test_golden.py: bump SCHEMA_VERSION and
-regenerate on purpose, never silently.
+A change of the wire format then shows as a failing test_golden.py: bump SCHEMA_VERSION (or, for a
+change of the compact payload only, compact.LAYOUT) and regenerate on purpose, never silently.
 """
 
 from __future__ import annotations
@@ -43,7 +43,8 @@ def messages() -> dict[str, tuple[object, dict]]:
         "beacon": (PoseBeacon("641", 12, 1_200_000_000, POSE, (-20, -20, -2.3), (20, 20, 0.9), {"650": 90_000}), {"signer": signer}),
         "packet_f32": (packet, {"codec": "f32", "signer": signer}),
         "packet_f16": (packet, {"codec": "f16"}),
-        "packet_compact": (packet, {"codec": "compact", "zstd": False, "top_k": 2}),
+        "packet_compact": (packet, {"codec": "compact", "entropy": False, "top_k": 2}),
+        "packet_compact_coded": (packet, {"codec": "compact", "signer": signer}),
         "flush": (Flush("650", 12, 1_250_000_000, (LinkOutcome("641", 34, 500, "delivered", "", 4.25), LinkOutcome("-1", 2, 700, "lost", "loss", None))), {}),
         "stats": (Stats("641", 12, "sender", {"packets": 2.0, "bytes": 1200.0}), {}),
     }  # fmt: skip

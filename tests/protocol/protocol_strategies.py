@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import msgpack
 import numpy as np
 import torch
 from hypothesis import strategies as st
@@ -86,6 +87,12 @@ def rotation_angle_deg(q1: torch.Tensor, q2: torch.Tensor) -> torch.Tensor:
     """Angle [P] in degrees of the rotation between unit quaternions q1, q2 [P, 4]."""
     dot = (q1.double() * q2.double()).sum(dim=1).abs().clamp(max=1.0)
     return torch.rad2deg(2 * torch.arccos(dot))
+
+
+def header_map(data: bytes) -> dict:
+    """The msgpack header of an encoded message (the envelope's layout: its length at byte 8)."""
+    h_len = int.from_bytes(data[8:12], "little")
+    return msgpack.unpackb(data[20 : 20 + h_len], raw=False)
 
 
 def assert_same_header(a: GaussianPacket, b: GaussianPacket) -> None:

@@ -7,8 +7,10 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from protocol_strategies import packet, random_gaussians
+from test_visibility import camera
 
 from vogs_cp.protocol import (
+    POLICIES,
     GaussianPacket,
     Signer,
     bytes_per_gaussian,
@@ -18,16 +20,19 @@ from vogs_cp.protocol import (
     rank,
     select_for_budget,
 )
+from vogs_cp.protocol.visibility import camera_view
 
 SIGNER = Signer("641", generate_keypair()[0])
 POOL = random_gaussians(600, seed=11)
+VIEW = camera_view([camera(yaw) for yaw in (0, 100, -100, 180)])
 CASES = st.sampled_from(
     [
         ("f32", {}),
         ("f16", {}),
-        ("compact", {"zstd": False}),
-        ("compact", {"zstd": True}),
-        ("compact", {"top_k": 3, "zstd": False}),
+        ("compact", {"entropy": False}),
+        ("compact", {"entropy": True}),
+        ("compact", {"top_k": 3, "entropy": False}),
+        ("compact", {"top_k": 3, "entropy": True, "mean_bits": 12}),
     ]
 )
 
@@ -43,7 +48,7 @@ def with_gaussians(template: GaussianPacket, g) -> GaussianPacket:
        st.booleans())  # fmt: skip
 def test_packet_size_is_exact_with_a_template(n, frame, seq, codec, signed):
     template = packet(POOL[:0], frame=frame, seq=seq)
-    options = {"zstd": False} if codec == "compact" else {}
+    options = {"entropy": False} if codec == "compact" else {}
     data = encode(
         with_gaussians(template, POOL[:n]), codec=codec, signer=SIGNER if signed else None, **options
     )
@@ -51,15 +56,14 @@ def test_packet_size_is_exact_with_a_template(n, frame, seq, codec, signed):
     assert packet_size(n, codec=codec, signed=signed, **options) >= len(data)  # no template: an upper bound
 
 
-@settings(max_examples=40, deadline=None)
-@given(st.integers(0, 600), st.integers(0, 70_000), CASES, st.sampled_from(["confidence", "random", "stratified"]),
-       st.integers(0, 3))  # fmt: skip
+@settings(max_examples=60, deadline=None)
+@given(st.integers(0, 600), st.integers(0, 70_000), CASES, st.sampled_from(POLICIES), st.integers(0, 3))
 def test_selection_fits_and_leaves_less_than_one_gaussian(n, budget, case, policy, seed):
     codec, options = case
     g = POOL[:n]
     template = packet(POOL[:0], seq=seed)
     subset, index = select_for_budget(
-        g, budget, codec, policy, template=template, signer=SIGNER, seed=seed, **options
+        g, budget, codec, policy, template=template, signer=SIGNER, seed=seed, receiver_view=VIEW, **options
     )
     assert torch.equal(index, torch.sort(index).values) and len(set(index.tolist())) == len(index)
     assert torch.equal(subset.means, g.means[index])
@@ -71,8 +75,8 @@ def test_selection_fits_and_leaves_less_than_one_gaussian(n, budget, case, polic
     assert size <= budget
     if len(subset) == n:
         return
-    if codec == "compact" and options["zstd"]:  # the next Gaussian of the ranking would not fit
-        order = rank(g, policy, seed=seed)
+    if codec == "compact" and options["entropy"]:  # the next Gaussian of the ranking would not fit
+        order = rank(g, policy, seed=seed, receiver_view=VIEW)
         grown = torch.sort(order[: len(subset) + 1]).values
         assert len(encode(with_gaussians(template, g[grown]), codec=codec, signer=SIGNER, **options)) > budget
     else:
@@ -119,3 +123,20 @@ def test_select_accepts_packet_fields_as_a_dict():
 def test_unknown_policy_is_rejected():
     with pytest.raises(ValueError, match="policy"):
         select_for_budget(POOL, 10_000, "f32", "loudest")
+
+
+def test_lacks_keeps_what_the_receiver_cannot_see():
+    """At the same budget, lacks sends the Gaussians behind the receiver's only camera; confidence
+    sends the most confident, which sit in plain view."""
+    g = random_gaussians(400, seed=15)
+    g.means[:, 0] = (g.means[:, 0].abs() + 2.0) * torch.where(torch.arange(400) < 200, 1.0, -1.0)  # ahead, behind
+    g.means[:200, 1:] *= 0.05  # the ones ahead inside the camera's image
+    g.opacities[:200] = 1.0  # the ones ahead are the most confident
+    g.semantics[:200] = torch.nn.functional.one_hot(torch.full((200,), 4), 13).float()
+    view = camera_view([camera(0.0)], occlusion=False, range_m=1e3)
+    template = packet(g[:0])
+    budget = packet_size(0, codec="f32", template=template) + 100 * bytes_per_gaussian("f32")
+    _, lacks = select_for_budget(g, budget, "f32", "lacks", template=template, receiver_view=view)
+    _, conf = select_for_budget(g, budget, "f32", "confidence", template=template)
+    assert len(lacks) == len(conf) == 100
+    assert (lacks >= 200).all() and (conf < 200).all()

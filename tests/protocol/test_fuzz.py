@@ -38,8 +38,9 @@ SIGNER = Signer("641", generate_keypair()[0])
 REGISTRY = KeyRegistry({"641": SIGNER.public_key})
 G = random_gaussians(4, seed=21)
 VALID = {
-    "compact_zstd_signed": encode(packet(G), codec="compact", signer=SIGNER),
-    "compact_raw": encode(packet(G[:3]), codec="compact", zstd=False, top_k=3),
+    "compact_coded_signed": encode(packet(G), codec="compact", signer=SIGNER),
+    "compact_coded": encode(packet(random_gaussians(40, seed=22)), codec="compact"),
+    "compact_raw": encode(packet(G[:3]), codec="compact", entropy=False, top_k=3),
     "f32_signed": encode(packet(G[:2]), codec="f32", signer=SIGNER),
     "f16": encode(packet(G[:2]), codec="f16"),
     "beacon_signed": encode(
@@ -85,7 +86,7 @@ def test_every_truncation_is_rejected(name):
         assert not only_protocol_errors(data[:end])
 
 
-@pytest.mark.parametrize("name", ["compact_zstd_signed", "beacon_signed", "f32_signed"])
+@pytest.mark.parametrize("name", ["compact_coded_signed", "beacon_signed", "f32_signed"])
 def test_every_bit_flip_of_signed_messages_is_rejected_when_verifying(name):
     data = VALID[name]
     for bit in range(len(data) * 8):
@@ -94,7 +95,7 @@ def test_every_bit_flip_of_signed_messages_is_rejected_when_verifying(name):
         assert not only_protocol_errors(bytes(flipped), verify=True)
 
 
-@pytest.mark.parametrize("name", ["compact_raw", "f16", "flush", "stats"])
+@pytest.mark.parametrize("name", ["compact_raw", "compact_coded", "f16", "flush", "stats"])
 def test_bit_flips_of_unsigned_messages_raise_only_protocol_errors(name):
     data = VALID[name]
     rng = random.Random(name)
@@ -147,7 +148,7 @@ def _header_of(data: bytes) -> dict:
 
 
 @settings(max_examples=700, deadline=None, suppress_health_check=list(HealthCheck))
-@given(st.sampled_from(["compact_raw", "f16", "flush", "stats", "clock"]), st.data(), values)
+@given(st.sampled_from(["compact_raw", "compact_coded", "f16", "flush", "stats", "clock"]), st.data(), values)
 def test_valid_headers_with_one_field_replaced(name, data, value):
     message = VALID[name]
     header = _header_of(message)
@@ -163,8 +164,14 @@ def test_valid_headers_with_one_field_replaced(name, data, value):
     only_protocol_errors(frame(kind, header, message[start : start + p_len], n=n))
 
 
-def test_payload_counts_are_bounded_before_allocation():
-    header = _header_of(VALID["compact_raw"])
+def test_the_coded_sample_is_range_coded():
+    assert _header_of(VALID["compact_coded"])["codec_params"]["entropy"] is True
+    assert _header_of(VALID["compact_raw"])["codec_params"]["entropy"] is False
+
+
+@pytest.mark.parametrize("name", ["compact_raw", "compact_coded"])
+def test_payload_counts_are_bounded_before_allocation(name):
+    header = _header_of(VALID[name])
     for n in (2**21 + 1, 2**31, 2**32 - 1):
         with pytest.raises(ProtocolError) as info:
             decode(frame(3, header, b"", n=n))

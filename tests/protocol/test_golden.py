@@ -32,9 +32,10 @@ def test_golden_bytes_decode_to_the_message(name):
     if options["codec"] in ("f32", "f16"):  # the golden values are exact in float16
         for a, b in zip(out.gaussians.as_tuple(), gaussians().as_tuple()):
             assert torch.equal(a, b)
-    else:
-        assert torch.equal(out.gaussians.semantics.argmax(1), torch.tensor([4, 7, 11]))
-        assert torch.allclose(out.gaussians.opacities, torch.tensor([1.0, 128 / 255, 64 / 255]))
+    else:  # range-coded packets arrive in Morton order
+        by_opacity = torch.argsort(out.gaussians.opacities, descending=True)
+        assert torch.equal(out.gaussians.semantics.argmax(1)[by_opacity], torch.tensor([4, 7, 11]))
+        assert torch.allclose(out.gaussians.opacities[by_opacity], torch.tensor([1.0, 128 / 255, 64 / 255]))
 
 
 def test_golden_prefix_is_the_documented_layout():

@@ -1,0 +1,120 @@
+"""The receiver's view (``visibility``) and the ``lacks`` policy: hand-computed frusta, occlusion and
+distance, the kernel against the brute-force oracle, and the order the policy sends in."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import torch
+from protocol_strategies import random_gaussians
+
+from vogs_cp.protocol import rank
+from vogs_cp.protocol import visibility as vis
+from vogs_cp.scenarios.dataset import lidar_to_image_matrix
+from vogs_cp_core import Gaussians
+
+K = torch.tensor([[100.0, 0.0, 100.0], [0.0, 100.0, 75.0], [0.0, 0.0, 1.0]], dtype=torch.float64)  # 90 deg wide
+
+
+@dataclass(frozen=True)
+class Cam:
+    lidar_to_image: torch.Tensor
+    image_size: tuple[int, int]
+
+
+def camera(yaw_deg: float, x: float = 0.0) -> Cam:
+    """A 200 x 150 camera at (x, 0, 0) looking along yaw (UE4 camera axes: x forward, y right, z up)."""
+    c, s = math.cos(math.radians(yaw_deg)), math.sin(math.radians(yaw_deg))
+    to_lidar = torch.tensor([[c, -s, 0, x], [s, c, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1.0]], dtype=torch.float64)
+    return Cam(lidar_to_image_matrix(K, to_lidar), (200, 150))
+
+
+FRONT = vis.camera_view([camera(0.0)])
+
+
+def gaussians(means, opacities=None, scale=0.1, confidence=None) -> Gaussians:
+    means = torch.tensor(means, dtype=torch.float32)
+    n = len(means)
+    sem = torch.zeros(n, 13)
+    sem[:, 4] = 1.0 if confidence is None else torch.tensor(confidence, dtype=torch.float32)
+    rot = torch.zeros(n, 4)
+    rot[:, 0] = 1.0
+    a = torch.ones(n) * 0.5 if opacities is None else torch.tensor(opacities, dtype=torch.float32)
+    return Gaussians(means, torch.full((n, 3), scale), rot, a, sem)
+
+
+def test_frustum_depth_and_image_bounds():
+    g = gaussians([[5.0, 0.0, 0.0], [-5.0, 0.0, 0.0], [5.0, 6.0, 0.0], [5.0, 4.9, 0.0], [0.5, 0.0, 0.0],
+                   [5.0, 0.0, 3.6]])  # fmt: skip
+    p = vis.project(g, FRONT)
+    # ahead; behind; 50 deg right (the image ends at 45); 44 deg right; nearer than near_m; 36 deg up (of 36.9)
+    assert p.camera.tolist() == [0, -1, -1, 0, -1, 0]
+    assert p.depth_m[0] == pytest.approx(5.0) and p.bin_xy[0] == pytest.approx([32.0, 24.0])
+    assert p.footprint_bins[0] == pytest.approx(100 * 0.1 / 5.0 / 200 * vis.BINS_X)  # f s / d in bins
+
+
+def test_focal_length_is_read_back_from_the_matrix():
+    cams = [camera(yaw, x) for yaw, x in ((0, 2.5), (100, 0.0), (-100, 0.0), (180, -2.0))]
+    assert torch.allclose(vis.focal_px(vis.camera_view(cams).lidar_to_image), torch.full((4,), 100.0, dtype=torch.float64))
+
+
+def test_a_nearer_gaussian_hides_what_lies_behind_it_on_its_ray():
+    g = gaussians([[5.0, 0.0, 0.0], [10.0, 0.0, 0.0], [10.0, 3.0, 0.0], [5.3, 0.0, 0.0], [12.0, 0.0, 0.0]],
+                  opacities=[0.6, 0.5, 0.5, 0.5, 0.5])  # fmt: skip
+    t = vis.transmittance(g, FRONT)
+    # 10 m: behind the 5 m (1 - 0.6) and the 5.3 m one (1 - 0.5); off the ray: seen; 5.3 m: within the
+    # 0.5 m gap of the 5 m one, not hidden; 12 m: behind those three; the 5 m one: nothing in front
+    assert t.tolist() == pytest.approx([1.0, 0.4 * 0.5, 1.0, 1.0, 0.4 * 0.5 * 0.5])
+    unblocked = vis.transmittance(g, vis.ReceiverView(FRONT.lidar_to_image, FRONT.image_size, occlusion=False))
+    assert unblocked.tolist() == [1.0] * 5
+
+
+def test_seen_falls_with_distance_and_is_zero_outside_every_frustum():
+    g = gaussians([[5.0, 2.0, 0.0], [20.0, 0.0, 0.0], [-5.0, 0.0, 0.0]])  # on different rays
+    seen = vis.seen(g, FRONT)
+    assert seen.tolist() == pytest.approx([1 / (1 + 29 / 400), 0.5, 0.0])
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_kernel_agrees_with_the_brute_force_oracle(seed):
+    cams = [camera(yaw, x) for yaw, x in ((0, 2.5), (100, 0.0), (-100, 0.0), (180, -2.0))]
+    view = vis.camera_view(cams, occluder_gap_m=[0.0, 0.5, 2.0][seed % 3])
+    g = random_gaussians(400, seed=seed, scale_range=(0.05, 1.5))
+    fast, slow = vis.transmittance(g, view), vis.transmittance_reference(g, view)
+    assert np.allclose(fast, slow, rtol=1e-12, atol=0)
+    assert (fast < 1).mean() > 0.2  # the case exercises occlusion
+
+
+def test_lacks_sends_what_the_receiver_cannot_see_first_then_by_confidence():
+    g = gaussians([[5.0, 0.0, 0.0], [-5.0, 0.0, 0.0], [-6.0, 0.0, 0.0], [30.0, 0.0, 0.0], [10.0, 0.0, 0.0]],
+                  opacities=[0.5] * 5, confidence=[1.0, 0.5, 0.9, 1.0, 1.0])  # fmt: skip
+    order = rank(g, "lacks", receiver_view=FRONT).tolist()
+    # (1 - seen) x confidence: 30 m, behind two (T 0.25, resolution 1 / 3.25): 0.923 x 0.5 = 0.46;
+    # behind the camera, unseen: 1 x 0.45 and 1 x 0.25; 10 m behind one (T 0.5, resolution 0.8):
+    # 0.6 x 0.5 = 0.3; 5 m in plain view: 0.059 x 0.5 = 0.03
+    assert order == [3, 2, 4, 1, 0]
+    twins = gaussians([[-5.0, 1.0, 0.0], [-5.0, 0.0, 0.0], [5.0, 0.0, 0.0]], confidence=[1.0, 1.0, 1.0])
+    assert rank(twins, "lacks", receiver_view=FRONT).tolist() == [0, 1, 2]  # equal scores: by index
+    assert torch.equal(rank(g, "lacks", receiver_view=FRONT), rank(g, "lacks", receiver_view=FRONT))
+
+
+def test_lacks_is_equivariant_to_the_input_order():
+    view = vis.camera_view([camera(yaw) for yaw in (0, 90, 180, 270)])
+    g = random_gaussians(300, seed=4)
+    perm = torch.randperm(300, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(perm[rank(g[perm], "lacks", receiver_view=view)], rank(g, "lacks", receiver_view=view))
+
+
+def test_bad_views_are_named():
+    with pytest.raises(ValueError, match="policy 'lacks' needs receiver_view"):
+        rank(gaussians([[1.0, 0.0, 0.0]]), "lacks")
+    with pytest.raises(ValueError, match=r"lidar_to_image \[C, 4, 4\] and image_size \[C, 2\]"):
+        vis.ReceiverView(torch.eye(4, dtype=torch.float64), torch.ones(1, 2))
+    with pytest.raises(ValueError, match="range_m must be > 0"):
+        vis.camera_view([camera(0.0)], range_m=0.0)
+    with pytest.raises(ValueError, match="at least one camera"):
+        vis.camera_view([])
+    assert len(rank(Gaussians.empty(), "lacks", receiver_view=FRONT)) == 0
