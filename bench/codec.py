@@ -1,7 +1,19 @@
 """Benchmark of the packet codecs: bytes per Gaussian, throughput on one core, signature cost,
-per-field reconstruction error and voxel agreement after splatting. Prints JSON lines.
+per-field reconstruction error, what each compact field costs, and voxel agreement after
+splatting; then the cost of budgeted selection per policy. Prints JSON lines; every time is the
+median of ``--repeats`` runs after one warm-up (``statistic`` and ``repeats`` in each line).
 
-    .venv/bin/python bench/codec.py [--n 25600] [--repeats 5] [--data scene uniform]
+    .venv/bin/python bench/codec.py [--n 25600] [--repeats 7] [--data scene uniform]
+
+Agreement of the decoded set with the sent one, after splatting both:
+
+- ``codec_occupancy_agreement``: as the ego decides, over the whole grid: splatted with the empty
+  Gaussian at the encoder's empty weight and the radius it was trained with, the fraction of voxels
+  with the same label (empty or the same class). Most of the grid is empty in both, so beside it
+  ``codec_label_agreement_occupied_either`` counts only the voxels the ego decides occupied from
+  either set.
+- ``codec_class_agreement_occupied``: without the empty Gaussian, the argmax over the voxels any
+  sent Gaussian reaches (the figure this benchmark called codec_voxel_agreement before).
 
 Data sets: ``scene``, Gaussians on the surfaces of a synthetic street (road, sidewalks, walls,
 vehicles, poles, trees) with surface-aligned flat scales and confident semantics, the structure a
@@ -9,7 +21,10 @@ trained encoder produces (synthetic); ``uniform``, everything uniformly random (
 worst case); ``oracle`` and ``learned``, what the real encoders send on the default scenario
 (``vogs_cp.scenarios.default_scenario()``, generated on first use): frame 0 of a non-ego CAV, its
 oracle (LiDAR-fitted, at most --n Gaussians) or learned (shipped checkpoint) Gaussians moved into
-the ego's frame and culled to the ego's ROI, as an agent sends them.
+the ego's frame and culled to the ego's ROI, as an agent sends them. The ego decides those with
+the encoder's own empty weight and splat radius (the oracle's by cell size, the checkpoint's);
+``scene`` and ``uniform`` have no encoder and stand in with SYNTHETIC_DECISION, the oracle's
+weight for 0.4 m cells.
 """
 
 from __future__ import annotations
@@ -18,7 +33,9 @@ import argparse
 import json
 import math
 import os
+import statistics
 import time
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -29,15 +46,45 @@ from vogs_cp.protocol import (
     KeyRegistry,
     Signer,
     Verifier,
+    compact_field_bits,
     compact_order,
     decode,
     encode,
     generate_keypair,
+    select_for_budget,
 )
-from vogs_cp_core import NUM_CLASSES, Gaussians, VoxelGrid, logits_to_labels, random_quaternions, splat
+from vogs_cp.protocol.visibility import camera_view
+from vogs_cp_core import (
+    NUM_CLASSES,
+    EmptyGaussian,
+    Gaussians,
+    VoxelGrid,
+    logits_to_labels,
+    random_quaternions,
+    splat,
+    splat_labels,
+)
 
 GRID = VoxelGrid()
 ROI_MIN, ROI_MAX = GRID.range_min, GRID.range_max
+EMPTY = 13  # the empty label
+
+
+@dataclass(frozen=True)
+class Decision:
+    """How the ego turns a splat into labels: the empty Gaussian's weight and the splat radius."""
+
+    empty_weight: float
+    radius_sigmas: float = 3.0
+
+
+SYNTHETIC_DECISION = Decision(empty_weight=0.4)
+
+
+@dataclass(frozen=True)
+class DataSet:
+    gaussians: Gaussians
+    decision: Decision
 
 
 def emit(metric: str, value: float, unit: str, **context) -> None:
@@ -125,43 +172,52 @@ def uniform_gaussians(n: int, *, seed: int = 0) -> Gaussians:
     )
 
 
-def encoder_gaussians(encoder: str, n: int) -> Gaussians:
-    """The Gaussians a non-ego CAV of the default scenario sends the ego at frame 0 (ego frame, culled)."""
+def encoder_frames(encoder: str, n: int | None = None):
+    """The encoded frame a non-ego CAV of the default scenario sends the ego at frame 0, the
+    transform into the ego's frame, and the ego's cameras."""
     from vogs_cp.agents.runtime.models import LearnedEncoder, OracleEncoder
     from vogs_cp.scenarios import default_scenario, load_frame, open_dataset
-    from vogs_cp_core import cull_to_roi, relative_transform, transform_gaussians
+    from vogs_cp_core import relative_transform
 
     scenario = open_dataset(default_scenario(progress=False)).scenarios[0]
     sender = next(c for c in scenario.cav_ids if c != scenario.ego_id)
     stamp = scenario.timestamps[0]
     if encoder == "oracle":
-        enc = OracleEncoder(scenario, grid=GRID, max_gaussians=n)
+        enc = OracleEncoder(scenario, grid=GRID, max_gaussians=n)  # the learned encoder makes its own count
         frame = load_frame(scenario, sender, stamp, images=False)
     else:
         enc = LearnedEncoder()
         frame = load_frame(scenario, sender, stamp, image_size=enc.image_size)
     ego = load_frame(scenario, scenario.ego_id, stamp, images=False)
-    g = enc.encode(frame).gaussians
-    moved = transform_gaussians(g, relative_transform(frame.lidar_to_world, ego.lidar_to_world))
-    return cull_to_roi(moved, ROI_MIN, ROI_MAX)[0]
+    return enc.encode(frame), relative_transform(frame.lidar_to_world, ego.lidar_to_world), ego.cameras
 
 
-def data_gaussians(data: str, n: int) -> Gaussians:
+def encoder_data(encoder: str, n: int) -> DataSet:
+    """The Gaussians a non-ego CAV of the default scenario sends the ego at frame 0 (ego frame, culled)."""
+    from vogs_cp_core import cull_to_roi, transform_gaussians
+
+    encoded, to_ego, _ = encoder_frames(encoder, n)
+    moved = transform_gaussians(encoded.gaussians, to_ego)
+    return DataSet(cull_to_roi(moved, ROI_MIN, ROI_MAX)[0], Decision(encoded.empty_weight, encoded.radius_sigmas))
+
+
+def data_set(data: str, n: int) -> DataSet:
     if data == "scene":
-        return scene_gaussians(n, seed=0)
+        return DataSet(scene_gaussians(n, seed=0), SYNTHETIC_DECISION)
     if data == "uniform":
-        return uniform_gaussians(n, seed=0)
-    return encoder_gaussians(data, n)
+        return DataSet(uniform_gaussians(n, seed=0), SYNTHETIC_DECISION)
+    return encoder_data(data, n)
 
 
-def best_time(fn, repeats: int) -> float:
+def median_time(fn, repeats: int) -> float:
+    """The median wall time of fn over ``repeats`` calls, after one warm-up call."""
     fn()
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
         fn()
         times.append(time.perf_counter() - t0)
-    return min(times)
+    return statistics.median(times)
 
 
 def logits_of(g: Gaussians) -> torch.Tensor:
@@ -181,41 +237,80 @@ def field_errors(reference: Gaussians, decoded: Gaussians) -> dict[str, float]:
     }
 
 
+def ego_labels(g: Gaussians, decision: Decision) -> torch.Tensor:
+    """uint8 [X, Y, Z]: the labels the ego decides from g alone."""
+    empty = EmptyGaussian(weight=decision.empty_weight)
+    return splat_labels(g, GRID, radius_sigmas=decision.radius_sigmas, empty=empty)[0]
+
+
+@dataclass(frozen=True)
+class Reference:
+    """What the sent set splats to, computed once per data set."""
+
+    logits: torch.Tensor  # [X, Y, Z, 13] without the empty Gaussian
+    labels: torch.Tensor  # [X, Y, Z] as the ego decides
+
+    @staticmethod
+    def of(g: Gaussians, decision: Decision) -> Reference:
+        return Reference(logits_of(g), ego_labels(g, decision))
+
+
+def emit_agreement(reference: Reference, decoded: Gaussians, decision: Decision, **ctx) -> None:
+    labels, reference_labels = logits_to_labels(logits_of(decoded)), logits_to_labels(reference.logits)
+    reached = reference.logits.sum(dim=-1) > 0
+    agree = (labels[reached] == reference_labels[reached]).double().mean().item()
+    emit("codec_class_agreement_occupied", agree, "fraction", **ctx, occupied_voxels=int(reached.sum()))
+    sent, got = reference.labels, ego_labels(decoded, decision)
+    same = sent == got
+    either = (sent != EMPTY) | (got != EMPTY)
+    decided = dict(empty_weight=decision.empty_weight, radius_sigmas=decision.radius_sigmas)
+    emit("codec_occupancy_agreement", same.double().mean().item(), "fraction", **ctx, **decided,
+         voxels=same.numel(), occupied_voxels=int((sent != EMPTY).sum()),
+         occupied_or_empty_agreement=((sent == EMPTY) == (got == EMPTY)).double().mean().item())  # fmt: skip
+    emit("codec_label_agreement_occupied_either", same[either].double().mean().item(), "fraction", **ctx, **decided,
+         voxels=int(either.sum()))  # fmt: skip
+
+
 def run(n: int, repeats: int, data_sets: list[str], agreement: bool) -> None:
     torch.set_num_threads(1)
     signer = Signer("641", generate_keypair()[0])
     registry = KeyRegistry({"641": signer.public_key})
-    variants = [("f32", {}), ("f16", {}), ("compact", {"zstd": True}), ("compact", {"zstd": False})]
+    variants = [("f32", {}), ("f16", {}), ("compact", {"entropy": True}), ("compact", {"entropy": False})]
+    timing = dict(threads=1, statistic="median", repeats=repeats)
     for data in data_sets:
-        g = data_gaussians(data, n)
+        ds = data_set(data, n)
+        g = ds.gaussians
         pkt = GaussianPacket("641", "650", 1, 1, 100_000_000, np.eye(4), ROI_MIN, ROI_MAX, g)
-        reference_logits = logits_of(g) if agreement else None
+        sent = Reference.of(g, ds.decision) if agreement else None
+        for name, bits in compact_field_bits(g, ROI_MIN, ROI_MAX).items():
+            emit("codec_field_bytes_per_gaussian", bits / 8 / max(len(g), 1), "B", codec="compact", data=data,
+                 n=len(g), field=name, entropy=True)  # fmt: skip
         for codec, options in variants:
             ctx = {"codec": codec, "data": data, "n": len(g), **options}
             signed = encode(pkt, codec=codec, signer=signer, **options)
             emit("codec_bytes_per_gaussian", len(signed) / len(g), "B", **ctx, signed=True)
             unsigned = encode(pkt, codec=codec, **options)
-            t_enc = best_time(lambda: encode(pkt, codec=codec, **options), repeats)  # noqa: B023
-            t_dec = best_time(lambda: decode(unsigned), repeats)  # noqa: B023
-            emit("codec_encode_gaussians_per_s", len(g) / t_enc, "1/s", **ctx, threads=1)
-            emit("codec_decode_gaussians_per_s", len(g) / t_dec, "1/s", **ctx, threads=1)
-            emit("codec_encode_decode_gaussians_per_s", len(g) / (t_enc + t_dec), "1/s", **ctx, threads=1)
-            t_sign = best_time(lambda: signer.sign(unsigned), repeats)  # noqa: B023
+            t_enc = median_time(lambda: encode(pkt, codec=codec, **options), repeats)  # noqa: B023
+            t_dec = median_time(lambda: decode(unsigned), repeats)  # noqa: B023
+            emit("codec_encode_gaussians_per_s", len(g) / t_enc, "1/s", **ctx, **timing)
+            emit("codec_decode_gaussians_per_s", len(g) / t_dec, "1/s", **ctx, **timing)
+            emit("codec_encode_decode_gaussians_per_s", len(g) / (t_enc + t_dec), "1/s", **ctx, **timing)
+            t_sign = median_time(lambda: signer.sign(unsigned), repeats)  # noqa: B023
             seq = iter(range(2, 10**6))
             msgs = [encode(GaussianPacket("641", "650", 1, next(seq), 100_000_000, np.eye(4), ROI_MIN, ROI_MAX, g[:0]),
                            signer=signer) for _ in range(repeats + 2)]  # fmt: skip
-            t_verify = best_time(lambda: signer.public_key.verify(signed[-64:], signed[:-64]), repeats)  # noqa: B023
-            emit("codec_sign_ms", t_sign * 1e3, "ms", **ctx, bytes=len(unsigned))
-            emit("codec_verify_ms", t_verify * 1e3, "ms", **ctx, bytes=len(signed))
+            t_verify = median_time(lambda: signer.public_key.verify(signed[-64:], signed[:-64]), repeats)  # noqa: B023
+            emit("codec_sign_ms", t_sign * 1e3, "ms", **ctx, bytes=len(unsigned), statistic="median", repeats=repeats)
+            emit("codec_verify_ms", t_verify * 1e3, "ms", **ctx, bytes=len(signed), statistic="median", repeats=repeats)
             verifier = Verifier(registry)
-            t_small = best_time(
+            t_small = median_time(
                 lambda msgs=msgs, verifier=verifier: decode(msgs.pop(), verifier=verifier), repeats
             )
-            emit("codec_verify_empty_packet_ms", t_small * 1e3, "ms", **ctx)
+            emit("codec_verify_empty_packet_ms", t_small * 1e3, "ms", **ctx, statistic="median", repeats=repeats)
             decoded = decode(unsigned).gaussians
             reference = g
-            if codec == "compact" and options.get("zstd", True):
-                reference = g[torch.from_numpy(compact_order(g.means, ROI_MIN, ROI_MAX))]
+            if codec == "compact" and options.get("entropy", True):
+                reference = g[torch.from_numpy(compact_order(g, ROI_MIN, ROI_MAX))]
             for name, value in field_errors(reference, decoded).items():
                 emit(
                     "codec_field_error_max",
@@ -225,25 +320,50 @@ def run(n: int, repeats: int, data_sets: list[str], agreement: bool) -> None:
                     **ctx,
                 )
             if agreement:
-                labels, reference_labels = (
-                    logits_to_labels(logits_of(decoded)),
-                    logits_to_labels(reference_logits),
-                )
-                occupied = reference_logits.sum(dim=-1) > 0
-                agree = (labels[occupied] == reference_labels[occupied]).double().mean().item()
-                emit("codec_voxel_agreement", agree, "fraction", **ctx, occupied_voxels=int(occupied.sum()))
+                emit_agreement(sent, decoded, ds.decision, **ctx)
+
+
+def run_selection(repeats: int, fractions: tuple[float, ...] = (0.25, 0.5)) -> None:
+    """The sender's cost of budgeted selection, per policy: ranking and select_for_budget (compact,
+    signed) of a learned encoder's full frame of 6,400 Gaussians (the sender's own frame standing in
+    for the receiver's: the size a sender faces when a receiver's ROI covers its whole view)."""
+    from vogs_cp.protocol import POLICIES, packet_size, rank
+
+    encoded, _, cameras = encoder_frames("learned")
+    torch.set_num_threads(1)  # as in every agent process (and loading the encoder may change it)
+    g = encoded.gaussians
+    view = camera_view(cameras)
+    signer = Signer("641", generate_keypair()[0])
+    fields = dict(sender="641", receiver="650", frame=1, seq=1, t_capture_ns=100_000_000, sender_pose=np.eye(4),
+                  roi_min=ROI_MIN, roi_max=ROI_MAX)  # fmt: skip
+    full = len(encode(GaussianPacket(gaussians=g, **fields), codec="compact", signer=signer))
+    for policy in POLICIES:
+        ctx = dict(policy=policy, n=len(g), data="learned", statistic="median", repeats=repeats)
+        t_rank = median_time(lambda: rank(g, policy, seed=1, receiver_view=view), repeats)  # noqa: B023
+        emit("selection_rank_ms", t_rank * 1e3, "ms", **ctx)
+        for fraction in fractions:
+            budget = int(fraction * full)
+            select = lambda: select_for_budget(g, budget, "compact", policy, packet=fields, signer=signer, seed=1,  # noqa: E731, B023
+                                               receiver_view=view)  # fmt: skip
+            subset, _ = select()
+            t_select = median_time(select, repeats)
+            emit("selection_compact_ms", t_select * 1e3, "ms", **ctx, budget_bytes=budget, fraction=fraction,
+                 kept=len(subset), fixed_bytes=packet_size(0, codec="compact", template=fields))  # fmt: skip
 
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, default=25_600)
-    parser.add_argument("--repeats", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=7, help="timed runs per figure (their median)")
     parser.add_argument("--data", nargs="+", choices=("scene", "uniform", "oracle", "learned"),
                         default=["scene", "uniform", "oracle", "learned"])  # fmt: skip
     parser.add_argument("--no-agreement", action="store_true", help="skip splatting (faster)")
+    parser.add_argument("--no-selection", action="store_true", help="skip timing the selection policies")
     args = parser.parse_args()
     assert set(CODECS) == {"f32", "f16", "compact"}
     run(args.n, args.repeats, args.data, not args.no_agreement)
+    if not args.no_selection:
+        run_selection(args.repeats)
     return 0
 
 

@@ -1,8 +1,9 @@
 """vogs_cp.protocol: the wire between vehicles. Bytes in, objects out; no Zenoh session here.
 
 One versioned envelope (``envelope``), the message kinds (``messages``), payload codecs
-(``codecs``), Ed25519 signatures and replay checks (``signing``), exact sizes and budgeted
-selection (``budget``) and the registry of key expressions (``keys``).
+(``codecs``, with ``compact`` and its ``rangecoder``), Ed25519 signatures and replay checks
+(``signing``), exact sizes and budgeted selection (``budget``, with the receiver's view of the
+``lacks`` policy in ``visibility``) and the registry of key expressions (``keys``).
 """
 
 from vogs_cp.protocol.budget import POLICIES, packet_size, rank, select_for_budget
@@ -26,6 +27,7 @@ from vogs_cp.protocol.messages import (
     Stats,
 )
 from vogs_cp.protocol.signing import KeyRegistry, Signer, Verifier, generate_keypair
+from vogs_cp.protocol.visibility import ReceiverView, camera_view
 
 __all__ = [
     "CODECS",
@@ -42,10 +44,12 @@ __all__ = [
     "PacketHeader",
     "PoseBeacon",
     "ProtocolError",
+    "ReceiverView",
     "Signer",
     "Stats",
     "Verifier",
     "bytes_per_gaussian",
+    "camera_view",
     "compact_field_bits",
     "compact_order",
     "decode",

@@ -7,6 +7,8 @@ range-coded compact depends on the data, so ``select_for_budget`` searches the c
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import torch
 from torch import Tensor
@@ -169,9 +171,9 @@ def select_for_budget(
 def _search_coded(gaussians, order, fits, budget, template, signed, signer_id, codec_options) -> int:
     """Largest k with size(k) <= budget and size(k + 1) > budget, given size(fits) <= budget.
 
-    The coded size grows almost linearly with k, so each step interpolates between the two counts
-    that bracket the budget (about four encodes for 6,400 Gaussians); after two steps that land on
-    the same side it bisects instead, which bounds the encodes by twice those of a bisection.
+    The coded size grows almost linearly with k, so each step is a secant through the last two
+    counts tried (the empty packet and the full set first), kept strictly inside the bracket
+    [fits, n) and rounded down; five to seven encodes for 6,400 Gaussians.
     """
     delta = packet_size(
         0, codec="compact", template=template, signed=signed, signer_id=signer_id, **codec_options
@@ -190,24 +192,18 @@ def _search_coded(gaussians, order, fits, budget, template, signed, signer_id, c
         return len(encode(packet, codec="compact", **codec_options)) + delta
 
     n = len(gaussians)
-    size_hi = encoded(n)
-    if size_hi <= budget:
+    tried = [(0, encoded(0)), (n, encoded(n))]
+    if tried[1][1] <= budget:
         return n
     lo, hi = fits, n  # size(lo) fits, size(hi) does not
-    size_lo = encoded(lo)
-    side, streak = None, 0
     while hi - lo > 1:
-        if streak >= 2:
-            k = (lo + hi) // 2
-        else:
-            k = lo + int((budget - size_lo) / max(size_hi - size_lo, 1) * (hi - lo))
-            k = min(max(k, lo + 1), hi - 1)
+        (ka, sa), (kb, sb) = tried[-2], tried[-1]
+        k = math.floor(kb + (budget - sb) * (kb - ka) / (sb - sa)) if sb != sa else (lo + hi) // 2
+        k = min(max(k, lo + 1), hi - 1)
         size = encoded(k)
-        fits_k = size <= budget
-        streak = streak + 1 if fits_k == side else 1
-        side = fits_k
-        if fits_k:
-            lo, size_lo = k, size
+        if size <= budget:
+            lo = k
         else:
-            hi, size_hi = k, size
+            hi = k
+        tried.append((k, size))
     return lo

@@ -118,3 +118,28 @@ def test_bad_views_are_named():
     with pytest.raises(ValueError, match="at least one camera"):
         vis.camera_view([])
     assert len(rank(Gaussians.empty(), "lacks", receiver_view=FRONT)) == 0
+
+
+def test_the_dataset_mounting_sees_all_around_at_street_range(tmp_path):
+    """camera_view of a generated frame's cameras: four cameras (front, right-rear, left-rear, back)
+    that see every direction at 10 m and the LiDAR's height but two wedges at the front corners
+    (the front camera sits 2.5 m ahead of the LiDAR, 100 degrees wide: about 39-51 degrees off the
+    heading at 10 m, narrower farther out)."""
+    from vogs_cp.scenarios import generate_town, load_frame, open_dataset
+
+    generate_town(tmp_path, seed=2, n_cavs=2, n_frames=1, splits={"test": 1}, image_size=(64, 48), progress=False,
+                  workers=1)  # fmt: skip
+    scenario = open_dataset(tmp_path).scenarios[0]
+    cameras = load_frame(scenario, scenario.ego_id, scenario.timestamps[0], images=False).cameras
+    view = vis.camera_view(cameras)
+    assert view.lidar_to_image.shape == (4, 4, 4)
+    fx = torch.tensor([float(cam.intrinsic[0, 0]) for cam in cameras], dtype=torch.float64)
+    assert torch.allclose(vis.focal_px(view.lidar_to_image), fx)
+    yaw = torch.deg2rad(torch.arange(0.0, 360.0, 5.0))
+    ring = torch.stack([10 * torch.cos(yaw), 10 * torch.sin(yaw), torch.zeros_like(yaw)], dim=1)
+    p = vis.project(gaussians(ring.tolist()), view)
+    off_heading = torch.rad2deg(torch.atan2(torch.sin(yaw), torch.cos(yaw))).abs()
+    corner = (off_heading > 36) & (off_heading < 54)
+    assert (p.camera[~corner.numpy()] >= 0).all()
+    assert (p.camera[(off_heading == 45).numpy()] == -1).all()
+    assert p.camera[0] == 0 and p.camera[36] == 3  # straight ahead: front; straight behind: back
