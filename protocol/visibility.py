@@ -8,8 +8,8 @@ class scores c:
 
 - ``in_view``: m projects inside the image of at least one camera, at a depth of at least
   ``near_m`` (closer than that is the receiver's own body, or too close to be of use).
-- ``transmittance`` T: how much of m the receiver's camera sees past the sender's own Gaussians,
-  the only scene the sender knows. In the camera that sees m (the first in mounting order), the
+- ``transmittance`` T (with ``occlusion``, off by default; else 1): how much of m the receiver's
+  camera sees past the sender's own Gaussians, the only scene the sender knows. In the camera that sees m (the first in mounting order), the
   image is cut into BINS_X x BINS_Y bins; every Gaussian j in view covers the bins whose centres lie
   within its projected middle scale f s_mid / depth (at least its own bin, at most
   MAX_FOOTPRINT_BINS), and a Gaussian more than ``occluder_gap_m`` nearer than m that covers m's
@@ -61,7 +61,11 @@ class ReceiverView:
     range_m: float = 20.0  # distance at which the receiver resolves a Gaussian half as well
     near_m: float = 1.0  # nearer than this to a camera counts as not seen, and hides nothing
     occluder_gap_m: float = 0.5  # a Gaussian hides only what lies this much farther along its ray
-    occlusion: bool = True  # False: transmittance 1 everywhere (frusta and distance only)
+    # Off by default: the learned encoder's Gaussians fill space with low-opacity clouds, so nearly
+    # every Gaussian sits behind others and the term ranks little better than confidence; frusta and
+    # distance alone kept more of the collaborative gain at a quarter of the volume on the default
+    # scenario. On, it is there for sweeps (and for encoders whose Gaussians sit on surfaces).
+    occlusion: bool = False
 
     def __post_init__(self) -> None:
         c = self.lidar_to_image.shape[0] if self.lidar_to_image.dim() == 3 else -1

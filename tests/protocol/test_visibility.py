@@ -32,7 +32,7 @@ def camera(yaw_deg: float, x: float = 0.0) -> Cam:
     return Cam(lidar_to_image_matrix(K, to_lidar), (200, 150))
 
 
-FRONT = vis.camera_view([camera(0.0)])
+FRONT = vis.camera_view([camera(0.0)], occlusion=True)
 
 
 def gaussians(means, opacities=None, scale=0.1, confidence=None) -> Gaussians:
@@ -68,7 +68,7 @@ def test_a_nearer_gaussian_hides_what_lies_behind_it_on_its_ray():
     # 10 m: behind the 5 m (1 - 0.6) and the 5.3 m one (1 - 0.5); off the ray: seen; 5.3 m: within the
     # 0.5 m gap of the 5 m one, not hidden; 12 m: behind those three; the 5 m one: nothing in front
     assert t.tolist() == pytest.approx([1.0, 0.4 * 0.5, 1.0, 1.0, 0.4 * 0.5 * 0.5])
-    unblocked = vis.transmittance(g, vis.ReceiverView(FRONT.lidar_to_image, FRONT.image_size, occlusion=False))
+    unblocked = vis.transmittance(g, vis.camera_view([camera(0.0)]))  # occlusion is off by default
     assert unblocked.tolist() == [1.0] * 5
 
 
@@ -81,7 +81,7 @@ def test_seen_falls_with_distance_and_is_zero_outside_every_frustum():
 @pytest.mark.parametrize("seed", range(6))
 def test_the_kernel_agrees_with_the_brute_force_oracle(seed):
     cams = [camera(yaw, x) for yaw, x in ((0, 2.5), (100, 0.0), (-100, 0.0), (180, -2.0))]
-    view = vis.camera_view(cams, occluder_gap_m=[0.0, 0.5, 2.0][seed % 3])
+    view = vis.camera_view(cams, occluder_gap_m=[0.0, 0.5, 2.0][seed % 3], occlusion=True)
     g = random_gaussians(400, seed=seed, scale_range=(0.05, 1.5))
     fast, slow = vis.transmittance(g, view), vis.transmittance_reference(g, view)
     assert np.allclose(fast, slow, rtol=1e-12, atol=0)
@@ -98,11 +98,13 @@ def test_lacks_sends_what_the_receiver_cannot_see_first_then_by_confidence():
     assert order == [3, 2, 4, 1, 0]
     twins = gaussians([[-5.0, 1.0, 0.0], [-5.0, 0.0, 0.0], [5.0, 0.0, 0.0]], confidence=[1.0, 1.0, 1.0])
     assert rank(twins, "lacks", receiver_view=FRONT).tolist() == [0, 1, 2]  # equal scores: by index
+    # without occlusion (the default) only distance counts: 30 m 0.692 x 0.5 = 0.35, 10 m 0.2 x 0.5 = 0.1
+    assert rank(g, "lacks", receiver_view=vis.camera_view([camera(0.0)])).tolist() == [2, 3, 1, 4, 0]
     assert torch.equal(rank(g, "lacks", receiver_view=FRONT), rank(g, "lacks", receiver_view=FRONT))
 
 
 def test_lacks_is_equivariant_to_the_input_order():
-    view = vis.camera_view([camera(yaw) for yaw in (0, 90, 180, 270)])
+    view = vis.camera_view([camera(yaw) for yaw in (0, 90, 180, 270)], occlusion=True)
     g = random_gaussians(300, seed=4)
     perm = torch.randperm(300, generator=torch.Generator().manual_seed(1))
     assert torch.equal(perm[rank(g[perm], "lacks", receiver_view=view)], rank(g, "lacks", receiver_view=view))
