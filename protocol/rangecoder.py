@@ -19,6 +19,10 @@ tuples in registers, which makes a binary decision cost a few nanoseconds):
 The encoder emits exactly as many bytes as the decoder reads (5 at start, one per normalisation),
 and the first one is always 0: ``dec_finished`` checks both. ``ReferenceEncoder`` and
 ``ReferenceDecoder`` below are the same coder in plain Python, the oracle of the tests.
+
+The kernels are inlined into their callers (``compact``'s), which numba caches under the callers'
+own files: after editing this module, delete the ``*.nbi`` / ``*.nbc`` files of ``__pycache__``
+beside those callers, or they keep running the old coder (numba does not track the dependency).
 """
 
 from __future__ import annotations
