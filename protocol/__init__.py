@@ -1,8 +1,9 @@
 """vogs_cp.protocol: the wire between vehicles. Bytes in, objects out; no Zenoh session here.
 
 One versioned envelope (``envelope``), the message kinds (``messages``), payload codecs
-(``codecs``), Ed25519 signatures and replay checks (``signing``), exact sizes and budgeted
-selection (``budget``) and the registry of key expressions (``keys``).
+(``codecs``, with ``compact`` and its ``rangecoder``), Ed25519 signatures and replay checks
+(``signing``), exact sizes and budgeted selection (``budget``, with the receiver's view of the
+``lacks`` policy in ``visibility``) and the registry of key expressions (``keys``).
 
 Names are imported on first use (``vogs_cp.lazy``): `import vogs_cp.protocol` alone loads no torch.
 """
@@ -10,14 +11,17 @@ Names are imported on first use (``vogs_cp.lazy``): `import vogs_cp.protocol` al
 from vogs_cp.lazy import lazy_exports
 
 _EXPORTS = {
-    "POLICIES": "vogs_cp.protocol.budget",
+    "POLICIES": "vogs_cp.protocol.names",
     "packet_size": "vogs_cp.protocol.budget",
     "rank": "vogs_cp.protocol.budget",
     "select_for_budget": "vogs_cp.protocol.budget",
-    "CODECS": "vogs_cp.protocol.codecs",
+    "CODECS": "vogs_cp.protocol.names",
     "MAX_GAUSSIANS": "vogs_cp.protocol.codecs",
     "bytes_per_gaussian": "vogs_cp.protocol.codecs",
     "compact_order": "vogs_cp.protocol.codecs",
+    "compact_field_bits": "vogs_cp.protocol.codecs",
+    "ReceiverView": "vogs_cp.protocol.visibility",
+    "camera_view": "vogs_cp.protocol.visibility",
     "MAX_MESSAGE_BYTES": "vogs_cp.protocol.envelope",
     "SCHEMA_VERSION": "vogs_cp.protocol.envelope",
     "decode": "vogs_cp.protocol.envelope",

@@ -23,7 +23,7 @@ from vogs_cp.scenarios import FRAME_PERIOD_NS
 from vogs_cp_core.metrics import OccupancyMetric
 
 VERSIONED = {"torch": "torch", "numpy": "numpy", "numba": "numba", "msgpack": "msgpack", "zenoh": "eclipse-zenoh",
-             "rerun": "rerun-sdk", "zstandard": "zstandard", "cryptography": "cryptography"}
+             "rerun": "rerun-sdk", "cryptography": "cryptography"}
 
 
 def versions() -> dict[str, str]:

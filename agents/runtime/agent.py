@@ -104,7 +104,7 @@ class VehicleAgent:
         self.encoder = make_encoder(encoder_name, self.scenario, grid=self.grid, max_gaussians=config.max_gaussians,
                                     device=device)
         self.sender = Sender(self.cav, self.grid, config.codec, config.selection, config.seed, config.comm_range_m,
-                             config.pose_noise, signer)
+                             config.pose_noise, signer, receiver_view=self._receiver_view())
         is_ego = self.cav in setup.egos
         self.allowances = AllowanceBook(config.budget if is_ego else None)
         self.closer = EgoFrameCloser(self.cav, self.grid, make_fusion(fusion_name, device=device), self.encoder.name,
@@ -122,6 +122,14 @@ class VehicleAgent:
         self.skipped_rows: list[FrameRow] = []  # an ego's rows of skipped frames, written in frame order
         self.sent_packets, self.sent_bytes = 0, 0
         self.stop = False
+
+    def _receiver_view(self) -> protocol.ReceiverView | None:
+        """What a receiver's cameras see (selection `lacks`): the dataset's mounting, read off this CAV's first frame."""
+        if self.config.selection != "lacks":
+            return None
+        from vogs_cp.scenarios import load_frame
+
+        return protocol.camera_view(load_frame(self.scenario, self.cav, self.timestamps[0], images=False).cameras)
 
     def _load_frame(self, index: int):
         from vogs_cp.scenarios import load_frame

@@ -66,6 +66,7 @@ class Sender:
     comm_range_m: float
     pose_noise: tuple[float, float]  # sigma in m (x, y) and degrees (yaw)
     signer: protocol.Signer | None = None
+    receiver_view: protocol.ReceiverView | None = None  # the receivers' cameras (policy lacks): the same mounting on every CAV
 
     def beacon(self, frame: int, true_pose: torch.Tensor, allowance: dict[str, int]) -> protocol.PoseBeacon:
         """This vehicle's beacon of ``frame``: the pose it believes it has (``noisy_pose``), its ROI, and
@@ -94,6 +95,7 @@ class Sender:
             culled, _ = protocol.select_for_budget(
                 culled, int(allowance), self.codec, self.selection,
                 packet=fields, signed=self.signer is not None, seed=self.seed + frame,
+                receiver_view=self.receiver_view,
             )
         data = protocol.encode(protocol.GaussianPacket(gaussians=culled, **fields), codec=self.codec,
                                signer=self.signer)
