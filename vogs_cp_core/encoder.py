@@ -39,10 +39,10 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 from vogs_cp_core.backbone import ImageBackbone
-from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
+from vogs_cp_core.gaussians import NUM_CLASSES, SCALE_MAX, SCALE_MIN, Gaussians
+from vogs_cp_core.grid import GRID_RANGE_MAX, GRID_RANGE_MIN
 from vogs_cp_core.rotations import q2r, quat_canonical, quat_normalize
 
-SCALE_MIN, SCALE_MAX = 0.01, 1.8
 # Semantics are SEMANTIC_SCALE * softplus(logits): the splatted class logits must be able to outgrow the
 # empty Gaussian's weight (about 10 at the start) within a few optimiser steps.
 SEMANTIC_SCALE = 10.0
@@ -66,8 +66,8 @@ class EncoderConfig:
     feature_dim: int = 32
     num_cameras: int = 4
     backbone_channels: tuple[int, int, int, int] = (16, 32, 64, 96)
-    range_min: tuple[float, float, float] = (-20.0, -20.0, -2.3)
-    range_max: tuple[float, float, float] = (20.0, 20.0, 0.9)
+    range_min: tuple[float, float, float] = GRID_RANGE_MIN
+    range_max: tuple[float, float, float] = GRID_RANGE_MAX
     init_scale_m: float = 0.35
     max_step_m: float = 2.0
     image_size: tuple[int, int] = (192, 144)  # (width, height) the checkpoint was trained at

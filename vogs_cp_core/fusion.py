@@ -38,13 +38,12 @@ import torch
 from torch import Tensor, nn
 
 from vogs_cp_core.encoder import SEMANTIC_SCALE, refine_semantics
-from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
+from vogs_cp_core.gaussians import NUM_CLASSES, SCALE_MAX, SCALE_MIN, Gaussians
 from vogs_cp_core.neighbors import Backend, Neighbourhood, has_neighbor, radius_neighbors
 from vogs_cp_core.rotations import quat_canonical, quat_normalize
 
 FUSION_VARIANTS = ("single", "zero-shot", "naive", "learned")
 SEMANTIC_PROPOSALS = ("neighbour", "uniform")
-SCALE_MIN, SCALE_MAX = 0.01, 1.8
 _EGO_DIM = 3 + 3 + 4 + 1 + NUM_CLASSES  # 24
 _REL_DIM = 3 + 3 + 1 + 1 + NUM_CLASSES  # 21
 _PROPOSAL_DIM = 3 + 3 + 4 + 1 + (NUM_CLASSES - 1)  # 23: dm, s, r, a, 12 class logits

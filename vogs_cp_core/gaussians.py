@@ -17,6 +17,7 @@ CLASS_NAMES: tuple[str, ...] = (
 )  # fmt: skip
 EMPTY_CHANNEL = EMPTY_LABEL - 1
 FLOATS_PER_GAUSSIAN = 3 + 3 + 4 + 1 + NUM_CLASSES  # 24, the paper's accounting
+SCALE_MIN, SCALE_MAX = 0.01, 1.8  # metres: the range a Gaussian's axis lengths take (docs/DESIGN.md, "Facts")
 
 
 @dataclass(frozen=True)

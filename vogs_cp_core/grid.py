@@ -7,14 +7,19 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
+# OPV2V's occupancy grid in the ego's LiDAR frame (docs/DESIGN.md, "Facts"): 100 x 100 x 8 voxels of 0.4 m.
+GRID_RANGE_MIN: tuple[float, float, float] = (-20.0, -20.0, -2.3)
+GRID_RANGE_MAX: tuple[float, float, float] = (20.0, 20.0, 0.9)
+GRID_SHAPE: tuple[int, int, int] = (100, 100, 8)
+
 
 @dataclass(frozen=True)
 class VoxelGrid:
     """An axis-aligned grid; voxel (i, j, k) has centre range_min + (index + 0.5) * voxel_size."""
 
-    range_min: tuple[float, float, float] = (-20.0, -20.0, -2.3)
-    range_max: tuple[float, float, float] = (20.0, 20.0, 0.9)
-    shape: tuple[int, int, int] = (100, 100, 8)
+    range_min: tuple[float, float, float] = GRID_RANGE_MIN
+    range_max: tuple[float, float, float] = GRID_RANGE_MAX
+    shape: tuple[int, int, int] = GRID_SHAPE
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "range_min", tuple(float(v) for v in self.range_min))

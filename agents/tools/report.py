@@ -16,8 +16,8 @@ METRIC_COLUMNS = ("iou", "miou", "iou_single", "miou_single", "mb_per_message", 
 PLOT_FILES = {"mb": "miou_vs_mb.png", "latency": "miou_vs_latency.png", "pose_noise": "miou_vs_pose_noise.png"}
 
 
-def _without(values, axis: str) -> tuple:
-    return tuple((n, v) for n, v in values if n != axis)
+def _without(values, *axes: str) -> tuple:
+    return tuple((n, v) for n, v in values if n not in axes)
 
 
 def accumulate_scenarios(outcomes: Sequence[PointOutcome]) -> list[PointOutcome]:
@@ -57,11 +57,12 @@ def accumulate_scenarios(outcomes: Sequence[PointOutcome]) -> list[PointOutcome]
 def against_unbudgeted(outcomes: Sequence[PointOutcome]) -> dict[str, tuple[float | None, float | None]]:
     """slug -> (its MB per message as a share of the same setting without a budget, the share of that setting's
     collaborative mIoU gain over single it keeps); None where there is no unbudgeted point to compare with."""
-    free = {_without(o.point.values, "budgets"): o.summary for o in outcomes
+    # without a budget the selection is moot: the one unbudgeted point serves every policy
+    free = {_without(o.point.values, "budgets", "selections"): o.summary for o in outcomes
             if dict(o.point.values).get("budgets", 0) is None and o.summary is not None}
     shares = {}
     for o in outcomes:
-        base = free.get(_without(o.point.values, "budgets"))
+        base = free.get(_without(o.point.values, "budgets", "selections"))
         s = o.summary
         if base is None or s is None or not base.mean_bytes_per_message:
             shares[o.point.slug] = (None, None)

@@ -241,7 +241,11 @@ def point_slug(values: Sequence[tuple[str, Any]]) -> str:
 
 
 def expand_grid(base: RunConfig, axes: Mapping[str, Sequence[Any]], *, out: str | Path) -> list[SweepPoint]:
-    """The product of ``axes`` (axis name -> values), in AXES order with the last axis varying fastest."""
+    """The product of ``axes`` (axis name -> values), in AXES order with the last axis varying fastest.
+
+    Settings that cannot differ are run once: without a budget the selection policy picks nothing, so of
+    the points with no budget only those with the first selection are kept (no two points measure the
+    same run under different labels)."""
     unknown = sorted(set(axes) - set(AXES_BY_NAME))
     if unknown:
         raise SweepError(f"unknown sweep axes {', '.join(unknown)} (known: {', '.join(AXES_BY_NAME)})")
@@ -252,6 +256,10 @@ def expand_grid(base: RunConfig, axes: Mapping[str, Sequence[Any]], *, out: str 
     points = []
     for combo in itertools.product(*(axes[name] for name in names)):
         values = tuple(zip(names, combo, strict=True))
+        chosen = dict(values)
+        if chosen.get("budgets", 0) is None and chosen.get("selections", axes.get("selections", [None])[0]) != \
+                axes.get("selections", [None])[0]:
+            continue
         slug = point_slug(values)
         settings = {AXES_BY_NAME[name].field: value for name, value in values}
         config = replace(base, **settings, out=str(Path(out) / "points" / slug), rerun="none")

@@ -450,3 +450,9 @@ def test_scenarios_accumulate_exactly_and_budgets_compare_with_no_budget(tmp_pat
     volume, gain = shares[merged[20_000].point.slug]
     assert volume == pytest.approx(2000 / 6000) and gain == pytest.approx(0.5)
     assert shares[merged[None].point.slug] == pytest.approx((1.0, 1.0))
+
+
+def test_points_without_a_budget_run_once_whatever_the_selection(tmp_path):
+    points = expand_grid(RunConfig(), {"budgets": (20_000, None), "selections": ("confidence", "lacks")}, out=tmp_path)
+    assert [(p.value("budgets"), p.value("selections")) for p in points] == [
+        (20_000, "confidence"), (20_000, "lacks"), (None, "confidence")]
