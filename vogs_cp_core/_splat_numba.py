@@ -30,13 +30,16 @@ def use_workqueue_threading() -> None:
     later torch op in the process ran about 100x slower here (a metric update: 0.3 ms -> 40 ms), and
     the kernel itself 10x slower. The workqueue layer has no OpenMP. It must not be entered from two
     threads at once: with one thread (torch.get_num_threads() == 1, as in every agent process) the
-    serial kernel runs, which any number of Python threads may call. numba fixes its layer when the
-    first parallel kernel launches, so choosing it here (not at import) still takes effect. A user's
-    NUMBA_THREADING_LAYER wins.
+    serial kernel runs, which any number of Python threads may call. A user's NUMBA_THREADING_LAYER wins.
     """
     if "NUMBA_THREADING_LAYER" not in os.environ:
         numba.config.THREADING_LAYER = "workqueue"
 
+
+# Chosen at import, before any parallel kernel of the package is compiled or loaded from the cache:
+# numba starts its threading layer then, not at the first launch (a layer chosen later came too late,
+# the OpenMP pool was up and torch.get_num_threads() had gone from 1 to 2 in every agent).
+use_workqueue_threading()
 
 LANES = 16  # padded channel count of the accumulator
 _PARALLEL_LOCK = threading.Lock()  # the workqueue layer runs one parallel kernel at a time

@@ -148,7 +148,9 @@ class Fusion:
         """The fused set, on own's device (the module runs where it was placed, ``make_fusion``)."""
         if self.variant == "single" or not received:
             return own
-        device = own.device if self.module is None else next(self.module.parameters()).device
+        if self.module is None:  # stacking: one copy of every set into one, on own's device
+            return Gaussians.cat([own, *(g.to(own.device, own.dtype) for g in received)])
+        device = next(self.module.parameters()).device
         with torch.no_grad():
             fused = fuse_variant(self.variant, own.to(device), [g.to(device, own.dtype) for g in received],
                                  fusion=self.module)

@@ -315,3 +315,25 @@ def test_numba_pair_finder_equals_the_dense_torch_pairs_and_pair_sums_equal_spla
     torch.testing.assert_close(pairs.sums(coef, GRID), splat(g, GRID, backend="numba"), atol=1e-5, rtol=1e-5)
     with pytest.raises(ValueError, match=r"coefficients must be \[60, 13\]"):
         pairs.sums(coef[:5], GRID)
+
+
+def test_compiled_kernels_leave_torch_one_thread():
+    """An agent runs with OMP_NUM_THREADS=1; warming the compiled kernels (which starts numba's
+    threading layer) must keep torch at one thread and numba off OpenMP. With the OpenMP layer,
+    started by the first kernel before a later choice of layer could apply, torch went to 2 threads
+    in every agent and a stacking fusion took 23 ms instead of 0.6 ms."""
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import torch, numba\n"
+        "from vogs_cp_core import _splat_numba, _encoder_numba\n"
+        "_splat_numba.warm_up(); _encoder_numba.warm_up(threads=1)\n"
+        "print(torch.get_num_threads(), numba.threading_layer())\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "NUMBA_THREADING_LAYER"}
+    env["OMP_NUM_THREADS"] = "1"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["1", "workqueue"]
