@@ -227,6 +227,7 @@ def _plot(outcomes: Sequence[PointOutcome], *, path: Path, x_of: Callable[[Point
     fig = Figure(figsize=(7.0, 4.6), dpi=100)
     ax = fig.add_subplot()
     top = max([o.summary.miou for m in groups.values() for o in m] + known + [1.0])
+    noted: set[tuple[str, str]] = set()  # a note that several series share at one x (2 digits) is written once
     for index, (key, members) in enumerate(groups.items()):
         colour = f"C{index % 10}"
         members = sorted(members, key=x_of)
@@ -234,8 +235,10 @@ def _plot(outcomes: Sequence[PointOutcome], *, path: Path, x_of: Callable[[Point
         ys = [o.summary.miou for o in members]
         ax.plot(xs, ys, "o", color=colour, label=f"{_series_label(key)}: collaborative")
         for x, y, outcome in zip(xs, ys, members, strict=True):
-            if note := note_of(outcome):
-                ax.annotate(note, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7, color=colour)
+            note = note_of(outcome)
+            if note and (note, f"{x:.2g}") not in noted:
+                noted.add((note, f"{x:.2g}"))
+                ax.annotate(note, (x, y), textcoords="offset points", xytext=(4, 4), fontsize=7, color="0.3")
         own = [o.summary.miou_single for o in members if o.summary.miou_single is not None]
         if not one_single and own:
             ax.axhline(sum(own) / len(own), color=colour, linestyle="--", alpha=0.6,
