@@ -16,7 +16,7 @@ import torch
 from vogs_cp import protocol
 from vogs_cp.agents.records import EgoPart, FrameRow, FrameStatus, PacketStatus, RxEntry, RxTotals, Scores
 from vogs_cp.agents.runtime.inbox import ArrivedPacket
-from vogs_cp.agents.runtime.models import Fusion
+from vogs_cp.agents.runtime.models import Fused, Fusion
 from vogs_cp.agents.runtime.sender import planar_distance_m
 from vogs_cp.scenarios import COMM_RANGE_M
 from vogs_cp_core import Gaussians, VoxelGrid, transform_gaussians
@@ -117,11 +117,12 @@ class EgoFrameCloser:
         decode_ms = (time.perf_counter() - tic) * 1e3
 
         tic = time.perf_counter()
-        fused = self.fusion(own.gaussians, received) if received else own.gaussians
+        fusion = self.fusion(own.gaussians, received)
+        fused = fusion.gaussians
         fuse_ms = (time.perf_counter() - tic) * 1e3
 
         tic = time.perf_counter()
-        labels_single, labels_fused = self._labels(own, received, fused)
+        labels_single, labels_fused = self._labels(own, fusion)
         splat_ms = (time.perf_counter() - tic) * 1e3
         self.last_received, self.last_fused, self.last_labels = by_sender, fused, labels_fused
 
@@ -145,21 +146,31 @@ class EgoFrameCloser:
         self.rows.append(row)
         return row
 
-    def _labels(self, own: OwnFrame, received: list[Gaussians], fused: Gaussians) -> tuple[torch.Tensor, torch.Tensor]:
-        """(labels of the ego alone, labels of the fused scene), uint8 [X, Y, Z]."""
+    def _labels(self, own: OwnFrame, fusion: Fused) -> tuple[torch.Tensor, torch.Tensor]:
+        """(labels of the ego alone, labels of the fused scene), uint8 [X, Y, Z].
+
+        Splatting is additive: the fused scene's sums are the ego's own (computed ahead, they do not
+        depend on what arrives) plus those of what the fusion added, minus those of the own Gaussians it
+        changed. Stacking changes none, so its sums are exactly own + received; the learned fusion
+        changes the ego Gaussians with a neighbour (a seventh to two fifths of them in the default
+        scenario), so it splats those twice instead of the whole fused set once, while that is less
+        work (twice the changed ones fewer than the own set). Same labels to the voxel on the default
+        run's 20 frames (floating-point sums in another order could split a tie differently).
+        """
         empty = EmptyGaussian(weight=own.empty_weight)
         own_sums = own.sums if own.sums is not None else self.sums(own.gaussians, own.radius_sigmas)
-        if fused is own.gaussians:
+        if fusion.gaussians is own.gaussians:
             labels_single, _ = labels_of_sums(own_sums, self.grid, empty=empty)
             return labels_single, labels_single
-        if self.fusion.stacks:
-            # Splatting is additive and stacking keeps every Gaussian: the stacked scene's labels come
-            # from the ego's sums plus the received ones'.
-            extra = self.sums(Gaussians.cat(received), own.radius_sigmas)
-            labels_single, labels_fused = labels_of_sums(own_sums, self.grid, empty=empty, extra=extra)
+        replaced = fusion.replaced()
+        if replaced is not None and 2 * len(replaced) >= len(own.gaussians):  # the whole set splats faster
+            labels_single, _ = labels_of_sums(own_sums, self.grid, empty=empty)
+            labels_fused, _ = splat_labels(fusion.gaussians, self.grid, empty=empty, radius_sigmas=own.radius_sigmas)
             return labels_single, labels_fused
-        labels_single, _ = labels_of_sums(own_sums, self.grid, empty=empty)
-        labels_fused, _ = splat_labels(fused, self.grid, empty=empty, radius_sigmas=own.radius_sigmas)
+        extra = self.sums(fusion.added(), own.radius_sigmas)
+        if replaced is not None:
+            extra -= self.sums(replaced, own.radius_sigmas)
+        labels_single, labels_fused = labels_of_sums(own_sums, self.grid, empty=empty, extra=extra)
         return labels_single, labels_fused
 
     @staticmethod

@@ -3,7 +3,7 @@
 Encoders: `oracle` fits Gaussians to the CAV's own semantic LiDAR points: an upper bound on what a
 camera encoder can send, and not vision-only. `learned` runs the shipped VOGS-CP vision encoder on
 the CAV's four camera images. Fusion: `single`, `zero-shot` (stacking) or `learned` (the shipped
-cross-agent fusion module), all through ``vogs_cp_core.fuse_variant``.
+cross-agent fusion module).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from vogs_cp.agents.checkpoints import (
     splat_radius,
 )
 from vogs_cp.errors import VogsCpError
-from vogs_cp_core import Gaussians, VoxelGrid, fuse_variant
+from vogs_cp_core import Gaussians, VoxelGrid
 from vogs_cp_core.fusion import CrossAgentFusion
 from vogs_cp_core.oracle import EMPTY_WEIGHT_BY_CELL, fit_gaussians_adaptive
 
@@ -128,6 +128,32 @@ def make_encoder(name: str, scenario, *, grid: VoxelGrid, max_gaussians: int | N
 
 
 @dataclass(frozen=True)
+class Fused:
+    """The ego's fused set and how it differs from the ego's own [N]: rows [0, N) are the own Gaussians,
+    those of ``changed`` ([N] bool, None: none) moved or re-weighted by the fusion; rows from N on were
+    added (stacked or unmatched received ones). The additive splat of the fused set is then the own
+    set's plus that of ``added()`` minus that of ``replaced()`` (``EgoFrameCloser._labels``)."""
+
+    gaussians: Gaussians
+    own: Gaussians
+    changed: torch.Tensor | None = None
+
+    def added(self) -> Gaussians:
+        """The fused rows that are not own Gaussians as they were: the changed ones and the appended ones."""
+        n = len(self.own)
+        if self.changed is None or not bool(self.changed.any()):
+            return self.gaussians[n:]
+        keep = torch.cat((self.changed, torch.ones(len(self.gaussians) - n, dtype=torch.bool)))
+        return self.gaussians[keep]
+
+    def replaced(self) -> Gaussians | None:
+        """The own Gaussians the fused set holds changed, as they were (None: none)."""
+        if self.changed is None or not bool(self.changed.any()):
+            return None
+        return self.own[self.changed]
+
+
+@dataclass
 class Fusion:
     """The ego's fusion: its own Gaussians and the received sets (in the ego frame) -> one set."""
 
@@ -139,22 +165,16 @@ class Fusion:
         if self.module is not None:
             self.module.warm_up()
 
-    @property
-    def stacks(self) -> bool:
-        """Zero-shot keeps every Gaussian as it is: the stacked scene's splat is the sum of the sets' splats."""
-        return self.variant == "zero-shot"
-
-    def __call__(self, own: Gaussians, received: list[Gaussians]) -> Gaussians:
+    def __call__(self, own: Gaussians, received: list[Gaussians]) -> Fused:
         """The fused set, on own's device (the module runs where it was placed, ``make_fusion``)."""
         if self.variant == "single" or not received:
-            return own
+            return Fused(own, own)
         if self.module is None:  # stacking: one copy of every set into one, on own's device
-            return Gaussians.cat([own, *(g.to(own.device, own.dtype) for g in received)])
+            return Fused(Gaussians.cat([own, *(g.to(own.device, own.dtype) for g in received)]), own)
         device = next(self.module.parameters()).device
         with torch.no_grad():
-            fused = fuse_variant(self.variant, own.to(device), [g.to(device, own.dtype) for g in received],
-                                 fusion=self.module)
-        return fused.to(own.device)
+            out = self.module.fuse(own.to(device), Gaussians.cat([g.to(device, own.dtype) for g in received]))
+        return Fused(out.gaussians.to(own.device), own, out.changed.to(own.device))
 
 
 FUSIONS = ("single", "zero-shot", "learned")

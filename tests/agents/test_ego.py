@@ -123,3 +123,36 @@ def test_stacked_logits_shortcut_equals_splatting_the_stacked_set():
           outcomes=[protocol.LinkOutcome("1", 0, len(data), "delivered", "", 0.0)])
     expected = logits_to_labels(splat(Gaussians.cat([own, other]), GRID, empty=EmptyGaussian(weight=0.4)))
     assert (c.last_labels != expected).float().mean() < 1e-3  # float32 sums in another order: rare ties
+
+
+def _scene(seed: int, n: int, x0: float) -> Gaussians:
+    g = torch.Generator().manual_seed(seed)
+    sem = 0.1 * torch.rand(n, 13, generator=g)
+    sem[torch.arange(n), torch.randint(0, 12, (n,), generator=g)] += 1.0  # one class each, mostly
+    means = torch.rand(n, 3, generator=g) * torch.tensor([3.0, 6.0, 1.2]) + torch.tensor([x0, -3.0, -0.6])
+    return Gaussians(means, 0.2 + 0.3 * torch.rand(n, 3, generator=g), torch.tensor([[1.0, 0, 0, 0]]).repeat(n, 1),
+                     0.5 + 0.5 * torch.rand(n, generator=g), sem / sem.sum(-1, keepdim=True))
+
+
+def test_fused_labels_from_the_own_sums_match_a_splat_of_the_whole_fused_set():
+    """The ego labels its fused scene as own sums + splat(added) - splat(replaced); a learned fusion that
+    changes some own Gaussians and appends others must give the labels of splatting the fused set."""
+    from vogs_cp_core.fusion import CrossAgentFusion
+    from vogs_cp_core.splatting import EmptyGaussian, splat_labels
+
+    torch.manual_seed(0)
+    module = CrossAgentFusion(radius=0.4).eval()
+    for p in module.parameters():  # a module whose proposals are not zero: geometry and semantics move
+        torch.nn.init.normal_(p, std=0.05)
+    c = EgoFrameCloser(ego="0", grid=GRID, fusion=Fusion("learned", module))
+    own_set, theirs = _scene(1, 120, -3.5), _scene(2, 120, -1.0)  # half the received overlap the ego's
+    fusion = c.fusion(own_set, [theirs])
+    n_changed = int(fusion.changed.sum())
+    assert 0 < 2 * n_changed < len(own_set) and len(fusion.gaussians) > len(own_set)  # the split path runs
+    own = OwnFrame(own_set, empty_weight=0.4, radius_sigmas=3.0)
+    labels_single, labels_fused = c._labels(own, fusion)
+    empty = EmptyGaussian(weight=0.4)
+    expected, _ = splat_labels(fusion.gaussians, GRID, empty=empty, radius_sigmas=3.0)
+    alone, _ = splat_labels(own_set, GRID, empty=empty, radius_sigmas=3.0)
+    assert torch.equal(labels_fused, expected) and torch.equal(labels_single, alone)
+    assert not torch.equal(labels_fused, labels_single)
