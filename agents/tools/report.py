@@ -185,8 +185,9 @@ def _short(name: str, value: Any) -> str:
     return AXES_BY_NAME[name].legend(value)
 
 
-def _series_label(values: Sequence[tuple[str, Any]]) -> str:
-    return ", ".join(_short(n, v) for n, v in values) or "collaborative"
+def _series_label(values: Sequence[tuple[str, Any]], what: str) -> str:
+    """'f16, lacks selection: collaborative'; just 'collaborative' for a plot of one series."""
+    return ": ".join(part for part in (", ".join(_short(n, v) for n, v in values), what) if part)
 
 
 # Communication volumes of the paper's Table (Semantic-OPV2V): marked on the MB plot as volumes only,
@@ -233,7 +234,7 @@ def _plot(outcomes: Sequence[PointOutcome], *, path: Path, x_of: Callable[[Point
         members = sorted(members, key=x_of)
         xs = [x_of(o) for o in members]
         ys = [o.summary.miou for o in members]
-        ax.plot(xs, ys, "o", color=colour, label=f"{_series_label(key)}: collaborative")
+        ax.plot(xs, ys, "o", color=colour, label=_series_label(key, "collaborative"))
         for x, y, outcome in zip(xs, ys, members, strict=True):
             note = note_of(outcome)
             if note and (note, f"{x:.2g}") not in noted:
@@ -242,7 +243,7 @@ def _plot(outcomes: Sequence[PointOutcome], *, path: Path, x_of: Callable[[Point
         own = [o.summary.miou_single for o in members if o.summary.miou_single is not None]
         if not one_single and own:
             ax.axhline(sum(own) / len(own), color=colour, linestyle="--", alpha=0.6,
-                       label=f"{_series_label(key)}: ego alone")
+                       label=_series_label(key, "ego alone"))
     if one_single:
         ax.axhline(sum(known) / len(known), color="0.4", linestyle="--", label="ego alone (single agent)")
     for label, x in (marks or {}).items():
