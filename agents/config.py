@@ -83,7 +83,7 @@ class RunConfig:
     fusion: str = "auto"  # learned when the checkpoint holds the fusion module, else zero-shot
     codec: str = "f32"
     budget: int | None = None  # bytes per frame an ego accepts from all senders together; None = unlimited
-    selection: str = "confidence"
+    selection: str = "lacks"  # what the receiver cannot see first: the best policy of the budget sweeps
     max_gaussians: int | None = None  # Gaussians per agent and frame; None = the encoder's own (module docstring)
     device: str = "auto"  # where the encoder and the fusion module run: auto (CUDA when present), cpu, cuda[:N]
     channel: str = "ideal"
