@@ -49,7 +49,8 @@ def accumulate_scenarios(outcomes: Sequence[PointOutcome]) -> list[PointOutcome]
         summary = replace(first, **Accumulated.fields_of(Scores.of(collab.compute()), Scores.of(single.compute()),
                                                          RxTotals.of_rows(rows)),
                           frames=sum(m.summary.frames for m in members), rows=len(rows), realtime_factor=None,
-                          resolved={**first.resolved, "scenario": f"{len(members)} scenarios"})
+                          resolved={**first.resolved, "scenario": f"{len(members)} scenarios",
+                                    "scenarios": [m.summary.resolved.get("scenario") for m in members]})
         merged.append(PointOutcome(point, "ran", summary, members[0].log_path))
     return merged
 
@@ -121,9 +122,11 @@ def _cell(value: Any, digits: int) -> str:
 def markdown_table(outcomes: Sequence[PointOutcome]) -> str:
     """A markdown table of the points: swept values, MB and Gaussians per message, IoU and mIoU (percent)."""
     names = [name for name, _ in outcomes[0].point.values] if outcomes else []
+    budgeted = "budgets" in names  # the shares against the unbudgeted point mean nothing on other axes
     head = [AXES_BY_NAME[n].label for n in names] + ["MB / message", "Gaussians / message", "IoU", "mIoU",
                                                       "IoU single", "mIoU single", "fused", "late", "lost",
-                                                      "real-time factor", "volume vs no budget", "gain kept"]
+                                                      "real-time factor"]
+    head += ["volume vs no budget", "gain kept"] if budgeted else []
     shares = against_unbudgeted(outcomes)
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(names) + ["---:"] * (len(head) - len(names))) + "|"]
     for outcome in outcomes:
@@ -135,7 +138,8 @@ def markdown_table(outcomes: Sequence[PointOutcome]) -> str:
             cells += [f"{s.mean_bytes_per_message / 1e6:.4f}", f"{s.mean_gaussians_per_message:.0f}",
                       _cell(s.iou, 2), _cell(s.miou, 2), _cell(s.iou_single, 2), _cell(s.miou_single, 2),
                       *(str(s.packets_by_status.get(k, 0)) for k in ("fused", "late", "lost")),
-                      _cell(s.realtime_factor, 3), *(_percent(v) for v in shares[outcome.point.slug])]
+                      _cell(s.realtime_factor, 3)]
+            cells += [_percent(v) for v in shares[outcome.point.slug]] if budgeted else []
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -156,8 +160,12 @@ def _preamble(outcomes: Sequence[PointOutcome]) -> str:
     first = done[0]
     config, resolved = first.config, first.resolved
     where = "the embedded default scenario" if resolved.get("default_data") else f"`{resolved.get('data')}`"
-    text = (f"{len(outcomes)} virtual-clock runs of {where} (scenario `{resolved.get('scenario')}`, "
-            f"{first.frames} frames, encoder `{first.encoder}`, fusion `{first.fusion}`, "
+    scenarios = sorted({str(s.resolved.get("scenario")) for s in done})
+    which = f"scenario `{scenarios[0]}`" if len(scenarios) == 1 else \
+        f"scenarios {', '.join(f'`{n}`' for n in scenarios)}"
+    frames = sorted({s.frames for s in done})
+    text = (f"{len(outcomes)} virtual-clock runs of {where} ({which}, "
+            f"{'/'.join(map(str, frames))} frames each, encoder `{first.encoder}`, fusion `{first.fusion}`, "
             f"channel `{config.get('channel')}`). IoU and mIoU in percent, accumulated over the run against the "
             "collaborative ground truth; *single* is the ego's own Gaussians alone. MB / message: mean encoded "
             "packet size on the wire (header and signature included).")
@@ -204,8 +212,10 @@ def _plot_title(title: str, outcomes: Sequence[PointOutcome]) -> str:
     encoders = sorted({s.encoder for s in done})
     fusions = sorted({s.fusion for s in done})
     oracle = " (LiDAR oracle, not vision-only)" if encoders == ["oracle"] else ""
+    names = first.resolved.get("scenarios")  # several, accumulated (accumulate_scenarios)
+    where = f"{len(names)} scenarios" if names else f"scenario {first.resolved.get('scenario')}"
     return (f"{title}\nencoder {', '.join(encoders)}{oracle}, fusion {', '.join(fusions)}, "
-            f"scenario {first.resolved.get('scenario')}, {first.frames} frames")
+            f"{where}, {first.frames} frames")
 
 
 def _plot(outcomes: Sequence[PointOutcome], *, path: Path, x_of: Callable[[PointOutcome], float],

@@ -196,6 +196,7 @@ def test_report_rows_table_and_only_the_swept_plots(tmp_path):
     assert table[0].startswith("| codec | latency (ms) | MB / message |")
     assert table[2].split(" | ")[:5] == ["| f32", "50", "0.2500", "1000", "50.00"]
     assert "failed" in table[3]
+    assert "gain kept" not in table[0]  # no budget axis: nothing to compare with an unbudgeted run
 
     files = write_report(outcomes, out=tmp_path, axes=axes)
     assert [f.name for f in files] == ["sweep.csv", "sweep.md", "miou_vs_mb.png"]  # one latency: no latency plot
@@ -450,6 +451,9 @@ def test_scenarios_accumulate_exactly_and_budgets_compare_with_no_budget(tmp_pat
     volume, gain = shares[merged[20_000].point.slug]
     assert volume == pytest.approx(2000 / 6000) and gain == pytest.approx(0.5)
     assert shares[merged[None].point.slug] == pytest.approx((1.0, 1.0))
+    table = markdown_table(list(merged.values())).splitlines()
+    assert table[0].endswith("| volume vs no budget | gain kept |")
+    assert table[2].endswith("| 33.3 % | 50.0 % |")
 
 
 def test_points_without_a_budget_run_once_whatever_the_selection(tmp_path):
