@@ -4,6 +4,11 @@
 Zenoh's callbacks only stamp the arrival time and hand the sample to one queue; a single worker
 thread decodes, feeds the ``FrameScheduler`` and performs its actions (publishing deliveries when
 due, then flushes), so events are handled in arrival order and no callback ever blocks.
+
+A departure (a liveliness token gone) takes effect ``LEAVE_GRACE_S`` after it is seen: Zenoh orders
+data messages among themselves but not against declarations, so the undeclaration of a sender that
+exits right after its last packet can overtake that packet on a loaded router; acting at once
+would close the frame without it.
 """
 
 from __future__ import annotations
@@ -43,6 +48,7 @@ log = logging.getLogger(__name__)
 
 BROKER_ROLE = "broker"
 REALTIME_WINDOW = 50  # frames past the newest closed one the broker holds under the real-time clock
+LEAVE_GRACE_S = 1.0  # how long a departure waits for the leaver's messages still on the way
 _STOP = object()
 
 
@@ -78,6 +84,15 @@ class BrokerConfig:
 
 
 @dataclass(frozen=True)
+class _Departure:
+    """A liveliness token gone, acted on after the grace (``LEAVE_GRACE_S``) unless the agent came back."""
+
+    agent: str
+    t_wall_ns: int  # when the token went
+    token: int  # which departure of the agent this is; a later join or departure supersedes it
+
+
+@dataclass(frozen=True)
 class _Inbound:
     kind: str  # "tx", "beacon", "stats", "alive"
     key: str
@@ -106,6 +121,7 @@ class Broker:
         self._inbox: queue.SimpleQueue = queue.SimpleQueue()
         self._timers: list[tuple[int, int, object]] = []  # (due wall ns, order, action)
         self._order = itertools.count()
+        self._departing: dict[str, int] = {}  # agent -> token of its pending departure
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._declared: list = []
         self._session: zenoh.Session | None = None
@@ -261,6 +277,9 @@ class Broker:
             self.dropped[f"{item.kind}/{reason}"] += 1
             log.warning("rejected %s message on %s: %s", item.kind, item.key, exc)
             return
+        self._dispatch(actions)
+
+    def _dispatch(self, actions: list) -> None:
         for action in actions:
             if action.due_ns is None:
                 self._perform(action)
@@ -277,10 +296,15 @@ class Broker:
                                          reason="unknown_agent")
         if item.joined:
             log.info("agent %s joined", agent)
+            self._departing.pop(agent, None)  # back within the grace: its departure never happened
             self.scheduler.join(agent)
             return []
         log.info("agent %s left", agent)
-        return self.scheduler.leave(agent, now_ns=self._sim_ns(item.t_wall_ns))
+        token = next(self._order)
+        self._departing[agent] = token
+        due = time.time_ns() + int(LEAVE_GRACE_S * 1e9)
+        heapq.heappush(self._timers, (due, token, _Departure(agent, item.t_wall_ns, token)))
+        return []
 
     def _decode(self, item: _Inbound):
         return protocol.decode(item.payload, verifier=self.verifier)
@@ -322,7 +346,11 @@ class Broker:
         return self.scheduler.sender_done(stats.agent, frame=stats.frame, now_ns=self._sim_ns(item.t_wall_ns))
 
     def _perform(self, action: object) -> None:
-        if isinstance(action, Delivery):
+        if isinstance(action, _Departure):
+            if self._departing.get(action.agent) == action.token:
+                del self._departing[action.agent]
+                self._dispatch(self.scheduler.leave(action.agent, now_ns=self._sim_ns(action.t_wall_ns)))
+        elif isinstance(action, Delivery):
             self._deliver(action)
         elif isinstance(action, FrameFlush):
             self._flush(action)
