@@ -601,6 +601,16 @@ def _nb_decode_coded(buf, mb, bits, k, sort, qmax, probs, q, sym):
     return 0
 
 
+@numba.njit(cache=True, nogil=True)
+def rotation_sumsq_bound(bits):
+    """The largest sum of squares the three smallest components of a unit quaternion decode to with
+    ``bits`` bits each: 3 (1/2 + e)^2, each at most 1/2 (all four equal) plus its rounding error
+    e = 1 / (sqrt(2) (2^bits - 1)); 0.758 at 8 bits, 0.898 at 4 (below 1: the largest is then real).
+    Codes beyond it describe no quaternion."""
+    e = _INV_SQRT2 / ((1 << bits) - 1)
+    return 3.0 * (0.5 + e) * (0.5 + e) + 1e-9
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _nb_dequantise(q, sym, lo, hi, step, scale_of, bits, k, floor_mask, means, scales, rotations, opacities,
                    semantics):  # fmt: skip
@@ -608,6 +618,7 @@ def _nb_dequantise(q, sym, lo, hi, step, scale_of, bits, k, floor_mask, means, s
     # scale_of [256] float32, the scale of each code. Returns 0 or a status.
     n, n_ch = q.shape[0], semantics.shape[1]
     levels = (1 << bits) - 1
+    max_sumsq = rotation_sumsq_bound(bits)
     l_ratio, l_floor = (1 << RATIO_BITS) - 1, (1 << FLOOR_BITS) - 1
     in_top = np.zeros(n_ch, dtype=np.bool_)
     for i in range(n):
@@ -620,9 +631,9 @@ def _nb_dequantise(q, sym, lo, hi, step, scale_of, bits, k, floor_mask, means, s
         s1 = (np.float64((rcode >> bits) & levels) / levels * 2.0 - 1.0) * _INV_SQRT2
         s2 = (np.float64((rcode >> (2 * bits)) & levels) / levels * 2.0 - 1.0) * _INV_SQRT2
         sumsq = s0 * s0 + s1 * s1 + s2 * s2
-        if sumsq > 0.76:
+        if sumsq > max_sumsq:
             return 2
-        lg = math.sqrt(1.0 - sumsq)
+        lg = math.sqrt(max(1.0 - sumsq, 0.0))
         inv = 1.0 / math.sqrt(sumsq + lg * lg)
         if big == 0:
             c0, c1, c2, c3 = lg, s0, s1, s2

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -167,6 +168,21 @@ def test_compact_rotation_bound_on_many_random_rotations(bits):
     stated = {7: 2.3, 10: 0.28}[bits]
     assert angle.max() <= stated
     assert angle.max() >= stated / 20  # the bound is not vacuous
+
+
+@pytest.mark.parametrize("bits", range(4, 11))
+def test_compact_decodes_every_rotation_it_encodes_at_every_width(bits):
+    # the worst case of the three-smallest code: all four components near 1/2, rounded upwards
+    g = random_gaussians(4000, seed=5)
+    near_half = torch.full((2000, 4), 0.5) + 0.02 * torch.randn(2000, 4, generator=torch.Generator().manual_seed(6))
+    g = replace(g, rotations=torch.cat([g.rotations[:2000], near_half / near_half.norm(dim=1, keepdim=True)]))
+    for entropy in (False, True):
+        out = decode(encode(packet(g), codec="compact", entropy=entropy, sort=False, rotation_bits=bits)).gaussians
+        assert torch.allclose(out.rotations.norm(dim=1), torch.ones(len(g)), atol=1e-5)
+        angle = rotation_angle_deg(g.rotations, out.rotations)
+        d = math.sqrt(2) / ((1 << bits) - 1) / 2  # the module docstring's bound on the angle error
+        stated = math.degrees(4 * math.asin(math.sqrt(3 * d * d + (2 * math.sqrt(0.75) * math.sqrt(3) * d) ** 2) / 2))
+        assert angle.max() <= stated + 1e-3
 
 
 def test_compact_scale_bound_is_one_percent_over_paper_range():
