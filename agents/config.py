@@ -23,7 +23,7 @@ from typing import Any
 
 from vogs_cp.broker.channel import PRESETS
 from vogs_cp.errors import VogsCpError
-from vogs_cp.protocol.names import CLOCKS, CODECS, POLICIES
+from vogs_cp.protocol.names import CLOCKS, CODECS, POLICIES, PRECISIONS
 from vogs_cp.scenarios.opv2v import COMM_RANGE_M, GT_MODES
 
 
@@ -82,6 +82,7 @@ class RunConfig:
     encoder: str = "auto"  # learned when a trained checkpoint ships, else oracle
     fusion: str = "auto"  # learned when the checkpoint holds the fusion module, else zero-shot
     codec: str = "f32"
+    precision: str = "full"  # compact's precision preset (protocol.names.PRECISIONS): full or coarse
     budget: int | None = None  # bytes per frame an ego accepts from all senders together; None = unlimited
     selection: str = "lacks"  # what the receiver cannot see first: the best policy of the budget sweeps
     max_gaussians: int | None = None  # Gaussians per agent and frame; None = the encoder's own (module docstring)
@@ -120,6 +121,10 @@ class RunConfig:
         choice("clock", self.clock, CLOCKS)
         choice("codec", self.codec, CODECS)
         choice("selection", self.selection, POLICIES)
+        choice("precision", self.precision, tuple(PRECISIONS))
+        if self.precision != "full" and self.codec != "compact":
+            raise ConfigError(f"--precision {self.precision} sets compact's bits; --codec {self.codec} has none "
+                              "(use --codec compact)")
         choice("channel", self.channel, tuple(PRESETS))
         choice("gt", self.gt, GT_MODES)
         for name in ("frames", "cavs"):
@@ -179,6 +184,9 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("--encoder", "encoder", str, f"image-to-Gaussian encoder: {', '.join(ENCODERS)}"),
     Setting("--fusion", "fusion", str, f"fusion at the ego: {', '.join(FUSIONS)}"),
     Setting("--codec", "codec", str, f"wire codec: {', '.join(CODECS)}"),
+    Setting("--precision", "precision", str,
+            "compact's precision: full (default) or coarse (6-bit rotations, 9-bit means: about 20 %% fewer bytes "
+            "per Gaussian, more Gaussians under a budget)"),
     Setting("--budget", "budget", _named(parse_bytes, "--budget"),
             "bytes per frame an ego accepts from all senders (300KB, 20KiB, 1MB)"),
     Setting("--selection", "selection", str, f"budgeted selection policy: {', '.join(POLICIES)}"),

@@ -4,6 +4,10 @@ against them before torch loads)."""
 from __future__ import annotations
 
 CODECS = ("f32", "f16", "compact")  # payload codecs (protocol.codecs)
+# compact's precision presets (codec options): "coarse" spends 6 bits per rotation component and 9 per
+# mean axis instead of 8 and the per-packet choice (13 on the learned encoder's Gaussians); under a
+# byte budget the bytes it saves carry more Gaussians (docs/results/budget)
+PRECISIONS = {"full": {}, "coarse": {"rotation_bits": 6, "mean_bits": 9}}
 POLICIES = ("confidence", "random", "stratified", "lacks")  # budgeted selection policies (protocol.budget)
 VIRTUAL, REALTIME = "virtual", "realtime"
 CLOCKS = (VIRTUAL, REALTIME)  # the run's clocks (docs/DESIGN.md, "Clocks")

@@ -104,7 +104,8 @@ class VehicleAgent:
         self.encoder = make_encoder(encoder_name, self.scenario, grid=self.grid, max_gaussians=config.max_gaussians,
                                     device=device)
         self.sender = Sender(self.cav, self.grid, config.codec, config.selection, config.seed, config.comm_range_m,
-                             config.pose_noise, signer, receiver_view=self._receiver_view())
+                             config.pose_noise, signer, receiver_view=self._receiver_view(),
+                             codec_options=dict(protocol.PRECISIONS[config.precision]))
         is_ego = self.cav in setup.egos
         self.allowances = AllowanceBook(config.budget if is_ego else None)
         self.closer = EgoFrameCloser(self.cav, self.grid, make_fusion(fusion_name, device=device), self.encoder.name,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import torch
@@ -67,6 +67,7 @@ class Sender:
     pose_noise: tuple[float, float]  # sigma in m (x, y) and degrees (yaw)
     signer: protocol.Signer | None = None
     receiver_view: protocol.ReceiverView | None = None  # the receivers' cameras (policy lacks): the same mounting on every CAV
+    codec_options: dict = field(default_factory=dict)  # the codec's options (compact's precision preset)
 
     def beacon(self, frame: int, true_pose: torch.Tensor, allowance: dict[str, int]) -> protocol.PoseBeacon:
         """This vehicle's beacon of ``frame``: the pose it believes it has (``noisy_pose``), its ROI, and
@@ -95,10 +96,10 @@ class Sender:
             culled, _ = protocol.select_for_budget(
                 culled, int(allowance), self.codec, self.selection,
                 packet=fields, signed=self.signer is not None, seed=self.seed + frame,
-                receiver_view=self.receiver_view,
+                receiver_view=self.receiver_view, **self.codec_options,
             )
         data = protocol.encode(protocol.GaussianPacket(gaussians=culled, **fields), codec=self.codec,
-                               signer=self.signer)
+                               signer=self.signer, **self.codec_options)
         record = TxRecord(sender=self.cav, receiver=receiver.sender, frame=frame, seq=frame, bytes=len(data),
                           n_gaussians=len(culled), n_gaussians_in_roi=n_in_roi, codec=self.codec)
         return Outgoing(receiver.sender, data, record)

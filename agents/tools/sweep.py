@@ -29,7 +29,7 @@ from vogs_cp.agents.config import ConfigError, RunConfig, config_to_argv, parse_
 from vogs_cp.agents.launch.children import child_env, log_tail, spawn, stop_processes
 from vogs_cp.agents.records import RecordError, RunSummary, read_summary
 from vogs_cp.errors import VogsCpError
-from vogs_cp.protocol.names import CODECS, POLICIES
+from vogs_cp.protocol.names import CODECS, POLICIES, PRECISIONS
 
 log = logging.getLogger(__name__)
 
@@ -82,6 +82,12 @@ def _format_bytes(value: int | None) -> str:
 def _parse_codec(text: str, flag: str) -> str:
     if text not in CODECS:
         raise SweepError(f"{flag}: {text!r} is not one of {', '.join(CODECS)}")
+    return text
+
+
+def _parse_precision(text: str, flag: str) -> str:
+    if text not in PRECISIONS:
+        raise SweepError(f"{flag}: {text!r} is not one of {', '.join(PRECISIONS)}")
     return text
 
 
@@ -180,6 +186,9 @@ AXES: tuple[Axis, ...] = (
          cell=lambda v: "none" if v is None else _kb(v), legend=lambda v: "no budget" if v is None else f"budget {_kb(v)}"),
     Axis("codecs", "--codecs", "codec", _parse_codec, str, lambda v: {"codec": v}, "codec",
          f"wire codecs, from {', '.join(CODECS)}"),
+    Axis("precisions", "--precisions", "precision", _parse_precision, str, lambda v: {"precision": v}, "precision",
+         f"compact's precision presets, from {', '.join(PRECISIONS)} (other codecs run at full only)",
+         legend=lambda v: f"{v} precision"),
     Axis("gaussians", "--gaussians", "max_gaussians", _parse_count, str, lambda v: {"max_gaussians": v},
          "Gaussians", "Gaussians per agent and frame, e.g. 6400,25600", legend=lambda v: f"{v} Gaussians"),
     Axis("rates", "--rates", "rate_bps", _parse_rate, _format_rate, lambda v: {"rate_bps": v}, "rate",
@@ -199,7 +208,7 @@ AXES: tuple[Axis, ...] = (
          "scenarios of --data to run each setting on (the report also accumulates over them), e.g. a,b"),
 )
 AXES_BY_NAME: dict[str, Axis] = {axis.name: axis for axis in AXES}
-_SLUG_NAMES = {"budgets": "budget", "codecs": "codec", "gaussians": "gaussians", "rates": "rate",
+_SLUG_NAMES = {"budgets": "budget", "codecs": "codec", "precisions": "precision", "gaussians": "gaussians", "rates": "rate",
                "latencies": "latency", "pose_noise": "pose", "agents": "agents", "selections": "select",
                "scenarios": "scenario"}
 
@@ -245,7 +254,7 @@ def expand_grid(base: RunConfig, axes: Mapping[str, Sequence[Any]], *, out: str 
 
     Settings that cannot differ are run once: without a budget the selection policy picks nothing, so of
     the points with no budget only those with the first selection are kept (no two points measure the
-    same run under different labels)."""
+    same run under different labels); a precision other than full exists for compact only."""
     unknown = sorted(set(axes) - set(AXES_BY_NAME))
     if unknown:
         raise SweepError(f"unknown sweep axes {', '.join(unknown)} (known: {', '.join(AXES_BY_NAME)})")
@@ -260,10 +269,14 @@ def expand_grid(base: RunConfig, axes: Mapping[str, Sequence[Any]], *, out: str 
         if chosen.get("budgets", 0) is None and chosen.get("selections", axes.get("selections", [None])[0]) != \
                 axes.get("selections", [None])[0]:
             continue
+        if chosen.get("precisions", "full") != "full" and chosen.get("codecs", base.codec) != "compact":
+            continue
         slug = point_slug(values)
         settings = {AXES_BY_NAME[name].field: value for name, value in values}
         config = replace(base, **settings, out=str(Path(out) / "points" / slug), rerun="none")
         points.append(SweepPoint(values, slug, config))
+    if not points:
+        raise SweepError("no point to run: a precision other than full needs --codecs compact")
     return points
 
 

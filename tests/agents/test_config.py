@@ -53,6 +53,17 @@ def test_bad_flag_values_name_the_flag(argv, message):
         parse(argv)
 
 
+def test_precision_is_compacts_and_travels_in_the_argv():
+    config = parse(["--codec", "compact", "--precision", "coarse"])
+    assert config.precision == "coarse"
+    argv = config_to_argv(config)
+    assert argv[argv.index("--precision") + 1] == "coarse" and parse(argv) == config
+    with pytest.raises(ConfigError, match="--precision coarse .*--codec f32"):
+        parse(["--precision", "coarse"])
+    with pytest.raises(ConfigError, match="--precision: 'fine' is not one of full, coarse"):
+        parse(["--codec", "compact", "--precision", "fine"])
+
+
 def test_run_file_then_flags_override(tmp_path):
     path = tmp_path / "run.toml"
     path.write_text('[run]\nframes = 7\nbudget = "300KB"\nchannel = "cv2x"\nshared_medium = true\n')

@@ -456,6 +456,15 @@ def test_scenarios_accumulate_exactly_and_budgets_compare_with_no_budget(tmp_pat
     assert table[2].endswith("| 33.3 % | 50.0 % |")
 
 
+def test_precisions_other_than_full_run_for_compact_only(tmp_path):
+    points = expand_grid(RunConfig(), {"codecs": ("f32", "compact"), "precisions": ("full", "coarse")}, out=tmp_path)
+    assert [(p.value("codecs"), p.value("precisions")) for p in points] == [
+        ("f32", "full"), ("compact", "full"), ("compact", "coarse")]
+    assert points[-1].slug == "codec-compact_precision-coarse" and points[-1].config.precision == "coarse"
+    with pytest.raises(SweepError, match="needs --codecs compact"):
+        expand_grid(RunConfig(), {"codecs": ("f32",), "precisions": ("coarse",)}, out=tmp_path)
+
+
 def test_points_without_a_budget_run_once_whatever_the_selection(tmp_path):
     points = expand_grid(RunConfig(), {"budgets": (20_000, None), "selections": ("confidence", "lacks")}, out=tmp_path)
     assert [(p.value("budgets"), p.value("selections")) for p in points] == [

@@ -1,0 +1,44 @@
+"""The sender's packaging: cull to the receiver's ROI, select to its allowance, encode with the run's codec."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from vogs_cp import protocol
+from vogs_cp.agents.runtime.sender import Sender
+from vogs_cp_core import Gaussians, VoxelGrid
+
+
+def _gaussians(n: int) -> Gaussians:
+    gen = torch.Generator().manual_seed(0)
+    rotations = torch.nn.functional.normalize(torch.randn(n, 4, generator=gen), dim=1)
+    return Gaussians(means=(torch.rand(n, 3, generator=gen) - 0.5) * torch.tensor([60.0, 60.0, 2.0]),
+                     scales=0.05 + torch.rand(n, 3, generator=gen), rotations=rotations,
+                     opacities=torch.rand(n, generator=gen), semantics=torch.rand(n, 13, generator=gen) * 5)
+
+
+def _package(precision: str, allowance: int | None):
+    grid = VoxelGrid()
+    sender = Sender("941", grid, "compact", "confidence", 0, 70.0, (0.0, 0.0),
+                    codec_options=dict(protocol.PRECISIONS[precision]))
+    receiver = protocol.PoseBeacon("493", 3, 300_000_000, np.eye(4), grid.range_min, grid.range_max,
+                                   {} if allowance is None else {"941": allowance})
+    out = sender.package(3, torch.eye(4, dtype=torch.float64), _gaussians(3000), receiver)
+    return out, protocol.decode(out.data)
+
+
+def test_coarse_precision_spends_fewer_bytes_and_fits_more_gaussians_in_an_allowance():
+    full, full_packet = _package("full", None)
+    coarse, coarse_packet = _package("coarse", None)
+    assert full.record.n_gaussians == coarse.record.n_gaussians == full.record.n_gaussians_in_roi
+    assert coarse.record.bytes < 0.9 * full.record.bytes
+    step = (max(np.subtract(VoxelGrid().range_max, VoxelGrid().range_min))) / (2**9 - 1)
+    # both decode in the Morton order of their own codes: match each coarse mean to the nearest full one
+    error = torch.cdist(coarse_packet.gaussians.means, full_packet.gaussians.means).min(dim=1).values.max()
+    assert error <= step  # 9-bit means: within one step of the full decode
+    budget = full.record.bytes // 4
+    full_cut, _ = _package("full", budget)
+    coarse_cut, _ = _package("coarse", budget)
+    assert full_cut.record.bytes <= budget and coarse_cut.record.bytes <= budget
+    assert coarse_cut.record.n_gaussians > 1.1 * full_cut.record.n_gaussians
