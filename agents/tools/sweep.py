@@ -352,19 +352,22 @@ def _stop(running: Sequence[_Running]) -> None:
 
 
 @contextlib.contextmanager
-def _sigterm_as_interrupt() -> Iterator[None]:
-    def on_term(signum, frame):
+def _signals_as_interrupt() -> Iterator[None]:
+    """SIGINT and SIGTERM raise KeyboardInterrupt, also in a sweep started in the background (where a
+    shell without job control hands its children SIGINT ignored, and Python then keeps it so)."""
+    def on_signal(signum, frame):
         raise KeyboardInterrupt
 
     try:
-        previous = signal.signal(signal.SIGTERM, on_term)
+        previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     except ValueError:  # not the main thread: leave signals alone
         yield
         return
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, previous)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 def default_jobs() -> int:
@@ -416,7 +419,7 @@ def run_sweep(points: Sequence[SweepPoint], *, out: str | Path, jobs: int | None
     running: list[_Running] = []
     failed = 0
     try:
-        with _sigterm_as_interrupt():
+        with _signals_as_interrupt():
             while pending or running:
                 while pending and len(running) < jobs:
                     point = pending.pop(0)
