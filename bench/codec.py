@@ -53,6 +53,7 @@ from vogs_cp.protocol import (
     generate_keypair,
     select_for_budget,
 )
+from vogs_cp.protocol.names import PRECISIONS
 from vogs_cp.protocol.visibility import camera_view
 from vogs_cp_core import (
     NUM_CLASSES,
@@ -275,7 +276,9 @@ def run(n: int, repeats: int, data_sets: list[str], agreement: bool) -> None:
     torch.set_num_threads(1)
     signer = Signer("641", generate_keypair()[0])
     registry = KeyRegistry({"641": signer.public_key})
-    variants = [("f32", {}), ("f16", {}), ("compact", {"entropy": True}), ("compact", {"entropy": False})]
+    # compact's precision presets (vogs-cp run --precision): full (the codec's defaults) and coarse
+    variants = [("f32", {}), ("f16", {}), ("compact", {"entropy": True}), ("compact", {"entropy": False}),
+                ("compact", {"entropy": True, **PRECISIONS["coarse"]})]
     timing = dict(threads=1, statistic="median", repeats=repeats)
     for data in data_sets:
         ds = data_set(data, n)
@@ -310,7 +313,8 @@ def run(n: int, repeats: int, data_sets: list[str], agreement: bool) -> None:
             decoded = decode(unsigned).gaussians
             reference = g
             if codec == "compact" and options.get("entropy", True):
-                reference = g[torch.from_numpy(compact_order(g, ROI_MIN, ROI_MAX))]
+                order = compact_order(g, ROI_MIN, ROI_MAX, mean_bits=options.get("mean_bits"))
+                reference = g[torch.from_numpy(order)]
             for name, value in field_errors(reference, decoded).items():
                 emit(
                     "codec_field_error_max",
