@@ -6,9 +6,8 @@ thread decodes, feeds the ``FrameScheduler`` and performs its actions (publishin
 due, then flushes), so events are handled in arrival order and no callback ever blocks.
 
 A departure (a liveliness token gone) takes effect ``LEAVE_GRACE_S`` after it is seen: Zenoh orders
-data messages among themselves but not against declarations, so the undeclaration of a sender that
-exits right after its last packet can overtake that packet on a loaded router; acting at once
-would close the frame without it.
+data messages among themselves but not against declarations, so what a sender put just before its
+token went can arrive after the undeclaration; acting at once would close the frame without it.
 """
 
 from __future__ import annotations

@@ -48,6 +48,7 @@ BEACON_WAIT_S = 30.0
 FLUSH_WAIT_S = 120.0
 TICK_WAIT_S = 600.0
 DELIVERED_WAIT_S = 2.0  # packets the broker delivered before its flush: in order on one link, never fatal
+LAST_FLUSH_WAIT_S = 10.0  # how long a sender waits, after its last frame, for the broker to close it
 
 
 class AgentError(VogsCpError):
@@ -147,9 +148,9 @@ class VehicleAgent:
         self.bus.subscribe("beacon")
         if self.config.clock == VIRTUAL:
             self.bus.subscribe("clock")
+        self.bus.subscribe("flush", dst=self.cav)  # a sender's: the broker has all it sent of a frame
         if self.closer is not None:
             self.bus.subscribe("rx", dst=self.cav)
-            self.bus.subscribe("flush", dst=self.cav)
             self.bus.subscribe("stats")  # a sender's Stats says when it skipped a frame
         self.bus.watch_alive()
         self.bus.declare_alive(self.cav)
@@ -207,13 +208,24 @@ class VehicleAgent:
                 break
             self.frame(index, self.timestamps[index])
             index += 1
-        if self.closer is not None:
+        if self.closer is None:
+            self._await_last_flush(len(self.timestamps) - 1)
+        else:
             write_ego_part(self.out, self.closer.part())
         log.info("agent %s done: %d frames worked on, %d skipped; %d packets sent, %d bytes", self.cav,
                  len(self.timestamps) - len(self.skipped), len(self.skipped), self.sent_packets, self.sent_bytes)
         if self.viz is not None:
             self.viz.close()
         return 0
+
+    def _await_last_flush(self, last: int) -> None:
+        """A sender leaves once the broker has closed its last frame (the flush the broker sends every agent
+        that beaconed): a Zenoh session closed while its last packet and Stats still wait in its queue to a
+        loaded router loses them (seen under a flood of forgeries: the ego's last row lacked the packet)."""
+        if not self._wait(lambda: last in self.inbox.flushes, timeout_s=LAST_FLUSH_WAIT_S,
+                          what=f"the broker's flush of frame {last}", fatal=False):
+            log.warning("agent %s: no flush of its last frame %d from the broker within %.0f s; leaving anyway",
+                        self.cav, last, LAST_FLUSH_WAIT_S)
 
     def _first_frame(self) -> int:
         """0, or for a rejoining agent the next frame the run gets to: the first tick it hears (virtual

@@ -45,6 +45,10 @@ def test_default_run_logs_every_frame_with_exact_sizes(runner):
     assert summary["frames"] == FRAMES
     assert summary["packets_by_status"]["fused"] == len(fused)
     assert "collaborative" in result.log and "real-time factor" in result.log
+    # every sender left only after the broker's flush of its last frame (none timed out waiting for it)
+    for agent in set(run["agents"]) - {run["ego"]}:
+        assert "done:" in (log := (result.out / "logs" / f"{agent}.log").read_text())
+        assert "no flush of its last frame" not in log
 
 
 def test_budget_caps_the_bytes_of_each_frame(runner, cache_home):
