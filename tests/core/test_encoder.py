@@ -241,13 +241,18 @@ def test_the_shipped_encoder_on_a_real_frame_stays_within_tolerance_of_eager(tow
         _assert_close_to_eager(fast, eager)
 
 
-def test_the_compiled_path_sees_parameter_updates() -> None:
-    """It keeps the first block's image-independent inputs between calls: an optimiser step or a
-    load_state_dict must reach them."""
+def _perturbed_model_and_input() -> tuple[GaussianEncoder, torch.Tensor, torch.Tensor]:
+    """A small encoder with non-trivial heads and sampling weights, and one random 4-camera input."""
     model = GaussianEncoder(small_config()).eval()
     _perturb_heads(model)
     _perturb_sampling(model)
-    images, l2i = torch.rand(1, 4, 3, 48, 64), rig(64, 48)[None]
+    return model, torch.rand(1, 4, 3, 48, 64), rig(64, 48)[None]
+
+
+def test_the_compiled_path_sees_parameter_updates() -> None:
+    """It keeps the first block's image-independent inputs between calls: an optimiser step or a
+    load_state_dict must reach them."""
+    model, images, l2i = _perturbed_model_and_input()
     with torch.no_grad():
         before = model(images, l2i, backend="numba")[0]
         model.blocks[0].param_embed[-1].bias.add_(0.5)  # in place, as an optimiser step
@@ -279,10 +284,7 @@ def test_backend_choice() -> None:
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device: the eager path on CUDA is not tested here")
 def test_eager_on_cuda_agrees_with_the_compiled_path_on_cpu() -> None:
-    model = GaussianEncoder(small_config()).eval()
-    _perturb_heads(model)
-    _perturb_sampling(model)
-    images, l2i = torch.rand(1, 4, 3, 48, 64), rig(64, 48)[None]
+    model, images, l2i = _perturbed_model_and_input()
     with torch.no_grad():
         fast = model(images, l2i, backend="numba")[0]
         gpu = model.cuda()(images.cuda(), l2i.cuda())[0].to("cpu")
