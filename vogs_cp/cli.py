@@ -7,8 +7,10 @@ only when its subcommand runs, so `vogs-cp --help` stays fast.
 from __future__ import annotations
 
 import argparse
+import faulthandler
 import importlib
 import logging
+import signal
 import sys
 
 from vogs_cp import __version__
@@ -38,6 +40,9 @@ def _usage() -> str:
 
 def main(argv: list[str] | None = None) -> int:
     die_with_parent()
+    # `kill -USR1 <pid>` prints every thread's stack on stderr (a process's log in a run): how a stuck
+    # agent or broker says where it waits. The test runner does it before it stops a run that hangs.
+    faulthandler.register(signal.SIGUSR1, all_threads=True)
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv:
         print(f"vogs-cp: error: no command given\n\n{_usage()}", file=sys.stderr)
@@ -74,4 +79,5 @@ def main(argv: list[str] | None = None) -> int:
         print(f"vogs-cp {name}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
+        print(f"vogs-cp {name}: interrupted", file=sys.stderr)
         return 130

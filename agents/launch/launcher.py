@@ -203,9 +203,11 @@ def _stop_all(launch: Launch) -> None:
 
 
 def _wait_for(launch: Launch, ready, *, timeout_s: float, what: str, on_event) -> None:
-    deadline = time.monotonic() + timeout_s
+    start = time.monotonic()
+    deadline = start + timeout_s
     while not ready():
         if launch.stopping:
+            log.warning("interrupted after %.0f s waiting for %s", time.monotonic() - start, what)
             raise KeyboardInterrupt
         _check_children(launch)
         left = deadline - time.monotonic()

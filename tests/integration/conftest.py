@@ -31,6 +31,24 @@ def run_env(cache_home: Path) -> dict[str, str]:
     return dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1", XDG_CACHE_HOME=str(cache_home))
 
 
+def dump_stacks(pids: list[int]) -> None:
+    """SIGUSR1: each vogs-cp process prints its threads' stacks into its log (how a hang says where it is)."""
+    for pid in pids:
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGUSR1)
+    time.sleep(1.0)
+
+
+def process_logs(out: Path, tail_chars: int = 2500) -> str:
+    """The end of each process's log of a run (broker and agents), for the message of a failed test."""
+    parts = []
+    for path in sorted((out / "logs").glob("*.log")):
+        text = path.read_text(errors="replace")
+        parts.append(f"\n--- {path.name} (last {min(len(text), tail_chars)} of {len(text)} characters) ---\n"
+                     f"{text[-tail_chars:]}")
+    return "".join(parts)
+
+
 @pytest.fixture(scope="session")
 def cache_home(tmp_path_factory) -> Path:
     """An XDG cache of this test session, holding the embedded default scenario (generated once)."""
@@ -92,20 +110,32 @@ class Runner:
     def run(self, *args: str, name: str = "run", timeout_s: float = RUN_TIMEOUT_S, models: tuple[str, ...] = ORACLE,
             env: dict[str, str] | None = None) -> RunResult:
         proc, out = self.start(*args, name=name, models=models, env=env)
+        timed_out = False
         try:
             proc.wait(timeout=timeout_s)
         except subprocess.TimeoutExpired:
+            timed_out = True
+            dump_stacks([proc.pid, *self.run_pids(out)])
             proc.send_signal(signal.SIGINT)
             proc.wait(timeout=30)
         log = (self.tmp_path / f"{name}.log").read_text(errors="replace")
+        if timed_out:
+            log += f"\n[test runner] the run did not end in {timeout_s:.0f} s and got SIGINT\n"
+        if proc.returncode != 0:
+            log += process_logs(out)
         return RunResult(proc.returncode, out, log)
 
-    def leftover_pids(self, out: Path) -> list[int]:
+    @staticmethod
+    def run_pids(out: Path) -> list[int]:
+        """The broker's and the agents' PIDs (from run.json; none before the launcher wrote it)."""
         path = out / "run.json"
         if not path.exists():
             return []
         run = json.loads(path.read_text())
-        pids = [*run["agents"].values(), run["broker_pid"]]
+        return [*run["agents"].values(), run["broker_pid"]]
+
+    def leftover_pids(self, out: Path) -> list[int]:
+        pids = self.run_pids(out)
         deadline = time.monotonic() + 10
         while time.monotonic() < deadline and any(pid_alive(p) for p in pids):
             time.sleep(0.1)
