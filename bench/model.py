@@ -94,7 +94,7 @@ def _max_errors(pairs: list[tuple[Gaussians, Gaussians]]) -> dict[str, float]:
 # --------------------------------------------------------------------------- real frames
 
 
-def _encoder() -> tuple[GaussianEncoder, str]:
+def shipped_encoder() -> tuple[GaussianEncoder, str]:
     from vogs_cp.agents.checkpoints import load_encoder, shipped_checkpoint
 
     if shipped_checkpoint() is not None:
@@ -111,7 +111,7 @@ def _fusion() -> tuple[CrossAgentFusion, str]:
         return CrossAgentFusion().eval(), "untrained"
 
 
-def _frames(n_timestamps: int, image_size: tuple[int, int]) -> list[dict]:
+def default_frames(n_timestamps: int, image_size: tuple[int, int]) -> list[dict]:
     """Per timestamp of the default scenario: {cav: (images [1, 4, 3, H, W], lidar_to_image [1, 4, 4, 4],
     lidar_to_world [4, 4])}, plus the ego's id under "ego"; the timestamps spread over the drive."""
     from vogs_cp.scenarios import default_scenario, load_frame, open_dataset
@@ -131,7 +131,7 @@ def _frames(n_timestamps: int, image_size: tuple[int, int]) -> list[dict]:
     return out
 
 
-def _fusion_inputs(model: GaussianEncoder, frame: dict) -> tuple[Gaussians, Gaussians]:
+def fusion_inputs_of(model: GaussianEncoder, frame: dict) -> tuple[Gaussians, Gaussians]:
     """(the ego's own Gaussians, the neighbours' moved into its frame, culled to its ROI, stacked)."""
     grid, ego = VoxelGrid(), frame["ego"]
     with torch.no_grad():
@@ -358,12 +358,12 @@ def _fusion_train_step(thread_counts: list[int], cores: int, repeats: int) -> No
 def main(*, repeats: int, n_timestamps: int, quick: bool, variants: bool, train_step: bool) -> None:
     cores = os.cpu_count() or 1
     thread_counts = sorted({1, min(2, cores), cores})
-    model, source = _encoder()
+    model, source = shipped_encoder()
     fusion, fusion_source = _fusion()
-    frames = _frames(n_timestamps, model.cfg.image_size)
+    frames = default_frames(n_timestamps, model.cfg.image_size)
     model.warm_up()
     fusion.warm_up()
-    fusion_inputs = [_fusion_inputs(model, f) for f in frames]
+    fusion_inputs = [fusion_inputs_of(model, f) for f in frames]
     for threads in thread_counts:
         torch.set_num_threads(threads)
         model.warm_up()  # the parallel kernel for threads > 1

@@ -8,7 +8,12 @@ The torch backend's forward + backward is timed twice, with its pairs found by t
 (``pair_finder: numba``, the default on the CPU) and by its own dense-cube search (``torch``), and
 ``torch_backward_speedup_of_compiled_pairs`` is their ratio.
 
-    .venv/bin/python bench/splat.py [--quick]
+``splat_learned_frame_ms`` is what an ego splats each frame in the default run: the learned
+encoder's Gaussians (shipped checkpoint) of default-scenario frames, the ego's own 6,400 and its own
+with the neighbours' stacked (moved into its frame, culled to its grid), numba on one thread, against
+the kernel solving every column's z range (``z_scan`` 0) in the same run, round robin.
+
+    .venv/bin/python bench/splat.py [--quick] [--only learned]
 """
 
 from __future__ import annotations
@@ -65,11 +70,50 @@ def emit(metric: str, pairs: int, seconds: float, **context) -> None:
     print(json.dumps(row), flush=True)
 
 
-def main(*, quick: bool) -> None:
+def bench_learned_frames(*, n_timestamps: int, repeats: int) -> None:
+    import model as model_bench  # bench/model.py, beside this script: the shipped encoder on default frames
+
+    from vogs_cp_core._splat_numba import Z_SCAN, accumulate_lanes
+
+    encoder, source = model_bench.shipped_encoder()
+    sets: dict[str, list[Gaussians]] = {"own": [], "own+received": []}
+    for frame in model_bench.default_frames(n_timestamps, encoder.cfg.image_size):
+        own, received = model_bench.fusion_inputs_of(encoder, frame)
+        sets["own"].append(own)
+        sets["own+received"].append(Gaussians.cat([own, received]))
+    grid, before = VoxelGrid(), torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        for label, gaussians in sets.items():
+            times: dict[int, list[float]] = {Z_SCAN: [], 0: []}
+            for _ in range(repeats):
+                for g in gaussians:
+                    for z_scan, samples in times.items():
+                        tic = time.perf_counter()
+                        accumulate_lanes(g, grid, radius_sigmas=RADIUS_SIGMAS, mode="additive", support="ellipsoid",
+                                         z_scan=z_scan)
+                        samples.append(time.perf_counter() - tic)
+            ms, baseline_ms = (statistics.median(times[z]) * 1e3 for z in (Z_SCAN, 0))
+            print(json.dumps({
+                "metric": "splat_learned_frame_ms", "value": round(ms, 2), "unit": "ms", "set": label,
+                "n_gaussians": round(statistics.median(len(g) for g in gaussians)), "frames": len(gaussians),
+                "repeats": repeats, "threads": 1, "encoder": "learned", "checkpoint": source,
+                "data": "default scenario", "backend": "numba", "support": "ellipsoid", "z_scan": Z_SCAN,
+                "baseline_ms_solving_every_column": round(baseline_ms, 2),
+                "speedup": round(baseline_ms / ms, 3),
+            }), flush=True)
+    finally:
+        torch.set_num_threads(before)
+
+
+def main(*, quick: bool, only: str | None = None) -> None:
+    warm_up()  # the JIT compiles (or loads its cache) here, outside every measurement
+    bench_learned_frames(n_timestamps=2 if quick else 5, repeats=1 if quick else 5)
+    if only == "learned":
+        return
     grid = VoxelGrid()
     fast_repeats, slow_repeats = (1, 1) if quick else (7, 3)
     subsample = 16 if quick else 64
-    warm_up()  # the JIT compiles (or loads its cache) here, outside every measurement
     for n in (6_400, 25_600):
         g = seeded_gaussians(n, grid)
         sub = g[:subsample]
@@ -126,4 +170,6 @@ if __name__ == "__main__":
     parser.add_argument(
         "--quick", action="store_true", help="one repeat each and a smaller reference subsample"
     )
-    main(quick=parser.parse_args().quick)
+    parser.add_argument("--only", choices=("learned",), help="only the learned encoder's frames")
+    args = parser.parse_args()
+    main(quick=args.quick, only=args.only)

@@ -42,6 +42,10 @@ def use_workqueue_threading() -> None:
 use_workqueue_threading()
 
 LANES = 16  # padded channel count of the accumulator
+# A column of the ellipsoid support of at most this many voxels is scanned voxel by voxel (the centre
+# test decides); a taller one first solves for its z range. On the default grid (8 voxels high) every
+# column is scanned: solving cost more than the voxels it spared (bench/splat.py, `z_scan` 0 against 8).
+Z_SCAN = 8
 _PARALLEL_LOCK = threading.Lock()  # the workqueue layer runs one parallel kernel at a time
 f32 = np.float32
 f64 = np.float64
@@ -64,25 +68,57 @@ def _z_range(b, c, pzz, inv_2a, mz, za, zb, vmin_z, vsize_z, q_max, truncate):
     return max(za, int(math.floor(z_lo))), min(zb, int(math.ceil(z_hi)))
 
 
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+def _axis_range(centre, half_width, vmin_a, vsize_a, a_lo, a_hi):
+    # The voxels a of [a_lo, a_hi] whose centre vmin + (a + 1/2) size may lie within half_width of
+    # centre (floor and ceil keep a voxel of slack on each side, so rounding never drops one).
+    lo = (centre - half_width - vmin_a) / vsize_a - 0.5
+    hi = (centre + half_width - vmin_a) / vsize_a - 0.5
+    return max(a_lo, int(math.floor(lo))), min(a_hi, int(math.ceil(hi)))
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+def _y_range(dx, my, sxx, sxy, syy, q_max, vmin_y, vsize_y, ya, yb):
+    # The ellipsoid's shadow on the xy plane is the ellipse of the marginal covariance [[sxx, sxy],
+    # [sxy, syy]]: at offset dx its dy lie within sqrt(det (q_max sxx - dx^2)) / sxx of sxy dx / sxx.
+    # Computed from the covariance in float64, so a thin Gaussian (an ill-conditioned precision)
+    # loses nothing; where the row misses the ellipse only the slack voxels are left to the test.
+    det = max(sxx * syy - sxy * sxy, 0.0)
+    rad = max(det * (q_max * sxx - dx * dx), 0.0)
+    return _axis_range(my + sxy / sxx * dx, math.sqrt(rad) / sxx, vmin_y, vsize_y, ya, yb)
+
+
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def _slab(x0, x1, means, prec, coef, opac, lo, hi, vmin, vsize, q_max, truncate, log_channel, clamp, out):
-    # The sums of every Gaussian over the voxels with x in [x0, x1].
+def _slab(x0, x1, means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, truncate, z_scan, log_channel, clamp,
+          out):
+    # The sums of every Gaussian over the voxels with x in [x0, x1]. With truncate the x and y loops
+    # cover the ellipsoid's bounding box and, per x, its shadow's y range; z the cube's range or, for a
+    # tall cube, the column's exact range. Same pairs, in the same order, whichever range is looped.
     n = means.shape[0]
     for i in range(n):
         xa, xb = max(lo[i, 0], x0), min(hi[i, 0], x1)
+        mx, my, mz = means[i, 0], means[i, 1], means[i, 2]
+        sxx, sxy, syy = cov[i, 0], cov[i, 1], cov[i, 2]
+        if truncate:
+            xa, xb = _axis_range(f64(mx), math.sqrt(q_max * sxx), f64(vmin[0]), f64(vsize[0]), xa, xb)
         if xa > xb:
             continue
-        mx, my, mz = means[i, 0], means[i, 1], means[i, 2]
         pxx, pxy, pxz = prec[i, 0], prec[i, 1], prec[i, 2]
         pyy, pyz, pzz = prec[i, 3], prec[i, 4], prec[i, 5]
         inv_2a = half / pzz
+        solve_z = truncate and hi[i, 2] - lo[i, 2] + 1 > z_scan
         for x in range(xa, xb + 1):
             dx = vmin[0] + (f32(x) + half) * vsize[0] - mx
-            for y in range(lo[i, 1], hi[i, 1] + 1):
+            ya, yb = lo[i, 1], hi[i, 1]
+            if truncate:
+                ya, yb = _y_range(f64(dx), f64(my), sxx, sxy, syy, f64(q_max), f64(vmin[1]), f64(vsize[1]), ya, yb)
+            for y in range(ya, yb + 1):
                 dy = vmin[1] + (f32(y) + half) * vsize[1] - my
                 b = two * (pxz * dx + pyz * dy)
                 c = pxx * dx * dx + two * pxy * dx * dy + pyy * dy * dy
-                za, zb = _z_range(b, c, pzz, inv_2a, mz, lo[i, 2], hi[i, 2], vmin[2], vsize[2], q_max, truncate)
+                za, zb = lo[i, 2], hi[i, 2]
+                if solve_z:
+                    za, zb = _z_range(b, c, pzz, inv_2a, mz, za, zb, vmin[2], vsize[2], q_max, truncate)
                 for z in range(za, zb + 1):
                     dz = vmin[2] + (f32(z) + half) * vsize[2] - mz
                     q = c + dz * (b + pzz * dz)
@@ -96,27 +132,31 @@ def _slab(x0, x1, means, prec, coef, opac, lo, hi, vmin, vsize, q_max, truncate,
 
 
 @numba.njit(cache=True, parallel=True, nogil=True, boundscheck=False)
-def kernel(means, prec, coef, opac, lo, hi, vmin, vsize, q_max, truncate, log_channel, clamp, slabs, out):
-    # means [P, 3], prec [P, 6] (xx xy xz yy yz zz), coef [P, 16], opac [P] float32;
-    # lo, hi [P, 3] int32 inclusive cube bounds; slabs [S + 1] int64 x boundaries; out [X, Y, Z, 16].
+def kernel(means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, truncate, z_scan, log_channel, clamp, slabs,
+           out):
+    # means [P, 3], prec [P, 6] (xx xy xz yy yz zz), coef [P, 16], opac [P] float32; cov [P, 3] (xx xy yy)
+    # float64; lo, hi [P, 3] int32 inclusive cube bounds; slabs [S + 1] int64 x boundaries; out [X, Y, Z, 16].
     for s in numba.prange(slabs.shape[0] - 1):
-        _slab(slabs[s], slabs[s + 1] - 1, means, prec, coef, opac, lo, hi, vmin, vsize, q_max, truncate,
-              log_channel, clamp, out)
+        _slab(slabs[s], slabs[s + 1] - 1, means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, truncate,
+              z_scan, log_channel, clamp, out)
     return out
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def kernel_serial(means, prec, coef, opac, lo, hi, vmin, vsize, q_max, truncate, log_channel, clamp, slabs, out):
+def kernel_serial(means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, truncate, z_scan, log_channel, clamp,
+                  slabs, out):
     # The one-thread kernel: no threading layer, so two Python threads may run it at once.
-    _slab(slabs[0], slabs[-1] - 1, means, prec, coef, opac, lo, hi, vmin, vsize, q_max, truncate, log_channel,
-          clamp, out)
+    _slab(slabs[0], slabs[-1] - 1, means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, truncate, z_scan,
+          log_channel, clamp, out)
     return out
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def prepare(means, scales, rots, opac, sem, vmin, vsize, shape, radius_sigmas, probabilistic, lo, hi, prec, coef):
+def prepare(means, scales, rots, opac, sem, vmin, vsize, shape, radius_sigmas, probabilistic, lo, hi, prec, cov,
+            coef):
     """Per Gaussian, in float64: the clipped cube bounds lo, hi [P, 3] (as splat.cube_bounds), the
-    precision entries prec [P, 6] (as splat.precision6) and the pair coefficients coef [P, 16] (as
+    precision entries prec [P, 6] (as splat.precision6), the covariance entries xx, xy, yy cov [P, 3]
+    (the ellipsoid's extent in x and y) and the pair coefficients coef [P, 16] (as
     splat.pair_coefficients); the torch versions of these took longer than the kernel itself."""
     n = means.shape[0]
     for i in range(n):
@@ -135,6 +175,10 @@ def prepare(means, scales, rots, opac, sem, vmin, vsize, shape, radius_sigmas, p
         prec[i, 3] = r10 * r10 * ix + r11 * r11 * iy + r12 * r12 * iz
         prec[i, 4] = r10 * r20 * ix + r11 * r21 * iy + r12 * r22 * iz
         prec[i, 5] = r20 * r20 * ix + r21 * r21 * iy + r22 * r22 * iz
+        # Sigma = R diag(s^2) R^T, its xy block
+        cov[i, 0] = r00 * r00 * sx * sx + r01 * r01 * sy * sy + r02 * r02 * sz * sz
+        cov[i, 1] = r00 * r10 * sx * sx + r01 * r11 * sy * sy + r02 * r12 * sz * sz
+        cov[i, 2] = r10 * r10 * sx * sx + r11 * r11 * sy * sy + r12 * r12 * sz * sz
         reach = radius_sigmas * max(sx, max(sy, sz))
         for a in range(3):
             centre = int(math.floor((f64(means[i, a]) - vmin[a]) / vsize[a]))
@@ -153,23 +197,33 @@ def prepare(means, scales, rots, opac, sem, vmin, vsize, shape, radius_sigmas, p
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def _pairs(means, prec, lo, hi, vmin, vsize, q_max, truncate, shape, fill, start, gi_out, vox_out):
+def _pairs(means, prec, cov, lo, hi, vmin, vsize, q_max, truncate, z_scan, shape, fill, start, gi_out, vox_out):
     # Pass 1 (fill False): start[i + 1] = the pair count of Gaussian i. Pass 2: write gi_out, vox_out
     # from start[i]. The voxels and the test are those of _slab, so the pairs are the kernel's.
     ny, nz = shape[1], shape[2]
     for i in range(means.shape[0]):
         mx, my, mz = means[i, 0], means[i, 1], means[i, 2]
+        sxx, sxy, syy = cov[i, 0], cov[i, 1], cov[i, 2]
         pxx, pxy, pxz = prec[i, 0], prec[i, 1], prec[i, 2]
         pyy, pyz, pzz = prec[i, 3], prec[i, 4], prec[i, 5]
         inv_2a = half / pzz
+        solve_z = truncate and hi[i, 2] - lo[i, 2] + 1 > z_scan
         k = start[i] if fill else 0
-        for x in range(lo[i, 0], hi[i, 0] + 1):
+        xa, xb = lo[i, 0], hi[i, 0]
+        if truncate:
+            xa, xb = _axis_range(f64(mx), math.sqrt(q_max * sxx), f64(vmin[0]), f64(vsize[0]), xa, xb)
+        for x in range(xa, xb + 1):
             dx = vmin[0] + (f32(x) + half) * vsize[0] - mx
-            for y in range(lo[i, 1], hi[i, 1] + 1):
+            ya, yb = lo[i, 1], hi[i, 1]
+            if truncate:
+                ya, yb = _y_range(f64(dx), f64(my), sxx, sxy, syy, f64(q_max), f64(vmin[1]), f64(vsize[1]), ya, yb)
+            for y in range(ya, yb + 1):
                 dy = vmin[1] + (f32(y) + half) * vsize[1] - my
                 b = two * (pxz * dx + pyz * dy)
                 c = pxx * dx * dx + two * pxy * dx * dy + pyy * dy * dy
-                za, zb = _z_range(b, c, pzz, inv_2a, mz, lo[i, 2], hi[i, 2], vmin[2], vsize[2], q_max, truncate)
+                za, zb = lo[i, 2], hi[i, 2]
+                if solve_z:
+                    za, zb = _z_range(b, c, pzz, inv_2a, mz, za, zb, vmin[2], vsize[2], q_max, truncate)
                 for z in range(za, zb + 1):
                     dz = vmin[2] + (f32(z) + half) * vsize[2] - mz
                     if truncate and c + dz * (b + pzz * dz) > q_max:
@@ -192,12 +246,13 @@ def support_pairs(g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, suppor
         opac, sem = _np(g.opacities), _np(g.semantics)
     lo, hi = np.empty((n, 3), dtype=np.int32), np.empty((n, 3), dtype=np.int32)
     prec, coef = np.empty((n, 6), dtype=np.float64), np.zeros((n, LANES), dtype=np.float64)
+    cov = np.empty((n, 3), dtype=np.float64)
     vmin = np.asarray(grid.range_min, dtype=np.float64)
     vsize = np.asarray(grid.voxel_size, dtype=np.float64)
     shape = np.asarray(grid.shape, dtype=np.int64)
-    prepare(means, scales, rots, opac, sem, vmin, vsize, shape, float(radius_sigmas), False, lo, hi, prec, coef)
-    args = (means, prec.astype(np.float32), lo, hi, vmin.astype(np.float32), vsize.astype(np.float32),
-            np.float32(radius_sigmas**2), support == "ellipsoid", shape)
+    prepare(means, scales, rots, opac, sem, vmin, vsize, shape, float(radius_sigmas), False, lo, hi, prec, cov, coef)
+    args = (means, prec.astype(np.float32), cov, lo, hi, vmin.astype(np.float32), vsize.astype(np.float32),
+            np.float32(radius_sigmas**2), support == "ellipsoid", Z_SCAN, shape)
     start = np.zeros(n + 1, dtype=np.int64)
     none = np.zeros(0, dtype=np.int64)
     _pairs(*args, False, start, none, none)
@@ -233,9 +288,11 @@ def accumulate_numba(
 
 
 def accumulate_lanes(
-    g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, mode: str, support: str
+    g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, mode: str, support: str, z_scan: int = Z_SCAN
 ) -> np.ndarray:
-    """The kernel's accumulator [X, Y, Z, 16] float32 (channels past K stay 0)."""
+    """The kernel's accumulator [X, Y, Z, 16] float32 (channels past K stay 0). ``z_scan``: the tallest
+    support column scanned voxel by voxel (0: every column solves for its z range); the sums are the
+    same whatever it is."""
     from vogs_cp_core.splatting import OCCUPANCY_CLAMP
 
     nx, ny, nz = grid.shape
@@ -249,10 +306,11 @@ def accumulate_lanes(
     n = means.shape[0]
     lo, hi = np.empty((n, 3), dtype=np.int32), np.empty((n, 3), dtype=np.int32)
     prec, coef = np.empty((n, 6), dtype=np.float64), np.zeros((n, LANES), dtype=np.float64)
+    cov = np.empty((n, 3), dtype=np.float64)
     vmin = np.asarray(grid.range_min, dtype=np.float64)
     vsize = np.asarray(grid.voxel_size, dtype=np.float64)
     prepare(means, scales, rots, opac, sem, vmin, vsize, np.asarray(grid.shape, dtype=np.int64),
-            float(radius_sigmas), mode == "probabilistic", lo, hi, prec, coef)
+            float(radius_sigmas), mode == "probabilistic", lo, hi, prec, cov, coef)
     # Gaussians that are neighbours in the grid run one after the other (cache locality)
     order = np.argsort((lo[:, 0].astype(np.int64) * ny + lo[:, 1]) * nz + lo[:, 2], kind="stable")
     threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
@@ -266,6 +324,7 @@ def accumulate_lanes(
         run(
             means[order],
             prec[order].astype(np.float32),
+            cov[order],
             coef[order].astype(np.float32),
             opac[order],
             lo[order],
@@ -274,6 +333,7 @@ def accumulate_lanes(
             vsize.astype(np.float32),
             np.float32(radius_sigmas**2),
             support == "ellipsoid",
+            int(z_scan),
             NUM_CLASSES if mode == "probabilistic" else -1,
             np.float32(OCCUPANCY_CLAMP),
             slabs,

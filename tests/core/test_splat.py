@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -129,6 +130,25 @@ def test_ellipsoid_support_truncates_the_cube_corners():
         assert splat(g, GRID, backend=backend)[7, 6, 3, 0] == 0
         cube = splat(g, GRID, backend=backend, support="cube")[7, 6, 3, 0]
         assert cube.item() == pytest.approx(math.exp(-q / 2), rel=1e-9)
+
+
+def test_numba_scanned_and_solved_columns_give_the_same_sums():
+    """The numba kernel scans a column of at most ``z_scan`` voxels voxel by voxel and solves for a
+    taller one's z range: the same pairs in the same order, so the same sums to the bit, and the
+    reference's."""
+    from vogs_cp_core._splat_numba import accumulate_lanes
+
+    tall = VoxelGrid((-2.0, -2.0, -4.8), (2.0, 2.0, 4.8), (10, 10, 24))
+    g = random_gaussians(60, seed=11, dtype=torch.float32)
+    g = Gaussians(g.means, g.scales * 2.5, g.rotations, g.opacities, g.semantics)  # 3 sigma reach up to 4.5 m
+    for grid in (GRID, tall):
+        for mode in MODES:
+            kw = dict(radius_sigmas=3.0, mode=mode, support="ellipsoid")
+            scanned, solved = accumulate_lanes(g, grid, **kw, z_scan=1000), accumulate_lanes(g, grid, **kw, z_scan=0)
+            assert np.abs(scanned).max() > 0.5 and np.array_equal(scanned, solved)
+    tall_slab = splat(g, tall, backend="numba")[:, :, 9:15]  # GRID's z range inside the tall grid
+    torch.testing.assert_close(tall_slab.double(), splat(g.to(dtype=torch.float64), GRID, backend="reference"),
+                               atol=2e-5, rtol=1e-4)
 
 
 @pytest.mark.parametrize("backend", ("torch", "numba"))
