@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import faulthandler
 import importlib
+import io
 import logging
 import signal
 import sys
@@ -38,11 +39,19 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
+def _stacks_on_sigusr1() -> None:
+    """`kill -USR1 <pid>` prints every thread's stack on stderr (a process's log in a run): how a stuck
+    agent or broker says where it waits. The test runner does it before it stops a run that hangs.
+    Skipped where stderr is no file (main() called in-process with stderr captured)."""
+    try:
+        faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
+    except (AttributeError, ValueError, io.UnsupportedOperation):
+        pass
+
+
 def main(argv: list[str] | None = None) -> int:
     die_with_parent()
-    # `kill -USR1 <pid>` prints every thread's stack on stderr (a process's log in a run): how a stuck
-    # agent or broker says where it waits. The test runner does it before it stops a run that hangs.
-    faulthandler.register(signal.SIGUSR1, all_threads=True)
+    _stacks_on_sigusr1()
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv:
         print(f"vogs-cp: error: no command given\n\n{_usage()}", file=sys.stderr)

@@ -71,7 +71,12 @@ def cache_home(tmp_path_factory) -> Path:
 class RunResult:
     returncode: int
     out: Path
-    log: str
+    log: str  # the launcher's stdout and stderr
+    processes: str = ""  # for a failed run: the end of each process's log, and why the runner stopped it
+
+    def report(self, chars: int = 12000) -> str:
+        """What a failed test shows: the end of the launcher's output, then the processes' logs."""
+        return self.log[-chars // 2:] + self.processes[-chars // 2:]
 
     def rows(self) -> list[dict]:
         return [json.loads(line) for line in (self.out / "frames.jsonl").read_text().splitlines() if line]
@@ -119,11 +124,12 @@ class Runner:
             proc.send_signal(signal.SIGINT)
             proc.wait(timeout=30)
         log = (self.tmp_path / f"{name}.log").read_text(errors="replace")
+        processes = ""
         if timed_out:
-            log += f"\n[test runner] the run did not end in {timeout_s:.0f} s and got SIGINT\n"
+            processes = f"\n[test runner] the run did not end in {timeout_s:.0f} s and got SIGINT\n"
         if proc.returncode != 0:
-            log += process_logs(out)
-        return RunResult(proc.returncode, out, log)
+            processes += process_logs(out)
+        return RunResult(proc.returncode, out, log, processes)
 
     @staticmethod
     def run_pids(out: Path) -> list[int]:

@@ -71,7 +71,7 @@ def test_out_that_is_a_file_or_read_only_is_one_line(tmp_path):
 
 def test_clamped_frames_and_a_lone_cav_are_said(runner):
     result = runner.run("--frames", "1000", "--cavs", "1", name="lone")
-    assert result.returncode == 0, result.log[-3000:]
+    assert result.returncode == 0, result.report()
     assert "--frames 1000: scenario" in result.log and "has 20 frames; running all 20" in result.log
     assert "nobody to collaborate with" in result.log
     summary = result.summary()

@@ -16,7 +16,7 @@ FRAMES = 5
 
 
 def assert_ok(result):
-    assert result.returncode == 0, result.log[-12000:]
+    assert result.returncode == 0, result.report()
 
 
 def test_default_run_logs_every_frame_with_exact_sizes(runner):

@@ -14,7 +14,7 @@ SLOW_CAV_ENV = "VOGS_CP_TEST_SLOW_CAV"  # read by this test's sitecustomize only
 
 
 def assert_ok(result):
-    assert result.returncode == 0, result.log[-12000:]
+    assert result.returncode == 0, result.report()
 
 
 def slow_encoder_hook(folder, *, delay_s: float):
