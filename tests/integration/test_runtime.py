@@ -33,18 +33,20 @@ def slow_encoder_hook(folder, *, delay_s: float):
     return {"PYTHONPATH": str(folder)}
 
 
-def test_realtime_clock_skips_stale_frames_instead_of_drifting(runner, tmp_path):
+def test_realtime_clock_skips_stale_frames_instead_of_drifting(runner, tmp_path, cache_home):
     """One sender encodes 2.5 frame periods per frame: it skips to the newest captured frame each time, so it
     starts every frame it works on within one period of its capture, and its skips are counted."""
+    from vogs_cp.scenarios import default_scenario, open_dataset
+
     period_ms = 100.0 / 0.5  # --speed 0.5
-    probe = runner.run("--frames", "3", name="probe")  # which agent is a sender in the default scenario
-    assert_ok(probe)
-    sender = next(c for c in probe.summary()["resolved"]["cavs"] if c not in probe.summary()["resolved"]["egos"])
+    scenario = open_dataset(default_scenario(cache_dir=cache_home / "vogs-cp")).scenarios[0]
+    sender = next(c for c in scenario.cav_ids if c != scenario.ego_id)  # the run's ego is the scenario's
     env = slow_encoder_hook(tmp_path, delay_s=2.5 * period_ms / 1000)
     result = runner.run("--frames", "12", "--clock", "realtime", "--speed", "0.5", name="slow",
                         env={**env, SLOW_CAV_ENV: sender})
     assert_ok(result)
     rows, tx, summary = result.rows(), result.tx(), result.summary()
+    assert summary["resolved"]["egos"] == [scenario.ego_id] and sender in summary["resolved"]["cavs"]
     assert [r["frame"] for r in rows] == list(range(12)), "the ego writes a row for every frame, in order"
     mine = [t for t in tx if t["sender"] == sender]
     skipped = sorted({t["frame"] for t in mine if t["status"] == "skipped"})
