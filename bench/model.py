@@ -248,29 +248,14 @@ def _random_gaussians(n: int, *, seed: int) -> Gaussians:
                      torch.rand(n, generator=gen), sem)
 
 
-def _depthwise_separable(backbone: nn.Module) -> None:
-    """Every 3 x 3 convolution of the backbone -> a depthwise 3 x 3 then a pointwise 1 x 1 (untrained)."""
-    for name, child in list(backbone.named_children()):
-        if isinstance(child, nn.Conv2d) and child.kernel_size == (3, 3) and child.in_channels > 3:
-            dw = nn.Conv2d(child.in_channels, child.in_channels, 3, stride=child.stride, padding=1,
-                           groups=child.in_channels, bias=False)
-            setattr(backbone, name, nn.Sequential(dw, nn.Conv2d(child.in_channels, child.out_channels, 1,
-                                                                bias=child.bias is not None)))
-        else:
-            _depthwise_separable(child)
-
-
 def _variant(name: str) -> GaussianEncoder:
-    blocks = 2 if "2 blocks" in name else 3
-    embed = 48 if "embed 48" in name else 64
-    model = GaussianEncoder(EncoderConfig(num_blocks=blocks, embed_dim=embed)).eval()
-    if "FFN 1x" in name:
-        for block in model.blocks:
-            c = model.cfg.embed_dim
-            block.ffn = nn.Sequential(nn.Linear(c, c), nn.ReLU(inplace=True), nn.Linear(c, c))
-    if "depthwise" in name:
-        _depthwise_separable(model.backbone)
-    return model.eval()
+    """An untrained encoder of the configuration the name spells (EncoderConfig's size fields)."""
+    return GaussianEncoder(EncoderConfig(
+        num_blocks=2 if "2 blocks" in name else 3,
+        embed_dim=48 if "embed 48" in name else 64,
+        ffn_ratio=1 if "FFN 1x" in name else 2,
+        depthwise_backbone="depthwise" in name,
+    )).eval()
 
 
 VARIANTS = ("default config", "2 blocks", "FFN 1x", "embed 48", "depthwise backbone", "2 blocks + FFN 1x",

@@ -7,9 +7,18 @@ from torch import Tensor, nn
 from torch.nn import functional as F
 
 
-def _conv(c_in: int, c_out: int, *, stride: int) -> nn.Sequential:
+def _conv3x3(c_in: int, c_out: int, *, stride: int = 1, bias: bool, depthwise: bool) -> nn.Module:
+    """A 3 x 3 convolution, or with ``depthwise`` (and more than 3 input channels) a depthwise 3 x 3 then a
+    pointwise 1 x 1: 1 / c_out + 1 / 9 of the multiply-adds (the bias, if any, on the pointwise one)."""
+    if not depthwise or c_in <= 3:
+        return nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=bias)
+    return nn.Sequential(nn.Conv2d(c_in, c_in, 3, stride=stride, padding=1, groups=c_in, bias=False),
+                         nn.Conv2d(c_in, c_out, 1, bias=bias))
+
+
+def _conv(c_in: int, c_out: int, *, stride: int, depthwise: bool) -> nn.Sequential:
     return nn.Sequential(
-        nn.Conv2d(c_in, c_out, 3, stride=stride, padding=1, bias=False),
+        _conv3x3(c_in, c_out, stride=stride, bias=False, depthwise=depthwise),
         nn.GroupNorm(min(8, c_out), c_out),
         nn.ReLU(inplace=True),
     )
@@ -18,12 +27,12 @@ def _conv(c_in: int, c_out: int, *, stride: int) -> nn.Sequential:
 class _Stage(nn.Module):
     """Downsample by 2, then one residual 3 x 3 block."""
 
-    def __init__(self, c_in: int, c_out: int) -> None:
+    def __init__(self, c_in: int, c_out: int, *, depthwise: bool) -> None:
         super().__init__()
-        self.down = _conv(c_in, c_out, stride=2)
+        self.down = _conv(c_in, c_out, stride=2, depthwise=depthwise)
         self.body = nn.Sequential(
-            _conv(c_out, c_out, stride=1),
-            nn.Conv2d(c_out, c_out, 3, padding=1, bias=False),
+            _conv(c_out, c_out, stride=1, depthwise=depthwise),
+            _conv3x3(c_out, c_out, bias=False, depthwise=depthwise),
             nn.GroupNorm(min(8, c_out), c_out),
         )
 
@@ -37,13 +46,16 @@ class ImageBackbone(nn.Module):
 
     STRIDES = (4, 8, 16)
 
-    def __init__(self, *, channels: tuple[int, int, int, int] = (16, 32, 64, 96), out_channels: int = 64) -> None:
+    def __init__(self, *, channels: tuple[int, int, int, int] = (16, 32, 64, 96), out_channels: int = 64,
+                 depthwise: bool = False) -> None:
+        """depthwise: every 3 x 3 convolution past the stem depthwise-separable (a smaller, faster model)."""
         super().__init__()
         c0, c1, c2, c3 = channels
-        self.stem = _conv(3, c0, stride=2)  # stride 2
-        self.stages = nn.ModuleList([_Stage(c0, c1), _Stage(c1, c2), _Stage(c2, c3)])  # strides 4, 8, 16
+        self.stem = _conv(3, c0, stride=2, depthwise=depthwise)  # stride 2 (3 input channels: a full convolution)
+        self.stages = nn.ModuleList([_Stage(a, b, depthwise=depthwise) for a, b in ((c0, c1), (c1, c2), (c2, c3))])
         self.lateral = nn.ModuleList([nn.Conv2d(c, out_channels, 1) for c in (c1, c2, c3)])
-        self.smooth = nn.ModuleList([nn.Conv2d(out_channels, out_channels, 3, padding=1) for _ in range(3)])
+        self.smooth = nn.ModuleList([_conv3x3(out_channels, out_channels, bias=True, depthwise=depthwise)
+                                     for _ in range(3)])
         self.register_buffer("mean", torch.tensor([0.45, 0.45, 0.45]).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1), persistent=False)
 

@@ -66,6 +66,8 @@ class EncoderConfig:
     feature_dim: int = 32
     num_cameras: int = 4
     backbone_channels: tuple[int, int, int, int] = (16, 32, 64, 96)
+    ffn_ratio: int = 2  # a block's feed-forward width, in embed_dim
+    depthwise_backbone: bool = False  # the backbone's 3 x 3 convolutions depthwise-separable (ImageBackbone)
     range_min: tuple[float, float, float] = GRID_RANGE_MIN
     range_max: tuple[float, float, float] = GRID_RANGE_MAX
     init_scale_m: float = 0.35
@@ -101,7 +103,8 @@ class _RefineBlock(nn.Module):
         self.sample_weights = nn.Linear(c, cfg.num_cameras * self.num_levels * self.num_points)
         self.out_proj = nn.Linear(cfg.feature_dim, c)
         self.norm1 = nn.LayerNorm(c)
-        self.ffn = nn.Sequential(nn.Linear(c, 2 * c), nn.ReLU(inplace=True), nn.Linear(2 * c, c))
+        hidden = cfg.ffn_ratio * c
+        self.ffn = nn.Sequential(nn.Linear(c, hidden), nn.ReLU(inplace=True), nn.Linear(hidden, c))
         self.norm2 = nn.LayerNorm(c)
         # Zero-initialised last layer: an untrained block leaves the Gaussian where it was.
         self.head = nn.Sequential(nn.Linear(c, c), nn.ReLU(inplace=True), nn.Linear(c, 3 + 3 + 4 + 1 + 12))
@@ -268,7 +271,8 @@ class GaussianEncoder(nn.Module):
             raise ValueError(f"EncoderConfig.num_gaussians must be >= 1, got {cfg.num_gaussians}")
         self.cfg = cfg
         c, p = cfg.embed_dim, cfg.num_gaussians
-        self.backbone = ImageBackbone(channels=cfg.backbone_channels, out_channels=cfg.feature_dim)
+        self.backbone = ImageBackbone(channels=cfg.backbone_channels, out_channels=cfg.feature_dim,
+                                      depthwise=cfg.depthwise_backbone)
         gen = torch.Generator().manual_seed(0)
         unit = torch.rand(p, 3, generator=gen) * 0.96 + 0.02
         self.anchor_means = nn.Parameter(_inverse_sigmoid(unit))  # [P, 3], sigmoid -> unit box

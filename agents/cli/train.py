@@ -40,6 +40,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-gaussians", type=int, default=6400, help="P anchors (single stage; default 6400)")
     parser.add_argument("--image-size", type=_image_size, default=(192, 144), help="WxH the cameras are resized to")
     parser.add_argument("--radius-sigmas", type=float, default=3.0, help="splat truncation (single stage)")
+    size = parser.add_argument_group("encoder size (single stage from scratch; a checkpoint given to --init "
+                                     "brings its own)")
+    size.add_argument("--num-blocks", type=int, help="refinement blocks (default 3)")
+    size.add_argument("--embed-dim", type=int, help="the blocks' feature width (default 64)")
+    size.add_argument("--ffn-ratio", type=int, help="a block's feed-forward width, in embed dims (default 2)")
+    size.add_argument("--depthwise-backbone", action="store_true",
+                      help="depthwise-separable 3 x 3 convolutions in the backbone (default: full ones)")
     parser.add_argument("--max-frames", type=int, help="use at most this many training frames (evenly spaced)")
     parser.add_argument("--time-limit", type=float, help="stop (and save) after this many seconds")
     parser.add_argument("--checkpoint-every", type=int, default=100)
@@ -60,14 +67,34 @@ def main(args: argparse.Namespace) -> int:
     for name in ("steps", "accum", "batch", "num_gaussians", "checkpoint_every"):
         if getattr(args, name) < 1:
             raise VogsCpError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    overrides = _encoder_overrides(args)
     cfg = TrainConfig(
         stage=args.stage, data=args.data, out=args.out, fusion=args.fusion, init=args.init, steps=args.steps,
         lr=args.lr, weight_decay=args.weight_decay, warmup=args.warmup, clip=args.clip, accum=args.accum,
         batch=args.batch, num_gaussians=args.num_gaussians, image_size=args.image_size,
         radius_sigmas=args.radius_sigmas, max_frames=args.max_frames, seed=args.seed,
         device=resolve_device(args.device), checkpoint_every=args.checkpoint_every, time_limit_s=args.time_limit,
+        encoder_overrides=overrides,
     )
     ckpt = train(cfg, resume=args.resume)
     history = ckpt.get("history", {})
     log.info("wrote %s (%s)", args.out, ", ".join(f"{k}: {v['metrics']}" for k, v in history.items()))
     return 0
+
+
+def _encoder_overrides(args: argparse.Namespace) -> dict:
+    """The encoder size flags given -> EncoderConfig fields; refused where the architecture comes from a
+    checkpoint (--stage collab, --init, --resume)."""
+    given = {name: getattr(args, name) for name in ("num_blocks", "embed_dim", "ffn_ratio")
+             if getattr(args, name) is not None}
+    for name, value in given.items():
+        if value < 1:
+            raise VogsCpError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+    if args.depthwise_backbone:
+        given["depthwise_backbone"] = True
+    source = "--stage collab" if args.stage == "collab" else "--init" if args.init else "--resume" if args.resume else None
+    if given and source is not None:
+        flags = ", ".join(f"--{name.replace('_', '-')}" for name in given)
+        raise VogsCpError(f"{flags}: with {source} the encoder's size is the checkpoint's; give them to a single "
+                          "stage trained from scratch")
+    return given

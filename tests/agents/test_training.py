@@ -187,6 +187,32 @@ def test_train_resume_collab_and_eval_end_to_end(tmp_path) -> None:
     assert json.loads(out.with_suffix(".json").read_text())["frames"] == len(samples)
 
 
+def test_the_train_command_sets_the_encoder_size_and_the_runtime_builds_it(tmp_path) -> None:
+    """--num-blocks, --embed-dim, --ffn-ratio and --depthwise-backbone reach the checkpoint's encoder
+    config, and the vehicles' loader builds that architecture; with a checkpoint to start from they are
+    refused, naming the flag."""
+    from vogs_cp.cli import main as cli_main
+    from vogs_cp.scenarios.generate import generate_town
+
+    data = tmp_path / "ds"
+    generate_town(data, seed=5, n_cavs=2, n_frames=1, splits={"train": 1, "test": 1}, image_size=(64, 48),
+                  progress=False)
+    out = tmp_path / "small.pt"
+    argv = ["train", "--stage", "single", "--data", str(data), "--out", str(out), "--steps", "1", "--warmup", "1",
+            "--num-gaussians", "64", "--image-size", "64x48", "--num-blocks", "2", "--embed-dim", "16",
+            "--ffn-ratio", "1", "--depthwise-backbone", "--device", "cpu"]
+    assert cli_main(argv) == 0
+    config = load_checkpoint(out)["encoder_config"]
+    assert (config["num_blocks"], config["embed_dim"], config["ffn_ratio"], config["depthwise_backbone"]) == \
+        (2, 16, 1, True)
+    encoder = encoder_from_checkpoint(load_checkpoint(out))
+    assert len(encoder.blocks) == 2 and encoder.blocks[0].ffn[0].out_features == 16
+    assert any(m.groups > 1 for m in encoder.backbone.modules() if isinstance(m, torch.nn.Conv2d))
+    refused = ["train", "--stage", "collab", "--data", str(data), "--out", str(tmp_path / "c.pt"), "--init",
+               str(out), "--num-blocks", "2"]
+    assert cli_main(refused) == 2
+
+
 @pytest.mark.parametrize("refine_unmatched", [True, False])
 def test_cached_fusion_frame_gives_the_logits_of_the_whole_fused_set(refine_unmatched) -> None:
     """The learned stage's shortcut (fixed part splatted once, refined unmatched Gaussians through their

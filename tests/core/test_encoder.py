@@ -263,6 +263,26 @@ def test_the_compiled_path_sees_parameter_updates() -> None:
     assert not torch.allclose(before.means, model(images, l2i, backend="torch")[0].means)
 
 
+def test_a_smaller_architecture_runs_both_paths_alike() -> None:
+    """The size options bench/model.py times (a narrower feed-forward, a depthwise-separable backbone):
+    every 3 x 3 convolution past the stem becomes depthwise then pointwise, and the compiled path stays
+    within the eager path's tolerance."""
+    from torch import nn
+
+    model = GaussianEncoder(small_config(ffn_ratio=1, depthwise_backbone=True)).eval()
+    _perturb_heads(model)
+    _perturb_sampling(model)
+    assert model.blocks[0].ffn[0].out_features == model.cfg.embed_dim
+    convs = [m for m in model.backbone.modules() if isinstance(m, nn.Conv2d) and m.kernel_size == (3, 3)]
+    full = [m for m in convs if m.groups == 1]
+    assert [m.in_channels for m in full] == [3]  # the stem alone
+    assert all(m.groups == m.in_channels == m.out_channels for m in convs if m not in full)
+    assert sum(p.numel() for p in model.parameters()) < sum(p.numel() for p in GaussianEncoder(small_config()).parameters())
+    images, l2i = torch.rand(1, 4, 3, 48, 64), rig(64, 48)[None]
+    with torch.no_grad():
+        _assert_close_to_eager(model(images, l2i, backend="numba")[0], model(images, l2i, backend="torch")[0])
+
+
 def test_backend_choice() -> None:
     model = GaussianEncoder(small_config())
     images = torch.rand(1, 4, 3, 48, 64)
