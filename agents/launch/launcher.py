@@ -31,6 +31,7 @@ from vogs_cp.agents.recording import (
 )
 from vogs_cp.agents.records import write_summary
 from vogs_cp.agents.runtime.session import Bus
+from vogs_cp.agents.runtime.stall import StallWatch, report_stall
 from vogs_cp.errors import VogsCpError
 from vogs_cp.protocol import keys
 from vogs_cp.protocol.names import REALTIME, VIRTUAL
@@ -203,16 +204,18 @@ def _stop_all(launch: Launch) -> None:
 
 
 def _wait_for(launch: Launch, ready, *, timeout_s: float, what: str, on_event) -> None:
-    start = time.monotonic()
-    deadline = start + timeout_s
+    watch = StallWatch(what)
+    deadline = watch.start_s + timeout_s
     while not ready():
         if launch.stopping:
-            log.warning("interrupted after %.0f s waiting for %s", time.monotonic() - start, what)
+            log.warning("interrupted after %.0f s waiting for %s", time.monotonic() - watch.start_s, what)
             raise KeyboardInterrupt
         _check_children(launch)
         left = deadline - time.monotonic()
         if left <= 0:
             raise LaunchError(f"timed out after {timeout_s:.0f} s waiting for {what}")
+        if (waited := watch.check()) is not None:
+            report_stall(log, "the launcher", watch, waited)
         event = launch.bus.next_event(min(left, 0.2))
         if event is not None:
             on_event(event)

@@ -38,6 +38,7 @@ from vogs_cp.agents.runtime.pacing import VIRTUAL, FramePacer
 from vogs_cp.agents.runtime.scene import open_scene_logger
 from vogs_cp.agents.runtime.sender import Sender, beacon_pose
 from vogs_cp.agents.runtime.session import Bus
+from vogs_cp.agents.runtime.stall import StallWatch, report_stall
 from vogs_cp.errors import VogsCpError
 from vogs_cp_core import VoxelGrid
 
@@ -172,7 +173,7 @@ class VehicleAgent:
             self._pump(0.0)
 
     def _wait(self, ready: Callable[[], bool], *, timeout_s: float, what: str, fatal: bool = True) -> bool:
-        deadline = time.monotonic() + timeout_s
+        deadline, watch = time.monotonic() + timeout_s, StallWatch(what)
         while not ready():
             if self.stop:
                 raise AgentError("stopped")
@@ -184,6 +185,8 @@ class VehicleAgent:
                 if fatal:
                     raise AgentError(f"agent {self.cav}: no {what} within {timeout_s:.0f} s")
                 return False
+            if (waited := watch.check()) is not None:
+                report_stall(log, f"agent {self.cav}", watch, waited)
             self._pump(min(left, 0.5))
         return True
 
@@ -307,9 +310,12 @@ class VehicleAgent:
         pose = self.beaconed.pop(index, None)
         if pose is None:
             pose = self._send_beacon(index)
+        watch = StallWatch(f"its own encoding of frame {index}")
         while not self.encoding.wait(index, timeout_s=0.01):  # events keep coming in meanwhile
             if self.stop:
                 raise AgentError("stopped")
+            if (waited := watch.check()) is not None:
+                report_stall(log, f"agent {self.cav}", watch, waited)
             self._drain()
             if self.config.clock != VIRTUAL:
                 self._announce_skips()
