@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from vogs_cp.cli import emit
 from vogs_cp.scenarios.errors import ScenarioError
 from vogs_cp.scenarios.generate import DEFAULT_IMAGE_SIZE, SPLIT_CODES, generate_town
 
@@ -50,5 +51,5 @@ def main(args: argparse.Namespace) -> int:
                             splits=parse_splits(args.scenarios_per_split), image_size=parse_size(args.image_size),
                             progress=not args.no_progress)
     for folder in folders:
-        print(folder)
+        emit(str(folder))
     return 0

@@ -7,6 +7,7 @@ import json
 
 import torch
 
+from vogs_cp.cli import emit
 from vogs_cp.scenarios.classes import CLASS_NAMES, EMPTY_LABEL, NUM_LABELS
 from vogs_cp.scenarios.dataset import COMM_RANGE_M, Dataset, Scenario, open_dataset
 from vogs_cp.scenarios.errors import ScenarioError
@@ -98,7 +99,7 @@ def _text(summary: dict) -> str:
 def main(args: argparse.Namespace) -> int:
     summary = summarise(args.data, frame=args.frame, range_m=args.range, gt_mode=args.gt)
     if args.json:
-        print(json.dumps(summary))
+        emit(json.dumps(summary))
     else:
-        print(_text(summary))
+        emit(_text(summary))
     return 0

@@ -7,16 +7,13 @@ only when its subcommand runs, so `vogs-cp --help` stays fast.
 from __future__ import annotations
 
 import argparse
-import faulthandler
 import importlib
-import io
 import logging
-import signal
 import sys
 
 from vogs_cp import __version__
 from vogs_cp.errors import VogsCpError
-from vogs_cp.lifeline import die_with_parent
+from vogs_cp.lifeline import die_with_parent, stacks_on_sigusr1
 
 COMMANDS: dict[str, tuple[str, str]] = {
     "run": ("vogs_cp.agents.cli.run", "replay a scenario as live agents (broker + one process per CAV)"),
@@ -39,19 +36,15 @@ def _usage() -> str:
     return "\n".join(lines)
 
 
-def _stacks_on_sigusr1() -> None:
-    """`kill -USR1 <pid>` prints every thread's stack on stderr (a process's log in a run): how a stuck
-    agent or broker says where it waits. The test runner does it before it stops a run that hangs.
-    Skipped where stderr is no file (main() called in-process with stderr captured)."""
-    try:
-        faulthandler.register(signal.SIGUSR1, file=sys.stderr, all_threads=True)
-    except (AttributeError, ValueError, io.UnsupportedOperation):
-        pass
+def emit(text: str = "", *, end: str = "\n") -> None:
+    """A command's result on stdout (what users and scripts read; logs and progress go to stderr). The
+    subcommands write their results only through this."""
+    print(text, end=end, flush=True)
 
 
 def main(argv: list[str] | None = None) -> int:
     die_with_parent()
-    _stacks_on_sigusr1()
+    stacks_on_sigusr1()
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv:
         print(f"vogs-cp: error: no command given\n\n{_usage()}", file=sys.stderr)

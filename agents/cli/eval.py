@@ -6,6 +6,7 @@ import argparse
 import logging
 from pathlib import Path
 
+from vogs_cp.cli import emit
 from vogs_cp.scenarios.opv2v import GT_MODES
 
 log = logging.getLogger(__name__)
@@ -37,6 +38,6 @@ def main(args: argparse.Namespace) -> int:
                                        device=resolve_device(args.device), max_frames=args.max_frames,
                                        gt_mode=args.gt)
     md_path, json_path = write_evaluation(Path(args.out or f"eval-{args.split}"), markdown, payload)
-    print(markdown)
+    emit(markdown)
     log.info("wrote %s and %s", md_path, json_path)
     return 0

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 from vogs_cp.agents.config import add_run_arguments, check_out_folder, config_from_args
+from vogs_cp.cli import emit
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,13 +25,12 @@ def main(args: argparse.Namespace) -> int:
     from vogs_cp.agents.records import read_summary
 
     out = launch_run(config, progress=not args.quiet)
-    print(format_summary(read_summary(out)))
-    print(f"  outputs in {out}/: {', '.join(o for o in present_outputs(out))}")
-    print("                        (README, \"What a run does\", says what each holds)")
+    emit(format_summary(read_summary(out)))
+    emit(f"  outputs in {out}/: {', '.join(o for o in present_outputs(out))}")
+    emit("                        (README, \"What a run does\", says what each holds)")
     scene = Path(out) / SCENE_FILE
     if scene.exists():
-        print(f"  recording             {scene}  (open it with: vogs-cp view {out})")
-    sys.stdout.flush()
+        emit(f"  recording             {scene}  (open it with: vogs-cp view {out})")
     return 0
 
 

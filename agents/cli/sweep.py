@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from dataclasses import replace
 from pathlib import Path
 
 from vogs_cp.agents.config import RunConfig, load_run_file
 from vogs_cp.agents.tools.sweep import AXES, SweepError, default_jobs, parse_axis
+from vogs_cp.cli import emit
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -104,11 +104,10 @@ def main(args: argparse.Namespace) -> int:
         outcomes = run_sweep(points, out=out, jobs=jobs, progress=not args.quiet)
     files = write_report(outcomes, out=out, axes=axes, command=_command_line(args))
     counts = {status: sum(o.status == status for o in outcomes) for status in ("ran", "reused", "failed")}
-    print(f"sweep of {len(points)} points: {counts['ran']} ran, {counts['reused']} reused, {counts['failed']} failed")
-    print((out / "sweep.md").read_text(), end="")
+    emit(f"sweep of {len(points)} points: {counts['ran']} ran, {counts['reused']} reused, {counts['failed']} failed")
+    emit((out / "sweep.md").read_text(), end="")
     for outcome in outcomes:
         if outcome.status == "failed":
-            print(f"  failed: {outcome.point.slug} (exit code {outcome.returncode}); log {outcome.log_path}")
-    print("  outputs: " + ", ".join(str(f) for f in files))
-    sys.stdout.flush()
+            emit(f"  failed: {outcome.point.slug} (exit code {outcome.returncode}); log {outcome.log_path}")
+    emit("  outputs: " + ", ".join(str(f) for f in files))
     return 1 if counts["failed"] else 0

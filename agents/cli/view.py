@@ -21,6 +21,7 @@ from vogs_cp.agents.recording import (
     web_viewer_url,
 )
 from vogs_cp.agents.tools.viewer import resolve_recording
+from vogs_cp.cli import emit
 
 DEFAULT_WEB_PORT = 9090
 
@@ -41,7 +42,7 @@ def main(args: argparse.Namespace) -> int:
     web = args.web is not None
     cmd = view_command(recording, web_port=args.web, grpc_port=args.grpc_port) if web else view_command(recording)
     if args.print_command:
-        print(shell_line(cmd, telemetry=args.telemetry))
+        emit(shell_line(cmd, telemetry=args.telemetry))
         return 0
     if not web and not display_available():
         raise RerunError(
@@ -50,8 +51,8 @@ def main(args: argparse.Namespace) -> int:
             f"to look from elsewhere), print the command to run where there is a display with --print-command, "
             f"or copy {recording} to such a machine")
     if web:
-        print(f"serving {recording} to Rerun's web viewer: open {web_viewer_url(args.web, args.grpc_port)}"
-              " (Ctrl-C stops it)", flush=True)
+        emit(f"serving {recording} to Rerun's web viewer: open {web_viewer_url(args.web, args.grpc_port)}"
+             " (Ctrl-C stops it)")
     return _run_viewer(cmd, env=rerun_env(telemetry=args.telemetry))
 
 

@@ -6,11 +6,12 @@ stacks of all its threads, so a run that hangs says where in every process's log
 from __future__ import annotations
 
 import faulthandler
-import io
 import logging
 import sys
 import time
 from dataclasses import dataclass, field
+
+from vogs_cp.lifeline import stderr_is_a_file
 
 STALL_WARN_S = 60.0  # far above a frame's work under load (a learned frame on 2 busy cores: a few s)
 
@@ -35,8 +36,11 @@ def report_stall(log: logging.Logger, who: str, watch: StallWatch, waited_s: flo
     """Log that ``who`` has waited ``waited_s`` for ``watch.what``; the first time, every thread's stack
     goes to ``stacks_to`` (default stderr, the process's log in a run) when it is a real file."""
     log.warning("%s has waited %.0f s for %s", who, waited_s, watch.what)
-    if watch.warnings == 1:
-        try:
-            faulthandler.dump_traceback(file=sys.stderr if stacks_to is None else stacks_to, all_threads=True)
-        except (AttributeError, ValueError, io.UnsupportedOperation):
-            pass  # stderr captured in-process: no file to write the stacks to
+    if watch.warnings != 1:
+        return
+    if stacks_to is not None:
+        faulthandler.dump_traceback(file=stacks_to, all_threads=True)
+    elif stderr_is_a_file():
+        faulthandler.dump_traceback(file=sys.stderr, all_threads=True)
+    else:
+        log.warning("%s: no stderr file to print the threads' stacks to", who)
