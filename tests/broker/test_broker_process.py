@@ -230,3 +230,22 @@ def test_broker_shuts_down_cleanly_on_signals(sig, processes, free_tcp_port, tmp
     assert broker.wait(timeout=20.0) == 0, processes.output(broker)
     assert zenoh_shm_guard.new_files() == []
     assert "closed" in processes.output(broker)
+
+
+def test_sigusr1_prints_every_threads_stack_and_the_broker_goes_on(processes, free_tcp_port, tmp_path,
+                                                                     zenoh_shm_guard):
+    """`kill -USR1` (what the integration tests send a run that hangs) dumps the stacks into the process's
+    log; the broker keeps running and still shuts down cleanly."""
+    import time
+
+    broker = _start_broker(processes, free_tcp_port, tmp_path, run="t_usr1", clock="virtual", channel=[])
+    broker.send_signal(signal.SIGUSR1)
+    deadline = time.monotonic() + 10.0
+    while "most recent call first" not in processes.output(broker) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    out = processes.output(broker)
+    assert "most recent call first" in out and "in _work" in out, out[-2000:]  # the broker's worker thread too
+    assert broker.poll() is None
+    broker.send_signal(signal.SIGTERM)
+    assert broker.wait(timeout=20.0) == 0, processes.output(broker)
+    assert zenoh_shm_guard.new_files() == []
