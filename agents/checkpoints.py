@@ -124,15 +124,33 @@ class ModelChoice:
     fusion: str  # "single", "zero-shot" or "learned"
     anchors: int | None = None  # Gaussians per frame of the learned encoder (None: not learned)
     warnings: tuple[str, ...] = ()
+    checkpoint: str | None = None  # the file the learned models load (absolute; None: no learned model)
+
+    def checkpoint_name(self) -> str:
+        """How a message names the checkpoint: 'the shipped checkpoint' or its path."""
+        shipped = shipped_checkpoint()
+        if self.checkpoint is None or (shipped is not None and Path(self.checkpoint) == shipped.resolve()):
+            return "the shipped checkpoint"
+        return f"checkpoint {self.checkpoint}"
 
 
-def choose_models(encoder: str, fusion: str) -> ModelChoice:
-    """`auto` means the trained model where the shipped checkpoint has it. A checkpoint that is missing or
-    does not load makes `auto` fall back on the oracle encoder and zero-shot fusion, with a warning; an
-    explicit `learned` without one is an error (raised here, before any process starts)."""
+def choose_models(encoder: str, fusion: str, checkpoint: str | None = None) -> ModelChoice:
+    """`auto` means the trained model where the checkpoint (``checkpoint``, else the shipped one) has it.
+    A shipped checkpoint that is missing or does not load makes `auto` fall back on the oracle encoder and
+    zero-shot fusion, with a warning; an explicit `learned` without one, a given ``checkpoint`` that does
+    not load or one that no model of the run would use is an error (raised here, before any process
+    starts)."""
     needs = encoder in ("auto", "learned") or fusion in ("auto", "learned")
     ckpt, warnings = {}, []
-    if needs:
+    if checkpoint is not None:
+        if not needs:
+            raise CheckpointError(f"--ckpt {checkpoint}: --encoder {encoder} and --fusion {fusion} use no checkpoint "
+                                  "(the learned encoder and fusion do)")
+        try:
+            ckpt = load_checkpoint(checkpoint)
+        except CheckpointError as exc:
+            raise CheckpointError(f"--ckpt: {exc}") from None
+    elif needs:
         try:
             ckpt = load_checkpoint(None)
         except CheckpointError as exc:
@@ -144,13 +162,21 @@ def choose_models(encoder: str, fusion: str) -> ModelChoice:
         encoder = "learned" if "encoder" in ckpt else "oracle"
     if fusion == "auto":
         fusion = "learned" if "fusion" in ckpt and encoder == "learned" else "zero-shot"
+    if checkpoint is not None and encoder == "learned" and "encoder" not in ckpt:
+        raise CheckpointError(f"--ckpt {checkpoint}: holds no encoder (train one with `vogs-cp train --stage single`)")
+    if checkpoint is not None and fusion == "learned" and "fusion" not in ckpt:
+        raise CheckpointError(f"--ckpt {checkpoint}: holds no fusion module (train it with `vogs-cp train --stage "
+                              "collab --fusion learned`), or run --fusion zero-shot")
     anchors = int(ckpt["encoder_config"]["num_gaussians"]) if encoder == "learned" else None
-    return ModelChoice(encoder, fusion, anchors, tuple(warnings))
+    used = None
+    if "learned" in (encoder, fusion):
+        used = str(Path(checkpoint).expanduser().resolve()) if checkpoint is not None else str(shipped_checkpoint().resolve())
+    return ModelChoice(encoder, fusion, anchors, tuple(warnings), used)
 
 
-def resolve_models(encoder: str, fusion: str) -> tuple[str, str]:
+def resolve_models(encoder: str, fusion: str, checkpoint: str | None = None) -> tuple[str, str]:
     """(encoder, fusion) with `auto` resolved (``choose_models``)."""
-    choice = choose_models(encoder, fusion)
+    choice = choose_models(encoder, fusion, checkpoint)
     return choice.encoder, choice.fusion
 
 

@@ -81,6 +81,7 @@ class RunConfig:
     cavs: int | None = None  # use only the first K CAVs (sorted by id)
     encoder: str = "auto"  # learned when a trained checkpoint ships, else oracle
     fusion: str = "auto"  # learned when the checkpoint holds the fusion module, else zero-shot
+    checkpoint: str | None = None  # of the learned encoder and fusion; None = the shipped one (agents/weights)
     codec: str = "f32"
     precision: str = "full"  # compact's precision preset (protocol.names.PRECISIONS): full or coarse
     budget: int | None = None  # bytes per frame an ego accepts from all senders together; None = unlimited
@@ -183,6 +184,8 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("--cavs", "cavs", int, "use only the first K CAVs"),
     Setting("--encoder", "encoder", str, f"image-to-Gaussian encoder: {', '.join(ENCODERS)}"),
     Setting("--fusion", "fusion", str, f"fusion at the ego: {', '.join(FUSIONS)}"),
+    Setting("--ckpt", "checkpoint", str,
+            "checkpoint of the learned encoder and fusion (a `vogs-cp train` output; default: the shipped one)"),
     Setting("--codec", "codec", str, f"wire codec: {', '.join(CODECS)}"),
     Setting("--precision", "precision", str,
             "compact's precision: full (default) or coarse (6-bit rotations, 9-bit means: about 20 %% fewer bytes "

@@ -62,7 +62,7 @@ def _check_agents(base: RunConfig, axes: dict[str, tuple]) -> None:
     from vogs_cp.agents.checkpoints import choose_models
     from vogs_cp.agents.launch.resolve import resolve_run
 
-    anchors = choose_models(base.encoder, base.fusion).anchors
+    anchors = choose_models(base.encoder, base.fusion, base.checkpoint).anchors
     too_many_g = [n for n in axes.get("gaussians", ()) if anchors is not None and n > anchors]
     if too_many_g:
         raise SweepError(f"--gaussians: {', '.join(map(str, too_many_g))} is more than the {anchors} Gaussians the "

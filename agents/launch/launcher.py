@@ -329,7 +329,8 @@ def _start_agents(launch: Launch) -> None:
     config, resolved = launch.config, launch.resolved
     agent_config = replace(config, data=resolved.data_root, scenario=resolved.scenario, split=resolved.split,
                            frames=resolved.n_frames, listen=(), connect=(launch.endpoint,), host_prefix=(),
-                           encoder=resolved.encoder, fusion=resolved.fusion, device=resolved.device)
+                           encoder=resolved.encoder, fusion=resolved.fusion, device=resolved.device,
+                           checkpoint=resolved.checkpoint)
     base = config_to_argv(agent_config)
     t0_wall_ns = time.time_ns() + int(REALTIME_START_S * 1e9) if config.clock == REALTIME else None
     launch.say(f"starting {len(resolved.cavs)} agents ({', '.join(resolved.cavs)}; ego {', '.join(resolved.egos)}; "

@@ -24,6 +24,7 @@ class ResolvedRun:
     encoder: str  # "auto" resolved: oracle or learned
     fusion: str  # "auto" resolved: single, zero-shot or learned
     device: str = "cpu"  # "auto" resolved: cpu or cuda[:N]
+    checkpoint: str | None = None  # the learned models' file, absolute (None: no learned model runs)
     warnings: tuple[str, ...] = ()  # what the resolution fell back on or clamped (the terminal and summary say it)
 
 
@@ -32,9 +33,9 @@ def resolve_run(config: RunConfig, *, say: Callable[[str], None] | None = None) 
     ``say``: told what takes a while (generating the default scenario on first use)."""
     from vogs_cp.scenarios import default_scenario, open_dataset
 
-    models = choose_models(config.encoder, config.fusion)
+    models = choose_models(config.encoder, config.fusion, config.checkpoint)
     if models.anchors is not None and config.max_gaussians is not None and config.max_gaussians > models.anchors:
-        raise ConfigError(f"--max-gaussians {config.max_gaussians}: the learned encoder of the shipped checkpoint "
+        raise ConfigError(f"--max-gaussians {config.max_gaussians}: the learned encoder of {models.checkpoint_name()} "
                           f"makes {models.anchors} Gaussians per frame; give at most {models.anchors} (the most opaque "
                           "are kept) or use --encoder oracle")
     device = resolve_device(config.device)
@@ -77,7 +78,7 @@ def resolve_run(config: RunConfig, *, say: Callable[[str], None] | None = None) 
     if len(cavs) < 2:
         warnings.append(f"only one CAV ({cavs[0]}) takes part: nobody to collaborate with, so collaborative equals single")
     return ResolvedRun(str(root), scenario.name, scenario.split, cavs, egos, n_frames, default_data, models.encoder,
-                       models.fusion, device, tuple(warnings))
+                       models.fusion, device, models.checkpoint, tuple(warnings))
 
 
 def _id_order(cav: str) -> tuple[int, int | str]:

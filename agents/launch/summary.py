@@ -83,7 +83,7 @@ def _resolved_json(resolved: ResolvedRun) -> dict:
     return {"data": resolved.data_root, "scenario": resolved.scenario, "split": resolved.split,
             "cavs": list(resolved.cavs), "egos": list(resolved.egos), "frames": resolved.n_frames,
             "default_data": resolved.default_data, "encoder": resolved.encoder, "fusion": resolved.fusion,
-            "device": resolved.device}
+            "device": resolved.device, "checkpoint": resolved.checkpoint}
 
 
 def _per_class_lines(s: RunSummary, per_line: int = 4) -> list[str]:

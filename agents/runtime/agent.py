@@ -101,16 +101,16 @@ class VehicleAgent:
         self.inbox = Inbox(latency_ms=self.pacer.latency_ms, me=self.cav, verifier=verifier,
                            ahead=INBOX_AHEAD[config.clock])
         self.signer = signer
-        encoder_name, fusion_name = resolve_models(config.encoder, config.fusion)
+        encoder_name, fusion_name = resolve_models(config.encoder, config.fusion, config.checkpoint)
         device = resolve_device(config.device)
         self.encoder = make_encoder(encoder_name, self.scenario, grid=self.grid, max_gaussians=config.max_gaussians,
-                                    device=device)
+                                    device=device, checkpoint=config.checkpoint)
         self.sender = Sender(self.cav, self.grid, config.codec, config.selection, config.seed, config.comm_range_m,
                              config.pose_noise, signer, receiver_view=self._receiver_view(),
                              codec_options=dict(protocol.PRECISIONS[config.precision]))
         is_ego = self.cav in setup.egos
         self.allowances = AllowanceBook(config.budget if is_ego else None)
-        self.closer = EgoFrameCloser(self.cav, self.grid, make_fusion(fusion_name, device=device), self.encoder.name,
+        self.closer = EgoFrameCloser(self.cav, self.grid, make_fusion(fusion_name, device=device, checkpoint=config.checkpoint), self.encoder.name,
                                      config.deadline_ms, config.latency_compensation,
                                      config.comm_range_m) if is_ego else None
         self.viz = open_scene_logger(setup.rerun, recording_id=setup.recording_id or setup.run_id,

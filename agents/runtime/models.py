@@ -119,11 +119,13 @@ class LearnedEncoder:
         return EncodedFrame(g, self.empty_weight, vision_only=self.vision_only, radius_sigmas=self.radius_sigmas)
 
 
-def make_encoder(name: str, scenario, *, grid: VoxelGrid, max_gaussians: int | None = None, device: str = "cpu"):
+def make_encoder(name: str, scenario, *, grid: VoxelGrid, max_gaussians: int | None = None, device: str = "cpu",
+                 checkpoint: str | None = None):
+    """checkpoint: the learned encoder's file (None: the shipped one)."""
     if name == "oracle":
         return OracleEncoder(scenario, grid=grid, max_gaussians=max_gaussians)
     if name == "learned":
-        return LearnedEncoder(device=device, max_gaussians=max_gaussians)
+        return LearnedEncoder(checkpoint=checkpoint, device=device, max_gaussians=max_gaussians)
     raise EncoderError(f"--encoder: unknown encoder {name!r} (oracle, learned)")
 
 
@@ -180,12 +182,13 @@ class Fusion:
 FUSIONS = ("single", "zero-shot", "learned")
 
 
-def make_fusion(variant: str, *, device: str = "cpu") -> Fusion:
+def make_fusion(variant: str, *, device: str = "cpu", checkpoint: str | None = None) -> Fusion:
+    """checkpoint: the learned module's file (None: the shipped one)."""
     if variant not in FUSIONS:
         raise VogsCpError(f"--fusion: unknown mode {variant!r} ({', '.join(FUSIONS)})")
     if variant != "learned":
         return Fusion(variant)
     try:
-        return Fusion(variant, load_fusion(None, device=device).eval())
+        return Fusion(variant, load_fusion(checkpoint, device=device).eval())
     except CheckpointError as exc:
         raise VogsCpError(f"--fusion learned needs a trained checkpoint: {exc}") from None

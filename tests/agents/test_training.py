@@ -96,6 +96,27 @@ def test_shipped_checkpoint_loads_when_present() -> None:
         assert isinstance(fusion_from_checkpoint(ckpt), CrossAgentFusion)
 
 
+def test_a_given_checkpoint_decides_auto_and_is_never_replaced_by_a_fallback(tmp_path) -> None:
+    from vogs_cp.agents.checkpoints import choose_models
+
+    path = tmp_path / "mine.pt"
+    save_checkpoint(path, _checkpoint())
+    choice = choose_models("auto", "auto", str(path))
+    assert (choice.encoder, choice.fusion, choice.anchors) == ("learned", "learned", 32)
+    assert choice.checkpoint == str(path.resolve()) and choice.checkpoint_name() == f"checkpoint {path.resolve()}"
+    no_fusion = _checkpoint()
+    del no_fusion["fusion"], no_fusion["fusion_config"]
+    save_checkpoint(encoder_only := tmp_path / "encoder-only.pt", no_fusion)
+    assert choose_models("auto", "auto", str(encoder_only)).fusion == "zero-shot"
+    with pytest.raises(CheckpointError, match="encoder-only.pt: holds no fusion module"):
+        choose_models("auto", "learned", str(encoder_only))
+    with pytest.raises(CheckpointError, match="--ckpt: .*absent.pt: no such checkpoint file"):
+        choose_models("auto", "auto", str(tmp_path / "absent.pt"))  # an error, not the oracle with a warning
+    with pytest.raises(CheckpointError, match="--encoder oracle and --fusion zero-shot use no checkpoint"):
+        choose_models("oracle", "zero-shot", str(path))
+    assert choose_models("oracle", "zero-shot").checkpoint is None
+
+
 def test_lr_schedule_warms_up_then_decays_to_zero() -> None:
     assert lr_factor(0, warmup=10, total=110) == pytest.approx(0.1)
     assert lr_factor(9, warmup=10, total=110) == pytest.approx(1.0)

@@ -88,20 +88,27 @@ def test_the_documented_default_runs_the_learned_encoder_and_fusion(runner):
     assert summary["device"] == ("cuda" if torch.cuda.is_available() else "cpu")
 
 
-def test_max_gaussians_really_changes_what_the_learned_encoder_sends(runner):
-    from vogs_cp.agents.checkpoints import load_checkpoint, shipped_checkpoint
+def test_max_gaussians_really_changes_what_the_learned_encoder_sends_and_ckpt_picks_the_models(runner, tmp_path):
+    """--max-gaussians keeps the N most opaque; --ckpt runs the learned models of that file: an encoder-only
+    copy of the shipped checkpoint makes `auto` fusion zero-shot, and the summary names the file."""
+    from vogs_cp.agents.checkpoints import load_checkpoint, save_checkpoint, shipped_checkpoint
 
     if shipped_checkpoint() is None:
         pytest.skip("no checkpoint shipped in this build")
-    anchors = load_checkpoint(None)["encoder_config"]["num_gaussians"]
-    result = runner.run("--frames", "1", "--max-gaussians", str(anchors // 4), name="quarter",
-                        models=("--encoder", "learned"))
+    ckpt = load_checkpoint(None)
+    anchors = ckpt["encoder_config"]["num_gaussians"]
+    encoder_only = tmp_path / "encoder-only.pt"
+    save_checkpoint(encoder_only, {k: v for k, v in ckpt.items() if k not in ("fusion", "fusion_config")})
+    result = runner.run("--frames", "1", "--max-gaussians", str(anchors // 4), "--ckpt", str(encoder_only),
+                        name="quarter", models=("--encoder", "learned"))
     assert_ok(result)
-    assert [r["n_gaussians_ego"] for r in result.rows()] == [anchors // 4]
+    assert [(r["n_gaussians_ego"], r["encoder"], r["fusion"]) for r in result.rows()] == [
+        (anchors // 4, "learned", "zero-shot")]
+    assert result.summary()["resolved"]["checkpoint"] == str(encoder_only.resolve())
     refused = runner.run("--frames", "1", "--max-gaussians", str(anchors * 4), name="more",
                          models=("--encoder", "learned"))
     assert refused.returncode == 2
-    assert f"makes {anchors} Gaussians per frame" in refused.log
+    assert f"the learned encoder of the shipped checkpoint makes {anchors} Gaussians per frame" in refused.log
 
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (none in this build or machine)")
