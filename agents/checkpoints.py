@@ -44,15 +44,31 @@ def shipped_checkpoint() -> Path | None:
     return path if path.is_file() else None
 
 
+def shipped_names() -> dict[str, Path]:
+    """The checkpoints shipped beside the default one, by the name `--ckpt NAME` takes: weights/vogs_cp_NAME.pt."""
+    return {p.stem.removeprefix("vogs_cp_"): p for p in sorted(WEIGHTS_DIR.glob("vogs_cp_*.pt"))}
+
+
+def checkpoint_path(path: str | Path) -> Path:
+    """A file path, or the name of a checkpoint shipped beside the default one (``shipped_names``)."""
+    text = str(path)
+    named = shipped_names()
+    if text in named and not Path(text).exists():
+        return named[text]
+    return Path(text).expanduser()
+
+
 def load_checkpoint(path: str | Path | None = None) -> dict:
-    """Read a checkpoint with torch.load(weights_only=True); path None means the shipped one."""
+    """Read a checkpoint with torch.load(weights_only=True); path None means the shipped one, a bare name
+    one shipped beside it (``checkpoint_path``)."""
     if path is None:
         path = shipped_checkpoint()
         if path is None:
             raise MissingCheckpointError(f"no checkpoint shipped in {WEIGHTS_DIR} (train one with `vogs-cp train`)")
-    path = Path(path)
+    path = checkpoint_path(path)
     if not path.is_file():
-        raise MissingCheckpointError(f"{path}: no such checkpoint file")
+        names = ", ".join(shipped_names())
+        raise MissingCheckpointError(f"{path}: no such checkpoint file" + (f" (shipped by name: {names})" if names else ""))
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises several types for truncated or foreign files
@@ -170,7 +186,7 @@ def choose_models(encoder: str, fusion: str, checkpoint: str | None = None) -> M
     anchors = int(ckpt["encoder_config"]["num_gaussians"]) if encoder == "learned" else None
     used = None
     if "learned" in (encoder, fusion):
-        used = str(Path(checkpoint).expanduser().resolve()) if checkpoint is not None else str(shipped_checkpoint().resolve())
+        used = str((checkpoint_path(checkpoint) if checkpoint is not None else shipped_checkpoint()).resolve())
     return ModelChoice(encoder, fusion, anchors, tuple(warnings), used)
 
 

@@ -14,11 +14,12 @@ the machine (``load_avg_1m`` is in every line); compare them as ratios within on
 time; ``cpu_ms`` is the process CPU time of the same calls, which on a shared machine leaves out the time
 spent waiting for a core (still not the cache contention).
 
-    python bench/model.py [--repeats 5] [--frames 3] [--quick] [--variants] [--no-train-step]
+    python bench/model.py [--repeats 5] [--frames 3] [--quick] [--variants] [--no-train-step] [--compare-ckpt PATH]
 
 --quick: one timestamp, 2 repeats, no random-set fusion, no training step. --variants: the forward time
 of untrained encoder variants (fewer blocks, a narrower FFN, a depthwise-separable backbone), to estimate
-what a model change would buy.
+what a model change would buy. --compare-ckpt PATH (repeatable): the compiled forward of each of those
+checkpoints' encoders round-robin with the shipped one's, on the same frames (``ratio_to_shipped``).
 """
 
 from __future__ import annotations
@@ -279,6 +280,28 @@ def bench_variants(frames: list[dict], threads: int, repeats: int) -> None:
               n_frames=len(inputs), repeats=repeats)
 
 
+def bench_checkpoints(shipped: GaussianEncoder, paths: list[str], frames: list[dict], threads: int,
+                      repeats: int) -> None:
+    """The compiled forward of other checkpoints' encoders round-robin with the shipped one's."""
+    from vogs_cp.agents.checkpoints import load_encoder
+
+    models = {"shipped": shipped, **{path: load_encoder(path).eval() for path in paths}}
+    for model in models.values():
+        model.warm_up()
+    inputs = [v[:2] for f in frames for cav, v in f.items() if cav != "ego"]
+    with torch.no_grad():
+        cpu: dict[str, float] = {}
+        ms = _round_robin({n: (lambda x, m=m: m(*x, backend="numba")) for n, m in models.items()}, inputs, repeats,
+                          cpu)
+    for name, model in models.items():
+        cfg = model.cfg
+        _emit("encoder_forward_ms", ms[name], "ms", path="numba", threads=threads, weights=name,
+              ratio_to_shipped=round(ms[name] / ms["shipped"], 3), cpu_ms=round(cpu[name], 2),
+              blocks=cfg.num_blocks, embed_dim=cfg.embed_dim, ffn_ratio=cfg.ffn_ratio,
+              depthwise_backbone=cfg.depthwise_backbone, gflop_per_frame=round(_encoder_gflop(model), 3),
+              n_frames=len(inputs), repeats=repeats)
+
+
 def _encoder_gflop(model: GaussianEncoder) -> float:
     """Multiply-adds x 2 of the backbone's convolutions (at the trained image size, 4 cameras) and of the
     blocks' linear layers; the sampling is not counted."""
@@ -340,7 +363,8 @@ def _fusion_train_step(thread_counts: list[int], cores: int, repeats: int) -> No
         _emit("fusion_train_step_speedup", ms["whole"] / ms["cached"], "x", **context)
 
 
-def main(*, repeats: int, n_timestamps: int, quick: bool, variants: bool, train_step: bool) -> None:
+def main(*, repeats: int, n_timestamps: int, quick: bool, variants: bool, train_step: bool,
+         compare: list[str] = ()) -> None:
     cores = os.cpu_count() or 1
     thread_counts = sorted({1, min(2, cores), cores})
     model, source = shipped_encoder()
@@ -361,6 +385,8 @@ def main(*, repeats: int, n_timestamps: int, quick: bool, variants: bool, train_
             bench_fusion(fusion, fusion_source, random_inputs, threads, repeats, label="random 25,600 + 36,000")
         if variants:
             bench_variants(frames, threads, repeats)
+        if compare:
+            bench_checkpoints(model, list(compare), frames, threads, repeats)
     if train_step and not quick:
         _fusion_train_step(thread_counts, cores, repeats)
 
@@ -372,8 +398,10 @@ if __name__ == "__main__":
     parser.add_argument("--quick", action="store_true", help="one timestamp, 2 repeats, no random sets or training step")
     parser.add_argument("--variants", action="store_true", help="also time untrained encoder variants")
     parser.add_argument("--no-train-step", dest="train_step", action="store_false")
+    parser.add_argument("--compare-ckpt", dest="compare", action="append", default=[], metavar="PATH",
+                        help="also time this checkpoint's encoder against the shipped one (repeatable)")
     args = parser.parse_args()
     if args.quick:
         args.repeats, args.frames = min(args.repeats, 2), 1
     main(repeats=args.repeats, n_timestamps=args.frames, quick=args.quick, variants=args.variants,
-         train_step=args.train_step)
+         train_step=args.train_step, compare=args.compare)

@@ -366,34 +366,39 @@ def realtime_factor(args: argparse.Namespace) -> list[dict]:
     """The default run (the shipped learned encoder and fusion, virtual clock) and the oracle run, --runs
     times each, round robin, without and with the default Rerun recording (``--rerun save``, which reads and
     logs every agent's camera images, as the README's first command does): the median, min and max, and the
-    encoder and fusion the runs resolved (from their summaries)."""
+    encoder, fusion and checkpoint the runs resolved (from their summaries). ``--ckpt PATH`` adds the
+    default run on that checkpoint's learned models (config ``ckpt``)."""
     import tempfile
 
     from vogs_cp.agents.config import RunConfig
     from vogs_cp.agents.launch.launcher import launch_run
     from vogs_cp.agents.records import read_summary
 
-    cases = [(name, rerun) for name in REALTIME_CONFIGS for rerun in ("none", "save")]
+    configs = {name: (*models, None) for name, models in REALTIME_CONFIGS.items()}
+    if args.ckpt:
+        configs["ckpt"] = ("auto", "auto", args.ckpt)
+    cases = [(name, rerun) for name in configs for rerun in ("none", "save")]
     factors: dict[tuple[str, str], list[float]] = {case: [] for case in cases}
     ran: dict[tuple[str, str], tuple] = {}
     for _ in range(args.runs):
         for case in cases:
-            encoder, fusion = REALTIME_CONFIGS[case[0]]
+            encoder, fusion, checkpoint = configs[case[0]]
             with tempfile.TemporaryDirectory(prefix="vogs-bench-") as tmp:
-                config = RunConfig(frames=args.frames, out=tmp, rerun=case[1], encoder=encoder, fusion=fusion)
+                config = RunConfig(frames=args.frames, out=tmp, rerun=case[1], encoder=encoder, fusion=fusion,
+                                   checkpoint=checkpoint)
                 summary = read_summary(launch_run(config, progress=False))
             factors[case].append(summary.realtime_factor)
             ran[case] = (summary.encoder, summary.fusion, summary.vision_only, summary.frames,
-                         len(summary.resolved["cavs"]), summary.device)
+                         len(summary.resolved["cavs"]), summary.device, summary.resolved.get("checkpoint"))
     rows = []
     for case in cases:
-        encoder, fusion, vision_only, frames, cavs, device = ran[case]
+        encoder, fusion, vision_only, frames, cavs, device, checkpoint = ran[case]
         values = factors[case]
         rows.append({"metric": "realtime_factor" if case[1] == "none" else "realtime_factor_recording",
                      "value": round(statistics.median(values), 4), "statistic": "median", "min": min(values),
                      "max": max(values), "runs": len(values), "unit": "sim_s/wall_s", "config": case[0],
-                     "encoder": encoder, "fusion": fusion, "vision_only": vision_only, "device": device,
-                     "frames": frames, "cavs": cavs, "clock": "virtual", "rerun": case[1],
+                     "encoder": encoder, "fusion": fusion, "vision_only": vision_only, "checkpoint": checkpoint,
+                     "device": device, "frames": frames, "cavs": cavs, "clock": "virtual", "rerun": case[1],
                      "goal": (1.0 if case[1] == "none" else 0.8) if case[0] == "default" else None,
                      "cores": os.cpu_count()})
     return rows
@@ -456,6 +461,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--n", type=int, default=50, help="packets per scored path (default 50)")
     parser.add_argument("--frames", type=int, default=20, help="frames of the realtime_factor run (default 20)")
     parser.add_argument("--runs", type=int, default=5, help="runs of the realtime_factor measurement (default 5)")
+    parser.add_argument("--ckpt", help="realtime_factor: also the default run on this checkpoint's learned models")
     parser.add_argument("--sender", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
     parser.add_argument("--mode", default="latency", help=argparse.SUPPRESS)

@@ -117,6 +117,18 @@ def test_a_given_checkpoint_decides_auto_and_is_never_replaced_by_a_fallback(tmp
     assert choose_models("oracle", "zero-shot").checkpoint is None
 
 
+def test_ckpt_takes_the_name_of_a_checkpoint_shipped_beside_the_default(tmp_path, monkeypatch) -> None:
+    from vogs_cp.agents.checkpoints import checkpoint_path, choose_models
+
+    monkeypatch.setattr(checkpoints, "WEIGHTS_DIR", tmp_path)
+    save_checkpoint(tmp_path / "vogs_cp_tiny.pt", _checkpoint())
+    assert checkpoints.shipped_names() == {"tiny": tmp_path / "vogs_cp_tiny.pt"}
+    assert checkpoint_path("tiny") == tmp_path / "vogs_cp_tiny.pt"
+    assert choose_models("auto", "auto", "tiny").checkpoint == str((tmp_path / "vogs_cp_tiny.pt").resolve())
+    with pytest.raises(CheckpointError, match=r"huge: no such checkpoint file \(shipped by name: tiny\)"):
+        load_checkpoint("huge")
+
+
 def test_lr_schedule_warms_up_then_decays_to_zero() -> None:
     assert lr_factor(0, warmup=10, total=110) == pytest.approx(0.1)
     assert lr_factor(9, warmup=10, total=110) == pytest.approx(1.0)
