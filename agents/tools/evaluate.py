@@ -107,7 +107,12 @@ def to_markdown(results: dict, *, title: str) -> str:
 def evaluate_split(data: str | Path, *, split: str, ckpt_path: str | None, device: str,
                    max_frames: int | None = None, gt_mode: str = "surface") -> tuple[str, dict]:
     """Table 1 of a checkpoint (None: the shipped one) on one split -> (markdown, the JSON payload)."""
-    from vogs_cp.agents.checkpoints import encoder_from_checkpoint, load_checkpoint
+    from vogs_cp.agents.checkpoints import (
+        checkpoint_path,
+        encoder_from_checkpoint,
+        load_checkpoint,
+        shipped_names,
+    )
     from vogs_cp.agents.tools.training import load_samples
     from vogs_cp_core import VoxelGrid
 
@@ -116,10 +121,13 @@ def evaluate_split(data: str | Path, *, split: str, ckpt_path: str | None, devic
     samples = load_samples(data, split=split, image_size=image_size, grid=VoxelGrid(), egos="dataset",
                            max_frames=max_frames, gt_mode=gt_mode)
     results = evaluate(ckpt, samples, device=device)
-    title = f"{data} split {split}: {len(samples)} ego frames, checkpoint {ckpt_path or 'shipped'}"
+    name = ckpt_path or "shipped"
+    if ckpt_path in shipped_names() and checkpoint_path(ckpt_path) == shipped_names()[ckpt_path]:
+        name = f"{ckpt_path} (agents/weights/{shipped_names()[ckpt_path].name})"
+    title = f"{data} split {split}: {len(samples)} ego frames, checkpoint {name}"
     if gt_mode != "surface":
         title += f", {gt_mode}-space ground truth (unknown voxels masked)"
-    payload = {"data": str(data), "split": split, "frames": len(samples), "ckpt": ckpt_path or "shipped",
+    payload = {"data": str(data), "split": split, "frames": len(samples), "ckpt": name,
                "results": results, "paper": PAPER}
     if gt_mode != "surface":
         payload["gt"] = gt_mode
