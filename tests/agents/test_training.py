@@ -129,6 +129,15 @@ def test_ckpt_takes_the_name_of_a_checkpoint_shipped_beside_the_default(tmp_path
         load_checkpoint("huge")
 
 
+@pytest.mark.parametrize("name", sorted(checkpoints.shipped_names()))
+def test_every_checkpoint_shipped_by_name_loads_its_models(name) -> None:
+    ckpt = load_checkpoint(name)
+    enc = encoder_from_checkpoint(ckpt)
+    assert EncoderConfig.from_dict(ckpt["encoder_config"]) == enc.cfg
+    assert isinstance(fusion_from_checkpoint(ckpt), CrossAgentFusion)
+    assert checkpoints.shipped_names()[name].stat().st_size <= 10 * 1024 * 1024
+
+
 def test_lr_schedule_warms_up_then_decays_to_zero() -> None:
     assert lr_factor(0, warmup=10, total=110) == pytest.approx(0.1)
     assert lr_factor(9, warmup=10, total=110) == pytest.approx(1.0)
