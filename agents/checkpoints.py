@@ -178,8 +178,6 @@ def choose_models(encoder: str, fusion: str, checkpoint: str | None = None) -> M
         encoder = "learned" if "encoder" in ckpt else "oracle"
     if fusion == "auto":
         fusion = "learned" if "fusion" in ckpt and encoder == "learned" else "zero-shot"
-    if checkpoint is not None and encoder == "learned" and "encoder" not in ckpt:
-        raise CheckpointError(f"--ckpt {checkpoint}: holds no encoder (train one with `vogs-cp train --stage single`)")
     if checkpoint is not None and fusion == "learned" and "fusion" not in ckpt:
         raise CheckpointError(f"--ckpt {checkpoint}: holds no fusion module (train it with `vogs-cp train --stage "
                               "collab --fusion learned`), or run --fusion zero-shot")
