@@ -386,7 +386,7 @@ def realtime_factor(args: argparse.Namespace) -> list[dict]:
             with tempfile.TemporaryDirectory(prefix="vogs-bench-") as tmp:
                 config = RunConfig(frames=args.frames, out=tmp, rerun=case[1], encoder=encoder, fusion=fusion,
                                    checkpoint=checkpoint)
-                summary = read_summary(launch_run(config, progress=False))
+                summary = read_summary(launch_run(config))
             factors[case].append(summary.realtime_factor)
             ran[case] = (summary.encoder, summary.fusion, summary.vision_only, summary.frames,
                          len(summary.resolved["cavs"]), summary.device, summary.resolved.get("checkpoint"))

@@ -42,6 +42,11 @@ def emit(text: str = "", *, end: str = "\n") -> None:
     print(text, end=end, flush=True)
 
 
+def tell(text: str) -> None:
+    """A stage of a long command on stderr, for the person at the terminal (not a result, not a log line)."""
+    print(text, file=sys.stderr, flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     die_with_parent()
     stacks_on_sigusr1()

@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from vogs_cp.agents.config import add_run_arguments, check_out_folder, config_from_args
-from vogs_cp.cli import emit
+from vogs_cp.cli import emit, tell
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -24,7 +24,7 @@ def main(args: argparse.Namespace) -> int:
     from vogs_cp.agents.recording import SCENE_FILE
     from vogs_cp.agents.records import read_summary
 
-    out = launch_run(config, progress=not args.quiet)
+    out = launch_run(config, say=None if args.quiet else tell)
     emit(format_summary(read_summary(out)))
     emit(f"  outputs in {out}/: {', '.join(o for o in present_outputs(out))}")
     emit("                        (README, \"What a run does\", says what each holds)")

@@ -221,16 +221,14 @@ def _wait_for(launch: Launch, ready, *, timeout_s: float, what: str, on_event) -
             on_event(event)
 
 
-def _stderr(text: str) -> None:
-    print(text, file=sys.stderr, flush=True)
-
-
-def launch_run(config: RunConfig, *, progress: bool = True) -> Path:
-    """Run a whole scenario; returns the output folder (frames.jsonl, summary.json, ...). ``progress``:
-    say each stage on stderr (generating the default scenario, starting the processes) and show a bar."""
+def launch_run(config: RunConfig, *, say: Callable[[str], None] | None = None) -> Path:
+    """Run a whole scenario; returns the output folder (frames.jsonl, summary.json, ...). ``say``: told each
+    stage (generating the default scenario, starting the processes), with a progress bar of the frames;
+    None: quiet (no stages, no bar)."""
     from vogs_cp.broker.zenoh_config import free_port, loopback_endpoint
 
-    say = _stderr if progress else (lambda text: None)
+    progress = say is not None
+    say = say or (lambda text: None)
     rerun_spec = parse_rerun_spec(resolve_rerun(config.rerun, config.out))
     resolved = resolve_run(config, say=say)
     for warning in resolved.warnings:

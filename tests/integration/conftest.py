@@ -99,13 +99,13 @@ class Runner:
         self.started: list[tuple[subprocess.Popen, Path]] = []
 
     def start(self, *args: str, name: str = "run", models: tuple[str, ...] = ORACLE,
-              env: dict[str, str] | None = None) -> tuple[subprocess.Popen, Path]:
+              env: dict[str, str] | None = None, quiet: bool = True) -> tuple[subprocess.Popen, Path]:
         """``models``: the encoder and fusion flags (the fast LiDAR oracle unless a test asks otherwise)."""
         out = self.tmp_path / name
         log_path = self.tmp_path / f"{name}.log"
         with open(log_path, "wb") as handle:
             proc = subprocess.Popen(
-                run_argv("--out", str(out), "--quiet", "--rerun", "none", *models, *args),
+                run_argv("--out", str(out), *(("--quiet",) if quiet else ()), "--rerun", "none", *models, *args),
                 stdout=handle, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                 env={**run_env(self.cache_home), **(env or {})},
             )
@@ -113,8 +113,8 @@ class Runner:
         return proc, out
 
     def run(self, *args: str, name: str = "run", timeout_s: float = RUN_TIMEOUT_S, models: tuple[str, ...] = ORACLE,
-            env: dict[str, str] | None = None) -> RunResult:
-        proc, out = self.start(*args, name=name, models=models, env=env)
+            env: dict[str, str] | None = None, quiet: bool = True) -> RunResult:
+        proc, out = self.start(*args, name=name, models=models, env=env, quiet=quiet)
         timed_out = False
         try:
             proc.wait(timeout=timeout_s)

@@ -51,6 +51,16 @@ def test_default_run_logs_every_frame_with_exact_sizes(runner):
         assert "no flush of its last frame" not in log
 
 
+def test_the_run_says_its_stages_on_the_terminal_unless_quiet(runner):
+    said = runner.run("--frames", "1", name="stages", quiet=False)
+    assert_ok(said)
+    for stage in ("starting the broker", "starting 3 agents", "every agent is ready"):
+        assert stage in said.log, said.report()
+    quiet = runner.run("--frames", "1", name="quiet")
+    assert_ok(quiet)
+    assert "starting the broker" not in quiet.log and "every agent is ready" not in quiet.log
+
+
 def test_budget_caps_the_bytes_of_each_frame(runner, cache_home):
     budget = 20_000
     result = runner.run("--frames", "4", "--budget", "20KB")
