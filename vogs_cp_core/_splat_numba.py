@@ -88,14 +88,32 @@ def _y_range(dx, my, sxx, sxy, syy, q_max, vmin_y, vsize_y, ya, yb):
     return _axis_range(my + sxy / sxx * dx, math.sqrt(rad) / sxx, vmin_y, vsize_y, ya, yb)
 
 
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+def _column(column, za, zb, c, b, pzz, mz, vmin_z, vsize_z, q_limit, cf, op, log_channel, clamp):
+    # One (x, y) column's voxels za..zb: q(z) = c + dz (b + pzz dz) against q_limit, then the 16 lanes and,
+    # with log_channel >= 0, the probabilistic channel. Inlined, so a literal -1 removes that test from
+    # the loop (the kernel was 1.14x slower with it there).
+    for z in range(za, zb + 1):
+        dz = vmin_z + (f32(z) + half) * vsize_z - mz
+        q = c + dz * (b + pzz * dz)
+        if q > q_limit:
+            continue
+        w = f32(math.exp(-half * q))
+        voxel = column[z]
+        for k in range(16):
+            voxel[k] += w * cf[k]
+        if log_channel >= 0:
+            voxel[log_channel] += f32(math.log1p(-min(op * w, clamp)))
+
+
 @numba.njit(cache=True, nogil=True, boundscheck=False)
 def _slab(x0, x1, means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, truncate, z_scan, log_channel, clamp,
           out):
     # The sums of every Gaussian over the voxels with x in [x0, x1]. With truncate the x and y loops
     # cover the ellipsoid's bounding box and, per x, its shadow's y range; z the cube's range or, for a
     # tall cube, the column's exact range. Same pairs, in the same order, whichever range is looped.
-    # The voxel loop has one test (q against q_limit, infinite for the cube support) and the
-    # probabilistic channel a loop of its own: branches in the innermost loop cost 15 % of the kernel.
+    # The voxel loop has one test (q against q_limit, infinite for the cube support); the probabilistic
+    # channel's test is folded out of the additive columns (_column).
     n = means.shape[0]
     q_limit = q_max if truncate else f32(np.inf)
     for i in range(n):
@@ -124,27 +142,10 @@ def _slab(x0, x1, means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, trun
                 za, zb = z_lo, z_hi
                 if solve_z:
                     za, zb = _z_range(b, c, pzz, inv_2a, mz, za, zb, vmin[2], vsize[2], q_max, truncate)
-                if log_channel < 0:
-                    for z in range(za, zb + 1):
-                        dz = vmin[2] + (f32(z) + half) * vsize[2] - mz
-                        q = c + dz * (b + pzz * dz)
-                        if q > q_limit:
-                            continue
-                        w = f32(math.exp(-half * q))
-                        voxel = out[x, y, z]
-                        for k in range(16):
-                            voxel[k] += w * cf[k]
+                if log_channel < 0:  # the same column with the channel test folded away
+                    _column(out[x, y], za, zb, c, b, pzz, mz, vmin[2], vsize[2], q_limit, cf, op, -1, clamp)
                 else:
-                    for z in range(za, zb + 1):
-                        dz = vmin[2] + (f32(z) + half) * vsize[2] - mz
-                        q = c + dz * (b + pzz * dz)
-                        if q > q_limit:
-                            continue
-                        w = f32(math.exp(-half * q))
-                        voxel = out[x, y, z]
-                        for k in range(16):
-                            voxel[k] += w * cf[k]
-                        voxel[log_channel] += f32(math.log1p(-min(op * w, clamp)))
+                    _column(out[x, y], za, zb, c, b, pzz, mz, vmin[2], vsize[2], q_limit, cf, op, log_channel, clamp)
 
 
 @numba.njit(cache=True, parallel=True, nogil=True, boundscheck=False)
