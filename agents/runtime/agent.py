@@ -110,9 +110,9 @@ class VehicleAgent:
                              codec_options=dict(protocol.PRECISIONS[config.precision]))
         is_ego = self.cav in setup.egos
         self.allowances = AllowanceBook(config.budget if is_ego else None)
-        self.closer = EgoFrameCloser(self.cav, self.grid, make_fusion(fusion_name, device=device, checkpoint=config.checkpoint), self.encoder.name,
-                                     config.deadline_ms, config.latency_compensation,
-                                     config.comm_range_m) if is_ego else None
+        fusion = make_fusion(fusion_name, device=device, checkpoint=config.checkpoint) if is_ego else None
+        self.closer = EgoFrameCloser(self.cav, self.grid, fusion, self.encoder.name, config.deadline_ms,
+                                     config.latency_compensation, config.comm_range_m) if is_ego else None
         self.viz = open_scene_logger(setup.rerun, recording_id=setup.recording_id or setup.run_id,
                                      process_name=self.cav, out=self.out, grid=self.grid,
                                      ego=self.cav if self.cav == setup.egos[0] else None)

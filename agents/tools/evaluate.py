@@ -121,9 +121,9 @@ def evaluate_split(data: str | Path, *, split: str, ckpt_path: str | None, devic
     samples = load_samples(data, split=split, image_size=image_size, grid=VoxelGrid(), egos="dataset",
                            max_frames=max_frames, gt_mode=gt_mode)
     results = evaluate(ckpt, samples, device=device)
-    name = ckpt_path or "shipped"
-    if ckpt_path in shipped_names() and checkpoint_path(ckpt_path) == shipped_names()[ckpt_path]:
-        name = f"{ckpt_path} (agents/weights/{shipped_names()[ckpt_path].name})"
+    name, named = ckpt_path or "shipped", shipped_names()
+    if ckpt_path in named and checkpoint_path(ckpt_path) == named[ckpt_path]:
+        name = f"{ckpt_path} (agents/weights/{named[ckpt_path].name})"
     title = f"{data} split {split}: {len(samples)} ego frames, checkpoint {name}"
     if gt_mode != "surface":
         title += f", {gt_mode}-space ground truth (unknown voxels masked)"
