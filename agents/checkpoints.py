@@ -58,6 +58,16 @@ def checkpoint_path(path: str | Path) -> Path:
     return Path(text).expanduser()
 
 
+def checkpoint_label(path: str | Path | None) -> str:
+    """How a report names a checkpoint: 'shipped', 'NAME (agents/weights/vogs_cp_NAME.pt)' or the path."""
+    if path is None:
+        return "shipped"
+    named = shipped_names()
+    if str(path) in named and checkpoint_path(path) == named[str(path)]:
+        return f"{path} (agents/weights/{named[str(path)].name})"
+    return str(path)
+
+
 def load_checkpoint(path: str | Path | None = None) -> dict:
     """Read a checkpoint with torch.load(weights_only=True); path None means the shipped one, a bare name
     one shipped beside it (``checkpoint_path``)."""

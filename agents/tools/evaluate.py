@@ -107,12 +107,7 @@ def to_markdown(results: dict, *, title: str) -> str:
 def evaluate_split(data: str | Path, *, split: str, ckpt_path: str | None, device: str,
                    max_frames: int | None = None, gt_mode: str = "surface") -> tuple[str, dict]:
     """Table 1 of a checkpoint (None: the shipped one) on one split -> (markdown, the JSON payload)."""
-    from vogs_cp.agents.checkpoints import (
-        checkpoint_path,
-        encoder_from_checkpoint,
-        load_checkpoint,
-        shipped_names,
-    )
+    from vogs_cp.agents.checkpoints import checkpoint_label, encoder_from_checkpoint, load_checkpoint
     from vogs_cp.agents.tools.training import load_samples
     from vogs_cp_core import VoxelGrid
 
@@ -121,9 +116,7 @@ def evaluate_split(data: str | Path, *, split: str, ckpt_path: str | None, devic
     samples = load_samples(data, split=split, image_size=image_size, grid=VoxelGrid(), egos="dataset",
                            max_frames=max_frames, gt_mode=gt_mode)
     results = evaluate(ckpt, samples, device=device)
-    name, named = ckpt_path or "shipped", shipped_names()
-    if ckpt_path in named and checkpoint_path(ckpt_path) == named[ckpt_path]:
-        name = f"{ckpt_path} (agents/weights/{named[ckpt_path].name})"
+    name = checkpoint_label(ckpt_path)
     title = f"{data} split {split}: {len(samples)} ego frames, checkpoint {name}"
     if gt_mode != "surface":
         title += f", {gt_mode}-space ground truth (unknown voxels masked)"

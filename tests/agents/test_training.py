@@ -124,6 +124,8 @@ def test_ckpt_takes_the_name_of_a_checkpoint_shipped_beside_the_default(tmp_path
     save_checkpoint(tmp_path / "vogs_cp_tiny.pt", _checkpoint())
     assert checkpoints.shipped_names() == {"tiny": tmp_path / "vogs_cp_tiny.pt"}
     assert checkpoint_path("tiny") == tmp_path / "vogs_cp_tiny.pt"
+    assert checkpoints.checkpoint_label("tiny") == "tiny (agents/weights/vogs_cp_tiny.pt)"
+    assert checkpoints.checkpoint_label("runs/x.pt") == "runs/x.pt" and checkpoints.checkpoint_label(None) == "shipped"
     assert choose_models("auto", "auto", "tiny").checkpoint == str((tmp_path / "vogs_cp_tiny.pt").resolve())
     with pytest.raises(CheckpointError, match=r"huge: no such checkpoint file \(shipped by name: tiny\)"):
         load_checkpoint("huge")
