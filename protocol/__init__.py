@@ -12,6 +12,7 @@ from vogs_cp.lazy import lazy_exports
 
 _EXPORTS = {
     "POLICIES": "vogs_cp.protocol.names",
+    "VIEW_POLICIES": "vogs_cp.protocol.names",
     "PRECISIONS": "vogs_cp.protocol.names",
     "packet_size": "vogs_cp.protocol.budget",
     "rank": "vogs_cp.protocol.budget",

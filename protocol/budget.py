@@ -17,7 +17,7 @@ from vogs_cp.protocol import codecs
 from vogs_cp.protocol.envelope import _header_of, assemble, encode
 from vogs_cp.protocol.errors import ProtocolError
 from vogs_cp.protocol.messages import KIND_CODES, MAX_INT64, GaussianPacket
-from vogs_cp.protocol.names import POLICIES
+from vogs_cp.protocol.names import POLICIES, VIEW_POLICIES
 from vogs_cp.protocol.signing import SIGNATURE_BYTES, Signer
 from vogs_cp.protocol.visibility import ReceiverView, lacks_order
 from vogs_cp_core import Gaussians
@@ -90,15 +90,16 @@ def rank(
     permutation; stratified: round robin over cells of ``cell_m`` metres in a seeded order, each
     cell giving its most confident Gaussian first, so any prefix covers space evenly; lacks: what
     the receiver cannot see well itself first, by (1 - seen) x confidence (``visibility``; needs
-    ``receiver_view``, the gaussians in the receiver's frame).
+    ``receiver_view``, the gaussians in the receiver's frame); lacks-rare: the same times the
+    Gaussian's class rarity in the set (``visibility.class_rarity``), what buys the most mIoU per byte.
     """
     n = len(gaussians)
     if policy not in POLICIES:
         raise ValueError(f"policy {policy!r} is not one of {POLICIES}")
-    if policy == "lacks":
+    if policy in VIEW_POLICIES:
         if receiver_view is None:
-            raise ValueError("policy 'lacks' needs receiver_view (the receiver's cameras, visibility.camera_view)")
-        return lacks_order(gaussians, receiver_view)
+            raise ValueError(f"policy {policy!r} needs receiver_view (the receiver's cameras, visibility.camera_view)")
+        return lacks_order(gaussians, receiver_view, rare=policy == "lacks-rare")
     g = gaussians.detach().to("cpu")
     score = (g.opacities * g.semantics.max(dim=1).values).double().numpy() if n else np.zeros(0)
     if policy == "random":

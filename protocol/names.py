@@ -8,7 +8,8 @@ CODECS = ("f32", "f16", "compact")  # payload codecs (protocol.codecs)
 # mean axis instead of 8 and the per-packet choice (13 on the learned encoder's Gaussians); under a
 # byte budget the bytes it saves carry more Gaussians (docs/results/budget)
 PRECISIONS = {"full": {}, "coarse": {"rotation_bits": 6, "mean_bits": 9}}
-POLICIES = ("confidence", "random", "stratified", "lacks")  # budgeted selection policies (protocol.budget)
+POLICIES = ("confidence", "random", "stratified", "lacks", "lacks-rare")  # budgeted selection policies (protocol.budget)
+VIEW_POLICIES = ("lacks", "lacks-rare")  # those that need the receiver's cameras (protocol.visibility)
 VIRTUAL, REALTIME = "virtual", "realtime"
 CLOCKS = (VIRTUAL, REALTIME)  # the run's clocks (docs/DESIGN.md, "Clocks")
 # The identities of a run besides its agents: the launcher publishes the clock, the broker the flushes and

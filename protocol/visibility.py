@@ -22,6 +22,14 @@ lacks x confidence (confidence = a x max c, the ``confidence`` policy's score), 
 confidence then index: what the receiver cannot see well itself first, the most confident of
 those first, and a Gaussian it sees perfectly only after every other.
 
+The ``lacks-rare`` ranking multiplies that score by the Gaussian's class rarity in the set being
+sent: with p_i its class scores normalised to sum to 1 and share_c = mean_i p_ic the set's share of
+class c, rarity_i = sum_c p_ic / share_c (a Gaussian of a class that fills a tenth of the set weighs
+ten). mIoU averages classes, so under a byte budget a vehicle or a pole buys more of it than one more
+road Gaussian. It resolves at ``RARE_RANGE_M`` instead of the view's ``range_m``: the exponent 1 and
+the 10 m were chosen on the training split of Table 1 (docs/results/budget), and the test split
+confirms them.
+
 The transmittance is a numba kernel (one pass in depth order, each Gaussian painting its
 footprint once); ``transmittance_reference`` is the same quantity by brute force over all pairs,
 the tests' oracle.
@@ -29,6 +37,7 @@ the tests' oracle.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -43,6 +52,7 @@ from vogs_cp_core import Gaussians
 
 BINS_X, BINS_Y = 64, 48  # occlusion bins per camera image (about 1.6 degrees each on the dataset's cameras)
 MAX_FOOTPRINT_BINS = 12.0  # radius cap of one Gaussian's footprint, in bins
+RARE_RANGE_M = 10.0  # the lacks-rare ranking's resolution range (the module docstring says why)
 
 
 class Camera(Protocol):
@@ -58,7 +68,7 @@ class ReceiverView:
 
     lidar_to_image: Tensor  # [C, 4, 4] float64
     image_size: Tensor  # [C, 2] float64, (width, height)
-    range_m: float = 20.0  # distance at which the receiver resolves a Gaussian half as well
+    range_m: float = 20.0  # distance at which the receiver resolves a Gaussian half as well (lacks-rare: RARE_RANGE_M)
     near_m: float = 1.0  # nearer than this to a camera counts as not seen, and hides nothing
     occluder_gap_m: float = 0.5  # a Gaussian hides only what lies this much farther along its ray
     # Off by default: the learned encoder's Gaussians fill space with low-opacity clouds, so nearly
@@ -206,12 +216,29 @@ def seen(gaussians: Gaussians, view: ReceiverView) -> Tensor:
     return in_view * t / (1.0 + (distance / view.range_m) ** 2)
 
 
-def lacks_order(gaussians: Gaussians, view: ReceiverView) -> Tensor:
-    """All indices [P] int64 by (1 - seen) x confidence, descending; ties by confidence, then index."""
+def class_rarity(gaussians: Gaussians) -> Tensor:
+    """[P] float64: sum_c p_ic / share_c, how rare in this set the classes of each Gaussian are (see the
+    module docstring); classes no Gaussian scores do not count."""
+    p = gaussians.semantics.detach().to("cpu", torch.float64)
+    if len(p) == 0:
+        return torch.zeros(0, dtype=torch.float64)
+    p = p / p.sum(dim=1, keepdim=True).clamp_min(1e-12)
+    share = p.mean(dim=0)
+    inverse = torch.where(share > 0, 1.0 / share.clamp_min(1e-12), torch.zeros_like(share))
+    return p @ inverse
+
+
+def lacks_order(gaussians: Gaussians, view: ReceiverView, *, rare: bool = False) -> Tensor:
+    """All indices [P] int64 by (1 - seen) x confidence, descending; ties by confidence, then index.
+    rare: the ``lacks-rare`` ranking, that score times ``class_rarity`` with seen at ``RARE_RANGE_M``."""
     g = gaussians.detach().to("cpu")
     if len(g) == 0:
         return torch.zeros(0, dtype=torch.int64)
     confidence = (g.opacities * g.semantics.max(dim=1).values).double().numpy()
+    if rare:
+        view = dataclasses.replace(view, range_m=RARE_RANGE_M)
     score = (1.0 - seen(g, view).numpy()) * confidence
+    if rare:
+        score = score * class_rarity(g).numpy()
     order = np.lexsort((np.arange(len(g)), -confidence, -score))
     return torch.from_numpy(order.astype(np.int64))

@@ -127,8 +127,9 @@ class VehicleAgent:
         self.stop = False
 
     def _receiver_view(self) -> protocol.ReceiverView | None:
-        """What a receiver's cameras see (selection `lacks`): the dataset's mounting, read off this CAV's first frame."""
-        if self.config.selection != "lacks":
+        """What a receiver's cameras see (selections lacks, lacks-rare): the dataset's mounting, read off this CAV's
+        first frame."""
+        if self.config.selection not in protocol.VIEW_POLICIES:
             return None
         from vogs_cp.scenarios import load_frame
 

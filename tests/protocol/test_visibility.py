@@ -1,5 +1,6 @@
-"""The receiver's view (``visibility``) and the ``lacks`` policy: hand-computed frusta, occlusion and
-distance, the kernel against the brute-force oracle, and the order the policy sends in."""
+"""The receiver's view (``visibility``) and the ``lacks`` and ``lacks-rare`` policies: hand-computed
+frusta, occlusion, distance and class rarity, the kernel against the brute-force oracle, and the order
+the policies send in."""
 
 from __future__ import annotations
 
@@ -103,11 +104,47 @@ def test_lacks_sends_what_the_receiver_cannot_see_first_then_by_confidence():
     assert torch.equal(rank(g, "lacks", receiver_view=FRONT), rank(g, "lacks", receiver_view=FRONT))
 
 
+def one_hot_gaussians(means, classes, confidence=1.0) -> Gaussians:
+    g = gaussians(means, opacities=[0.5] * len(means))
+    g.semantics[:] = torch.nn.functional.one_hot(torch.tensor(classes), 13).float() * confidence
+    return g
+
+
+def test_class_rarity_is_the_inverse_share_of_the_classes_a_gaussian_scores():
+    g = one_hot_gaussians([[1.0, 0.0, 0.0]] * 10, [5] * 8 + [8] * 2)  # 8 road, 2 vehicles
+    assert vis.class_rarity(g).tolist() == pytest.approx([1 / 0.8] * 8 + [1 / 0.2] * 2)
+    g.semantics[0] = 0.0
+    g.semantics[0, 5] = g.semantics[0, 8] = 3.0  # half road, half vehicle (scores are normalised first)
+    # shares: road (7 + 0.5) / 10, vehicle (2 + 0.5) / 10
+    assert vis.class_rarity(g)[0].item() == pytest.approx(0.5 / 0.75 + 0.5 / 0.25)
+    assert vis.class_rarity(g)[1].item() == pytest.approx(1 / 0.75)
+    assert len(vis.class_rarity(Gaussians.empty())) == 0
+
+
+def test_lacks_rare_weighs_what_the_receiver_lacks_by_class_rarity_at_its_own_range():
+    # three road Gaussians behind the only camera (unseen), one vehicle in plain view ahead
+    behind = [[-5.0, 0.0, 0.0], [-6.0, 0.0, 0.0], [-7.0, 0.0, 0.0]]
+    view = vis.camera_view([camera(0.0)])
+    near = one_hot_gaussians([*behind, [5.0, 0.0, 0.0]], [5, 5, 5, 8])
+    # lacks-rare, seen at 10 m: road 1 x 0.5 x 4/3 = 0.67 each; the vehicle at 5 m (seen 0.8):
+    # 0.2 x 0.5 x 4 = 0.4, after the road
+    assert rank(near, "lacks-rare", receiver_view=view).tolist() == [0, 1, 2, 3]
+    far = one_hot_gaussians([*behind, [10.0, 0.0, 0.0]], [5, 5, 5, 8])
+    # at 10 m the vehicle is seen half (RARE_RANGE_M): 0.5 x 0.5 x 4 = 1.0, first; lacks (seen 0.8 at
+    # its 20 m range, no rarity: 0.1 against 0.5) sends it last
+    assert vis.RARE_RANGE_M == 10.0
+    assert rank(far, "lacks-rare", receiver_view=view).tolist() == [3, 0, 1, 2]
+    assert rank(far, "lacks", receiver_view=view).tolist() == [0, 1, 2, 3]
+    with pytest.raises(ValueError, match="policy 'lacks-rare' needs receiver_view"):
+        rank(far, "lacks-rare")
+
+
 def test_lacks_is_equivariant_to_the_input_order():
     view = vis.camera_view([camera(yaw) for yaw in (0, 90, 180, 270)], occlusion=True)
     g = random_gaussians(300, seed=4)
     perm = torch.randperm(300, generator=torch.Generator().manual_seed(1))
-    assert torch.equal(perm[rank(g[perm], "lacks", receiver_view=view)], rank(g, "lacks", receiver_view=view))
+    for policy in ("lacks", "lacks-rare"):
+        assert torch.equal(perm[rank(g[perm], policy, receiver_view=view)], rank(g, policy, receiver_view=view))
 
 
 def test_bad_views_are_named():
