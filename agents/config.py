@@ -85,7 +85,7 @@ class RunConfig:
     codec: str = "f32"
     precision: str = "full"  # compact's precision preset (protocol.names.PRECISIONS): full or coarse
     budget: int | None = None  # bytes per frame an ego accepts from all senders together; None = unlimited
-    selection: str = "lacks"  # what the receiver cannot see first: the best policy of the budget sweeps
+    selection: str = "lacks-rare"  # what the receiver cannot see, rare classes first: the best policy of the budget sweeps
     max_gaussians: int | None = None  # Gaussians per agent and frame; None = the encoder's own (module docstring)
     device: str = "auto"  # where the encoder and the fusion module run: auto (CUDA when present), cpu, cuda[:N]
     channel: str = "ideal"
@@ -193,7 +193,7 @@ SETTINGS: tuple[Setting, ...] = (
             "per Gaussian, more Gaussians under a budget)"),
     Setting("--budget", "budget", _named(parse_bytes, "--budget"),
             "bytes per frame an ego accepts from all senders (300KB, 20KiB, 1MB)"),
-    Setting("--selection", "selection", str, f"budgeted selection policy: {', '.join(POLICIES)}"),
+    Setting("--selection", "selection", str, f"budgeted selection policy: {', '.join(POLICIES)} (default lacks-rare)"),
     Setting("--max-gaussians", "max_gaussians", int,
             "Gaussians per agent and frame (default: the encoder's own, 25600 for the oracle, the checkpoint's for "
             "learned; fewer keeps the most opaque)"),

@@ -3,7 +3,7 @@
 One versioned envelope (``envelope``), the message kinds (``messages``), payload codecs
 (``codecs``, with ``compact`` and its ``rangecoder``), Ed25519 signatures and replay checks
 (``signing``), exact sizes and budgeted selection (``budget``, with the receiver's view of the
-``lacks`` policy in ``visibility``) and the registry of key expressions (``keys``).
+``lacks`` and ``lacks-rare`` policies in ``visibility``) and the registry of key expressions (``keys``).
 
 Names are imported on first use (``vogs_cp.lazy``): `import vogs_cp.protocol` alone loads no torch.
 """

@@ -144,7 +144,7 @@ def select_for_budget(
     packet's header fields (and, for range-coded compact, its ROI: required then); signing is on
     unless ``signed=False`` and no signer is given. ``packet`` is the same as ``template``, also
     as a dict of GaussianPacket fields without ``gaussians``. ``receiver_view``: the receiver's
-    cameras, for the ``lacks`` policy (the gaussians must then be in the receiver's frame).
+    cameras, for the ``lacks`` and ``lacks-rare`` policies (the gaussians must then be in the receiver's frame).
     """
     template = _as_template(template if template is not None else packet)
     is_signed = signer is not None or signed is not False

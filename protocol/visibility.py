@@ -1,4 +1,4 @@
-"""What a receiver can see for itself, as its sender estimates it: the score of the ``lacks`` policy.
+"""What a receiver can see for itself, as its sender estimates it: the ``lacks`` and ``lacks-rare`` scores.
 
 Selection runs on Gaussians already moved into the receiver's LiDAR frame, so the receiver sits
 at the origin and its cameras are the dataset's mounting (the same on every CAV: front,
@@ -27,8 +27,8 @@ sent: with p_i its class scores normalised to sum to 1 and share_c = mean_i p_ic
 class c, rarity_i = sum_c p_ic / share_c (a Gaussian of a class that fills a tenth of the set weighs
 ten). mIoU averages classes, so under a byte budget a vehicle or a pole buys more of it than one more
 road Gaussian. It resolves at ``RARE_RANGE_M`` instead of the view's ``range_m``: the exponent 1 and
-the 10 m were chosen on the training split of Table 1 (docs/results/budget), and the test split
-confirms them.
+the 10 m were chosen on the training split of Table 1 (``bench/selection.py --variants``,
+docs/results/budget/selection_study), and the test split's budget sweep confirms them.
 
 The transmittance is a numba kernel (one pass in depth order, each Gaussian painting its
 footprint once); ``transmittance_reference`` is the same quantity by brute force over all pairs,

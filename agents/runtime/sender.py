@@ -66,7 +66,7 @@ class Sender:
     comm_range_m: float
     pose_noise: tuple[float, float]  # sigma in m (x, y) and degrees (yaw)
     signer: protocol.Signer | None = None
-    receiver_view: protocol.ReceiverView | None = None  # the receivers' cameras (policy lacks): the same mounting on every CAV
+    receiver_view: protocol.ReceiverView | None = None  # the receivers' cameras (lacks, lacks-rare): the same mounting on every CAV
     codec_options: dict = field(default_factory=dict)  # the codec's options (compact's precision preset)
 
     def beacon(self, frame: int, true_pose: torch.Tensor, allowance: dict[str, int]) -> protocol.PoseBeacon:

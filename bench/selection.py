@@ -1,0 +1,187 @@
+"""Offline study of the budgeted selection policies on a split of Table 1, the way ``vogs-cp eval`` scores
+it (no processes): what each policy keeps of the collaborative mIoU gain at a byte budget.
+
+    .venv/bin/python bench/selection.py [--data data/synth] [--split train] [--budgets 12.8KB,15KB]
+        [--precisions full,coarse] [--policies lacks,lacks-rare] [--variants] [--max-frames 32]
+
+Every ego frame of the split (the dataset's ego, its neighbours in range) is encoded once with the
+checkpoint's learned encoder; per budget, policy and precision each neighbour's set, moved into the
+ego's frame and culled to its ROI, is cut to its share of the budget (an equal split between the
+neighbours: the live allowance book gives the same under a binding budget), coded with compact, signed,
+decoded, fused by the learned fusion module and splatted. One JSON line per setting: IoU, mIoU, mean bytes
+and Gaussians per message, ``volume`` (the mean message over the unbudgeted full-precision one) and
+``gain_kept`` ((mIoU - single) / (unbudgeted mIoU - single)). The figures do not depend on the machine.
+
+``--variants`` adds the study that chose ``lacks-rare``'s form: the rarity weight sum_c p_c share_c^-alpha
+for alpha 0.5, 1, 1.5 and the resolution range at 5, 7.5, 10, 15 and 20 m (``lacks-rare`` is alpha 1 at
+``visibility.RARE_RANGE_M``). Choose on ``--split train`` and confirm on ``--split test``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from collections.abc import Callable
+
+import numpy as np
+import torch
+
+from vogs_cp import protocol
+from vogs_cp.agents.config import ConfigError, parse_bytes
+from vogs_cp.protocol import visibility
+from vogs_cp.protocol.names import POLICIES, PRECISIONS
+from vogs_cp_core import Gaussians, OccupancyMetric, VoxelGrid
+
+Order = Callable[[Gaussians, protocol.ReceiverView], torch.Tensor]
+
+
+def variant_order(alpha: float, range_m: float) -> Order:
+    """The lacks score at ``range_m`` times sum_c p_c share_c^-alpha, ties as ``lacks_order``."""
+
+    def order(g: Gaussians, view: protocol.ReceiverView) -> torch.Tensor:
+        g = g.detach().to("cpu")
+        if len(g) == 0:
+            return torch.zeros(0, dtype=torch.int64)
+        p = g.semantics.double()
+        p = p / p.sum(dim=1, keepdim=True).clamp_min(1e-12)
+        weight = (p * p.mean(dim=0).clamp_min(1e-12).pow(-alpha)).sum(dim=1).numpy()
+        confidence = (g.opacities * g.semantics.max(dim=1).values).double().numpy()
+        seen = visibility.seen(g, dataclasses.replace(view, range_m=range_m)).numpy()
+        score = (1.0 - seen) * confidence * weight
+        return torch.from_numpy(np.lexsort((np.arange(len(g)), -confidence, -score)).astype(np.int64))
+
+    return order
+
+
+def largest_prefix(g: Gaussians, order: torch.Tensor, allowance: int, fields: dict, signer, options) -> Gaussians:
+    """The longest prefix of ``order`` whose signed compact packet fits ``allowance`` (bisection)."""
+
+    def size(k: int) -> int:
+        packet = protocol.GaussianPacket(gaussians=g[torch.sort(order[:k]).values], **fields)
+        return len(protocol.encode(packet, codec="compact", signer=signer, **options))
+
+    lo, hi = 0, len(g)
+    if size(hi) <= allowance:
+        return g
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if size(mid) <= allowance else (lo, mid)
+    return g[torch.sort(order[:lo]).values]
+
+
+def main(args: argparse.Namespace) -> None:
+    from tqdm import tqdm
+
+    from vogs_cp.agents.checkpoints import (
+        encoder_from_checkpoint,
+        fusion_from_checkpoint,
+        load_checkpoint,
+        splat_radius,
+    )
+    from vogs_cp.agents.tools.training import encode, load_samples, received_in_ego_frame
+    from vogs_cp_core import logits_to_labels, splat
+    from vogs_cp_core.fusion import fuse_variant
+    from vogs_cp_core.splatting import EmptyGaussian
+
+    torch.set_num_threads(args.threads)
+    ckpt = load_checkpoint(args.ckpt)
+    encoder = encoder_from_checkpoint(ckpt).eval()
+    fusion = fusion_from_checkpoint(ckpt).eval()
+    grid, radius = VoxelGrid(), splat_radius(ckpt)
+    empty = EmptyGaussian(weight=float(encoder.empty_weight.detach()))
+    samples = load_samples(args.data, split=args.split, image_size=encoder.cfg.image_size, grid=grid, egos="dataset",
+                           max_frames=args.max_frames)
+    frames = []
+    with torch.no_grad():
+        for s in tqdm(samples, desc="encode", dynamic_ncols=True, leave=False):
+            sets = encode(encoder, [s.ego, *s.others], torch.device("cpu"))
+            sizes = torch.tensor([list(encoder.cfg.image_size)] * len(s.ego.lidar_to_image), dtype=torch.float64)
+            view = protocol.ReceiverView(s.ego.lidar_to_image.double(), sizes)
+            frames.append((sets[0], received_in_ego_frame(sets[1:], s.others, s.ego, grid), view, s.gt_collab))
+    signer = protocol.Signer("642", protocol.generate_keypair()[0])
+    fields = dict(sender="642", receiver="641", frame=0, seq=0, t_capture_ns=0, sender_pose=np.eye(4),
+                  roi_min=tuple(grid.range_min), roi_max=tuple(grid.range_max))
+
+    def labels(g: Gaussians) -> torch.Tensor:
+        return logits_to_labels(splat(g, grid, empty=empty, radius_sigmas=radius))
+
+    def score(budget: int | None, name: str, order: Order | None, options: dict) -> dict:
+        metric, sizes, counts = OccupancyMetric(), [], []
+        for ego, received, view, gt in frames:
+            decoded = []
+            for g in received:
+                if budget is not None:
+                    share = budget // len(received)
+                    if order is None:
+                        g, _ = protocol.select_for_budget(g, share, "compact", name, packet=fields, signer=signer,
+                                                          receiver_view=view, **options)
+                    else:
+                        g = largest_prefix(g, order(g, view), share, fields, signer, options)
+                data = protocol.encode(protocol.GaussianPacket(gaussians=g, **fields), codec="compact", signer=signer,
+                                       **options)
+                sizes.append(len(data))
+                counts.append(len(g))
+                decoded.append(protocol.decode(data).gaussians)
+            with torch.no_grad():
+                metric.update(labels(fuse_variant("learned", ego, decoded, fusion=fusion)), gt)
+        result = metric.compute()
+        return {"iou": result["iou"], "miou": result["miou"], "bytes_per_message": float(np.mean(sizes)),
+                "gaussians_per_message": float(np.mean(counts))}
+
+    single = OccupancyMetric()
+    for ego, _, _, gt in frames:
+        single.update(labels(ego), gt)
+    single_miou = single.compute()["miou"]
+    unbudgeted = score(None, "lacks", None, {})
+    context = dict(data=str(args.data), split=args.split, frames=len(frames), encoder="learned", fusion="learned",
+                   checkpoint=args.ckpt or "shipped", codec="compact")
+    emit = lambda **row: print(json.dumps({**row, **context}), flush=True)  # noqa: E731
+    emit(metric="single_miou", value=round(single_miou, 2))
+    emit(metric="unbudgeted", **{k: round(v, 4) for k, v in unbudgeted.items()})
+    candidates: list[tuple[str, Order | None]] = [(p, None) for p in args.policies]
+    if args.variants:
+        candidates += [(f"alpha={a},range_m={r}", variant_order(a, r))
+                       for a in (0.5, 1.0, 1.5) for r in (5.0, 7.5, 10.0, 15.0, 20.0)]
+    gain = unbudgeted["miou"] - single_miou
+    for budget in args.budgets:
+        for precision in args.precisions:
+            for name, order in candidates:
+                row = score(budget, name, order, PRECISIONS[precision])
+                emit(metric="selection", budget_bytes=budget, precision=precision, policy=name,
+                     **{k: round(v, 4) for k, v in row.items()},
+                     volume=round(row["bytes_per_message"] / unbudgeted["bytes_per_message"], 4),
+                     gain_kept=round((row["miou"] - single_miou) / gain, 4) if gain > 0 else None)
+
+
+def _parse() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", default="data/synth", help="a dataset with the split (README: vogs-cp generate)")
+    parser.add_argument("--split", default="train")
+    parser.add_argument("--ckpt", default=None, help="checkpoint (default: the shipped one)")
+    parser.add_argument("--budgets", default="12.8KB,15KB", help="bytes per ego and frame, e.g. 12KB,15KB")
+    parser.add_argument("--precisions", default="full,coarse", help=f"from {', '.join(PRECISIONS)}")
+    parser.add_argument("--policies", default="lacks,lacks-rare", help=f"from {', '.join(POLICIES)}")
+    parser.add_argument("--variants", action="store_true", help="also the alpha x range study of lacks-rare")
+    parser.add_argument("--max-frames", type=int, default=32, help="ego frames, spread over the split")
+    parser.add_argument("--threads", type=int, default=2)
+    args = parser.parse_args()
+    try:
+        args.budgets = [parse_bytes(b, name="--budgets") for b in args.budgets.split(",")]
+    except ConfigError as err:
+        sys.exit(f"bench/selection.py: {err}")
+    args.precisions, args.policies = args.precisions.split(","), args.policies.split(",")
+    for flag, given, known in (("--precisions", args.precisions, PRECISIONS), ("--policies", args.policies, POLICIES)):
+        if unknown := [x for x in given if x not in known]:
+            sys.exit(f"bench/selection.py: {flag}: unknown {', '.join(unknown)} (known: {', '.join(known)})")
+    return args
+
+
+if __name__ == "__main__":
+    from vogs_cp.errors import VogsCpError
+
+    try:
+        main(_parse())
+    except VogsCpError as err:
+        sys.exit(f"bench/selection.py: {err}")
