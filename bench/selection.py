@@ -12,9 +12,10 @@ decoded, fused by the learned fusion module and splatted. One JSON line per sett
 and Gaussians per message, ``volume`` (the mean message over the unbudgeted full-precision one) and
 ``gain_kept`` ((mIoU - single) / (unbudgeted mIoU - single)). The figures do not depend on the machine.
 
-``--variants`` adds the study that chose ``lacks-rare``'s form: the rarity weight sum_c p_c share_c^-alpha
-for alpha 0.5, 1, 1.5 and the resolution range at 5, 7.5, 10, 15 and 20 m (``lacks-rare`` is alpha 1 at
-``visibility.RARE_RANGE_M``). Choose on ``--split train`` and confirm on ``--split test``.
+``--variants`` adds the study that chose ``lacks-rare``'s form (``VARIANTS``): the rarity weight
+sum_c p_c share_c^-alpha for alpha 0.5, 1, 1.5 and the resolution range at 5, 7.5, 10, 15 and 20 m
+(``lacks-rare`` is alpha 1 at ``visibility.RARE_RANGE_M``), then one term at a time changed around it.
+Choose on ``--split train`` and confirm on ``--split test``.
 """
 
 from __future__ import annotations
@@ -37,22 +38,39 @@ from vogs_cp_core import Gaussians, OccupancyMetric, VoxelGrid
 Order = Callable[[Gaussians, protocol.ReceiverView], torch.Tensor]
 
 
-def variant_order(alpha: float, range_m: float) -> Order:
-    """The lacks score at ``range_m`` times sum_c p_c share_c^-alpha, ties as ``lacks_order``."""
+def variant_order(alpha: float = 1.0, range_m: float = 10.0, *, confidence_power: float = 1.0,
+                  lacks_power: float = 1.0, share_floor: float = 0.0, hard: bool = False,
+                  volume_power: float = 0.0) -> Order:
+    """(1 - seen at ``range_m``)^lacks_power x confidence^confidence_power x sum_c p_c (share_c +
+    share_floor)^-alpha x (s_x s_y s_z)^volume_power, ties as ``lacks_order``; hard: p one-hot at the
+    largest class score. The defaults are ``lacks-rare``."""
 
     def order(g: Gaussians, view: protocol.ReceiverView) -> torch.Tensor:
         g = g.detach().to("cpu")
         if len(g) == 0:
             return torch.zeros(0, dtype=torch.int64)
         p = g.semantics.double()
+        if hard:
+            p = torch.nn.functional.one_hot(p.argmax(dim=1), p.shape[1]).double()
         p = p / p.sum(dim=1, keepdim=True).clamp_min(1e-12)
-        weight = (p * p.mean(dim=0).clamp_min(1e-12).pow(-alpha)).sum(dim=1).numpy()
+        weight = (p * (p.mean(dim=0) + share_floor).clamp_min(1e-12).pow(-alpha)).sum(dim=1)
+        weight = weight * g.scales.double().prod(dim=1).pow(volume_power)
         confidence = (g.opacities * g.semantics.max(dim=1).values).double().numpy()
         seen = visibility.seen(g, dataclasses.replace(view, range_m=range_m)).numpy()
-        score = (1.0 - seen) * confidence * weight
+        score = (1.0 - seen) ** lacks_power * confidence**confidence_power * weight.numpy()
         return torch.from_numpy(np.lexsort((np.arange(len(g)), -confidence, -score)).astype(np.int64))
 
     return order
+
+
+# --variants: the alpha x range grid, then changes of one term at a time around lacks-rare (alpha 1, 10 m)
+VARIANTS = {
+    **{f"alpha={a},range_m={r}": dict(alpha=a, range_m=r) for a in (0.5, 1.0, 1.5) for r in (5.0, 7.5, 10.0, 15.0, 20.0)},
+    "confidence^2": dict(confidence_power=2.0), "confidence^0.5": dict(confidence_power=0.5),
+    "(1-seen)^2": dict(lacks_power=2.0), "(1-seen)^0.5": dict(lacks_power=0.5),
+    "share floor 0.01": dict(share_floor=0.01), "share floor 0.03": dict(share_floor=0.03),
+    "hard classes": dict(hard=True), "x volume^(1/3)": dict(volume_power=1 / 3),
+}
 
 
 def largest_prefix(g: Gaussians, order: torch.Tensor, allowance: int, fields: dict, signer, options) -> Gaussians:
@@ -142,8 +160,7 @@ def main(args: argparse.Namespace) -> None:
     emit(metric="unbudgeted", **{k: round(v, 4) for k, v in unbudgeted.items()})
     candidates: list[tuple[str, Order | None]] = [(p, None) for p in args.policies]
     if args.variants:
-        candidates += [(f"alpha={a},range_m={r}", variant_order(a, r))
-                       for a in (0.5, 1.0, 1.5) for r in (5.0, 7.5, 10.0, 15.0, 20.0)]
+        candidates += [(name, variant_order(**kw)) for name, kw in VARIANTS.items()]
     gain = unbudgeted["miou"] - single_miou
     for budget in args.budgets:
         for precision in args.precisions:
