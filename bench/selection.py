@@ -14,8 +14,7 @@ and Gaussians per message, ``volume`` (the mean message over the unbudgeted full
 
 ``--variants`` adds the study that chose ``lacks-rare``'s form (``VARIANTS``): the rarity weight
 sum_c p_c share_c^-alpha for alpha 0.5, 1, 1.5 and the resolution range at 5, 7.5, 10, 15 and 20 m
-without the size term, then one term at a time changed around ``lacks-rare`` (alpha 1 at
-``visibility.RARE_RANGE_M``, times the Gaussian's size).
+(``lacks-rare`` is alpha 1 at ``visibility.RARE_RANGE_M``), then one term at a time changed around it.
 Choose on ``--split train`` and confirm on ``--split test``.
 """
 
@@ -41,10 +40,10 @@ Order = Callable[[Gaussians, protocol.ReceiverView], torch.Tensor]
 
 def variant_order(alpha: float = 1.0, range_m: float = 10.0, *, confidence_power: float = 1.0,
                   lacks_power: float = 1.0, share_floor: float = 0.0, hard: bool = False,
-                  size_power: float = 1.0) -> Order:
+                  volume_power: float = 0.0) -> Order:
     """(1 - seen at ``range_m``)^lacks_power x confidence^confidence_power x sum_c p_c (share_c +
-    share_floor)^-alpha x ((s_x s_y s_z)^(1/3))^size_power, ties as ``lacks_order``; hard: p one-hot at
-    the largest class score. The defaults are ``lacks-rare``."""
+    share_floor)^-alpha x (s_x s_y s_z)^volume_power, ties as ``lacks_order``; hard: p one-hot at the
+    largest class score. The defaults are ``lacks-rare``."""
 
     def order(g: Gaussians, view: protocol.ReceiverView) -> torch.Tensor:
         g = g.detach().to("cpu")
@@ -55,7 +54,7 @@ def variant_order(alpha: float = 1.0, range_m: float = 10.0, *, confidence_power
             p = torch.nn.functional.one_hot(p.argmax(dim=1), p.shape[1]).double()
         p = p / p.sum(dim=1, keepdim=True).clamp_min(1e-12)
         weight = (p * (p.mean(dim=0) + share_floor).clamp_min(1e-12).pow(-alpha)).sum(dim=1)
-        weight = weight * g.scales.double().prod(dim=1).pow(size_power / 3.0)
+        weight = weight * g.scales.double().prod(dim=1).pow(volume_power)
         confidence = (g.opacities * g.semantics.max(dim=1).values).double().numpy()
         seen = visibility.seen(g, dataclasses.replace(view, range_m=range_m)).numpy()
         score = (1.0 - seen) ** lacks_power * confidence**confidence_power * weight.numpy()
@@ -64,16 +63,13 @@ def variant_order(alpha: float = 1.0, range_m: float = 10.0, *, confidence_power
     return order
 
 
-# --variants: the alpha x range grid without the size term (the first study), then one term at a time
-# changed around lacks-rare (alpha 1, 10 m, size^1)
+# --variants: the alpha x range grid, then changes of one term at a time around lacks-rare (alpha 1, 10 m)
 VARIANTS = {
-    **{f"alpha={a},range_m={r},no size": dict(alpha=a, range_m=r, size_power=0.0)
-       for a in (0.5, 1.0, 1.5) for r in (5.0, 7.5, 10.0, 15.0, 20.0)},
-    "size^2": dict(size_power=2.0), "size^0.5": dict(size_power=0.5), "alpha 1.5": dict(alpha=1.5),
-    "range 15 m": dict(range_m=15.0), "range 7.5 m": dict(range_m=7.5),
+    **{f"alpha={a},range_m={r}": dict(alpha=a, range_m=r) for a in (0.5, 1.0, 1.5) for r in (5.0, 7.5, 10.0, 15.0, 20.0)},
     "confidence^2": dict(confidence_power=2.0), "confidence^0.5": dict(confidence_power=0.5),
     "(1-seen)^2": dict(lacks_power=2.0), "(1-seen)^0.5": dict(lacks_power=0.5),
-    "share floor 0.01": dict(share_floor=0.01), "hard classes": dict(hard=True),
+    "share floor 0.01": dict(share_floor=0.01), "share floor 0.03": dict(share_floor=0.03),
+    "hard classes": dict(hard=True), "x volume^(1/3)": dict(volume_power=1 / 3),
 }
 
 

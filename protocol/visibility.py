@@ -26,10 +26,8 @@ The ``lacks-rare`` ranking multiplies that score by the Gaussian's class rarity 
 sent: with p_i its class scores normalised to sum to 1 and share_c = mean_i p_ic the set's share of
 class c, rarity_i = sum_c p_ic / share_c (a Gaussian of a class that fills a tenth of the set weighs
 ten). mIoU averages classes, so under a byte budget a vehicle or a pole buys more of it than one more
-road Gaussian. And by its size, (s_x s_y s_z)^(1/3) (the geometric mean of its scales): every
-Gaussian costs the same bytes, a larger one covers more voxels. It resolves at ``RARE_RANGE_M``
-instead of the view's ``range_m``. The exponent 1 of the shares, the size term and the 10 m were
-chosen on the training split of Table 1 (``bench/selection.py --variants``,
+road Gaussian. It resolves at ``RARE_RANGE_M`` instead of the view's ``range_m``: the exponent 1 and
+the 10 m were chosen on the training split of Table 1 (``bench/selection.py --variants``,
 docs/results/budget/selection_study), and the test split's budget sweep confirms them.
 
 The transmittance is a numba kernel (one pass in depth order, each Gaussian painting its
@@ -232,8 +230,7 @@ def class_rarity(gaussians: Gaussians) -> Tensor:
 
 def lacks_order(gaussians: Gaussians, view: ReceiverView, *, rare: bool = False) -> Tensor:
     """All indices [P] int64 by (1 - seen) x confidence, descending; ties by confidence, then index.
-    rare: the ``lacks-rare`` ranking, that score times ``class_rarity`` and the geometric mean of the scales,
-    with seen at ``RARE_RANGE_M``."""
+    rare: the ``lacks-rare`` ranking, that score times ``class_rarity`` with seen at ``RARE_RANGE_M``."""
     g = gaussians.detach().to("cpu")
     if len(g) == 0:
         return torch.zeros(0, dtype=torch.int64)
@@ -242,7 +239,6 @@ def lacks_order(gaussians: Gaussians, view: ReceiverView, *, rare: bool = False)
         view = dataclasses.replace(view, range_m=RARE_RANGE_M)
     score = (1.0 - seen(g, view).numpy()) * confidence
     if rare:
-        size = g.scales.double().prod(dim=1).pow(1.0 / 3.0)
-        score = score * (class_rarity(g) * size).numpy()
+        score = score * class_rarity(g).numpy()
     order = np.lexsort((np.arange(len(g)), -confidence, -score))
     return torch.from_numpy(order.astype(np.int64))

@@ -121,7 +121,7 @@ def test_class_rarity_is_the_inverse_share_of_the_classes_a_gaussian_scores():
     assert len(vis.class_rarity(Gaussians.empty())) == 0
 
 
-def test_lacks_rare_weighs_what_the_receiver_lacks_by_class_rarity_and_size_at_its_own_range():
+def test_lacks_rare_weighs_what_the_receiver_lacks_by_class_rarity_at_its_own_range():
     # three road Gaussians behind the only camera (unseen), one vehicle in plain view ahead
     behind = [[-5.0, 0.0, 0.0], [-6.0, 0.0, 0.0], [-7.0, 0.0, 0.0]]
     view = vis.camera_view([camera(0.0)])
@@ -129,10 +129,6 @@ def test_lacks_rare_weighs_what_the_receiver_lacks_by_class_rarity_and_size_at_i
     # lacks-rare, seen at 10 m: road 1 x 0.5 x 4/3 = 0.67 each; the vehicle at 5 m (seen 0.8):
     # 0.2 x 0.5 x 4 = 0.4, after the road
     assert rank(near, "lacks-rare", receiver_view=view).tolist() == [0, 1, 2, 3]
-    # every score times the Gaussian's size (geometric mean of its scales, 0.1 m here): a vehicle of
-    # twice the size, 0.4 x 0.2 = 0.08, goes before the road, 0.67 x 0.1 = 0.067
-    near.scales[3] = 0.2
-    assert rank(near, "lacks-rare", receiver_view=view).tolist() == [3, 0, 1, 2]
     far = one_hot_gaussians([*behind, [10.0, 0.0, 0.0]], [5, 5, 5, 8])
     # at 10 m the vehicle is seen half (RARE_RANGE_M): 0.5 x 0.5 x 4 = 1.0, first; lacks (seen 0.8 at
     # its 20 m range, no rarity: 0.1 against 0.5) sends it last
