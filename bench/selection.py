@@ -73,22 +73,6 @@ VARIANTS = {
 }
 
 
-def largest_prefix(g: Gaussians, order: torch.Tensor, allowance: int, fields: dict, signer, options) -> Gaussians:
-    """The longest prefix of ``order`` whose signed compact packet fits ``allowance`` (bisection)."""
-
-    def size(k: int) -> int:
-        packet = protocol.GaussianPacket(gaussians=g[torch.sort(order[:k]).values], **fields)
-        return len(protocol.encode(packet, codec="compact", signer=signer, **options))
-
-    lo, hi = 0, len(g)
-    if size(hi) <= allowance:
-        return g
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        lo, hi = (mid, hi) if size(mid) <= allowance else (lo, mid)
-    return g[torch.sort(order[:lo]).values]
-
-
 def main(args: argparse.Namespace) -> None:
     from tqdm import tqdm
 
@@ -131,12 +115,11 @@ def main(args: argparse.Namespace) -> None:
             decoded = []
             for g in received:
                 if budget is not None:
-                    share = budget // len(received)
-                    if order is None:
-                        g, _ = protocol.select_for_budget(g, share, "compact", name, packet=fields, signer=signer,
-                                                          receiver_view=view, **options)
-                    else:
-                        g = largest_prefix(g, order(g, view), share, fields, signer, options)
+                    # a variant's own ranking replaces the policy's (then unused, any valid name)
+                    ranking = None if order is None else order(g, view)
+                    policy = name if order is None else "lacks-rare"
+                    g, _ = protocol.select_for_budget(g, budget // len(received), "compact", policy, packet=fields,
+                                                      signer=signer, receiver_view=view, order=ranking, **options)
                 data = protocol.encode(protocol.GaussianPacket(gaussians=g, **fields), codec="compact", signer=signer,
                                        **options)
                 sizes.append(len(data))

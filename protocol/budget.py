@@ -132,9 +132,12 @@ def select_for_budget(
     signed: bool | None = None,
     seed: int = 0,
     receiver_view: ReceiverView | None = None,
+    order: Tensor | None = None,
     **codec_options,
 ) -> tuple[Gaussians, Tensor]:
-    """The largest prefix (by ``policy``, see ``rank``) whose encoded packet fits ``budget_bytes``.
+    """The largest prefix (by ``policy``, see ``rank``, or by ``order``, a ranking of all the indices
+    given instead, such as a study's own; ``policy`` is then not used) whose encoded packet fits
+    ``budget_bytes``.
 
     Returns (subset, index) with subset = gaussians[index] and index [K] ascending (the input's
     order kept). The packet of the subset, header and signature included, never exceeds the
@@ -151,7 +154,10 @@ def select_for_budget(
     signer_id = signer.agent_id if signer is not None else None
     opts = codecs.check_codec(codec, codec_options)
     n = len(gaussians)
-    order = rank(gaussians, policy, seed=seed, receiver_view=receiver_view)
+    if order is None:
+        order = rank(gaussians, policy, seed=seed, receiver_view=receiver_view)
+    elif order.shape != (n,):
+        raise ValueError(f"select_for_budget order must rank all {n} Gaussians, got shape {list(order.shape)}")
     fixed = packet_size(
         0, codec=codec, template=template, signed=is_signed, signer_id=signer_id, **codec_options
     )

@@ -223,9 +223,7 @@ def class_rarity(gaussians: Gaussians) -> Tensor:
     if len(p) == 0:
         return torch.zeros(0, dtype=torch.float64)
     p = p / p.sum(dim=1, keepdim=True).clamp_min(1e-12)
-    share = p.mean(dim=0)
-    inverse = torch.where(share > 0, 1.0 / share.clamp_min(1e-12), torch.zeros_like(share))
-    return p @ inverse
+    return p @ (1.0 / p.mean(dim=0).clamp_min(1e-12))  # a class no Gaussian scores has p = 0 throughout
 
 
 def lacks_order(gaussians: Gaussians, view: ReceiverView, *, rare: bool = False) -> Tensor:

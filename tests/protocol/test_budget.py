@@ -120,6 +120,18 @@ def test_select_accepts_packet_fields_as_a_dict():
     assert len(encode(GaussianPacket(gaussians=subset, **fields), codec="f16", signer=SIGNER)) <= 3000
 
 
+def test_a_given_order_replaces_the_policy_ranking():
+    """``order``: the prefix of that ranking is kept, the same count as the policy's for a fixed-size codec."""
+    g = random_gaussians(100, seed=16)
+    template = packet(g[:0])
+    budget = packet_size(0, codec="f32", template=template) + 30 * bytes_per_gaussian("f32")
+    backwards = torch.arange(99, -1, -1)
+    _, index = select_for_budget(g, budget, "f32", template=template, order=backwards)
+    assert index.tolist() == list(range(70, 100))
+    with pytest.raises(ValueError, match="order must rank all 100 Gaussians"):
+        select_for_budget(g, budget, "f32", template=template, order=backwards[:10])
+
+
 def test_unknown_policy_is_rejected():
     with pytest.raises(ValueError, match="policy"):
         select_for_budget(POOL, 10_000, "f32", "loudest")
