@@ -12,6 +12,8 @@ The torch backend's forward + backward is timed twice, with its pairs found by t
 encoder's Gaussians (shipped checkpoint) of default-scenario frames, the ego's own 6,400 and its own
 with the neighbours' stacked (moved into its frame, culled to its grid), numba on one thread, against
 the kernel solving every column's z range (``z_scan`` 0) in the same run, round robin.
+``slp_vectorized`` says whether the kernels were compiled with LLVM's SLP vectorizer (the default;
+``VOGS_CP_NUMBA_SLP=0`` with a fresh ``NUMBA_CACHE_DIR`` times them without it).
 
     .venv/bin/python bench/splat.py [--quick] [--only learned]
 """
@@ -73,7 +75,7 @@ def emit(metric: str, pairs: int, seconds: float, **context) -> None:
 def bench_learned_frames(*, n_timestamps: int, repeats: int) -> None:
     import model as model_bench  # bench/model.py, beside this script: the shipped encoder on default frames
 
-    from vogs_cp_core._splat_numba import Z_SCAN, accumulate_lanes
+    from vogs_cp_core._splat_numba import Z_SCAN, accumulate_lanes, slp_enabled
 
     encoder, source = model_bench.shipped_encoder()
     sets: dict[str, list[Gaussians]] = {"own": [], "own+received": []}
@@ -99,7 +101,7 @@ def bench_learned_frames(*, n_timestamps: int, repeats: int) -> None:
                 "n_gaussians": round(statistics.median(len(g) for g in gaussians)), "frames": len(gaussians),
                 "repeats": repeats, "threads": 1, "encoder": "learned", "checkpoint": source,
                 "data": "default scenario", "backend": "numba", "support": "ellipsoid", "z_scan": Z_SCAN,
-                "baseline_ms_solving_every_column": round(baseline_ms, 2),
+                "baseline_ms_solving_every_column": round(baseline_ms, 2), "slp_vectorized": slp_enabled(),
                 "speedup": round(baseline_ms / ms, 3),
             }), flush=True)
     finally:

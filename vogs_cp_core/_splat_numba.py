@@ -42,6 +42,40 @@ def use_workqueue_threading() -> None:
 use_workqueue_threading()
 
 LANES = 16  # padded channel count of the accumulator
+_Q_RECURRENCE = np.float32(50.0)  # the largest q at which a column's weights start their recurrence (_column)
+
+
+def slp_enabled() -> bool:
+    """Whether the splat kernels are compiled with LLVM's SLP vectorizer (numba leaves it off since its
+    0.57 for miscompilations seen elsewhere): VOGS_CP_NUMBA_SLP=0 turns it off. The tests hold the
+    kernels so compiled to the torch and reference backends."""
+    return os.environ.get("VOGS_CP_NUMBA_SLP", "1") != "0"
+
+
+class _SlpKernel:
+    """A numba dispatcher whose first call, which compiles the kernel or loads it from numba's cache,
+    runs with SLP vectorization on (slp_enabled) and no other compilation beside it: numba reads the
+    flag while it optimises a library, and its compiler lock is re-entrant. Later calls go straight
+    through. A cache written with the flag off is not reused: the source stamp changed with the kernel."""
+
+    def __init__(self, dispatcher) -> None:
+        self.dispatcher = dispatcher
+        self._ready = False
+
+    def __call__(self, *args):
+        if self._ready or not slp_enabled():
+            return self.dispatcher(*args)
+        from numba.core.compiler_lock import global_compiler_lock
+
+        with global_compiler_lock:
+            before = numba.config.SLP_VECTORIZE
+            numba.config.SLP_VECTORIZE = 1
+            try:
+                out = self.dispatcher(*args)
+            finally:
+                numba.config.SLP_VECTORIZE = before
+        self._ready = True
+        return out
 # A column of the ellipsoid support of at most this many voxels is scanned voxel by voxel (the centre
 # test decides); a taller one first solves for its z range. On the default grid (8 voxels high) every
 # column is scanned: solving cost more than the voxels it spared (bench/splat.py, `z_scan` 0 against 8).
@@ -49,7 +83,7 @@ Z_SCAN = 8
 _PARALLEL_LOCK = threading.Lock()  # the workqueue layer runs one parallel kernel at a time
 f32 = np.float32
 f64 = np.float64
-half, two, four = f32(0.5), f32(2.0), f32(4.0)
+_ZERO, half, two, four = f32(0.0), f32(0.5), f32(2.0), f32(4.0)
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
@@ -89,21 +123,64 @@ def _y_range(dx, my, sxx, sxy, syy, q_max, vmin_y, vsize_y, ya, yb):
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
-def _column(column, za, zb, c, b, pzz, mz, vmin_z, vsize_z, q_limit, cf, op, log_channel, clamp):
+def _lanes(row):
+    # A Gaussian's 16 pair coefficients as values, not an array: see _add_lanes.
+    return (row[0], row[1], row[2], row[3], row[4], row[5], row[6], row[7],
+            row[8], row[9], row[10], row[11], row[12], row[13], row[14], row[15])
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+def _add_lanes(voxel, w, cf):
+    # voxel[0:16] += w * cf, written out over values: as a loop over an array of coefficients its loads
+    # may alias the voxel's stores, and every lane stayed scalar; written out, the SLP vectorizer
+    # (compiled_with_slp) makes it two 8-wide multiply-adds.
+    c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13, c14, c15 = cf
+    voxel[0] += w * c0
+    voxel[1] += w * c1
+    voxel[2] += w * c2
+    voxel[3] += w * c3
+    voxel[4] += w * c4
+    voxel[5] += w * c5
+    voxel[6] += w * c6
+    voxel[7] += w * c7
+    voxel[8] += w * c8
+    voxel[9] += w * c9
+    voxel[10] += w * c10
+    voxel[11] += w * c11
+    voxel[12] += w * c12
+    voxel[13] += w * c13
+    voxel[14] += w * c14
+    voxel[15] += w * c15
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+def _column(column, za, zb, c, b, pzz, step_ratio, mz, vmin_z, vsize_z, q_limit, cf, op, log_channel, clamp):
     # One (x, y) column's voxels za..zb: q(z) = c + dz (b + pzz dz) against q_limit, then the 16 lanes and,
     # with log_channel >= 0, the probabilistic channel. Inlined, so a literal -1 removes that test from
     # the loop (the kernel was 1.14x slower with it there).
+    # A column's weights exp(-q / 2) take two exps, not one per voxel: q is quadratic in z, so from the
+    # first voxel inside the support with q <= _Q_RECURRENCE on, w(z + 1) = w(z) r(z) and r(z + 1) =
+    # r(z) step_ratio, with step_ratio = exp(-pzz vsize_z^2) (the Gaussian's). There w >= exp(-25) and r
+    # below its inverse, so nothing overflows, and w only shrinks past the Gaussian's centre; the k-th
+    # step's weight has rounded about k^2 / 2 times (2e-6 relative on the default grid's 8 voxels).
+    started = False
+    w, r = _ZERO, _ZERO
     for z in range(za, zb + 1):
         dz = vmin_z + (f32(z) + half) * vsize_z - mz
         q = c + dz * (b + pzz * dz)
+        if started:
+            w *= r
+            r *= step_ratio
         if q > q_limit:
             continue
-        w = f32(math.exp(-half * q))
-        voxel = column[z]
-        for k in range(16):
-            voxel[k] += w * cf[k]
+        if not started:
+            w = f32(math.exp(-half * q))
+            if q <= _Q_RECURRENCE:  # (the cube support's far corners, where w could underflow, take exp)
+                started = True
+                r = f32(math.exp(-half * vsize_z * (b + pzz * (two * dz + vsize_z))))  # exp(-(q(z + 1) - q(z)) / 2)
+        _add_lanes(column[z], w, cf)
         if log_channel >= 0:
-            voxel[log_channel] += f32(math.log1p(-min(op * w, clamp)))
+            column[z, log_channel] += f32(math.log1p(-min(op * w, clamp)))
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
@@ -127,8 +204,9 @@ def _slab(x0, x1, means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, trun
         pxx, pxy, pxz = prec[i, 0], prec[i, 1], prec[i, 2]
         pyy, pyz, pzz = prec[i, 3], prec[i, 4], prec[i, 5]
         inv_2a = half / pzz
+        step_ratio = f32(math.exp(-pzz * vsize[2] * vsize[2]))
         solve_z = truncate and hi[i, 2] - lo[i, 2] + 1 > z_scan
-        cf, op = coef[i], opac[i]
+        cf, op = _lanes(coef[i]), opac[i]
         z_lo, z_hi = lo[i, 2], hi[i, 2]
         for x in range(xa, xb + 1):
             dx = vmin[0] + (f32(x) + half) * vsize[0] - mx
@@ -143,9 +221,9 @@ def _slab(x0, x1, means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, trun
                 if solve_z:
                     za, zb = _z_range(b, c, pzz, inv_2a, mz, za, zb, vmin[2], vsize[2], q_max, truncate)
                 if log_channel < 0:  # the same column with the channel test folded away
-                    _column(out[x, y], za, zb, c, b, pzz, mz, vmin[2], vsize[2], q_limit, cf, op, -1, clamp)
+                    _column(out[x, y], za, zb, c, b, pzz, step_ratio, mz, vmin[2], vsize[2], q_limit, cf, op, -1, clamp)
                 else:
-                    _column(out[x, y], za, zb, c, b, pzz, mz, vmin[2], vsize[2], q_limit, cf, op, log_channel, clamp)
+                    _column(out[x, y], za, zb, c, b, pzz, step_ratio, mz, vmin[2], vsize[2], q_limit, cf, op, log_channel, clamp)
 
 
 @numba.njit(cache=True, parallel=True, nogil=True, boundscheck=False)
@@ -166,6 +244,9 @@ def kernel_serial(means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, trun
     _slab(slabs[0], slabs[-1] - 1, means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, truncate, z_scan,
           log_channel, clamp, out)
     return out
+
+
+_SLP_KERNEL, _SLP_KERNEL_SERIAL = _SlpKernel(kernel), _SlpKernel(kernel_serial)
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
@@ -334,7 +415,7 @@ def accumulate_lanes(
     numba.set_num_threads(threads)
     n_slabs = 1 if threads == 1 else min(nx, 4 * threads)
     slabs = np.linspace(0, nx, n_slabs + 1).round().astype(np.int64)
-    run = kernel_serial if threads == 1 else kernel
+    run = _SLP_KERNEL_SERIAL if threads == 1 else _SLP_KERNEL
     if threads > 1:
         use_workqueue_threading()
     with contextlib.nullcontext() if threads == 1 else _PARALLEL_LOCK:
