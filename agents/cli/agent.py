@@ -38,7 +38,10 @@ def main(args: argparse.Namespace) -> int:
     from vogs_cp.agents.launch.resolve import resolve_run
     from vogs_cp.agents.recording import resolve_rerun
     from vogs_cp.agents.runtime.agent import AgentSetup, run_agent
+    from vogs_cp.agents.runtime.heap import retain_freed_memory
     from vogs_cp.broker.zenoh_config import make_config
+
+    retain_freed_memory()  # every frame reuses the last one's large blocks (agents/runtime/heap.py)
 
     config = config_from_args(args)
     resolved = resolve_run(config)
