@@ -15,6 +15,10 @@ time; ``cpu_ms`` is the process CPU time of the same calls, which on a shared ma
 spent waiting for a core (still not the cache contention).
 
     python bench/model.py [--repeats 5] [--frames 3] [--quick] [--variants] [--no-train-step] [--compare-ckpt PATH]
+                          [--glibc-heap]
+
+Like every agent process, the bench first keeps freed blocks in the heap (``heap: retained`` in every
+line; agents/runtime/heap.py); ``--glibc-heap`` leaves glibc's malloc as it is, to time what that buys.
 
 --quick: one timestamp, 2 repeats, no random-set fusion, no training step. --variants: the forward time
 of untrained encoder variants (fewer blocks, a narrower FFN, a depthwise-separable backbone), to estimate
@@ -37,6 +41,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from vogs_cp.agents.runtime.heap import retain_freed_memory
 from vogs_cp_core import (
     Gaussians,
     VoxelGrid,
@@ -53,11 +58,12 @@ ERROR_KEYS = ("max_abs_err_means_m", "max_abs_err_scales_m", "max_abs_err_rotati
               "max_abs_err_semantics")
 ENCODER_PATHS = {"eager": "torch", "numba": "numba"}  # bench name -> GaussianEncoder.forward backend
 FUSION_PATHS = {"eager": "torch", "numba": "numba"}  # bench name -> CrossAgentFusion.fuse (search) backend
+HEAP = {"mode": "glibc"}  # "retained" once main raised glibc's thresholds as the agents do
 
 
 def _emit(metric: str, value: float, unit: str, **context) -> None:
     row = {"metric": metric, "value": round(value, 2), "unit": unit, **context}
-    row.update(cores=os.cpu_count(), load_avg_1m=round(os.getloadavg()[0], 2))
+    row.update(cores=os.cpu_count(), load_avg_1m=round(os.getloadavg()[0], 2), heap=HEAP["mode"])
     print(json.dumps(row), flush=True)
 
 
@@ -364,9 +370,11 @@ def _fusion_train_step(thread_counts: list[int], cores: int, repeats: int) -> No
 
 
 def main(*, repeats: int, n_timestamps: int, quick: bool, variants: bool, train_step: bool,
-         compare: list[str] = ()) -> None:
+         compare: list[str] = (), retain_heap: bool = True) -> None:
     cores = os.cpu_count() or 1
     thread_counts = sorted({1, min(2, cores), cores})
+    if retain_heap and retain_freed_memory():  # as every agent process does (agents/runtime/heap.py)
+        HEAP["mode"] = "retained"
     model, source = shipped_encoder()
     fusion, fusion_source = _fusion()
     frames = default_frames(n_timestamps, model.cfg.image_size)
@@ -400,8 +408,10 @@ if __name__ == "__main__":
     parser.add_argument("--no-train-step", dest="train_step", action="store_false")
     parser.add_argument("--compare-ckpt", dest="compare", action="append", default=[], metavar="PATH",
                         help="also time this checkpoint's encoder against the shipped one (repeatable)")
+    parser.add_argument("--glibc-heap", dest="retain_heap", action="store_false",
+                        help="leave glibc's malloc thresholds as they are (agents raise them: agents/runtime/heap.py)")
     args = parser.parse_args()
     if args.quick:
         args.repeats, args.frames = min(args.repeats, 2), 1
     main(repeats=args.repeats, n_timestamps=args.frames, quick=args.quick, variants=args.variants,
-         train_step=args.train_step, compare=args.compare)
+         train_step=args.train_step, compare=args.compare, retain_heap=args.retain_heap)

@@ -109,6 +109,9 @@ def bench_learned_frames(*, n_timestamps: int, repeats: int) -> None:
 
 
 def main(*, quick: bool, only: str | None = None) -> None:
+    from vogs_cp.agents.runtime.heap import retain_freed_memory
+
+    retain_freed_memory()  # as every agent process does (agents/runtime/heap.py)
     warm_up()  # the JIT compiles (or loads its cache) here, outside every measurement
     bench_learned_frames(n_timestamps=2 if quick else 5, repeats=1 if quick else 5)
     if only == "learned":

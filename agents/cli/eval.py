@@ -30,8 +30,10 @@ def main(args: argparse.Namespace) -> int:
     import torch
 
     from vogs_cp.agents.checkpoints import resolve_device
+    from vogs_cp.agents.runtime.heap import retain_freed_memory
     from vogs_cp.agents.tools.evaluate import evaluate_split, write_evaluation
 
+    retain_freed_memory()  # every frame reuses the last one's large blocks (agents/runtime/heap.py)
     if args.threads:
         torch.set_num_threads(args.threads)
     markdown, payload = evaluate_split(args.data, split=args.split, ckpt_path=args.ckpt,
