@@ -18,7 +18,8 @@ spent waiting for a core (still not the cache contention).
                           [--glibc-heap]
 
 Like every agent process, the bench first keeps freed blocks in the heap (``heap: retained`` in every
-line; agents/runtime/heap.py); ``--glibc-heap`` leaves glibc's malloc as it is, to time what that buys.
+line; agents/runtime/heap.py); ``--glibc-heap`` leaves glibc's malloc as it is. ``--heap-rounds N`` only
+times what that buys: the compiled encoder alone in fresh processes, the two heaps alternating.
 
 --quick: one timestamp, 2 repeats, no random-set fusion, no training step. --variants: the forward time
 of untrained encoder variants (fewer blocks, a narrower FFN, a depthwise-separable backbone), to estimate
@@ -63,7 +64,8 @@ HEAP = {"mode": "glibc"}  # "retained" once main raised glibc's thresholds as th
 
 def _emit(metric: str, value: float, unit: str, **context) -> None:
     row = {"metric": metric, "value": round(value, 2), "unit": unit, **context}
-    row.update(cores=os.cpu_count(), load_avg_1m=round(os.getloadavg()[0], 2), heap=HEAP["mode"])
+    row.update(cores=os.cpu_count(), load_avg_1m=round(os.getloadavg()[0], 2))
+    row.setdefault("heap", HEAP["mode"])
     print(json.dumps(row), flush=True)
 
 
@@ -369,6 +371,44 @@ def _fusion_train_step(thread_counts: list[int], cores: int, repeats: int) -> No
         _emit("fusion_train_step_speedup", ms["whole"] / ms["cached"], "x", **context)
 
 
+def _heap_child(calls: int, n_timestamps: int) -> None:
+    """One process's compiled encoder, alone (as in a vehicle): the median ms of ``calls`` forwards on
+    one thread, printed as a bare number."""
+    torch.set_num_threads(1)
+    model, _ = shipped_encoder()
+    inputs = [v[:2] for f in default_frames(n_timestamps, model.cfg.image_size) for cav, v in f.items() if cav != "ego"]
+    model.warm_up()
+    with torch.no_grad():
+        model(*inputs[0])
+        samples = []
+        for i in range(calls):
+            tic = time.perf_counter()
+            model(*inputs[i % len(inputs)])
+            samples.append((time.perf_counter() - tic) * 1e3)
+    print(statistics.median(samples))
+
+
+def bench_heap(rounds: int, n_timestamps: int) -> None:
+    """encoder_forward_ms_by_heap: the compiled encoder alone in fresh processes, glibc's malloc as it is
+    against the thresholds the agents raise (agents/runtime/heap.py), alternating for ``rounds`` rounds.
+    In one process the eager path's allocations would have adapted glibc's thresholds already, which a
+    vehicle never runs; so this comparison takes one process per sample instead."""
+    import subprocess
+    import sys
+
+    ms: dict[str, list[float]] = {"retained": [], "glibc": []}
+    for _ in range(rounds):
+        for mode in ms:
+            argv = [sys.executable, __file__, "--heap-child", str(n_timestamps)]
+            argv += ["--glibc-heap"] if mode == "glibc" else []
+            out = subprocess.run(argv, capture_output=True, text=True, check=True, timeout=600)
+            ms[mode].append(float(out.stdout.strip().splitlines()[-1]))
+    retained, glibc = statistics.median(ms["retained"]), statistics.median(ms["glibc"])
+    _emit("encoder_forward_ms_by_heap", retained, "ms", path="numba", threads=1, heap="retained",
+          glibc_heap_ms=round(glibc, 2), speedup_vs_glibc_heap=round(glibc / retained, 3), rounds=rounds,
+          samples={k: [round(v, 1) for v in vs] for k, vs in ms.items()}, weights=shipped_encoder()[1])
+
+
 def main(*, repeats: int, n_timestamps: int, quick: bool, variants: bool, train_step: bool,
          compare: list[str] = (), retain_heap: bool = True) -> None:
     cores = os.cpu_count() or 1
@@ -410,7 +450,19 @@ if __name__ == "__main__":
                         help="also time this checkpoint's encoder against the shipped one (repeatable)")
     parser.add_argument("--glibc-heap", dest="retain_heap", action="store_false",
                         help="leave glibc's malloc thresholds as they are (agents raise them: agents/runtime/heap.py)")
+    parser.add_argument("--heap-rounds", type=int, default=0, metavar="N",
+                        help="only time the compiled encoder in fresh processes, glibc's heap against the "
+                             "agents' (encoder_forward_ms_by_heap), N alternating rounds")
+    parser.add_argument("--heap-child", type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.heap_child is not None:
+        if args.retain_heap:
+            retain_freed_memory()
+        _heap_child(40, args.heap_child)
+        raise SystemExit(0)
+    if args.heap_rounds:
+        bench_heap(args.heap_rounds, args.frames)
+        raise SystemExit(0)
     if args.quick:
         args.repeats, args.frames = min(args.repeats, 2), 1
     main(repeats=args.repeats, n_timestamps=args.frames, quick=args.quick, variants=args.variants,
