@@ -292,14 +292,86 @@ def _write_yaml_cache(cache_file: Path, signature: tuple[int, int], data: dict) 
         payload = msgpack.packb({"signature": list(signature), "data": data})
     except (TypeError, ValueError, OverflowError):
         return
+    _write_atomic(cache_file, payload)
+
+
+def _write_atomic(cache_file: Path, payload: bytes) -> None:
+    """A cache file written whole or not at all (temp file + rename); a read-only dataset goes uncached."""
     try:
         cache_file.parent.mkdir(exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=cache_file.parent, prefix=".tmp-", suffix=".msgpack")
+        fd, tmp = tempfile.mkstemp(dir=cache_file.parent, prefix=".tmp-", suffix=cache_file.suffix)
         with os.fdopen(fd, "wb") as f:
             f.write(payload)
         os.replace(tmp, cache_file)
     except OSError as exc:
-        log.debug("cannot write YAML cache %s: %s", cache_file, exc)
+        log.debug("cannot write cache %s: %s", cache_file, exc)
+
+
+IMAGE_CACHE_DIR_NAME = ".vogs_images"  # per scenario: the camera frames decoded and resized, as msgpack
+
+
+def _camera_pixels(png: Path, image_size: tuple[int, int] | None, *, images: bool,
+                   cache_dir: Path | None) -> tuple[np.ndarray | None, tuple[int, int]]:
+    """(the camera's RGB pixels [H, W, 3] uint8 at image_size, or as they are without one; None without
+    images) and the PNG's own (width, height).
+
+    A vehicle's camera hands it raw frames; a replay has to decode PNGs first (3 ms a 400 x 300 frame,
+    zlib, against the encoder's 70 for all four cameras), so with ``cache_dir`` each decoded, resized frame is
+    also kept there (0.1 ms to read), keyed by the PNG's size and modification time and the size asked
+    for: an edited PNG is decoded again. Decoding errors are never cached.
+    """
+    key = None
+    if images and cache_dir is not None:
+        try:
+            st = png.stat()
+        except OSError as exc:
+            raise ScenarioError(f"{png}: camera image cannot be read ({exc.strerror or exc})") from None
+        size = "x".join(map(str, image_size)) if image_size is not None else "native"
+        key = (cache_dir / f"{png.parent.name}_{png.stem}_{size}.msgpack", [st.st_size, st.st_mtime_ns])
+        cached = _read_image_cache(*key)
+        if cached is not None:
+            return cached
+    try:
+        with Image.open(png) as im:
+            width, height = im.size
+            pixels = None
+            if images:
+                # Resized as the decoded image, not through a numpy copy of it: the same pixels in 3.8 ms
+                # instead of 5.2 per camera (the default scenario's 400 x 300 PNGs, one thread).
+                rgb = im if im.mode == "RGB" else im.convert("RGB")
+                if image_size is not None and tuple(image_size) != (width, height):
+                    rgb = rgb.resize((int(image_size[0]), int(image_size[1])), Image.BILINEAR)
+                pixels = np.asarray(rgb)
+    except (OSError, UnidentifiedImageError) as exc:
+        raise ScenarioError(f"{png}: camera image cannot be read ({exc})") from None
+    if key is not None:
+        _write_atomic(key[0], msgpack.packb({"signature": key[1], "source_size": [width, height],
+                                             "shape": list(pixels.shape), "pixels": pixels.tobytes()}))
+    return pixels, (width, height)
+
+
+def _read_image_cache(cache_file: Path, signature: list[int]) -> tuple[np.ndarray, tuple[int, int]] | None:
+    """The cached (pixels, source size) when the file is there, readable and made from this version of
+    the PNG; anything else is decoded again."""
+    try:
+        record = msgpack.unpackb(cache_file.read_bytes())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError, msgpack.UnpackException) as exc:
+        log.warning("ignoring unreadable image cache %s: %s", cache_file, exc)
+        return None
+    try:
+        if record["signature"] != signature:
+            return None
+        shape = tuple(int(v) for v in record["shape"])
+        pixels = np.frombuffer(record["pixels"], dtype=np.uint8).reshape(shape).copy()
+        width, height = (int(v) for v in record["source_size"])
+    except (KeyError, TypeError, ValueError) as exc:
+        log.warning("ignoring unreadable image cache %s: %s", cache_file, exc)
+        return None
+    if len(shape) != 3 or shape[2] != 3:
+        return None
+    return pixels, (width, height)
 
 
 def _floats(data: dict, key: str, shape: tuple[int, ...], path: Path) -> np.ndarray:
@@ -361,9 +433,19 @@ def _vehicles(data: dict, path: Path) -> tuple[Vehicle, ...]:
         where = f"vehicles/{vid}"
         if not isinstance(v, dict):
             raise ScenarioError(f"{path}: YAML {where!r} is not a mapping")
-        vals = {k: tuple(float(x) for x in _floats(v, k, (3,), path)) for k in ("location", "center", "extent", "angle")}
+        vals = {k: _three_floats(v, k, path) for k in ("location", "center", "extent", "angle")}
         out.append(Vehicle(vehicle_id=str(vid), speed_kmh=float(v.get("speed", 0.0)), **vals))
     return tuple(out)
+
+
+def _three_floats(data: dict, key: str, path: Path) -> tuple[float, float, float]:
+    """data[key] as 3 finite floats: plain Python for a list of 3 numbers (an OPV2V frame lists tens of
+    vehicles, 4 such fields each: through numpy that was 2.8 ms a frame), _floats' errors otherwise."""
+    value = data.get(key)
+    if isinstance(value, list | tuple) and len(value) == 3 and all(
+            isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in value):
+        return float(value[0]), float(value[1]), float(value[2])
+    return tuple(float(x) for x in _floats(data, key, (3,), path))
 
 
 def lidar_to_image_matrix(intrinsic: torch.Tensor, camera_to_lidar: torch.Tensor) -> torch.Tensor:
@@ -392,19 +474,8 @@ def _camera(
         also = (f"; {bundle.name} is there, but OPV2V-H's HDF5 image bundles are not read: keep the PNGs"
                 if bundle.is_file() else "")
         raise ScenarioError(f"{png}: camera image is missing (expected <timestamp>_{name}.png{also})")
-    try:
-        with Image.open(png) as im:
-            width, height = im.size
-            pixels = None
-            if images:
-                # Resized as the decoded image, not through a numpy copy of it: the same pixels in 3.8 ms
-                # instead of 5.2 per camera (the default scenario's 400 x 300 PNGs, one thread).
-                rgb = im if im.mode == "RGB" else im.convert("RGB")
-                if image_size is not None and tuple(image_size) != (width, height):
-                    rgb = rgb.resize((int(image_size[0]), int(image_size[1])), Image.BILINEAR)
-                pixels = np.asarray(rgb)
-    except (OSError, UnidentifiedImageError) as exc:
-        raise ScenarioError(f"{png}: camera image cannot be read ({exc})") from None
+    pixels, (width, height) = _camera_pixels(png, image_size, images=images,
+                                             cache_dir=cav_dir.parent / IMAGE_CACHE_DIR_NAME)
     cx, cy = float(intrinsic[0, 2]), float(intrinsic[1, 2])
     if abs(2.0 * cx - width) > 1.0 or abs(2.0 * cy - height) > 1.0:
         raise ScenarioError(
