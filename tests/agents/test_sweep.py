@@ -295,9 +295,13 @@ def _wait_for_event(proc: subprocess.Popen, out: Path, event: str) -> None:
 
 def test_real_sweep_interrupted_then_resumed(tmp_path, tiny_town, zenoh_shm_guard):
     out = tmp_path / "sweep"
+    # The LiDAR oracle and stacking: the sweep machinery is the subject, and the learned models' start-up
+    # in each of the four points doubled the test's time.
+    config = tmp_path / "oracle.toml"
+    config.write_text('[run]\nencoder = "oracle"\nfusion = "zero-shot"\n')
     argv = [sys.executable, "-m", "vogs_cp", "sweep", "--out", str(out), "--data", str(tiny_town),
             "--codecs", "f32,compact", "--latencies", "0,150", "--agents", "2", "--frames", "2", "--jobs", "2",
-            "--quiet"]
+            "--config", str(config), "--quiet"]
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1", XDG_CACHE_HOME=str(tmp_path / "cache"))
     procs = []
     try:

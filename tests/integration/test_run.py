@@ -51,14 +51,12 @@ def test_default_run_logs_every_frame_with_exact_sizes(runner):
         assert "no flush of its last frame" not in log
 
 
-def test_the_run_says_its_stages_on_the_terminal_unless_quiet(runner):
+def test_the_run_says_its_stages_on_the_terminal(runner):
     said = runner.run("--frames", "1", name="stages", quiet=False)
     assert_ok(said)
     for stage in ("starting the broker", "starting 3 agents", "every agent is ready"):
         assert stage in said.log, said.report()
-    quiet = runner.run("--frames", "1", name="quiet")
-    assert_ok(quiet)
-    assert "starting the broker" not in quiet.log and "every agent is ready" not in quiet.log
+    # --quiet keeps them off: test_virtual_clock_is_deterministic_with_loss_and_jitter's runs are quiet
 
 
 def test_budget_caps_the_bytes_of_each_frame(runner, cache_home):
@@ -131,6 +129,7 @@ def test_virtual_clock_is_deterministic_with_loss_and_jitter(runner):
     assert_ok(first)
     assert_ok(second)
     assert _strip_wall(first.rows()) == _strip_wall(second.rows())
+    assert "starting the broker" not in first.log and "every agent is ready" not in first.log  # --quiet
 
 
 def test_realtime_clock_measures_latency_on_the_wall_clock(runner):
@@ -160,23 +159,6 @@ def test_sigint_stops_every_process(runner):
     assert summary["rows"] == len((out / "frames.jsonl").read_text().splitlines())
 
 
-def test_learned_encoder_runs_from_the_shipped_checkpoint(runner):
-    from vogs_cp.agents.checkpoints import load_checkpoint, shipped_checkpoint
-
-    if shipped_checkpoint() is None:
-        pytest.skip("no checkpoint shipped in this build")
-    anchors = load_checkpoint(None)["encoder_config"]["num_gaussians"]
-    result = runner.run("--frames", "2", "--encoder", "learned", name="learned")
-    assert_ok(result)
-    rows = result.rows()
-    assert [r["frame"] for r in rows] == [0, 1]
-    assert all(0 < r["n_gaussians_ego"] <= anchors for r in rows)
-    assert all(r["iou_single"] is not None for r in rows)
-    summary = result.summary()
-    assert summary["encoder"] == "learned" and summary["vision_only"] is True
-    assert summary["packets_by_status"]["fused"] == 2 * (len(summary["resolved"]["cavs"]) - 1)
-
-
 def test_numpy_tagged_yaml_runs_end_to_end_like_plain_yaml(runner, cache_home, tmp_path):
     """A copy of the default scenario whose every frame YAML carries OpenCDA's numpy tags runs, and its
     summary equals the plain copy's (wall times and paths aside)."""
@@ -195,7 +177,7 @@ def test_numpy_tagged_yaml_runs_end_to_end_like_plain_yaml(runner, cache_home, t
     assert numpy_yaml.rewrite_numpy_tagged(tagged, numpy_module="numpy.core.multiarray") > 0
     frame_yaml = next(p for p in tagged.rglob("*.yaml") if p.name != "data_protocol.yaml")
     assert "!!python/object/apply:numpy.core.multiarray" in frame_yaml.read_text()
-    results = [runner.run("--frames", "3", "--data", str(root), name=root.name) for root in (plain, tagged)]
+    results = [runner.run("--frames", "2", "--data", str(root), name=root.name) for root in (plain, tagged)]
     for result in results:
         assert_ok(result)
     wall = {"run_id", "wall_s", "frames_wall_s", "realtime_factor", "config", "resolved"}

@@ -78,10 +78,16 @@ def test_the_documented_default_runs_the_learned_encoder_and_fusion(runner):
 
     if shipped_checkpoint() is None:
         pytest.skip("no checkpoint shipped in this build: the default is the oracle")
+    from vogs_cp.agents.checkpoints import load_checkpoint
+
+    anchors = load_checkpoint(None)["encoder_config"]["num_gaussians"]
     result = runner.run("--frames", "3", name="default", models=())
     assert_ok(result)
     rows, summary = result.rows(), result.summary()
     assert {(r["encoder"], r["fusion"], r["vision_only"]) for r in rows} == {("learned", "learned", True)}
+    assert [r["frame"] for r in rows] == [0, 1, 2]
+    assert all(0 < r["n_gaussians_ego"] <= anchors and r["iou_single"] is not None for r in rows)
+    assert summary["packets_by_status"]["fused"] == 3 * (len(summary["resolved"]["cavs"]) - 1)
     assert (summary["encoder"], summary["fusion"], summary["vision_only"]) == ("learned", "learned", True)
     assert summary["config"]["encoder"] == "auto" and summary["resolved"]["encoder"] == "learned"
     assert summary["miou"] >= summary["miou_single"]
