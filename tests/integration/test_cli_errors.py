@@ -78,7 +78,7 @@ def test_clamped_frames_and_a_lone_cav_are_said(runner):
     assert summary["frames"] == 20 and len(summary["warnings"]) == 2 and summary["complete"] is True
 
 
-def test_an_agent_that_fails_fails_the_run_with_its_last_line(runner, tmp_path):
+def test_an_agent_that_fails_fails_the_run_with_its_last_line(runner, cache_home, tmp_path):
     (tmp_path / "sitecustomize.py").write_text(textwrap.dedent("""
         import os, sys
         if "agent" in sys.argv and os.environ.get("VOGS_CP_TEST_FAILING_CAV") in sys.argv:
@@ -86,8 +86,10 @@ def test_an_agent_that_fails_fails_the_run_with_its_last_line(runner, tmp_path):
             sys.stderr.flush()
             os._exit(2)
     """))
-    probe = runner.run("--frames", "1", name="probe")
-    sender = next(c for c in probe.summary()["resolved"]["cavs"] if c not in probe.summary()["resolved"]["egos"])
+    from vogs_cp.scenarios import default_scenario, open_dataset
+
+    scenario = open_dataset(default_scenario(cache_dir=cache_home / "vogs-cp")).scenarios[0]
+    sender = next(c for c in scenario.cav_ids if c != scenario.ego_id)  # the run's ego is the scenario's
     result = runner.run("--frames", "3", name="failing",
                         env={"PYTHONPATH": str(tmp_path), "VOGS_CP_TEST_FAILING_CAV": sender})
     assert result.returncode == 2
