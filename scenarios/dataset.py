@@ -315,8 +315,8 @@ def _camera_pixels(png: Path, image_size: tuple[int, int] | None, *, images: boo
     """(the camera's RGB pixels [H, W, 3] uint8 at image_size, or as they are without one; None without
     images) and the PNG's own (width, height).
 
-    A vehicle's camera hands it raw frames; a replay has to decode PNGs first (3 ms a 400 x 300 frame,
-    zlib, against the encoder's 70 for all four cameras), so with ``cache_dir`` each decoded, resized frame is
+    A vehicle's camera hands it raw frames; a replay has to decode PNGs first (3.8 ms a 400 x 300 camera,
+    against the encoder's 70 for all four), so with ``cache_dir`` each decoded, resized frame is
     also kept there (0.1 ms to read), keyed by the PNG's size and modification time and the size asked
     for: an edited PNG is decoded again. Decoding errors are never cached.
     """

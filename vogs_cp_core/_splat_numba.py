@@ -56,7 +56,8 @@ class _SlpKernel:
     """A numba dispatcher whose first call, which compiles the kernel or loads it from numba's cache,
     runs with SLP vectorization on (slp_enabled) and no other compilation beside it: numba reads the
     flag while it optimises a library, and its compiler lock is re-entrant. Later calls go straight
-    through. A cache written with the flag off is not reused: the source stamp changed with the kernel."""
+    through. numba's cache does not record the flag: code cached by a process run with
+    VOGS_CP_NUMBA_SLP=0 is what later processes load, so give such a run its own NUMBA_CACHE_DIR."""
 
     def __init__(self, dispatcher) -> None:
         self.dispatcher = dispatcher
@@ -133,7 +134,7 @@ def _lanes(row):
 def _add_lanes(voxel, w, cf):
     # voxel[0:16] += w * cf, written out over values: as a loop over an array of coefficients its loads
     # may alias the voxel's stores, and every lane stayed scalar; written out, the SLP vectorizer
-    # (compiled_with_slp) makes it two 8-wide multiply-adds.
+    # (_SlpKernel) makes it two 8-wide multiply-adds.
     c0, c1, c2, c3, c4, c5, c6, c7, c8, c9, c10, c11, c12, c13, c14, c15 = cf
     voxel[0] += w * c0
     voxel[1] += w * c1

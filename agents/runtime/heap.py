@@ -3,8 +3,8 @@
 glibc's malloc serves every block of 128 kB or more with its own mmap and unmaps it when freed, and
 trims the top of its heap past 128 kB of free space. A vehicle allocates the same large blocks every
 frame (the encoder's [6400, 128] activations, the 5 MB splat accumulator), so each frame faulted in
-fresh zeroed pages for all of them: on the shipped encoder that was 15 % of its forward time
-(`bench/model.py`, path ``numba`` against ``numba+heap``). Raising both thresholds to 32 MB (glibc's
+fresh zeroed pages for all of them: the shipped encoder alone took 82.1 ms a frame that way against
+69.2 with the blocks kept (`bench/model.py --heap-rounds 3`, one thread). Raising both thresholds to 32 MB (glibc's
 largest mmap threshold) keeps those blocks in the heap for the next frame; a process's resident memory
 then stays at its peak instead of falling between frames.
 """

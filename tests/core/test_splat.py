@@ -357,3 +357,19 @@ def test_compiled_kernels_leave_torch_one_thread():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["1", "workqueue"]
+
+
+def test_slp_compilation_can_be_turned_off(monkeypatch):
+    import numba
+
+    from vogs_cp_core import _splat_numba
+
+    seen = []
+    record = lambda *args: seen.append(numba.config.SLP_VECTORIZE) or args  # noqa: E731
+    assert _splat_numba.slp_enabled()
+    assert _splat_numba._SlpKernel(record)(1, 2) == (1, 2)
+    assert seen == [1] and numba.config.SLP_VECTORIZE == 0  # on for the first call only, then back
+    monkeypatch.setenv("VOGS_CP_NUMBA_SLP", "0")
+    assert not _splat_numba.slp_enabled()
+    _splat_numba._SlpKernel(record)()
+    assert seen == [1, 0]
