@@ -186,7 +186,7 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("--fusion", "fusion", str, f"fusion at the ego: {', '.join(FUSIONS)}"),
     Setting("--ckpt", "checkpoint", str,
             "checkpoint of the learned encoder and fusion: a `vogs-cp train` output, or the name of one shipped "
-            "beside the default (`small`: the faster encoder for live runs); default: the shipped one"),
+            "beside the default (`large`: the 3-block encoder that was the default before); default: the shipped one"),
     Setting("--codec", "codec", str, f"wire codec: {', '.join(CODECS)}"),
     Setting("--precision", "precision", str,
             "compact's precision: full (default) or coarse (6-bit rotations, 9-bit means: about 20 %% fewer bytes "
