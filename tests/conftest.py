@@ -25,6 +25,18 @@ from vogs_cp.broker.zenoh_config import free_port
 log = logging.getLogger("tests")
 
 
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Compile (or load from numba's cache) the kernels every vehicle process runs, once, before any
+    test starts processes: on a fresh clone the first run's agents would otherwise each compile them
+    at the same time (the suite ran 10 min 07 s on a fresh clone, 8 min 24 s with the cache there)."""
+    from vogs_cp.agents.runtime.ego import warm_up_scoring
+    from vogs_cp_core import _encoder_numba, _neighbors_numba
+
+    _encoder_numba.warm_up(threads=1)
+    _neighbors_numba.warm_up()
+    warm_up_scoring()
+
+
 @pytest.fixture
 def free_tcp_port() -> int:
     return free_port()

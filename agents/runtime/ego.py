@@ -61,6 +61,15 @@ class _Held:
     gaussians: Gaussians
 
 
+def warm_up_scoring() -> None:
+    """Compile (or load from numba's cache) the splat and metric kernels an ego's frame runs."""
+    g = Gaussians(torch.zeros(1, 3), torch.full((1, 3), 0.5), torch.tensor([[1.0, 0, 0, 0]]), torch.ones(1),
+                  torch.ones(1, 13))
+    tiny = VoxelGrid((-1, -1, -1), (1, 1, 1), (2, 2, 2))
+    _, labels = splat_labels(g, tiny, empty=EmptyGaussian(weight=1.0), stacked_with=g)
+    OccupancyMetric().update(labels, labels)
+
+
 def _rounded(value: float | None) -> float | None:
     return None if value is None or (isinstance(value, float) and math.isnan(value)) else round(float(value), 6)
 
@@ -91,11 +100,7 @@ class EgoFrameCloser:
 
     def warm_up(self) -> None:
         """Load the compiled splat and metric kernels now, not inside the first frame."""
-        g = Gaussians(torch.zeros(1, 3), torch.full((1, 3), 0.5), torch.tensor([[1.0, 0, 0, 0]]), torch.ones(1),
-                      torch.ones(1, 13))
-        tiny = VoxelGrid((-1, -1, -1), (1, 1, 1), (2, 2, 2))
-        _, labels = splat_labels(g, tiny, empty=EmptyGaussian(weight=1.0), stacked_with=g)
-        OccupancyMetric().update(labels, labels)
+        warm_up_scoring()
         self.fusion.warm_up()
 
     def sums(self, gaussians: Gaussians, radius_sigmas: float) -> torch.Tensor:
