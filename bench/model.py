@@ -174,15 +174,18 @@ def bench_encoder(model: GaussianEncoder, source: str, frames: list[dict], threa
 
 def bench_encoder_stages(model: GaussianEncoder, frames: list[dict], threads: int, repeats: int) -> None:
     """Where the numba path's time goes: forward hooks on the backbone and each block's layers, the
-    compiled sampling timed around the block's sample_compiled; "rest" is the elementwise torch work
-    (the first block's layers before its sampling are computed once per parameter version)."""
+    compiled sampling timed around the block's sample_compiled and the compiled residual layer norms
+    around _encoder_numba.add_layer_norm; "rest" is the elementwise torch work and the two products the
+    compiled update runs without their modules (out_proj, the FFN's second layer). The first block's
+    layers before its sampling are computed once per parameter version."""
+    import vogs_cp_core._encoder_numba as kernels
+
     totals: dict[str, float] = defaultdict(float)
     stack: list[float] = []
     stage_of = {model.backbone: "backbone + FPN"}
     for block in model.blocks:
         stage_of.update({block.param_embed: "param_embed MLP", block.learned_offsets: "offset + weight linears",
-                         block.sample_weights: "offset + weight linears", block.out_proj: "out_proj + norms",
-                         block.norm1: "out_proj + norms", block.norm2: "out_proj + norms", block.ffn: "FFN",
+                         block.sample_weights: "offset + weight linears", block.ffn[0]: "FFN first layer",
                          block.head: "head MLP"})
     handles = []
     for module, stage in stage_of.items():
@@ -201,6 +204,16 @@ def bench_encoder_stages(model: GaussianEncoder, frames: list[dict], threads: in
                 totals["sampling kernel"] += time.perf_counter() - tic
 
         block.sample_compiled = timed
+    add_layer_norm = kernels.add_layer_norm
+
+    def timed_norm(*args, **kwargs):
+        tic = time.perf_counter()
+        try:
+            return add_layer_norm(*args, **kwargs)
+        finally:
+            totals["residual + layer norm kernel"] += time.perf_counter() - tic
+
+    kernels.add_layer_norm = timed_norm
     inputs = [v[:2] for f in frames for cav, v in f.items() if cav != "ego"]
     try:
         with torch.no_grad():
@@ -216,8 +229,9 @@ def bench_encoder_stages(model: GaussianEncoder, frames: list[dict], threads: in
             h.remove()
         for block in model.blocks:
             del block.sample_compiled
+        kernels.add_layer_norm = add_layer_norm
     n = repeats * len(inputs)
-    totals["rest (anchors, state updates, packing)"] = whole - sum(totals.values())
+    totals["rest (state updates, out_proj and FFN output products, packing)"] = whole - sum(totals.values())
     for stage, seconds in sorted(totals.items(), key=lambda kv: -kv[1]):
         _emit("encoder_stage_ms", seconds / n * 1e3, "ms", stage=stage, path="numba", threads=threads,
               share=round(seconds / whole, 3))

@@ -227,8 +227,52 @@ def sample_features(
     return torch.from_numpy(out)
 
 
+# --------------------------------------------------------------------------- a block's update
+# On this kind of CPU a pass over a [6400, 64] float32 tensor costs a few tenths of a millisecond (it
+# lives in L3, not L2), and torch's residual sum then layer norm makes three: one compiled loop does both
+# in about a third of their time. (The refinement of the Gaussians as a compiled loop was slower than
+# torch's vectorised transcendentals: it stays torch.)
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False, fastmath={"contract", "reassoc"})
+def residual_layer_norm(x, y, bias, gamma, beta, eps, out):
+    # out [R, C] = LayerNorm(x + (y + bias)) with weight gamma and bias beta [C] (torch's biased variance).
+    rows, channels = x.shape
+    inv_c = _ONE / f32(channels)
+    for r in range(rows):
+        mean = _ZERO
+        for c in range(channels):
+            v = x[r, c] + (y[r, c] + bias[c])
+            out[r, c] = v
+            mean += v
+        mean *= inv_c
+        var = _ZERO
+        for c in range(channels):
+            d = out[r, c] - mean
+            var += d * d
+        inv = _ONE / f32(math.sqrt(var * inv_c + eps))
+        for c in range(channels):
+            out[r, c] = (out[r, c] - mean) * inv * gamma[c] + beta[c]
+    return out
+
+
+def _rows_of(t: Tensor) -> np.ndarray:
+    return np.ascontiguousarray(t.detach().to(torch.float32).numpy()).reshape(-1, t.shape[-1])
+
+
+def add_layer_norm(x: Tensor, y: Tensor, bias: Tensor, norm: torch.nn.LayerNorm) -> Tensor:
+    """``norm(x + (y + bias))`` over the last dimension of x, y [..., C] (float32, CPU, no autograd)."""
+    shape = x.shape
+    xs, ys = _rows_of(x), _rows_of(y)
+    out = np.empty_like(xs)
+    vector = lambda t: t.detach().to(torch.float32).numpy()  # noqa: E731
+    residual_layer_norm(xs, ys, vector(bias), vector(norm.weight), vector(norm.bias), f32(norm.eps), out)
+    return torch.from_numpy(out).view(shape)
+
+
 def warm_up(*, threads: int = 1) -> None:
-    """Compile (or load from the cache) the kernel that sample_features runs with this many threads."""
+    """Compile (or load from the cache) the kernel that sample_features runs with this many threads, and
+    the block update's."""
     n_cams, n_levels, n_points = 4, 2, 8
     levels = pack_levels([torch.zeros(n_cams, 2, 4, 4), torch.zeros(n_cams, 2, 2, 2)], n_cams)
     sample_features(
@@ -237,3 +281,5 @@ def warm_up(*, threads: int = 1) -> None:
         lidar_to_image=torch.eye(4).expand(1, n_cams, 4, 4), fixed_offsets=torch.zeros(n_points - 1, 3),
         levels=levels, image_hw=(16, 16), threads=threads,
     )
+    with torch.no_grad():
+        add_layer_norm(torch.zeros(1, 1, 4), torch.zeros(1, 1, 4), torch.zeros(4), torch.nn.LayerNorm(4))

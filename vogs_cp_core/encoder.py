@@ -16,9 +16,9 @@ of the empty channel, lives here as ``empty_weight`` (initialised at 10).
 
 Inference: ``forward(..., backend=)`` picks how the blocks sample features. "torch" is the eager
 reference above (differentiable; the training path). "numba" does keypoints, projection, validity, the
-masked softmax, bilinear sampling and the weighted sum of every Gaussian in one compiled loop
-(``_encoder_numba``; CPU, float32, forward only) and reuses the first block's image-independent inputs
-between frames. On the shipped checkpoint its Gaussians are within 2.5e-5 m of "torch" (60 default-scenario
+masked softmax, bilinear sampling and the weighted sum of every Gaussian in one compiled loop, each
+residual sum with its layer norm in another (``_encoder_numba``; CPU, float32, forward only), and reuses
+the first block's image-independent inputs between frames. On the shipped checkpoint its Gaussians are within 2.5e-5 m of "torch" (60 default-scenario
 frames); a keypoint within float32 rounding of an image border may be valid on one path only, which
 moves that Gaussian by about a millimetre (tests/core/test_encoder.py states the tolerances). "auto", the
 default, is "numba" on the CPU when no gradient can be asked for (under ``torch.no_grad()`` or with every
@@ -197,6 +197,21 @@ class _RefineBlock(nn.Module):
             fixed_offsets=self.fixed_offsets, levels=packed, image_hw=image_hw, threads=torch.get_num_threads(),
         )
 
+    def update_compiled(
+        self,
+        feat: Tensor,  # [B, P, C] embed's output
+        state: tuple[Tensor, Tensor, Tensor, Tensor, Tensor],
+        sampled: Tensor,  # [B, P, Cf]
+    ) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]:
+        """``update`` with each residual sum and its layer norm in one compiled pass (CPU, float32, no
+        autograd; _encoder_numba.add_layer_norm)."""
+        from vogs_cp_core._encoder_numba import add_layer_norm
+
+        feat = add_layer_norm(feat, sampled @ self.out_proj.weight.t(), self.out_proj.bias, self.norm1)
+        hidden = F.relu(self.ffn[0](feat), inplace=True)
+        feat = add_layer_norm(feat, hidden @ self.ffn[2].weight.t(), self.ffn[2].bias, self.norm2)
+        return feat, self.refine(feat, state)
+
     def embed(self, feat: Tensor, state: tuple[Tensor, Tensor, Tensor, Tensor, Tensor]) -> Tensor:
         """The feature [B, P, C] plus the embedding of the Gaussian's parameters."""
         return feat + self.param_embed(self._param_features(*state))
@@ -205,20 +220,29 @@ class _RefineBlock(nn.Module):
         self,
         feat: Tensor,  # [B, P, C]
         state: tuple[Tensor, Tensor, Tensor, Tensor, Tensor],
-        levels: list[Tensor],
+        levels: list[Tensor],  # side_by_side(backbone levels)
         lidar_to_image: Tensor,  # [B, N, 4, 4]
         image_hw: tuple[int, int],
-        packed=None,  # _encoder_numba.PackedLevels: sample with the compiled kernel
     ) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]:
+        """The eager block (differentiable; the reference of forward_compiled)."""
         means, scales, rots = state[:3]
         feat = self.embed(feat, state)
-        if packed is None:
-            points = self.keypoints(feat, means, scales, rots)
-            sampled = self.sample(feat, points, levels, lidar_to_image, image_hw)  # [B, P, Cf]
-        else:
-            sampled = self.sample_compiled(means, scales, rots, self.sampling_heads(feat), packed, lidar_to_image,
-                                           image_hw)
+        points = self.keypoints(feat, means, scales, rots)
+        sampled = self.sample(feat, points, levels, lidar_to_image, image_hw)  # [B, P, Cf]
         return self.update(feat, state, sampled)
+
+    def forward_compiled(
+        self,
+        feat: Tensor,  # [B, P, C]
+        state: tuple[Tensor, Tensor, Tensor, Tensor, Tensor],
+        packed,  # _encoder_numba.PackedLevels
+        lidar_to_image: Tensor,  # [B, N, 4, 4]
+        image_hw: tuple[int, int],
+    ) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]:
+        """forward by the compiled kernels (CPU, float32, no autograd)."""
+        feat = self.embed(feat, state)
+        sampled = self.sample_compiled(*state[:3], self.sampling_heads(feat), packed, lidar_to_image, image_hw)
+        return self.update_compiled(feat, state, sampled)
 
     def update(
         self,
@@ -227,10 +251,14 @@ class _RefineBlock(nn.Module):
         sampled: Tensor,  # [B, P, Cf]
     ) -> tuple[Tensor, tuple[Tensor, Tensor, Tensor, Tensor, Tensor]]:
         """The sampled features -> the new feature and the refined Gaussians."""
-        means, scales, rots, opa, sem = state
         feat = self.norm1(feat + self.out_proj(sampled))
         feat = self.norm2(feat + self.ffn(feat))
+        return feat, self.refine(feat, state)
 
+    def refine(self, feat: Tensor, state: tuple[Tensor, Tensor, Tensor, Tensor, Tensor]
+               ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """The Gaussians refined by the head from the updated feature [B, P, C]."""
+        means, scales, rots, opa, sem = state
         d_mean, d_scale, d_rot, d_opa, sem_logits = self.head(feat).split((3, 3, 4, 1, 12), dim=-1)
         means = means + torch.tanh(d_mean) * self.cfg.max_step_m
         means = torch.maximum(torch.minimum(means, self.hi), self.lo)
@@ -240,7 +268,7 @@ class _RefineBlock(nn.Module):
         opa = torch.sigmoid(_inverse_sigmoid(opa) + d_opa.squeeze(-1))
         sem_cls = refine_semantics(sem[..., :12], sem_logits)
         sem = torch.cat((sem_cls, torch.zeros_like(sem_cls[..., :1])), dim=-1)  # [B, P, 13]
-        return feat, (means, scales, rots, opa, sem)
+        return means, scales, rots, opa, sem
 
 
 def _inverse_softplus(y: Tensor) -> Tensor:
@@ -333,9 +361,10 @@ class GaussianEncoder(nn.Module):
             batch = lambda t: t.expand(b, *t.shape[1:])  # noqa: E731
             state, feat, heads = tuple(map(batch, state)), batch(feat), tuple(map(batch, heads))
             first = self.blocks[0]
-            feat, state = first.update(feat, state, first.sample_compiled(*state[:3], heads, packed, l2i, (h, w)))
+            sampled = first.sample_compiled(*state[:3], heads, packed, l2i, (h, w))
+            feat, state = first.update_compiled(feat, state, sampled)
             for block in self.blocks[1:]:
-                feat, state = block(feat, state, [], l2i, (h, w), packed)  # the torch levels unused
+                feat, state = block.forward_compiled(feat, state, packed, l2i, (h, w))
         else:
             feat, state = self._anchors(b)
             levels = side_by_side(levels, n)

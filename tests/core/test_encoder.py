@@ -311,3 +311,23 @@ def test_eager_on_cuda_agrees_with_the_compiled_path_on_cpu() -> None:
         assert model.choose_backend(images.cuda()) == "torch"
     for x, y in zip(fast.as_tuple(), gpu.as_tuple()):
         assert torch.allclose(x, y, rtol=1e-3, atol=1e-3)
+
+
+def test_the_compiled_residual_layer_norm_matches_torch() -> None:
+    from torch import nn
+
+    from vogs_cp_core._encoder_numba import add_layer_norm
+
+    gen = torch.Generator().manual_seed(4)
+    norm = nn.LayerNorm(64)
+    with torch.no_grad():
+        norm.weight.copy_(torch.rand(64, generator=gen) + 0.5)
+        norm.bias.copy_(torch.randn(64, generator=gen))
+        x, y = torch.randn(2, 300, 64, generator=gen) * 3, torch.randn(2, 300, 64, generator=gen)
+        bias = torch.randn(64, generator=gen)
+        got = add_layer_norm(x, y, bias, norm)
+        assert got.shape == x.shape
+        assert float((got - norm(x + (y + bias))).abs().max()) < 1e-5
+        # a strided input gives the same as its contiguous copy
+        wide = torch.randn(2, 300, 128, generator=gen)
+        assert torch.equal(add_layer_norm(wide[..., :64], y, bias, norm), add_layer_norm(wide[..., :64].contiguous(), y, bias, norm))
