@@ -302,6 +302,8 @@ class EgoPart(Accumulated):
 class RunSummary(Accumulated):
     """The whole run (``summary.json``): its configuration, versions, and scores accumulated over all egos."""
 
+    _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ("cpu_ms_per_frame",)  # Linux only; older summaries lack it
+
     run_id: str
     config: dict[str, Any]  # the RunConfig as given (raw values such as "auto" or null)
     resolved: dict[str, Any]  # what the launcher resolved them to (scenario, CAVs, egos, encoder, fusion)
@@ -324,6 +326,9 @@ class RunSummary(Accumulated):
     reason: str | None  # why it stopped early (None when complete)
     dropped_by_reason: dict[str, int]  # "<kind>/<reason>" -> messages refused (bad signature, wrong role, ...)
     dropped_by_process: dict[str, dict[str, int]]  # the same for each process that refused them
+    # process (an agent's CAV id, "broker") -> its CPU milliseconds per frame over the frames (Linux; None
+    # elsewhere or when the run stopped early): agents/launch/cputime.py
+    cpu_ms_per_frame: dict[str, float] | None = None
 
 
 # --------------------------------------------------------------------------------------------- files

@@ -15,7 +15,9 @@
   clock, no recording; process start-up excluded), the median of ``--runs`` runs, with min and max, for
   the default run (the shipped learned encoder and fusion) and the oracle run (oracle encoder,
   zero-shot), each named in its row; ``realtime_factor_recording`` is the same with the Rerun
-  recording on.
+  recording on. Each row's ``cpu_ms_per_frame`` (Linux) is the median CPU a frame cost the egos, the
+  senders, the broker and all of them (summary.json's ``cpu_ms_per_frame``): a run on C cores cannot
+  pass C x 100 ms / total.
 
 Figures are wall-clock measurements on a shared machine: compare within one run, not across runs.
 ``MEASUREMENTS`` lists the benchmark functions; each takes the parsed arguments and returns metric dicts.
@@ -379,6 +381,7 @@ def realtime_factor(args: argparse.Namespace) -> list[dict]:
         configs["ckpt"] = ("auto", "auto", args.ckpt)
     cases = [(name, rerun) for name in configs for rerun in ("none", "save")]
     factors: dict[tuple[str, str], list[float]] = {case: [] for case in cases}
+    cpu: dict[tuple[str, str], list[dict[str, float]]] = {case: [] for case in cases}
     ran: dict[tuple[str, str], tuple] = {}
     for _ in range(args.runs):
         for case in cases:
@@ -388,6 +391,8 @@ def realtime_factor(args: argparse.Namespace) -> list[dict]:
                                    checkpoint=checkpoint)
                 summary = read_summary(launch_run(config))
             factors[case].append(summary.realtime_factor)
+            if summary.cpu_ms_per_frame:
+                cpu[case].append(_cpu_by_role(summary.cpu_ms_per_frame, summary.resolved["egos"]))
             ran[case] = (summary.encoder, summary.fusion, summary.vision_only, summary.frames,
                          len(summary.resolved["cavs"]), summary.device, summary.resolved.get("checkpoint"))
     rows = []
@@ -400,8 +405,18 @@ def realtime_factor(args: argparse.Namespace) -> list[dict]:
                      "encoder": encoder, "fusion": fusion, "vision_only": vision_only, "checkpoint": checkpoint,
                      "device": device, "frames": frames, "cavs": cavs, "clock": "virtual", "rerun": case[1],
                      "goal": (1.0 if case[1] == "none" else 0.8) if case[0] == "default" else None,
-                     "cores": os.cpu_count()})
+                     "cores": os.cpu_count(),
+                     "cpu_ms_per_frame": {role: round(statistics.median(c[role] for c in cpu[case]), 1)
+                                          for role in ("total", "egos", "senders", "broker")} if cpu[case] else None})
     return rows
+
+
+def _cpu_by_role(per_process: dict[str, float], egos: list[str]) -> dict[str, float]:
+    """summary.json's CPU per frame of each process -> the egos', the senders', the broker's and the total."""
+    egos_ms = sum(ms for name, ms in per_process.items() if name in egos)
+    broker_ms = per_process.get("broker", 0.0)
+    total = sum(per_process.values())
+    return {"total": total, "egos": egos_ms, "senders": total - egos_ms - broker_ms, "broker": broker_ms}
 
 
 def agent_frame_ms(args: argparse.Namespace) -> list[dict]:

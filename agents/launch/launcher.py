@@ -20,6 +20,7 @@ from pathlib import Path
 from vogs_cp import protocol
 from vogs_cp.agents.config import RunConfig, broker_argv, config_to_argv
 from vogs_cp.agents.launch.children import log_tail, spawn, stop_processes
+from vogs_cp.agents.launch.cputime import CpuMeter
 from vogs_cp.agents.launch.resolve import ResolvedRun, resolve_run
 from vogs_cp.agents.launch.summary import build_summary
 from vogs_cp.agents.recording import (
@@ -87,6 +88,7 @@ class Launch:
     stopping: bool = False
     departed: list[str] = field(default_factory=list)
     frames_wall_s: float | None = None  # from the first frame's start to the last frame's end
+    cpu_ms_per_frame: dict[str, float] | None = None  # process -> its CPU per frame over the frames (cputime)
 
 
 def _wait_port(host: str, port: int, *, timeout_s: float, child: Child) -> None:
@@ -295,6 +297,7 @@ def _write_final_summary(launch: Launch, failure: BaseException | None, *, wall_
     try:
         summary = build_summary(launch.out, config=launch.config, resolved=launch.resolved, wall_s=wall_s,
                                 frames_wall_s=launch.frames_wall_s if failure is None else None,
+                                cpu_ms_per_frame=launch.cpu_ms_per_frame if failure is None else None,
                                 run_id=launch.run_id, departed=launch.departed, reason=reason,
                                 dropped=_dropped(launch))
         write_summary(launch.out, summary)
@@ -418,6 +421,9 @@ def _drive(launch: Launch, progress: bool) -> None:
     launch.say(f"every agent is ready ({time.monotonic() - t_start:.0f} s): running {resolved.n_frames} frames, "
                f"{launch.config.clock} clock")
     bar = _progress_bar(resolved.n_frames, progress)
+    pids = {name: child.proc.pid for name, child in launch.children.items()}
+    cpu = CpuMeter()
+    cpu.start(pids)
     t_first = time.monotonic()
     finished = 0  # frames every ego has closed
 
@@ -426,6 +432,7 @@ def _drive(launch: Launch, progress: bool) -> None:
         _wait_for(launch, lambda: set(resolved.egos) <= heard.done.get(frame, set()), timeout_s=FRAME_TIMEOUT_S,
                   what=f"the ego(s) to finish frame {frame}", on_event=heard.on_event)
         heard.done.pop(frame, None)
+        cpu.update(pids)
         finished += 1
         bar.update(1)
 
@@ -443,6 +450,7 @@ def _drive(launch: Launch, progress: bool) -> None:
         wait_done(finished)
     bar.close()
     launch.frames_wall_s = time.monotonic() - t_first
+    launch.cpu_ms_per_frame = cpu.per_frame_ms(resolved.n_frames)
     _wait_agents_exit(launch)
     _check_children(launch)
 

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import os
 import platform
 from collections import Counter
 from pathlib import Path
@@ -41,7 +42,8 @@ def versions() -> dict[str, str]:
 
 def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s: float,
                   frames_wall_s: float | None, run_id: str, departed: list[str],
-                  reason: str | None = None, dropped: dict[str, dict[str, int]] | None = None) -> RunSummary:
+                  reason: str | None = None, dropped: dict[str, dict[str, int]] | None = None,
+                  cpu_ms_per_frame: dict[str, float] | None = None) -> RunSummary:
     """``reason``: why the run stopped before its last frame (None: it finished; ``complete`` is true)."""
     """The egos' parts merged exactly (metric states), the packets of every row (``RxTotals``)."""
     rows = read_rows(out)
@@ -76,6 +78,7 @@ def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s
         dropped_by_reason=dict(sum((Counter(d) for d in (dropped or {}).values()), Counter())),
         frames_wall_s=None if frames_wall_s is None else round(frames_wall_s, 3),
         realtime_factor=round(n_frames * frame_period_s / frames_wall_s, 4) if frames_wall_s else None,
+        cpu_ms_per_frame=cpu_ms_per_frame,
     )
 
 
@@ -119,6 +122,11 @@ def format_summary(summary: RunSummary) -> str:
         *_per_class_lines(s),
         f"  real-time factor      {s.realtime_factor}  ({s.frames_wall_s} s for the frames, {s.wall_s:.1f} s in all)",
     ]
+    if s.cpu_ms_per_frame:
+        total = sum(s.cpu_ms_per_frame.values())
+        lines.append(f"  CPU per frame         {total:.0f} ms: " + ", ".join(
+            f"{name} {ms:.0f}" for name, ms in sorted(s.cpu_ms_per_frame.items(), key=lambda kv: -kv[1]))
+            + f" ({os.cpu_count()} cores give {100 * (os.cpu_count() or 1)} ms per 100 ms frame)")
     if s.dropped_by_reason:
         lines.append("  messages dropped      " + ", ".join(f"{k} {v}" for k, v in s.dropped_by_reason.items())
                      + " (forged, out of window or malformed)")

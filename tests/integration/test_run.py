@@ -45,6 +45,11 @@ def test_default_run_logs_every_frame_with_exact_sizes(runner):
     assert summary["frames"] == FRAMES
     assert summary["packets_by_status"]["fused"] == len(fused)
     assert "collaborative" in result.log and "real-time factor" in result.log
+    if Path("/proc/self/stat").exists():  # the CPU each process spent per frame (Linux)
+        cpu = summary["cpu_ms_per_frame"]
+        assert set(cpu) == set(run["agents"]) | {"broker"}
+        assert all(ms >= 0 for ms in cpu.values()) and cpu[run["ego"]] > 0
+        assert "CPU per frame" in result.log
     # every sender left only after the broker's flush of its last frame (none timed out waiting for it)
     for agent in set(run["agents"]) - {run["ego"]}:
         assert "done:" in (log := (result.out / "logs" / f"{agent}.log").read_text())
@@ -180,7 +185,7 @@ def test_numpy_tagged_yaml_runs_end_to_end_like_plain_yaml(runner, cache_home, t
     results = [runner.run("--frames", "2", "--data", str(root), name=root.name) for root in (plain, tagged)]
     for result in results:
         assert_ok(result)
-    wall = {"run_id", "wall_s", "frames_wall_s", "realtime_factor", "config", "resolved"}
+    wall = {"run_id", "wall_s", "frames_wall_s", "realtime_factor", "cpu_ms_per_frame", "config", "resolved"}
     first, second = ({k: v for k, v in r.summary().items() if k not in wall} for r in results)
     assert first == second
     assert _strip_wall(results[0].rows()) == _strip_wall(results[1].rows())

@@ -1,0 +1,58 @@
+"""The launcher's CPU meter: per-process CPU per frame from /proc (Linux)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from vogs_cp.agents.launch.cputime import CpuMeter, process_cpu_s
+
+pytestmark = pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc (Linux)")
+
+
+def _spin(seconds: float) -> None:
+    end = time.process_time() + seconds
+    while time.process_time() < end:
+        pass
+
+
+def test_a_process_cpu_time_grows_with_its_work() -> None:
+    before = process_cpu_s(os.getpid())
+    _spin(0.3)
+    after = process_cpu_s(os.getpid())
+    assert before is not None and after is not None
+    assert 0.2 <= after - before <= 2.0
+
+
+def test_the_meter_divides_by_frames_and_keeps_a_gone_process_last_reading() -> None:
+    child = subprocess.Popen([sys.executable, "-c", "import time\nend = time.process_time() + 0.4\n"
+                              "while time.process_time() < end: pass\ntime.sleep(30)"])
+    try:
+        pids = {"me": os.getpid(), "child": child.pid}
+        meter = CpuMeter()
+        meter.start(pids)
+        _spin(0.3)
+        deadline = time.monotonic() + 20
+        while (process_cpu_s(child.pid) or 0.0) < 0.35 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        meter.update(pids)
+    finally:
+        child.kill()
+        child.wait()
+    meter.update(pids)  # the child is gone: its last reading stays
+    per_frame = meter.per_frame_ms(2)
+    assert set(per_frame) == {"me", "child"}
+    assert 100 <= per_frame["me"] <= 1000  # 0.3 s of CPU over 2 frames
+    assert 100 <= per_frame["child"] <= 1000
+    assert process_cpu_s(child.pid) is None
+
+
+def test_nothing_measured_gives_none() -> None:
+    meter = CpuMeter()
+    meter.start({"gone": 2**22 + 12345})  # no such process
+    assert meter.per_frame_ms(10) is None
