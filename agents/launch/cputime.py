@@ -1,7 +1,8 @@
 """CPU time of a run's processes over its frames: where the cores went, process by process.
 
-The launcher reads each child's user + system CPU time (``/proc/<pid>/stat``, Linux; elsewhere nothing is
-measured) when every agent is ready and again after each frame the egos close, keeping the last
+The launcher reads the user + system CPU time of each child it started on this machine
+(``/proc/<pid>/stat``, Linux; elsewhere nothing is measured; an agent started through ssh and the like
+is left out) when every agent is ready and again after each frame the egos close, keeping the last
 reading of each process (an agent that exits after its last frame keeps its reading from just before).
 The difference divided by the frames is the CPU a frame cost that process, in milliseconds: on a machine
 with C cores a virtual-clock run cannot pass a real-time factor of C x 100 ms / (their sum).

@@ -421,7 +421,10 @@ def _drive(launch: Launch, progress: bool) -> None:
     launch.say(f"every agent is ready ({time.monotonic() - t_start:.0f} s): running {resolved.n_frames} frames, "
                f"{launch.config.clock} clock")
     bar = _progress_bar(resolved.n_frames, progress)
-    pids = {name: child.proc.pid for name, child in launch.children.items()}
+    # Processes started here (a host prefix that runs elsewhere, ssh, would measure only its client).
+    prefixes = launch.config.host_prefixes()
+    pids = {name: child.proc.pid for name, child in launch.children.items()
+            if list(prefixes.get(name, [])[:3]) in ([], ["ip", "netns", "exec"])}
     cpu = CpuMeter()
     cpu.start(pids)
     t_first = time.monotonic()

@@ -126,7 +126,7 @@ def format_summary(summary: RunSummary) -> str:
         total = sum(s.cpu_ms_per_frame.values())
         lines.append(f"  CPU per frame         {total:.0f} ms: " + ", ".join(
             f"{name} {ms:.0f}" for name, ms in sorted(s.cpu_ms_per_frame.items(), key=lambda kv: -kv[1]))
-            + f" ({os.cpu_count()} cores give {100 * (os.cpu_count() or 1)} ms per 100 ms frame)")
+            + f" ({os.cpu_count()} cores here give {os.cpu_count() or 1} x {FRAME_PERIOD_NS / 1e6:.0f} ms per frame)")
     if s.dropped_by_reason:
         lines.append("  messages dropped      " + ", ".join(f"{k} {v}" for k, v in s.dropped_by_reason.items())
                      + " (forged, out of window or malformed)")
