@@ -302,7 +302,7 @@ class EgoPart(Accumulated):
 class RunSummary(Accumulated):
     """The whole run (``summary.json``): its configuration, versions, and scores accumulated over all egos."""
 
-    _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ("cpu_ms_per_frame",)  # Linux only; older summaries lack it
+    _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ("cpu_ms_per_frame", "machine")  # older summaries lack them
 
     run_id: str
     config: dict[str, Any]  # the RunConfig as given (raw values such as "auto" or null)
@@ -329,6 +329,8 @@ class RunSummary(Accumulated):
     # process (an agent's CAV id, "broker") -> its CPU milliseconds per frame over the frames (Linux; None
     # elsewhere or when the run stopped early): agents/launch/cputime.py
     cpu_ms_per_frame: dict[str, float] | None = None
+    # the launcher's machine (cputime.machine: CPU model, vector extension, cores), what the timings ran on
+    machine: dict[str, Any] | None = None
 
 
 # --------------------------------------------------------------------------------------------- files

@@ -42,6 +42,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from vogs_cp.agents.launch.cputime import machine
 from vogs_cp.agents.runtime.heap import retain_freed_memory
 from vogs_cp_core import (
     Gaussians,
@@ -59,12 +60,13 @@ ERROR_KEYS = ("max_abs_err_means_m", "max_abs_err_scales_m", "max_abs_err_rotati
               "max_abs_err_semantics")
 ENCODER_PATHS = {"eager": "torch", "numba": "numba"}  # bench name -> GaussianEncoder.forward backend
 FUSION_PATHS = {"eager": "torch", "numba": "numba"}  # bench name -> CrossAgentFusion.fuse (search) backend
+MACHINE = machine()  # CPU model, vector extension, cores: in every row
 HEAP = {"mode": "glibc"}  # "retained" once main raised glibc's thresholds as the agents do
 
 
 def _emit(metric: str, value: float, unit: str, **context) -> None:
     row = {"metric": metric, "value": round(value, 2), "unit": unit, **context}
-    row.update(cores=os.cpu_count(), load_avg_1m=round(os.getloadavg()[0], 2))
+    row.update(**MACHINE, load_avg_1m=round(os.getloadavg()[0], 2))
     row.setdefault("heap", HEAP["mode"])
     print(json.dumps(row), flush=True)
 

@@ -31,11 +31,13 @@ from functools import partial
 
 import torch
 
+from vogs_cp.agents.launch.cputime import machine
 from vogs_cp_core import Gaussians, VoxelGrid, random_quaternions
 from vogs_cp_core._splat_numba import warm_up
 from vogs_cp_core.splatting import count_pairs, splat
 
 RADIUS_SIGMAS = 3.0
+MACHINE = machine()  # CPU model, vector extension, cores: in every row
 
 
 def seeded_gaussians(n: int, grid: VoxelGrid, *, seed: int = 0) -> Gaussians:
@@ -68,7 +70,7 @@ def forward_and_backward(g: Gaussians, grid: VoxelGrid, backend: str, *, pair_fi
 
 def emit(metric: str, pairs: int, seconds: float, **context) -> None:
     row = {"metric": metric, "value": round(pairs / seconds), "unit": "pairs/s", **context}
-    row.update(seconds=round(seconds, 6), pairs=pairs, cores=os.cpu_count())
+    row.update(seconds=round(seconds, 6), pairs=pairs, **MACHINE)
     print(json.dumps(row), flush=True)
 
 
@@ -102,7 +104,7 @@ def bench_learned_frames(*, n_timestamps: int, repeats: int) -> None:
                 "repeats": repeats, "threads": 1, "encoder": "learned", "checkpoint": source,
                 "data": "default scenario", "backend": "numba", "support": "ellipsoid", "z_scan": Z_SCAN,
                 "baseline_ms_solving_every_column": round(baseline_ms, 2), "slp_vectorized": slp_enabled(),
-                "speedup": round(baseline_ms / ms, 3),
+                "speedup": round(baseline_ms / ms, 3), **MACHINE,
             }), flush=True)
     finally:
         torch.set_num_threads(before)
@@ -156,7 +158,7 @@ def main(*, quick: bool, only: str | None = None) -> None:
             dense = median_seconds(partial(forward_and_backward, g, grid, "torch", pair_finder="dense"), slow_repeats)
             emit("splat_backward_pairs_per_s", pairs, dense, **context, backend="torch", pair_finder="torch")
             print(json.dumps({"metric": "torch_backward_speedup_of_compiled_pairs", "value": round(dense / seconds, 2),
-                              "unit": "x", **context}), flush=True)
+                              "unit": "x", **context, **MACHINE}), flush=True)
             seconds = median_seconds(partial(forward_and_backward, sub, grid, "reference"), slow_repeats)
             emit(
                 "splat_backward_pairs_per_s",

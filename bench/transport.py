@@ -38,7 +38,10 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+from vogs_cp.agents.launch.cputime import machine
+
 log = logging.getLogger("bench.transport")
+MACHINE = machine()  # CPU model, vector extension, cores: in every row
 
 RUN = "bench"
 SENDER, RECEIVER = "641", "650"
@@ -491,7 +494,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.only and measure.__name__ != args.only:
             continue
         for row in measure(args):
-            print(json.dumps(row), flush=True)
+            print(json.dumps({**row, **MACHINE}), flush=True)
     return 0
 
 

@@ -187,9 +187,9 @@ def _column(column, za, zb, c, b, pzz, step_ratio, mz, vmin_z, vsize_z, q_limit,
 @numba.njit(cache=True, nogil=True, boundscheck=False)
 def _slab(x0, x1, means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, truncate, z_scan, log_channel, clamp,
           out):
-    # The sums of every Gaussian over the voxels with x in [x0, x1]. With truncate the x and y loops
-    # cover the ellipsoid's bounding box and, per x, its shadow's y range; z the cube's range or, for a
-    # tall cube, the column's exact range. Same pairs, in the same order, whichever range is looped.
+    # The sums of every Gaussian over the voxels with x in [x0, x1]. With truncate the x and z loops
+    # cover the ellipsoid's bounding box (its extent along an axis is sqrt(q_max Sigma_aa)) and, per x,
+    # the y loop its shadow's y range; a column whose z range is taller than z_scan solves for its own. Same pairs, in the same order, whichever range is looped.
     # The voxel loop has one test (q against q_limit, infinite for the cube support); the probabilistic
     # channel's test is folded out of the additive columns (_column).
     n = means.shape[0]
@@ -198,17 +198,18 @@ def _slab(x0, x1, means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, trun
         xa, xb = max(lo[i, 0], x0), min(hi[i, 0], x1)
         mx, my, mz = means[i, 0], means[i, 1], means[i, 2]
         sxx, sxy, syy = cov[i, 0], cov[i, 1], cov[i, 2]
+        z_lo, z_hi = lo[i, 2], hi[i, 2]
         if truncate:
             xa, xb = _axis_range(f64(mx), math.sqrt(q_max * sxx), f64(vmin[0]), f64(vsize[0]), xa, xb)
-        if xa > xb:
+            z_lo, z_hi = _axis_range(f64(mz), math.sqrt(q_max * cov[i, 3]), f64(vmin[2]), f64(vsize[2]), z_lo, z_hi)
+        if xa > xb or z_lo > z_hi:
             continue
         pxx, pxy, pxz = prec[i, 0], prec[i, 1], prec[i, 2]
         pyy, pyz, pzz = prec[i, 3], prec[i, 4], prec[i, 5]
         inv_2a = half / pzz
         step_ratio = f32(math.exp(-pzz * vsize[2] * vsize[2]))
-        solve_z = truncate and hi[i, 2] - lo[i, 2] + 1 > z_scan
+        solve_z = truncate and z_hi - z_lo + 1 > z_scan
         cf, op = _lanes(coef[i]), opac[i]
-        z_lo, z_hi = lo[i, 2], hi[i, 2]
         for x in range(xa, xb + 1):
             dx = vmin[0] + (f32(x) + half) * vsize[0] - mx
             ya, yb = lo[i, 1], hi[i, 1]
@@ -230,7 +231,7 @@ def _slab(x0, x1, means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, trun
 @numba.njit(cache=True, parallel=True, nogil=True, boundscheck=False)
 def kernel(means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, truncate, z_scan, log_channel, clamp, slabs,
            out):
-    # means [P, 3], prec [P, 6] (xx xy xz yy yz zz), coef [P, 16], opac [P] float32; cov [P, 3] (xx xy yy)
+    # means [P, 3], prec [P, 6] (xx xy xz yy yz zz), coef [P, 16], opac [P] float32; cov [P, 4] (xx xy yy zz)
     # float64; lo, hi [P, 3] int32 inclusive cube bounds; slabs [S + 1] int64 x boundaries; out [X, Y, Z, 16].
     for s in numba.prange(slabs.shape[0] - 1):
         _slab(slabs[s], slabs[s + 1] - 1, means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, truncate,
@@ -254,8 +255,8 @@ _SLP_KERNEL, _SLP_KERNEL_SERIAL = _SlpKernel(kernel), _SlpKernel(kernel_serial)
 def prepare(means, scales, rots, opac, sem, vmin, vsize, shape, radius_sigmas, probabilistic, lo, hi, prec, cov,
             coef):
     """Per Gaussian, in float64: the clipped cube bounds lo, hi [P, 3] (as splat.cube_bounds), the
-    precision entries prec [P, 6] (as splat.precision6), the covariance entries xx, xy, yy cov [P, 3]
-    (the ellipsoid's extent in x and y) and the pair coefficients coef [P, 16] (as
+    precision entries prec [P, 6] (as splat.precision6), the covariance entries xx, xy, yy, zz cov [P, 4]
+    (the ellipsoid's extent in x, y and z) and the pair coefficients coef [P, 16] (as
     splat.pair_coefficients); the torch versions of these took longer than the kernel itself."""
     n = means.shape[0]
     for i in range(n):
@@ -278,6 +279,7 @@ def prepare(means, scales, rots, opac, sem, vmin, vsize, shape, radius_sigmas, p
         cov[i, 0] = r00 * r00 * sx * sx + r01 * r01 * sy * sy + r02 * r02 * sz * sz
         cov[i, 1] = r00 * r10 * sx * sx + r01 * r11 * sy * sy + r02 * r12 * sz * sz
         cov[i, 2] = r10 * r10 * sx * sx + r11 * r11 * sy * sy + r12 * r12 * sz * sz
+        cov[i, 3] = r20 * r20 * sx * sx + r21 * r21 * sy * sy + r22 * r22 * sz * sz
         reach = radius_sigmas * max(sx, max(sy, sz))
         for a in range(3):
             centre = int(math.floor((f64(means[i, a]) - vmin[a]) / vsize[a]))
@@ -306,11 +308,15 @@ def _pairs(means, prec, cov, lo, hi, vmin, vsize, q_max, truncate, z_scan, shape
         pxx, pxy, pxz = prec[i, 0], prec[i, 1], prec[i, 2]
         pyy, pyz, pzz = prec[i, 3], prec[i, 4], prec[i, 5]
         inv_2a = half / pzz
-        solve_z = truncate and hi[i, 2] - lo[i, 2] + 1 > z_scan
         k = start[i] if fill else 0
         xa, xb = lo[i, 0], hi[i, 0]
+        z_lo, z_hi = lo[i, 2], hi[i, 2]
         if truncate:
             xa, xb = _axis_range(f64(mx), math.sqrt(q_max * sxx), f64(vmin[0]), f64(vsize[0]), xa, xb)
+            z_lo, z_hi = _axis_range(f64(mz), math.sqrt(q_max * cov[i, 3]), f64(vmin[2]), f64(vsize[2]), z_lo, z_hi)
+        solve_z = truncate and z_hi - z_lo + 1 > z_scan
+        if z_lo > z_hi:
+            xb = xa - 1
         for x in range(xa, xb + 1):
             dx = vmin[0] + (f32(x) + half) * vsize[0] - mx
             ya, yb = lo[i, 1], hi[i, 1]
@@ -320,7 +326,7 @@ def _pairs(means, prec, cov, lo, hi, vmin, vsize, q_max, truncate, z_scan, shape
                 dy = vmin[1] + (f32(y) + half) * vsize[1] - my
                 b = two * (pxz * dx + pyz * dy)
                 c = pxx * dx * dx + two * pxy * dx * dy + pyy * dy * dy
-                za, zb = lo[i, 2], hi[i, 2]
+                za, zb = z_lo, z_hi
                 if solve_z:
                     za, zb = _z_range(b, c, pzz, inv_2a, mz, za, zb, vmin[2], vsize[2], q_max, truncate)
                 for z in range(za, zb + 1):
@@ -345,7 +351,7 @@ def support_pairs(g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, suppor
         opac, sem = _np(g.opacities), _np(g.semantics)
     lo, hi = np.empty((n, 3), dtype=np.int32), np.empty((n, 3), dtype=np.int32)
     prec, coef = np.empty((n, 6), dtype=np.float64), np.zeros((n, LANES), dtype=np.float64)
-    cov = np.empty((n, 3), dtype=np.float64)
+    cov = np.empty((n, 4), dtype=np.float64)
     vmin = np.asarray(grid.range_min, dtype=np.float64)
     vsize = np.asarray(grid.voxel_size, dtype=np.float64)
     shape = np.asarray(grid.shape, dtype=np.int64)
@@ -405,7 +411,7 @@ def accumulate_lanes(
     n = means.shape[0]
     lo, hi = np.empty((n, 3), dtype=np.int32), np.empty((n, 3), dtype=np.int32)
     prec, coef = np.empty((n, 6), dtype=np.float64), np.zeros((n, LANES), dtype=np.float64)
-    cov = np.empty((n, 3), dtype=np.float64)
+    cov = np.empty((n, 4), dtype=np.float64)
     vmin = np.asarray(grid.range_min, dtype=np.float64)
     vsize = np.asarray(grid.voxel_size, dtype=np.float64)
     prepare(means, scales, rots, opac, sem, vmin, vsize, np.asarray(grid.shape, dtype=np.int64),

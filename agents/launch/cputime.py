@@ -11,6 +11,7 @@ with C cores a virtual-clock run cannot pass a real-time factor of C x 100 ms / 
 from __future__ import annotations
 
 import os
+import platform
 from collections.abc import Mapping
 
 _TICKS_PER_S = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") and "SC_CLK_TCK" in os.sysconf_names else 100
@@ -30,6 +31,33 @@ def process_cpu_s(pid: int) -> float | None:
         return (int(fields[11]) + int(fields[12])) / _TICKS_PER_S
     except (IndexError, ValueError):
         return None
+
+
+# The widest vector extension a CPU has, by its /proc/cpuinfo flag, widest first: the project's compiled
+# kernels and torch's CPU kernels run up to twice as fast with AVX-512 as with AVX2 alone.
+_VECTOR_FLAGS = (("avx512f", "AVX-512"), ("avx2", "AVX2"), ("avx", "AVX"), ("sse4_2", "SSE4.2"))
+
+
+def machine() -> dict[str, object]:
+    """What CPU figures were measured on: ``cpu`` (the model name, Linux's /proc/cpuinfo; elsewhere what
+    platform says), ``vector`` (its widest vector extension, None where unknown) and ``cores`` (those this
+    process may run on). Machines of one kind differ: figures of two machines compare only as ratios."""
+    name, flags = None, set()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8", errors="replace") as handle:
+            for line in handle:
+                key, _, value = line.partition(":")
+                if key.strip() == "model name" and name is None:
+                    name = value.strip()
+                elif key.strip() == "flags" and not flags:
+                    flags = set(value.split())
+                if name is not None and flags:
+                    break
+    except OSError:
+        pass
+    vector = next((label for flag, label in _VECTOR_FLAGS if flag in flags), None)
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return {"cpu": name or platform.processor() or platform.machine() or "unknown", "vector": vector, "cores": cores}
 
 
 class CpuMeter:

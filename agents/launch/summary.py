@@ -10,6 +10,7 @@ from pathlib import Path
 
 from vogs_cp import __version__
 from vogs_cp.agents.config import RunConfig
+from vogs_cp.agents.launch.cputime import machine
 from vogs_cp.agents.launch.resolve import ResolvedRun
 from vogs_cp.agents.records import (
     FrameStatus,
@@ -78,7 +79,7 @@ def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s
         dropped_by_reason=dict(sum((Counter(d) for d in (dropped or {}).values()), Counter())),
         frames_wall_s=None if frames_wall_s is None else round(frames_wall_s, 3),
         realtime_factor=round(n_frames * frame_period_s / frames_wall_s, 4) if frames_wall_s else None,
-        cpu_ms_per_frame=cpu_ms_per_frame,
+        cpu_ms_per_frame=cpu_ms_per_frame, machine=machine(),
     )
 
 
@@ -87,6 +88,14 @@ def _resolved_json(resolved: ResolvedRun) -> dict:
             "cavs": list(resolved.cavs), "egos": list(resolved.egos), "frames": resolved.n_frames,
             "default_data": resolved.default_data, "encoder": resolved.encoder, "fusion": resolved.fusion,
             "device": resolved.device, "checkpoint": resolved.checkpoint}
+
+
+def _cores_here(m: dict | None) -> str:
+    """"2 cores here" or, knowing the CPU, "2 cores of AMD EPYC (AVX2)"."""
+    if not m:
+        return f"{os.cpu_count()} cores here"
+    vector = f" ({m['vector']})" if m.get("vector") else ""
+    return f"{os.cpu_count()} cores of {m['cpu']}{vector}"
 
 
 def _per_class_lines(s: RunSummary, per_line: int = 4) -> list[str]:
@@ -126,7 +135,7 @@ def format_summary(summary: RunSummary) -> str:
         total = sum(s.cpu_ms_per_frame.values())
         lines.append(f"  CPU per frame         {total:.0f} ms: " + ", ".join(
             f"{name} {ms:.0f}" for name, ms in sorted(s.cpu_ms_per_frame.items(), key=lambda kv: -kv[1]))
-            + f" ({os.cpu_count()} cores here give {os.cpu_count() or 1} x {FRAME_PERIOD_NS / 1e6:.0f} ms per frame)")
+            + f" ({_cores_here(s.machine)} give {os.cpu_count() or 1} x {FRAME_PERIOD_NS / 1e6:.0f} ms per frame)")
     if s.dropped_by_reason:
         lines.append("  messages dropped      " + ", ".join(f"{k} {v}" for k, v in s.dropped_by_reason.items())
                      + " (forged, out of window or malformed)")

@@ -56,3 +56,23 @@ def test_nothing_measured_gives_none() -> None:
     meter = CpuMeter()
     meter.start({"gone": 2**22 + 12345})  # no such process
     assert meter.per_frame_ms(10) is None
+
+
+def test_machine_names_the_cpu_its_vector_extension_and_cores(tmp_path, monkeypatch) -> None:
+    from vogs_cp.agents.launch import cputime
+
+    here = cputime.machine()
+    assert here["cores"] >= 1 and here["cpu"]
+    if Path("/proc/cpuinfo").exists():
+        assert here["cpu"] != "unknown"
+    # the widest extension the flags list wins; no flags line: unknown (None), never a guess
+    cpuinfo = tmp_path / "cpuinfo"
+    cpuinfo.write_text("processor\t: 0\nmodel name\t: Test CPU 9000\nflags\t\t: fpu sse4_2 avx avx2 avx512f\n\n"
+                       "processor\t: 1\nmodel name\t: Test CPU 9000\nflags\t\t: fpu sse4_2 avx avx2 avx512f\n")
+    real_open = open
+    monkeypatch.setattr("builtins.open", lambda path, *a, **k: real_open(cpuinfo if path == "/proc/cpuinfo" else path, *a, **k))
+    assert cputime.machine()["cpu"] == "Test CPU 9000" and cputime.machine()["vector"] == "AVX-512"
+    cpuinfo.write_text("model name\t: Old CPU\nflags\t\t: fpu sse4_2 avx avx2\n")
+    assert cputime.machine()["vector"] == "AVX2"
+    cpuinfo.write_text("model name\t: Odd CPU\n")
+    assert cputime.machine() == {"cpu": "Odd CPU", "vector": None, "cores": here["cores"]}

@@ -132,6 +132,26 @@ def test_ellipsoid_support_truncates_the_cube_corners():
         assert cube.item() == pytest.approx(math.exp(-q / 2), rel=1e-9)
 
 
+def test_numba_bounds_z_by_the_ellipsoid_not_the_cube():
+    """The numba kernel loops z over the ellipsoid's own extent (sqrt(9 Sigma_zz)), not the cube of its
+    largest scale: flat Gaussians, level and tilted, whose cube spans the grid's height while their
+    ellipsoid spans a voxel or two, still give the reference's sums, and the pair finder its pairs."""
+    from vogs_cp_core._splat_numba import support_pairs
+    from vogs_cp_core.splatting import count_pairs
+
+    g = random_gaussians(60, seed=5)
+    level = torch.tensor([[1.0, 0.0, 0.0, 0.0]], dtype=torch.float64).expand(30, 4)
+    rotations = torch.cat((level, g.rotations[30:]))  # half level, half in random orientations
+    scales = torch.tensor([[0.6, 0.5, 0.05]], dtype=torch.float64).expand(60, 3)
+    flat = Gaussians(g.means, scales, rotations, g.opacities, g.semantics)
+    ref = splat(flat, GRID, backend="reference")
+    assert ref.abs().max() > 0.5
+    torch.testing.assert_close(splat(flat.to(dtype=torch.float32), GRID, backend="numba").double(), ref,
+                               atol=2e-5, rtol=1e-4)
+    gi, _ = support_pairs(flat.to(dtype=torch.float32), GRID, radius_sigmas=3.0, support="ellipsoid")
+    assert len(gi) == count_pairs(flat, GRID, 3.0, support="ellipsoid")
+
+
 def test_numba_scanned_and_solved_columns_give_the_same_sums():
     """The numba kernel scans a column of at most ``z_scan`` voxels voxel by voxel and solves for a
     taller one's z range: the same pairs in the same order, so the same sums to the bit, and the

@@ -50,6 +50,7 @@ def test_default_run_logs_every_frame_with_exact_sizes(runner):
         assert set(cpu) == set(run["agents"]) | {"broker"}
         assert all(ms >= 0 for ms in cpu.values()) and cpu[run["ego"]] > 0
         assert "CPU per frame" in result.log
+    assert summary["machine"]["cores"] >= 1 and summary["machine"]["cpu"]  # what the timings ran on
     # every sender left only after the broker's flush of its last frame (none timed out waiting for it)
     for agent in set(run["agents"]) - {run["ego"]}:
         assert "done:" in (log := (result.out / "logs" / f"{agent}.log").read_text())
