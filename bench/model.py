@@ -22,9 +22,10 @@ line; agents/runtime/heap.py); ``--glibc-heap`` leaves glibc's malloc as it is. 
 times what that buys: the compiled encoder alone in fresh processes, the two heaps alternating.
 
 --quick: one timestamp, 2 repeats, no random-set fusion, no training step. --variants: the forward time
-of untrained encoder variants (fewer blocks, a narrower FFN, a depthwise-separable backbone), to estimate
-what a model change would buy. --compare-ckpt PATH (repeatable): the compiled forward of each of those
-checkpoints' encoders round-robin with the shipped one's, on the same frames (``ratio_to_shipped``).
+of untrained variants of the shipped encoder's configuration (one block, a narrower embedding or feature
+map, no learned keypoints, fewer Gaussians; ``VARIANTS``), to estimate what a model change would buy. --compare-ckpt PATH
+(repeatable): the compiled forward of each of those checkpoints' encoders round-robin with the shipped
+one's, on the same frames (``ratio_to_shipped``).
 """
 
 from __future__ import annotations
@@ -273,35 +274,42 @@ def _random_gaussians(n: int, *, seed: int) -> Gaussians:
                      torch.rand(n, generator=gen), sem)
 
 
-def _variant(name: str) -> GaussianEncoder:
-    """An untrained encoder of the configuration the name spells (EncoderConfig's size fields)."""
-    return GaussianEncoder(EncoderConfig(
-        num_blocks=2 if "2 blocks" in name else 3,
-        embed_dim=48 if "embed 48" in name else 64,
-        ffn_ratio=1 if "FFN 1x" in name else 2,
-        depthwise_backbone="depthwise" in name,
-    )).eval()
+# What a smaller model would buy, each a change of the shipped encoder's configuration (EncoderConfig fields).
+VARIANTS: dict[str, dict] = {
+    "shipped config": {},
+    "1 block": {"num_blocks": 1},
+    "embed 48": {"embed_dim": 48},
+    "feature 16": {"feature_dim": 16},
+    "no learned keypoints": {"num_learned_points": 0},
+    "4,800 Gaussians": {"num_gaussians": 4800},
+    "1 block + embed 48": {"num_blocks": 1, "embed_dim": 48},
+    "embed 48 + feature 16": {"embed_dim": 48, "feature_dim": 16},
+}
 
 
-VARIANTS = ("default config", "2 blocks", "FFN 1x", "embed 48", "depthwise backbone", "2 blocks + FFN 1x",
-            "2 blocks + FFN 1x + depthwise backbone", "2 blocks + embed 48 + depthwise backbone")
+def _variant(shipped: EncoderConfig, overrides: dict) -> GaussianEncoder:
+    """An untrained encoder of the shipped configuration with ``overrides``."""
+    return GaussianEncoder(EncoderConfig.from_dict({**shipped.to_dict(), **overrides})).eval()
 
 
-def bench_variants(frames: list[dict], threads: int, repeats: int) -> None:
-    """Untrained variants' forward time on the numba path (round-robin); only the time means anything."""
-    models = {name: _variant(name) for name in VARIANTS}
+def bench_variants(shipped: EncoderConfig, frames: list[dict], threads: int, repeats: int) -> None:
+    """Untrained variants of the shipped configuration, forward time on the numba path (round-robin);
+    only the time means anything."""
+    models = {name: _variant(shipped, overrides) for name, overrides in VARIANTS.items()}
+    for model in models.values():
+        model.warm_up()
     inputs = [v[:2] for f in frames for cav, v in f.items() if cav != "ego"]
     with torch.no_grad():
         cpu: dict[str, float] = {}
         ms = _round_robin({n: (lambda x, m=m: m(*x, backend="numba")) for n, m in models.items()}, inputs, repeats,
                           cpu)
-    base = ms["default config"]
+    base = ms["shipped config"]
     for name, model in models.items():
         flops = _encoder_gflop(model)
-        _emit("encoder_forward_ms", ms[name], "ms", path="numba", threads=threads, variant=name, weights="untrained",
-              ratio_to_default_config=round(ms[name] / base, 3), cpu_ms=round(cpu[name], 2),
-              cpu_ratio_to_default_config=round(cpu[name] / cpu["default config"], 3), gflop_per_frame=round(flops, 3),
-              n_frames=len(inputs), repeats=repeats)
+        _emit("encoder_forward_ms", ms[name], "ms", path="numba", threads=threads, variant=name,
+              overrides=VARIANTS[name], weights="untrained", ratio_to_shipped_config=round(ms[name] / base, 3),
+              cpu_ms=round(cpu[name], 2), cpu_ratio_to_shipped_config=round(cpu[name] / cpu["shipped config"], 3),
+              gflop_per_frame=round(flops, 3), n_frames=len(inputs), repeats=repeats)
 
 
 def bench_checkpoints(shipped: GaussianEncoder, paths: list[str], frames: list[dict], threads: int,
@@ -448,7 +456,7 @@ def main(*, repeats: int, n_timestamps: int, quick: bool, variants: bool, train_
                               Gaussians.cat([_random_gaussians(12_000, seed=2 + i) for i in range(3)]))]
             bench_fusion(fusion, fusion_source, random_inputs, threads, repeats, label="random 25,600 + 36,000")
         if variants:
-            bench_variants(frames, threads, repeats)
+            bench_variants(model.cfg, frames, threads, repeats)
         if compare:
             bench_checkpoints(model, list(compare), frames, threads, repeats)
     if train_step and not quick:
