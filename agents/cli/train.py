@@ -41,8 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--image-size", type=_image_size, default=(192, 144), help="WxH the cameras are resized to")
     parser.add_argument("--radius-sigmas", type=float, default=3.0, help="splat truncation (single stage)")
     size = parser.add_argument_group("encoder size (single stage from scratch; a checkpoint given to --init "
-                                     "brings its own)")
-    size.add_argument("--num-blocks", type=int, help="refinement blocks (default 3)")
+                                     "brings its own, except that --num-blocks may keep fewer of its blocks)")
+    size.add_argument("--num-blocks", type=int,
+                      help="refinement blocks (default 3); with --init, fewer than the checkpoint's keeps its first N")
     size.add_argument("--embed-dim", type=int, help="the blocks' feature width (default 64)")
     size.add_argument("--ffn-ratio", type=int, help="a block's feed-forward width, in embed dims (default 2)")
     size.add_argument("--depthwise-backbone", action="store_true",
@@ -93,6 +94,8 @@ def _encoder_overrides(args: argparse.Namespace) -> dict:
     if args.depthwise_backbone:
         given["depthwise_backbone"] = True
     source = "--stage collab" if args.stage == "collab" else "--init" if args.init else "--resume" if args.resume else None
+    if source == "--init" and set(given) == {"num_blocks"}:  # a smaller encoder from the first blocks of --init's
+        return given
     if given and source is not None:
         flags = ", ".join(f"--{name.replace('_', '-')}" for name in given)
         raise VogsCpError(f"{flags}: with {source} the encoder's size is the checkpoint's; give them to a single "

@@ -12,7 +12,7 @@ import math
 import random
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -320,11 +320,28 @@ def _metrics(losses: list[float], trainer: Trainer, elapsed: float) -> dict:
     return {"steps": trainer.step, "loss_first20": first, "loss_last50": last, "wall_s": round(elapsed, 1)}
 
 
+def _truncated(enc_cfg: EncoderConfig, weights: dict, num_blocks: int | None, *,
+               source: str | None) -> tuple[EncoderConfig, dict]:
+    """The encoder of a checkpoint with only its first ``num_blocks`` refinement blocks (None: all of
+    them): every other weight as it was, the later blocks' dropped, the last kept block now the
+    supervised one."""
+    if num_blocks is None or num_blocks == enc_cfg.num_blocks:
+        return enc_cfg, weights
+    if num_blocks > enc_cfg.num_blocks:
+        raise VogsCpError(f"--num-blocks {num_blocks}: the encoder of {source} has {enc_cfg.num_blocks} refinement "
+                          "blocks; with --init an encoder can keep fewer of them, not gain new ones")
+    dropped = tuple(f"blocks.{i}." for i in range(num_blocks, enc_cfg.num_blocks))
+    kept = {k: v for k, v in weights.items() if not k.startswith(dropped)}
+    log.info("keeping the first %d of the %d refinement blocks of %s", num_blocks, enc_cfg.num_blocks, source)
+    return replace(enc_cfg, num_blocks=num_blocks), kept
+
+
 def _train_single(cfg: TrainConfig, *, base: dict | None, state: dict | None, grid: VoxelGrid, device) -> dict:
     if base is not None:
-        enc_cfg = EncoderConfig.from_dict(base["encoder_config"])
+        enc_cfg, weights = _truncated(EncoderConfig.from_dict(base["encoder_config"]), base["encoder"],
+                                      cfg.encoder_overrides.get("num_blocks"), source=cfg.init)
         model = GaussianEncoder(enc_cfg)
-        model.load_state_dict(base["encoder"])
+        model.load_state_dict(weights)
     else:
         enc_cfg = EncoderConfig(num_gaussians=cfg.num_gaussians, image_size=tuple(cfg.image_size), **cfg.encoder_overrides)
         model = GaussianEncoder(enc_cfg)

@@ -255,6 +255,17 @@ def test_the_train_command_sets_the_encoder_size_and_the_runtime_builds_it(tmp_p
     refused = ["train", "--stage", "collab", "--data", str(data), "--out", str(tmp_path / "c.pt"), "--init",
                str(out), "--num-blocks", "2"]
     assert cli_main(refused) == 2
+    # --init with fewer --num-blocks keeps the first blocks of the checkpoint's encoder, every other weight as it was
+    shrunk = tmp_path / "one-block.pt"
+    assert cli_main(["train", "--stage", "single", "--data", str(data), "--out", str(shrunk), "--init", str(out),
+                     "--num-blocks", "1", "--steps", "1", "--warmup", "1", "--lr", "1e-12", "--device", "cpu"]) == 0
+    one, two = encoder_from_checkpoint(load_checkpoint(shrunk)), encoder
+    assert len(one.blocks) == 1 and load_checkpoint(shrunk)["encoder_config"]["embed_dim"] == 16
+    torch.testing.assert_close(one.blocks[0].ffn[0].weight, two.blocks[0].ffn[0].weight, atol=1e-6, rtol=0)
+    torch.testing.assert_close(one.anchor_feat, two.anchor_feat, atol=1e-6, rtol=0)
+    for flags in (["--num-blocks", "3"], ["--embed-dim", "8"]):  # blocks it never had; another size
+        assert cli_main(["train", "--stage", "single", "--data", str(data), "--out", str(tmp_path / "x.pt"), "--init",
+                         str(out), *flags, "--steps", "1", "--device", "cpu"]) == 2
 
 
 @pytest.mark.parametrize("refine_unmatched", [True, False])
