@@ -195,28 +195,20 @@ def bench_encoder_stages(model: GaussianEncoder, frames: list[dict], threads: in
         handles.append(module.register_forward_pre_hook(lambda *_: stack.append(time.perf_counter())))
         handles.append(module.register_forward_hook(
             lambda *_, s=stage: totals.__setitem__(s, totals[s] + time.perf_counter() - stack.pop())))
-    inner = {}
-    for block in model.blocks:
-        inner[block] = block.sample_compiled
 
-        def timed(*args, _f=inner[block], **kwargs):
+    def timed(fn: Callable, stage: str) -> Callable:
+        def wrapped(*args, **kwargs):
             tic = time.perf_counter()
             try:
-                return _f(*args, **kwargs)
+                return fn(*args, **kwargs)
             finally:
-                totals["sampling kernel"] += time.perf_counter() - tic
+                totals[stage] += time.perf_counter() - tic
+        return wrapped
 
-        block.sample_compiled = timed
+    for block in model.blocks:
+        block.sample_compiled = timed(block.sample_compiled, "sampling kernel")
     add_layer_norm = kernels.add_layer_norm
-
-    def timed_norm(*args, **kwargs):
-        tic = time.perf_counter()
-        try:
-            return add_layer_norm(*args, **kwargs)
-        finally:
-            totals["residual + layer norm kernel"] += time.perf_counter() - tic
-
-    kernels.add_layer_norm = timed_norm
+    kernels.add_layer_norm = timed(add_layer_norm, "residual + layer norm kernel")
     inputs = [v[:2] for f in frames for cav, v in f.items() if cav != "ego"]
     try:
         with torch.no_grad():

@@ -408,7 +408,6 @@ def realtime_factor(args: argparse.Namespace) -> list[dict]:
                      "encoder": encoder, "fusion": fusion, "vision_only": vision_only, "checkpoint": checkpoint,
                      "device": device, "frames": frames, "cavs": cavs, "clock": "virtual", "rerun": case[1],
                      "goal": (1.0 if case[1] == "none" else 0.8) if case[0] == "default" else None,
-                     "cores": os.cpu_count(),
                      "cpu_ms_per_frame": {role: round(statistics.median(c[role] for c in cpu[case]), 1)
                                           for role in ("total", "egos", "senders", "broker")} if cpu[case] else None})
     return rows

@@ -33,8 +33,8 @@ def process_cpu_s(pid: int) -> float | None:
         return None
 
 
-# The widest vector extension a CPU has, by its /proc/cpuinfo flag, widest first: the project's compiled
-# kernels and torch's CPU kernels run up to twice as fast with AVX-512 as with AVX2 alone.
+# The widest vector extension a CPU has, by its /proc/cpuinfo flag, widest first: torch's CPU kernels and
+# the compiled ones use the widest there is, so machines of one kind can differ in speed by it.
 _VECTOR_FLAGS = (("avx512f", "AVX-512"), ("avx2", "AVX2"), ("avx", "AVX"), ("sse4_2", "SSE4.2"))
 
 

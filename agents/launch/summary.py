@@ -90,12 +90,12 @@ def _resolved_json(resolved: ResolvedRun) -> dict:
             "device": resolved.device, "checkpoint": resolved.checkpoint}
 
 
-def _cores_here(m: dict | None) -> str:
-    """"2 cores here" or, knowing the CPU, "2 cores of AMD EPYC (AVX2)"."""
-    if not m:
-        return f"{os.cpu_count()} cores here"
-    vector = f" ({m['vector']})" if m.get("vector") else ""
-    return f"{os.cpu_count()} cores of {m['cpu']}{vector}"
+def _cpu_budget(m: dict | None) -> str:
+    """What the cores give a frame: "2 cores of AMD EPYC (AVX2) give 2 x 100 ms per frame" ("2 cores here"
+    when the summary does not name the CPU)."""
+    cores = (m or {}).get("cores") or os.cpu_count() or 1
+    where = f"of {m['cpu']}" + (f" ({m['vector']})" if m.get("vector") else "") if m else "here"
+    return f"{cores} cores {where} give {cores} x {FRAME_PERIOD_NS / 1e6:.0f} ms per frame"
 
 
 def _per_class_lines(s: RunSummary, per_line: int = 4) -> list[str]:
@@ -135,7 +135,7 @@ def format_summary(summary: RunSummary) -> str:
         total = sum(s.cpu_ms_per_frame.values())
         lines.append(f"  CPU per frame         {total:.0f} ms: " + ", ".join(
             f"{name} {ms:.0f}" for name, ms in sorted(s.cpu_ms_per_frame.items(), key=lambda kv: -kv[1]))
-            + f" ({_cores_here(s.machine)} give {os.cpu_count() or 1} x {FRAME_PERIOD_NS / 1e6:.0f} ms per frame)")
+            + f" ({_cpu_budget(s.machine)})")
     if s.dropped_by_reason:
         lines.append("  messages dropped      " + ", ".join(f"{k} {v}" for k, v in s.dropped_by_reason.items())
                      + " (forged, out of window or malformed)")

@@ -76,3 +76,13 @@ def test_machine_names_the_cpu_its_vector_extension_and_cores(tmp_path, monkeypa
     assert cputime.machine()["vector"] == "AVX2"
     cpuinfo.write_text("model name\t: Odd CPU\n")
     assert cputime.machine() == {"cpu": "Odd CPU", "vector": None, "cores": here["cores"]}
+
+
+def test_the_cpu_line_names_the_machine_and_its_budget() -> None:
+    from vogs_cp.agents.launch.summary import _cpu_budget
+
+    epyc = {"cpu": "AMD EPYC", "vector": "AVX2", "cores": 2}
+    assert _cpu_budget(epyc) == "2 cores of AMD EPYC (AVX2) give 2 x 100 ms per frame"
+    assert _cpu_budget({**epyc, "vector": None, "cores": 4}) == "4 cores of AMD EPYC give 4 x 100 ms per frame"
+    cores = os.cpu_count() or 1
+    assert _cpu_budget(None) == f"{cores} cores here give {cores} x 100 ms per frame"  # an older summary
