@@ -14,7 +14,8 @@ from __future__ import annotations
 import argparse
 import json
 import socket
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import zenoh
@@ -42,6 +43,41 @@ def loopback_endpoint(port: int) -> str:
     if not 0 < int(port) < 65536:
         raise ZenohConfigError(f"port {port!r} is outside 1..65535")
     return f"tcp/{LOOPBACK}:{int(port)}"
+
+
+def tcp_address(endpoint: str) -> tuple[str, int] | None:
+    """(host, port) of a ``tcp/HOST:PORT`` endpoint; None for another protocol or a malformed one."""
+    proto, _, address = str(endpoint).partition("/")
+    host, _, port = address.split("#", 1)[0].rpartition(":")
+    if proto != "tcp" or not host or not port.isdigit():
+        return None
+    return host.strip("[]"), int(port)
+
+
+def wait_until_listening(endpoints: Sequence[str], *, timeout_s: float,
+                         gave_up: Callable[[], str | None] = lambda: None) -> bool:
+    """Wait until one of the TCP ``endpoints`` accepts a connection -> True; False when none has within
+    ``timeout_s`` or ``gave_up()`` says why the wait is pointless (the router's process exited: its
+    reason is raised as ZenohConfigError). Endpoints of other protocols are not probed (True at once).
+
+    A run starts the router and its agents together: an agent imports its models while the router
+    comes up, and opens its Zenoh session only once the router listens (a client session fails at
+    once without one)."""
+    addresses = [a for a in map(tcp_address, endpoints) if a is not None]
+    if not addresses or len(addresses) < len(endpoints):
+        return True
+    deadline = time.monotonic() + timeout_s
+    while True:
+        for host, port in addresses:
+            with socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET, socket.SOCK_STREAM) as sock:
+                sock.settimeout(0.2)
+                if sock.connect_ex((host, port)) == 0:
+                    return True
+        if (why := gave_up()) is not None:
+            raise ZenohConfigError(why)
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.05)
 
 
 def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:

@@ -1,3 +1,3 @@
-from vogs_cp.cli import main
+from vogs_cp.cli import entry
 
-raise SystemExit(main())
+entry()

@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 
 from vogs_cp import __version__
@@ -26,6 +27,10 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sweep": ("vogs_cp.agents.cli.sweep", "grid of virtual-clock runs over budgets, codecs, channels"),
     "view": ("vogs_cp.agents.cli.view", "open a saved Rerun recording of a run"),
 }
+
+
+# Commands whose process ends without the interpreter's teardown (``entry``): a run's processes.
+FAST_EXIT = frozenset({"run", "agent", "broker", "sweep"})
 
 
 def _usage() -> str:
@@ -88,3 +93,21 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"vogs-cp {name}: interrupted", file=sys.stderr)
         return 130
+
+
+def entry() -> None:
+    """The process entry point (the `vogs-cp` script, `python -m vogs_cp`): ``main``, then exit. A run's
+    processes (FAST_EXIT) leave without the interpreter's teardown, which takes torch and rerun about a
+    second per process (five processes a run): what they write is closed and flushed by then, and only
+    the log handlers and the standard streams are flushed here."""
+    argv = sys.argv[1:]
+    code = main(argv)
+    if argv and argv[0] in FAST_EXIT:
+        logging.shutdown()
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(code)
+    raise SystemExit(code)

@@ -8,7 +8,6 @@ import os
 import shlex
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -91,17 +90,23 @@ class Launch:
     cpu_ms_per_frame: dict[str, float] | None = None  # process -> its CPU per frame over the frames (cputime)
 
 
-def _wait_port(host: str, port: int, *, timeout_s: float, child: Child) -> None:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if child.proc.poll() is not None:
-            raise LaunchError(f"the broker exited with code {child.proc.returncode}:\n{child.tail()}")
-        with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-            sock.settimeout(0.2)
-            if sock.connect_ex((host, port)) == 0:
-                return
-        time.sleep(0.05)
-    raise LaunchError(f"the broker did not listen on {host}:{port} within {timeout_s:.0f} s:\n{child.tail()}")
+def _await_broker(launch: Launch) -> None:
+    """Wait until the broker listens (its agents start meanwhile: they load their models while it comes up)."""
+    from vogs_cp.broker.zenoh_config import ZenohConfigError, wait_until_listening
+
+    broker = launch.children["broker"]
+
+    def exited() -> str | None:
+        code = broker.proc.poll()
+        return None if code is None else f"the broker exited with code {code}:\n{broker.tail()}"
+
+    try:
+        listening = wait_until_listening([launch.endpoint], timeout_s=START_TIMEOUT_S, gave_up=exited)
+    except ZenohConfigError as exc:
+        raise LaunchError(str(exc)) from None
+    if not listening:
+        raise LaunchError(f"the broker did not listen on {launch.endpoint} within {START_TIMEOUT_S:.0f} s:\n"
+                          f"{broker.tail()}")
 
 
 def _prepare_out(out: Path) -> None:
@@ -309,7 +314,8 @@ def _write_final_summary(launch: Launch, failure: BaseException | None, *, wall_
 
 def _run(launch: Launch, progress: bool) -> None:
     _start_broker(launch)
-    _start_agents(launch)
+    _start_agents(launch)  # each waits for the broker to listen before it connects
+    _await_broker(launch)
     _write_run_json(launch)
     _drive(launch, progress)
 
@@ -321,9 +327,7 @@ def _start_broker(launch: Launch) -> None:
     if launch.secrets is not None:
         argv += ["--zenoh-users", str(launch.secrets.zenoh_users)]
     launch.say(f"starting the broker (Zenoh router and channel model `{config.channel}`) on {launch.endpoint}")
-    broker = _start(launch, "broker", argv, critical=True)
-    host = "127.0.0.1" if "127.0.0.1" in launch.endpoint else launch.endpoint.split("/")[-1].rsplit(":", 1)[0]
-    _wait_port(host, int(launch.endpoint.rsplit(":", 1)[1]), timeout_s=START_TIMEOUT_S, child=broker)
+    _start(launch, "broker", argv, critical=True)
 
 
 def _start_agents(launch: Launch) -> None:

@@ -39,6 +39,7 @@ from vogs_cp.agents.runtime.scene import open_scene_logger
 from vogs_cp.agents.runtime.sender import Sender, beacon_pose
 from vogs_cp.agents.runtime.session import Bus
 from vogs_cp.agents.runtime.stall import StallWatch, report_stall
+from vogs_cp.broker.zenoh_config import wait_until_listening
 from vogs_cp.errors import VogsCpError
 from vogs_cp_core import VoxelGrid
 
@@ -49,6 +50,7 @@ BEACON_WAIT_S = 30.0
 FLUSH_WAIT_S = 120.0
 TICK_WAIT_S = 600.0
 DELIVERED_WAIT_S = 2.0  # packets the broker delivered before its flush: in order on one link, never fatal
+ROUTER_WAIT_S = 120.0  # for the router of --connect to listen
 LAST_FLUSH_WAIT_S = 10.0  # how long a sender waits, after its last frame, for the broker to close it
 
 
@@ -483,6 +485,10 @@ def run_agent(config: RunConfig, setup: AgentSetup, zenoh_config) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    # The launcher starts the broker and its agents together: wait here for the router to listen.
+    if config.connect and not wait_until_listening(config.connect, timeout_s=ROUTER_WAIT_S):
+        raise AgentError(f"agent {setup.cav}: no Zenoh router listens on {', '.join(config.connect)} "
+                         f"after {ROUTER_WAIT_S:.0f} s")
     with Bus(zenoh_config, run=setup.run_id) as bus:
         try:
             agent = VehicleAgent(config, setup, bus)
