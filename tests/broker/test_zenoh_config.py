@@ -4,6 +4,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import socket
+import threading
+import time
 
 import pytest
 
@@ -11,8 +14,11 @@ from vogs_cp.broker.zenoh_config import (
     ZenohConfigError,
     add_zenoh_arguments,
     config_from_args,
+    free_port,
     loopback_endpoint,
     make_config,
+    tcp_address,
+    wait_until_listening,
 )
 
 
@@ -84,3 +90,34 @@ def test_bad_inputs_raise_typed_errors_naming_the_thing(tmp_path):
         make_config(mode="client", config_file=broken)
     with pytest.raises(ZenohConfigError, match="port 0 is outside"):
         loopback_endpoint(0)
+
+
+def test_tcp_address_reads_tcp_endpoints_only():
+    assert tcp_address("tcp/127.0.0.1:7447") == ("127.0.0.1", 7447)
+    assert tcp_address("tcp/[::1]:7447") == ("::1", 7447)
+    assert tcp_address("tcp/host.example:80#iface=lo") == ("host.example", 80)
+    assert tcp_address("udp/127.0.0.1:7447") is None
+    assert tcp_address("tcp/127.0.0.1") is None
+
+
+def test_wait_until_listening_waits_for_a_late_listener_and_gives_up():
+    port = free_port()
+    endpoint = loopback_endpoint(port)
+    assert wait_until_listening([endpoint], timeout_s=0.3) is False  # nothing there
+    with pytest.raises(ZenohConfigError, match="router died"):
+        wait_until_listening([endpoint], timeout_s=5.0, gave_up=lambda: "router died")
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+
+    def listen_later():
+        time.sleep(0.3)
+        server.bind(("127.0.0.1", port))
+        server.listen()
+
+    thread = threading.Thread(target=listen_later)
+    thread.start()
+    try:
+        assert wait_until_listening([endpoint], timeout_s=10.0) is True
+    finally:
+        thread.join()
+        server.close()
+    assert wait_until_listening(["quic/127.0.0.1:1"], timeout_s=0.0) is True  # not probed
