@@ -164,6 +164,42 @@ def _column(column, za, zb, c, b, pzz, step_ratio, mz, vmin_z, vsize_z, q_limit,
     # r(z) step_ratio, with step_ratio = exp(-pzz vsize_z^2) (the Gaussian's). There w >= exp(-25) and r
     # below its inverse, so nothing overflows, and w only shrinks past the Gaussian's centre; the k-th
     # step's weight has rounded about k^2 / 2 times (2e-6 relative on the default grid's 8 voxels).
+    # Past that first voxel every voxel of the column adds w, or 0 where it fails the test (x + 0 w is x,
+    # so the sums are those of a loop that skips it): no branch to mispredict where the ellipsoid's
+    # boundary crosses the column (1.05-1.1x on the learned encoder's Gaussians).
+    z = za
+    q, dz = _ZERO, _ZERO
+    while z <= zb:  # the first voxel inside
+        dz = vmin_z + (f32(z) + half) * vsize_z - mz
+        q = c + dz * (b + pzz * dz)
+        if q <= q_limit:
+            break
+        z += 1
+    if z > zb:
+        return
+    w = f32(math.exp(-half * q))
+    if q > _Q_RECURRENCE:  # (the cube support's far corners, where w could underflow: one exp a voxel)
+        _column_exp(column, z, zb, c, b, pzz, step_ratio, mz, vmin_z, vsize_z, q_limit, cf, op, log_channel, clamp)
+        return
+    r = f32(math.exp(-half * vsize_z * (b + pzz * (two * dz + vsize_z))))  # exp(-(q(z + 1) - q(z)) / 2)
+    _add_lanes(column[z], w, cf)
+    if log_channel >= 0:
+        column[z, log_channel] += f32(math.log1p(-min(op * w, clamp)))
+    for zz in range(z + 1, zb + 1):
+        dz = vmin_z + (f32(zz) + half) * vsize_z - mz
+        q = c + dz * (b + pzz * dz)
+        w *= r
+        r *= step_ratio
+        inside = q <= q_limit
+        _add_lanes(column[zz], w if inside else _ZERO, cf)
+        if log_channel >= 0 and inside:
+            column[zz, log_channel] += f32(math.log1p(-min(op * w, clamp)))
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+def _column_exp(column, za, zb, c, b, pzz, step_ratio, mz, vmin_z, vsize_z, q_limit, cf, op, log_channel, clamp):
+    # A column that enters its support at q > _Q_RECURRENCE (the cube support only): one exp a voxel
+    # until a voxel with q <= _Q_RECURRENCE starts the recurrence, as _column's.
     started = False
     w, r = _ZERO, _ZERO
     for z in range(za, zb + 1):
@@ -176,9 +212,9 @@ def _column(column, za, zb, c, b, pzz, step_ratio, mz, vmin_z, vsize_z, q_limit,
             continue
         if not started:
             w = f32(math.exp(-half * q))
-            if q <= _Q_RECURRENCE:  # (the cube support's far corners, where w could underflow, take exp)
+            if q <= _Q_RECURRENCE:
                 started = True
-                r = f32(math.exp(-half * vsize_z * (b + pzz * (two * dz + vsize_z))))  # exp(-(q(z + 1) - q(z)) / 2)
+                r = f32(math.exp(-half * vsize_z * (b + pzz * (two * dz + vsize_z))))
         _add_lanes(column[z], w, cf)
         if log_channel >= 0:
             column[z, log_channel] += f32(math.log1p(-min(op * w, clamp)))
