@@ -133,10 +133,13 @@ def _distance(points, j, qx, qy, qz):
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def search(queries, points, radius, order, lo, dims, start, index, distance):
+def search(queries, points, radius, order, lo, dims, start, index, distance, hit):
     """For every query [N, 3]: its points [M, 3] within radius, nearest first (ties in canonical order),
     written into index [N, K] int64 and distance [N, K] float32 (prefilled with -1 and inf); order, lo,
-    dims, start: build's hash of the points."""
+    dims, start: build's hash of the points. hit [M] bool (prefilled False) <- has point m a query within
+    radius, found or not among that query's K nearest: any_within's answer with the roles swapped (the
+    same cells are scanned either way, and fl(a - b) = -fl(b - a) gives the same distance), so the
+    fusion's two searches are one."""
     k_max = index.shape[1]
     best_pos = np.empty(k_max, dtype=np.int64)
     for q in range(queries.shape[0]):
@@ -148,6 +151,8 @@ def search(queries, points, radius, order, lo, dims, start, index, distance):
                 first, last = _column(lo, dims, start, cx + ox, cy + oy, cz)
                 for pos in range(first, last):
                     d = _distance(points, order[pos], qx, qy, qz)
+                    if d <= radius:
+                        hit[order[pos]] = True
                     if d <= radius and (count < k_max or d < distance[q, k_max - 1] or (
                             d == distance[q, k_max - 1] and pos < best_pos[k_max - 1])):
                         # Insert (d, pos) into the sorted list, dropping its last entry when full.
@@ -189,18 +194,19 @@ MAX_CELLS = 1 << 22  # the cell box of the hash (32 MiB of run starts); larger b
 
 
 def radius_search(queries: np.ndarray, points: np.ndarray, *, radius: float, max_neighbors: int
-                  ) -> tuple[np.ndarray, np.ndarray] | None:
-    """neighbors.radius_neighbors by the compiled kernel: (index [N, K] int64, distance [N, K] float32)
-    for finite float32 queries [N, 3] and points [M, 3] (M >= 1), or None where the points' cell box is
-    too large for the hash."""
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """neighbors.radius_neighbors by the compiled kernel: (index [N, K] int64, distance [N, K] float32,
+    hit [M] bool: has_point_within(points, queries)) for finite float32 queries [N, 3] and points [M, 3]
+    (M >= 1), or None where the points' cell box is too large for the hash."""
     r = np.float32(radius)
     order, lo, dims, start = build(points, r, MAX_CELLS)
     if dims[0] == 0:
         return None
     index = np.full((queries.shape[0], max_neighbors), -1, dtype=np.int64)
     distance = np.full((queries.shape[0], max_neighbors), np.inf, dtype=np.float32)
-    search(queries, points, r, order, lo, dims, start, index, distance)
-    return index, distance
+    hit = np.zeros(points.shape[0], dtype=np.bool_)
+    search(queries, points, r, order, lo, dims, start, index, distance, hit)
+    return index, distance, hit
 
 
 def has_point_within(queries: np.ndarray, points: np.ndarray, *, radius: float) -> np.ndarray | None:

@@ -39,7 +39,7 @@ from torch import Tensor, nn
 
 from vogs_cp_core.encoder import SEMANTIC_SCALE, refine_semantics
 from vogs_cp_core.gaussians import NUM_CLASSES, SCALE_MAX, SCALE_MIN, Gaussians
-from vogs_cp_core.neighbors import Backend, Neighbourhood, has_neighbor, radius_neighbors
+from vogs_cp_core.neighbors import Backend, Neighbourhood, radius_neighbors_and_hits
 from vogs_cp_core.rotations import quat_canonical, quat_normalize
 
 FUSION_VARIANTS = ("single", "zero-shot", "naive", "learned")
@@ -169,9 +169,8 @@ class CrossAgentFusion(nn.Module):
 
     def plan(self, ego: Gaussians, received: Gaussians, *, backend: Backend = "auto") -> FusionPlan:
         """The neighbourhoods of this pair of sets (module docstring); backend: that of the neighbour search."""
-        hood = radius_neighbors(ego.means, received.means, radius=self.radius, max_neighbors=self.max_neighbors,
-                                backend=backend)
-        matched = has_neighbor(received.means, ego.means, radius=self.radius, backend=backend)  # [M]
+        hood, matched = radius_neighbors_and_hits(ego.means, received.means, radius=self.radius,
+                                                  max_neighbors=self.max_neighbors, backend=backend)  # matched [M]
         return FusionPlan(hood, matched)
 
     def fuse(

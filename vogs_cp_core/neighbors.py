@@ -67,15 +67,31 @@ def radius_neighbors(
     backend: Backend = "auto",
 ) -> Neighbourhood:
     """For every query [N, 3], the points [M, 3] with ||p - q|| <= radius, at most max_neighbors, nearest first."""
+    return radius_neighbors_and_hits(queries, points, radius=radius, max_neighbors=max_neighbors, backend=backend,
+                                     hits=False)[0]
+
+
+def radius_neighbors_and_hits(
+    queries: Tensor,
+    points: Tensor,
+    *,
+    radius: float,
+    max_neighbors: int = 32,
+    backend: Backend = "auto",
+    hits: bool = True,
+) -> tuple[Neighbourhood, Tensor | None]:
+    """(radius_neighbors(queries, points), has_neighbor(points, queries) [M] bool or None without ``hits``):
+    the compiled search finds both in one pass over the pairs (the fusion's plan needs both)."""
     _check_args(queries, points, radius, max_neighbors)
     if _use_numba(queries, points, backend):
         from vogs_cp_core._neighbors_numba import radius_search
 
         found = radius_search(_np(queries), _np(points), radius=radius, max_neighbors=max_neighbors)
         if found is not None:
-            index, distance = (torch.from_numpy(a) for a in found)
-            return Neighbourhood(index, distance, index >= 0)
-    return _radius_neighbors_torch(queries, points, radius=radius, max_neighbors=max_neighbors)
+            index, distance, hit = (torch.from_numpy(a) for a in found)
+            return Neighbourhood(index, distance, index >= 0), hit if hits else None
+    hood = _radius_neighbors_torch(queries, points, radius=radius, max_neighbors=max_neighbors)
+    return hood, has_neighbor(points, queries, radius=radius, backend=backend) if hits else None
 
 
 def _radius_neighbors_torch(queries: Tensor, points: Tensor, *, radius: float, max_neighbors: int) -> Neighbourhood:

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from vogs_cp_core import _neighbors_numba
-from vogs_cp_core.neighbors import has_neighbor, radius_neighbors
+from vogs_cp_core.neighbors import has_neighbor, radius_neighbors, radius_neighbors_and_hits
 
 
 def _assert_same(queries: torch.Tensor, points: torch.Tensor, *, radius: float, k: int) -> None:
@@ -18,8 +18,13 @@ def _assert_same(queries: torch.Tensor, points: torch.Tensor, *, radius: float, 
     assert torch.equal(fast.distance, ref.distance)
     assert torch.equal(fast.mask, ref.mask)
     assert torch.equal(fast.mask.any(dim=1), fast.mask[:, 0])  # rows fill from slot 0 (FusionPlan.changed)
-    assert torch.equal(has_neighbor(points, queries, radius=radius, backend="numba"),
-                       has_neighbor(points, queries, radius=radius, backend="torch"))
+    reverse = has_neighbor(points, queries, radius=radius, backend="torch")
+    assert torch.equal(has_neighbor(points, queries, radius=radius, backend="numba"), reverse)
+    # One pass gives both: the hits of the forward search are the reverse has_neighbor, whatever the cut k.
+    for backend in ("numba", "torch"):
+        hood, hits = radius_neighbors_and_hits(queries, points, radius=radius, max_neighbors=k, backend=backend)
+        assert torch.equal(hood.index, ref.index)
+        assert torch.equal(hits, reverse)
 
 
 @pytest.mark.parametrize("seed", range(6))
