@@ -31,6 +31,7 @@ through that one loss. Nothing is pretrained.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass
 from typing import Literal
 
@@ -387,12 +388,22 @@ class GaussianEncoder(nn.Module):
             self._first_cache = cached
         return cached[1]
 
-    def warm_up(self) -> None:
-        """Compile (or load from numba's cache) the kernel that forward will run at the current
-        torch.get_num_threads(), so that a live agent's first frame leaves the JIT out."""
+    def warm_up(self, *, full: bool = False) -> None:
+        """Compile (or load from numba's cache) the kernel that forward will run on the CPU at the current
+        torch.get_num_threads(), so that a live agent's first frame leaves the JIT out. ``full``: then run
+        one inference on a blank frame of the trained size, which also builds what torch makes on a first
+        call (the convolutions' kernels, the first block's anchor cache, the allocator's blocks): a live
+        agent's first frame took 4x its later ones without it."""
         from vogs_cp_core._encoder_numba import warm_up
 
-        warm_up(threads=torch.get_num_threads())
+        device = next(self.parameters()).device
+        if device.type == "cpu":
+            warm_up(threads=torch.get_num_threads())
+        if full:
+            width, height = self.cfg.image_size
+            images = torch.zeros(1, self.cfg.num_cameras, 3, height, width, device=device)
+            with torch.no_grad():
+                self(images, blank_cameras(self.cfg.num_cameras, width, height).to(device)[None])
 
     def choose_backend(self, images: Tensor, backend: str = "auto") -> str:
         """The backend forward(images, ..., backend=backend) runs: "torch" or "numba"."""
@@ -412,6 +423,23 @@ class GaussianEncoder(nn.Module):
         if backend == "auto" and not wants_grad and images.device.type == "cpu" and images.dtype == torch.float32:
             return "numba"
         return "torch"
+
+
+def blank_cameras(num_cameras: int, width: int, height: int) -> Tensor:
+    """lidar_to_image [N, 4, 4] of N pinhole cameras at the LiDAR's origin, 90 degrees of field of view,
+    looking out at yaw 0, 90, 180 and 270 degrees, ...: what a warm-up projects into (its points land
+    in the images, so every part of the sampling runs)."""
+    focal = width / 2.0
+    k = torch.tensor([[focal, 0.0, width / 2.0, 0.0], [0.0, focal, height / 2.0, 0.0], [0.0, 0.0, 1.0, 0.0],
+                      [0.0, 0.0, 0.0, 1.0]])
+    out = []
+    for n in range(num_cameras):
+        yaw = 2.0 * math.pi * n / num_cameras
+        c, s = math.cos(yaw), math.sin(yaw)
+        # LiDAR (x forward, y left, z up) -> camera (x right, y down, z forward), rotated by -yaw
+        to_cam = torch.tensor([[s, -c, 0.0, 0.0], [0.0, 0.0, -1.0, 0.0], [c, s, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0]])
+        out.append(k @ to_cam)
+    return torch.stack(out)
 
 
 def side_by_side(levels: list[Tensor], num_cameras: int) -> list[Tensor]:

@@ -147,6 +147,7 @@ class VehicleAgent:
     def start(self) -> None:
         # Compiled kernels load before the agent says it is alive, so the run's clock leaves them out.
         self.encoder.warm_up()
+        self.sender.warm_up()
         if self.closer is not None:
             self.closer.warm_up()
         self.bus.subscribe("beacon")

@@ -70,6 +70,24 @@ def warm_up_scoring() -> None:
     OccupancyMetric().update(labels, labels)
 
 
+def warm_up_sets(grid: VoxelGrid, n: int = 512, *, seed: int = 0) -> tuple[Gaussians, Gaussians]:
+    """An own set of n Gaussians spread over the grid and a received one, half of it beside the own
+    Gaussians (within the fusion's radius) and half anywhere: what a warm-up fuses and splats."""
+    gen = torch.Generator().manual_seed(seed)
+    lo, hi = torch.tensor(grid.range_min), torch.tensor(grid.range_max)
+
+    def spread(means: torch.Tensor) -> Gaussians:
+        m = len(means)
+        rotations = torch.nn.functional.normalize(torch.randn(m, 4, generator=gen), dim=-1)
+        return Gaussians(means, 0.2 + 0.6 * torch.rand(m, 3, generator=gen), rotations,
+                         torch.rand(m, generator=gen), torch.softmax(torch.randn(m, 13, generator=gen), dim=-1))
+
+    own_means = lo + torch.rand(n, 3, generator=gen) * (hi - lo)
+    near = own_means[: n // 2] + 0.1 * torch.randn(n // 2, 3, generator=gen)
+    far = lo + torch.rand(n - n // 2, 3, generator=gen) * (hi - lo)
+    return spread(own_means), spread(torch.cat((near, far)).clamp(lo, hi))
+
+
 def _rounded(value: float | None) -> float | None:
     return None if value is None or (isinstance(value, float) and math.isnan(value)) else round(float(value), 6)
 
@@ -99,9 +117,14 @@ class EgoFrameCloser:
     last_labels: torch.Tensor | None = None
 
     def warm_up(self) -> None:
-        """Load the compiled splat and metric kernels now, not inside the first frame."""
+        """Load the compiled splat, metric and neighbour-search kernels, then run one frame's fusion and
+        splat on synthetic sets over the whole grid, now, not inside the first frame (torch builds its
+        kernels and the allocator its blocks on a first call)."""
         warm_up_scoring()
         self.fusion.warm_up()
+        own, received = warm_up_sets(self.grid)
+        with torch.no_grad():
+            self._labels(OwnFrame(own, empty_weight=1.0, radius_sigmas=3.0), self.fusion(own, [received]))
 
     def sums(self, gaussians: Gaussians, radius_sigmas: float) -> torch.Tensor:
         """The additive splat sums [X, Y, Z, 13] of a set (no empty Gaussian). close() needs those of the

@@ -101,9 +101,9 @@ class LearnedEncoder:
         self.image_size = tuple(ckpt["encoder_config"]["image_size"])  # (W, H) the encoder was trained at
 
     def warm_up(self) -> None:
-        """Compile (or load from numba's cache) the encoder's CPU inference kernel now, not in the first frame."""
-        if self.device == "cpu":
-            self.model.warm_up()
+        """Compile (or load from numba's cache) the encoder's CPU inference kernel and run it once on a blank
+        frame now, not in the first frame."""
+        self.model.warm_up(full=True)
 
     @torch.no_grad()
     def encode(self, frame) -> EncodedFrame:

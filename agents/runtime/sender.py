@@ -77,6 +77,16 @@ class Sender:
         return protocol.PoseBeacon(self.cav, frame, FramePacer.t_capture_ns(frame), pose.numpy(),
                                    self.grid.range_min, self.grid.range_max, allowance)
 
+    def warm_up(self) -> None:
+        """Load the run's codec (its compiled kernels, about a second of CPU) and sign and check one small
+        packet now, not in the first frame's."""
+        g = Gaussians(torch.zeros(2, 3), torch.full((2, 3), 0.5), torch.tensor([[1.0, 0, 0, 0]] * 2),
+                      torch.full((2,), 0.5), torch.full((2, 13), 1.0 / 13))
+        packet = protocol.GaussianPacket(sender=self.cav, receiver=self.cav, frame=0, seq=0, t_capture_ns=0,
+                                         sender_pose=np.eye(4), roi_min=tuple(self.grid.range_min),
+                                         roi_max=tuple(self.grid.range_max), gaussians=g)
+        protocol.decode(protocol.encode(packet, codec=self.codec, signer=self.signer, **self.codec_options))
+
     def package(self, frame: int, pose: torch.Tensor, gaussians: Gaussians,
                 receiver: protocol.PoseBeacon) -> Outgoing | None:
         """The packet of ``frame`` for the receiver of ``receiver`` (its beacon), or None when out of range."""

@@ -156,3 +156,16 @@ def test_fused_labels_from_the_own_sums_match_a_splat_of_the_whole_fused_set():
     alone, _ = splat_labels(own_set, GRID, empty=empty, radius_sigmas=3.0)
     assert torch.equal(labels_fused, expected) and torch.equal(labels_single, alone)
     assert not torch.equal(labels_fused, labels_single)
+
+
+def test_the_warm_up_sets_meet_within_the_fusion_radius_and_stay_in_the_grid():
+    from vogs_cp.agents.runtime.ego import warm_up_sets
+    from vogs_cp_core.neighbors import radius_neighbors_and_hits
+
+    grid = VoxelGrid()
+    own, received = warm_up_sets(grid)
+    hood, hits = radius_neighbors_and_hits(own.means, received.means, radius=0.4, max_neighbors=8)
+    assert int(hood.mask[:, 0].sum()) > 100 and 0 < int(hits.sum()) < len(received)  # matched and unmatched
+    lo, hi = torch.tensor(grid.range_min), torch.tensor(grid.range_max)
+    for g in (own, received):
+        assert bool(((g.means >= lo) & (g.means <= hi)).all())

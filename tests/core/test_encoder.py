@@ -331,3 +331,24 @@ def test_the_compiled_residual_layer_norm_matches_torch() -> None:
         # a strided input gives the same as its contiguous copy
         wide = torch.randn(2, 300, 128, generator=gen)
         assert torch.equal(add_layer_norm(wide[..., :64], y, bias, norm), add_layer_norm(wide[..., :64].contiguous(), y, bias, norm))
+
+
+def test_the_full_warm_up_projects_into_every_camera_and_changes_no_output(town_frame) -> None:
+    from vogs_cp.agents.checkpoints import load_encoder
+    from vogs_cp_core.encoder import blank_cameras
+
+    l2i = blank_cameras(4, 192, 144)
+    ahead = [torch.tensor([10.0, 0.0, 0.0, 1.0]), torch.tensor([0.0, 10.0, 0.0, 1.0]),
+             torch.tensor([-10.0, 0.0, 0.0, 1.0]), torch.tensor([0.0, -10.0, 0.0, 1.0])]
+    for n, point in enumerate(ahead):  # camera n looks out at yaw n * 90 degrees: that point is its centre
+        u, v, d = (l2i[n].double() @ point.double())[:3]
+        assert d > 0 and torch.allclose(torch.stack((u / d, v / d)), torch.tensor([96.0, 72.0], dtype=torch.float64))
+    cav = next(iter(town_frame.images))
+    images, cams = town_frame.images[cav], town_frame.lidar_to_image[cav]
+    cold = load_encoder()
+    cold.warm_up()
+    warm = load_encoder()
+    warm.warm_up(full=True)
+    with torch.no_grad():
+        for x, y in zip(cold(images, cams)[0].as_tuple(), warm(images, cams)[0].as_tuple()):
+            assert torch.equal(x, y)
