@@ -132,7 +132,8 @@ class Broker:
     # --- life cycle ---------------------------------------------------------------------------
     def start(self) -> Broker:
         config = self.config
-        # The decoders load numba and the codecs (a second of CPU): here, not inside the run's first frame.
+        # The header decoders and signature checks load here, not inside the run's first frame; the payload
+        # codecs (torch, numba) never load in the broker, which routes packets by their headers.
         protocol.decode, protocol.verify_header  # noqa: B018
         zconf = self._zenoh_config or make_config(
             mode="router",

@@ -25,14 +25,13 @@ import torch
 from vogs_cp.protocol import compact
 from vogs_cp.protocol.errors import ProtocolError
 from vogs_cp.protocol.fields import SCALE_MAX_M, SCALE_MIN_M, tensors, validate_fields
-from vogs_cp.protocol.names import CODECS
+from vogs_cp.protocol.names import CODECS, MAX_GAUSSIANS  # noqa: F401 - MAX_GAUSSIANS re-exported
 from vogs_cp_core import NUM_CLASSES, Gaussians
 
 __all__ = ["CODECS", "MAX_GAUSSIANS", "SCALE_MAX_M", "SCALE_MIN_M", "bytes_per_gaussian", "check_codec",
            "compact_field_bits", "compact_order", "decode_payload", "encode_payload", "header_params",
            "validate_fields"]  # fmt: skip
 
-MAX_GAUSSIANS = 1 << 21  # bound on n before anything is allocated
 _FIELD_WIDTHS = (3, 3, 4, 1, NUM_CLASSES)  # floats per Gaussian in each plane
 _FLOAT_BYTES = {"f32": 4, "f16": 2}
 _LITTLE_ENDIAN = np.little_endian

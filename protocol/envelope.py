@@ -24,12 +24,11 @@ from __future__ import annotations
 
 import math
 import struct
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import msgpack
 import numpy as np
 
-from vogs_cp.protocol import codecs
 from vogs_cp.protocol.errors import ProtocolError
 from vogs_cp.protocol.messages import (
     KIND_CODES,
@@ -45,9 +44,14 @@ from vogs_cp.protocol.messages import (
     check_agent_id,
     check_count,
 )
-from vogs_cp.protocol.names import BROKER_ID, LAUNCHER_ID
+from vogs_cp.protocol.names import BROKER_ID, CODECS, LAUNCHER_ID, MAX_GAUSSIANS
 from vogs_cp.protocol.signing import SIGNATURE_BYTES, Signer, Verifier
-from vogs_cp_core import Gaussians
+
+if TYPE_CHECKING:
+    from vogs_cp_core import Gaussians
+
+# The payload codecs (protocol.codecs) and the Gaussians they make need torch; they load with the first
+# packet encoded or decoded, so the broker, which routes packets by their headers, runs without torch.
 
 MAGIC = b"VGCP"
 SCHEMA_VERSION = 2
@@ -69,7 +73,6 @@ _HEADER_KEYS = {
     Stats: ("agent", "frame", "role", "counters"),
 }  # fmt: skip
 _KIND_CLASSES = {code: cls for cls, code in KIND_CODES.items()}
-_EMPTY = Gaussians.empty()  # the gaussians of a packet shell whose header is checked first
 
 
 # Kinds only one identity of a run may publish (the others speak for the agent that signs them).
@@ -158,12 +161,14 @@ def encode(message: Message, *, codec: str = "f32", signer: Signer | None = None
     header = _header_of(message)
     payload, n = [], 0
     if isinstance(message, GaussianPacket):
+        from vogs_cp.protocol import codecs
+
         opts = codecs.check_codec(codec, codec_options)
         n = len(message.gaussians)
-        if n > codecs.MAX_GAUSSIANS:
+        if n > MAX_GAUSSIANS:
             raise ProtocolError(
                 reason="too_large",
-                message=f"{n} Gaussians exceed the limit of {codecs.MAX_GAUSSIANS} per packet",
+                message=f"{n} Gaussians exceed the limit of {MAX_GAUSSIANS} per packet",
             )
         gaussians, scale = _to_wire_semantics(message.gaussians)
         params, payload = codecs.encode_payload(
@@ -238,10 +243,10 @@ class _Frame:
                 reason="length",
                 message=f"a {cls.__name__} has no payload, prefix says {p_len} bytes, {n} Gaussians",
             )
-        if n > codecs.MAX_GAUSSIANS:
+        if n > MAX_GAUSSIANS:
             raise ProtocolError(
                 reason="too_large",
-                message=f"{n} Gaussians exceed the limit of {codecs.MAX_GAUSSIANS} per packet",
+                message=f"{n} Gaussians exceed the limit of {MAX_GAUSSIANS} per packet",
             )
         signed = bool(flags & FLAG_SIGNED)
         payload_offset = _align8(PREFIX_BYTES + h_len)
@@ -288,7 +293,19 @@ def _to_wire_semantics(g: Gaussians) -> tuple[Gaussians, float]:
         return g, 1.0  # the codec's own checks report non-finite values
     if not peak <= MAX_SEMANTIC_SCALE:
         raise ProtocolError(reason="semantics", message=f"Gaussian semantics reach {peak}, beyond {MAX_SEMANTIC_SCALE}")
-    return Gaussians(g.means, g.scales, g.rotations, g.opacities, g.semantics / peak), peak
+    return type(g)(g.means, g.scales, g.rotations, g.opacities, g.semantics / peak), peak
+
+
+_EMPTY: list = []
+
+
+def _empty() -> Gaussians:
+    """The Gaussians of a packet shell whose header is checked first (made once)."""
+    if not _EMPTY:
+        from vogs_cp_core import Gaussians
+
+        _EMPTY.append(Gaussians.empty())
+    return _EMPTY[0]
 
 
 def _get(header: dict, name: str, types: type, what: str) -> Any:
@@ -339,12 +356,15 @@ def _build(frame: _Frame) -> Message:
     if cls is Stats:
         return Stats(h["agent"], h["frame"], h["role"], _get(h, "counters", dict, "a map"))
     codec = _get(h, "codec", str, "a codec name")
-    if codec not in codecs.CODECS:
-        raise ProtocolError(reason="codec", message=f"codec {codec!r} is not one of {codecs.CODECS}")
+    if codec not in CODECS:
+        raise ProtocolError(reason="codec", message=f"codec {codec!r} is not one of {CODECS}")
     params = _get(h, "codec_params", dict, "a map")
+    from vogs_cp.protocol import codecs
+    from vogs_cp_core import Gaussians
+
     shell = GaussianPacket(
         h["sender"], h["receiver"], h["frame"], h["seq"], h["t_capture_ns"], _pose(h, "sender_pose_world"),
-        h["roi_min_m"], h["roi_max_m"], _EMPTY,
+        h["roi_min_m"], h["roi_max_m"], _empty(),
     )  # fmt: skip
     gaussians = codecs.decode_payload(
         frame.buf, offset=frame.payload_offset, length=frame.payload_bytes, n=frame.n, codec=codec,
@@ -459,8 +479,8 @@ def _routing(frame: _Frame) -> PacketHeader:
     receiver = {GaussianPacket: "receiver", Flush: "receiver"}.get(cls)
     t_name = {PoseBeacon: "t_capture_ns", GaussianPacket: "t_capture_ns"}.get(cls)
     codec = h.get("codec")
-    if cls is GaussianPacket and codec not in codecs.CODECS:
-        raise ProtocolError(reason="codec", message=f"codec {codec!r} is not one of {codecs.CODECS}")
+    if cls is GaussianPacket and codec not in CODECS:
+        raise ProtocolError(reason="codec", message=f"codec {codec!r} is not one of {CODECS}")
     return PacketHeader(
         kind=KIND_NAMES[frame.kind],
         sender=check_agent_id("sender", h[sender]) if sender else None,

@@ -9,18 +9,27 @@ from __future__ import annotations
 
 import math
 import re
+import sys
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from vogs_cp.protocol.errors import ProtocolError
 from vogs_cp.protocol.keys import ID_PATTERN, ID_RULE
-from vogs_cp_core import Gaussians
+
+if TYPE_CHECKING:
+    from vogs_cp_core import Gaussians
 
 _SLUG = re.compile(r"^[a-z0-9_]{0,32}$")
 MAX_INT64 = (1 << 63) - 1
+
+
+def _is_tensor(value: Any) -> bool:
+    """Whether value is a torch tensor, without importing torch (a process that never loaded it, the
+    broker, holds none): this module and the envelope serve the broker torch-free."""
+    torch = sys.modules.get("torch")
+    return torch is not None and isinstance(value, torch.Tensor)
 
 
 def _fail(message: str) -> ProtocolError:
@@ -63,7 +72,7 @@ def check_slug(name: str, value: Any) -> str:
 def check_roi(roi_min: Any, roi_max: Any) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
     bounds = []
     for name, value in (("roi_min", roi_min), ("roi_max", roi_max)):
-        if isinstance(value, torch.Tensor | np.ndarray):
+        if isinstance(value, np.ndarray) or _is_tensor(value):
             value = value.tolist()
         if not isinstance(value, list | tuple) or len(value) != 3:
             raise _fail(f"{name} must hold 3 numbers, got {value!r:.80}")
@@ -76,7 +85,7 @@ def check_roi(roi_min: Any, roi_max: Any) -> tuple[tuple[float, float, float], t
 
 def check_pose(name: str, value: Any) -> np.ndarray:
     """A rigid pose [4, 4] (numpy or torch) -> float64 numpy [4, 4], read-only."""
-    if isinstance(value, torch.Tensor):
+    if _is_tensor(value):
         value = value.detach().cpu().numpy()
     try:
         pose = np.array(value, dtype=np.float64)
@@ -193,6 +202,8 @@ class GaussianPacket:
         lo, hi = check_roi(self.roi_min, self.roi_max)
         set_(self, "roi_min", lo)
         set_(self, "roi_max", hi)
+        from vogs_cp_core import Gaussians
+
         if not isinstance(self.gaussians, Gaussians):
             raise _fail(f"GaussianPacket.gaussians must be Gaussians, got {type(self.gaussians).__name__}")
 

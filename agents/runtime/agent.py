@@ -39,7 +39,7 @@ from vogs_cp.agents.runtime.scene import open_scene_logger
 from vogs_cp.agents.runtime.sender import Sender, beacon_pose
 from vogs_cp.agents.runtime.session import Bus
 from vogs_cp.agents.runtime.stall import StallWatch, report_stall
-from vogs_cp.broker.zenoh_config import wait_until_listening
+from vogs_cp.broker.zenoh_config import ZenohConfigError, wait_until_listening
 from vogs_cp.errors import VogsCpError
 from vogs_cp_core import VoxelGrid
 
@@ -479,20 +479,31 @@ class VehicleAgent:
 
 def run_agent(config: RunConfig, setup: AgentSetup, zenoh_config) -> int:
     agent = None
+    stopping = False  # SIGTERM or SIGINT: before the agent exists too (waiting for the router, loading models)
 
     def on_signal(signum, _frame):
+        nonlocal stopping
+        stopping = True
         if agent is not None:
             agent.stop = True
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     # The launcher starts the broker and its agents together: wait here for the router to listen.
-    if config.connect and not wait_until_listening(config.connect, timeout_s=ROUTER_WAIT_S):
-        raise AgentError(f"agent {setup.cav}: no Zenoh router listens on {', '.join(config.connect)} "
-                         f"after {ROUTER_WAIT_S:.0f} s")
+    if config.connect:
+        log.info("agent %s: waiting for the router to listen on %s", setup.cav, ", ".join(config.connect))
+        try:
+            listening = wait_until_listening(config.connect, timeout_s=ROUTER_WAIT_S,
+                                             gave_up=lambda: "stopped" if stopping else None)
+        except ZenohConfigError:
+            return 0  # stopped while it waited
+        if not listening:
+            raise AgentError(f"agent {setup.cav}: no Zenoh router listens on {', '.join(config.connect)} "
+                             f"after {ROUTER_WAIT_S:.0f} s")
     with Bus(zenoh_config, run=setup.run_id) as bus:
         try:
             agent = VehicleAgent(config, setup, bus)
+            agent.stop = stopping
             return agent.run()
         except AgentError:
             if agent is not None and agent.stop:

@@ -249,3 +249,18 @@ def test_sigusr1_prints_every_threads_stack_and_the_broker_goes_on(processes, fr
     broker.send_signal(signal.SIGTERM)
     assert broker.wait(timeout=20.0) == 0, processes.output(broker)
     assert zenoh_shm_guard.new_files() == []
+
+
+def test_the_broker_loads_neither_torch_nor_numba():
+    """It routes packets by their headers: importing what it runs, and decoding headers, beacons and
+    Stats, must not load the payload codecs (about 2 s of CPU at every run's start)."""
+    import subprocess
+    import sys
+
+    code = ("import sys, numpy as np; import vogs_cp.broker.cli, vogs_cp.broker.process; from vogs_cp import protocol; "
+            "b = protocol.PoseBeacon('a', 1, 5, np.eye(4), (-1, -1, -1), (1, 1, 1), {}); "
+            "m = protocol.decode(protocol.encode(b)); assert m.frame == 1; "
+            "s = protocol.decode(protocol.encode(protocol.Stats('a', 1, 'sender', {'x': 1.0}))); "
+            "print('torch' in sys.modules, 'numba' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.split()
+    assert out == ["False", "False"]

@@ -4,9 +4,11 @@ non-zero, settings are checked before anything heavy loads, and the run says wha
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import textwrap
+import time
 
 import pytest
 
@@ -115,3 +117,29 @@ def test_a_corrupt_frame_file_fails_the_run_in_one_line_and_loses_no_earlier_row
     assert [r["frame"] for r in result.rows()] == [0, 1, 2]
     summary = result.summary()
     assert summary["complete"] is False and summary["rows"] == 3 and summary["miou"] is not None
+
+
+def test_an_agent_stopped_while_it_waits_for_its_router_leaves_at_once(cache_home, tmp_path):
+    """A run starts its agents with the broker: an agent waits for the router's port, and SIGTERM then
+    (the run stopped before it began) ends it at once with exit code 0, not after its 120 s wait."""
+    from vogs_cp.broker.zenoh_config import free_port, loopback_endpoint
+    from vogs_cp.scenarios import default_scenario
+
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1", XDG_CACHE_HOME=str(cache_home))
+    argv = [sys.executable, "-m", "vogs_cp", "agent", "--cav", "493", "--run-id", "rwait", "--data",
+            str(default_scenario()), "--encoder", "oracle", "--fusion", "zero-shot", "--out", str(tmp_path / "out"),
+            "--connect", loopback_endpoint(free_port()), "--no-sign"]
+    with open(tmp_path / "agent.log", "wb") as log:
+        proc = subprocess.Popen(argv, stdout=log, stderr=subprocess.STDOUT, env=env)
+    try:
+        deadline = time.monotonic() + 120
+        while "waiting for the router" not in (tmp_path / "agent.log").read_text():
+            assert proc.poll() is None and time.monotonic() < deadline, (tmp_path / "agent.log").read_text()
+            time.sleep(0.1)
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=5) == 0, (tmp_path / "agent.log").read_text()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
