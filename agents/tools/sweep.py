@@ -300,12 +300,13 @@ def _comparable(config: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def finished_summary(point: SweepPoint) -> RunSummary | None:
-    """The point's summary.json if a finished run with the same configuration left it, else None."""
+    """The point's summary.json if a finished run with the same configuration left it, else None (a run
+    stopped early, by Ctrl-C or a failure, leaves one too, with ``complete`` false: it runs again)."""
     try:
         summary = read_summary(Path(point.config.out))
     except RecordError:
         return None
-    if not isinstance(summary.config, dict):
+    if not isinstance(summary.config, dict) or not summary.complete:
         return None
     return summary if _comparable(summary.config) == _comparable(point.config.to_json()) else None
 

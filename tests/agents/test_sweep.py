@@ -163,6 +163,9 @@ def test_a_point_is_finished_only_with_its_own_config(tmp_path):
     assert finished_summary(point).miou == 41.0
     _write_summary(point, other.config.to_json(), miou=42.0)
     assert finished_summary(point) is None
+    # a run stopped early (Ctrl-C, a failure) leaves a summary too: not finished, it runs again
+    _write_summary(point, point.config.to_json(), miou=None, complete=False, reason="interrupted (Ctrl-C or SIGTERM)")
+    assert finished_summary(point) is None
     _write_summary(point, dict(point.config.to_json(), frames=3))
     assert finished_summary(point) is None
     (Path(point.config.out) / "summary.json").write_text("{not json")
@@ -313,8 +316,10 @@ def test_real_sweep_interrupted_then_resumed(tmp_path, tiny_town, zenoh_shm_guar
         assert first.wait(timeout=60) == 130, (tmp_path / "first.log").read_text()
         leftover = [p for p in _started_pids(out) if _alive(p)]
         assert not leftover, f"processes left running after Ctrl-C: {leftover}"
-        # a run that got SIGINT after writing its summary is finished too
-        done_first = {p.parent.name for p in out.glob("points/*/summary.json")}
+        # a run that got SIGINT after writing its complete summary is finished too; one stopped before
+        # (its summary says complete false) runs again
+        done_first = {p.parent.name for p in out.glob("points/*/summary.json")
+                      if json.loads(p.read_text())["complete"]}
         assert {e["slug"] for e in _events(out) if e["event"] == "ran"} <= done_first
         assert len(done_first) < 4
         summaries = {s: (out / "points" / s / "summary.json").stat().st_mtime_ns for s in done_first}
