@@ -22,6 +22,7 @@ in the fixed prefix so that a packet's size is an exact affine function of it.
 
 from __future__ import annotations
 
+import functools
 import math
 import struct
 from typing import TYPE_CHECKING, Any
@@ -296,16 +297,12 @@ def _to_wire_semantics(g: Gaussians) -> tuple[Gaussians, float]:
     return type(g)(g.means, g.scales, g.rotations, g.opacities, g.semantics / peak), peak
 
 
-_EMPTY: list = []
-
-
+@functools.cache
 def _empty() -> Gaussians:
     """The Gaussians of a packet shell whose header is checked first (made once)."""
-    if not _EMPTY:
-        from vogs_cp_core import Gaussians
+    from vogs_cp_core import Gaussians
 
-        _EMPTY.append(Gaussians.empty())
-    return _EMPTY[0]
+    return Gaussians.empty()
 
 
 def _get(header: dict, name: str, types: type, what: str) -> Any:

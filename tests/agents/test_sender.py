@@ -42,3 +42,13 @@ def test_coarse_precision_spends_fewer_bytes_and_fits_more_gaussians_in_an_allow
     coarse_cut, _ = _package("coarse", budget)
     assert full_cut.record.bytes <= budget and coarse_cut.record.bytes <= budget
     assert coarse_cut.record.n_gaussians > 1.1 * full_cut.record.n_gaussians
+
+
+def test_the_warm_up_encodes_signs_and_decodes_with_every_codec_and_precision():
+    signer = protocol.Signer("941", protocol.generate_keypair()[0])
+    for codec in protocol.CODECS:
+        for precision in protocol.PRECISIONS if codec == "compact" else ("full",):
+            options = dict(protocol.PRECISIONS[precision]) if codec == "compact" else {}
+            for key in (signer, None):
+                Sender("941", VoxelGrid(), codec, "confidence", 0, 70.0, (0.0, 0.0), key,
+                       codec_options=options).warm_up()
