@@ -270,6 +270,60 @@ def add_layer_norm(x: Tensor, y: Tensor, bias: Tensor, norm: torch.nn.LayerNorm)
     return torch.from_numpy(out).view(shape)
 
 
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+def _sigmoid_moved(x, d, lo, hi):
+    # sigmoid(logit(x) + d) of x clamped to [lo, hi] (encoder._inverse_sigmoid's clamp), as
+    # x / (x + (1 - x) exp(-d)): one exp instead of torch's log, exp and divisions.
+    x = min(max(x, lo), hi)
+    return x / (x + (_ONE - x) * f32(math.exp(-d)))
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+def _tanh(x):
+    # 1 - 2 / (exp(2x) + 1): one exp (libm's tanhf took twice as long); exact at +-inf, about 6e-8 off
+    # near 0.
+    return _ONE - _TWO / (f32(math.exp(_TWO * x)) + _ONE)
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def refine_geometry(delta, means, scales, rots, opa, step, lo, hi, scale_min, scale_span, clamp_lo, clamp_hi,
+                    out_means, out_scales, out_rots, out_opa):
+    # The geometric half of _RefineBlock.refine, one row per Gaussian: delta [R, >= 11] the head's output
+    # (mean 0:3, scale 3:6, rotation 6:10, opacity 10), state [R, 3], [R, 3], [R, 4], [R] -> out_*.
+    for r in range(delta.shape[0]):
+        for a in range(3):
+            m = means[r, a] + _tanh(delta[r, a]) * step
+            out_means[r, a] = max(min(m, hi[a]), lo[a])
+            unit = _sigmoid_moved((scales[r, a] - scale_min) / scale_span, delta[r, 3 + a], clamp_lo, clamp_hi)
+            out_scales[r, a] = scale_min + scale_span * unit
+        norm = _ZERO
+        for a in range(4):
+            q = rots[r, a] + delta[r, 6 + a]
+            out_rots[r, a] = q
+            norm += q * q
+        norm = max(f32(math.sqrt(norm)), _NORM_CLAMP)
+        for a in range(4):
+            out_rots[r, a] = out_rots[r, a] / norm
+        out_opa[r] = _sigmoid_moved(opa[r], delta[r, 10], clamp_lo, clamp_hi)
+
+
+def refine_gaussians(delta: Tensor, state: tuple[Tensor, ...], *, step_m: float, lo: Tensor, hi: Tensor,
+                     scale_min: float, scale_max: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """(means, scales, rotations, opacities) of ``_RefineBlock.refine`` from the head's output delta
+    [..., >= 11] and the state's first four tensors, in one pass (float32, CPU, no autograd): the torch
+    ops ran over strided slices of delta, which its elementwise loops do not vectorise."""
+    lead = delta.shape[:-1]
+    d = _rows_of(delta)
+    means, scales, rots = (_rows_of(t) for t in state[:3])
+    opa = np.ascontiguousarray(state[3].detach().to(torch.float32).numpy()).reshape(-1)
+    out = (np.empty_like(means), np.empty_like(scales), np.empty_like(rots), np.empty_like(opa))
+    vec = lambda t: np.ascontiguousarray(t.detach().to(torch.float32).numpy())  # noqa: E731
+    refine_geometry(d, means, scales, rots, opa, f32(step_m), vec(lo), vec(hi), f32(scale_min),
+                    f32(scale_max - scale_min), f32(1e-4), f32(1 - 1e-4), *out)
+    m, s, q, o = (torch.from_numpy(a) for a in out)
+    return m.view(*lead, 3), s.view(*lead, 3), q.view(*lead, 4), o.view(lead)
+
+
 def warm_up(*, threads: int = 1) -> None:
     """Compile (or load from the cache) the kernel that sample_features runs with this many threads, and
     the block update's."""
@@ -283,3 +337,6 @@ def warm_up(*, threads: int = 1) -> None:
     )
     with torch.no_grad():
         add_layer_norm(torch.zeros(1, 1, 4), torch.zeros(1, 1, 4), torch.zeros(4), torch.nn.LayerNorm(4))
+        refine_gaussians(torch.zeros(1, 1, 23), (torch.zeros(1, 1, 3), torch.ones(1, 1, 3), torch.ones(1, 1, 4),
+                                                torch.full((1, 1), 0.5)),
+                         step_m=1.0, lo=-torch.ones(3), hi=torch.ones(3), scale_min=0.01, scale_max=1.8)

@@ -59,8 +59,20 @@ class ImageBackbone(nn.Module):
         self.register_buffer("mean", torch.tensor([0.45, 0.45, 0.45]).view(1, 3, 1, 1), persistent=False)
         self.register_buffer("std", torch.tensor([0.25, 0.25, 0.25]).view(1, 3, 1, 1), persistent=False)
 
+    def normalize(self, images: Tensor) -> Tensor:
+        """(images - mean) / std per channel. Channels-last images (an agent's frames: HWC pixels
+        permuted) take the same arithmetic as rows of pixels against a repeated [W * 3] vector: broadcast
+        over their 3-long innermost dimension, torch's elementwise loop did not vectorise (1.7 ms of the
+        encoder's frame against 0.3, same values to the bit)."""
+        if images.dim() != 4 or not images.is_contiguous(memory_format=torch.channels_last) or images.is_contiguous():
+            return (images - self.mean) / self.std
+        b, c, h, w = images.shape
+        rows = images.permute(0, 2, 3, 1).reshape(b, h, w * c)  # a view
+        mean, std = self.mean.reshape(c).repeat(w), self.std.reshape(c).repeat(w)
+        return ((rows - mean) / std).view(b, h, w, c).permute(0, 3, 1, 2)
+
     def forward(self, images: Tensor) -> list[Tensor]:
-        x = self.stem((images - self.mean) / self.std)  # [B, c0, H/2, W/2]
+        x = self.stem(self.normalize(images))  # [B, c0, H/2, W/2]
         levels = []
         for stage in self.stages:
             x = stage(x)

@@ -211,7 +211,20 @@ class _RefineBlock(nn.Module):
         feat = add_layer_norm(feat, sampled @ self.out_proj.weight.t(), self.out_proj.bias, self.norm1)
         hidden = F.relu(self.ffn[0](feat), inplace=True)
         feat = add_layer_norm(feat, hidden @ self.ffn[2].weight.t(), self.ffn[2].bias, self.norm2)
-        return feat, self.refine(feat, state)
+        return feat, self.refine_compiled(feat, state)
+
+    def refine_compiled(self, feat: Tensor, state: tuple[Tensor, Tensor, Tensor, Tensor, Tensor]
+                        ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+        """``refine`` with the means, scales, rotations and opacities in one compiled pass
+        (_encoder_numba.refine_gaussians; CPU, float32, no autograd); the semantics as there."""
+        from vogs_cp_core._encoder_numba import refine_gaussians
+
+        delta = self.head(feat)
+        means, scales, rots, opa = refine_gaussians(delta, state, step_m=self.cfg.max_step_m, lo=self.lo, hi=self.hi,
+                                                    scale_min=SCALE_MIN, scale_max=SCALE_MAX)
+        sem_cls = refine_semantics(state[4][..., :12], delta[..., 11:])
+        sem = torch.cat((sem_cls, torch.zeros_like(sem_cls[..., :1])), dim=-1)  # [B, P, 13]
+        return means, scales, rots, opa, sem
 
     def embed(self, feat: Tensor, state: tuple[Tensor, Tensor, Tensor, Tensor, Tensor]) -> Tensor:
         """The feature [B, P, C] plus the embedding of the Gaussian's parameters."""
@@ -378,8 +391,14 @@ class GaussianEncoder(nn.Module):
     def _first_block_inputs(self) -> tuple[tuple[Tensor, ...], Tensor, tuple[Tensor, Tensor]]:
         """(the anchors' state, the first block's embedded feature [1, P, C], its sampling heads), batch 1,
         for the compiled path: computed once and kept while no parameter changes (same storage, same
-        version counter, which every in-place update such as an optimiser step or load_state_dict bumps)."""
-        key = tuple((p.data_ptr(), p._version) for p in self.parameters())
+        version counter, which every in-place update such as an optimiser step or load_state_dict bumps).
+        The key covers the parameters those inputs read (walking every parameter of the model took 0.35 ms
+        a frame)."""
+        first = self.blocks[0]
+        used = (self.anchor_means, self.anchor_scales, self.anchor_rots, self.anchor_opacity, self.anchor_semantics,
+                self.anchor_feat, *first.param_embed.parameters(), *first.learned_offsets.parameters(),
+                *first.sample_weights.parameters())
+        key = tuple((p.data_ptr(), p._version) for p in used)
         cached = getattr(self, "_first_cache", None)
         if cached is None or cached[0] != key:
             feat, state = self._anchors(1)

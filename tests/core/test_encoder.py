@@ -352,3 +352,46 @@ def test_the_full_warm_up_projects_into_every_camera_and_changes_no_output(town_
     with torch.no_grad():
         for x, y in zip(cold(images, cams)[0].as_tuple(), warm(images, cams)[0].as_tuple()):
             assert torch.equal(x, y)
+
+
+def test_the_compiled_refinement_matches_the_torch_refine() -> None:
+    """Head outputs from tiny to saturating (tanh and sigmoids at their limits, quaternions near zero
+    length): means, scales, rotations and opacities within float32 rounding of refine's, semantics the same."""
+    block = GaussianEncoder(small_config(num_gaussians=400)).blocks[0].eval()
+    _perturb_heads_of(block)
+    gen = torch.Generator().manual_seed(5)
+    p = 400
+    state = (torch.rand(1, p, 3, generator=gen) * 30 - 15, torch.rand(1, p, 3, generator=gen) * 1.79 + 0.01,
+             torch.nn.functional.normalize(torch.randn(1, p, 4, generator=gen), dim=-1),
+             torch.rand(1, p, generator=gen), torch.cat((torch.rand(1, p, 12, generator=gen) * 20, torch.zeros(1, p, 1)), -1))
+    feat = torch.randn(1, p, block.cfg.embed_dim, generator=gen) * torch.logspace(-3, 2, p)[None, :, None]
+    with torch.no_grad():
+        got, want = block.refine_compiled(feat, state), block.refine(feat, state)
+    for name, x, y, tol in zip(("means", "scales", "rotations", "opacities", "semantics"), got, want,
+                               (2e-6, 2e-6, 1e-6, 1e-6, 0.0)):
+        assert x.shape == y.shape, name
+        assert float((x - y).abs().max()) <= tol, (name, float((x - y).abs().max()))
+
+
+def _perturb_heads_of(block) -> None:
+    torch.manual_seed(0)
+    with torch.no_grad():
+        block.head[-1].weight.normal_(0.0, 0.5)
+        block.head[-1].bias.normal_(0.0, 2.0)
+
+
+def test_channels_last_images_are_normalised_to_the_bit() -> None:
+    """An agent's images are HWC pixels permuted (channels-last); their fast normalisation gives the
+    broadcast formula's values exactly, and other layouts take the formula itself."""
+    from vogs_cp_core.backbone import ImageBackbone
+
+    backbone = ImageBackbone(channels=(8, 16, 16, 16), out_channels=16)
+    with torch.no_grad():
+        backbone.mean.copy_(torch.tensor([0.4, 0.5, 0.6]).view(1, 3, 1, 1))
+        backbone.std.copy_(torch.tensor([0.2, 0.25, 0.3]).view(1, 3, 1, 1))
+    hwc = torch.rand(2, 48, 64, 3)
+    images = hwc.permute(0, 3, 1, 2)
+    assert images.is_contiguous(memory_format=torch.channels_last)
+    want = (images - backbone.mean) / backbone.std
+    assert torch.equal(backbone.normalize(images), want)
+    assert torch.equal(backbone.normalize(images.contiguous()), want)
