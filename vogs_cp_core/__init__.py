@@ -11,7 +11,7 @@ from vogs_cp_core.gaussians import (
     NUM_LABELS,
     Gaussians,
 )
-from vogs_cp_core.geometry import covariances, cull_to_roi, transform_gaussians
+from vogs_cp_core.geometry import covariances, cull_to_roi, reaching_roi, transform_gaussians
 from vogs_cp_core.grid import VoxelGrid
 from vogs_cp_core.losses import (
     REFERENCE_CLASS_WEIGHTS,
@@ -61,6 +61,7 @@ __all__ = [
     "VoxelGrid",
     "covariances",
     "cull_to_roi",
+    "reaching_roi",
     "count_pairs",
     "labels_of_sums",
     "logits_to_labels",

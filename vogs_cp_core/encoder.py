@@ -297,6 +297,29 @@ def refine_semantics(sem_cls: Tensor, delta: Tensor) -> Tensor:
     return SEMANTIC_SCALE * F.softplus(_inverse_softplus(sem_cls / SEMANTIC_SCALE) + delta)
 
 
+@dataclass(frozen=True)
+class ImageFeatures:
+    """``GaussianEncoder.image_features``: the backbone's levels of B frames, as the backend samples them."""
+
+    backend: str  # "torch" or "numba"
+    levels: object  # side_by_side levels (torch) or _encoder_numba.PackedLevels (numba)
+    lidar_to_image: Tensor  # [B, N, 4, 4] to pixels of the trained image size
+    image_hw: tuple[int, int]
+    batch: int
+
+
+def _anchor_index(select: Tensor, num_anchors: int) -> Tensor:
+    """A bool mask [P] or anchor indices -> sorted unique int64 indices."""
+    if select.dtype == torch.bool:
+        if tuple(select.shape) != (num_anchors,):
+            raise ValueError(f"select must be a bool mask [{num_anchors}] or anchor indices, got {list(select.shape)}")
+        return select.nonzero().squeeze(1)
+    index = torch.unique(select.long().reshape(-1))  # sorted
+    if len(index) and (int(index[0]) < 0 or int(index[-1]) >= num_anchors):
+        raise ValueError(f"select holds anchor indices outside 0..{num_anchors - 1}")
+    return index
+
+
 class GaussianEncoder(nn.Module):
     """forward(images [B, N, 3, H, W] in [0, 1], lidar_to_image [B, N, 4, 4]) -> list of B Gaussians (LiDAR frame).
 
@@ -351,10 +374,17 @@ class GaussianEncoder(nn.Module):
         rows = lidar_to_image.new_tensor([tw / w, th / h, 1.0, 1.0]).view(4, 1)
         return resized, lidar_to_image * rows
 
-    def forward(self, images: Tensor, lidar_to_image: Tensor, *, backend: Backend = "auto") -> list[Gaussians]:
+    def forward(self, images: Tensor, lidar_to_image: Tensor, *, backend: Backend = "auto",
+                select: Tensor | None = None) -> list[Gaussians]:
         """backend: "torch" (eager, differentiable: the reference and the training path), "numba" (the
         refinement blocks' feature sampling by one compiled kernel; CPU, forward only) or "auto" (numba
-        on the CPU when no gradient can be asked for: under torch.no_grad(), or nothing requires grad)."""
+        on the CPU when no gradient can be asked for: under torch.no_grad(), or nothing requires grad).
+        select: refine only these anchors (``gaussians_from``)."""
+        return self.gaussians_from(self.image_features(images, lidar_to_image, backend=backend), select=select)
+
+    def image_features(self, images: Tensor, lidar_to_image: Tensor, *, backend: Backend = "auto") -> ImageFeatures:
+        """The first half of forward: the images' feature pyramid, laid out for the backend's sampling.
+        It does not depend on the anchors, so a caller may compute it before it knows which it needs."""
         if images.dim() != 5 or images.shape[2] != 3:
             raise ValueError(f"images must be [B, N, 3, H, W], got {list(images.shape)}")
         b, n, _, h, w = images.shape
@@ -362,31 +392,57 @@ class GaussianEncoder(nn.Module):
             raise ValueError(f"lidar_to_image must be [{b}, {n}, 4, 4] for these images, got {list(lidar_to_image.shape)}")
         if n != self.cfg.num_cameras:
             raise ValueError(f"the encoder was built for {self.cfg.num_cameras} cameras, got {n}")
+        chosen = self.choose_backend(images, backend)
         images, lidar_to_image = self._to_trained_size(images, lidar_to_image)
         h, w = images.shape[-2:]
         levels = self.backbone(images.reshape(b * n, 3, h, w))  # per level [B * N, C, h_l, w_l]
-        l2i = lidar_to_image.to(images.dtype)
-        if self.choose_backend(images, backend) == "numba":
+        if chosen == "numba":
             from vogs_cp_core._encoder_numba import pack_levels
 
-            packed = pack_levels(levels, n)
+            levels = pack_levels(levels, n)
+        else:
+            levels = side_by_side(levels, n)
+        return ImageFeatures(chosen, levels, lidar_to_image.to(images.dtype), (h, w), b)
+
+    def gaussians_from(self, features: ImageFeatures, *, select: Tensor | None = None) -> list[Gaussians]:
+        """The second half of forward: the refinement blocks over the image features -> B Gaussians.
+
+        select: a bool mask [P] or the indices of the anchors to refine (None: all of them); the Gaussians
+        come in anchor order, the same as forward's of those anchors (every anchor is refined on its own:
+        its Gaussian depends on nothing of the others, up to float32 rounding in the batched products).
+        ``anchor_positions`` and ``reach_m`` tell where an anchor's Gaussian can end up."""
+        b, (h, w), l2i = features.batch, features.image_hw, features.lidar_to_image
+        index = None if select is None else _anchor_index(select, self.cfg.num_gaussians)
+        pick = (lambda t: t) if index is None else (lambda t: t.index_select(1, index.to(t.device)))  # noqa: E731
+        if features.backend == "numba":
             # The first block's inputs up to its sampling depend on the parameters alone.
             state, feat, heads = self._first_block_inputs()
-            batch = lambda t: t.expand(b, *t.shape[1:])  # noqa: E731
+            batch = lambda t: pick(t).expand(b, -1, *t.shape[2:])  # noqa: E731
             state, feat, heads = tuple(map(batch, state)), batch(feat), tuple(map(batch, heads))
             first = self.blocks[0]
-            sampled = first.sample_compiled(*state[:3], heads, packed, l2i, (h, w))
+            sampled = first.sample_compiled(*state[:3], heads, features.levels, l2i, (h, w))
             feat, state = first.update_compiled(feat, state, sampled)
             for block in self.blocks[1:]:
-                feat, state = block.forward_compiled(feat, state, packed, l2i, (h, w))
+                feat, state = block.forward_compiled(feat, state, features.levels, l2i, (h, w))
         else:
             feat, state = self._anchors(b)
-            levels = side_by_side(levels, n)
+            feat, state = pick(feat), tuple(map(pick, state))
             for block in self.blocks:
-                feat, state = block(feat, state, levels, l2i, (h, w))
+                feat, state = block(feat, state, features.levels, l2i, (h, w))
         means, scales, rots, opa, sem = state
         rots = quat_canonical(rots)
         return [Gaussians(means[i], scales[i], rots[i], opa[i], sem[i]) for i in range(b)]
+
+    @property
+    def reach_m(self) -> float:
+        """How far, on each axis of the LiDAR frame, a Gaussian's mean can end up from its anchor: each
+        block moves it by at most max_step_m per axis (a tanh step), then clamps it into the range."""
+        return self.cfg.num_blocks * self.cfg.max_step_m
+
+    def anchor_positions(self) -> Tensor:
+        """The anchors' means [P, 3] in the LiDAR frame, where the blocks start from (no gradient)."""
+        with torch.no_grad():
+            return self.lo + (self.hi - self.lo) * torch.sigmoid(self.anchor_means)
 
     def _first_block_inputs(self) -> tuple[tuple[Tensor, ...], Tensor, tuple[Tensor, Tensor]]:
         """(the anchors' state, the first block's embedded feature [1, P, C], its sampling heads), batch 1,

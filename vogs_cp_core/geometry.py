@@ -50,3 +50,37 @@ def cull_to_roi(
         raise ValueError("roi_min and roi_max must each hold 3 values")
     mask = ((g.means >= lo) & (g.means <= hi)).all(dim=-1) & (g.opacities >= min_opacity)
     return g[mask], mask
+
+
+def reaching_roi(
+    anchors: Tensor,
+    reach_m: float,
+    transform: Tensor,
+    roi_min: Sequence[float] | Tensor,
+    roi_max: Sequence[float] | Tensor,
+    *,
+    margin_m: float = 0.01,
+) -> Tensor:
+    """Which anchors [P, 3] (sender's frame) can end up with a mean inside the receiver's ROI box -> bool [P].
+
+    A Gaussian refined from an anchor a lies in the cube a +- reach_m (per axis, sender's frame); moved
+    by the transform [4, 4] (m' = U m + t) it lies in the box U a + t +- reach_m * |U| 1. An anchor is
+    kept when that box meets [roi_min - margin, roi_max + margin]: every Gaussian ``cull_to_roi`` would
+    keep after ``transform_gaussians`` comes from a kept anchor (the margin covers the float32 rounding
+    of the moved means), some kept ones end up outside.
+    """
+    if anchors.dim() != 2 or anchors.shape[-1] != 3:
+        raise ValueError(f"anchors must be [P, 3], got {list(anchors.shape)}")
+    if tuple(transform.shape) != (4, 4):
+        raise ValueError(f"transform must be [4, 4], got {list(transform.shape)}")
+    if reach_m < 0 or margin_m < 0:
+        raise ValueError(f"reach_m and margin_m must be >= 0, got {reach_m} and {margin_m}")
+    t = transform.detach().to(device="cpu", dtype=torch.float64)
+    u = t[:3, :3]
+    lo = torch.as_tensor(roi_min, dtype=torch.float64).reshape(-1) - margin_m
+    hi = torch.as_tensor(roi_max, dtype=torch.float64).reshape(-1) + margin_m
+    if lo.shape != (3,) or hi.shape != (3,):
+        raise ValueError("roi_min and roi_max must each hold 3 values")
+    centre = anchors.detach().to("cpu", torch.float64) @ u.T + t[:3, 3]  # [P, 3]
+    half = reach_m * u.abs().sum(dim=1)  # [3]
+    return ((centre + half >= lo) & (centre - half <= hi)).all(dim=-1)

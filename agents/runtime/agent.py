@@ -31,7 +31,7 @@ from vogs_cp.agents.records import (
 )
 from vogs_cp.agents.runtime.allowance import AllowanceBook
 from vogs_cp.agents.runtime.ego import Arrivals, EgoFrameCloser, OwnFrame
-from vogs_cp.agents.runtime.encoding import EncodeAhead
+from vogs_cp.agents.runtime.encoding import EncodeAhead, PendingFrame
 from vogs_cp.agents.runtime.inbox import Inbox
 from vogs_cp.agents.runtime.models import make_encoder, make_fusion
 from vogs_cp.agents.runtime.pacing import VIRTUAL, FramePacer
@@ -118,8 +118,11 @@ class VehicleAgent:
         self.viz = open_scene_logger(setup.rerun, recording_id=setup.recording_id or setup.run_id,
                                      process_name=self.cav, out=self.out, grid=self.grid,
                                      ego=self.cav if self.cav == setup.egos[0] else None)
+        # A sender refines only the anchors its receivers' ROIs can get (agents/runtime/encoding.py).
+        staged = self.closer is None and getattr(self.encoder, "staged", False)
+        self.anchors = self.encoder.anchors() if staged else None
         self.encoding = EncodeAhead(load=self._load_frame, encoder=self.encoder,
-                                    sums=self.closer.sums if self.closer else None, name=self.cav)
+                                    sums=self.closer.sums if self.closer else None, name=self.cav, staged=staged)
         self.beaconed: dict[int, torch.Tensor] = {}  # frames whose beacon went out early -> the pose claimed
         self.closed_pose: torch.Tensor | None = None  # the ego's pose in its last closed frame
         self.current = -1  # the frame in work
@@ -346,16 +349,20 @@ class VehicleAgent:
         self.bus.put("beacon", protocol.encode(beacon, signer=self.signer), agent=self.cav)
         return beacon_pose(beacon)
 
-    def _send_packets(self, index: int, pose: torch.Tensor, own: OwnFrame, start_lag_ms: float) -> None:
+    def _send_packets(self, index: int, pose: torch.Tensor, own: OwnFrame | PendingFrame, start_lag_ms: float) -> None:
         """One packet per ego in range, once their beacons are here; then "sent everything" to the broker.
         Under the real-time clock a beacon is waited for until the frame's deadline only: an ego that
-        skipped the frame sends none."""
+        skipped the frame sends none. A staged frame is refined then, for the anchors those egos need."""
         receivers = sorted(e for e in self.setup.egos if e != self.cav)
         wait_s = BEACON_WAIT_S
         if self.config.clock != VIRTUAL:
             wait_s = max(0.0, (self.pacer.deadline_wall_ns(index, self.config.deadline_ms) - time.time_ns()) / 1e9)
         self._wait(lambda: self.inbox.has_beacons(receivers, index), timeout_s=wait_s,
                    what=f"beacons of frame {index}", fatal=False)
+        if isinstance(own, PendingFrame):
+            beacons = [b for r in receivers if (b := self.inbox.beacons.get((r, index))) is not None]
+            own = self.encoding.finish(own, self.sender.needed_anchors(pose, beacons, *self.anchors))
+        # n_gaussians: those this vehicle made this frame (a staged sender's: of the anchors refined)
         counters: dict[str, float] = {"encode_wall_ms": own.encode_wall_ms, "n_gaussians": len(own.gaussians)}
         for receiver in receivers:
             beacon = self.inbox.beacons.get((receiver, index))

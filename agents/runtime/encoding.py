@@ -4,6 +4,12 @@ The compiled kernels and torch release the GIL, so encoding frame t + 1 overlaps
 packaging (and, for an ego, its fusion and splatting) of frame t. One worker encodes the frames in
 order, so an encoder's state (the oracle's cell size) evolves as it would inline and runs stay
 deterministic. An ego's own splat sums are computed there too: they do not depend on what arrives.
+
+A sender whose encoder works in two steps (``staged``: the learned one) computes only the image
+features ahead; once its receivers' beacons say where their ROIs are, ``finish`` refines the anchors
+that can reach one of them (``Sender.needed_anchors``), on the caller's thread. The packets are those
+of the whole set: a Gaussian outside every ROI is culled anyway. In the default scenario a sender's
+receivers' ROIs reach 22 to 89 % of its anchors as the vehicles close in.
 """
 
 from __future__ import annotations
@@ -11,6 +17,7 @@ from __future__ import annotations
 import time
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor, wait
+from dataclasses import dataclass
 
 import torch
 
@@ -18,11 +25,22 @@ from vogs_cp.agents.runtime.ego import OwnFrame
 from vogs_cp_core import Gaussians
 
 
+@dataclass(frozen=True)
+class PendingFrame:
+    """A staged frame's first step: its image features, waiting for the anchors to refine."""
+
+    features: object  # the encoder's features(frame)
+    features_wall_ms: float
+
+
 class EncodeAhead:
     def __init__(self, *, load: Callable[[int], object], encoder,
-                 sums: Callable[[Gaussians, float], torch.Tensor] | None, name: str) -> None:
-        """load: frame index -> the dataset frame (scenarios.CavFrame); sums: the ego's own-splat function."""
-        self._load, self._encoder, self._sums = load, encoder, sums
+                 sums: Callable[[Gaussians, float], torch.Tensor] | None, name: str, staged: bool = False) -> None:
+        """load: frame index -> the dataset frame (scenarios.CavFrame); sums: the ego's own-splat function;
+        staged: compute the features only (the encoder's ``features``), ``finish`` does the rest."""
+        if staged and (sums is not None or not getattr(encoder, "staged", False)):
+            raise ValueError("EncodeAhead: staged encoding needs a staged encoder and no own-splat sums")
+        self._load, self._encoder, self._sums, self.staged = load, encoder, sums, staged
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"encode-{name}")
         self._futures: dict[int, Future] = {}
 
@@ -36,14 +54,25 @@ class EncodeAhead:
         self.start(frame)
         return wait([self._futures[frame]], timeout=timeout_s).not_done == set()
 
-    def result(self, frame: int) -> tuple[object, OwnFrame]:
-        """(the dataset frame, this vehicle's own side of it); waits for the worker."""
+    def result(self, frame: int) -> tuple[object, OwnFrame | PendingFrame]:
+        """(the dataset frame, this vehicle's own side of it or, staged, its PendingFrame); waits for the worker."""
         self.start(frame)
         return self._futures.pop(frame).result()
 
-    def _encode(self, frame: int) -> tuple[object, OwnFrame]:
+    def finish(self, pending: PendingFrame, select: torch.Tensor) -> OwnFrame:
+        """A staged frame's Gaussians of the selected anchors (bool [P]), on this thread."""
+        tic = time.perf_counter()
+        encoded = self._encoder.finish(pending.features, select)
+        encode_ms = pending.features_wall_ms + (time.perf_counter() - tic) * 1e3
+        return OwnFrame(encoded.gaussians, encoded.empty_weight, encoded.radius_sigmas, None, encode_ms, 0.0,
+                        encoded.vision_only)
+
+    def _encode(self, frame: int) -> tuple[object, OwnFrame | PendingFrame]:
         cav_frame = self._load(frame)
         tic = time.perf_counter()
+        if self.staged:
+            features = self._encoder.features(cav_frame)
+            return cav_frame, PendingFrame(features, (time.perf_counter() - tic) * 1e3)
         encoded = self._encoder.encode(cav_frame)
         encode_ms = (time.perf_counter() - tic) * 1e3
         sums, sums_ms = None, 0.0

@@ -21,6 +21,7 @@ from vogs_cp.agents.checkpoints import (
 )
 from vogs_cp.errors import VogsCpError
 from vogs_cp_core import Gaussians, VoxelGrid
+from vogs_cp_core.encoder import ImageFeatures
 from vogs_cp_core.fusion import CrossAgentFusion
 from vogs_cp_core.oracle import EMPTY_WEIGHT_BY_CELL, fit_gaussians_adaptive
 
@@ -41,6 +42,7 @@ class EncodedFrame:
 
 class OracleEncoder:
     name = "oracle"
+    staged = False  # one step: encode
     vision_only = False  # fitted to the CAV's semantic LiDAR: an upper bound on what cameras can give
     needs_images = False
     image_size = None  # images (for the viewer only) at the dataset's size
@@ -105,18 +107,39 @@ class LearnedEncoder:
         frame now, not in the first frame."""
         self.model.warm_up(full=True)
 
+    @property
+    def staged(self) -> bool:
+        """Whether a caller may encode in two steps, ``features`` then ``finish`` of the anchors it needs
+        (a sender: those that can reach a receiver's ROI). Not with max_gaussians, which keeps the most
+        opaque of the whole set."""
+        return self.max_gaussians is None
+
+    def anchors(self) -> tuple[torch.Tensor, float]:
+        """(the anchors' means [P, 3] in the LiDAR frame, how far per axis a Gaussian ends up from its
+        anchor at most): what ``vogs_cp_core.reaching_roi`` needs."""
+        return self.model.anchor_positions().cpu(), self.model.reach_m
+
     @torch.no_grad()
-    def encode(self, frame) -> EncodedFrame:
+    def features(self, frame) -> ImageFeatures:
+        """The first step: the frame's image features (the backbone), needing nothing of the receivers."""
         import numpy as np
 
         images = np.stack([cam.image for cam in frame.cameras])  # [4, H, W, 3] uint8
         images = torch.from_numpy(images).permute(0, 3, 1, 2).float().div(255.0)[None]  # [1, 4, 3, H, W]
         l2i = torch.stack([torch.as_tensor(cam.lidar_to_image, dtype=torch.float32) for cam in frame.cameras])
-        g = self.model(images.to(self.device), l2i[None].to(self.device))[0].detach().to("cpu")
+        return self.model.image_features(images.to(self.device), l2i[None].to(self.device))
+
+    @torch.no_grad()
+    def finish(self, features: ImageFeatures, select: torch.Tensor | None = None) -> EncodedFrame:
+        """The second step: the Gaussians of the selected anchors (a bool mask [P]; None: all)."""
+        g = self.model.gaussians_from(features, select=select)[0].detach().to("cpu")
         if self.max_gaussians is not None and self.max_gaussians < len(g):
             keep = torch.topk(g.opacities, self.max_gaussians, sorted=False).indices.sort().values
             g = g[keep]
         return EncodedFrame(g, self.empty_weight, vision_only=self.vision_only, radius_sigmas=self.radius_sigmas)
+
+    def encode(self, frame) -> EncodedFrame:
+        return self.finish(self.features(frame))
 
 
 def make_encoder(name: str, scenario, *, grid: VoxelGrid, max_gaussians: int | None = None, device: str = "cpu",

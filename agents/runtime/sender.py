@@ -17,7 +17,14 @@ import torch
 from vogs_cp import protocol
 from vogs_cp.agents.records import TxRecord
 from vogs_cp.agents.runtime.pacing import FramePacer
-from vogs_cp_core import Gaussians, VoxelGrid, cull_to_roi, relative_transform, transform_gaussians
+from vogs_cp_core import (
+    Gaussians,
+    VoxelGrid,
+    cull_to_roi,
+    reaching_roi,
+    relative_transform,
+    transform_gaussians,
+)
 
 
 def noisy_pose(pose: torch.Tensor, *, sigma_m: float, sigma_deg: float, seed: int, cav: str, frame: int) -> torch.Tensor:
@@ -87,13 +94,27 @@ class Sender:
                                          roi_max=tuple(self.grid.range_max), gaussians=g)
         protocol.decode(protocol.encode(packet, codec=self.codec, signer=self.signer, **self.codec_options))
 
+    def in_range(self, pose: torch.Tensor, receiver: protocol.PoseBeacon) -> bool:
+        return planar_distance_m(beacon_pose(receiver), pose) <= self.comm_range_m
+
+    def needed_anchors(self, pose: torch.Tensor, receivers: list[protocol.PoseBeacon], anchors: torch.Tensor,
+                       reach_m: float) -> torch.Tensor:
+        """Which of a staged encoder's anchors [P, 3] (this vehicle's LiDAR frame) can give a Gaussian
+        that ``package`` sends to one of these receivers (their beacons): those that can reach the ROI of
+        a receiver in range -> bool [P]."""
+        needed = torch.zeros(len(anchors), dtype=torch.bool)
+        for receiver in receivers:
+            if self.in_range(pose, receiver):
+                needed |= reaching_roi(anchors, reach_m, relative_transform(pose, beacon_pose(receiver)),
+                                       receiver.roi_min, receiver.roi_max)
+        return needed
+
     def package(self, frame: int, pose: torch.Tensor, gaussians: Gaussians,
                 receiver: protocol.PoseBeacon) -> Outgoing | None:
         """The packet of ``frame`` for the receiver of ``receiver`` (its beacon), or None when out of range."""
-        receiver_pose = beacon_pose(receiver)
-        if planar_distance_m(receiver_pose, pose) > self.comm_range_m:
+        if not self.in_range(pose, receiver):
             return None
-        moved = transform_gaussians(gaussians, relative_transform(pose, receiver_pose))
+        moved = transform_gaussians(gaussians, relative_transform(pose, beacon_pose(receiver)))
         culled, _ = cull_to_roi(moved, receiver.roi_min, receiver.roi_max)
         n_in_roi = len(culled)
         allowance = receiver.allowance_bytes.get(self.cav)

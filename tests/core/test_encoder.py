@@ -395,3 +395,72 @@ def test_channels_last_images_are_normalised_to_the_bit() -> None:
     want = (images - backbone.mean) / backbone.std
     assert torch.equal(backbone.normalize(images), want)
     assert torch.equal(backbone.normalize(images.contiguous()), want)
+
+
+@pytest.mark.parametrize("backend", ["numba", "torch"])
+def test_refining_selected_anchors_gives_their_gaussians_of_the_whole_set(backend: str) -> None:
+    """forward(select=) refines those anchors alone: each Gaussian depends on nothing of the others, so
+    both paths give the whole set's rows within float32 rounding (torch's elementwise loops take a
+    row's values through their vector or their scalar tail depending on where it falls)."""
+    model, images, l2i = _perturbed_model_and_input()
+    mask = torch.rand(model.cfg.num_gaussians, generator=torch.Generator().manual_seed(2)) < 0.4
+    with torch.no_grad():
+        whole = model(images, l2i, backend=backend)[0]
+        part = model(images, l2i, backend=backend, select=mask)[0]
+        by_index = model.gaussians_from(model.image_features(images, l2i, backend=backend),
+                                        select=mask.nonzero().squeeze(1).flip(0))[0]
+    assert len(part) == int(mask.sum()) == len(by_index)
+    for x, y, z in zip(part.as_tuple(), whole[mask].as_tuple(), by_index.as_tuple()):
+        assert torch.allclose(x, y, rtol=1e-6, atol=1e-6)
+        assert torch.equal(x, z)  # indices in any order: anchor order out
+    with pytest.raises(ValueError, match="bool mask"):
+        model(images, l2i, select=mask[:-1])
+    with pytest.raises(ValueError, match="outside"):
+        model(images, l2i, select=torch.tensor([0, model.cfg.num_gaussians]))
+
+
+def test_a_gaussian_ends_within_reach_of_its_anchor() -> None:
+    """reach_m bounds how far on each axis a mean moves from its anchor over all blocks (heads that
+    push every step to its limit): what a sender's culling of anchors relies on."""
+    model, images, l2i = _perturbed_model_and_input()
+    with torch.no_grad():
+        for block in model.blocks:
+            block.head[-1].bias[:3].fill_(50.0)  # tanh saturated: a full step each block
+        g = model(images, l2i)[0]
+    moved = (g.means - model.anchor_positions()).abs()
+    assert float(moved.max()) <= model.reach_m + 1e-5
+    assert model.reach_m == model.cfg.num_blocks * model.cfg.max_step_m
+    assert float(moved.max()) > 0.9 * model.reach_m  # the bound is reached, not loose
+
+
+def test_a_sender_refining_only_the_anchors_its_receiver_can_get_sends_the_same_packet(town_frame) -> None:
+    """The shipped encoder on a real frame: a sender that refines only the anchors reaching the ego's ROI
+    (agents/runtime/encoding.py) packages the same Gaussians as from its whole set."""
+    import numpy as np
+
+    from vogs_cp import protocol
+    from vogs_cp.agents.runtime.models import LearnedEncoder
+    from vogs_cp.agents.runtime.sender import Sender
+
+    encoder, grid = LearnedEncoder(), VoxelGrid()
+    anchors, reach = encoder.anchors()
+    ego = town_frame.ego_id
+    receiver = protocol.PoseBeacon(ego, 0, 0, town_frame.lidar_to_world[ego].numpy(), grid.range_min,
+                                   grid.range_max, {})
+    sender = Sender("s", grid, "f32", "confidence", 0, 70.0, (0.0, 0.0))
+    for cav in town_frame.images:
+        if cav == ego:
+            continue
+        pose = town_frame.lidar_to_world[cav]
+        with torch.no_grad():
+            features = encoder.model.image_features(town_frame.images[cav], town_frame.lidar_to_image[cav])
+        needed = sender.needed_anchors(pose, [receiver], anchors, reach)
+        assert 0 < int(needed.sum()) < len(anchors)
+        whole = sender.package(0, pose, encoder.finish(features).gaussians, receiver)
+        part = sender.package(0, pose, encoder.finish(features, needed).gaussians, receiver)
+        assert part.record.n_gaussians == whole.record.n_gaussians > 0
+        for x, y in zip(protocol.decode(part.data).gaussians.as_tuple(), protocol.decode(whole.data).gaussians.as_tuple()):
+            assert torch.allclose(x, y, rtol=1e-6, atol=1e-6)
+        far = protocol.PoseBeacon(ego, 0, 0, (town_frame.lidar_to_world[ego] @ torch.tensor(
+            np.diag([1.0, 1.0, 1.0, 1.0]) + np.eye(4, k=3) * 500.0)).numpy(), grid.range_min, grid.range_max, {})
+        assert not bool(sender.needed_anchors(pose, [far], anchors, reach).any())  # out of range: none

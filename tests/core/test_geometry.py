@@ -16,6 +16,7 @@ from vogs_cp_core import (
     pose_to_matrix,
     q2r,
     random_quaternions,
+    reaching_roi,
     rigid_inverse,
     transform_gaussians,
 )
@@ -170,3 +171,37 @@ def test_cull_to_roi_bounds_are_inclusive_and_default_opacity_is_001():
 def test_cull_to_roi_rejects_a_two_value_box():
     with pytest.raises(ValueError, match="roi_min and roi_max must each hold 3 values"):
         cull_to_roi(_random_gaussians(3, seed=17), (0.0, 0.0), (1.0, 1.0))
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_every_gaussian_culled_into_the_roi_comes_from_an_anchor_that_reaches_it(seed):
+    """Gaussians anywhere within reach of their anchors (the cube's corners included), moved and culled
+    as a sender packages them: each one kept comes from an anchor reaching_roi keeps, and the anchors
+    kept are not all of them."""
+    gen = torch.Generator().manual_seed(seed)
+    anchors = ((torch.rand(4000, 3, generator=gen) - 0.5) * torch.tensor([40.0, 40.0, 3.2])).float()
+    reach = 2.0
+    steps = torch.where(torch.rand(4000, 3, generator=gen) < 0.5, -reach, reach)  # corners: the farthest
+    steps = torch.where(torch.rand(4000, 1, generator=gen) < 0.5, steps, steps * torch.rand(4000, 3, generator=gen))
+    g = _random_gaussians(4000, seed=seed, dtype=torch.float32)
+    g = Gaussians(anchors + steps, g.scales, g.rotations, torch.ones(4000), g.semantics)
+    rng = np.random.default_rng(seed)
+    transform = pose_to_matrix([*rng.uniform(-25, 25, 2), rng.uniform(-0.5, 0.5), 0.0, 0.0, rng.uniform(-180, 180)])
+    roi_min, roi_max = (-20.0, -20.0, -2.3), (20.0, 20.0, 0.9)
+    kept = reaching_roi(anchors, reach, transform, roi_min, roi_max)
+    _, culled = cull_to_roi(transform_gaussians(g, transform), roi_min, roi_max)
+    assert bool(culled.any()) and not bool(kept.all())
+    assert not bool((culled & ~kept).any())
+    # with no reach an anchor is kept exactly when its own point is in the box (up to the margin)
+    _, anchors_in = cull_to_roi(transform_gaussians(Gaussians(anchors, g.scales, g.rotations, g.opacities, g.semantics),
+                                                    transform), roi_min, roi_max)
+    assert not bool((anchors_in & ~reaching_roi(anchors, 0.0, transform, roi_min, roi_max)).any())
+
+
+def test_reaching_roi_rejects_bad_shapes():
+    with pytest.raises(ValueError, match=r"anchors must be \[P, 3\]"):
+        reaching_roi(torch.zeros(4, 2), 1.0, torch.eye(4), (0, 0, 0), (1, 1, 1))
+    with pytest.raises(ValueError, match="transform must be"):
+        reaching_roi(torch.zeros(4, 3), 1.0, torch.eye(3), (0, 0, 0), (1, 1, 1))
+    with pytest.raises(ValueError, match=">= 0"):
+        reaching_roi(torch.zeros(4, 3), -1.0, torch.eye(4), (0, 0, 0), (1, 1, 1))
