@@ -83,6 +83,14 @@ def check_roi(roi_min: Any, roi_max: Any) -> tuple[tuple[float, float, float], t
     return lo, hi  # type: ignore[return-value]
 
 
+_LAST_ROW, _EYE3 = np.array([0.0, 0.0, 0.0, 1.0]), np.eye(3)
+
+
+def _allclose(a: np.ndarray, b: np.ndarray, atol: float, rtol: float = 1e-5) -> bool:
+    """np.allclose of finite arrays without its generic machinery (50 us a call: every message carries a pose)."""
+    return bool((np.abs(a - b) <= atol + rtol * np.abs(b)).all())
+
+
 def check_pose(name: str, value: Any) -> np.ndarray:
     """A rigid pose [4, 4] (numpy or torch) -> float64 numpy [4, 4], read-only."""
     if _is_tensor(value):
@@ -96,9 +104,7 @@ def check_pose(name: str, value: Any) -> np.ndarray:
     if not np.isfinite(pose).all():
         raise ProtocolError(reason="nonfinite", message=f"{name} has non-finite entries")
     rot = pose[:3, :3]
-    if not np.allclose(pose[3], (0.0, 0.0, 0.0, 1.0), atol=1e-6) or not np.allclose(
-        rot @ rot.T, np.eye(3), atol=1e-4
-    ):
+    if not _allclose(pose[3], _LAST_ROW, 1e-6) or not _allclose(rot @ rot.T, _EYE3, 1e-4):
         raise _fail(f"{name} is not a rigid transform (orthonormal rotation, last row 0 0 0 1)")
     pose.setflags(write=False)
     return pose
