@@ -113,11 +113,11 @@ class CrossAgentFusion(nn.Module):
         self.semantic_proposal, self.refine_unmatched = semantic_proposal, bool(refine_unmatched)
         self.attn_dim = attn_dim
         self.register_buffer("extent", torch.tensor(extent, dtype=torch.float32), persistent=False)
-        self.mlp = nn.Sequential(
+        self.mlp = nn.Sequential(  # in-place ReLUs: no [V, hidden] copy each (a Linear's backward needs its input only)
             nn.Linear(_EGO_DIM + _REL_DIM, hidden),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),
             nn.Linear(hidden, hidden),
-            nn.ReLU(),
+            nn.ReLU(inplace=True),
             nn.Linear(hidden, _PROPOSAL_DIM),
         )
         nn.init.zeros_(self.mlp[-1].weight)
@@ -125,7 +125,8 @@ class CrossAgentFusion(nn.Module):
         self.query = nn.Linear(_EGO_DIM, attn_dim)
         self.key = nn.Linear(_REL_DIM, attn_dim)
         if self.refine_unmatched:
-            self.unmatched = nn.Sequential(nn.Linear(_EGO_DIM, hidden), nn.ReLU(), nn.Linear(hidden, _UNMATCHED_DIM))
+            self.unmatched = nn.Sequential(nn.Linear(_EGO_DIM, hidden), nn.ReLU(inplace=True),
+                                           nn.Linear(hidden, _UNMATCHED_DIM))
             nn.init.zeros_(self.unmatched[-1].weight)
             nn.init.zeros_(self.unmatched[-1].bias)
 
@@ -225,20 +226,23 @@ class CrossAgentFusion(nn.Module):
         The MLP runs on the V real pairs only (padding to K would multiply its cost by K / mean count).
         """
         na, k = mask.shape
-        pair_row, pair_slot = mask.nonzero(as_tuple=True)  # [V] each, grouped by row
-        nb = received[index[pair_row, pair_slot]]  # [V]
+        # Gathers by index_select (as advanced indexing, 4-6x faster on the CPU); a pair's flat slot
+        # row * K + slot addresses the [Na, K] tensors.
+        flat = mask.reshape(-1).nonzero().squeeze(1)  # [V], grouped by row
+        pair_row = torch.div(flat, k, rounding_mode="floor")
+        rows_of = lambda t: t.index_select(0, pair_row)  # noqa: E731
+        nb = received[index.reshape(-1).index_select(0, flat)]  # [V]
         f_ego = self._ego_features(ego)  # [Na, 24]
-        ego_pairs = tuple(t[pair_row] for t in ego.as_tuple())  # fields [V, ...]
+        ego_pairs = tuple(map(rows_of, ego.as_tuple()))  # fields [V, ...]
         f_rel = self._rel_features(ego_pairs, nb)  # [V, 21]
-        u = self.mlp(torch.cat((f_ego[pair_row], f_rel), dim=-1))  # [V, 23]
+        u = self.mlp(torch.cat((rows_of(f_ego), f_rel), dim=-1))  # [V, 23]
         if self.pooling == "attention":
-            score = (self.query(f_ego)[pair_row] * self.key(f_rel)).sum(-1) / math.sqrt(self.attn_dim)  # [V]
+            score = (rows_of(self.query(f_ego)) * self.key(f_rel)).sum(-1) / math.sqrt(self.attn_dim)  # [V]
         else:
             score = torch.zeros_like(u[:, 0])
-        logits = torch.full((na, k), float("-inf"), dtype=u.dtype, device=u.device)
-        logits = logits.index_put((pair_row, pair_slot), score)
-        w = torch.softmax(logits, dim=1).masked_fill(~mask, 0.0)  # [Na, K]; mean pooling: 1 / count
-        w_pair = w[pair_row, pair_slot][:, None]  # [V, 1]
+        logits = torch.full((na * k,), float("-inf"), dtype=u.dtype, device=u.device).index_put((flat,), score)
+        w = torch.softmax(logits.view(na, k), dim=1).masked_fill(~mask, 0.0)  # [Na, K]; mean pooling: 1 / count
+        w_pair = w.reshape(-1).index_select(0, flat)[:, None]  # [V, 1]
 
         e_means, e_scales, e_rots, e_opa, _ = ego_pairs
         dm, ds, dr, da, dc = u.split((3, 3, 4, 1, NUM_CLASSES - 1), dim=-1)

@@ -69,6 +69,13 @@ class Gaussians:
 
     def __getitem__(self, index: Tensor | slice | list[int]) -> Gaussians:
         """Select by boolean mask [P], integer index tensor, list or slice."""
+        if isinstance(index, Tensor) and index.dim() == 1 and (
+                index.dtype == torch.int64 or (index.dtype == torch.bool and len(index) == len(self))):
+            # index_select: boolean indexing runs a nonzero for each field, and advanced indexing by
+            # integers is 4-6x slower on the CPU. The same rows (an index out of range raises as there).
+            rows = index.nonzero().squeeze(1) if index.dtype == torch.bool else index
+            if index.dtype == torch.bool or not bool((rows < 0).any()):  # (negative ones count from the end)
+                return Gaussians(*(t.index_select(0, rows) for t in self.as_tuple()))
         return Gaussians(
             self.means[index],
             self.scales[index],

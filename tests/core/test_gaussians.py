@@ -79,6 +79,12 @@ def test_len_and_selection_by_mask_index_and_slice():
     assert torch.equal(g[torch.tensor([4, 1])].opacities, g.opacities[[4, 1]])
     assert len(g[1:3]) == 2 and torch.equal(g[1:3].means, g.means[1:3])
     assert len(g[torch.zeros(5, dtype=torch.bool)]) == 0
+    # every field selected alike, repeats, negative indices and an index out of range as in torch
+    for index in (mask, torch.tensor([4, 1, 1]), torch.tensor([-1, 0]), torch.tensor([], dtype=torch.long)):
+        for got, field in zip(g[index].as_tuple(), g.as_tuple()):
+            assert torch.equal(got, field[index])
+    with pytest.raises(IndexError):
+        g[torch.tensor([5])]
 
 
 def test_cat_stacks_in_order_and_rejects_an_empty_list():
