@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
@@ -141,11 +142,13 @@ class OccupancyMetric:
         "per_class": {label: IoU or None} for labels 1..num_classes-1, "bev": {"vehicle", "road",
         "other": IoU or None}, "absent": [labels absent from GT and prediction]}.
         """
-        cm = self._confusion.double()
+        # numpy on the [gt, pred] counts (per-element torch reads took ~30 us each: 3 scores a frame)
+        cm = self._confusion.double().numpy()
         per_class: dict[int, float | None] = {}
         absent: list[int] = []
+        class_iou = _ious_from_counts(cm)
         for label in self.semantic_labels:
-            iou = _iou_from_counts(cm, label)
+            iou = class_iou[label]
             per_class[label] = iou
             if iou is None:
                 absent.append(label)
@@ -153,13 +156,13 @@ class OccupancyMetric:
         miou = sum(present) / len(present) if present else None
 
         occupied = slice(1, self.num_classes)  # labels 1..num_classes-1
-        tp = cm[occupied, occupied].sum().item()
-        fp = cm[self.empty_label, occupied].sum().item()
-        fn = cm[occupied, self.empty_label].sum().item()
+        tp = float(cm[occupied, occupied].sum())
+        fp = float(cm[self.empty_label, occupied].sum())
+        fn = float(cm[occupied, self.empty_label].sum())
         iou = _ratio(tp, tp + fp + fn)
 
-        bev = self._bev.double()
-        bev_scores = {name: _iou_from_counts(bev, code) for code, name in enumerate(BEV_CLASSES, start=1)}
+        bev_iou = _ious_from_counts(self._bev.double().numpy())
+        bev_scores = {name: bev_iou[code] for code, name in enumerate(BEV_CLASSES, start=1)}
         return {"iou": iou, "precision": _ratio(tp, tp + fp), "recall": _ratio(tp, tp + fn), "miou": miou,
                 "per_class": per_class, "bev": bev_scores, "absent": absent}
 
@@ -223,12 +226,15 @@ class OccupancyMetric:
         return codes
 
 
-def _iou_from_counts(cm: Tensor, k: int) -> float | None:
-    """IoU in percent of class k from a [gt, pred] confusion matrix; None if k is in neither."""
-    tp = cm[k, k].item()
-    fn = cm[k, :].sum().item() - tp
-    fp = cm[:, k].sum().item() - tp
-    return _ratio(tp, tp + fp + fn)
+def _ious_from_counts(cm: np.ndarray) -> list[float | None]:
+    """IoU in percent of every class k from a [gt, pred] confusion matrix (float64); None where k is in neither."""
+    diag, gt, pred = np.diag(cm), cm.sum(axis=1), cm.sum(axis=0)
+    out = []
+    for k in range(len(cm)):
+        tp = float(diag[k])
+        fn, fp = float(gt[k]) - tp, float(pred[k]) - tp
+        out.append(_ratio(tp, tp + fp + fn))
+    return out
 
 
 def _ratio(tp: float, union: float) -> float | None:
