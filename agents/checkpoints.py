@@ -16,6 +16,7 @@ trainer (``agents.tools.training``) writes them.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -86,6 +87,23 @@ def load_checkpoint(path: str | Path | None = None) -> dict:
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT or "encoder" not in ckpt:
         raise CheckpointError(f"{path}: not a vogs-cp checkpoint of format {CHECKPOINT_FORMAT}")
     return ckpt
+
+
+def read_checkpoint(path: str | Path | None = None) -> dict:
+    """``load_checkpoint``, read once per process while the file stays the same (path, size and mtime):
+    a vehicle reads its checkpoint to choose its models, build its encoder and build its fusion, three
+    reads of the same file otherwise (about 0.15 s of CPU each). The dict is shared: read it, never
+    change it (training and evaluation use load_checkpoint, which returns a fresh one)."""
+    found = shipped_checkpoint() if path is None else checkpoint_path(path)
+    if found is None or not found.is_file():
+        return load_checkpoint(path)  # its error
+    stat = found.stat()
+    return _read_once(str(found.resolve()), stat.st_mtime_ns, stat.st_size)
+
+
+@functools.lru_cache(maxsize=4)
+def _read_once(path: str, _mtime_ns: int, _size: int) -> dict:
+    return load_checkpoint(path)
 
 
 def save_checkpoint(path: str | Path, ckpt: dict) -> None:
@@ -173,12 +191,12 @@ def choose_models(encoder: str, fusion: str, checkpoint: str | None = None) -> M
             raise CheckpointError(f"--ckpt {checkpoint}: --encoder {encoder} and --fusion {fusion} use no checkpoint "
                                   "(the learned encoder and fusion do)")
         try:
-            ckpt = load_checkpoint(checkpoint)
+            ckpt = read_checkpoint(checkpoint)
         except CheckpointError as exc:
             raise CheckpointError(f"--ckpt: {exc}") from None
     elif needs:
         try:
-            ckpt = load_checkpoint(None)
+            ckpt = read_checkpoint(None)
         except CheckpointError as exc:
             if "learned" in (encoder, fusion):
                 raise CheckpointError(f"--encoder/--fusion learned needs a trained checkpoint: {exc}") from None

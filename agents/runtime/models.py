@@ -15,8 +15,8 @@ import torch
 from vogs_cp.agents.checkpoints import (
     CheckpointError,
     encoder_from_checkpoint,
-    load_checkpoint,
-    load_fusion,
+    fusion_from_checkpoint,
+    read_checkpoint,
     splat_radius,
 )
 from vogs_cp.errors import VogsCpError
@@ -87,7 +87,7 @@ class LearnedEncoder:
     def __init__(self, *, checkpoint: str | None = None, device: str = "cpu", max_gaussians: int | None = None) -> None:
         """max_gaussians: keep the N most opaque of the checkpoint's Gaussians (None: all of them)."""
         try:
-            ckpt = load_checkpoint(checkpoint)
+            ckpt = read_checkpoint(checkpoint)
             self.model = encoder_from_checkpoint(ckpt)
         except CheckpointError as exc:
             raise EncoderError(f"--encoder learned needs a trained checkpoint: {exc}") from None
@@ -212,6 +212,6 @@ def make_fusion(variant: str, *, device: str = "cpu", checkpoint: str | None = N
     if variant != "learned":
         return Fusion(variant)
     try:
-        return Fusion(variant, load_fusion(checkpoint, device=device).eval())
+        return Fusion(variant, fusion_from_checkpoint(read_checkpoint(checkpoint)).to(device).eval())
     except CheckpointError as exc:
         raise VogsCpError(f"--fusion learned needs a trained checkpoint: {exc}") from None

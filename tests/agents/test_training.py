@@ -15,6 +15,7 @@ from vogs_cp.agents.checkpoints import (
     load_checkpoint,
     load_encoder,
     load_fusion,
+    read_checkpoint,
     save_checkpoint,
 )
 from vogs_cp.agents.tools.training import TrainConfig, Trainer, lr_factor
@@ -59,6 +60,30 @@ def test_checkpoint_round_trip_with_weights_only(tmp_path) -> None:
     original.load_state_dict(ckpt["encoder"])
     a, b = original.eval()(images, l2i)[0], enc(images, l2i)[0]
     assert all(torch.equal(x, y) for x, y in zip(a.as_tuple(), b.as_tuple()))
+
+
+def test_a_vehicle_reads_its_checkpoint_once_until_the_file_changes(tmp_path, monkeypatch) -> None:
+    """read_checkpoint (model choice, encoder and fusion of one vehicle) reads a file once, again after
+    it was rewritten, and never caches a failure."""
+    path = tmp_path / "model.pt"
+    save_checkpoint(path, _checkpoint())
+    reads = []
+    real = checkpoints.load_checkpoint
+    monkeypatch.setattr(checkpoints, "load_checkpoint", lambda p=None: reads.append(p) or real(p))
+    first = read_checkpoint(path)
+    assert read_checkpoint(str(path)) is first and len(reads) == 1
+    ckpt = _checkpoint()
+    ckpt["splat"] = {"radius_sigmas": 2.5}
+    ckpt["history"]["collab-learned"] = {"config": {"lr": 1e-4}, "metrics": {}}
+    save_checkpoint(path, ckpt)  # another size (and mtime): read again
+    assert read_checkpoint(path)["splat"]["radius_sigmas"] == 2.5 and len(reads) == 2
+    path.write_bytes(b"not a checkpoint")
+    for _ in range(2):
+        with pytest.raises(CheckpointError, match="not a readable"):
+            read_checkpoint(path)
+    assert len(reads) == 4
+    with pytest.raises(MissingCheckpointError):
+        read_checkpoint(tmp_path / "absent.pt")
 
 
 def test_missing_and_foreign_checkpoints_are_typed_errors(tmp_path, monkeypatch) -> None:
