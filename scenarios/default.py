@@ -11,7 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from vogs_cp.scenarios.errors import ScenarioError
-from vogs_cp.scenarios.generate import DEFAULT_IMAGE_SIZE, GENERATOR_VERSION, generate_town
+from vogs_cp.scenarios.generator_spec import DEFAULT_IMAGE_SIZE, GENERATOR_VERSION
 
 log = logging.getLogger(__name__)
 
@@ -19,6 +19,14 @@ DEFAULT_SEED = 7
 DEFAULT_CAVS = 3
 DEFAULT_FRAMES = 20
 STAMP_FILE = "vogs_default.json"
+
+
+def generate_town(*args, **kwargs):
+    """scenarios.generate.generate_town, imported when a scenario is generated: it loads the renderer
+    and numba, which finding an existing default scenario (every run's launcher) needs neither of."""
+    from vogs_cp.scenarios.generate import generate_town as generate
+
+    return generate(*args, **kwargs)
 
 
 def _stamp() -> dict:

@@ -26,6 +26,7 @@ from tqdm import tqdm
 
 from vogs_cp.scenarios.dataset import CAMERA_NAMES
 from vogs_cp.scenarios.errors import ScenarioError
+from vogs_cp.scenarios.generator_spec import DEFAULT_IMAGE_SIZE, GENERATOR_VERSION  # noqa: F401 - re-exported
 from vogs_cp.scenarios.pcd import pack_rgb_float, write_pcd
 from vogs_cp.scenarios.render import (
     BACKENDS,
@@ -45,8 +46,6 @@ from vogs_cp.scenarios.town import Town, Track, build_town
 
 log = logging.getLogger(__name__)
 
-GENERATOR_VERSION = 1
-DEFAULT_IMAGE_SIZE = (400, 300)
 DEFAULT_SPLITS: Mapping[str, int] = {"train": 1, "validate": 1, "test": 1}
 SPLIT_CODES = {"train": 0, "validate": 1, "test": 2}
 MAX_CAVS = 7

@@ -64,3 +64,15 @@ def test_concurrent_first_use_gives_one_complete_folder(monkeypatch, tmp_path):
     assert len(set(results)) == 1
     assert len(open_dataset(results[0]).scenarios[0].timestamps) == 1
     assert not list(tmp_path.glob(".default-tmp-*"))
+
+
+def test_finding_the_default_scenario_loads_neither_the_generator_nor_numba():
+    """Every run's launcher resolves the default scenario before it starts any process: the generator
+    (and numba with it) loads only when a scenario is generated."""
+    import subprocess
+    import sys
+
+    code = ("import sys; import vogs_cp.scenarios.default, vogs_cp.agents.launch.resolve; "
+            "print(sorted(m for m in ('numba', 'vogs_cp.scenarios.generate') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
+    assert out.stdout.strip() == "[]", out.stdout + out.stderr

@@ -1,0 +1,6 @@
+"""What identifies the generator's output: a default scenario cached under another version or image size
+is generated again. Apart from generate.py, so that finding the default scenario (every run's launcher
+does) loads neither the renderer nor numba."""
+
+GENERATOR_VERSION = 1
+DEFAULT_IMAGE_SIZE = (400, 300)  # (width, height) of the generated camera images
