@@ -413,6 +413,8 @@ class GaussianEncoder(nn.Module):
         ``anchor_positions`` and ``reach_m`` tell where an anchor's Gaussian can end up."""
         b, (h, w), l2i = features.batch, features.image_hw, features.lidar_to_image
         index = None if select is None else _anchor_index(select, self.cfg.num_gaussians)
+        if index is not None and len(index) == 0:  # nothing to refine (no receiver's ROI reaches an anchor)
+            return [Gaussians.empty(dtype=l2i.dtype, device=l2i.device) for _ in range(b)]
         pick = (lambda t: t) if index is None else (lambda t: t.index_select(1, index.to(t.device)))  # noqa: E731
         if features.backend == "numba":
             # The first block's inputs up to its sampling depend on the parameters alone.

@@ -413,6 +413,9 @@ def test_refining_selected_anchors_gives_their_gaussians_of_the_whole_set(backen
     for x, y, z in zip(part.as_tuple(), whole[mask].as_tuple(), by_index.as_tuple()):
         assert torch.allclose(x, y, rtol=1e-6, atol=1e-6)
         assert torch.equal(x, z)  # indices in any order: anchor order out
+    with torch.no_grad():
+        none = model(images, l2i, backend=backend, select=torch.zeros_like(mask))[0]
+    assert len(none) == 0 and none.dtype == whole.dtype  # no anchor selected: an empty set
     with pytest.raises(ValueError, match="bool mask"):
         model(images, l2i, select=mask[:-1])
     with pytest.raises(ValueError, match="outside"):
