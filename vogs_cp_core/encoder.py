@@ -23,6 +23,8 @@ frames); a keypoint within float32 rounding of an image border may be valid on o
 moves that Gaussian by about a millimetre (tests/core/test_encoder.py states the tolerances). "auto", the
 default, is "numba" on the CPU when no gradient can be asked for (under ``torch.no_grad()`` or with every
 parameter frozen), else "torch". ``warm_up()`` compiles the kernel ahead of the first frame.
+``image_features`` and ``gaussians_from(select=)`` are forward's two halves: a sender computes the
+first ahead and refines only the anchors whose Gaussians can reach a receiver (``reach_m``).
 
 Supervision: only the Gaussians of the last block are supervised, through the occupancy splatted from
 them (cross-entropy + Lovász); the earlier blocks, the anchors, the backbone and ``empty_weight`` learn
