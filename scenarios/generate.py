@@ -26,7 +26,7 @@ from tqdm import tqdm
 
 from vogs_cp.scenarios.dataset import CAMERA_NAMES
 from vogs_cp.scenarios.errors import ScenarioError
-from vogs_cp.scenarios.generator_spec import DEFAULT_IMAGE_SIZE, GENERATOR_VERSION  # noqa: F401 - re-exported
+from vogs_cp.scenarios.generator_spec import DEFAULT_IMAGE_SIZE, GENERATOR_VERSION
 from vogs_cp.scenarios.pcd import pack_rgb_float, write_pcd
 from vogs_cp.scenarios.render import (
     BACKENDS,

@@ -73,6 +73,7 @@ def test_finding_the_default_scenario_loads_neither_the_generator_nor_numba():
     import sys
 
     code = ("import sys; import vogs_cp.scenarios.default, vogs_cp.agents.launch.resolve; "
+            "from vogs_cp.scenarios import GENERATOR_VERSION, DEFAULT_IMAGE_SIZE; "
             "print(sorted(m for m in ('numba', 'vogs_cp.scenarios.generate') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=True)
     assert out.stdout.strip() == "[]", out.stdout + out.stderr
