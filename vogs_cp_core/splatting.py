@@ -222,6 +222,31 @@ def support_pairs(
     return SplatPairs(gi, vox, w, len(g))
 
 
+@torch.no_grad()
+def label_flips(
+    g: Gaussians, grid: VoxelGrid, *, empty: EmptyGaussian, gt: Tensor, radius_sigmas: float = 3.0
+) -> Tensor:
+    """How many voxels' labels each Gaussian decides -> float64 [P]: the voxels of its support, with a
+    known label in gt (uint8 [X, Y, Z], 0 unknown), whose additive label (against ``empty``) would
+    change were it left out alone. What ``vogs-cp train --num-gaussians`` ranks anchors by."""
+    if gt.shape != grid.shape:
+        raise ValueError(f"gt must be [{', '.join(map(str, grid.shape))}], got {list(gt.shape)}")
+    g = g.detach().to(dtype=torch.float32)
+    pairs = support_pairs(g, grid, radius_sigmas=radius_sigmas)
+    coef = pair_coefficients(g, "additive")
+    sums = pairs.sums(coef, grid).reshape(-1, NUM_CLASSES)
+    weight = torch.as_tensor(empty.weight, dtype=torch.float32).detach().reshape(())
+    sums[:, EMPTY_CHANNEL] = weight * empty_density(empty, grid, dtype=torch.float32, device=sums.device).reshape(-1)
+    gi, vox = pairs.gi.long(), pairs.vox.long()
+    contrib = pairs.w.float().unsqueeze(-1) * coef.index_select(0, gi)  # [N, 13]
+    contrib[:, EMPTY_CHANNEL] = 0.0  # the empty channel is the empty Gaussian's alone
+    before = sums.argmax(dim=-1).index_select(0, vox)
+    after = (sums.index_select(0, vox) - contrib).argmax(dim=-1)
+    known = gt.reshape(-1).to(sums.device).index_select(0, vox) > 0
+    flips = ((before != after) & known).double()
+    return torch.zeros(len(g), dtype=torch.float64, device=sums.device).index_add_(0, gi, flips)
+
+
 def logits_to_labels(logits: Tensor) -> Tensor:
     """logits [X, Y, Z, 13] -> labels uint8 [X, Y, Z] in 1..13 (argmax channel + 1)."""
     if logits.dim() != 4 or logits.shape[-1] != NUM_CLASSES:

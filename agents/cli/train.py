@@ -37,7 +37,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clip", type=float, default=35.0, help="gradient-norm clip (default 35)")
     parser.add_argument("--accum", type=int, default=1, help="micro-batches accumulated per step")
     parser.add_argument("--batch", type=int, default=1, help="frames per micro-batch")
-    parser.add_argument("--num-gaussians", type=int, default=6400, help="P anchors (single stage; default 6400)")
+    parser.add_argument("--num-gaussians", type=int,
+                        help="P anchors (single stage; default 6400); with --init, fewer than the checkpoint's keeps "
+                             "the N whose Gaussians decide the most voxel labels on the training split")
     parser.add_argument("--image-size", type=_image_size, default=(192, 144), help="WxH the cameras are resized to")
     parser.add_argument("--radius-sigmas", type=float, default=3.0, help="splat truncation (single stage)")
     size = parser.add_argument_group("encoder size (single stage from scratch; a checkpoint given to --init "
@@ -66,8 +68,12 @@ def main(args: argparse.Namespace) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     for name in ("steps", "accum", "batch", "num_gaussians", "checkpoint_every"):
-        if getattr(args, name) < 1:
+        if getattr(args, name) is not None and getattr(args, name) < 1:
             raise VogsCpError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    if args.num_gaussians is not None and (args.stage == "collab" or args.resume):
+        raise VogsCpError(f"--num-gaussians: with {'--stage collab' if args.stage == 'collab' else '--resume'} the "
+                          "anchors are the checkpoint's; give it to a single stage (from scratch, or with --init to "
+                          "keep fewer of a checkpoint's anchors)")
     overrides = _encoder_overrides(args)
     cfg = TrainConfig(
         stage=args.stage, data=args.data, out=args.out, fusion=args.fusion, init=args.init, steps=args.steps,

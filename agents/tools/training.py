@@ -32,7 +32,7 @@ from vogs_cp_core import Gaussians, VoxelGrid, cull_to_roi, relative_transform, 
 from vogs_cp_core.encoder import EncoderConfig, GaussianEncoder
 from vogs_cp_core.fusion import CrossAgentFusion, fuse_variant
 from vogs_cp_core.losses import occupancy_loss
-from vogs_cp_core.splatting import EmptyGaussian, SplatPairs, finish, pair_coefficients, splat, support_pairs
+from vogs_cp_core.splatting import EmptyGaussian, SplatPairs, finish, label_flips, pair_coefficients, splat, support_pairs
 
 log = logging.getLogger(__name__)
 
@@ -170,7 +170,7 @@ class TrainConfig:
     clip: float = 35.0
     accum: int = 1
     batch: int = 1
-    num_gaussians: int = 6400
+    num_gaussians: int | None = None  # None: 6400 from scratch, the checkpoint's with --init (fewer: _pruned)
     image_size: tuple[int, int] = (192, 144)
     radius_sigmas: float = 3.0
     max_frames: int | None = None
@@ -336,17 +336,56 @@ def _truncated(enc_cfg: EncoderConfig, weights: dict, num_blocks: int | None, *,
     return replace(enc_cfg, num_blocks=num_blocks), kept
 
 
+ANCHOR_PARAMETERS = ("anchor_means", "anchor_scales", "anchor_rots", "anchor_opacity", "anchor_semantics", "anchor_feat")
+
+
+def _pruned(enc_cfg: EncoderConfig, weights: dict, num_gaussians: int | None, samples: Sequence[EgoSample], *,
+            grid: VoxelGrid, radius_sigmas: float, source: str | None) -> tuple[EncoderConfig, dict]:
+    """The encoder of a checkpoint with only the ``num_gaussians`` anchors whose Gaussians decide the
+    most voxel labels on the training samples (``label_flips`` against each frame's own ground truth,
+    summed; ties to the lower index), kept in their order; every other weight as it was (None or the
+    checkpoint's count: unchanged). Fine-tuning then learns to cover what the dropped ones held."""
+    if num_gaussians is None or num_gaussians == enc_cfg.num_gaussians:
+        return enc_cfg, weights
+    if num_gaussians > enc_cfg.num_gaussians:
+        raise VogsCpError(f"--num-gaussians {num_gaussians}: the encoder of {source} has {enc_cfg.num_gaussians} "
+                          "anchors; with --init an encoder can keep fewer of them, not gain new ones")
+    model = GaussianEncoder(enc_cfg)
+    model.load_state_dict(weights)
+    model.eval()
+    empty = EmptyGaussian(weight=float(model.empty_weight))
+    flips = torch.zeros(enc_cfg.num_gaussians, dtype=torch.float64)
+    with torch.no_grad():
+        for s in _progress(samples, desc="rank anchors"):
+            g = encode(model, [s.ego], torch.device("cpu"))[0]
+            flips += label_flips(g, grid, empty=empty, gt=s.gt_ego, radius_sigmas=radius_sigmas)
+    order = torch.argsort(-flips, stable=True)  # most labels decided first
+    keep = torch.sort(order[:num_gaussians]).values
+    log.info("keeping the %d of the %d anchors of %s that decide the most voxel labels on %d training frames "
+             "(%.1f %% of the label flips)", num_gaussians, enc_cfg.num_gaussians, source, len(samples),
+             100.0 * float(flips[keep].sum() / flips.sum().clamp(min=1.0)))
+    kept = {k: (v.index_select(0, keep) if k in ANCHOR_PARAMETERS else v) for k, v in weights.items()}
+    return replace(enc_cfg, num_gaussians=num_gaussians), kept
+
+
 def _train_single(cfg: TrainConfig, *, base: dict | None, state: dict | None, grid: VoxelGrid, device) -> dict:
     if base is not None:
         enc_cfg, weights = _truncated(EncoderConfig.from_dict(base["encoder_config"]), base["encoder"],
                                       cfg.encoder_overrides.get("num_blocks"), source=cfg.init)
+        samples = load_samples(cfg.data, split="train", image_size=enc_cfg.image_size, grid=grid,
+                               max_frames=cfg.max_frames)
+        if state is None:  # (a resumed run's checkpoint has its anchors already)
+            enc_cfg, weights = _pruned(enc_cfg, weights, cfg.num_gaussians, samples, grid=grid,
+                                       radius_sigmas=cfg.radius_sigmas, source=cfg.init)
         model = GaussianEncoder(enc_cfg)
         model.load_state_dict(weights)
     else:
-        enc_cfg = EncoderConfig(num_gaussians=cfg.num_gaussians, image_size=tuple(cfg.image_size), **cfg.encoder_overrides)
+        enc_cfg = EncoderConfig(num_gaussians=cfg.num_gaussians or EncoderConfig.num_gaussians,
+                                image_size=tuple(cfg.image_size), **cfg.encoder_overrides)
         model = GaussianEncoder(enc_cfg)
+        samples = load_samples(cfg.data, split="train", image_size=enc_cfg.image_size, grid=grid,
+                               max_frames=cfg.max_frames)
     model.to(device).train()
-    samples = load_samples(cfg.data, split="train", image_size=enc_cfg.image_size, grid=grid, max_frames=cfg.max_frames)
     log.info("single stage: %d training frames, %d Gaussians, %d parameters", len(samples),
              enc_cfg.num_gaussians, sum(p.numel() for p in model.parameters()))
     trainer = Trainer(list(model.parameters()), cfg)

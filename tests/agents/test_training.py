@@ -288,9 +288,51 @@ def test_the_train_command_sets_the_encoder_size_and_the_runtime_builds_it(tmp_p
     assert len(one.blocks) == 1 and load_checkpoint(shrunk)["encoder_config"]["embed_dim"] == 16
     torch.testing.assert_close(one.blocks[0].ffn[0].weight, two.blocks[0].ffn[0].weight, atol=1e-6, rtol=0)
     torch.testing.assert_close(one.anchor_feat, two.anchor_feat, atol=1e-6, rtol=0)
-    for flags in (["--num-blocks", "3"], ["--embed-dim", "8"]):  # blocks it never had; another size
+    for flags in (["--num-blocks", "3"], ["--embed-dim", "8"], ["--num-gaussians", "65"]):  # more than it has; another size
         assert cli_main(["train", "--stage", "single", "--data", str(data), "--out", str(tmp_path / "x.pt"), "--init",
                          str(out), *flags, "--steps", "1", "--device", "cpu"]) == 2
+    assert cli_main(refused[:-2] + ["--num-gaussians", "40"]) == 2  # a collab stage's anchors are the checkpoint's
+
+
+def test_fewer_num_gaussians_with_init_keeps_the_anchors_that_decide_the_most_labels(tmp_path) -> None:
+    """--init with a smaller --num-gaussians keeps that many anchors of the checkpoint's encoder, in their
+    order, those with the most label flips on the training split (label_flips against each frame's ego
+    ground truth); every other weight as it was."""
+    from vogs_cp.agents.tools.training import encode, load_samples
+    from vogs_cp.cli import main as cli_main
+    from vogs_cp.scenarios.generate import generate_town
+    from vogs_cp_core import VoxelGrid
+    from vogs_cp_core.splatting import EmptyGaussian, label_flips
+
+    data = tmp_path / "ds"
+    generate_town(data, seed=5, n_cavs=2, n_frames=1, splits={"train": 1}, image_size=(64, 48), progress=False)
+    base = tmp_path / "base.pt"
+    assert cli_main(["train", "--stage", "single", "--data", str(data), "--out", str(base), "--steps", "3",
+                     "--warmup", "1", "--num-gaussians", "64", "--image-size", "64x48", "--num-blocks", "1",
+                     "--embed-dim", "16", "--device", "cpu"]) == 0
+    ckpt = load_checkpoint(base)  # three steps leave every voxel to the empty Gaussian: weaken it
+    ckpt["encoder"]["empty_weight"] = torch.tensor(0.02)
+    save_checkpoint(base, ckpt)
+    pruned = tmp_path / "pruned.pt"
+    assert cli_main(["train", "--stage", "single", "--data", str(data), "--out", str(pruned), "--init", str(base),
+                     "--num-gaussians", "40", "--steps", "1", "--warmup", "1", "--lr", "1e-12", "--device",
+                     "cpu"]) == 0
+    before, after = encoder_from_checkpoint(load_checkpoint(base)), encoder_from_checkpoint(load_checkpoint(pruned))
+    assert load_checkpoint(pruned)["encoder_config"]["num_gaussians"] == 40 and after.anchor_feat.shape == (40, 16)
+    # which anchor each kept row was: its feature row is the base's (lr 1e-12: one step moves nothing visible)
+    dist = torch.cdist(after.anchor_feat.detach(), before.anchor_feat.detach())
+    kept = dist.argmin(dim=1)
+    assert float(dist.min(dim=1).values.max()) < 1e-4 and bool((kept[1:] > kept[:-1]).all())  # in order
+    for name in ("anchor_means", "anchor_scales", "anchor_rots", "anchor_opacity", "anchor_semantics"):
+        torch.testing.assert_close(getattr(after, name), getattr(before, name)[kept], atol=1e-6, rtol=0)
+    torch.testing.assert_close(after.blocks[0].ffn[0].weight, before.blocks[0].ffn[0].weight, atol=1e-6, rtol=0)
+    samples = load_samples(data, split="train", image_size=(64, 48), grid=VoxelGrid())
+    empty = EmptyGaussian(weight=float(before.empty_weight))
+    flips = sum(label_flips(encode(before, [s.ego], torch.device("cpu"))[0], VoxelGrid(), empty=empty, gt=s.gt_ego)
+                for s in samples)
+    dropped = torch.ones(64, dtype=torch.bool)
+    dropped[kept] = False
+    assert float(flips[kept].min()) >= float(flips[dropped].max()) and float(flips.sum()) > 0
 
 
 @pytest.mark.parametrize("refine_unmatched", [True, False])

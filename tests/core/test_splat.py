@@ -393,3 +393,25 @@ def test_slp_compilation_can_be_turned_off(monkeypatch):
     assert not _splat_numba.slp_enabled()
     _splat_numba._SlpKernel(record)()
     assert seen == [1, 0]
+
+
+def test_label_flips_count_the_known_voxels_each_gaussian_decides_alone():
+    """label_flips against leaving each Gaussian out and splatting the rest again, on a grid with
+    unknown voxels (gt 0), which never count."""
+    from vogs_cp_core.splatting import label_flips, splat_labels
+
+    g = random_gaussians(24, seed=11, dtype=torch.float32)
+    empty = EmptyGaussian(weight=0.3)
+    gt = torch.randint(0, 14, GRID.shape, generator=torch.Generator().manual_seed(3), dtype=torch.uint8)
+    labels, _ = splat_labels(g, GRID, empty=empty)
+    expected = []
+    for i in range(len(g)):
+        keep = torch.arange(len(g)) != i
+        without, _ = splat_labels(g[keep], GRID, empty=empty)
+        expected.append(int(((without != labels) & (gt > 0)).sum()))
+    flips = label_flips(g, GRID, empty=empty, gt=gt)
+    assert flips.dtype == torch.float64 and flips.shape == (len(g),)
+    assert flips.tolist() == expected
+    assert sum(expected) > 0 and min(expected) == 0  # some decide labels, some none
+    with pytest.raises(ValueError, match="gt must be"):
+        label_flips(g, GRID, empty=empty, gt=gt[:, :, :2])
