@@ -290,10 +290,11 @@ _SLP_KERNEL, _SLP_KERNEL_SERIAL = _SlpKernel(kernel), _SlpKernel(kernel_serial)
 @numba.njit(cache=True, nogil=True, boundscheck=False)
 def prepare(means, scales, rots, opac, sem, vmin, vsize, shape, radius_sigmas, probabilistic, lo, hi, prec, cov,
             coef):
-    """Per Gaussian, in float64: the clipped cube bounds lo, hi [P, 3] (as splat.cube_bounds), the
+    """Per Gaussian, computed in float64: the clipped cube bounds lo, hi [P, 3] (as splat.cube_bounds), the
     precision entries prec [P, 6] (as splat.precision6), the covariance entries xx, xy, yy, zz cov [P, 4]
     (the ellipsoid's extent in x, y and z) and the pair coefficients coef [P, 16] (as
-    splat.pair_coefficients); the torch versions of these took longer than the kernel itself."""
+    splat.pair_coefficients), each stored in its array's dtype (the kernel's: prec and coef float32, cov
+    float64); the torch versions of these took longer than the kernel itself."""
     n = means.shape[0]
     for i in range(n):
         w, x, y, z = f64(rots[i, 0]), f64(rots[i, 1]), f64(rots[i, 2]), f64(rots[i, 3])
@@ -331,6 +332,27 @@ def prepare(means, scales, rots, opac, sem, vmin, vsize, shape, radius_sigmas, p
         else:
             for k in range(sem.shape[1]):
                 coef[i, k] = a_i * f64(sem[i, k])
+
+
+@numba.njit(cache=True, nogil=True, boundscheck=False)
+def in_order(means, prec, cov, coef, opac, lo, hi, ny, nz):
+    """The kernel's arrays with the Gaussians sorted by their cube's first voxel (x, then y, then z; ties
+    in index order, np.argsort's stable order), so that neighbours in the grid add up one after the other
+    (cache locality): one compiled call (numpy's key, sort and seven gathers took a fifth of a learned
+    frame's splat)."""
+    n = lo.shape[0]
+    key = np.empty(n, dtype=np.int64)
+    for i in range(n):
+        key[i] = (np.int64(lo[i, 0]) * ny + lo[i, 1]) * nz + lo[i, 2]
+    order = np.argsort(key, kind="mergesort")
+    s_means, s_prec, s_cov = np.empty_like(means), np.empty_like(prec), np.empty_like(cov)
+    s_coef, s_opac = np.empty_like(coef), np.empty_like(opac)
+    s_lo, s_hi = np.empty_like(lo), np.empty_like(hi)
+    for k in range(n):
+        i = order[k]
+        s_means[k], s_prec[k], s_cov[k], s_coef[k] = means[i], prec[i], cov[i], coef[i]
+        s_opac[k], s_lo[k], s_hi[k] = opac[i], lo[i], hi[i]
+    return s_means, s_prec, s_cov, s_coef, s_opac, s_lo, s_hi
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
@@ -386,13 +408,13 @@ def support_pairs(g: Gaussians, grid: VoxelGrid, *, radius_sigmas: float, suppor
         means, scales, rots = _np(g.means), _np(g.scales), _np(g.rotations)
         opac, sem = _np(g.opacities), _np(g.semantics)
     lo, hi = np.empty((n, 3), dtype=np.int32), np.empty((n, 3), dtype=np.int32)
-    prec, coef = np.empty((n, 6), dtype=np.float64), np.zeros((n, LANES), dtype=np.float64)
+    prec, coef = np.empty((n, 6), dtype=np.float32), np.zeros((n, LANES), dtype=np.float32)
     cov = np.empty((n, 4), dtype=np.float64)
     vmin = np.asarray(grid.range_min, dtype=np.float64)
     vsize = np.asarray(grid.voxel_size, dtype=np.float64)
     shape = np.asarray(grid.shape, dtype=np.int64)
     prepare(means, scales, rots, opac, sem, vmin, vsize, shape, float(radius_sigmas), False, lo, hi, prec, cov, coef)
-    args = (means, prec.astype(np.float32), cov, lo, hi, vmin.astype(np.float32), vsize.astype(np.float32),
+    args = (means, prec, cov, lo, hi, vmin.astype(np.float32), vsize.astype(np.float32),
             np.float32(radius_sigmas**2), support == "ellipsoid", Z_SCAN, shape)
     start = np.zeros(n + 1, dtype=np.int64)
     none = np.zeros(0, dtype=np.int64)
@@ -446,14 +468,13 @@ def accumulate_lanes(
         opac, sem = _np(g.opacities), _np(g.semantics)
     n = means.shape[0]
     lo, hi = np.empty((n, 3), dtype=np.int32), np.empty((n, 3), dtype=np.int32)
-    prec, coef = np.empty((n, 6), dtype=np.float64), np.zeros((n, LANES), dtype=np.float64)
+    prec, coef = np.empty((n, 6), dtype=np.float32), np.zeros((n, LANES), dtype=np.float32)
     cov = np.empty((n, 4), dtype=np.float64)
     vmin = np.asarray(grid.range_min, dtype=np.float64)
     vsize = np.asarray(grid.voxel_size, dtype=np.float64)
     prepare(means, scales, rots, opac, sem, vmin, vsize, np.asarray(grid.shape, dtype=np.int64),
             float(radius_sigmas), mode == "probabilistic", lo, hi, prec, cov, coef)
-    # Gaussians that are neighbours in the grid run one after the other (cache locality)
-    order = np.argsort((lo[:, 0].astype(np.int64) * ny + lo[:, 1]) * nz + lo[:, 2], kind="stable")
+    ordered = in_order(means, prec, cov, coef, opac, lo, hi, ny, nz)
     threads = max(1, min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS))
     numba.set_num_threads(threads)
     n_slabs = 1 if threads == 1 else min(nx, 4 * threads)
@@ -463,13 +484,7 @@ def accumulate_lanes(
         use_workqueue_threading()
     with contextlib.nullcontext() if threads == 1 else _PARALLEL_LOCK:
         run(
-            means[order],
-            prec[order].astype(np.float32),
-            cov[order],
-            coef[order].astype(np.float32),
-            opac[order],
-            lo[order],
-            hi[order],
+            *ordered,
             vmin.astype(np.float32),
             vsize.astype(np.float32),
             np.float32(radius_sigmas**2),
