@@ -32,7 +32,15 @@ from vogs_cp_core import Gaussians, VoxelGrid, cull_to_roi, relative_transform, 
 from vogs_cp_core.encoder import EncoderConfig, GaussianEncoder
 from vogs_cp_core.fusion import CrossAgentFusion, fuse_variant
 from vogs_cp_core.losses import occupancy_loss
-from vogs_cp_core.splatting import EmptyGaussian, SplatPairs, finish, label_flips, pair_coefficients, splat, support_pairs
+from vogs_cp_core.splatting import (
+    EmptyGaussian,
+    SplatPairs,
+    finish,
+    label_flips,
+    pair_coefficients,
+    splat,
+    support_pairs,
+)
 
 log = logging.getLogger(__name__)
 
@@ -353,7 +361,7 @@ def _pruned(enc_cfg: EncoderConfig, weights: dict, num_gaussians: int | None, sa
     model = GaussianEncoder(enc_cfg)
     model.load_state_dict(weights)
     model.eval()
-    empty = EmptyGaussian(weight=float(model.empty_weight))
+    empty = EmptyGaussian(weight=float(model.empty_weight.detach()))
     flips = torch.zeros(enc_cfg.num_gaussians, dtype=torch.float64)
     with torch.no_grad():
         for s in _progress(samples, desc="rank anchors"):

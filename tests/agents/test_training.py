@@ -116,7 +116,7 @@ def test_shipped_checkpoint_loads_when_present() -> None:
     assert path.stat().st_size <= 10 * 1024 * 1024
     ckpt = load_checkpoint(path)
     enc = encoder_from_checkpoint(ckpt)
-    assert enc.cfg.num_gaussians in (6400, 25600)
+    assert enc.anchor_feat.shape[0] == enc.cfg.num_gaussians and 0 < enc.cfg.num_gaussians <= 25600
     if "fusion" in ckpt:
         assert isinstance(fusion_from_checkpoint(ckpt), CrossAgentFusion)
 

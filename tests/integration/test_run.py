@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from vogs_cp.agents.checkpoints import load_checkpoint
+
 pytestmark = pytest.mark.integration
 
 FRAMES = 5
@@ -139,7 +141,8 @@ def test_virtual_clock_is_deterministic_with_loss_and_jitter(runner):
 
 
 def test_realtime_clock_measures_latency_on_the_wall_clock(runner):
-    result = runner.run("--frames", "3", "--clock", "realtime", "--speed", "0.2", "--max-gaussians", "6400",
+    anchors = str(load_checkpoint(None)["encoder_config"]["num_gaussians"])  # all of them: the whole-set path
+    result = runner.run("--frames", "3", "--clock", "realtime", "--speed", "0.2", "--max-gaussians", anchors,
                         "--latency-compensation", name="realtime")
     assert_ok(result)
     rows = result.rows()
