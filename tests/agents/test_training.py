@@ -327,7 +327,7 @@ def test_fewer_num_gaussians_with_init_keeps_the_anchors_that_decide_the_most_la
         torch.testing.assert_close(getattr(after, name), getattr(before, name)[kept], atol=1e-6, rtol=0)
     torch.testing.assert_close(after.blocks[0].ffn[0].weight, before.blocks[0].ffn[0].weight, atol=1e-6, rtol=0)
     samples = load_samples(data, split="train", image_size=(64, 48), grid=VoxelGrid())
-    empty = EmptyGaussian(weight=float(before.empty_weight))
+    empty = EmptyGaussian(weight=float(before.empty_weight.detach()))
     flips = sum(label_flips(encode(before, [s.ego], torch.device("cpu"))[0], VoxelGrid(), empty=empty, gt=s.gt_ego)
                 for s in samples)
     dropped = torch.ones(64, dtype=torch.bool)
