@@ -10,12 +10,14 @@ coordinates, FRU, and the class annotation context), ``world/<agent>`` (pose), `
 
 from __future__ import annotations
 
+import io
 import math
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import NamedTuple
 
 import numpy as np
+import PIL.Image
 import rerun as rr
 import rerun.blueprint as rrb
 import torch
@@ -84,6 +86,14 @@ def _check_shape(name: str, value: np.ndarray, shape: tuple[int | None, ...]) ->
     if value.ndim != len(shape) or any(s is not None and s != v for s, v in zip(shape, value.shape)):
         want = "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
         raise ValueError(f"{name} must have shape {want}, got {list(value.shape)}")
+
+
+def _jpeg(image: np.ndarray, quality: int) -> bytes:
+    """uint8 [H, W, 3] RGB -> JPEG bytes, by Pillow as rerun's Image.compress does, without the rerun Image
+    it builds first (0.27 against 0.92 ms for a 192 x 144 camera; 12 cameras a frame in a 3-CAV run)."""
+    out = io.BytesIO()
+    PIL.Image.fromarray(np.ascontiguousarray(image)).save(out, format="JPEG", quality=int(quality))
+    return out.getvalue()
 
 
 def _voxel_boxes(labels: np.ndarray, grid: VoxelGrid) -> tuple[np.ndarray, np.ndarray]:
@@ -218,8 +228,10 @@ class SceneLogger:
         rec.log(path, rr.Transform3D(translation=ext[:3, 3], mat3x3=ext[:3, :3]))
         # UE4 camera axes (x forward, y right, z up): rerun maps them to its pixel convention.
         rec.log(path, rr.Pinhole(image_from_camera=k, resolution=[w, h], camera_xyz=rr.ViewCoordinates.FRU))
-        img = rr.Image(image, color_model="RGB")
-        rec.log(path, img.compress(jpeg_quality=self.jpeg_quality) if self.jpeg_quality else img)
+        if self.jpeg_quality:
+            rec.log(path, rr.EncodedImage(contents=_jpeg(image, self.jpeg_quality), media_type="image/jpeg"))
+        else:
+            rec.log(path, rr.Image(image, color_model="RGB"))
 
     def log_gaussians(
         self,

@@ -269,6 +269,13 @@ def test_camera_is_a_pinhole_in_the_dataset_camera_axes(saved_scene: Path) -> No
     assert columns[(path, "Pinhole:resolution")][0] == [[80.0, 60.0]]
     assert columns[(path, "Pinhole:camera_xyz")][0] == [[5, 3, 1]]
     assert columns[(path, "EncodedImage:media_type")][0] == ["image/jpeg"]
+    import io
+
+    import PIL.Image
+
+    blob = columns[(f"/world/{EGO}/cam/camera1", "EncodedImage:blob")][0][0]  # camera1's image is 40 everywhere
+    decoded = np.asarray(PIL.Image.open(io.BytesIO(bytes(blob))))
+    assert decoded.shape == (60, 80, 3) and int(np.abs(decoded.astype(int) - 40).max()) <= 2
 
 
 def test_none_spec_logs_nothing_and_writes_nothing(tmp_path: Path) -> None:
