@@ -377,22 +377,20 @@ def _pruned(enc_cfg: EncoderConfig, weights: dict, num_gaussians: int | None, sa
 
 
 def _train_single(cfg: TrainConfig, *, base: dict | None, state: dict | None, grid: VoxelGrid, device) -> dict:
+    weights = None
     if base is not None:
         enc_cfg, weights = _truncated(EncoderConfig.from_dict(base["encoder_config"]), base["encoder"],
                                       cfg.encoder_overrides.get("num_blocks"), source=cfg.init)
-        samples = load_samples(cfg.data, split="train", image_size=enc_cfg.image_size, grid=grid,
-                               max_frames=cfg.max_frames)
-        if state is None:  # (a resumed run's checkpoint has its anchors already)
-            enc_cfg, weights = _pruned(enc_cfg, weights, cfg.num_gaussians, samples, grid=grid,
-                                       radius_sigmas=cfg.radius_sigmas, source=cfg.init)
-        model = GaussianEncoder(enc_cfg)
-        model.load_state_dict(weights)
     else:
         enc_cfg = EncoderConfig(num_gaussians=cfg.num_gaussians or EncoderConfig.num_gaussians,
                                 image_size=tuple(cfg.image_size), **cfg.encoder_overrides)
-        model = GaussianEncoder(enc_cfg)
-        samples = load_samples(cfg.data, split="train", image_size=enc_cfg.image_size, grid=grid,
-                               max_frames=cfg.max_frames)
+    samples = load_samples(cfg.data, split="train", image_size=enc_cfg.image_size, grid=grid, max_frames=cfg.max_frames)
+    if weights is not None and state is None:  # (a resumed run's checkpoint has its anchors already)
+        enc_cfg, weights = _pruned(enc_cfg, weights, cfg.num_gaussians, samples, grid=grid,
+                                   radius_sigmas=cfg.radius_sigmas, source=cfg.init)
+    model = GaussianEncoder(enc_cfg)
+    if weights is not None:
+        model.load_state_dict(weights)
     model.to(device).train()
     log.info("single stage: %d training frames, %d Gaussians, %d parameters", len(samples),
              enc_cfg.num_gaussians, sum(p.numel() for p in model.parameters()))

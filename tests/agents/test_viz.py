@@ -259,8 +259,8 @@ def test_occupancy_boxes_are_the_occupied_voxels_at_their_centres(saved_scene: P
             # Voxel (i, j, k) of a 1 m x 1 m x 0.5 m grid from (-4, -4, -1) has its centre here:
             i, j, k = np.argwhere(occupied)[0]
             assert [-3.5 + i, -3.5 + j, -0.75 + 0.5 * k] in centres.tolist()
-    half = columns[(f"/world/{EGO}/gt", "Boxes3D:half_sizes")][0][0]
-    assert half == [0.5, 0.5, 0.25]
+    halves = columns[(f"/world/{EGO}/gt", "Boxes3D:half_sizes")][0]
+    assert halves == [[0.5, 0.5, 0.25]]  # one half size, repeated over the centres
 
 
 def test_camera_is_a_pinhole_in_the_dataset_camera_axes(saved_scene: Path) -> None:
