@@ -168,6 +168,7 @@ class VehicleAgent:
         self.stop = False
         self._allowance_lock = threading.Lock()  # real-time clock: the beacon thread grants, the loop books
         self._beacon_error: BaseException | None = None
+        self._live: _LiveState | None = None  # the real-time pipeline's state, once _run_live starts
 
     def _capture_ns(self) -> tuple[int, ...]:
         """The simulated capture time of each frame of the run: the scenario's (a gap spans its time)."""
@@ -413,6 +414,8 @@ class VehicleAgent:
 
     def _put_stats(self, frame: int, role: str, counters: dict[str, float]) -> None:
         """Signed Stats; a sender's also carry what the inbox has dropped so far ("dropped/<kind>/<reason>")."""
+        if role == "sender" and self._live is not None and self._sends_to_nobody() and frame <= self._live.announced:
+            return  # said at its capture (_announce_captured): a second sender Stats of the frame is a replay
         if role == "sender":
             counters = {**counters, **{f"dropped/{k}": float(v) for k, v in self.inbox.dropped.items()},
                         **{f"late_control/{k}": float(v) for k, v in self.inbox.late_control.items()}}

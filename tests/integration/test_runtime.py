@@ -82,7 +82,9 @@ def test_realtime_clock_fuses_packets_in_most_frames(runner):
     for r in rows:
         if r["status"] == "skipped":
             assert r["reason"].startswith("close:"), r
-    assert not any("out_of_window" in k for k in summary["dropped_by_reason"]), summary["dropped_by_reason"]
+    # a clean run's own messages are never dropped (an ego that announced a frame at capture once sent its
+    # sender Stats of it twice: the broker, the ego and the launcher counted the second a replay)
+    assert summary["dropped_by_reason"] == {}, summary["dropped_by_process"]
 
 
 def late_start_hook(folder, *, delay_s: float):
