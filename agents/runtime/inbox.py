@@ -12,6 +12,8 @@ and counted in ``dropped`` ("<kind>/<reason>"). A verified message of the run's 
 window's start (a flush, beacon or Stats of a frame this vehicle has closed, common under the real-time clock)
 is no forgery: it is counted apart in ``late_control`` ("<kind>"); one too far ahead is refused. A packet of the frame the ego closed last
 is set aside in ``late`` for the ego to take; one of an older frame is dropped (counted in ``late_control``).
+A flush must name this vehicle as its receiver (``flush/wrong_receiver``: the broker's genuine flush of another
+receiver, republished here), and the first flush kept of a frame stays (``flush/duplicate``).
 """
 
 from __future__ import annotations
@@ -118,6 +120,9 @@ class Inbox:
             if message.role == "start" and "t0_wall_ns" in message.counters:  # the launcher's: frame 0's wall time
                 self.start_wall_ns = int(message.counters["t0_wall_ns"])
             return
+        if isinstance(message, protocol.Flush) and message.receiver != self.me:
+            # the broker's genuine flush of another receiver, republished on this vehicle's key (an insider)
+            raise protocol.ProtocolError(f"a flush for {message.receiver!r}, not {self.me!r}", reason="wrong_receiver")
         frame = getattr(message, "frame", None)
         if frame is not None:
             self._check_window(frame)
@@ -126,6 +131,8 @@ class Inbox:
         elif isinstance(message, protocol.Clock):
             self.ticks.add(message.frame)
         elif isinstance(message, protocol.Flush):
+            if message.frame in self.flushes:  # the first flush of a frame wins: a second never replaces it
+                raise protocol.ProtocolError(f"a second flush of frame {message.frame}", reason="duplicate")
             self.flushes[message.frame] = message
         elif isinstance(message, protocol.Stats) and message.role == "sender" and message.counters.get("skipped"):
             self.skipped.setdefault(message.frame, set()).add(message.agent)

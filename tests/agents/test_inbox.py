@@ -137,3 +137,27 @@ def test_the_launchers_start_gives_frame_zeros_wall_time(ids):
     assert box.start_wall_ns is None and box.dropped == {"stats/unsigned": 1}  # only the launcher's signed one counts
     box.add(control("stats", protocol.encode(start, signer=signers[protocol.LAUNCHER_ID]), agent=protocol.LAUNCHER_ID))
     assert box.start_wall_ns == int(float(1_700_000_000_000_000_000))
+
+
+def test_a_flush_of_another_receiver_is_refused_and_the_first_flush_of_a_frame_stays(ids):
+    """An insider republishes the broker's genuine flush of receiver 941 on ``flush/493``: refused by its receiver
+    field. A second flush of a frame never replaces the first: signed, the verifier refuses it as a replay of the
+    receiver's stream; unsigned (--no-sign), the inbox keeps the first (``flush/duplicate``)."""
+    signers, registry = ids
+    broker = signers[protocol.BROKER_ID]
+    box = inbox(registry)
+    theirs = protocol.Flush("941", 0, 5, (protocol.LinkOutcome("493", 0, 100, "delivered", "", 1.0),))
+    box.add(control("flush", protocol.encode(theirs, signer=broker), dst="493"))
+    assert box.flushes == {} and box.dropped == {"flush/wrong_receiver": 1}
+    mine = protocol.Flush("493", 0, 7, (protocol.LinkOutcome("941", 0, 100, "lost", "loss"),))
+    box.add(control("flush", protocol.encode(mine, signer=broker), dst="493"))
+    assert box.flushes == {0: mine}
+    # a second genuine flush of frame 0 (a replayed stream): refused, the first stays
+    box.add(control("flush", protocol.encode(protocol.Flush("493", 0, 8, ()), signer=broker), dst="493"))
+    assert box.flushes == {0: mine} and box.dropped == {"flush/wrong_receiver": 1, "flush/replay": 1}
+
+    unsigned = Inbox(latency_ms=lambda frame, t: None, me="493")  # --no-sign: nothing is verified
+    first, second = protocol.Flush("493", 1, 1, ()), protocol.Flush("493", 1, 2, mine.outcomes)
+    for flush in (first, second):
+        unsigned.add(control("flush", protocol.encode(flush), dst="493"))
+    assert unsigned.flushes == {1: first} and unsigned.dropped == {"flush/duplicate": 1}
