@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import struct
+
+import msgpack
 import numpy as np
 import torch
 
@@ -44,11 +47,35 @@ def test_coarse_precision_spends_fewer_bytes_and_fits_more_gaussians_in_an_allow
     assert coarse_cut.record.n_gaussians > 1.1 * full_cut.record.n_gaussians
 
 
-def test_the_warm_up_encodes_signs_and_decodes_with_every_codec_and_precision():
-    signer = protocol.Signer("941", protocol.generate_keypair()[0])
+def _header(data: bytes) -> dict:
+    """The msgpack header of an encoded message (protocol/envelope.py's layout)."""
+    (length,) = struct.unpack_from("<I", data, 8)
+    return msgpack.unpackb(data[20 : 20 + length])
+
+
+def test_the_warm_up_encodes_signs_and_decodes_with_every_codec_and_precision(monkeypatch):
+    private, public = protocol.generate_keypair()
+    signer = protocol.Signer("941", private)
+    registry = protocol.KeyRegistry({"941": public})
+    encode, decode = protocol.encode, protocol.decode
+    wire, read = [], []  # what the warm-up put on the wire, and what it decoded from it
+    monkeypatch.setattr(protocol, "encode", lambda *a, **kw: wire.append(encode(*a, **kw)) or wire[-1])
+    monkeypatch.setattr(protocol, "decode", lambda *a, **kw: read.append(decode(*a, **kw)) or read[-1])
     for codec in protocol.CODECS:
         for precision in protocol.PRECISIONS if codec == "compact" else ("full",):
             options = dict(protocol.PRECISIONS[precision]) if codec == "compact" else {}
             for key in (signer, None):
+                wire.clear()
+                read.clear()
                 Sender("941", VoxelGrid(), codec, "confidence", 0, 70.0, (0.0, 0.0), key,
                        codec_options=options).warm_up()
+                (data,), (packet,) = wire, read  # one packet encoded, and decoded
+                header = protocol.peek_header(data)
+                assert (header.kind, header.codec, header.signed) == ("GaussianPacket", codec, key is not None)
+                assert isinstance(packet, protocol.GaussianPacket)
+                assert len(packet.gaussians) == header.n_gaussians > 0
+                params = _header(data).get("codec_params", {})
+                assert {k: params[k] for k in options} == options  # encoded at the run's precision
+                if key is not None:  # signed with the sender's key: the run's verifier accepts it
+                    verified = decode(data, verifier=protocol.Verifier(registry))
+                    assert torch.equal(verified.gaussians.means, packet.gaussians.means)
