@@ -21,7 +21,9 @@ def assert_ok(result):
     assert result.returncode == 0, result.report()
 
 
-def test_default_run_logs_every_frame_with_exact_sizes(runner):
+def test_an_oracle_run_of_the_default_scenario_logs_every_frame_with_exact_sizes(runner):
+    """The LiDAR oracle with zero-shot fusion (the runner's ORACLE models), not the default `auto` encoder:
+    test_runtime.py's test_the_documented_default_runs_the_learned_encoder_and_fusion runs that one."""
     result = runner.run("--frames", str(FRAMES))
     assert_ok(result)
     rows = result.rows()
