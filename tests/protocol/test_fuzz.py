@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import random
 import struct
-from collections import Counter
+from collections.abc import Iterator
 
 import msgpack
 import numpy as np
@@ -52,20 +52,8 @@ VALID = {
 }
 
 
-CASES: Counter = Counter()  # fuzzing test -> inputs it checked (in this session)
-_running = {"test": ""}
-
-
-@pytest.fixture(autouse=True)
-def _name_the_running_test(request):
-    _running["test"] = request.node.originalname
-    yield
-    _running["test"] = ""
-
-
 def only_protocol_errors(data: bytes, *, verify: bool = False) -> bool:
     """Peek and decode; True if decode accepted. Any exception but ProtocolError fails the test."""
-    CASES[_running["test"]] += 1
     try:
         peek_header(data)
     except ProtocolError as exc:
@@ -78,43 +66,70 @@ def only_protocol_errors(data: bytes, *, verify: bool = False) -> bool:
     return True
 
 
-@pytest.mark.parametrize("name", sorted(VALID))
-def test_every_truncation_is_rejected(name):
-    data = VALID[name]
-    assert only_protocol_errors(data)
-    for end in range(len(data)):
-        assert not only_protocol_errors(data[:end])
+# What each deterministic fuzzer checks, as generators: the fuzzers iterate over them, and
+# test_the_fuzzing_tests_check_at_least_ten_thousand_cases counts them without running the fuzzers.
+TRUNCATED = sorted(VALID)
+SIGNED = ["compact_coded_signed", "beacon_signed", "f32_signed"]
+UNSIGNED = ["compact_raw", "compact_coded", "f16", "flush", "stats"]
+RANDOM_INPUTS = 2500  # random byte strings, and as many random bodies behind a valid prefix
+FUZZ_SETTINGS = settings(max_examples=700, deadline=None, suppress_health_check=list(HealthCheck))
 
 
-@pytest.mark.parametrize("name", ["compact_coded_signed", "beacon_signed", "f32_signed"])
-def test_every_bit_flip_of_signed_messages_is_rejected_when_verifying(name):
+def truncations(name: str) -> Iterator[bytes]:
     data = VALID[name]
-    for bit in range(len(data) * 8):
+    return (data[:end] for end in range(len(data)))
+
+
+def _flips(data: bytes, bits) -> Iterator[bytes]:
+    for bit in bits:
         flipped = bytearray(data)
         flipped[bit // 8] ^= 1 << (bit % 8)
-        assert not only_protocol_errors(bytes(flipped), verify=True)
+        yield bytes(flipped)
 
 
-@pytest.mark.parametrize("name", ["compact_raw", "compact_coded", "f16", "flush", "stats"])
-def test_bit_flips_of_unsigned_messages_raise_only_protocol_errors(name):
-    data = VALID[name]
-    rng = random.Random(name)
-    for bit in rng.sample(range(len(data) * 8), min(600, len(data) * 8)):
-        flipped = bytearray(data)
-        flipped[bit // 8] ^= 1 << (bit % 8)
-        only_protocol_errors(bytes(flipped))
+def every_bit_flip(name: str) -> Iterator[bytes]:
+    return _flips(VALID[name], range(len(VALID[name]) * 8))
 
 
-def test_random_bytes_and_random_bodies_behind_a_valid_prefix():
+def some_bit_flips(name: str) -> Iterator[bytes]:
+    n_bits = len(VALID[name]) * 8
+    return _flips(VALID[name], random.Random(name).sample(range(n_bits), min(600, n_bits)))
+
+
+def random_inputs() -> Iterator[bytes]:
     rng = np.random.default_rng(5)
-    for i in range(2500):
-        only_protocol_errors(rng.integers(0, 256, rng.integers(0, 400), dtype=np.uint8).tobytes())
+    for i in range(RANDOM_INPUTS):
+        yield rng.integers(0, 256, rng.integers(0, 400), dtype=np.uint8).tobytes()
         body = rng.integers(0, 256, rng.integers(0, 400), dtype=np.uint8).tobytes()
         kind, n = int(rng.integers(0, 7)), int(rng.integers(0, 5)) if i % 2 else 0
         prefix = struct.pack(
             "<4sBBBBIII", b"VGCP", SCHEMA_VERSION, kind, i % 2, 0, len(body) // 2, len(body) - len(body) // 2, n
         )
-        only_protocol_errors(prefix + body)
+        yield prefix + body
+
+
+@pytest.mark.parametrize("name", TRUNCATED)
+def test_every_truncation_is_rejected(name):
+    assert only_protocol_errors(VALID[name])
+    for data in truncations(name):
+        assert not only_protocol_errors(data)
+
+
+@pytest.mark.parametrize("name", SIGNED)
+def test_every_bit_flip_of_signed_messages_is_rejected_when_verifying(name):
+    for data in every_bit_flip(name):
+        assert not only_protocol_errors(data, verify=True)
+
+
+@pytest.mark.parametrize("name", UNSIGNED)
+def test_bit_flips_of_unsigned_messages_raise_only_protocol_errors(name):
+    for data in some_bit_flips(name):
+        only_protocol_errors(data)
+
+
+def test_random_bytes_and_random_bodies_behind_a_valid_prefix():
+    for data in random_inputs():
+        only_protocol_errors(data)
 
 
 def frame(kind: int, header: object, payload: bytes = b"", n: int = 0, flags: int = 0) -> bytes:
@@ -136,7 +151,7 @@ values = st.recursive(
 )  # fmt: skip
 
 
-@settings(max_examples=700, deadline=None, suppress_health_check=list(HealthCheck))
+@FUZZ_SETTINGS
 @given(st.integers(1, 5), values)
 def test_wrong_shape_msgpack_headers(kind, header):
     only_protocol_errors(frame(kind, header))
@@ -147,7 +162,7 @@ def _header_of(data: bytes) -> dict:
     return msgpack.unpackb(data[20 : 20 + h_len], raw=False)
 
 
-@settings(max_examples=700, deadline=None, suppress_health_check=list(HealthCheck))
+@FUZZ_SETTINGS
 @given(st.sampled_from(["compact_raw", "compact_coded", "f16", "flush", "stats", "clock"]), st.data(), values)
 def test_valid_headers_with_one_field_replaced(name, data, value):
     message = VALID[name]
@@ -181,14 +196,15 @@ def test_payload_counts_are_bounded_before_allocation(name):
     assert info.value.reason == "length"
 
 
-FUZZERS = ("test_every_truncation_is_rejected", "test_every_bit_flip_of_signed_messages_is_rejected_when_verifying",
-           "test_bit_flips_of_unsigned_messages_raise_only_protocol_errors",
-           "test_random_bytes_and_random_bodies_behind_a_valid_prefix", "test_wrong_shape_msgpack_headers",
-           "test_valid_headers_with_one_field_replaced")
-
-
-def test_the_suite_fuzzed_at_least_ten_thousand_cases():
-    """Counts the inputs the fuzzing tests above really checked (this test runs after them, in file order)."""
-    if any(CASES[name] == 0 for name in FUZZERS):
-        pytest.skip("counts the fuzzing tests of this module; some did not run in this session")
-    assert sum(CASES[name] for name in FUZZERS) >= 10_000, dict(CASES)
+def test_the_fuzzing_tests_check_at_least_ten_thousand_cases():
+    """Counts the inputs the fuzzing tests above check: those of the generators they iterate over, and the
+    examples FUZZ_SETTINGS asks of each of its two hypothesis tests. The same count whether they ran
+    before this test, after it or not at all (it counted what they had run, and skipped when run alone)."""
+    deterministic = (
+        sum(1 + sum(1 for _ in truncations(name)) for name in TRUNCATED)
+        + sum(sum(1 for _ in every_bit_flip(name)) for name in SIGNED)
+        + sum(sum(1 for _ in some_bit_flips(name)) for name in UNSIGNED)
+        + sum(1 for _ in random_inputs())
+    )
+    generated = 2 * FUZZ_SETTINGS.max_examples  # wrong-shape headers, valid headers with one field replaced
+    assert deterministic + generated >= 10_000, (deterministic, generated)
