@@ -4,6 +4,7 @@ Fixtures:
 - ``free_tcp_port``: an unused TCP port on 127.0.0.1.
 - ``processes``: a ``ProcessGroup`` that starts subprocesses and always stops them by PID at teardown
   (SIGTERM, then SIGKILL after a timeout); each process's output goes to ``tmp_path/<name>.log``.
+- ``shipped_checkpoint_path``: agents/weights/vogs_cp.pt; the test fails (never skips) when it is missing.
 - ``zenoh_shm_guard``: (implied by ``processes``) removes the ``/dev/shm/*.zenoh`` files created during the test (before/after
   comparison); ``zenoh_shm_guard.new_files()`` lists them for tests that assert there are none.
 
@@ -50,6 +51,17 @@ def pytest_sessionstart(session: pytest.Session) -> None:
 def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
     if _SESSION_CACHE is not None:
         _SESSION_CACHE.cleanup()
+
+
+@pytest.fixture(scope="session")
+def shipped_checkpoint_path() -> Path:
+    """The shipped checkpoint. The repository holds it, so a missing one is a broken build: the test fails."""
+    from vogs_cp.agents.checkpoints import shipped_checkpoint
+
+    path = shipped_checkpoint()
+    if path is None:
+        pytest.fail("no checkpoint shipped (agents/weights/vogs_cp.pt is in the repository): the build is broken")
+    return path
 
 
 @pytest.fixture

@@ -389,11 +389,9 @@ def test_markdown_names_the_encoder_the_run_resolved_not_auto(tmp_path):
     assert "encoder `oracle`" in text and "fusion `zero-shot`" in text and "not vision-only" in text
 
 
-def test_cli_refuses_more_gaussians_than_the_learned_encoder_makes(tmp_path, capsys):
-    from vogs_cp.agents.checkpoints import load_checkpoint, shipped_checkpoint
+def test_cli_refuses_more_gaussians_than_the_learned_encoder_makes(tmp_path, capsys, shipped_checkpoint_path):
+    from vogs_cp.agents.checkpoints import load_checkpoint
 
-    if shipped_checkpoint() is None:
-        pytest.skip("no checkpoint shipped in this build")
     anchors = load_checkpoint(None)["encoder_config"]["num_gaussians"]
     run_file = tmp_path / "learned.toml"
     run_file.write_text('[run]\nencoder = "learned"\n')

@@ -109,10 +109,8 @@ def test_missing_and_foreign_checkpoints_are_typed_errors(tmp_path, monkeypatch)
         encoder_from_checkpoint(ckpt, variant="naive")
 
 
-def test_shipped_checkpoint_loads_when_present() -> None:
-    path = checkpoints.shipped_checkpoint()
-    if path is None:
-        pytest.skip("no checkpoint shipped in this build")
+def test_the_shipped_checkpoint_loads(shipped_checkpoint_path) -> None:
+    path = shipped_checkpoint_path
     assert path.stat().st_size <= 10 * 1024 * 1024
     ckpt = load_checkpoint(path)
     enc = encoder_from_checkpoint(ckpt)

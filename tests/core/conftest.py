@@ -22,13 +22,11 @@ class TownFrame:
 
 
 @pytest.fixture(scope="session")
-def town_frame(tmp_path_factory) -> TownFrame:
-    from vogs_cp.agents.checkpoints import load_checkpoint, shipped_checkpoint
+def town_frame(tmp_path_factory, shipped_checkpoint_path) -> TownFrame:
+    from vogs_cp.agents.checkpoints import load_checkpoint
     from vogs_cp.scenarios import DEFAULT_SEED, generate_town, load_frame, open_dataset
     from vogs_cp.scenarios.synth.render import LidarSpec
 
-    if shipped_checkpoint() is None:
-        pytest.skip("no checkpoint shipped in this build")
     width, height = load_checkpoint()["encoder_config"]["image_size"]
     root = tmp_path_factory.mktemp("town")
     generate_town(root, seed=DEFAULT_SEED, n_cavs=3, n_frames=1, splits={"test": 1}, image_size=(width, height),

@@ -124,11 +124,7 @@ def test_realtime_frame_zero_waits_for_an_agent_that_is_ready_late(runner, tmp_p
     assert "step: ready" in (result.out / "logs" / f"{late}.log").read_text()
 
 
-def test_the_documented_default_runs_the_learned_encoder_and_fusion(runner):
-    from vogs_cp.agents.checkpoints import shipped_checkpoint
-
-    if shipped_checkpoint() is None:
-        pytest.skip("no checkpoint shipped in this build: the default is the oracle")
+def test_the_documented_default_runs_the_learned_encoder_and_fusion(runner, shipped_checkpoint_path):
     from vogs_cp.agents.checkpoints import load_checkpoint
 
     anchors = load_checkpoint(None)["encoder_config"]["num_gaussians"]
@@ -145,18 +141,17 @@ def test_the_documented_default_runs_the_learned_encoder_and_fusion(runner):
     assert summary["device"] == ("cuda" if torch.cuda.is_available() else "cpu")
     import hashlib
 
-    shipped = shipped_checkpoint()
+    shipped = shipped_checkpoint_path
     assert summary["resolved"]["checkpoint"] == str(shipped)
     assert summary["resolved"]["checkpoint_sha256"] == hashlib.sha256(shipped.read_bytes()).hexdigest()
 
 
-def test_max_gaussians_really_changes_what_the_learned_encoder_sends_and_ckpt_picks_the_models(runner, tmp_path):
+def test_max_gaussians_really_changes_what_the_learned_encoder_sends_and_ckpt_picks_the_models(runner, tmp_path,
+                                                                                              shipped_checkpoint_path):
     """--max-gaussians keeps the N most opaque; --ckpt runs the learned models of that file: an encoder-only
     copy of the shipped checkpoint makes `auto` fusion zero-shot, and the summary names the file."""
-    from vogs_cp.agents.checkpoints import load_checkpoint, save_checkpoint, shipped_checkpoint
+    from vogs_cp.agents.checkpoints import load_checkpoint, save_checkpoint
 
-    if shipped_checkpoint() is None:
-        pytest.skip("no checkpoint shipped in this build")
     ckpt = load_checkpoint(None)
     anchors = ckpt["encoder_config"]["num_gaussians"]
     encoder_only = tmp_path / "encoder-only.pt"
