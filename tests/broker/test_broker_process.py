@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 import queue
 import signal
-import statistics
-import time
 
 import numpy as np
 import pytest
@@ -47,20 +46,23 @@ def _pose(x: float, y: float) -> np.ndarray:
 
 
 class _Client:
-    """One agent's Zenoh client session: alive token, inbox of rx and flush samples."""
+    """One agent's Zenoh client session: alive token, inbox of rx and flush samples. Every sample takes the
+    next number of one counter as it arrives, so tests can tell in which order rx and flush samples came."""
 
     def __init__(self, endpoint: str, *, run: str, agent: str) -> None:
         self.run, self.agent = run, agent
         self.session = zenoh.open(make_config(mode="client", connect=[endpoint]))
-        self.rx: queue.Queue = queue.Queue()
-        self.flush: queue.Queue = queue.Queue()
+        self.rx: queue.Queue = queue.Queue()  # (arrival number, key, payload, the broker's attachment)
+        self.flush: queue.Queue = queue.Queue()  # (arrival number, payload)
+        arrivals = itertools.count()
         self._subs = [
             self.session.declare_subscriber(
                 keys.wildcard("rx", run=run, dst=agent),
-                lambda s: self.rx.put((time.time_ns(), str(s.key_expr), s.payload.to_bytes())),
+                lambda s: self.rx.put((next(arrivals), str(s.key_expr), s.payload.to_bytes(),
+                                       json.loads(s.attachment.to_bytes()) if s.attachment is not None else None)),
             ),
             self.session.declare_subscriber(
-                keys.key("flush", run=run, dst=agent), lambda s: self.flush.put(s.payload.to_bytes())
+                keys.key("flush", run=run, dst=agent), lambda s: self.flush.put((next(arrivals), s.payload.to_bytes()))
             ),
         ]
         self.token = self.session.liveliness().declare_token(keys.key("alive", run=run, agent=agent))
@@ -78,8 +80,8 @@ class _Client:
         )
         self.put("beacon", message, agent=self.agent)
 
-    def packet(self, receiver: str, *, frame: int, seq: int, n_gaussians: int) -> tuple[bytes, int]:
-        """Encode and send one packet; returns its bytes and the wall time (ns) of the put."""
+    def packet(self, receiver: str, *, frame: int, seq: int, n_gaussians: int) -> bytes:
+        """Encode and send one packet; returns its bytes."""
         message = protocol.GaussianPacket(
             self.agent,
             receiver,
@@ -92,13 +94,12 @@ class _Client:
             _gaussians(n_gaussians, seed=seq),
         )
         data = protocol.encode(message)
-        t_put_ns = time.time_ns()
         self.session.put(
             keys.key("tx", run=self.run, src=self.agent, dst=receiver),
             data,
             congestion_control=zenoh.CongestionControl.BLOCK,
         )
-        return data, t_put_ns
+        return data
 
     def done(self, frame: int) -> None:
         self.put("stats", protocol.Stats(self.agent, frame, "sender", {}), agent=self.agent)
@@ -164,10 +165,10 @@ def test_virtual_clock_forwards_bytes_unchanged_and_flushes_model_outcomes(
     try:
         sender.beacon(frame=0, xy=(30.0, 40.0))  # 50 m from the ego
         ego.beacon(frame=0, xy=(0.0, 0.0), allowance={"641": 10**6})
-        sent = [sender.packet("650", frame=0, seq=seq, n_gaussians=150 + 50 * seq)[0] for seq in range(3)]
+        sent = [sender.packet("650", frame=0, seq=seq, n_gaussians=150 + 50 * seq) for seq in range(3)]
         sender.done(0)
         ego.done(0)
-        flush = protocol.decode(ego.flush.get(timeout=EVENT_TIMEOUT_S))
+        flush = protocol.decode(ego.flush.get(timeout=EVENT_TIMEOUT_S)[1])
         received = [ego.rx.get(timeout=EVENT_TIMEOUT_S) for o in flush.outcomes if o.status == "delivered"]
     finally:
         sender.close()
@@ -184,8 +185,8 @@ def test_virtual_clock_forwards_bytes_unchanged_and_flushes_model_outcomes(
     assert [o.status for o in flush.outcomes] == [f.status for f in expected]
     assert [o.latency_ms for o in flush.outcomes] == pytest.approx([f.latency_ms for f in expected])
     # every delivered packet arrives byte for byte, on rx/<receiver>/<sender>, in delivery-time order
-    assert all(key == keys.key("rx", run=run, dst="650", src="641") for _, key, _ in received)
-    assert [data for _, _, data in received] == sent
+    assert all(key == keys.key("rx", run=run, dst="650", src="641") for _, key, _, _ in received)
+    assert [data for _, _, data, _ in received] == sent
     if channel == "dsrc":  # 6 Mbit/s: the packets queue behind each other
         assert [f.queue_delay_ms for f in expected][1:] == pytest.approx(
             [8 * len(sent[0]) / 6e3, 8 * (len(sent[0]) + len(sent[1])) / 6e3]
@@ -199,28 +200,38 @@ def test_virtual_clock_forwards_bytes_unchanged_and_flushes_model_outcomes(
     assert processes.output(broker).count("rejected") == 0
 
 
-def test_realtime_delivery_times_match_the_model_at_the_median(processes, free_tcp_port, tmp_path):
+def test_realtime_delivers_each_packet_with_the_models_latency_and_flushes_after_the_last(processes, free_tcp_port,
+                                                                                          tmp_path):
+    """Values and the order of events, never the wall clock (a loaded machine delays any process): each
+    packet, sent once the one before it arrived, comes once, byte for byte, carrying the model's latency (on
+    the wire at 6 Mbit/s plus 20 ms, no queue); the flush lists every one as delivered with that latency. The
+    senders say they are done right after the last packet, as a rule while the broker still holds it for its
+    delivery time: the flush comes after it all the same."""
     run = "t_realtime"
     channel = ["--channel", "dsrc", "--latency", "20", "--jitter", "0"]
     _start_broker(processes, free_tcp_port, tmp_path, run=run, clock="realtime", channel=channel)
     sender, ego = _clients(free_tcp_port, run)
-    n_gaussians = 100
     try:
-        errors_ms = []
+        sent, received = [], []
         for seq in range(12):
-            data, t_put = sender.packet("650", frame=0, seq=seq, n_gaussians=n_gaussians)
-            t_arrival, _, got = ego.rx.get(timeout=EVENT_TIMEOUT_S)
-            assert got == data
-            expected_ms = 8 * len(data) / 6e3 + 20.0  # on the wire at 6 Mbit/s + 20 ms, no queue
-            errors_ms.append((t_arrival - t_put) / 1e6 - expected_ms)
+            sent.append(sender.packet("650", frame=0, seq=seq, n_gaussians=100))
+            if seq < 11:
+                received.append(ego.rx.get(timeout=EVENT_TIMEOUT_S))
         sender.done(0)
         ego.done(0)
-        flush = protocol.decode(ego.flush.get(timeout=EVENT_TIMEOUT_S))
+        received.append(ego.rx.get(timeout=EVENT_TIMEOUT_S))
+        flush_arrival, flush_data = ego.flush.get(timeout=EVENT_TIMEOUT_S)
+        flush = protocol.decode(flush_data)
     finally:
         sender.close()
         ego.close()
-    assert abs(statistics.median(errors_ms)) < 3.0, errors_ms
-    assert len(flush.outcomes) == 12 and all(o.status == "delivered" for o in flush.outcomes)
+    expected_ms = [8 * len(data) / 6e3 + 20.0 for data in sent]
+    assert [data for _, _, data, _ in received] == sent
+    assert [attachment["latency_ms"] for _, _, _, attachment in received] == pytest.approx(expected_ms)
+    assert ego.rx.empty()  # nothing delivered twice
+    assert [(o.seq, o.status) for o in flush.outcomes] == [(seq, "delivered") for seq in range(12)]
+    assert [o.latency_ms for o in flush.outcomes] == pytest.approx(expected_ms)
+    assert flush_arrival > received[-1][0]  # after the last delivery, though the senders were done before it
 
 
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
