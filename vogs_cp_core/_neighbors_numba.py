@@ -19,25 +19,11 @@ import math
 
 import numba
 import numpy as np
-from llvmlite import ir
-from numba import types
-from numba.extending import intrinsic
+
+from vogs_cp_core._numba_fma import fma32
 
 _CELL_BITS = 20  # as vogs_cp_core.neighbors
 _CELL_OFFSET = 1 << (_CELL_BITS - 1)
-
-
-@intrinsic
-def _fma32(typingctx, a, b, c):
-    # a * b + c rounded once (llvm.fma.f32; one instruction where the CPU has FMA).
-    sig = types.float32(types.float32, types.float32, types.float32)
-
-    def codegen(context, builder, signature, args):
-        f = ir.FloatType()
-        fn = builder.module.declare_intrinsic("llvm.fma", [f], ir.FunctionType(f, [f, f, f]))
-        return builder.call(fn, args)
-
-    return sig, codegen
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
@@ -129,7 +115,7 @@ def _distance(points, j, qx, qy, qz):
     dx = points[j, 0] - qx
     dy = points[j, 1] - qy
     dz = points[j, 2] - qz
-    return np.float32(math.sqrt(_fma32(dz, dz, _fma32(dy, dy, dx * dx))))
+    return np.float32(math.sqrt(fma32(dz, dz, fma32(dy, dy, dx * dx))))
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)

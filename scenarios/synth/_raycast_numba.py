@@ -9,7 +9,7 @@ so the rectangles, distances, box indices and normals are equal, not close, and 
 generator writes (tests/scenarios/test_scenarios_fast_generator.py).
 
 numpy hands ``[N, 3] @ [3, 3]`` products to OpenBLAS, whose kernels sum the three terms with fused
-multiply-adds; `rotate` repeats that order with llvm.fma so that the products here equal numpy's.
+multiply-adds; `rotate` repeats that order with llvm.fma (vogs_cp_core._numba_fma) so that the products here equal numpy's.
 """
 
 from __future__ import annotations
@@ -18,9 +18,8 @@ import math
 
 import numba
 import numpy as np
-from llvmlite import ir
-from numba import types
-from numba.extending import intrinsic
+
+from vogs_cp_core._numba_fma import fma64
 
 f32 = np.float32
 
@@ -30,29 +29,16 @@ _EDGE_A = np.array([0, 2, 4, 6, 0, 1, 4, 5, 0, 1, 2, 3], dtype=np.int64)
 _EDGE_B = np.array([1, 3, 5, 7, 2, 3, 6, 7, 4, 5, 6, 7], dtype=np.int64)
 
 
-@intrinsic
-def fma(typingctx, a, b, c):
-    """a * b + c rounded once (float64)."""
-    sig = types.float64(types.float64, types.float64, types.float64)
-
-    def codegen(context, builder, signature, args):
-        d = ir.DoubleType()
-        fn = builder.module.declare_intrinsic("llvm.fma", [d], ir.FunctionType(d, [d, d, d]))
-        return builder.call(fn, args)
-
-    return sig, codegen
-
-
 @numba.njit(cache=True, nogil=True, boundscheck=False)
 def rotate(x, y, z, m, k):
     # Component k of (x, y, z) @ m.T as OpenBLAS's dgemm computes it (checked bit for bit in the tests).
-    return fma(z, m[k, 2], fma(y, m[k, 1], x * m[k, 0]))
+    return fma64(z, m[k, 2], fma64(y, m[k, 1], x * m[k, 0]))
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
 def dot_blas(x, y, z, v):
     # (x, y, z) @ v for a vector v, as OpenBLAS's dgemv sums it: fma(z, v2, fma(x, v0, y * v1)).
-    return fma(z, v[2], fma(x, v[0], y * v[1]))
+    return fma64(z, v[2], fma64(x, v[0], y * v[1]))
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
