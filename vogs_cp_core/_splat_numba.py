@@ -19,7 +19,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
+from vogs_cp_core.gaussians import NUM_CLASSES, OCCUPANCY_CLAMP, Gaussians
 from vogs_cp_core.grid import VoxelGrid
 
 
@@ -456,8 +456,6 @@ def accumulate_lanes(
     """The kernel's accumulator [X, Y, Z, 16] float32 (channels past K stay 0). ``z_scan``: the tallest
     support column scanned voxel by voxel (0: every column solves for its z range); the sums are the
     same whatever it is."""
-    from vogs_cp_core.splatting import OCCUPANCY_CLAMP
-
     nx, ny, nz = grid.shape
     out = np.zeros((nx, ny, nz, LANES), dtype=np.float32)
     if not len(g):

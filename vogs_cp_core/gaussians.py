@@ -18,6 +18,9 @@ CLASS_NAMES: tuple[str, ...] = (
 EMPTY_CHANNEL = EMPTY_LABEL - 1
 FLOATS_PER_GAUSSIAN = 3 + 3 + 4 + 1 + NUM_CLASSES  # 24, the paper's accounting
 SCALE_MIN, SCALE_MAX = 0.01, 1.8  # metres: the range a Gaussian's axis lengths take (docs/DESIGN.md, "Facts")
+# The largest occupancy a Gaussian gives a voxel in probabilistic splatting (its opacity times its density
+# there): keeps log(1 - a g) finite where a Gaussian of opacity 1 peaks. Every splatting backend clamps to it.
+OCCUPANCY_CLAMP = 1.0 - 1e-6
 
 
 @dataclass(frozen=True)

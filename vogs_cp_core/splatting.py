@@ -46,7 +46,7 @@ import torch
 from torch import Tensor
 from torch.utils.checkpoint import checkpoint
 
-from vogs_cp_core.gaussians import EMPTY_CHANNEL, NUM_CLASSES, Gaussians
+from vogs_cp_core.gaussians import EMPTY_CHANNEL, NUM_CLASSES, OCCUPANCY_CLAMP, Gaussians
 from vogs_cp_core.geometry import covariances
 from vogs_cp_core.grid import VoxelGrid
 from vogs_cp_core.rotations import q2r
@@ -59,7 +59,6 @@ Support = Literal["ellipsoid", "cube"]
 MODES = ("additive", "probabilistic")
 BACKENDS = ("auto", "torch", "reference", "numba")
 SUPPORTS = ("ellipsoid", "cube")
-OCCUPANCY_CLAMP = 1.0 - 1e-6  # keeps log(1 - a g) finite where a Gaussian of opacity 1 peaks
 PAIRS_PER_CHUNK = 1 << 21  # bounds the torch backend's per-chunk temporaries (about 100 B per pair)
 PAIR_FINDERS = ("auto", "compiled", "dense")  # how the torch backend finds its Gaussian-voxel pairs
 
