@@ -23,7 +23,7 @@ from typing import Any
 
 from vogs_cp.broker.channel import PRESETS
 from vogs_cp.errors import VogsCpError
-from vogs_cp.protocol.names import CLOCKS, CODECS, POLICIES, PRECISIONS
+from vogs_cp.protocol.names import CLOCKS, CODECS, POLICIES, PRECISIONS, REALTIME, VIRTUAL
 from vogs_cp.scenarios.opv2v import COMM_RANGE_M, GT_MODES
 
 
@@ -112,7 +112,7 @@ class RunConfig:
     gt: str = "surface"  # ground truth: "surface" (unobserved voxels empty) or "observed" (ray-cast visibility)
     queue_age_ms: float | None = None
     shared_medium: bool = False
-    clock: str = "virtual"
+    clock: str = VIRTUAL
     speed: float = 1.0
     deadline_ms: float = 100.0
     start_grace_s: float = 1.0  # real-time clock: frame 0 this long after every agent has reported ready
@@ -282,7 +282,7 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("--gt", "gt", str, "ground truth: surface (unobserved voxels are empty; default) or observed (LiDAR "
             "ray-cast visibility, unobserved voxels unknown and not scored)"),
     Setting("--queue-age", "queue_age_ms", float, "maximum age of a queued packet in ms", to_broker=True),
-    Setting("--clock", "clock", str, "virtual (deterministic) or realtime", to_broker=True),
+    Setting("--clock", "clock", str, f"{VIRTUAL} (deterministic) or {REALTIME}", to_broker=True),
     Setting("--speed", "speed", float, "real-time clock speed factor", to_broker=True),
     Setting("--deadline", "deadline_ms", float,
             "fusion deadline after capture in ms of simulated time (default one frame, 100): a packet arriving "

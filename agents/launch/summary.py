@@ -23,6 +23,7 @@ from vogs_cp.agents.records import (
     read_tx,
     skipped_inputs_by_file,
 )
+from vogs_cp.protocol.names import VIRTUAL
 from vogs_cp.scenarios import FRAME_PERIOD_NS
 from vogs_cp_core.metrics import OccupancyMetric
 
@@ -188,7 +189,7 @@ def format_summary(summary: RunSummary) -> str:
         + ("" if s.vision_only else " (oracle: LiDAR-fitted upper bound, not vision-only)"),
         f"  settings              budget {_budget(c.get('budget'))}, codec {c.get('codec')} ({c.get('precision')}), "
         f"channel {c.get('channel')}, clock {c.get('clock')}"
-        + (f" x{c.get('speed'):g}" if c.get("clock") != "virtual" else ""),
+        + (f" x{c.get('speed'):g}" if c.get("clock") != VIRTUAL else ""),
         "  mean per message          n/a (one CAV: no messages)" if alone else
         f"  mean per message       {s.mean_bytes_per_message / 1e6:8.4f} MB, {s.mean_gaussians_per_message:.0f} Gaussians",
         "                          IoU    mIoU",

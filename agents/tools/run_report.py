@@ -18,6 +18,7 @@ from pathlib import Path
 
 from vogs_cp.agents.records import FRAMES_FILE, SUMMARY_FILE, FrameRow, RunSummary, read_rows, read_summary
 from vogs_cp.errors import VogsCpError
+from vogs_cp.protocol.names import REALTIME, VIRTUAL
 
 REPORT_DIR = "report"  # the default output folder, inside the first run's
 HTML_FILE = "report.html"
@@ -97,8 +98,8 @@ def table_cells(run: Run) -> list[str]:
         codec += f" ({config['precision']})"
     budget = config.get("budget")
     budget_text = "none" if budget is None else f"{budget / 1000:g} kB ({config.get('selection')})"
-    clock = str(config.get("clock") or "virtual")
-    if clock == "realtime" and config.get("speed") not in (None, 1.0):
+    clock = str(config.get("clock") or VIRTUAL)
+    if clock == REALTIME and config.get("speed") not in (None, 1.0):
         clock += f" x{config['speed']:g}"
     encoder = s.encoder + ("" if s.vision_only else " (LiDAR)")
     packets = s.packets_by_status
@@ -219,10 +220,10 @@ def _context(run: Run) -> str:
 
 
 def _clock_note(runs: Sequence[Run]) -> str:
-    clocks = {str(r.summary.config.get("clock") or "virtual") for r in runs}
-    if clocks == {"virtual"}:
+    clocks = {str(r.summary.config.get("clock") or VIRTUAL) for r in runs}
+    if clocks == {VIRTUAL}:
         return "simulated time (the channel model's)"
-    if clocks == {"realtime"}:
+    if clocks == {REALTIME}:
         return "wall-clock time"
     return "simulated time under the virtual clock, wall-clock time under the real-time one"
 
