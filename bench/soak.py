@@ -21,6 +21,9 @@ import tempfile
 import time
 from pathlib import Path
 
+from vogs_cp.agents.config import RUN_MARKER
+from vogs_cp.agents.records import FRAMES_FILE, SUMMARY_FILE
+
 
 def rss_mb(pid: int) -> float | None:
     try:
@@ -52,12 +55,12 @@ def sample(out: Path, proc: subprocess.Popen, warm: int) -> tuple[dict[str, floa
     run: dict = {}
     while proc.poll() is None:
         time.sleep(0.5)
-        if not run and (out / "run.json").exists():
-            run = json.loads((out / "run.json").read_text())
+        if not run and (out / RUN_MARKER).exists():
+            run = json.loads((out / RUN_MARKER).read_text())
         if not run:
             continue
         pids = {"broker": run["broker_pid"], **run["agents"]}
-        rows = len((out / "frames.jsonl").read_text().splitlines()) if (out / "frames.jsonl").exists() else 0
+        rows = len((out / FRAMES_FILE).read_text().splitlines()) if (out / FRAMES_FILE).exists() else 0
         for name, pid in pids.items():
             mb = rss_mb(pid)
             if mb is None:
@@ -92,7 +95,7 @@ def main() -> int:
         if proc.returncode != 0:
             print((Path(tmp) / "run.log").read_text()[-3000:], file=sys.stderr)
             return 1
-        summary = json.loads((out / "summary.json").read_text())
+        summary = json.loads((out / SUMMARY_FILE).read_text())
     context = {"cavs": len(summary["resolved"]["cavs"]), "frames": summary["frames"], "encoder": summary["encoder"],
                "fusion": summary["fusion"], "clock": "virtual", "cores": os.cpu_count()}
     for name in sorted(warm):
