@@ -27,7 +27,7 @@ from PIL import Image, UnidentifiedImageError
 from vogs_cp.scenarios import cameras
 from vogs_cp.scenarios.cache import FORMAT_VERSION, scenario_cache_dir
 from vogs_cp.scenarios.errors import ScenarioError
-from vogs_cp.scenarios.opv2v import CAMERA_NAMES, COMM_RANGE_M, FRAME_PERIOD_NS  # noqa: F401 - re-exported
+from vogs_cp.scenarios.opv2v import CAMERA_NAMES, FRAME_PERIOD_NS  # noqa: F401 - re-exported
 from vogs_cp.scenarios.yaml_loader import TagRefused, load_frame_yaml
 from vogs_cp_core import pose_to_matrix
 

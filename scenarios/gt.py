@@ -32,9 +32,9 @@ import torch
 
 from vogs_cp.scenarios.cache import FORMAT_VERSION, scenario_cache_dir
 from vogs_cp.scenarios.classes import EMPTY_LABEL, NUM_LABELS, carla_tags_to_classes
-from vogs_cp.scenarios.dataset import COMM_RANGE_M, Scenario, clear_yaml_memory, load_lidar_pose
+from vogs_cp.scenarios.dataset import Scenario, clear_yaml_memory, load_lidar_pose
 from vogs_cp.scenarios.errors import ScenarioError, split_error
-from vogs_cp.scenarios.opv2v import GT_MODES
+from vogs_cp.scenarios.opv2v import COMM_RANGE_M, GT_MODES
 from vogs_cp.scenarios.pcd import read_pcd
 from vogs_cp.scenarios.rays import free_voxels, free_voxels_reference
 from vogs_cp_core import VoxelGrid, relative_transform
