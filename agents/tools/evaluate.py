@@ -13,12 +13,12 @@ from pathlib import Path
 
 import torch
 
-from vogs_cp_core import CLASS_NAMES
+from vogs_cp_core import CLASS_NAMES, EMPTY_LABEL
 
 log = logging.getLogger(__name__)
 
 VARIANTS = ("single", "zero-shot", "naive", "learned")
-CLASS_LABELS = tuple(range(1, 13))
+CLASS_LABELS = tuple(range(1, EMPTY_LABEL))  # the 12 classes, 1 to 12 (0 unknown, 13 empty)
 # The paper's Table 1 (Semantic-OPV2V): GSFormer single agent, then zero-shot, naive and learned fusion.
 PAPER = {
     "single": {"iou": 67.76, "miou": 29.20, "per_class": (3.84, 14.10, 68.97, 5.94, 79.37, 70.55, 12.54, 49.25, 30.79, 15.01, 0.0, 0.0)},
