@@ -119,6 +119,7 @@ class RunConfig:
     start_timeout_s: float = 300.0  # how long the launcher waits for every agent to report ready
     pose_noise: tuple[float, float] = (0.0, 0.0)  # sigma in m (x, y) and degrees (yaw)
     latency_compensation: bool = False
+    shedding: bool = True  # real-time clock: a sender whose packets keep coming late takes 1 frame in k
     strict: bool = False  # stop at the first unreadable dataset file instead of leaving out what needs it
     sign: bool = True  # Ed25519 signatures on every message (--no-sign: off; the router's login stays)
     login: bool = True  # the router admits only the run's fresh Zenoh login (--no-login: anyone who reaches it)
@@ -308,6 +309,9 @@ SWITCHES: dict[str, tuple[str, bool, str]] = {
     "--no-sign": ("sign", False, "switch Ed25519 signatures off (the router still admits only the run's login)"),
     "--no-login": ("login", False, "let any client that reaches the router into the run (loudly: anyone on this "
                                    "machine could then publish)"),
+    "--no-shedding": ("shedding", False, "real-time clock: every sender encodes every frame even while its packets "
+                                         "come late (default: such a sender takes 1 frame in k, interleaved with the "
+                                         "other senders, docs/RUNTIME.md)"),
     "--strict": ("strict", True, "stop at the first dataset file that cannot be read (default: leave out the CAV's "
                                  "part in that frame, with a warning, counted in summary.json's skipped_inputs)"),
 }
@@ -322,7 +326,7 @@ HELP_GROUPS: dict[str, tuple[str, ...]] = {
     "communication": ("codec", "precision", "budget", "selection", "comm_range_m", "pose_noise",
                       "latency_compensation"),
     "channel": ("channel", "rate_bps", "latency_ms", "jitter_ms", "loss", "range_m", "queue_age_ms", "shared_medium"),
-    "clock": ("clock", "speed", "deadline_ms", "start_grace_s", "start_timeout_s", "seed"),
+    "clock": ("clock", "speed", "deadline_ms", "start_grace_s", "start_timeout_s", "shedding", "seed"),
     "outputs": ("out", "rerun"),
     "network and security": ("zenoh_config", "sign", "login", "listen", "connect", "host_prefix"),
 }

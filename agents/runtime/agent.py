@@ -40,6 +40,7 @@ from vogs_cp.agents.runtime.pacing import VIRTUAL, FramePacer
 from vogs_cp.agents.runtime.scene import open_scene_logger
 from vogs_cp.agents.runtime.sender import Sender, beacon_pose
 from vogs_cp.agents.runtime.session import Bus
+from vogs_cp.agents.runtime.shedding import LoadShedder
 from vogs_cp.agents.runtime.stall import StallWatch, report_stall
 from vogs_cp.broker.zenoh_config import ZenohConfigError, wait_until_listening
 from vogs_cp.errors import VogsCpError
@@ -77,6 +78,7 @@ class _LiveState:
     unsent: set = None  # encoded frames not packaged yet
     start_lag_ms: dict = None  # frame -> wall ms from its capture to the worker starting it
     announced: int = -1  # an ego that sends to nobody: the newest frame whose sender Stats went out at capture
+    shedder: LoadShedder | None = None  # a sender (not an ego): its stride while its packets come late
 
     def __post_init__(self) -> None:
         self.encoded, self.unsent, self.start_lag_ms = {}, set(), {}
@@ -545,8 +547,10 @@ class VehicleAgent:
         beacons.start()
         if self.closer is not None:
             lower_priority(EGO_NICE[1])
+        senders = sorted(p for p in self.setup.peers if p not in self.setup.egos)
         self._live = _LiveState(next_encode=first, next_close=first if self.closer is not None else n,
-                                announced=first - 1)
+                                announced=first - 1,
+                                shedder=LoadShedder(phase=senders.index(self.cav)) if self.cav in senders and self.config.shedding else None)
         live = self._live
         try:
             while True:
@@ -674,6 +678,10 @@ class VehicleAgent:
             self._drop_send(newest, "input", self._input_drops[newest])
             live.next_encode = newest + 1
             return
+        if live.shedder is not None and not live.shedder.takes(newest):  # another sender's turn
+            self._drop_send(newest, "encode", live.shedder.reason())
+            live.next_encode = newest + 1
+            return
         live.start_lag_ms[newest] = (now - self.pacer.wall_ns(newest)) / 1e6
         self.encoding.start(newest)
         live.in_work, live.next_encode = newest, newest + 1
@@ -689,6 +697,7 @@ class VehicleAgent:
             if past and not self.config.latency_compensation and receivers:
                 live.unsent.discard(index)
                 self._drop_send(index, "package", "package: its Gaussians were ready after the frame's deadline")
+                self._record_done(index, now)
                 continue
             if not past and not self.inbox.has_beacons(receivers, index):
                 continue  # the egos beacon at capture: theirs are on the way
@@ -701,10 +710,20 @@ class VehicleAgent:
                                    cameras=[(c.name, c.image, c.intrinsic, c.camera_to_lidar) for c in cav_frame.cameras
                                             if c.image is not None])
             self._send_packets(index, pose, own, live.start_lag_ms.get(index, 0.0), wait=False)
+            if receivers:
+                self._record_done(index, time.time_ns())
             if self.closer is None:
                 del live.encoded[index]
             else:
                 live.encoded[index] = (None, own)  # the ego keeps its own side for the close stage
+
+    def _record_done(self, index: int, now_ns: int) -> None:
+        """A sender's frame left the package stage (sent or dropped there) at ``now_ns``: its shedder learns
+        how long after the capture that was, in simulated ms."""
+        shedder = self._live.shedder
+        if shedder is not None:
+            shedder.record(done_ms=(now_ns - self.pacer.wall_ns(index)) / 1e6 * self.pacer.speed,
+                           deadline_ms=self.config.deadline_ms)
 
     def _drop_send(self, index: int, stage: str, reason: str) -> None:
         """This agent sends nothing for frame ``index``: its tx lines and its sender Stats say so (the broker
