@@ -1,8 +1,12 @@
-"""`vogs-cp broker`: the Zenoh router and V2X channel process of one run.
+"""`vogs-cp broker`: the Zenoh router and V2X channel process of one run, started by `vogs-cp run`'s launcher.
 
-Its channel flags (``add_channel_arguments``, ``channel_config_from_args``) take what `vogs-cp run` hands on:
-the launcher writes them from agents/config.py's settings marked ``to_broker`` (``broker_argv``), values
-already read and checked there.
+The flags it shares with `vogs-cp run` are agents/config.py's settings marked ``to_broker`` (--channel and
+its overrides --rate, --latency, --jitter, --loss, --range, --queue-age; --clock, --speed, --seed,
+--zenoh-config) and the switch --shared-medium: the launcher writes them with ``broker_argv``, values already
+read and checked there (tests/agents/test_config.py checks that each parses here to the run's value). The
+others are the broker's own: --run, --out, --listen, --registry, --secrets-fd (--secrets-file through
+--host-prefix) and --zenoh-users, which the launcher sets for each run, and --pdr-midpoint, --pdr-slope,
+--connect, --zenoh-shm and --log-level, which no run setting reaches.
 """
 
 from __future__ import annotations

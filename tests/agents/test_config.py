@@ -4,9 +4,11 @@ import re
 import pytest
 
 from vogs_cp.agents.config import (
+    SETTINGS,
     ConfigError,
     RunConfig,
     add_run_arguments,
+    broker_argv,
     config_from_args,
     config_to_argv,
     parse_bytes,
@@ -137,3 +139,25 @@ def test_a_run_folder_is_known_by_its_marker_not_by_a_file_name(tmp_path):
     (failed / "logs").mkdir(parents=True)
     (failed / "summary.json").write_text('{"run_id": "r0123456789", "complete": false}')
     assert is_run_folder(failed) and check_out_folder(failed) == failed
+
+
+def test_every_setting_the_run_hands_the_broker_parses_there_to_the_runs_value():
+    """broker/cli.py's flags that `vogs-cp run` shares: the settings marked to_broker and --shared-medium, as
+    the launcher writes them (broker_argv), give the broker the run's channel, clock, speed, seed and file."""
+    from vogs_cp.broker import cli as broker_cli
+    from vogs_cp.broker.channel import preset
+
+    config = RunConfig(channel="dsrc", rate_bps=27e6, latency_ms=12.5, jitter_ms=3.0, loss=0.25, range_m=150.0,
+                       queue_age_ms=80.0, shared_medium=True, clock="realtime", speed=0.5, seed=7,
+                       zenoh_config="router.json5")
+    shared = [s.field for s in SETTINGS if s.to_broker]
+    assert [f for f in shared if getattr(config, f) == getattr(RunConfig(), f)] == []  # each one set here
+    parser = argparse.ArgumentParser()
+    broker_cli.add_arguments(parser)
+    args = parser.parse_args(["--run", "r", *broker_argv(config)])
+    assert broker_cli.channel_config_from_args(args) == preset(
+        "dsrc", rate_bps=27e6, latency_ms=12.5, jitter_ms=3.0, loss=0.25, range_m=150.0, queue_age_ms=80.0,
+        shared_medium=True)
+    assert (args.clock, args.speed, args.seed, str(args.zenoh_config)) == ("realtime", 0.5, 7, "router.json5")
+    assert set(shared) == {"channel", "rate_bps", "latency_ms", "jitter_ms", "loss", "range_m", "queue_age_ms",
+                           "clock", "speed", "seed", "zenoh_config"}  # a new one needs a line above

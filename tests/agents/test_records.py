@@ -20,6 +20,7 @@ from vogs_cp.agents.records import (
     RxEntry,
     RxTotals,
     Scores,
+    SkippedInput,
     TxRecord,
     append_line,
     read_ego_parts,
@@ -155,7 +156,7 @@ def documented_fields(name: str) -> list[str]:
     return base + re.findall(r"`([a-z_]+)`", re.sub(r"\([^)]*\)", "", body))
 
 
-@pytest.mark.parametrize("record", [FrameRow, RxEntry, TxRecord, Accumulated, EgoPart, RunSummary])
+@pytest.mark.parametrize("record", [FrameRow, RxEntry, TxRecord, Accumulated, EgoPart, RunSummary, SkippedInput])
 def test_docs_design_lists_exactly_the_fields_of_each_record(record):
     assert documented_fields(record.__name__) == [f.name for f in fields(record)]
 
