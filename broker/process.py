@@ -144,6 +144,7 @@ class Broker:
             shm=config.shm,
             auth=config.credentials.zenoh_auth if config.credentials is not None else None,
             users_file=config.zenoh_users,
+            run=config.run_id,
         )
         if config.out is not None:
             Path(config.out).mkdir(parents=True, exist_ok=True)
@@ -170,7 +171,7 @@ class Broker:
         # tx packets against its sender Stats. Own publications (rx, flush) are not echoed back.
         self._declared.append(
             self._session.declare_subscriber(
-                _run_wildcard(run),
+                keys.run_wildcard(run),
                 zenoh.handlers.Callback(self._on_sample, indirect=False),
                 allowed_origin=zenoh.Locality.REMOTE,
             )
@@ -434,12 +435,6 @@ def _kind_of(key: str) -> str | None:
             continue
         return name
     return None
-
-
-def _run_wildcard(run: str) -> str:
-    """Every key of one run: the registry's common prefix of ``run`` followed by ``**``."""
-    prefix = keys.key("clock", run=run).rsplit("/", 1)[0]
-    return f"{prefix}/**"
 
 
 __all__ = ["REALTIME", "VIRTUAL", "Broker", "BrokerConfig", "BrokerError"]

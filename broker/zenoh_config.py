@@ -7,20 +7,30 @@ gossip scouting are off and shared memory is off unless asked for. A user's JSON
 (``--zenoh-config``) is loaded first; ``--listen`` / ``--connect`` then override its endpoints.
 Where the file sets endpoints or scouting explicitly, the file wins over the loopback defaults:
 that is how a user spreads agents over several hosts through routers.
+
+A router made with a users file (every run that logs in: one login per process) also gets an access control
+list generated from the run's key layout (``access_control``): each login may publish, declare liveliness
+tokens and subscribe only on its own identity's keys, and the router drops the rest before any process sees
+it. A ``--zenoh-config`` file that sets ``access_control`` itself keeps its own.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import logging
 import socket
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 
 import zenoh
 
 from vogs_cp.errors import VogsCpError
+from vogs_cp.protocol import keys
+from vogs_cp.protocol.names import BROKER_ID, LAUNCHER_ID
+
+log = logging.getLogger(__name__)
 
 LOOPBACK = "127.0.0.1"
 DEFAULT_ROUTER_PORT = 7447
@@ -129,6 +139,7 @@ def make_config(
     shm: bool = False,
     auth: tuple[str, str] | None = None,
     users_file: str | Path | None = None,
+    run: str | None = None,
 ) -> zenoh.Config:
     """A Zenoh config for one vogs-cp process.
 
@@ -139,7 +150,9 @@ def make_config(
     config_file: a Zenoh JSON5 file loaded before anything else.
     shm: enable the shared-memory transport (which creates files under /dev/shm).
     auth: (user, password) this process presents (Zenoh's usrpwd authentication); users_file: for a router,
-    the "user:password" lines it admits: a client without them cannot even connect.
+    the "user:password" lines it admits: a client without them cannot even connect. A router with a users file
+    also gets the access control of ``run`` (required then) for the identities its users name, unless the
+    config file sets ``access_control`` itself.
     """
     if mode not in MODES:
         raise ZenohConfigError(f"zenoh mode {mode!r} is not one of {', '.join(MODES)}")
@@ -166,7 +179,94 @@ def make_config(
         _insert(config, "transport/auth/usrpwd/password", auth[1])
     if users_file is not None:
         _insert(config, "transport/auth/usrpwd/dictionary_file", str(users_file))
+        if mode == "router" and _set_by_file(config, defaults, "access_control"):
+            log.warning("the Zenoh config file %s sets access_control: the run's own (each login publishes only on "
+                        "its identity's keys) is not applied", config_file)
+        elif mode == "router":
+            if run is None:
+                raise ZenohConfigError("a router with a users file needs its run id for the access control")
+            _insert(config, "access_control", access_control(run, read_users(users_file, run=run)))
     return config
+
+
+# --- access control: who may publish, declare tokens and subscribe on which keys --------------------------
+
+
+def read_users(users_file: str | Path, *, run: str) -> dict[str, str]:
+    """Zenoh user -> the identity it names (``keys.login_identity``), from a router's "user:password" file."""
+    path = Path(users_file)
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise ZenohConfigError(f"the router's users file {str(path)!r} cannot be read: {exc.strerror}") from None
+    users: dict[str, str] = {}
+    for number, line in enumerate(lines, start=1):
+        if not line.strip():
+            continue
+        user, sep, password = line.partition(":")
+        if not sep or not user or not password:
+            raise ZenohConfigError(f"{path}:{number}: not a USER:PASSWORD line")
+        try:
+            users[user] = keys.login_identity(user, run=run)
+        except ValueError as exc:
+            raise ZenohConfigError(f"{path}:{number}: {exc}: the router cannot tell which keys it may use") from None
+    if not users:
+        raise ZenohConfigError(f"the router's users file {str(path)!r} names no user")
+    return users
+
+
+def key_rights(run: str, identity: str) -> dict[str, list[str]]:
+    """What one identity of ``run`` may do, as key expressions of ``protocol.keys``: ``publish`` (put),
+    ``token`` (declare a liveliness token) and ``read`` (subscribe to, and be sent); every identity may watch
+    the run's liveliness tokens (``alive/*``).
+
+    An agent X publishes ``beacon/X``, ``tx/X/*`` and ``stats/X`` and holds ``alive/X``; it reads every beacon
+    and Stats, the clock, and its own ``flush/X`` and ``rx/X/*``. The launcher publishes the ``clock`` and
+    ``stats/launcher`` and holds ``alive/launcher``; it reads every Stats. The broker (the router itself; its
+    login counts where it connects to another router) publishes ``rx``, ``flush`` and ``stats/broker`` and
+    reads ``tx``, beacons and Stats."""
+    key, every = (lambda name, **f: keys.key(name, run=run, **f)), (lambda name, **f: keys.wildcard(name, run=run, **f))
+    if identity == LAUNCHER_ID:
+        return {"publish": [key("clock"), key("stats", agent=LAUNCHER_ID)],
+                "token": [key("alive", agent=LAUNCHER_ID)], "read": [every("stats")]}
+    if identity == BROKER_ID:
+        return {"publish": [every("rx"), every("flush"), key("stats", agent=BROKER_ID)], "token": [],
+                "read": [every("tx"), every("beacon"), every("stats")]}
+    return {"publish": [key("beacon", agent=identity), every("tx", src=identity), key("stats", agent=identity)],
+            "token": [key("alive", agent=identity)],
+            "read": [every("beacon"), every("stats"), key("clock"), key("flush", dst=identity),
+                     every("rx", dst=identity)]}
+
+
+def access_control(run: str, users: Mapping[str, str]) -> dict:
+    """Zenoh's ``access_control`` section for a router whose logins are ``users`` (user -> identity): default
+    deny; each login may do what ``key_rights`` gives its identity, on ingress (what its client sends) and
+    egress (what the router sends it), and nothing else: no put, delete, token, subscription or query elsewhere."""
+    watch, everything = [keys.wildcard("alive", run=run)], [keys.run_wildcard(run)]
+    rules, subjects, policies = [], [], []
+    for user, identity in sorted(users.items()):
+        rights = key_rights(run, identity)
+        mine = [
+            ("publish", ["put"], "ingress", rights["publish"]),
+            # the subscriptions a publisher matches (the broker's is the whole run): a client's publisher that
+            # is told of none stops sending (Zenoh's write-side filtering); it learns where readers are, no data
+            ("hear of readers", ["declare_subscriber"], "egress", everything),
+            ("subscribe", ["declare_subscriber"], "ingress", rights["read"]),
+            ("receive", ["put"], "egress", rights["read"]),
+            ("hold its token", ["liveliness_token"], "ingress", rights["token"]),
+            ("watch tokens", ["declare_liveliness_subscriber", "liveliness_query"], "ingress", watch),
+            ("see tokens", ["liveliness_token", "reply"], "egress", watch),
+        ]
+        ids = []
+        for what, messages, flow, key_exprs in mine:
+            if key_exprs:
+                ids.append(f"{identity}: {what}")
+                rules.append({"id": ids[-1], "messages": messages, "flows": [flow], "permission": "allow",
+                              "key_exprs": list(key_exprs)})
+        subjects.append({"id": identity, "usernames": [user]})
+        policies.append({"id": identity, "rules": ids, "subjects": [identity]})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
 
 
 def _default_listen(mode: str) -> list[str]:

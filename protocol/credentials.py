@@ -1,7 +1,8 @@
-"""What one process of a run needs to speak for itself: its identity, its Ed25519 private key, and the
-run's Zenoh user and password (the router refuses clients without them).
+"""What one process of a run needs to speak for itself: its identity, its Ed25519 private key, and its Zenoh
+user and password in the run (the router refuses clients without a login of the run).
 
-The launcher writes one credentials document per process into a private runtime folder (0700, files 0600
+Each process has a Zenoh login of its own (``new_zenoh_login``), so the router knows who publishes. The launcher
+writes one credentials document per process into a private runtime folder (0700, files 0600
 from their first byte, removed when the run ends) and hands each process its own through an inherited
 file descriptor (``--secrets-fd``): no process sees another's key, and no key is in the run's output
 folder. A process restarted by hand (``vogs-cp agent --rejoin``) reads its file (``--secrets-file``).
@@ -15,6 +16,7 @@ import secrets
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+from vogs_cp.protocol import keys
 from vogs_cp.protocol.errors import ProtocolError
 from vogs_cp.protocol.messages import check_agent_id
 from vogs_cp.protocol.signing import Signer, generate_keypair, write_private
@@ -64,9 +66,10 @@ def new_credentials(identity: str, *, zenoh_user: str, zenoh_password: str) -> C
     return Credentials(identity, Signer(identity, private).private_bytes().hex(), zenoh_user, zenoh_password)
 
 
-def new_zenoh_login(run_id: str) -> tuple[str, str]:
-    """A run's Zenoh user and a fresh random password."""
-    return f"vogs-{run_id}", secrets.token_urlsafe(24)
+def new_zenoh_login(run_id: str, identity: str) -> tuple[str, str]:
+    """One identity's Zenoh user in a run (``keys.login_user``) and a fresh random password of its own: the
+    router's access control lets each login publish only on its identity's keys."""
+    return keys.login_user(run=run_id, identity=identity), secrets.token_urlsafe(24)
 
 
 def write_credentials(path: Path, creds: Credentials) -> Path:

@@ -66,6 +66,11 @@ def wildcard(name: str, *, run: str, **fixed: str) -> str:
     return spec.template.format(**fields)
 
 
+def run_wildcard(run: str) -> str:
+    """Every key of one run, e.g. ``vogs/r1/**``: the registry's common prefix followed by ``**``."""
+    return f"{key('clock', run=run).rsplit('/', 1)[0]}/**"
+
+
 def parse(name: str, key_expr: str) -> dict[str, str]:
     """Split a concrete key of kind ``name`` into its fields (run, agent / src, dst)."""
     spec = REGISTRY[name]
@@ -76,3 +81,22 @@ def parse(name: str, key_expr: str) -> dict[str, str]:
     if match is None:
         raise ValueError(f"key {key_expr!r} is not a {name} key ({spec.template})")
     return match.groupdict()
+
+
+# A process's Zenoh login (usrpwd) names its identity and the run: "<identity>@vogs-<run>". '@' is in no id, so
+# the router's access control (broker.zenoh_config.access_control) reads back whose keys a login may use.
+LOGIN_SEPARATOR = "@"
+
+
+def login_user(*, run: str, identity: str) -> str:
+    """The Zenoh user of one identity (an agent, the launcher or the broker) in a run, e.g. ``641@vogs-r1``."""
+    return f"{check_id('identity', identity)}{LOGIN_SEPARATOR}{ROOT}-{check_id('run', run)}"
+
+
+def login_identity(user: str, *, run: str) -> str:
+    """The identity a Zenoh user of ``run`` names; ValueError for a user of another run or another form."""
+    identity, sep, rest = str(user).partition(LOGIN_SEPARATOR)
+    if not sep or rest != f"{ROOT}-{run}" or not ID_PATTERN.match(identity):
+        raise ValueError(f"Zenoh user {user!r} is not IDENTITY{LOGIN_SEPARATOR}{ROOT}-{run} "
+                         f"(e.g. {login_user(run=run, identity='641')!r})")
+    return identity

@@ -141,7 +141,7 @@ class RunSecrets:
 
     folder: Path
     registry: Path  # <out>/keys/registry.json, public keys only
-    zenoh_users: Path  # the router's user:password file
+    zenoh_users: Path  # the router's user:password file, one login per identity
     credentials: dict[str, protocol.Credentials]  # identity -> its credentials
 
     @staticmethod
@@ -155,14 +155,15 @@ class RunSecrets:
         _remove_stale_secrets(parent)
         folder = Path(tempfile.mkdtemp(prefix=f"vogs-cp-{run_id}-", dir=parent))
         (folder / LAUNCHER_PID_FILE).write_text(f"{socket.gethostname()} {os.getpid()}")
-        user, password = new_zenoh_login(run_id)
-        creds = {i: new_credentials(i, zenoh_user=user, zenoh_password=password)
-                 for i in (*agents, protocol.LAUNCHER_ID, protocol.BROKER_ID)}
+        creds = {}
+        for identity in (*agents, protocol.LAUNCHER_ID, protocol.BROKER_ID):  # a Zenoh login of its own each
+            user, password = new_zenoh_login(run_id, identity)
+            creds[identity] = new_credentials(identity, zenoh_user=user, zenoh_password=password)
         registry = protocol.KeyRegistry({i: c.signer.public_key for i, c in creds.items()})
         for identity, c in creds.items():
             write_credentials(folder / f"{identity}.json", c)  # for `vogs-cp agent --rejoin --secrets-file`
         users = folder / "zenoh-users.txt"
-        write_private(users, f"{user}:{password}\n")
+        write_private(users, "".join(f"{c.zenoh_user}:{c.zenoh_password}\n" for c in creds.values()))
         (out / "keys").mkdir(exist_ok=True)
         registry.save(out / "keys" / "registry.json")
         return RunSecrets(folder, out / "keys" / "registry.json", users, creds)

@@ -1,6 +1,8 @@
 """A rogue local client against a live run (virtual clock): forged control messages and packets change
-nothing and are counted; a client without the run's Zenoh login cannot connect; a flood of far-future
-frames does not grow the broker or the ego; a launcher killed with SIGKILL takes every child with it."""
+nothing and are counted; an insider holding one sender's login and key changes nothing either, because the
+router's access control drops what it puts on keys not its own (and without that access control its packets
+would be fused); a client without the run's Zenoh login cannot connect; a flood of far-future frames does not
+grow the broker or the ego; a launcher killed with SIGKILL takes every child with it."""
 
 from __future__ import annotations
 
@@ -34,12 +36,25 @@ def wait_for_run_json(out: Path, proc, timeout_s: float = 180.0) -> dict:
     raise AssertionError("no run.json")
 
 
-def rogue_session(run: dict, *, login: bool = True) -> zenoh.Session:
-    """A client on the run's router: with the run's Zenoh login (an insider without any signing key), or none."""
-    creds = protocol.read_credentials(path=Path(run["secrets_dir"]) / f"{run['ego']}.json")
+def credentials(run: dict, identity: str) -> protocol.Credentials:
+    return protocol.read_credentials(path=Path(run["secrets_dir"]) / f"{identity}.json")
+
+
+def rogue_session(run: dict, *, login: bool = True, identity: str | None = None) -> zenoh.Session:
+    """A client on the run's router: with the Zenoh login of ``identity`` (default the ego's), or none."""
+    creds = credentials(run, identity or run["ego"])
     config = make_config(mode="client", connect=[run["zenoh_endpoint"]], auth=creds.zenoh_auth if login else None)
     config.insert_json5("connect/timeout_ms", "3000")
     return zenoh.open(config)
+
+
+def access_control_off(tmp_path: Path) -> tuple[str, str]:
+    """The flags of a run whose router lets every login publish anywhere: a --zenoh-config file that sets
+    Zenoh's access control itself (allow all) keeps the run's own away, so only the signatures stand."""
+    path = tmp_path / "allow-all.json5"
+    path.write_text('{ access_control: { enabled: true, default_permission: "allow", rules: [], subjects: [], '
+                    'policies: [] } }\n')
+    return "--zenoh-config", str(path)
 
 
 class Forger(threading.Thread):
@@ -93,9 +108,12 @@ class Forger(threading.Thread):
 
 
 def test_forgeries_change_nothing_and_are_counted(runner):
-    clean = runner.run("--frames", str(FRAMES), "--seed", "5", name="clean")
+    """The signatures alone: the router's access control is off (see ``access_control_off``), so every forgery
+    on every key reaches the process that verifies it."""
+    off = access_control_off(runner.tmp_path)
+    clean = runner.run("--frames", str(FRAMES), "--seed", "5", *off, name="clean")
     assert clean.returncode == 0, clean.log[-3000:]
-    proc, out = runner.start("--frames", str(FRAMES), "--seed", "5", name="attacked")
+    proc, out = runner.start("--frames", str(FRAMES), "--seed", "5", *off, name="attacked")
     run = wait_for_run_json(out, proc)
     session = rogue_session(run)
     forger = Forger(session, run)
@@ -120,6 +138,71 @@ def test_forgeries_change_nothing_and_are_counted(runner):
         assert attacked[key] == clean.summary()[key]
 
 
+class Insider(threading.Thread):
+    """A process holding one sender's credentials (its Zenoh login and its signing key): it republishes its own
+    genuine flushes on the ego's ``flush`` key, puts packets it signs itself straight onto ``rx/<ego>/<sender>``
+    ahead of the channel model, and declares the ego's, another sender's and a stranger's liveliness tokens."""
+
+    def __init__(self, session: zenoh.Session, run: dict, sender: str) -> None:
+        super().__init__(daemon=True)
+        self.session, self.stop = session, threading.Event()
+        self.rid, self.ego, self.sender = run["run_id"], run["ego"], sender
+        signer = credentials(run, sender).signer
+        roi = ((-20.0, -20.0, -2.3), (20.0, 20.0, 0.9))
+        self.packets = [protocol.encode(protocol.GaussianPacket(sender, self.ego, f, f, f * 100_000_000, np.eye(4),
+                                                                *roi, protocol_gaussians(50)), signer=signer)
+                        for f in range(FRAMES)]
+        self.republished = 0
+        self._sub = session.declare_subscriber(keys.key("flush", run=self.rid, dst=sender), self._republish)
+        others = [a for a in run["agents"] if a not in (self.ego, sender)]
+        self._tokens = [session.liveliness().declare_token(keys.key("alive", run=self.rid, agent=a))
+                        for a in (self.ego, *others, "2000")]
+
+    def _republish(self, sample: zenoh.Sample) -> None:
+        self.session.put(keys.key("flush", run=self.rid, dst=self.ego), sample.payload.to_bytes())
+        self.republished += 1
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            for data in self.packets:
+                self.session.put(keys.key("rx", run=self.rid, dst=self.ego, src=self.sender), data)
+            time.sleep(0.05)
+
+
+def _attacked_by_an_insider(runner, name: str, *flags: str) -> tuple[dict, list[dict], Insider]:
+    proc, out = runner.start("--frames", str(FRAMES), "--seed", "5", *flags, name=name)
+    run = wait_for_run_json(out, proc)
+    sender = next(a for a in run["agents"] if a != run["ego"])
+    session = rogue_session(run, identity=sender)
+    insider = Insider(session, run, sender)
+    insider.start()
+    try:
+        proc.wait(timeout=240)
+    finally:
+        insider.stop.set()
+        insider.join(timeout=5)
+        session.close()
+    assert proc.returncode == 0, (runner.tmp_path / f"{name}.log").read_text()[-3000:]
+    rows = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
+    return json.loads((out / "summary.json").read_text()), rows, insider
+
+
+def test_an_insider_with_one_senders_login_changes_nothing_the_router_drops_it(runner):
+    clean = runner.run("--frames", str(FRAMES), "--seed", "5", name="clean")
+    assert clean.returncode == 0, clean.log[-3000:]
+    summary, rows, insider = _attacked_by_an_insider(runner, "insider")
+    assert insider.republished > 0  # it heard its own flushes, and put every one on the ego's key
+    assert _strip_wall(rows) == _strip_wall(clean.rows())
+    assert summary["dropped_by_reason"] == {}  # the router dropped all of it: no process even saw it
+    # without the router's access control the same insider gets through: its packets are fused in place of
+    # the real ones (whose delivery is then a replay), and only the ego's receiver check stops the flushes
+    summary, rows, insider = _attacked_by_an_insider(runner, "insider-no-acl", *access_control_off(runner.tmp_path))
+    assert _strip_wall(rows) != _strip_wall(clean.rows())
+    assert any(e["sender"] == insider.sender and e["n_gaussians"] == 50 for row in rows for e in row["rx"])
+    assert summary["dropped_by_reason"].get("flush/wrong_receiver", 0) > 0, summary["dropped_by_reason"]
+    assert summary["dropped_by_reason"].get("rx/replay", 0) > 0, summary["dropped_by_reason"]
+
+
 def test_a_client_without_the_runs_login_cannot_connect(runner):
     proc, out = runner.start("--frames", "4", name="locked")
     run = wait_for_run_json(out, proc)
@@ -136,7 +219,8 @@ def _rss_mb(pid: int) -> float:
 
 
 def test_a_flood_of_far_future_frames_leaves_memory_flat(runner):
-    proc, out = runner.start("--frames", "40", name="flood")
+    # the processes' bounded state, not the router's access control (which drops the rx half at the router)
+    proc, out = runner.start("--frames", "40", *access_control_off(runner.tmp_path), name="flood")
     run = wait_for_run_json(out, proc)
     while not (out / "frames.jsonl").exists():  # the run is in its frames: every process is up
         assert proc.poll() is None

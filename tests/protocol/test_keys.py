@@ -48,3 +48,16 @@ def test_ids_that_would_change_a_key_expression_are_rejected(bad):
         keys.key("beacon", run="r", agent=bad)
     with pytest.raises(ValueError):
         keys.key("clock", run=bad)
+
+
+@pytest.mark.parametrize("identity", ["641", "-1", "launcher", "broker"])
+def test_a_login_names_its_identity_and_run_and_reads_back(identity):
+    user = keys.login_user(run="run_1", identity=identity)
+    assert user == f"{identity}@vogs-run_1" and keys.login_identity(user, run="run_1") == identity
+    with pytest.raises(ValueError, match="is not IDENTITY@vogs-run_2"):
+        keys.login_identity(user, run="run_2")  # another run's login names no identity here
+
+
+def test_every_key_of_a_run_is_under_its_wildcard():
+    assert keys.run_wildcard("run_1") == f"{keys.ROOT}/run_1/**"
+    assert all(concrete(name).startswith(keys.run_wildcard("run_1")[:-2]) for name in keys.REGISTRY)
