@@ -347,9 +347,9 @@ def run_selection(repeats: int, fractions: tuple[float, ...] = (0.25, 0.5)) -> N
         emit("selection_rank_ms", t_rank * 1e3, "ms", **ctx)
         for fraction in fractions:
             budget = int(fraction * full)
-            select = lambda: select_for_budget(g, budget, "compact", policy, packet=fields, signer=signer, seed=1,  # noqa: E731, B023
-                                               receiver_view=view)  # fmt: skip
-            subset, _ = select()
+            select = lambda: select_for_budget(g, budget, fields, policy=policy, codec="compact", signer=signer,  # noqa: E731, B023
+                                               seed=1, receiver_view=view)  # fmt: skip
+            subset = select().gaussians
             t_select = median_time(select, repeats)
             emit("selection_compact_ms", t_select * 1e3, "ms", **ctx, budget_bytes=budget, fraction=fraction,
                  kept=len(subset), fixed_bytes=packet_size(0, codec="compact", template=fields))  # fmt: skip

@@ -118,10 +118,13 @@ def main(args: argparse.Namespace) -> None:
                     # a variant's own ranking replaces the policy's (then unused, any valid name)
                     ranking = None if order is None else order(g, view)
                     policy = name if order is None else "lacks-rare"
-                    g, _ = protocol.select_for_budget(g, budget // len(received), "compact", policy, packet=fields,
-                                                      signer=signer, receiver_view=view, order=ranking, **options)
-                data = protocol.encode(protocol.GaussianPacket(gaussians=g, **fields), codec="compact", signer=signer,
-                                       **options)
+                    chosen = protocol.select_for_budget(g, budget // len(received), fields, policy=policy,
+                                                        codec="compact", signer=signer, receiver_view=view,
+                                                        order=ranking, **options)
+                    g, data = chosen.gaussians, chosen.data
+                else:
+                    data = protocol.encode(protocol.GaussianPacket(gaussians=g, **fields), codec="compact",
+                                           signer=signer, **options)
                 sizes.append(len(data))
                 counts.append(len(g))
                 decoded.append(protocol.decode(data).gaussians)

@@ -17,6 +17,7 @@ _EXPORTS = {
     "packet_size": "vogs_cp.protocol.budget",
     "rank": "vogs_cp.protocol.budget",
     "select_for_budget": "vogs_cp.protocol.budget",
+    "Selection": "vogs_cp.protocol.budget",
     "CODECS": "vogs_cp.protocol.names",
     "MAX_GAUSSIANS": "vogs_cp.protocol.codecs",
     "bytes_per_gaussian": "vogs_cp.protocol.codecs",

@@ -8,6 +8,7 @@ range-coded compact depends on the data, so ``select_for_budget`` searches the c
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -15,7 +16,6 @@ from torch import Tensor
 
 from vogs_cp.protocol import codecs
 from vogs_cp.protocol.envelope import _header_of, assemble, encode
-from vogs_cp.protocol.errors import ProtocolError
 from vogs_cp.protocol.messages import KIND_CODES, MAX_INT64, GaussianPacket
 from vogs_cp.protocol.names import POLICIES, VIEW_POLICIES
 from vogs_cp.protocol.signing import SIGNATURE_BYTES, Signer
@@ -120,37 +120,43 @@ def rank(
     return torch.from_numpy(final.astype(np.int64))
 
 
+@dataclass(frozen=True)
+class Selection:
+    """What ``select_for_budget`` chose: the packet's bytes, ready to send, and the Gaussians in it."""
+
+    data: bytes  # the encoded packet of ``gaussians`` (signed when a signer was given)
+    gaussians: Gaussians  # the subset, the input's gaussians[index]
+    index: Tensor  # [K] int64, ascending (the input's order kept)
+
+
 def select_for_budget(
     gaussians: Gaussians,
     budget_bytes: int,
-    codec: str = "f32",
-    policy: str = "confidence",
+    template: GaussianPacket | dict,
     *,
-    template: GaussianPacket | None = None,
-    packet: GaussianPacket | dict | None = None,
+    policy: str,
+    codec: str = "f32",
     signer: Signer | None = None,
-    signed: bool | None = None,
     seed: int = 0,
     receiver_view: ReceiverView | None = None,
     order: Tensor | None = None,
     **codec_options,
-) -> tuple[Gaussians, Tensor]:
+) -> Selection:
     """The largest prefix (by ``policy``, see ``rank``, or by ``order``, a ranking of all the indices
     given instead, such as a study's own; ``policy`` is then not used) whose encoded packet fits
-    ``budget_bytes``.
+    ``budget_bytes``, and that packet's bytes.
 
-    Returns (subset, index) with subset = gaussians[index] and index [K] ascending (the input's
-    order kept). The packet of the subset, header and signature included, never exceeds the
-    budget, and adding the next Gaussian of the ranking would: for codecs of fixed size per
-    Gaussian the budget is short by less than one Gaussian's bytes. If even an empty packet does
-    not fit, returns zero Gaussians (the caller should then send nothing). ``template`` gives the
-    packet's header fields (and, for range-coded compact, its ROI: required then); signing is on
-    unless ``signed=False`` and no signer is given. ``packet`` is the same as ``template``, also
-    as a dict of GaussianPacket fields without ``gaussians``. ``receiver_view``: the receiver's
-    cameras, for the ``lacks`` and ``lacks-rare`` policies (the gaussians must then be in the receiver's frame).
+    ``template``: the packet's header fields and ROI (a GaussianPacket, whose gaussians are ignored,
+    or a dict of its fields without ``gaussians``). The packet, header and signature included (signed
+    with ``signer``, unsigned without), never exceeds the budget, and adding the next Gaussian of the
+    ranking would: for codecs of fixed size per Gaussian the budget is short by less than one
+    Gaussian's bytes. If even an empty packet does not fit, the selection is empty (its packet over
+    the budget: the caller may send nothing). ``receiver_view``: the receiver's cameras, for the
+    ``lacks`` and ``lacks-rare`` policies (the gaussians must then be in the receiver's frame).
+    The packet is encoded once (range-coded compact: the trial encodes of the search, the chosen one
+    kept), so a sender sends these bytes instead of encoding the subset again.
     """
-    template = _as_template(template if template is not None else packet)
-    is_signed = signer is not None or signed is not False
+    template = _as_template(template)
     signer_id = signer.agent_id if signer is not None else None
     opts = codecs.check_codec(codec, codec_options)
     n = len(gaussians)
@@ -159,47 +165,38 @@ def select_for_budget(
     elif order.shape != (n,):
         raise ValueError(f"select_for_budget order must rank all {n} Gaussians, got shape {list(order.shape)}")
     fixed = packet_size(
-        0, codec=codec, template=template, signed=is_signed, signer_id=signer_id, **codec_options
+        0, codec=codec, template=template, signed=signer is not None, signer_id=signer_id, **codec_options
     )
     per = codecs.bytes_per_gaussian(codec, **codec_options)
     count = 0 if budget_bytes < fixed else min(n, (budget_bytes - fixed) // per)
+
+    encoded: dict[int, bytes] = {}
+
+    def encode_prefix(k: int) -> bytes:
+        if k not in encoded:
+            index = torch.sort(order[:k]).values
+            encoded[k] = encode(_with(template, gaussians[index]), codec=codec, signer=signer, **codec_options)
+        return encoded[k]
+
     if codec == "compact" and opts["entropy"] and count < n and budget_bytes >= fixed:
-        if template is None:
-            raise ProtocolError(
-                reason="option", message="select_for_budget with range-coded compact needs the packet template (its ROI)"
-            )
-        count = _search_coded(
-            gaussians, order, count, budget_bytes, template, is_signed, signer_id, codec_options
-        )
+        count = _search_coded(n, count, budget_bytes, lambda k: len(encode_prefix(k)))
     index = torch.sort(order[:count]).values
-    return gaussians[index], index
+    return Selection(encode_prefix(count), gaussians[index], index)
 
 
-def _search_coded(gaussians, order, fits, budget, template, signed, signer_id, codec_options) -> int:
-    """Largest k with size(k) <= budget and size(k + 1) > budget, given size(fits) <= budget.
+def _with(template: GaussianPacket, gaussians: Gaussians) -> GaussianPacket:
+    return GaussianPacket(*template.header_fields()[:5], template.sender_pose, template.roi_min, template.roi_max,
+                          gaussians)
+
+
+def _search_coded(n: int, fits: int, budget: int, size_of) -> int:
+    """Largest k with size_of(k) <= budget and size_of(k + 1) > budget, given size_of(fits) <= budget.
 
     The coded size grows almost linearly with k, so each step is a secant through the last two
     counts tried (the empty packet and the full set first), kept strictly inside the bracket
     [fits, n) and rounded down; five to seven encodes for 6,400 Gaussians.
     """
-    delta = packet_size(
-        0, codec="compact", template=template, signed=signed, signer_id=signer_id, **codec_options
-    )
-    delta -= packet_size(0, codec="compact", template=template, signed=False, **codec_options)
-
-    def encoded(k: int) -> int:
-        index = torch.sort(order[:k]).values
-        packet = GaussianPacket(
-            *template.header_fields()[:5],
-            template.sender_pose,
-            template.roi_min,
-            template.roi_max,
-            gaussians[index],
-        )
-        return len(encode(packet, codec="compact", **codec_options)) + delta
-
-    n = len(gaussians)
-    tried = [(0, encoded(0)), (n, encoded(n))]
+    tried = [(0, size_of(0)), (n, size_of(n))]
     if tried[1][1] <= budget:
         return n
     lo, hi = fits, n  # size(lo) fits, size(hi) does not
@@ -207,7 +204,7 @@ def _search_coded(gaussians, order, fits, budget, template, signed, signer_id, c
         (ka, sa), (kb, sb) = tried[-2], tried[-1]
         k = math.floor(kb + (budget - sb) * (kb - ka) / (sb - sa)) if sb != sa else (lo + hi) // 2
         k = min(max(k, lo + 1), hi - 1)
-        size = encoded(k)
+        size = size_of(k)
         if size <= budget:
             lo = k
         else:

@@ -125,14 +125,15 @@ class Sender:
         fields = dict(sender=self.cav, receiver=receiver.sender, frame=frame, seq=frame,
                       t_capture_ns=capture_time_ns(frame, self.capture_ns), sender_pose=pose.numpy(),
                       roi_min=tuple(receiver.roi_min), roi_max=tuple(receiver.roi_max))
-        if allowance is not None:
-            culled, _ = protocol.select_for_budget(
-                culled, int(allowance), self.codec, self.selection,
-                packet=fields, signed=self.signer is not None, seed=self.seed + frame,
-                receiver_view=self.receiver_view, **self.codec_options,
+        if allowance is not None:  # the selection encodes the packet it chose: those bytes are sent
+            chosen = protocol.select_for_budget(
+                culled, int(allowance), fields, policy=self.selection, codec=self.codec, signer=self.signer,
+                seed=self.seed + frame, receiver_view=self.receiver_view, **self.codec_options,
             )
-        data = protocol.encode(protocol.GaussianPacket(gaussians=culled, **fields), codec=self.codec,
-                               signer=self.signer, **self.codec_options)
+            data, culled = chosen.data, chosen.gaussians
+        else:
+            data = protocol.encode(protocol.GaussianPacket(gaussians=culled, **fields), codec=self.codec,
+                                   signer=self.signer, **self.codec_options)
         record = TxRecord(sender=self.cav, receiver=receiver.sender, frame=frame, seq=frame, bytes=len(data),
                           n_gaussians=len(culled), n_gaussians_in_roi=n_in_roi, codec=self.codec)
         return Outgoing(receiver.sender, data, record)

@@ -62,12 +62,15 @@ def test_selection_fits_and_leaves_less_than_one_gaussian(n, budget, case, polic
     codec, options = case
     g = POOL[:n]
     template = packet(POOL[:0], seq=seed)
-    subset, index = select_for_budget(
-        g, budget, codec, policy, template=template, signer=SIGNER, seed=seed, receiver_view=VIEW, **options
+    chosen = select_for_budget(
+        g, budget, template, policy=policy, codec=codec, signer=SIGNER, seed=seed, receiver_view=VIEW, **options
     )
+    subset, index = chosen.gaussians, chosen.index
     assert torch.equal(index, torch.sort(index).values) and len(set(index.tolist())) == len(index)
     assert torch.equal(subset.means, g.means[index])
-    size = len(encode(with_gaussians(template, subset), codec=codec, signer=SIGNER, **options))
+    data = encode(with_gaussians(template, subset), codec=codec, signer=SIGNER, **options)
+    assert chosen.data == data  # the bytes it returns are the subset's packet, as a sender would encode it
+    size = len(data)
     empty = packet_size(0, codec=codec, template=template, **options)
     if budget < empty:
         assert len(subset) == 0  # even the empty packet does not fit: send nothing
@@ -89,7 +92,8 @@ def test_confidence_policy_keeps_the_most_confident():
     template = packet(g[:0])
     per = bytes_per_gaussian("f32")
     budget = packet_size(0, codec="f32", template=template) + 50 * per
-    subset, index = select_for_budget(g, budget, "f32", "confidence", template=template)
+    chosen = select_for_budget(g, budget, template, policy="confidence", signer=SIGNER)
+    subset, index = chosen.gaussians, chosen.index
     assert len(subset) == 50
     assert set(index.tolist()) == set(torch.topk(score, 50).indices.tolist())
 
@@ -102,12 +106,12 @@ def test_random_policy_is_seeded_and_stratified_spreads_over_space():
     g.semantics[:200] = torch.nn.functional.one_hot(torch.zeros(200, dtype=torch.long), 13).float()
     template = packet(g[:0])
     budget = packet_size(0, codec="f32", template=template) + 100 * bytes_per_gaussian("f32")
-    _, a = select_for_budget(g, budget, "f32", "random", template=template, seed=1)
-    _, b = select_for_budget(g, budget, "f32", "random", template=template, seed=1)
-    _, c = select_for_budget(g, budget, "f32", "random", template=template, seed=2)
+    a = select_for_budget(g, budget, template, policy="random", seed=1).index
+    b = select_for_budget(g, budget, template, policy="random", seed=1).index
+    c = select_for_budget(g, budget, template, policy="random", seed=2).index
     assert torch.equal(a, b) and not torch.equal(a, c)
-    _, conf = select_for_budget(g, budget, "f32", "confidence", template=template)
-    _, strat = select_for_budget(g, budget, "f32", "stratified", template=template)
+    conf = select_for_budget(g, budget, template, policy="confidence").index
+    strat = select_for_budget(g, budget, template, policy="stratified").index
     assert (conf < 200).all()  # confidence takes only the bunch
     assert (strat < 200).sum() <= 5  # stratified: one per cell first, the bunch is one cell
 
@@ -116,7 +120,7 @@ def test_select_accepts_packet_fields_as_a_dict():
     g = random_gaussians(100, seed=14)
     fields = dict(sender="641", receiver="650", frame=1, seq=2, t_capture_ns=3, sender_pose=torch.eye(4).numpy(),
                   roi_min=(-20, -20, -2.3), roi_max=(20, 20, 0.9))  # fmt: skip
-    subset, _ = select_for_budget(g, 3000, "f16", packet=fields, signed=True)
+    subset = select_for_budget(g, 3000, fields, policy="confidence", codec="f16", signer=SIGNER).gaussians
     assert len(encode(GaussianPacket(gaussians=subset, **fields), codec="f16", signer=SIGNER)) <= 3000
 
 
@@ -126,15 +130,15 @@ def test_a_given_order_replaces_the_policy_ranking():
     template = packet(g[:0])
     budget = packet_size(0, codec="f32", template=template) + 30 * bytes_per_gaussian("f32")
     backwards = torch.arange(99, -1, -1)
-    _, index = select_for_budget(g, budget, "f32", template=template, order=backwards)
+    index = select_for_budget(g, budget, template, policy="confidence", order=backwards).index
     assert index.tolist() == list(range(70, 100))
     with pytest.raises(ValueError, match="order must rank all 100 Gaussians"):
-        select_for_budget(g, budget, "f32", template=template, order=backwards[:10])
+        select_for_budget(g, budget, template, policy="confidence", order=backwards[:10])
 
 
 def test_unknown_policy_is_rejected():
     with pytest.raises(ValueError, match="policy"):
-        select_for_budget(POOL, 10_000, "f32", "loudest")
+        select_for_budget(POOL, 10_000, packet(POOL[:0]), policy="loudest")
 
 
 def test_lacks_keeps_what_the_receiver_cannot_see():
@@ -146,9 +150,9 @@ def test_lacks_keeps_what_the_receiver_cannot_see():
     g.opacities[:200] = 1.0  # the ones ahead are the most confident
     g.semantics[:200] = torch.nn.functional.one_hot(torch.full((200,), 4), 13).float()
     view = camera_view([camera(0.0)], occlusion=False, range_m=1e3)
-    template = packet(g[:0])
+    template = packet(g[:0], roi_min=(-30.0, -30.0, -3.0), roi_max=(30.0, 30.0, 3.0))  # |x| reaches 22 m
     budget = packet_size(0, codec="f32", template=template) + 100 * bytes_per_gaussian("f32")
-    _, lacks = select_for_budget(g, budget, "f32", "lacks", template=template, receiver_view=view)
-    _, conf = select_for_budget(g, budget, "f32", "confidence", template=template)
+    lacks = select_for_budget(g, budget, template, policy="lacks", receiver_view=view).index
+    conf = select_for_budget(g, budget, template, policy="confidence").index
     assert len(lacks) == len(conf) == 100
     assert (lacks >= 200).all() and (conf < 200).all()
