@@ -20,6 +20,16 @@ import pytest
 from proc_helpers import pid_alive
 
 RUN_TIMEOUT_S = 240.0
+HERE = Path(__file__).resolve().parent
+
+
+@pytest.hookimpl(tryfirst=True)  # before `-m` deselects by marker
+def pytest_collection_modifyitems(config, items):
+    """Every test of this folder is marked integration, whether or not its module says so: the fast tier,
+    `pytest -m "not integration"`, never starts a run."""
+    for item in items:
+        if HERE in item.path.resolve().parents:
+            item.add_marker(pytest.mark.integration)
 ORACLE = ("--encoder", "oracle", "--fusion", "zero-shot")
 
 
