@@ -77,7 +77,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     secrets = parser.add_mutually_exclusive_group()
     secrets.add_argument("--secrets-fd", type=int, help="inherited file descriptor with the broker's credentials")
     secrets.add_argument("--secrets-file", type=Path, help="file with the broker's credentials")
-    parser.add_argument("--zenoh-users", type=Path, help="file of user:password lines the router admits")
+    parser.add_argument("--zenoh-users", type=Path,
+                        help="file of USER:PASSWORD lines the router admits, USER being IDENTITY@vogs-RUN: each "
+                             "login may then publish and subscribe only on its identity's keys (Zenoh access control)")
     add_channel_arguments(parser)
     add_zenoh_arguments(parser)
 
@@ -112,6 +114,10 @@ def main(args: argparse.Namespace) -> int:
 
     previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     broker = Broker(config)
+    if config.zenoh_users is not None:  # the router's refused logins, counted and in this log (zenoh_log)
+        from vogs_cp.broker.zenoh_log import watch_refused_logins
+
+        watch_refused_logins(broker.refused_login)
     try:
         broker.start()
         while not stop.wait(0.5):

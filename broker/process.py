@@ -49,6 +49,9 @@ BROKER_ROLE = "broker"
 REALTIME_WINDOW = 50  # frames past the newest closed one the broker holds under the real-time clock
 LEAVE_GRACE_S = 1.0  # how long a departure waits for the leaver's messages still on the way
 _STOP = object()
+REFUSED_LOGINS_LOGGED = 10  # refused logins logged one by one; after these, every 100th
+REFUSED_LOGIN_WHY = {"password": "a wrong password for a user of the run", "user": "a user not of the run",
+                     "no_login": "the client presented no login", "other": "a malformed login"}
 
 
 class BrokerError(VogsCpError):
@@ -93,7 +96,7 @@ class _Departure:
 
 @dataclass(frozen=True)
 class _Inbound:
-    kind: str  # "tx", "beacon", "stats", "alive"
+    kind: str  # "tx", "beacon", "stats", "alive", or "login" (a refused login: key holds its reason)
     key: str
     payload: bytes
     t_wall_ns: int
@@ -113,7 +116,8 @@ class Broker:
         window = REALTIME_WINDOW if config.clock == REALTIME else FrameScheduler.DEFAULT_WINDOW
         self.scheduler = FrameScheduler(ChannelModel(config.channel, seed=config.seed), clock=config.clock,
                                         window=window)
-        self.counters: dict[str, int] = {"rejected": 0, "frames_flushed": 0, "packets_forwarded": 0}
+        self.counters: dict[str, int] = {"rejected": 0, "frames_flushed": 0, "packets_forwarded": 0,
+                                         "logins_refused": 0}
         self.dropped: Counter = Counter()  # "<kind>/<reason>" -> messages refused
         self.verifier = protocol.Verifier(protocol.KeyRegistry.load(config.registry)) if config.registry else None
         # signs only in a signed run (a registry given); with --no-sign its credentials carry just the login
@@ -239,6 +243,11 @@ class Broker:
         joined = sample.kind == zenoh.SampleKind.PUT
         self._inbox.put(_Inbound("alive", str(sample.key_expr), b"", time.time_ns(), joined))
 
+    def refused_login(self, reason: str) -> None:
+        """The router refused a client's login (``broker.zenoh_log``, from any thread): counted by the worker as
+        ``login/<reason>`` among the broker's drops."""
+        self._inbox.put(_Inbound("login", reason, b"", time.time_ns()))
+
     # --- the worker -----------------------------------------------------------------------------
     def _work(self) -> None:
         try:
@@ -266,6 +275,9 @@ class Broker:
             self._perform(action)
 
     def _handle(self, item: _Inbound) -> None:
+        if item.kind == "login":
+            self._on_refused_login(item.key)
+            return
         try:
             if item.kind == "tx":
                 actions = self._on_tx(item)
@@ -282,6 +294,13 @@ class Broker:
             log.warning("rejected %s message on %s: %s", item.kind, item.key, exc)
             return
         self._dispatch(actions)
+
+    def _on_refused_login(self, reason: str) -> None:
+        self.dropped[f"login/{reason}"] += 1
+        n = self.counters["logins_refused"] = self.counters["logins_refused"] + 1
+        if n <= REFUSED_LOGINS_LOGGED or n % 100 == 0:
+            log.warning("the router refused a Zenoh login: %s (%d refused so far)",
+                        REFUSED_LOGIN_WHY.get(reason, reason), n)
 
     def _dispatch(self, actions: list) -> None:
         for action in actions:

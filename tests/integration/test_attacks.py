@@ -209,6 +209,10 @@ def test_a_client_without_the_runs_login_cannot_connect(runner):
     with pytest.raises(zenoh.ZError):
         rogue_session(run, login=False)
     assert proc.wait(timeout=240) == 0
+    summary = json.loads((out / "summary.json").read_text())  # the broker counted the refusal (broker.zenoh_log)
+    # one refusal or more: the client retries within its connect timeout
+    assert summary["dropped_by_process"].get("broker", {}).get("login/no_login", 0) >= 1, summary["dropped_by_process"]
+    assert "the router refused a Zenoh login: the client presented no login" in (out / "logs" / "broker.log").read_text()
 
 
 def _rss_mb(pid: int) -> float:
