@@ -23,6 +23,7 @@ from typing import Any
 
 from vogs_cp.broker.channel import PRESETS
 from vogs_cp.errors import VogsCpError
+from vogs_cp.protocol.codec_spec import CodecSpec
 from vogs_cp.protocol.names import CLOCKS, CODECS, POLICIES, PRECISIONS, REALTIME, VIRTUAL
 from vogs_cp.scenarios.opv2v import COMM_RANGE_M, GT_MODES
 
@@ -140,6 +141,12 @@ class RunConfig:
             raise ConfigError(f"--precision {self.precision} sets compact's bits; --codec {self.codec} has none "
                               "(use --codec compact)")
 
+    @property
+    def codec_spec(self) -> CodecSpec:
+        """The run's codec as one object (name and precision preset): what the senders encode with and the
+        records name."""
+        return CodecSpec(self.codec, self.precision)
+
     def host_prefixes(self) -> dict[str, list[str]]:
         """NAME -> the command words to start that process through (--host-prefix)."""
         import shlex
@@ -249,6 +256,12 @@ def _named(parse: Callable[..., Any], flag: str) -> Callable[[str], Any]:
     return lambda text: parse(text, name=flag)
 
 
+def _presets() -> str:
+    """compact's precision presets with their bits, from their one home (protocol.names.PRECISIONS)."""
+    return "; ".join(f"{name} ({', '.join(f'{k} {v}' for k, v in bits.items()) or 'the codec defaults'})"
+                     for name, bits in PRECISIONS.items())
+
+
 SETTINGS: tuple[Setting, ...] = (
     Setting("--data", "data", str, "dataset root in the OPV2V layout (default: the embedded synthetic town)"),
     Setting("--scenario", "scenario", str, "scenario name (default: the first)"),
@@ -263,8 +276,8 @@ SETTINGS: tuple[Setting, ...] = (
             "beside the default (`large`: a larger 3-block encoder); default: the shipped one"),
     Setting("--codec", "codec", str, f"wire codec: {', '.join(CODECS)}"),
     Setting("--precision", "precision", str,
-            "compact's precision: full (default) or coarse (6-bit rotations, 9-bit means: about 20 %% fewer bytes "
-            "per Gaussian, more Gaussians under a budget)"),
+            f"compact's precision preset: {_presets()} (default full; coarse: about 20 %% fewer bytes per "
+            "Gaussian, more Gaussians under a budget)"),
     Setting("--budget", "budget", _named(parse_bytes, "--budget"),
             "bytes per frame an ego accepts from all senders (300KB, 20KiB, 1MB; default none: unlimited)"),
     Setting("--selection", "selection", str, f"budgeted selection policy: {', '.join(POLICIES)} (default lacks-rare)"),

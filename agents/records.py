@@ -202,8 +202,9 @@ class TxRecord(_Record):
     status: str = "sent"  # "sent" or "skipped" (real-time clock: busy with an earlier frame)
     start_lag_wall_ms: float = 0.0  # wall time from the frame's capture to the sender starting it (real-time clock)
     reason: str | None = None  # why skipped
+    codec_options: dict | None = None  # compact's options, every one (its precision preset's bits included)
 
-    _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ("reason",)
+    _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ("reason", "codec_options")
 
     def __post_init__(self) -> None:
         if self.status not in TX_STATUSES:

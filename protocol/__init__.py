@@ -18,6 +18,7 @@ _EXPORTS = {
     "rank": "vogs_cp.protocol.budget",
     "select_for_budget": "vogs_cp.protocol.budget",
     "Selection": "vogs_cp.protocol.budget",
+    "CodecSpec": "vogs_cp.protocol.codec_spec",
     "CODECS": "vogs_cp.protocol.names",
     "MAX_GAUSSIANS": "vogs_cp.protocol.codecs",
     "bytes_per_gaussian": "vogs_cp.protocol.codecs",

@@ -46,7 +46,7 @@ def _as_template(packet: GaussianPacket | dict | None) -> GaussianPacket | None:
 def packet_size(
     n_gaussians: int,
     *,
-    codec: str,
+    codec: str | codecs.CodecSpec,
     template: GaussianPacket | dict | None = None,
     signed: bool = True,
     signer_id: str | None = None,
@@ -60,18 +60,18 @@ def packet_size(
     it is the size of the raw records, an upper bound too (the encoder sends those when coding
     would not be smaller).
     """
-    opts = codecs.check_codec(codec, codec_options)
+    payload_codec, opts = codecs.resolve(codec, codec_options)
     packet = _template_or_worst(_as_template(template))
     header = _header_of(packet)
-    header["codec"] = codec
-    header["codec_params"] = codecs.header_params(codec, opts)
+    header["codec"] = payload_codec.name
+    header["codec_params"] = payload_codec.header_params(opts)
     header["semantic_scale"] = 1.0  # a msgpack float64 whatever its value: 9 bytes
     if signed:
         header["signer"] = signer_id if signer_id is not None else packet.sender
     fixed = len(assemble(KIND_CODES[GaussianPacket], header, [], 0, signed=signed))
     return (
         fixed
-        + n_gaussians * codecs.bytes_per_gaussian(codec, **codec_options)
+        + n_gaussians * payload_codec.bytes_per_gaussian(opts)
         + (SIGNATURE_BYTES if signed else 0)
     )
 
@@ -135,7 +135,7 @@ def select_for_budget(
     template: GaussianPacket | dict,
     *,
     policy: str,
-    codec: str = "f32",
+    codec: str | codecs.CodecSpec = "f32",
     signer: Signer | None = None,
     seed: int = 0,
     receiver_view: ReceiverView | None = None,
@@ -158,7 +158,7 @@ def select_for_budget(
     """
     template = _as_template(template)
     signer_id = signer.agent_id if signer is not None else None
-    opts = codecs.check_codec(codec, codec_options)
+    payload_codec, opts = codecs.resolve(codec, codec_options)
     n = len(gaussians)
     if order is None:
         order = rank(gaussians, policy, seed=seed, receiver_view=receiver_view)
@@ -167,7 +167,7 @@ def select_for_budget(
     fixed = packet_size(
         0, codec=codec, template=template, signed=signer is not None, signer_id=signer_id, **codec_options
     )
-    per = codecs.bytes_per_gaussian(codec, **codec_options)
+    per = payload_codec.bytes_per_gaussian(opts)
     count = 0 if budget_bytes < fixed else min(n, (budget_bytes - fixed) // per)
 
     encoded: dict[int, bytes] = {}
@@ -178,7 +178,7 @@ def select_for_budget(
             encoded[k] = encode(_with(template, gaussians[index]), codec=codec, signer=signer, **codec_options)
         return encoded[k]
 
-    if codec == "compact" and opts["entropy"] and count < n and budget_bytes >= fixed:
+    if not payload_codec.sized_by_count(opts) and count < n and budget_bytes >= fixed:
         count = _search_coded(n, count, budget_bytes, lambda k: len(encode_prefix(k)))
     index = torch.sort(order[:count]).values
     return Selection(encode_prefix(count), gaussians[index], index)

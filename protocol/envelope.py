@@ -49,6 +49,7 @@ from vogs_cp.protocol.names import BROKER_ID, CODECS, LAUNCHER_ID, MAX_GAUSSIANS
 from vogs_cp.protocol.signing import SIGNATURE_BYTES, Signer, Verifier
 
 if TYPE_CHECKING:
+    from vogs_cp.protocol.codecs import CodecSpec
     from vogs_cp_core import Gaussians
 
 # The payload codecs (protocol.codecs) and the Gaussians they make need torch; they load with the first
@@ -152,8 +153,9 @@ def assemble(kind_code: int, header: dict, payload: list, n_gaussians: int, *, s
     return b"".join((prefix, packed, b"\0" * pad, *payload))
 
 
-def encode(message: Message, *, codec: str = "f32", signer: Signer | None = None, **codec_options) -> bytes:
-    """Message -> bytes on the wire. ``codec`` and its options apply to GaussianPackets only.
+def encode(message: Message, *, codec: str | CodecSpec = "f32", signer: Signer | None = None, **codec_options) -> bytes:
+    """Message -> bytes on the wire. ``codec`` (a name with its options, or a run's ``CodecSpec``) applies to
+    GaussianPackets only.
 
     compact options: top_k (1-13, default 2), rotation_bits (4-10, default 8), entropy (the range
     coder, default True), mean_bits (8-16, default: chosen per packet from the scales), sort. With a signer, the message is signed
@@ -164,7 +166,7 @@ def encode(message: Message, *, codec: str = "f32", signer: Signer | None = None
     if isinstance(message, GaussianPacket):
         from vogs_cp.protocol import codecs
 
-        opts = codecs.check_codec(codec, codec_options)
+        payload_codec, opts = codecs.resolve(codec, codec_options)
         n = len(message.gaussians)
         if n > MAX_GAUSSIANS:
             raise ProtocolError(
@@ -172,10 +174,8 @@ def encode(message: Message, *, codec: str = "f32", signer: Signer | None = None
                 message=f"{n} Gaussians exceed the limit of {MAX_GAUSSIANS} per packet",
             )
         gaussians, scale = _to_wire_semantics(message.gaussians)
-        params, payload = codecs.encode_payload(
-            gaussians, codec=codec, opts=opts, roi_min=message.roi_min, roi_max=message.roi_max
-        )
-        header["codec"] = codec
+        params, payload = payload_codec.encode(gaussians, opts, message.roi_min, message.roi_max)
+        header["codec"] = payload_codec.name
         header["codec_params"] = params
         header["semantic_scale"] = scale
     if signer is not None:

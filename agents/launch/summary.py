@@ -124,7 +124,7 @@ def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s
             skipped.setdefault(tx.sender, set()).add(tx.frame)
     return RunSummary(
         **RunSummary.fields_of(scores, scores_single, totals),
-        run_id=run_id, config=config.to_json(), resolved=_resolved_json(resolved), versions=versions(),
+        run_id=run_id, config=config.to_json(), resolved=_resolved_json(resolved, config), versions=versions(),
         seed=config.seed, encoder=encoder, fusion=fusion, vision_only=vision_only,
         frames=n_frames, rows=len(rows), departed_agents=list(departed),
         skipped_frames={agent: len(frames) for agent, frames in sorted(skipped.items())},
@@ -147,8 +147,8 @@ def _simulated_s(rows: list, n_frames: int) -> float:
     return span_ns / 1e9
 
 
-def _resolved_json(resolved: ResolvedRun) -> dict:
-    return {"data": resolved.data_root, "scenario": resolved.scenario, "split": resolved.split,
+def _resolved_json(resolved: ResolvedRun, config: RunConfig) -> dict:
+    return {"codec": config.codec_spec.record(), "data": resolved.data_root, "scenario": resolved.scenario, "split": resolved.split,
             "cavs": list(resolved.cavs), "egos": list(resolved.egos), "frames": resolved.n_frames,
             "default_data": resolved.default_data, "encoder": resolved.encoder, "fusion": resolved.fusion,
             "device": resolved.device, "checkpoint": resolved.checkpoint,

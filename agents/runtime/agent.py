@@ -142,9 +142,8 @@ class VehicleAgent:
         device = resolve_device(config.device)
         self.encoder = make_encoder(encoder_name, self.scenario, grid=self.grid, max_gaussians=config.max_gaussians,
                                     device=device, checkpoint=config.checkpoint)
-        self.sender = Sender(self.cav, self.grid, config.codec, config.selection, config.seed, config.comm_range_m,
-                             config.pose_noise, signer, receiver_view=self._receiver_view(),
-                             codec_options=dict(protocol.PRECISIONS[config.precision]),
+        self.sender = Sender(self.cav, self.grid, config.codec_spec, config.selection, config.seed,
+                             config.comm_range_m, config.pose_noise, signer, receiver_view=self._receiver_view(),
                              capture_ns=self._capture_ns())
         is_ego = self.cav in setup.egos
         self.allowances = AllowanceBook(config.budget if is_ego else None)

@@ -68,15 +68,20 @@ class Outgoing:
 class Sender:
     cav: str
     grid: VoxelGrid  # this vehicle's ROI is its grid
-    codec: str
+    codec: protocol.CodecSpec  # a name alone is taken at full precision
     selection: str
     seed: int
     comm_range_m: float
     pose_noise: tuple[float, float]  # sigma in m (x, y) and degrees (yaw)
     signer: protocol.Signer | None = None
     receiver_view: protocol.ReceiverView | None = None  # the receivers' cameras (lacks, lacks-rare): the same mounting on every CAV
-    codec_options: dict = field(default_factory=dict)  # the codec's options (compact's precision preset)
     capture_ns: tuple[int, ...] = ()  # the scenario's capture time of each frame (pacing.capture_time_ns)
+    codec_options: dict | None = field(init=False, default=None)  # every option of the codec (tx.jsonl), None: none
+
+    def __post_init__(self) -> None:
+        if isinstance(self.codec, str):  # a codec's name alone: at its full precision
+            self.codec = protocol.CodecSpec(self.codec)
+        self.codec_options = self.codec.resolved() or None
 
     def beacon(self, frame: int, true_pose: torch.Tensor, allowance: dict[str, int]) -> protocol.PoseBeacon:
         """This vehicle's beacon of ``frame``: the pose it believes it has (``noisy_pose``), its ROI, and
@@ -94,7 +99,7 @@ class Sender:
         packet = protocol.GaussianPacket(sender=self.cav, receiver=self.cav, frame=0, seq=0, t_capture_ns=0,
                                          sender_pose=np.eye(4), roi_min=tuple(self.grid.range_min),
                                          roi_max=tuple(self.grid.range_max), gaussians=g)
-        protocol.decode(protocol.encode(packet, codec=self.codec, signer=self.signer, **self.codec_options))
+        protocol.decode(protocol.encode(packet, codec=self.codec, signer=self.signer))
 
     def in_range(self, pose: torch.Tensor, receiver: protocol.PoseBeacon) -> bool:
         return planar_distance_m(beacon_pose(receiver), pose) <= self.comm_range_m
@@ -128,12 +133,13 @@ class Sender:
         if allowance is not None:  # the selection encodes the packet it chose: those bytes are sent
             chosen = protocol.select_for_budget(
                 culled, int(allowance), fields, policy=self.selection, codec=self.codec, signer=self.signer,
-                seed=self.seed + frame, receiver_view=self.receiver_view, **self.codec_options,
+                seed=self.seed + frame, receiver_view=self.receiver_view,
             )
             data, culled = chosen.data, chosen.gaussians
         else:
             data = protocol.encode(protocol.GaussianPacket(gaussians=culled, **fields), codec=self.codec,
-                                   signer=self.signer, **self.codec_options)
+                                   signer=self.signer)
         record = TxRecord(sender=self.cav, receiver=receiver.sender, frame=frame, seq=frame, bytes=len(data),
-                          n_gaussians=len(culled), n_gaussians_in_roi=n_in_roi, codec=self.codec)
+                          n_gaussians=len(culled), n_gaussians_in_roi=n_in_roi, codec=self.codec.name,
+                          codec_options=self.codec_options)
         return Outgoing(receiver.sender, data, record)

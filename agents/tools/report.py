@@ -85,6 +85,8 @@ def point_row(outcome: PointOutcome) -> dict[str, Any]:
     row: dict[str, Any] = {"point": outcome.point.slug}
     for name, value in outcome.point.values:
         row.update(AXES_BY_NAME[name].columns(value))
+    spec = outcome.point.config.codec_spec.record()  # the whole codec, whether swept or not
+    row["codec_spec"] = " ".join([spec["name"], spec["precision"], *(f"{k}={v}" for k, v in spec["options"].items())])
     s = outcome.summary
     row["status"] = "failed" if s is None else "ok"
     packets = {} if s is None else s.packets_by_status

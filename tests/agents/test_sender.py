@@ -23,8 +23,7 @@ def _gaussians(n: int) -> Gaussians:
 
 def _package(precision: str, allowance: int | None):
     grid = VoxelGrid()
-    sender = Sender("941", grid, "compact", "confidence", 0, 70.0, (0.0, 0.0),
-                    codec_options=dict(protocol.PRECISIONS[precision]))
+    sender = Sender("941", grid, protocol.CodecSpec("compact", precision), "confidence", 0, 70.0, (0.0, 0.0))
     receiver = protocol.PoseBeacon("493", 3, 300_000_000, np.eye(4), grid.range_min, grid.range_max,
                                    {} if allowance is None else {"941": allowance})
     out = sender.package(3, torch.eye(4, dtype=torch.float64), _gaussians(3000), receiver)
@@ -63,19 +62,19 @@ def test_the_warm_up_encodes_signs_and_decodes_with_every_codec_and_precision(mo
     monkeypatch.setattr(protocol, "decode", lambda *a, **kw: read.append(decode(*a, **kw)) or read[-1])
     for codec in protocol.CODECS:
         for precision in protocol.PRECISIONS if codec == "compact" else ("full",):
-            options = dict(protocol.PRECISIONS[precision]) if codec == "compact" else {}
             for key in (signer, None):
                 wire.clear()
                 read.clear()
-                Sender("941", VoxelGrid(), codec, "confidence", 0, 70.0, (0.0, 0.0), key,
-                       codec_options=options).warm_up()
+                Sender("941", VoxelGrid(), protocol.CodecSpec(codec, precision), "confidence", 0, 70.0, (0.0, 0.0),
+                       key).warm_up()
                 (data,), (packet,) = wire, read  # one packet encoded, and decoded
                 header = protocol.peek_header(data)
                 assert (header.kind, header.codec, header.signed) == ("GaussianPacket", codec, key is not None)
                 assert isinstance(packet, protocol.GaussianPacket)
                 assert len(packet.gaussians) == header.n_gaussians > 0
                 params = _header(data).get("codec_params", {})
-                assert {k: params[k] for k in options} == options  # encoded at the run's precision
+                preset = protocol.PRECISIONS[precision]
+                assert {k: params[k] for k in preset} == preset  # encoded at the run's precision
                 if key is not None:  # signed with the sender's key: the run's verifier accepts it
                     verified = decode(data, verifier=protocol.Verifier(registry))
                     assert torch.equal(verified.gaussians.means, packet.gaussians.means)
