@@ -169,9 +169,14 @@ class Insider(threading.Thread):
             time.sleep(0.05)
 
 
-def _attacked_by_an_insider(runner, name: str, *flags: str) -> tuple[dict, list[dict], Insider]:
+def _attacked_by_an_insider(runner, name: str, *flags: str, once_running: bool = False
+                            ) -> tuple[dict, list[dict], Insider]:
+    """``once_running``: the insider starts after the first row, not as soon as the router is up."""
     proc, out = runner.start("--frames", str(FRAMES), "--seed", "5", *flags, name=name)
     run = wait_for_run_json(out, proc)
+    while once_running and not (out / "frames.jsonl").exists():
+        assert proc.poll() is None, (runner.tmp_path / f"{name}.log").read_text()[-3000:]
+        time.sleep(0.05)
     sender = next(a for a in run["agents"] if a != run["ego"])
     session = rogue_session(run, identity=sender)
     insider = Insider(session, run, sender)
@@ -194,9 +199,12 @@ def test_an_insider_with_one_senders_login_changes_nothing_the_router_drops_it(r
     assert insider.republished > 0  # it heard its own flushes, and put every one on the ego's key
     assert _strip_wall(rows) == _strip_wall(clean.rows())
     assert summary["dropped_by_reason"] == {}  # the router dropped all of it: no process even saw it
-    # without the router's access control the same insider gets through: its packets are fused in place of
-    # the real ones (whose delivery is then a replay), and only the ego's receiver check stops the flushes
-    summary, rows, insider = _attacked_by_an_insider(runner, "insider-no-acl", *access_control_off(runner.tmp_path))
+    # Without the router's access control the same insider gets through: its packets are fused in place of
+    # the real ones (whose delivery is then a replay), and only the ego's receiver check stops the flushes.
+    # It starts once the frames run: before, its spoofed tokens of the ego and a sender tell the launcher they
+    # are ready while they are still loading, and the clock ticks no one hears stall the run (seen here).
+    summary, rows, insider = _attacked_by_an_insider(runner, "insider-no-acl", *access_control_off(runner.tmp_path),
+                                                     once_running=True)
     assert _strip_wall(rows) != _strip_wall(clean.rows())
     assert any(e["sender"] == insider.sender and e["n_gaussians"] == 50 for row in rows for e in row["rx"])
     assert summary["dropped_by_reason"].get("flush/wrong_receiver", 0) > 0, summary["dropped_by_reason"]
