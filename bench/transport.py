@@ -47,6 +47,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from vogs_cp.agents.launch.cputime import machine
+from vogs_cp.protocol.names import REALTIME, VIRTUAL
 
 log = logging.getLogger("bench.transport")
 MACHINE = machine()  # CPU model, vector extension, cores: in every row
@@ -173,7 +174,7 @@ def _with_broker_and_sender(
         "--run",
         RUN,
         "--clock",
-        "realtime",
+        REALTIME,
         "--channel",
         "ideal",
         "--listen",
@@ -262,7 +263,7 @@ def broker_added_latency(args: argparse.Namespace) -> list[dict]:
         "n": n,
         "packet_bytes": n_bytes,
         "channel": "ideal",
-        "clock": "realtime",
+        "clock": REALTIME,
         "cores": os.cpu_count(),
     }
     rows = []
@@ -293,7 +294,7 @@ def broker_packets_per_s(args: argparse.Namespace) -> list[dict]:
             "packet_bytes": n_bytes,
             "mbit_per_s": round(8 * n * n_bytes / span_s / 1e6, 1),
             "channel": "ideal",
-            "clock": "realtime",
+            "clock": REALTIME,
             "cores": os.cpu_count(),
         }
     ]
@@ -410,7 +411,7 @@ def realtime_factor(args: argparse.Namespace) -> list[dict]:
                      "value": round(statistics.median(values), 4), "statistic": "median", "min": min(values),
                      "max": max(values), "runs": len(values), "unit": "sim_s/wall_s", "config": case[0],
                      "encoder": encoder, "fusion": fusion, "vision_only": vision_only, "checkpoint": checkpoint,
-                     "device": device, "frames": frames, "cavs": cavs, "clock": "virtual", "rerun": case[1],
+                     "device": device, "frames": frames, "cavs": cavs, "clock": VIRTUAL, "rerun": case[1],
                      "goal": (1.0 if case[1] == "none" else 0.8) if case[0] == "default" else None,
                      "cpu_ms_per_frame": {role: round(statistics.median(c[role] for c in cpu[case]), 1)
                                           for role in ("total", "egos", "senders", "broker")} if cpu[case] else None})
@@ -458,10 +459,10 @@ def realtime_clock(args: argparse.Namespace) -> list[dict]:
 
     five = _five_cav_scenario()
     cases = {
-        "realtime": dict(clock="realtime"),
-        "virtual": dict(clock="virtual"),
-        "oracle": dict(clock="virtual", encoder="oracle", fusion="zero-shot"),
-        "5cav": dict(clock="realtime", data=str(five)),
+        "realtime": dict(clock=REALTIME),
+        "virtual": dict(clock=VIRTUAL),
+        "oracle": dict(clock=VIRTUAL, encoder="oracle", fusion="zero-shot"),
+        "5cav": dict(clock=REALTIME, data=str(five)),
     }
     got: dict[str, list[dict]] = {name: [] for name in cases}
     for _ in range(args.runs):
@@ -490,19 +491,19 @@ def realtime_clock(args: argparse.Namespace) -> list[dict]:
     oracle = [g["summary"].realtime_factor for g in got["oracle"]]
     rows = [
         {"metric": "realtime_frames_with_collaboration", **med([g["with_collaboration"] for g in got["realtime"]]),
-         "unit": "fraction", "goal": 0.9, "clock": "realtime", "cpu_ms_per_frame": cpu("realtime"), **context},
+         "unit": "fraction", "goal": 0.9, "clock": REALTIME, "cpu_ms_per_frame": cpu("realtime"), **context},
         {"metric": "realtime_packets_fused", **med([g["packets_fused"] for g in got["realtime"]]),
-         "unit": "fraction", "goal": 0.8, "clock": "realtime", **context},
+         "unit": "fraction", "goal": 0.8, "clock": REALTIME, **context},
         {"metric": "realtime_miou_gap", **(med(gaps) if gaps else {"value": None}), "unit": "mIoU points",
          "goal": 1.0, "note": "virtual minus real-time mean per-frame collaborative mIoU, frames both scored",
          **context},
         {"metric": "realtime_factor", "config": "default-virtual", **med([g["summary"].realtime_factor
                                                                          for g in got["virtual"]]),
-         "clock": "virtual", "cpu_ms_per_frame": cpu("virtual"), **context},
-        {"metric": "realtime_factor", "config": "oracle", **med(oracle), "clock": "virtual",
+         "clock": VIRTUAL, "cpu_ms_per_frame": cpu("virtual"), **context},
+        {"metric": "realtime_factor", "config": "oracle", **med(oracle), "clock": VIRTUAL,
          "encoder": "oracle", "fusion": "zero-shot", "cpu_ms_per_frame": cpu("oracle"),
          "note": "the machine's state in this bench run (<= 0.8: its slow state)"},
-        {"metric": "realtime_5cav", "cavs": 5, "clock": "realtime",
+        {"metric": "realtime_5cav", "cavs": 5, "clock": REALTIME,
          "frames_with_collaboration": med([g["with_collaboration"] for g in got["5cav"]]),
          "packets_fused": med([g["packets_fused"] for g in got["5cav"]]), "cpu_ms_per_frame": cpu("5cav"),
          "skipped_frames": got["5cav"][-1]["skipped"], **context},

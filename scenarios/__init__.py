@@ -11,7 +11,6 @@ _EXPORTS = {
     "EMPTY_LABEL": "vogs_cp.scenarios.classes",
     "carla_tags_to_classes": "vogs_cp.scenarios.classes",
     "CAMERA_NAMES": "vogs_cp.scenarios.dataset",
-    "COMM_RANGE_M": "vogs_cp.scenarios.opv2v",  # defined there; agents/runtime/ego.py imports it from here
     "FRAME_PERIOD_NS": "vogs_cp.scenarios.dataset",
     "CameraFrame": "vogs_cp.scenarios.dataset",
     "CavFrame": "vogs_cp.scenarios.dataset",

@@ -36,7 +36,7 @@ from vogs_cp.agents.runtime.encoding import EncodeAhead, PendingFrame, lower_pri
 from vogs_cp.agents.runtime.inbox import Inbox
 from vogs_cp.agents.runtime.inputs import InputLog
 from vogs_cp.agents.runtime.models import make_encoder, make_fusion
-from vogs_cp.agents.runtime.pacing import VIRTUAL, FramePacer
+from vogs_cp.agents.runtime.pacing import REALTIME, VIRTUAL, FramePacer
 from vogs_cp.agents.runtime.scene import open_scene_logger
 from vogs_cp.agents.runtime.sender import Sender, beacon_pose
 from vogs_cp.agents.runtime.session import Bus
@@ -50,7 +50,7 @@ from vogs_cp_core import VoxelGrid, transform_gaussians
 
 log = logging.getLogger(__name__)
 
-INBOX_AHEAD = {"virtual": 4, "realtime": 10}  # frames past the one in work an agent accepts messages of
+INBOX_AHEAD = {VIRTUAL: 4, REALTIME: 10}  # frames past the one in work an agent accepts messages of
 BEACON_WAIT_S = 30.0
 FLUSH_WAIT_S = 120.0
 TICK_WAIT_S = 600.0

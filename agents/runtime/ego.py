@@ -18,7 +18,7 @@ from vogs_cp.agents.records import EgoPart, FrameRow, FrameStatus, PacketStatus,
 from vogs_cp.agents.runtime.inbox import ArrivedPacket
 from vogs_cp.agents.runtime.models import Fused, Fusion
 from vogs_cp.agents.runtime.sender import planar_distance_m
-from vogs_cp.scenarios import COMM_RANGE_M
+from vogs_cp.scenarios.opv2v import COMM_RANGE_M
 from vogs_cp_core import Gaussians, VoxelGrid, transform_gaussians
 from vogs_cp_core.gaussians import NUM_CLASSES
 from vogs_cp_core.metrics import OccupancyMetric
