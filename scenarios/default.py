@@ -44,28 +44,52 @@ def _is_complete(folder: Path, stamp: dict) -> bool:
 
 def default_scenario(*, cache_dir: str | Path | None = None, progress: bool = True,
                      on_generate: Callable[[Path], None] | None = None) -> Path:
-    """The dataset root of the default scenario (3 CAVs, 20 frames, one `test` scenario).
+    """The dataset root of the default scenario (3 CAVs, 20 frames, one `test` scenario), generated once
+    (``generated_once``); a changed generator version or seed gives a new folder name, hence a fresh generation."""
+    return generated_once(f"default-v{GENERATOR_VERSION}-seed{DEFAULT_SEED}", _stamp(), cache_dir=cache_dir,
+                          what="the default scenario", on_generate=on_generate,
+                          generate=lambda tmp: generate_town(tmp, seed=DEFAULT_SEED, n_cavs=DEFAULT_CAVS,
+                                                             n_frames=DEFAULT_FRAMES, splits={"test": 1},
+                                                             image_size=DEFAULT_IMAGE_SIZE, progress=progress))
+
+
+def cached_town(name: str, *, seed: int, n_cavs: int | tuple[int, int], n_frames: int, frame_step: int = 1,
+                splits: dict[str, int], image_size: tuple[int, int] = DEFAULT_IMAGE_SIZE,
+                cache_dir: str | Path | None = None, progress: bool = True) -> Path:
+    """The dataset root of a generated town kept in the user's cache as ``<name>-v<generator version>``
+    (``generated_once``): `generate_town`'s arguments, written once and found again by the same ones."""
+    cavs = n_cavs if isinstance(n_cavs, int) else [int(v) for v in n_cavs]
+    stamp = {"generator_version": GENERATOR_VERSION, "seed": int(seed), "cavs": cavs, "frames": int(n_frames),
+             "frame_step": int(frame_step), "image_size": [int(v) for v in image_size],
+             "splits": {k: int(v) for k, v in splits.items()}}
+    return generated_once(f"{name}-v{GENERATOR_VERSION}", stamp, cache_dir=cache_dir, what=name,
+                          generate=lambda tmp: generate_town(tmp, seed=seed, n_cavs=n_cavs, n_frames=n_frames,
+                                                             frame_step=frame_step, splits=splits,
+                                                             image_size=image_size, progress=progress))
+
+
+def generated_once(folder: str, stamp: dict, *, generate: Callable[[Path], object], what: str,
+                   cache_dir: str | Path | None = None, on_generate: Callable[[Path], None] | None = None) -> Path:
+    """``<cache>/<folder>``, written by ``generate(tmp)`` unless a complete one (its stamp equal to `stamp`)
+    is there already.
 
     Generated into a temporary folder beside the target and renamed into place, so two processes that
-    call this at once both end with the same complete folder; a changed generator version or seed
-    gives a new folder name, hence a fresh generation.
+    call this at once both end with the same complete folder.
     """
     parent = Path(cache_dir) if cache_dir is not None else cache_root()
-    stamp = _stamp()
-    target = parent / f"default-v{GENERATOR_VERSION}-seed{DEFAULT_SEED}"
+    target = parent / folder
     if _is_complete(target, stamp):
         return target
     try:
         parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(dir=parent, prefix=".default-tmp-"))
+        tmp = Path(tempfile.mkdtemp(dir=parent, prefix=f".{folder}-tmp-"))
     except OSError as exc:
-        raise ScenarioError(f"{parent}: cannot create the default scenario's cache folder ({exc})") from None
+        raise ScenarioError(f"{parent}: cannot create the cache folder of {what} ({exc})") from None
     try:
-        log.info("generating the default scenario into %s (first use)", target)
+        log.info("generating %s into %s (first use)", what, target)
         if on_generate is not None:
             on_generate(target)
-        generate_town(tmp, seed=DEFAULT_SEED, n_cavs=DEFAULT_CAVS, n_frames=DEFAULT_FRAMES, splits={"test": 1},
-                      image_size=DEFAULT_IMAGE_SIZE, progress=progress)
+        generate(tmp)
         (tmp / STAMP_FILE).write_text(json.dumps(stamp))
         if target.exists() and not _is_complete(target, stamp):
             shutil.rmtree(target, ignore_errors=True)  # a stale or broken earlier attempt
@@ -78,5 +102,5 @@ def default_scenario(*, cache_dir: str | Path | None = None, progress: bool = Tr
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
     if not _is_complete(target, stamp):
-        raise ScenarioError(f"{target}: default scenario is incomplete after generation")
+        raise ScenarioError(f"{target}: {what} is incomplete after generation")
     return target

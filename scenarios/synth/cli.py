@@ -25,6 +25,15 @@ def parse_splits(text: str) -> dict[str, int]:
         raise ScenarioError(f"--scenarios-per-split {text!r}: expected N or train=N,validate=N,test=N") from None
 
 
+def parse_cavs(text: str) -> int | tuple[int, int]:
+    """"3" -> 3 CAVs in every scenario; "2-7" -> the range (2, 7): scenario i of a split has 2 + i mod 6."""
+    low, dash, high = text.strip().partition("-")
+    try:
+        return (int(low), int(high)) if dash else int(low)
+    except ValueError:
+        raise ScenarioError(f"--cavs {text!r}: expected N or LOW-HIGH, such as 3 or 2-7") from None
+
+
 def parse_size(text: str) -> tuple[int, int]:
     try:
         w, h = (int(v) for v in text.lower().split("x"))
@@ -38,7 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0,
                         help="seed of the town, its traffic and sensor noise: the same seed writes the same bytes "
                              "(default 0)")
-    parser.add_argument("--cavs", type=int, default=3, help="CAVs per scenario, 1-7 (default 3)")
+    parser.add_argument("--cavs", default="3",
+                        help="CAVs per scenario, 1-7, or a range LOW-HIGH: scenario i of each split has "
+                             "LOW + i mod (HIGH - LOW + 1), so 2-7 over 6 scenarios gives each count once (default 3)")
     parser.add_argument("--frames", type=int, default=20, help="frames per scenario at 10 Hz (default 20)")
     parser.add_argument("--frame-step", type=int, default=1,
                         help="write every N-th 10 Hz frame, so few frames span a longer drive; their ids step by "
@@ -54,7 +65,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from vogs_cp.scenarios.synth.generate import generate_town  # the renderer and numba: after parsing
 
-    folders = generate_town(args.out, seed=args.seed, n_cavs=args.cavs, n_frames=args.frames, frame_step=args.frame_step,
+    folders = generate_town(args.out, seed=args.seed, n_cavs=parse_cavs(args.cavs), n_frames=args.frames, frame_step=args.frame_step,
                             splits=parse_splits(args.scenarios_per_split), image_size=parse_size(args.image_size),
                             progress=not args.no_progress)
     for folder in folders:

@@ -188,6 +188,22 @@ def _protocol(*, seed: int, split: str, index: int, n_cavs: int, n_frames: int, 
     }
 
 
+def _cav_range(n_cavs: int | tuple[int, int]) -> tuple[int, int]:
+    """(low, high) of `n_cavs`: one count, or a range (low, high) with low <= high."""
+    if isinstance(n_cavs, int):
+        return n_cavs, n_cavs
+    low, high = (int(v) for v in n_cavs)
+    if low > high:
+        raise ScenarioError(f"generate: --cavs {low}-{high}: the range must run from low to high")
+    return low, high
+
+
+def cavs_of_scenario(n_cavs: int | tuple[int, int], index: int) -> int:
+    """The CAVs of scenario `index` of a split: `n_cavs`, or low + index mod (high - low + 1) of a range."""
+    low, high = _cav_range(n_cavs)
+    return low + index % (high - low + 1)
+
+
 def _check(*, n_cavs: int, n_frames: int, frame_step: int, splits: Mapping[str, int], image_size) -> None:
     if not 1 <= n_cavs <= MAX_CAVS:
         raise ScenarioError(f"generate: --cavs must be 1..{MAX_CAVS}, got {n_cavs}")
@@ -282,7 +298,7 @@ def generate_town(
     out_dir: str | Path,
     *,
     seed: int,
-    n_cavs: int = 3,
+    n_cavs: int | tuple[int, int] = 3,
     n_frames: int = 20,
     frame_step: int = 1,
     splits: Mapping[str, int] = DEFAULT_SPLITS,
@@ -295,6 +311,9 @@ def generate_town(
     """Write ``out_dir/<split>/<scenario>/...`` for `splits` {split: number of scenarios}; -> scenario folders.
 
     Even-indexed scenarios of each split have an overpass (bridge). The lowest CAV id is the ego.
+    `n_cavs` is the CAVs of every scenario, or a range (low, high): scenario i of each split has
+    ``cavs_of_scenario(n_cavs, i)`` of them, low + i mod (high - low + 1), so high - low + 1 scenarios
+    of a split hold every count once.
     `frame_step` > 1 writes every frame_step-th frame of a drive (frame_step * 0.1 s apart), so that a
     few frames per scenario span the whole approach to the intersection, where the CAVs close in on each
     other, rather than its first half second; frame k keeps its timestamp on the 10 Hz clock either way.
@@ -303,7 +322,8 @@ def generate_town(
     reference); the output does not depend on it either.
     """
     image_size = (int(image_size[0]), int(image_size[1]))
-    _check(n_cavs=n_cavs, n_frames=n_frames, frame_step=frame_step, splits=splits, image_size=image_size)
+    for count in _cav_range(n_cavs):
+        _check(n_cavs=count, n_frames=n_frames, frame_step=frame_step, splits=splits, image_size=image_size)
     if backend not in BACKENDS:
         raise ScenarioError(f"generate: backend must be one of {BACKENDS}, got {backend!r}")
     frames = list(range(0, n_frames * frame_step, frame_step))  # simulated 10 Hz frames written
@@ -311,9 +331,11 @@ def generate_town(
     out = Path(out_dir)
     jobs = [(split, i) for split, count in splits.items() for i in range(int(count))]
     written = []
-    with tqdm(total=len(jobs) * n_frames * n_cavs, disable=not progress, desc="generate", unit="cav-frame") as bar:
+    total = sum(cavs_of_scenario(n_cavs, index) for _, index in jobs) * n_frames
+    with tqdm(total=total, disable=not progress, desc="generate", unit="cav-frame") as bar:
         for split, index in jobs:
-            state = _scenario_state(out, seed=seed, split=split, index=index, n_cavs=n_cavs, n_frames=n_frames,
+            cavs = cavs_of_scenario(n_cavs, index)
+            state = _scenario_state(out, seed=seed, split=split, index=index, n_cavs=cavs, n_frames=n_frames,
                                     frame_step=frame_step, image_size=image_size, lidar=lidar, backend=backend)
             folder = state["folder"]
             if workers == 1 or n_frames == 1:
@@ -325,6 +347,6 @@ def generate_town(
                                          initializer=_init_worker, initargs=(state,)) as pool:
                     for done in pool.map(_render_frame, frames):
                         bar.update(done)
-            log.info("wrote %s (%d CAVs, %d frames)", folder, n_cavs, n_frames)
+            log.info("wrote %s (%d CAVs, %d frames)", folder, cavs, n_frames)
             written.append(folder)
     return written

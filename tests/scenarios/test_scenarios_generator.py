@@ -153,6 +153,26 @@ def test_generate_cli(tmp_path, capsys):
     assert "--image-size 'big': expected WxH" in capsys.readouterr().err
 
 
+def test_a_range_of_cavs_gives_scenario_i_low_plus_i_mod_the_range(tmp_path, capsys):
+    """--cavs 2-3: the split's scenarios hold 2, 3, 2 CAVs; the count of one scenario is its own whatever the
+    range (scenario 1 of 2-3 is the town of --cavs 3's scenario 1)."""
+    mixed = tmp_path / "mixed"
+    argv = ["generate", "--out", str(mixed), "--seed", "5", "--cavs", "2-3", "--frames", "1",
+            "--scenarios-per-split", "train=0,validate=0,test=3", "--image-size", "32x24", "--no-progress"]
+    assert cli_main(argv) == 0
+    scenarios = open_dataset(mixed).scenarios
+    assert [len(s.cav_ids) for s in scenarios] == [2, 3, 2]
+    fixed = tmp_path / "fixed"
+    generate_town(fixed, seed=5, n_cavs=3, n_frames=1, splits={"test": 2}, image_size=(32, 24), progress=False)
+    one = "test/town_s5_test_01"
+    assert _tree(mixed / one) == _tree(fixed / one)
+    assert all(filecmp.cmp(mixed / one / f, fixed / one / f, shallow=False) for f in _tree(mixed / one))
+    for text, message in (("3-2", "must run from low to high"), ("2-8", "--cavs must be 1..7"),
+                          ("two", "expected N or LOW-HIGH")):
+        assert cli_main(["generate", "--out", str(tmp_path / "bad"), "--cavs", text, "--no-progress"]) == 2
+        assert message in capsys.readouterr().err, text
+
+
 def test_frame_step_writes_every_nth_frame_of_the_same_drive(small, tmp_path):
     sparse = tmp_path / "sparse"
     generate_town(sparse, seed=5, n_cavs=2, n_frames=2, frame_step=3, splits={"train": 1}, image_size=(48, 36),
