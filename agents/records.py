@@ -325,7 +325,8 @@ class EgoPart(Accumulated):
 class RunSummary(Accumulated):
     """The whole run (``summary.json``): its configuration, versions, and scores accumulated over all egos."""
 
-    _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ("cpu_ms_per_frame", "machine", "skipped_inputs")  # older
+    _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ("cpu_ms_per_frame", "machine", "skipped_inputs",
+                                                  "rejoined_agents")  # older
     # summaries lack them
 
     run_id: str
@@ -357,6 +358,8 @@ class RunSummary(Accumulated):
     machine: dict[str, Any] | None = None
     # dataset files that could not be read, one entry per file and reason: {file, reason, dropped, frames, cavs}
     skipped_inputs: list[dict[str, Any]] | None = None
+    # agents restarted mid-run (``vogs-cp agent --rejoin``), each with the frame it took the run up from: {agent, frame}
+    rejoined_agents: list[dict[str, Any]] | None = None
 
 
 # --------------------------------------------------------------------------------------------- files

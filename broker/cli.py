@@ -20,6 +20,7 @@ from pathlib import Path
 
 from vogs_cp.broker.channel import PRESETS, ChannelConfig, preset
 from vogs_cp.broker.zenoh_config import add_zenoh_arguments
+from vogs_cp.lifeline import STOP_SIGNALS
 from vogs_cp.protocol.names import CLOCKS, VIRTUAL
 
 log = logging.getLogger(__name__)
@@ -112,7 +113,7 @@ def main(args: argparse.Namespace) -> int:
         log.info("broker got %s: shutting down", signal.Signals(signum).name)
         stop.set()
 
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    previous = {sig: signal.signal(sig, on_signal) for sig in STOP_SIGNALS}  # SIGHUP (a closed terminal) too
     broker = Broker(config)
     if config.zenoh_users is not None:  # the router's refused logins, counted and in this log (zenoh_log)
         from vogs_cp.broker.zenoh_log import watch_refused_logins

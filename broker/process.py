@@ -41,6 +41,7 @@ from vogs_cp.broker.schedule import (
 )
 from vogs_cp.broker.zenoh_config import make_config
 from vogs_cp.errors import VogsCpError
+from vogs_cp.final_counts import write_final_counts
 from vogs_cp.protocol import keys
 
 log = logging.getLogger(__name__)
@@ -205,6 +206,7 @@ class Broker:
             self._worker = None
         for (sender, receiver), stats in sorted(self.scheduler.totals.items()):
             self._write({"kind": "total", "sender": sender, "receiver": receiver, **stats.to_record()})
+        write_final_counts(self.config.out, protocol.BROKER_ID, dropped=self.dropped)
         if self._session is not None:
             for item in (*self._declared, *self._publishers.values()):
                 try:

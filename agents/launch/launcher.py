@@ -38,6 +38,7 @@ from vogs_cp.agents.runtime.session import Bus
 from vogs_cp.agents.runtime.stall import StallWatch
 from vogs_cp.broker.link_stats import LINKS_FILE
 from vogs_cp.errors import VogsCpError
+from vogs_cp.final_counts import read_final_counts
 from vogs_cp.lifeline import STOP_SIGNALS
 from vogs_cp.protocol import keys
 from vogs_cp.protocol.names import REALTIME, VIRTUAL
@@ -49,6 +50,7 @@ STOP_TIMEOUT_S = 10.0
 LATE_CONTROL = "late_control"  # Stats counters "late_control/<kind>": the run's own messages outside the window
 START_ROLE = "start"  # the launcher's Stats that fixes frame 0's wall time (real-time clock)
 LOOKAHEAD = 1  # frames the clock may run ahead of the slowest ego
+EXIT_GRACE_S = 2.0  # an agent that exits 0 is judged this long after: its last Stats may still be on the way
 SECRETS_PARENT_ENV = "VOGS_CP_SECRETS_DIR"  # where a run's private credentials folder is made (default: runtime dir)
 # what a run writes into its folder (an earlier run's are removed first); README "What a run does" lists them
 OUTPUTS = (FRAMES_FILE, SUMMARY_FILE, TX_FILE, LINKS_FILE, INPUTS_FILE, RUN_MARKER, SCENE_FILE, EGOS_DIR, "logs", "keys",
@@ -66,6 +68,7 @@ class Child:
     log_path: Path
     critical: bool  # the run fails if it dies (broker, egos)
     reported: bool = False
+    exited_at: float | None = None  # monotonic time its exit with code 0 was first seen before its last frame
 
     def tail(self) -> str:
         return log_tail(self.log_path)
@@ -241,7 +244,7 @@ def _start(launch: Launch, name: str, argv: list[str], *, critical: bool) -> Chi
     return child
 
 
-def _check_children(launch: Launch) -> None:
+def _check_children(launch: Launch, *, final: bool = False) -> None:
     """A process that exits with an error fails the run, with its last line; one killed by a signal is a
     recorded fault: a sender leaves the run and the run goes on, while the broker or an ego cannot be missed.
 
@@ -250,7 +253,22 @@ def _check_children(launch: Launch) -> None:
     """
     for child in launch.children.values():
         code = child.proc.poll()
-        if code is None or child.reported or (code == 0 and child.name != "broker"):
+        if code is None or child.reported:
+            continue
+        if code == 0 and child.name != "broker":
+            if not _left_early(launch, child, final=final):
+                continue
+            child.reported = True
+            where = f"(its log: {child.log_path})"
+            through = {} if launch.heard is None else (launch.heard.closed_through if child.critical
+                                                       else launch.heard.sent_through)
+            last = through.get(child.name, -1)
+            if child.critical:
+                raise LaunchError(f"{_title(child.name)} exited with code 0 before its last frame (the last it "
+                                  f"finished: {last}): {child.last_line()} {where}")
+            log.warning("agent %s exited with code 0 after frame %d, before the run's last frame: it left the run "
+                        "%s", child.name, last, where)
+            launch.departed.append(child.name)
             continue
         child.reported = True
         where = f"(its log: {child.log_path})"
@@ -263,6 +281,22 @@ def _check_children(launch: Launch) -> None:
             raise LaunchError(f"{_title(child.name)} was killed by {signame} {where}")
         log.warning("agent %s was killed by %s and left the run; the run goes on without it", child.name, signame)
         launch.departed.append(child.name)
+
+
+def _left_early(launch: Launch, child: Child, *, final: bool = False) -> bool:
+    """Whether an agent that exited with code 0 did so before its part of the run was over: the launcher has
+    not heard its sender Stats of the run's last frame (an ego: its Stats of every frame). An agent ends with
+    0 only after that, and its last Stats may still be on the way when its exit is seen, so it is judged
+    ``EXIT_GRACE_S`` after the exit (``final``: after the run's last frame, when every Stats is in)."""
+    heard, last = launch.heard, launch.resolved.n_frames - 1
+    if heard is None:  # before the frames: an agent has no reason to end
+        return True
+    through = heard.closed_through if child.name in launch.resolved.egos else heard.sent_through
+    done = through.get(child.name, -1) >= last
+    if done:
+        return False
+    child.exited_at = child.exited_at or time.monotonic()
+    return final or time.monotonic() - child.exited_at >= EXIT_GRACE_S
 
 
 def _title(name: str) -> str:
@@ -386,6 +420,12 @@ def _dropped(launch: Launch) -> dict[str, dict[str, int]]:
     if launch.heard is None:
         return {}
     dropped = dict(launch.heard.dropped)
+    for name in launch.children:  # a process's counts as it ended, when it wrote them: cumulative, the last word
+        final = read_final_counts(launch.out, name)
+        if final is not None:
+            dropped.pop(name, None)
+            if final["dropped"]:
+                dropped[name] = final["dropped"]
     if launch.heard.forged:
         dropped[protocol.LAUNCHER_ID] = {"stats/unverified": launch.heard.forged}
     return dropped
@@ -404,6 +444,7 @@ def _write_final_summary(launch: Launch, failure: BaseException | None, *, wall_
                                 frames_wall_s=launch.frames_wall_s if failure is None else None,
                                 cpu_ms_per_frame=launch.cpu_ms_per_frame if failure is None else None,
                                 run_id=launch.run_id, departed=launch.departed, reason=reason,
+                                rejoined=launch.heard.rejoined if launch.heard is not None else None,
                                 dropped=_dropped(launch))
         write_summary(launch.out, summary)
     except Exception:  # noqa: BLE001 - a broken summary must not hide why the run stopped
@@ -488,6 +529,9 @@ class _Progress:
         self.dropped: dict[str, dict[str, int]] = {}  # process -> "<kind>/<reason>" -> count
         self.late_control: dict[str, dict[str, int]] = {}  # process -> "<kind>" -> the run's own, out of window
         self.forged = 0
+        self.sent_through: dict[str, int] = {}  # agent -> the newest frame of its sender Stats
+        self.closed_through: dict[str, int] = {}  # ego -> the newest frame of its ego Stats (it closes in order)
+        self.rejoined: list[dict] = []  # {"agent", "frame"}: a restarted agent took the run up from that frame
 
     def on_event(self, event) -> None:
         if event.kind == "alive":
@@ -501,8 +545,14 @@ class _Progress:
                 return
             if not isinstance(message, protocol.Stats):
                 return
+            if message.role in ("ego", "sender"):  # the newest frame each agent has done in that role
+                through = self.closed_through if message.role == "ego" else self.sent_through
+                through[message.agent] = max(message.frame, through.get(message.agent, -1))
             if message.role == "ego":
                 self.done.setdefault(message.frame, set()).add(message.agent)
+            elif message.role == "rejoin":
+                self.rejoined.append({"agent": message.agent, "frame": int(message.frame)})
+                log.info("agent %s rejoined the run at frame %d", message.agent, message.frame)
             counts = {k.removeprefix("dropped/"): int(v) for k, v in message.counters.items() if k.startswith("dropped/")}
             if counts:
                 self.dropped[message.agent] = counts
@@ -581,7 +631,7 @@ def _drive(launch: Launch, progress: bool) -> None:
                    + ", ".join(f"{k} {v}" for k, v in sorted(late.items())))
     launch.cpu_ms_per_frame = cpu.per_frame_ms(resolved.n_frames)
     _wait_agents_exit(launch)
-    _check_children(launch)
+    _check_children(launch, final=True)
 
 
 def _wait_agents_exit(launch: Launch, timeout_s: float = 60.0) -> None:

@@ -97,7 +97,7 @@ def outcome_warnings(packets: dict[str, int], config: RunConfig) -> list[str]:
 
 
 def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s: float,
-                  frames_wall_s: float | None, run_id: str, departed: list[str],
+                  frames_wall_s: float | None, run_id: str, departed: list[str], rejoined: list[dict] | None = None,
                   reason: str | None = None, dropped: dict[str, dict[str, int]] | None = None,
                   cpu_ms_per_frame: dict[str, float] | None = None) -> RunSummary:
     """``reason``: why the run stopped before its last frame (None: it finished; ``complete`` is true)."""
@@ -126,7 +126,7 @@ def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s
         **RunSummary.fields_of(scores, scores_single, totals),
         run_id=run_id, config=config.to_json(), resolved=_resolved_json(resolved, config), versions=versions(),
         seed=config.seed, encoder=encoder, fusion=fusion, vision_only=vision_only,
-        frames=n_frames, rows=len(rows), departed_agents=list(departed),
+        frames=n_frames, rows=len(rows), departed_agents=list(departed), rejoined_agents=list(rejoined or ()) or None,
         skipped_frames={agent: len(frames) for agent, frames in sorted(skipped.items())},
         device=resolved.device, warnings=[*resolved.warnings, *outcome_warnings(totals.packets_by_status, config)],
         egos={part.ego: part.public_json() for part in parts}, wall_s=round(wall_s, 3),
@@ -211,7 +211,9 @@ def format_summary(summary: RunSummary) -> str:
     if not s.complete:
         lines.append(f"  INCOMPLETE            {s.reason}")
     if s.departed_agents:
-        lines.append(f"  agents that left      {', '.join(s.departed_agents)}")
+        lines.append(f"  agents that left      {', '.join(s.departed_agents)}"
+                     + ("; rejoined " + ", ".join(f"{r['agent']} at frame {r['frame']}" for r in s.rejoined_agents)
+                        if s.rejoined_agents else ""))
     if s.skipped_inputs:
         lines.append(f"  unreadable inputs     {len(s.skipped_inputs)} file(s), first: {s.skipped_inputs[0]['file']}: "
                      f"{s.skipped_inputs[0]['reason']} (summary.json's skipped_inputs lists them)")

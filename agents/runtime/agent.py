@@ -44,6 +44,7 @@ from vogs_cp.agents.runtime.shedding import LoadShedder
 from vogs_cp.agents.runtime.stall import StallWatch, report_stall
 from vogs_cp.broker.zenoh_config import ZenohConfigError, wait_until_listening
 from vogs_cp.errors import VogsCpError
+from vogs_cp.final_counts import write_final_counts
 from vogs_cp.lifeline import STOP_SIGNALS
 from vogs_cp.scenarios.errors import ScenarioError
 from vogs_cp_core import VoxelGrid, transform_gaussians
@@ -867,3 +868,5 @@ def run_agent(config: RunConfig, setup: AgentSetup, zenoh_config) -> int:
         finally:
             if agent is not None:
                 agent.close()
+                write_final_counts(config.out, setup.cav, dropped=agent.inbox.dropped,
+                                   late_control=agent.inbox.late_control)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import signal
+import textwrap
 import time
 
 import pytest
@@ -46,3 +47,53 @@ def test_an_ego_stopped_by_sigterm_fails_the_run_naming_it(runner):
     assert proc.wait(timeout=120) != 0
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] is False and f"agent {ego} was killed by SIGTERM" in summary["reason"]
+
+
+EXIT_CAV_ENV = "VOGS_CP_TEST_EXIT0_CAV"
+
+
+def exit_zero_hook(folder, *, after_frame: int, role: str):
+    """A sitecustomize.py that makes one agent (VOGS_CP_TEST_EXIT0_CAV) end with exit code 0 right after its
+    ``role`` Stats of ``after_frame``, long before the run's last frame (as a bug or a stray sys.exit would)."""
+    (folder / "sitecustomize.py").write_text(textwrap.dedent(f"""
+        import os, sys, time
+        if "agent" in sys.argv and os.environ.get("{EXIT_CAV_ENV}") in sys.argv:
+            from vogs_cp.agents.runtime import agent
+            put = agent.VehicleAgent._put_stats
+            def put_then_exit(self, frame, role, counters):
+                put(self, frame, role, counters)
+                if role == "{role}" and frame == {after_frame}:
+                    time.sleep(0.5)
+                    os._exit(0)
+            agent.VehicleAgent._put_stats = put_then_exit
+    """))
+    return {"PYTHONPATH": str(folder)}
+
+
+def test_a_sender_that_exits_0_early_is_a_departure(runner, tmp_path, cache_home):
+    """Exit code 0 is a normal end only after an agent's last frame: a sender that ends with 0 after frame 2
+    of 8 left the run, and the summary says so (before, `departed_agents: []` though rows showed it gone)."""
+    from vogs_cp.scenarios import default_scenario, open_dataset
+
+    scenario = open_dataset(default_scenario(cache_dir=cache_home / "vogs-cp")).scenarios[0]
+    sender = next(c for c in scenario.cav_ids if c != scenario.ego_id)
+    env = {**exit_zero_hook(tmp_path, after_frame=2, role="sender"), EXIT_CAV_ENV: sender}
+    result = runner.run("--frames", "8", name="exit0-sender", env=env, quiet=False)
+    assert result.returncode == 0, result.report()
+    summary = result.summary()
+    assert summary["complete"] is True and summary["departed_agents"] == [sender]
+    assert f"agent {sender} exited with code 0 after frame" in result.log
+    last = result.rows()[-1]
+    assert next(e for e in last["rx"] if e["sender"] == sender)["status"] == "missing"
+
+
+def test_an_ego_that_exits_0_early_fails_the_run_naming_it(runner, tmp_path, cache_home):
+    from vogs_cp.scenarios import default_scenario, open_dataset
+
+    ego = open_dataset(default_scenario(cache_dir=cache_home / "vogs-cp")).scenarios[0].ego_id
+    env = {**exit_zero_hook(tmp_path, after_frame=2, role="ego"), EXIT_CAV_ENV: ego}
+    result = runner.run("--frames", "8", name="exit0-ego", env=env, quiet=False)
+    assert result.returncode != 0, result.report()
+    summary = result.summary()
+    assert summary["complete"] is False
+    assert f"agent {ego} exited with code 0 before its last frame" in summary["reason"], summary["reason"]
