@@ -119,6 +119,7 @@ def _await_broker(launch: Launch) -> None:
 
 # inside its folders a run writes only these (nothing else there is removed: a user's keys/ or logs/ survive)
 RUN_FILES_IN = {"logs": "*.log", "egos": "*.json", "keys": "registry.json", "scene.parts": "*.rrd"}
+RUN_FILES_IN_LOGS_TOO = "*.counts.json"  # final_counts: a stale one would stand for a process that wrote none
 
 
 def _prepare_out(out: Path) -> None:
@@ -135,6 +136,8 @@ def _prepare_out(out: Path) -> None:
         elif path.exists():
             path.unlink()
     (out / "logs").mkdir(exist_ok=True)
+    for stale in (out / "logs").glob(RUN_FILES_IN_LOGS_TOO):
+        stale.unlink()
 
 
 @dataclass
