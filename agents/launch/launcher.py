@@ -69,6 +69,8 @@ class Child:
     critical: bool  # the run fails if it dies (broker, egos)
     reported: bool = False
     exited_at: float | None = None  # monotonic time its exit with code 0 was first seen before its last frame
+    paused_since: float | None = None  # monotonic time it was seen stopped by a signal (None: running)
+    paused_for_s: float = 0.0  # seconds it was paused before, in all
 
     def tail(self) -> str:
         return log_tail(self.log_path)
@@ -254,6 +256,7 @@ def _check_children(launch: Launch, *, final: bool = False) -> None:
     An agent exits 0 only after its last frame, so exit code 0 is never a departure (but the broker's is); one
     stopped by SIGTERM, SIGINT or SIGHUP before its last frame exits 128 + the signal, which counts as the signal.
     """
+    _watch_paused(launch)
     for child in launch.children.values():
         code = child.proc.poll()
         if code is None or child.reported:
@@ -278,12 +281,47 @@ def _check_children(launch: Launch, *, final: bool = False) -> None:
         if child.name != "broker" and code - 128 in {int(s) for s in STOP_SIGNALS}:
             code = -(code - 128)  # stopped by that signal: as if killed by it
         if code > 0 or child.name == "broker" and code == 0:
-            raise LaunchError(f"{_title(child.name)} failed with exit code {code}: {child.last_line()} {where}")
+            raise LaunchError(f"{_title(child.name)} failed with exit code {code}: {child.last_line()} {where}"
+                              f"{_paused_note(launch)}")
         signame = signal.Signals(-code).name if -code in signal.Signals._value2member_map_ else f"signal {-code}"
         if child.critical:
-            raise LaunchError(f"{_title(child.name)} was killed by {signame} {where}")
+            raise LaunchError(f"{_title(child.name)} was killed by {signame} {where}{_paused_note(launch)}")
         log.warning("agent %s was killed by %s and left the run; the run goes on without it", child.name, signame)
         launch.departed.append(child.name)
+
+
+def _process_state(pid: int) -> str | None:
+    """The process's state letter from /proc (Linux; None elsewhere or once it is gone): T is stopped."""
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return None
+
+
+def _watch_paused(launch: Launch) -> None:
+    """A process of the run stopped by a signal (SIGSTOP, SIGTSTP, a debugger) is named when it is seen paused
+    and when it goes on, so that a run that then stalls, or whose peers then leave it (a pause past Zenoh's
+    10 s lease ends its session), says which process was paused and for how long."""
+    now = time.monotonic()
+    for child in launch.children.values():
+        paused = _process_state(child.proc.pid) in ("T", "t")
+        if paused and child.paused_since is None:
+            child.paused_since = now
+            log.warning("%s is paused (stopped by a signal): the run waits for it", _title(child.name))
+        elif not paused and child.paused_since is not None:
+            log.warning("%s goes on after %.1f s paused", _title(child.name), now - child.paused_since)
+            child.paused_for_s += now - child.paused_since
+            child.paused_since = None
+
+
+def _paused_note(launch: Launch) -> str:
+    """"; paused: agent 941 for 12 s" for the processes paused now or before (a failure's reason)."""
+    now = time.monotonic()
+    spans = {c.name: c.paused_for_s + (now - c.paused_since if c.paused_since is not None else 0.0)
+             for c in launch.children.values()}
+    named = [f"{_title(n)} for {t:.0f} s" + (" (still paused)" if launch.children[n].paused_since else "")
+             for n, t in spans.items() if t > 0]
+    return f"; paused: {', '.join(named)}" if named else ""
 
 
 def _left_early(launch: Launch, child: Child, *, final: bool = False) -> bool:
@@ -351,7 +389,7 @@ def _wait_for(launch: Launch, ready, *, timeout_s: float, what: str, on_event,
         left = deadline - time.monotonic()
         if left <= 0:
             detail = f": {explain()}" if explain is not None else ""
-            raise LaunchError(f"timed out after {timeout_s:.0f} s waiting for {what}{detail}")
+            raise LaunchError(f"timed out after {timeout_s:.0f} s waiting for {what}{detail}{_paused_note(launch)}")
         if (waited := watch.check()) is not None:
             _report_launcher_stall(launch, watch, waited, explain)
         event = launch.bus.next_event(min(left, 0.2))

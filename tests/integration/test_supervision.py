@@ -97,3 +97,20 @@ def test_an_ego_that_exits_0_early_fails_the_run_naming_it(runner, tmp_path, cac
     summary = result.summary()
     assert summary["complete"] is False
     assert f"agent {ego} exited with code 0 before its last frame" in summary["reason"], summary["reason"]
+
+
+def test_a_paused_sender_is_named_while_it_is_paused(runner):
+    """SIGSTOP for 3 s (within Zenoh's lease): the launcher says which process is paused and when it goes on;
+    the run completes with every frame."""
+    proc, out = runner.start("--frames", "20", name="paused", quiet=False)
+    run = _wait_rows(out, 3, proc)
+    sender = next(c for c in run["agents"] if c not in run["egos"])
+    os.kill(run["agents"][sender], signal.SIGSTOP)
+    time.sleep(3.0)
+    os.kill(run["agents"][sender], signal.SIGCONT)
+    assert proc.wait(timeout=180) == 0, (out.parent / "paused.log").read_text()[-3000:]
+    log = (out.parent / "paused.log").read_text()
+    assert f"agent {sender} is paused (stopped by a signal)" in log
+    assert f"agent {sender} goes on after" in log
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is True and summary["rows"] == 20
