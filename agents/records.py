@@ -14,6 +14,7 @@ that hold a wall-clock time end in ``_wall_ms`` or ``_wall_s`` (docs/DESIGN.md, 
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 from collections import Counter
@@ -365,12 +366,31 @@ class RunSummary(Accumulated):
 # --------------------------------------------------------------------------------------------- files
 
 
+class OutputError(RecordError):
+    """A run's output file could not be written (a full disk, a lost mount): what was written before stays."""
+
+
 def append_line(path: Path, record: _Record) -> None:
-    """Append one JSON line with a single write, so lines of several processes never interleave."""
+    """Append one JSON line with a single write, so lines of several processes never interleave. A write that
+    fails (a full disk) leaves no half line: the file is cut back to where it was, and OutputError names it."""
     line = (json.dumps(record.to_json(), sort_keys=True) + "\n").encode()
-    fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
     try:
-        os.write(fd, line)
+        fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+    except OSError as exc:
+        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
+    try:
+        size = os.fstat(fd).st_size
+        try:
+            written = os.write(fd, line)
+        except OSError as exc:
+            written, failure = 0, exc
+        else:
+            failure = None if written == len(line) else OSError(f"only {written} of {len(line)} bytes written")
+        if failure is not None:
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, size)  # the rows so far stay whole
+            raise OutputError(f"cannot write {path}: {getattr(failure, 'strerror', None) or failure} (its earlier "
+                              "lines are intact)") from None
     finally:
         os.close(fd)
 
@@ -413,10 +433,15 @@ def skipped_inputs_by_file(records: list[SkippedInput]) -> list[dict[str, Any]]:
 
 def write_json(path: Path, record: _Record) -> None:
     """Write atomically: a reader never sees half a file."""
-    path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(record.to_json(), indent=2))  # in field order: per-class scores in label order
-    tmp.replace(path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp.write_text(json.dumps(record.to_json(), indent=2))  # in field order: per-class scores in label order
+        tmp.replace(path)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()  # no empty or half .tmp left beside the outputs
+        raise OutputError(f"cannot write {path}: {exc.strerror or exc}") from None
 
 
 def _read_json(path: Path, kind: type[_Record]):

@@ -32,7 +32,15 @@ from vogs_cp.agents.recording import (
     resolve_rerun,
     start_rerun_service,
 )
-from vogs_cp.agents.records import EGOS_DIR, FRAMES_FILE, INPUTS_FILE, SUMMARY_FILE, TX_FILE, write_summary
+from vogs_cp.agents.records import (
+    EGOS_DIR,
+    FRAMES_FILE,
+    INPUTS_FILE,
+    SUMMARY_FILE,
+    TX_FILE,
+    OutputError,
+    write_summary,
+)
 from vogs_cp.agents.runtime.pacing import capture_time_ns
 from vogs_cp.agents.runtime.session import Bus
 from vogs_cp.agents.runtime.stall import StallWatch
@@ -488,6 +496,10 @@ def _write_final_summary(launch: Launch, failure: BaseException | None, *, wall_
                                 rejoined=launch.heard.rejoined if launch.heard is not None else None,
                                 dropped=_dropped(launch))
         write_summary(launch.out, summary)
+    except OutputError as exc:  # a full disk: one line, the rows written so far stay as they are
+        if failure is None:
+            raise
+        log.error("%s (after the run stopped: %s)", exc, reason)
     except Exception:  # noqa: BLE001 - a broken summary must not hide why the run stopped
         if failure is None:
             raise
