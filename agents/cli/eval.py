@@ -13,7 +13,7 @@ from vogs_cp.scenarios.opv2v import GT_MODES
 
 log = logging.getLogger(__name__)
 
-TABLES = ("table1", "bev", "volume")  # agents.tools.evaluate.TABLES, here without loading torch for --help
+TABLES = ("table1", "bev", "volume", "ablation")  # agents.tools.evaluate.TABLES, here without loading torch for --help
 VOLUME_ONLY = ("gaussians", "codecs")
 
 EXAMPLES = """\
@@ -23,6 +23,7 @@ examples:
   vogs-cp eval --data data/synth --split test --gt observed --out runs/eval-observed
   vogs-cp eval --table bev --out runs/eval-bev          # BEV IoU, 2 agents and up to 7 (its split, made once)
   vogs-cp eval --table volume --data data/synth --split test --out runs/eval-volume   # MB per message
+  vogs-cp eval --table ablation --data data/synth --split test --out runs/eval-ablation  # Gaussians, rho, pooling
 """
 
 
@@ -33,7 +34,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="table1: IoU, mIoU, per-class and BEV IoU of single, zero-shot, naive and learned "
                              "fusion (the default); bev: BEV IoU of the same with 2 agents (the ego and its nearest "
                              "CAV) and with every CAV in range; volume: MB and Gaussians per message and the "
-                             "learned fusion's IoU at --gaussians per agent, for --codecs")
+                             "learned fusion's IoU at --gaussians per agent, for --codecs; ablation: single and "
+                             "learned IoU / mIoU of --ckpt and of its variants (rho 0.8 m, mean pooling, 2,400 "
+                             "Gaussians: agents/tools/ablation.py makes their checkpoints)")
     parser.add_argument("--data", help="dataset root (OPV2V layout); needed, except by --table bev, whose default "
                                        "is its split of 2 to 7 CAVs per scenario, generated once into the user's cache")
     parser.add_argument("--split", default="test", help="split to evaluate (default test)")
@@ -47,6 +50,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                                             "keeps its most opaque; default: the checkpoint's count and a quarter of it)")
     parser.add_argument("--codecs", help="--table volume: wire codecs, a comma list (default f32,compact: the paper's "
                                          "accounting and the project's compact codec)")
+    parser.add_argument("--ablation-dir", help="--table ablation: the folder of its fine-tuned checkpoints (default "
+                                               "<user cache>/vogs-cp/ablation, where agents/tools/ablation.py writes them)")
     parser.add_argument("--device", default="auto", help="auto, cpu or cuda")
     parser.add_argument("--threads", type=int, help="torch CPU threads")
     parser.add_argument("--log-level", default="INFO")
@@ -62,11 +67,15 @@ def check_args(args: argparse.Namespace) -> dict:
         if given:
             raise VogsCpError(f"{' and '.join(given)}: only --table volume takes {'them' if len(given) > 1 else 'it'}, "
                               f"not --table {args.table}")
+    if args.ablation_dir is not None and args.table != "ablation":
+        raise VogsCpError(f"--ablation-dir: only --table ablation takes it, not --table {args.table}")
     if args.data is None and args.table != "bev":
         raise VogsCpError(f"--table {args.table} needs --data (a dataset root in the OPV2V layout)")
     if args.max_frames is not None and args.max_frames < 1:
         raise VogsCpError(f"--max-frames must be at least 1, got {args.max_frames}")
     out = {}
+    if args.table == "ablation" and args.ablation_dir is not None:
+        out["ablation_dir"] = args.ablation_dir
     if args.table == "volume":
         if args.gaussians is not None:
             out["gaussians"] = parse_axis("gaussians", args.gaussians)

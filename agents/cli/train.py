@@ -15,6 +15,7 @@ import os
 import types
 import typing
 
+from vogs_cp.agents.tools.train_config import POOLINGS
 from vogs_cp.errors import VogsCpError
 
 log = logging.getLogger(__name__)
@@ -44,6 +45,11 @@ HELP: dict[str, tuple[str, str]] = {
     "image_size": ("--image-size", "WxH the cameras are resized to (single stage from scratch; default "
                                    "EncoderConfig's)"),
     "radius_sigmas": ("--radius-sigmas", "splat truncation (single stage)"),
+    "fusion_radius": ("--fusion-radius", "neighbourhood radius rho in m of the learned fusion (--stage collab "
+                                         "--fusion learned; default: the --init checkpoint's, 0.4 for a new one)"),
+    "pooling": ("--pooling", "how the learned fusion pools its neighbours' proposals: attention or mean "
+                             "(--stage collab --fusion learned; default: the --init checkpoint's, attention for a "
+                             "new one)"),
     "max_frames": ("--max-frames", "use at most this many training frames (evenly spaced)"),
     "val_split": ("--val-split", "split validated on every --val-every steps (loss and mIoU logged, the best "
                                  "checkpoint kept); 'none': no validation. Never test (read by `vogs-cp eval` only)"),
@@ -57,7 +63,7 @@ HELP: dict[str, tuple[str, str]] = {
     "time_limit_s": ("--time-limit", "stop (and save) after this many seconds; the cosine follows the time"),
     "stop_at": ("--stop-at", "stop (and save) at this step, the schedule still that of --steps (resume later)"),
 }
-CHOICES = {"stage": ("single", "collab"), "fusion": ("learned", "naive")}
+CHOICES = {"stage": ("single", "collab"), "fusion": ("learned", "naive"), "pooling": POOLINGS}
 ENCODER_FLAGS = ("num_blocks", "embed_dim", "ffn_ratio", "feature_dim")  # EncoderConfig fields with a flag
 
 

@@ -12,6 +12,9 @@ single-agent setting of the paper.
 - ``volume``: what a message weighs at the checkpoint's count of Gaussians and at a quarter of it: the
   packets a run's senders would send the ego (``agents.runtime.sender.Sender.package``: moved, culled to
   its ROI, encoded, signed), their MB and Gaussians, and the learned fusion of them as decoded.
+- ``ablation``: the paper's ablation (Gaussians, rho, pooling): single and learned fusion of the checkpoint
+  (the reference) and of each variant of ``agents.tools.ablation.ROWS`` (fine-tunes in the user's cache,
+  or fusion settings changed at inference).
 """
 
 from __future__ import annotations
@@ -33,7 +36,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-TABLES = ("table1", "bev", "volume")
+TABLES = ("table1", "bev", "volume", "ablation")
 VARIANTS = ("single", "zero-shot", "naive", "learned")
 CLASS_LABELS = tuple(range(1, EMPTY_LABEL))  # the 12 classes, 1 to 12 (0 unknown, 13 empty)
 BEV_KEYS = ("vehicle", "road", "other")  # vogs_cp_core.metrics.BEV_CLASSES
@@ -350,10 +353,11 @@ def volume_markdown(rows: Sequence[dict], *, title: str, anchors: int) -> str:
 def evaluate_split(data: str | Path, *, split: str, ckpt_path: str | None, device: str,
                    max_frames: int | None = None, gt_mode: str = "surface", table: str = "table1",
                    gaussians: Sequence[int | None] | None = None,
-                   codecs: Sequence[str] = VOLUME_CODECS) -> tuple[str, dict]:
+                   codecs: Sequence[str] = VOLUME_CODECS, ablation_dir: str | Path | None = None) -> tuple[str, dict]:
     """One table (``TABLES``) of a checkpoint (None: the shipped one) on one split -> (markdown, the JSON
     payload). gaussians, codecs: the volume table's counts per agent (None: the checkpoint's own; default
-    its own and a quarter) and codecs."""
+    its own and a quarter) and codecs; ablation_dir: the ablation's fine-tuned checkpoints (None:
+    ``agents.tools.ablation.default_dir()``)."""
     from vogs_cp.agents.checkpoints import checkpoint_label, encoder_from_checkpoint, load_checkpoint
     from vogs_cp.agents.tools.train_data import split_index
     from vogs_cp.agents.tools.training import load_samples
@@ -383,6 +387,17 @@ def evaluate_split(data: str | Path, *, split: str, ckpt_path: str | None, devic
     if table == "table1":
         results = evaluate(ckpt, samples, device=device)
         return to_markdown(results, title=title), {**payload, "results": results, "paper": PAPER}
+    if table == "ablation":
+        from vogs_cp.agents.tools import ablation
+
+        folder = Path(ablation_dir) if ablation_dir is not None else ablation.default_dir()
+        rows = ablation.evaluate_ablation(samples, reference=ckpt_path, ablation_dir=folder, data=str(data),
+                                          device=device)
+        title += f", ablation checkpoints in {_shown(folder)}"
+        return (ablation.ablation_markdown(rows, title=title),
+                {**payload, "ablation_dir": str(folder), "columns": list(ablation.COLUMNS), "rows": rows,
+                 "paper": [dict(zip(("gaussians", "radius", "attention", "miou", "iou"), r, strict=True))
+                           for r in ablation.PAPER_ABLATION]})
     if table == "bev":
         results = evaluate_senders(ckpt, samples, {"2": nearest_sender, "all": every_sender}, device=device,
                                    desc="bev")

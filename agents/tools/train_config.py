@@ -10,6 +10,8 @@ from vogs_cp.errors import VogsCpError
 
 STAGES = ("single", "collab")
 COLLAB_FUSIONS = ("learned", "naive")
+POOLINGS = ("attention", "mean")  # vogs_cp_core.fusion.CrossAgentFusion's, here without loading torch
+FUSION_FIELDS = ("fusion_radius", "pooling")  # the learned fusion module's settings (collab stage, learned)
 
 
 @dataclass(frozen=True)
@@ -33,6 +35,10 @@ class TrainConfig:
     num_gaussians: int | None = None  # None: EncoderConfig's from scratch, the checkpoint's with --init
     image_size: tuple[int, int] | None = None  # None: EncoderConfig's (single stage from scratch)
     radius_sigmas: float = 3.0
+    # --stage collab --fusion learned: the fusion's neighbourhood radius rho (m) and pooling rule; None keeps
+    # the --init checkpoint's, or CrossAgentFusion's own default (0.4 m, attention) for a fusion trained anew
+    fusion_radius: float | None = None
+    pooling: str | None = None
     max_frames: int | None = None
     val_split: str | None = "validate"
     val_every: int = 100

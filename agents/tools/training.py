@@ -40,7 +40,7 @@ from vogs_cp.agents.checkpoints import (
     save_checkpoint,
     splat_radius,
 )
-from vogs_cp.agents.tools.train_config import COLLAB_FUSIONS, STAGES, TrainConfig
+from vogs_cp.agents.tools.train_config import COLLAB_FUSIONS, FUSION_FIELDS, POOLINGS, STAGES, TrainConfig
 from vogs_cp.agents.tools.train_data import (
     CavSample,
     EgoSample,
@@ -388,6 +388,14 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> dict:
         raise VogsCpError(f"--stage must be one of {STAGES}, got {cfg.stage!r}")
     if cfg.stage == "collab" and cfg.fusion not in COLLAB_FUSIONS:
         raise VogsCpError(f"--fusion must be one of {COLLAB_FUSIONS}, got {cfg.fusion!r}")
+    given = [f"--{name.replace('_', '-')}" for name in FUSION_FIELDS if getattr(cfg, name) is not None]
+    if given and (cfg.stage, cfg.fusion) != ("collab", "learned"):
+        raise VogsCpError(f"{' and '.join(given)}: settings of the learned fusion module, for --stage collab "
+                          "--fusion learned only")
+    if cfg.fusion_radius is not None and not cfg.fusion_radius > 0:
+        raise VogsCpError(f"--fusion-radius must be > 0 (metres), got {cfg.fusion_radius}")
+    if cfg.pooling is not None and cfg.pooling not in POOLINGS:
+        raise VogsCpError(f"--pooling must be one of {', '.join(POOLINGS)}, got {cfg.pooling!r}")
     if cfg.val_split in ("train", "test"):
         raise VogsCpError(f"--val-split {cfg.val_split}: choices are made on a split of their own; the training "
                           "split is trained on and the test split is read only by `vogs-cp eval`")
@@ -621,10 +629,14 @@ def _collab_stage(cfg: TrainConfig, *, base: dict, grid: VoxelGrid, device):
     radius_sigmas = splat_radius(base)
     common = {"grid": grid, "device": device, "radius_sigmas": radius_sigmas, "amp": cfg.amp}
     if cfg.fusion == "learned":
-        fusion = CrossAgentFusion()
+        settings = {key: getattr(cfg, name) for name, key in (("fusion_radius", "radius"), ("pooling", "pooling"))
+                    if getattr(cfg, name) is not None}  # the flags given; the rest the checkpoint's or the module's
+        fusion = CrossAgentFusion(**settings)
         if "fusion" in base and "fusion_config" in base:
-            fusion = CrossAgentFusion(**fusion_kwargs(base["fusion_config"]))
+            fusion = CrossAgentFusion(**{**fusion_kwargs(base["fusion_config"]), **settings})
             fusion.load_state_dict(base["fusion"])
+        if settings:
+            log.info("learned fusion: %s (the checkpoint's: %s)", fusion.config(), base.get("fusion_config"))
         stage = _LearnedStage(fusion.to(device).train(), encoder_from_checkpoint(base).to(device), **common)
     else:
         key = "naive_encoder" if "naive_encoder" in base else "encoder"

@@ -135,6 +135,7 @@ def test_most_opaque_keeps_the_n_most_opaque_in_their_order():
     (["--table", "volume", "--gaussians", "64"], "--gaussians 64: the checkpoint's encoder makes 32 Gaussians"),
     (["--table", "volume", "--codecs", "f64"], "--codecs: 'f64' is not one of f32, f16, compact"),
     (["--table", "bev", "--max-frames", "0"], "--max-frames must be at least 1, got 0"),
+    (["--table", "bev", "--ablation-dir", "x"], "--ablation-dir: only --table ablation takes it, not --table bev"),
 ])
 def test_bad_flags_are_refused_naming_the_flag(split, capsys, argv, message):
     data, ckpt_path = split
@@ -170,3 +171,58 @@ def test_without_data_the_bev_table_generates_its_split_into_the_cache_once(spli
     payload = json.loads(out.with_suffix(".json").read_text())
     assert payload["data"] == str(cache_root() / f"bev-tiny-v{default_module.GENERATOR_VERSION}")
     assert payload["agents_in_range"] == [2] and len(calls) == 1
+
+
+def test_ablation_table_rows_made_and_missing(split, tmp_path):
+    """--table ablation: the reference and the inference-only rows from --ckpt, a fine-tuned row from
+    --ablation-dir, the rows not made listed with the command that makes them, the paper's rows beside."""
+    from vogs_cp.agents.checkpoints import load_checkpoint
+    from vogs_cp.agents.tools import ablation
+
+    data, ckpt_path = split
+    folder = tmp_path / "abl"
+    ckpt = load_checkpoint(ckpt_path)
+    wide = {**ckpt, "fusion_config": {**ckpt["fusion_config"], "radius": 0.8}}  # as --fusion-radius 0.8 writes it
+    wide["history"] = {"collab-learned": {"metrics": {"steps": 3}}}
+    save_checkpoint(folder / "ft-rho0.8.pt", wide)
+    out = tmp_path / "ablation"
+    assert cli_main(["eval", "--table", "ablation", "--data", str(data), "--ckpt", str(ckpt_path),
+                     "--ablation-dir", str(folder), "--out", str(out)]) == 0
+    payload = json.loads(out.with_suffix(".json").read_text())
+    rows = {r["row"]: r for r in payload["rows"]}
+    assert list(rows) == [r.name for r in ablation.ROWS]
+    assert all(list(r)[:len(ablation.COLUMNS)] == list(ablation.COLUMNS) for r in rows.values())
+
+    samples = _samples(data)
+    table1 = _jsonable(ev.evaluate(ckpt, samples))
+    ref = rows["shipped"]
+    assert (ref["gaussians"], ref["radius"], ref["pooling"], ref["steps"]) == (32, 0.4, "mean", "0")
+    assert (ref["iou"], ref["miou"]) == (table1["learned"]["iou"], table1["learned"]["miou"])
+    assert (ref["iou_single"], ref["miou_single"]) == (table1["single"]["iou"], table1["single"]["miou"])
+    wide_table1 = _jsonable(ev.evaluate(wide, samples))
+    for name in ("rho0.8-inference", "ft-rho0.8"):  # the same weights at rho 0.8: the same scores
+        assert rows[name]["radius"] == 0.8
+        assert (rows[name]["iou"], rows[name]["miou"]) == (wide_table1["learned"]["iou"], wide_table1["learned"]["miou"])
+    assert rows["ft-rho0.8"]["steps"] == "3 fusion" and rows["ft-rho0.8"]["ckpt"] == str(folder / "ft-rho0.8.pt")
+    assert rows["mean-inference"]["pooling"] == "mean"
+    for name in ("ft-ref", "ft-mean", "ft-2400"):
+        assert rows[name]["iou"] is None and rows[name]["missing"]
+    assert len(rows["ft-2400"]["missing"]) == 3 and "--num-gaussians 2400" in rows["ft-2400"]["missing"][0]
+    assert "--pooling mean" in rows["ft-mean"]["missing"][0]
+    text = out.with_suffix(".md").read_text()
+    assert "| paper | 25,600 | 0.4 | attention | | | | 72.87 | 37.44 |" in text
+    assert "not made: `python -m vogs_cp.agents.tools.ablation --data DATA --rows ft-mean`" in text
+
+
+def test_ablation_graft_puts_a_fusion_beside_an_encoder(split, tmp_path):
+    from vogs_cp.agents.checkpoints import load_checkpoint
+    from vogs_cp.agents.tools import ablation
+
+    _, ckpt_path = split
+    ckpt = load_checkpoint(ckpt_path)
+    bare = {k: v for k, v in ckpt.items() if k not in ("fusion", "fusion_config")}
+    save_checkpoint(tmp_path / "bare.pt", bare)
+    assert ablation.main(["--graft", str(tmp_path / "bare.pt"), str(ckpt_path), str(tmp_path / "g.pt")]) == 0
+    grafted = load_checkpoint(tmp_path / "g.pt")
+    assert grafted["fusion_config"] == ckpt["fusion_config"]
+    assert all(torch.equal(grafted["fusion"][k], v) for k, v in ckpt["fusion"].items())
