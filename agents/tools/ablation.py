@@ -29,7 +29,8 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-STEPS = 150  # optimiser steps of every fine-tune (each stage of the 2,400 row too)
+STEPS = 60  # optimiser steps of every fine-tune (each stage of the 2,400 row too)
+RANK_FRAMES = 108  # the 2,400 row's single stage: its anchors ranked on (and trained on) a quarter of the 432 frames
 # the schedule of every fine-tune: the shipped recipe's learning rate and batch (docs/training.md), fewer steps
 TRAIN_ARGS = ("--lr", "1e-3", "--warmup", "10", "--steps", str(STEPS), "--val-split", "none")
 COLLAB_ARGS = ("--stage", "collab", "--fusion", "learned", "--batch", "2")
@@ -68,16 +69,18 @@ def default_dir() -> Path:
     return cache_root() / "ablation"
 
 
-def commands(row: Row, *, data: str, out_dir: Path, init: str = SHIPPED) -> list[list[str]]:
-    """The commands that make ``row``'s checkpoint (none for a row of the shipped weights)."""
+def commands(row: Row, *, data: str, out_dir: Path, init: str = SHIPPED, threads: int | None = None) -> list[list[str]]:
+    """The commands that make ``row``'s checkpoint (none for a row of the shipped weights); threads: torch's
+    CPU threads of each training run (default torch's choice)."""
     if row.ckpt is None:
         return []
     out = out_dir / row.ckpt
-    train = ["vogs-cp", "train", "--data", data, *TRAIN_ARGS]
+    train = ["vogs-cp", "train", "--data", data, *TRAIN_ARGS, *(("--threads", str(threads)) if threads else ())]
     if row.gaussians is None:
         return [[*train, *COLLAB_ARGS, "--init", init, "--out", str(out), *row.train]]
     single, grafted = out.with_name(f"{out.stem}-single.pt"), out.with_name(f"{out.stem}-grafted.pt")
-    return [[*train, "--stage", "single", "--init", init, "--num-gaussians", str(row.gaussians), "--out", str(single)],
+    return [[*train, "--stage", "single", "--init", init, "--num-gaussians", str(row.gaussians),
+             "--max-frames", str(RANK_FRAMES), "--out", str(single)],
             ["python", "-m", "vogs_cp.agents.tools.ablation", "--graft", str(single), init, str(grafted)],
             [*train, *COLLAB_ARGS, "--init", str(grafted), "--out", str(out), *row.train]]
 
@@ -207,6 +210,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--data", help="dataset root with the train split (docs/training.md's data/synth)")
     parser.add_argument("--out-dir", type=Path, help="where the checkpoints go (default <user cache>/vogs-cp/ablation)")
     parser.add_argument("--rows", help="comma list of row names to make (default: every row with a checkpoint)")
+    parser.add_argument("--threads", type=int, help="torch CPU threads of each training run (two rows at once on "
+                                                     "2 cores: --threads 1 each)")
     parser.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     parser.add_argument("--graft", nargs=3, metavar=("ENCODER_CKPT", "FUSION_CKPT", "OUT"),
                         help="write ENCODER_CKPT with the learned fusion of FUSION_CKPT to OUT (a step of the 2,400 row)")
@@ -225,7 +230,7 @@ def main(argv: list[str] | None = None) -> int:
         if (out_dir / row.ckpt).is_file() and not args.dry_run:
             log.info("%s: %s exists, kept", row.name, out_dir / row.ckpt)
             continue
-        for cmd in commands(row, data=args.data, out_dir=out_dir):
+        for cmd in commands(row, data=args.data, out_dir=out_dir, threads=args.threads):
             print(" ".join(cmd), flush=True)
             if not args.dry_run:
                 out_dir.mkdir(parents=True, exist_ok=True)
