@@ -58,6 +58,8 @@ ROWS = (
     Row("ft-ref", f"fine-tuned {STEPS} steps, shipped settings", ckpt="ft-ref.pt"),
     Row("ft-rho0.8", f"fine-tuned {STEPS} steps, rho 0.8 m", ckpt="ft-rho0.8.pt", train=("--fusion-radius", "0.8")),
     Row("ft-mean", f"fine-tuned {STEPS} steps, mean pooling", ckpt="ft-mean.pt", train=("--pooling", "mean")),
+    Row("ft-rho0.8-mean", f"fine-tuned {STEPS} steps, rho 0.8 m, mean pooling", ckpt="ft-rho0.8-mean.pt",
+        train=("--fusion-radius", "0.8", "--pooling", "mean")),
     Row("ft-2400", f"fine-tuned {STEPS} + {STEPS} steps, 2,400 Gaussians", ckpt="ft-2400.pt", gaussians=2400),
 )
 

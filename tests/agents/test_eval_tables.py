@@ -205,7 +205,7 @@ def test_ablation_table_rows_made_and_missing(split, tmp_path):
         assert (rows[name]["iou"], rows[name]["miou"]) == (wide_table1["learned"]["iou"], wide_table1["learned"]["miou"])
     assert rows["ft-rho0.8"]["steps"] == "3 fusion" and rows["ft-rho0.8"]["ckpt"] == str(folder / "ft-rho0.8.pt")
     assert rows["mean-inference"]["pooling"] == "mean"
-    for name in ("ft-ref", "ft-mean", "ft-2400"):
+    for name in ("ft-ref", "ft-mean", "ft-rho0.8-mean", "ft-2400"):
         assert rows[name]["iou"] is None and rows[name]["missing"]
     assert len(rows["ft-2400"]["missing"]) == 3 and "--num-gaussians 2400" in rows["ft-2400"]["missing"][0]
     assert "--pooling mean" in rows["ft-mean"]["missing"][0]
