@@ -8,6 +8,11 @@ gossip scouting are off and shared memory is off unless asked for. A user's JSON
 Where the file sets endpoints or scouting explicitly, the file wins over the loopback defaults:
 that is how a user spreads agents over several hosts through routers.
 
+Zenoh's largest message is what a frame can need (``MAX_ZENOH_MESSAGE_BYTES``: the envelope's largest packet
+and room for Zenoh's own framing) instead of its 1 GiB default (``transport/link/rx/max_message_size``, the
+defragmentation buffer of each link): a longer message is dropped by the receiving Zenoh before any process
+sees it, unless a ``--zenoh-config`` file sets that limit itself.
+
 A router made with a users file (every run that logs in: one login per process) also gets an access control
 list generated from the run's key layout (``access_control``): each login may publish, declare liveliness
 tokens and subscribe only on its own identity's keys, and the router drops the rest before any process sees
@@ -28,13 +33,16 @@ import zenoh
 
 from vogs_cp.errors import VogsCpError
 from vogs_cp.protocol import keys
-from vogs_cp.protocol.names import BROKER_ID, LAUNCHER_ID
+from vogs_cp.protocol.names import BROKER_ID, LAUNCHER_ID, MAX_MESSAGE_BYTES
 
 log = logging.getLogger(__name__)
 
 LOOPBACK = "127.0.0.1"
 DEFAULT_ROUTER_PORT = 7447
 MODES = ("router", "peer", "client")
+# The largest message Zenoh reassembles (transport/link/rx/max_message_size, default 1 GiB): a packet of the
+# envelope's largest size, with its key, attachment and Zenoh's framing (one 64 KiB batch is ample).
+MAX_ZENOH_MESSAGE_BYTES = MAX_MESSAGE_BYTES + (64 << 10)
 
 
 class ZenohConfigError(VogsCpError):
@@ -174,6 +182,8 @@ def make_config(
         if not _set_by_file(config, defaults, key):
             _insert(config, key, False)
     _insert(config, "transport/shared_memory/enabled", bool(shm))
+    if not _set_by_file(config, defaults, "transport/link/rx/max_message_size"):
+        _insert(config, "transport/link/rx/max_message_size", MAX_ZENOH_MESSAGE_BYTES)
     if auth is not None:
         _insert(config, "transport/auth/usrpwd/user", auth[0])
         _insert(config, "transport/auth/usrpwd/password", auth[1])

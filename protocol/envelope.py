@@ -45,7 +45,7 @@ from vogs_cp.protocol.messages import (
     check_agent_id,
     check_count,
 )
-from vogs_cp.protocol.names import BROKER_ID, CODECS, LAUNCHER_ID, MAX_GAUSSIANS
+from vogs_cp.protocol.names import BROKER_ID, CODECS, LAUNCHER_ID, MAX_GAUSSIANS, MAX_MESSAGE_BYTES
 from vogs_cp.protocol.signing import SIGNATURE_BYTES, Signer, Verifier
 
 if TYPE_CHECKING:
@@ -60,7 +60,6 @@ SCHEMA_VERSION = 2
 PREFIX = struct.Struct("<4sBBBBIII")
 PREFIX_BYTES = PREFIX.size  # 20
 FLAG_SIGNED = 0x01
-MAX_MESSAGE_BYTES = 64 << 20
 MAX_HEADER_BYTES = 1 << 20
 MAX_SEMANTIC_SCALE = 1e6  # semantics above 1 travel divided by their packet maximum (see semantic_scale)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 CODECS = ("f32", "f16", "compact")  # payload codecs (protocol.codecs)
 MAX_GAUSSIANS = 1 << 21  # bound on a packet's n before anything is allocated
+MAX_MESSAGE_BYTES = 64 << 20  # bound on a whole message (protocol.envelope), so on what a frame's packet can need
 # compact's precision presets (codec options): "coarse" spends 6 bits per rotation component and 9 per
 # mean axis instead of 8 and the per-packet choice (13 on the learned encoder's Gaussians); under a
 # byte budget the bytes it saves carry more Gaussians (docs/results/budget)

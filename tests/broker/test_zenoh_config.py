@@ -121,3 +121,50 @@ def test_wait_until_listening_waits_for_a_late_listener_and_gives_up():
         thread.join()
         server.close()
     assert wait_until_listening(["quic/127.0.0.1:1"], timeout_s=0.0) is True  # not probed
+
+
+def test_zenohs_largest_message_is_what_a_frame_can_need_unless_the_file_says(tmp_path):
+    from vogs_cp.broker.zenoh_config import MAX_ZENOH_MESSAGE_BYTES
+    from vogs_cp.protocol import MAX_MESSAGE_BYTES
+
+    assert MAX_MESSAGE_BYTES < MAX_ZENOH_MESSAGE_BYTES < 2 * MAX_MESSAGE_BYTES
+    for mode in ("router", "peer", "client"):
+        assert _get(make_config(mode=mode), "transport/link/rx/max_message_size") == MAX_ZENOH_MESSAGE_BYTES
+    path = tmp_path / "big.json5"
+    path.write_text("{ transport: { link: { rx: { max_message_size: 268435456 } } } }\n")
+    assert _get(make_config(mode="router", config_file=path), "transport/link/rx/max_message_size") == 1 << 28
+
+
+def test_a_router_takes_the_largest_packet_and_drops_a_longer_message(zenoh_shm_guard):
+    """Over a real link (no shared memory, as a run): a MAX_MESSAGE_BYTES payload with an rx attachment on a run's
+    key reaches the router's subscriber; one longer than MAX_ZENOH_MESSAGE_BYTES is dropped at reassembly, and
+    the link goes on."""
+    import zenoh
+
+    from vogs_cp.broker.zenoh_config import MAX_ZENOH_MESSAGE_BYTES
+    from vogs_cp.protocol import MAX_MESSAGE_BYTES, keys
+
+    endpoint = loopback_endpoint(free_port())
+    got: list[int] = []
+    arrived = threading.Event()
+    with zenoh.open(make_config(mode="router", listen=[endpoint])) as router:
+        key = keys.key("rx", run="r0123456789", dst="-1", src="1234567890123456")
+
+        def on_sample(sample):
+            got.append(len(sample.payload))
+            arrived.set()
+
+        sub = router.declare_subscriber(key, on_sample)
+        with zenoh.open(make_config(mode="client", connect=[endpoint])) as client:
+            pub = client.declare_publisher(key, congestion_control=zenoh.CongestionControl.BLOCK)
+            attachment = json.dumps({"t_delivery_ns": 2**62, "latency_ms": 123.456}).encode()
+            for n in (MAX_MESSAGE_BYTES, MAX_ZENOH_MESSAGE_BYTES + 1, 10):
+                arrived.clear()
+                pub.put(bytes(n), attachment=attachment)
+                arrived.wait(5.0 if n <= MAX_MESSAGE_BYTES else 1.0)
+            deadline = time.monotonic() + 5.0
+            while 10 not in got and time.monotonic() < deadline:
+                time.sleep(0.05)
+            pub.undeclare()
+        sub.undeclare()
+    assert got == [MAX_MESSAGE_BYTES, 10]
