@@ -87,7 +87,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from vogs_cp import protocol
-    from vogs_cp.broker.process import Broker, BrokerConfig, BrokerError
+    from vogs_cp.broker.process import Broker, BrokerConfig, BrokerError, limit_malloc_arenas
+
+    limit_malloc_arenas()  # before Zenoh's threads allocate: a flood's large messages leave no arena behind
 
     credentials = None
     if args.secrets_fd is not None or args.secrets_file is not None:

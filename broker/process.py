@@ -5,6 +5,13 @@ Zenoh's callbacks only stamp the arrival time and hand the sample to one queue; 
 thread decodes, feeds the ``FrameScheduler`` and performs its actions (publishing deliveries when
 due, then flushes), so events are handled in arrival order and no callback ever blocks.
 
+The queue is bounded (``protocol.inbound``: per kind and sender, the bytes a frame can need; too long a message
+is refused on its length before it is copied), and what costs little comes before any signature: the callback
+reads a message's header unverified (``peek_header``) and refuses a frame past the window (``out_of_window``),
+and the worker does both again before it verifies. So a flood of far-future or oversized packets is refused as
+fast as it comes and never waits in the queue for a signature check. Refusals are counted among the broker's
+drops.
+
 A departure (a liveliness token gone) takes effect ``LEAVE_GRACE_S`` after it is seen: Zenoh orders
 data messages among themselves but not against declarations, so what a sender put just before its
 token went can arrive after the undeclaration; acting at once would close the frame without it.
@@ -43,6 +50,7 @@ from vogs_cp.broker.zenoh_config import make_config
 from vogs_cp.errors import VogsCpError
 from vogs_cp.final_counts import write_final_counts
 from vogs_cp.protocol import keys
+from vogs_cp.protocol.inbound import InboundQueue, Refused, inbound_limits, sender_of
 
 log = logging.getLogger(__name__)
 
@@ -123,7 +131,11 @@ class Broker:
         self.verifier = protocol.Verifier(protocol.KeyRegistry.load(config.registry)) if config.registry else None
         # signs only in a signed run (a registry given); with --no-sign its credentials carry just the login
         self.signer = config.credentials.signer if config.credentials is not None and config.registry else None
-        self._inbox: queue.SimpleQueue = queue.SimpleQueue()
+        agents = None  # the run's, from its key registry; unsigned, the most a run has
+        if self.verifier is not None:
+            agents = len([a for a in self.verifier.registry.agents() if a not in protocol.RESERVED_IDS]) or None
+        self._inbox = InboundQueue(inbound_limits() if agents is None else inbound_limits(agents=agents),
+                                   name="the broker")
         self._timers: list[tuple[int, int, object]] = []  # (due wall ns, order, action)
         self._order = itertools.count()
         self._departing: dict[str, int] = {}  # agent -> token of its pending departure
@@ -201,9 +213,10 @@ class Broker:
 
     def close(self) -> None:
         if self._worker is not None:
-            self._inbox.put(_STOP)
+            self._inbox.put_unbounded(_STOP)
             self._worker.join()
             self._worker = None
+        self._count_refused()
         for (sender, receiver), stats in sorted(self.scheduler.totals.items()):
             self._write({"kind": "total", "sender": sender, "receiver": receiver, **stats.to_record()})
         write_final_counts(self.config.out, protocol.BROKER_ID, dropped=self.dropped)
@@ -236,19 +249,45 @@ class Broker:
 
     # --- Zenoh callbacks: stamp and hand over, never block --------------------------------------
     def _on_sample(self, sample: zenoh.Sample) -> None:
-        key = str(sample.key_expr)
-        kind = _kind_of(key)
-        if kind is not None:
-            self._inbox.put(_Inbound(kind, key, sample.payload.to_bytes(), time.time_ns()))
+        t_wall_ns, key = time.time_ns(), str(sample.key_expr)
+        kind, fields = _kind_of(key)
+        if kind is None:
+            return
+        payload = sample.payload
+
+        def admit() -> _Inbound:
+            """Copied only once the bounded queue has room; a frame past the window is refused here already (the
+            worker checks again), so a flood of far-future packets never waits in the queue."""
+            data = payload.to_bytes()
+            try:
+                frame = protocol.peek_header(data).frame
+            except protocol.ProtocolError:
+                frame = None  # malformed: the worker refuses it, with its reason
+            if frame is not None and self.scheduler.ahead_of_window(frame):
+                raise Refused("out_of_window")
+            return _Inbound(kind, key, data, t_wall_ns)
+
+        self._inbox.offer(kind, sender_of(kind, fields), len(payload), admit)
 
     def _on_token(self, sample: zenoh.Sample) -> None:
-        joined = sample.kind == zenoh.SampleKind.PUT
-        self._inbox.put(_Inbound("alive", str(sample.key_expr), b"", time.time_ns(), joined))
+        t_wall_ns, key, joined = time.time_ns(), str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
+        try:
+            agent = keys.parse("alive", key)["agent"]
+        except ValueError:
+            agent = ""
+        self._inbox.offer("alive", agent, 0, lambda: _Inbound("alive", key, b"", t_wall_ns, joined))
 
     def refused_login(self, reason: str) -> None:
         """The router refused a client's login (``broker.zenoh_log``, from any thread): counted by the worker as
         ``login/<reason>`` among the broker's drops."""
-        self._inbox.put(_Inbound("login", reason, b"", time.time_ns()))
+        self._inbox.offer("login", reason, 0, lambda: _Inbound("login", reason, b"", time.time_ns()))
+
+    def _count_refused(self) -> None:
+        """What the bounded queue refused since the last call, into the broker's drops."""
+        refused = self._inbox.take_refused()
+        if refused:
+            self.dropped.update(refused)
+            self.counters["rejected"] += sum(refused.values())
 
     # --- the worker -----------------------------------------------------------------------------
     def _work(self) -> None:
@@ -261,6 +300,7 @@ class Broker:
                     item = self._inbox.get(timeout=timeout)
                 except queue.Empty:
                     item = None
+                self._count_refused()
                 if item is _STOP:
                     return
                 if item is not None:
@@ -331,15 +371,23 @@ class Broker:
         heapq.heappush(self._timers, (due, token, _Departure(agent, item.t_wall_ns, token)))
         return []
 
+    def _peek(self, item: _Inbound) -> protocol.PacketHeader:
+        """The cheap checks, before any signature: the header read unverified, and its frame against the window
+        (a frame too far ahead is refused ``out_of_window``; one behind it is verified first, as a forgery is a
+        forgery however late). Nothing here keeps anything, so an unverified header changes no state."""
+        header = protocol.peek_header(item.payload)
+        self.scheduler.check_window(header.frame)
+        return header
+
     def _decode(self, item: _Inbound):
+        self._peek(item)
         return protocol.decode(item.payload, verifier=self.verifier)
 
     def _on_tx(self, item: _Inbound) -> list:
         fields = keys.parse("tx", item.key)
+        header = self._peek(item)
         if self.verifier is not None:  # verified before anything is scheduled: forgeries get no outcome
             header = protocol.verify_header(item.payload, verifier=self.verifier)
-        else:
-            header = protocol.peek_header(item.payload)
         if header.kind != "GaussianPacket" or (header.sender, header.receiver) != (
             fields["src"],
             fields["dst"],
@@ -444,18 +492,34 @@ class Broker:
         return self._t_ref_ns + round((sim_ns - self._t_ref_ns) / self.config.speed)
 
 
+def limit_malloc_arenas() -> None:
+    """One glibc malloc arena for the whole process (``mallopt(M_ARENA_MAX, 1)``), set before Zenoh starts its
+    threads: by default each thread that allocates while another does gets an arena of its own, which keeps the
+    heaps (up to 64 MB each) its largest messages took. Under a flood of 32 MB packets the broker grew by two such
+    heaps (a lone broker 54 -> 177 MB) and in one run of three a third (181 -> 248 MB within the flood); with one
+    arena, 54 -> 133 MB each time. Elsewhere than glibc, nothing."""
+    import ctypes
+
+    try:
+        mallopt = ctypes.CDLL(None).mallopt
+    except (OSError, AttributeError):
+        return
+    m_arena_max = -8  # glibc's malloc.h
+    if mallopt(m_arena_max, 1) != 1:
+        log.debug("mallopt(M_ARENA_MAX, 1) failed: the broker keeps glibc's arenas")
+
+
 _INBOUND_KINDS = ("tx", "beacon", "stats")
 
 
-def _kind_of(key: str) -> str | None:
-    """Which of the keys the broker consumes ``key`` is (None: clock, rx, flush, ...)."""
+def _kind_of(key: str) -> tuple[str | None, dict[str, str]]:
+    """Which of the keys the broker consumes ``key`` is, and its fields (None: clock, rx, flush, ...)."""
     for name in _INBOUND_KINDS:
         try:
-            keys.parse(name, key)
+            return name, keys.parse(name, key)
         except ValueError:
             continue
-        return name
-    return None
+    return None, {}
 
 
 __all__ = ["REALTIME", "VIRTUAL", "Broker", "BrokerConfig", "BrokerError"]

@@ -124,8 +124,15 @@ class FrameScheduler:
         self.required_from[agent] = max(frame, self.last_closed + 1)
         return self._complete_frames(now_ns)
 
+    def ahead_of_window(self, frame: int) -> bool:
+        """Whether ``frame`` is past the frames the scheduler holds. Safe from another thread (it reads one int
+        that only grows): there it may refuse what the scheduler's own thread would take a moment later, never
+        the reverse; an honest run's frames stay well inside the window (under the virtual clock at most 2 past
+        the newest closed frame)."""
+        return frame > self.last_closed + self.window
+
     def check_window(self, frame: int) -> None:
-        if frame > self.last_closed + self.window:
+        if self.ahead_of_window(frame):
             raise OutOfWindow(f"frame {frame} is more than {self.window} frames past the newest closed one "
                               f"({self.last_closed})")
 

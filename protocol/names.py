@@ -18,3 +18,4 @@ CLOCKS = (VIRTUAL, REALTIME)  # the run's clocks (docs/DESIGN.md, "Clocks")
 # its own stats. No agent may take these ids.
 LAUNCHER_ID, BROKER_ID = "launcher", "broker"
 RESERVED_IDS = (LAUNCHER_ID, BROKER_ID)
+MAX_AGENTS = 7  # agents in one run at most (the launcher takes a scenario's first 7 CAVs; protocol.inbound's caps)

@@ -8,8 +8,7 @@ from pathlib import Path
 
 from vogs_cp.agents.checkpoints import choose_models, resolve_device
 from vogs_cp.agents.config import ConfigError, RunConfig
-
-MAX_AGENTS = 7
+from vogs_cp.protocol.names import MAX_AGENTS
 
 
 @dataclass(frozen=True)

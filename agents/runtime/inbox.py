@@ -8,8 +8,11 @@ Every message is decoded and, with a verifier, checked (signature, role, replay)
 nothing unverified can displace, deduplicate or shadow a verified message: a packet that fails is only
 remembered as rejected under the (sender, seq) its header claims, for as long as no verified copy has
 come. Only frames inside a window around the frame in work are kept; every message that fails is dropped
-and counted in ``dropped`` ("<kind>/<reason>"). A verified message of the run's own processes outside the
-window's start (a flush, beacon or Stats of a frame this vehicle has closed, common under the real-time clock)
+and counted in ``dropped`` ("<kind>/<reason>"). What costs little comes first and keeps nothing: the header
+is read unverified (``peek_header``) and a frame too far ahead is refused (``out_of_window``) before any
+signature is checked; one behind the window is verified first (a forgery is a forgery, however late). The
+bus's bounded queue hands on what it refused (``session.REFUSED`` events, added to ``dropped``). A verified
+message of the run's own processes outside the window's start (a flush, beacon or Stats of a frame this vehicle has closed, common under the real-time clock)
 is no forgery: it is counted apart in ``late_control`` ("<kind>"); one too far ahead is refused. A packet of the frame the ego closed last
 is set aside in ``late`` for the ego to take; one of an older frame is dropped (counted in ``late_control``).
 A flush must name this vehicle as its receiver (``flush/wrong_receiver``: the broker's genuine flush of another
@@ -18,13 +21,14 @@ receiver, republished here), and the first flush kept of a frame stays (``flush/
 
 from __future__ import annotations
 
+import json
 import logging
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from vogs_cp import protocol
-from vogs_cp.agents.runtime.session import Event
+from vogs_cp.agents.runtime.session import REFUSED, Event
 from vogs_cp.protocol import keys
 
 log = logging.getLogger(__name__)
@@ -71,10 +75,16 @@ class Inbox:
             agent = keys.parse("alive", event.key)["agent"]
             (self.departed.discard if event.joined else self.departed.add)(agent)
             return
+        if event.kind == REFUSED:  # the bus's bounded queue refused these before anyone looked at them
+            self.dropped.update(json.loads(event.payload or b"{}"))
+            return
         try:
             if event.kind == "rx":
                 self._add_packet(event)
             else:
+                header = protocol.peek_header(event.payload)
+                if not (header.kind == "Stats" and header.sender == protocol.LAUNCHER_ID):  # its start: any frame
+                    self._check_ahead(header.frame)
                 self._add_message(protocol.decode(event.payload, verifier=self.verifier))
         except _OutOfWindow as exc:
             log.debug("a %s message on %s came outside the window: %s", event.kind, event.key, exc)
@@ -83,12 +93,16 @@ class Inbox:
             log.warning("dropping a %s message on %s: %s", event.kind, event.key, exc)
             self.dropped[f"{event.kind}/{exc.reason}"] += 1
 
-    def _check_window(self, frame: int) -> None:
-        """A frame too far ahead is refused (``out_of_window``); one behind the window, called once the message
-        is verified, is the run's own and late (``_OutOfWindow``, counted in ``late_control``)."""
+    def _check_ahead(self, frame: int) -> None:
+        """A frame too far ahead is refused (``out_of_window``), verified or not."""
         if frame > self.current + self.ahead:
             raise protocol.ProtocolError(f"frame {frame} is more than {self.ahead} frames past frame "
                                          f"{self.current} in work", reason="out_of_window")
+
+    def _check_window(self, frame: int) -> None:
+        """A frame too far ahead is refused (``out_of_window``); one behind the window, called once the message
+        is verified, is the run's own and late (``_OutOfWindow``, counted in ``late_control``)."""
+        self._check_ahead(frame)
         if frame < self.current - self.behind:
             raise _OutOfWindow(f"frame {frame} is more than {self.behind} frames before frame {self.current} "
                                "in work", reason="late")

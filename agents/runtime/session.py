@@ -6,22 +6,35 @@ subscriptions can overtake each other (a flush before the packets the broker sen
 The callbacks here are direct (``indirect=False``): they run on the thread that reads the one
 link to the router, in arrival order, and only append to the event queue; all work happens on the
 process's own thread.
+
+The event queue is bounded (``protocol.inbound``: per kind and sender, the bytes a frame can need; a message
+longer than its kind allows is refused on its length, before it is copied). What it refuses is counted by
+``<kind>/<reason>`` in ``Bus.dropped`` and handed on as one ``refused`` event (``REFUSED``, its payload the new
+counts as JSON) that the agent's inbox adds to its drops; the queue holds at most one such event at a time,
+however many it refuses.
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import queue
 import threading
 import time
+from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import zenoh
 
 from vogs_cp.errors import VogsCpError
 from vogs_cp.protocol import keys
+from vogs_cp.protocol.inbound import InboundQueue, Limit, inbound_limits, sender_of
 
 log = logging.getLogger(__name__)
+
+
+REFUSED = "refused"  # the kind of the event that hands on what the bounded queue refused
 
 
 class SessionError(VogsCpError):
@@ -30,7 +43,7 @@ class SessionError(VogsCpError):
 
 @dataclass(frozen=True)
 class Event:
-    kind: str  # registry name of the key ("beacon", "rx", ...), or "alive"
+    kind: str  # registry name of the key ("beacon", "rx", ...), "alive", or REFUSED (payload: JSON counts)
     key: str
     payload: bytes
     t_arrival_wall_ns: int
@@ -38,7 +51,8 @@ class Event:
 
 
 class Bus:
-    def __init__(self, config: zenoh.Config, *, run: str) -> None:
+    def __init__(self, config: zenoh.Config, *, run: str, limits: Mapping[str, Limit] | None = None) -> None:
+        """``limits``: the caps of the event queue (default: ``inbound_limits`` of the most agents a run has)."""
         self.run = run
         try:
             self.session = zenoh.open(config)
@@ -46,7 +60,9 @@ class Bus:
             endpoints = config.get_json("connect/endpoints")
             raise SessionError(f"cannot reach the run's Zenoh router at {endpoints} (is the run still going, and "
                                f"are this process's credentials the run's?): {str(exc).split(' at ')[0]}") from None
-        self._events: queue.Queue[Event] = queue.Queue()
+        self._events = InboundQueue(limits or inbound_limits(), name="this process's bus")
+        self._refusal_queued = False  # a REFUSED event waits in the queue
+        self.dropped: Counter = Counter()  # "<kind>/<reason>" -> what the queue refused, handed on so far
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._subscribers: list = []
         self._tokens: list = []
@@ -57,7 +73,12 @@ class Bus:
         expr = keys.wildcard(name, run=self.run, **fixed)
 
         def on_sample(sample: zenoh.Sample) -> None:
-            self._events.put(Event(name, str(sample.key_expr), sample.payload.to_bytes(), time.time_ns()))
+            t_wall_ns, key, payload = time.time_ns(), str(sample.key_expr), sample.payload
+            try:
+                sender = sender_of(name, keys.parse(name, key))
+            except ValueError:
+                sender = ""
+            self._offer(name, sender, len(payload), lambda: Event(name, key, payload.to_bytes(), t_wall_ns))
 
         handler = zenoh.handlers.Callback(on_sample, indirect=False)
         self._subscribers.append(self.session.declare_subscriber(expr, handler))
@@ -66,8 +87,12 @@ class Bus:
         expr = keys.wildcard("alive", run=self.run)
 
         def on_token(sample: zenoh.Sample) -> None:
-            joined = sample.kind == zenoh.SampleKind.PUT
-            self._events.put(Event("alive", str(sample.key_expr), b"", time.time_ns(), joined))
+            t_wall_ns, key, joined = time.time_ns(), str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT
+            try:
+                agent = keys.parse("alive", key)["agent"]
+            except ValueError:
+                agent = ""
+            self._offer("alive", agent, 0, lambda: Event("alive", key, b"", t_wall_ns, joined))
 
         handler = zenoh.handlers.Callback(on_token, indirect=False)
         self._subscribers.append(self.session.liveliness().declare_subscriber(expr, handler, history=True))
@@ -84,15 +109,31 @@ class Bus:
                 self._publishers[key] = pub
         pub.put(bytes(data))
 
+    def _offer(self, kind: str, sender: str, n_bytes: int, make) -> None:
+        if self._events.offer(kind, sender, n_bytes, make) is None:
+            return
+        with self._lock:
+            if self._refusal_queued:
+                return
+            self._refusal_queued = True
+        self._events.put_unbounded(Event(REFUSED, "", b"", time.time_ns()))
+
     def has_events(self) -> bool:
         """Whether events are waiting (received, not yet taken by next_event)."""
         return not self._events.empty()
 
     def next_event(self, timeout_s: float | None) -> Event | None:
         try:
-            return self._events.get(timeout=timeout_s)
+            event = self._events.get(timeout=timeout_s)
         except queue.Empty:
             return None
+        if event.kind == REFUSED:  # what the queue refused until now, counted once
+            with self._lock:
+                self._refusal_queued = False
+                refused = self._events.take_refused()
+            self.dropped.update(refused)
+            event = Event(REFUSED, "", json.dumps(dict(refused)).encode(), event.t_arrival_wall_ns)
+        return event
 
     def __enter__(self) -> Bus:
         return self

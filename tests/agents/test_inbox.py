@@ -9,7 +9,7 @@ import torch
 
 from vogs_cp import protocol
 from vogs_cp.agents.runtime.inbox import Inbox
-from vogs_cp.agents.runtime.session import Event
+from vogs_cp.agents.runtime.session import REFUSED, Event
 from vogs_cp.protocol import keys
 from vogs_cp_core import Gaussians
 
@@ -161,3 +161,97 @@ def test_a_flush_of_another_receiver_is_refused_and_the_first_flush_of_a_frame_s
     for flush in (first, second):
         unsigned.add(control("flush", protocol.encode(flush), dst="493"))
     assert unsigned.flushes == {1: first} and unsigned.dropped == {"flush/duplicate": 1}
+
+
+class CountingVerifier(protocol.Verifier):
+    """Counts the signatures it checks."""
+
+    checked = 0
+
+    def verify(self, **kwargs) -> None:
+        self.checked += 1
+        super().verify(**kwargs)
+
+
+def test_a_frame_too_far_ahead_is_refused_before_its_signature_is_checked(ids):
+    """The cheap check first: a message of a frame past the window is refused on its unverified header, forged
+    or not, without a signature check; one inside the window, or behind it, is verified."""
+    signers, registry = ids
+    verifier = CountingVerifier(registry)
+    box = Inbox(latency_ms=lambda frame, t: None, me="493", verifier=verifier)
+    box.current = 3
+    stranger = protocol.Signer("941", protocol.generate_keypair()[0])
+    far = 999_999
+    box.add(rx(protocol.encode(packet(frame=far, seq=far), signer=stranger)))
+    box.add(control("beacon", protocol.encode(protocol.PoseBeacon("941", far, 0, np.eye(4), *ROI), signer=stranger),
+                    agent="941"))
+    box.add(control("flush", protocol.encode(protocol.Flush("493", far, 0, ()), signer=signers[protocol.BROKER_ID]),
+                    dst="493"))
+    box.add(control("clock", protocol.encode(protocol.Clock(far, 0), signer=stranger)))
+    box.add(control("stats", protocol.encode(protocol.Stats("941", far, "sender", {}), signer=stranger), agent="941"))
+    assert verifier.checked == 0
+    assert box.dropped == {f"{kind}/out_of_window": 1 for kind in ("rx", "beacon", "flush", "clock", "stats")}
+    box.add(control("beacon", protocol.encode(protocol.PoseBeacon("941", 4, 0, np.eye(4), *ROI), signer=stranger),
+                    agent="941"))
+    box.add(control("beacon", protocol.encode(protocol.PoseBeacon("941", 0, 0, np.eye(4), *ROI), signer=stranger),
+                    agent="941"))  # behind the window: verified first, a forgery
+    assert verifier.checked == 2 and box.dropped["beacon/signature"] == 2
+    # the genuine flush refused ahead was never verified, so its stream's replay state is untouched: it is
+    # taken once its frame is in the window
+    box.current = far
+    box.add(control("flush", protocol.encode(protocol.Flush("493", far, 0, ()), signer=signers[protocol.BROKER_ID]),
+                    dst="493"))
+    assert far in box.flushes
+
+
+def test_what_the_bus_refused_is_added_to_the_drops():
+    box = Inbox(latency_ms=lambda frame, t: None, me="493")
+    box.add(Event(REFUSED, "", b'{"rx/queue_full": 3, "beacon/too_large": 1}', 0))
+    box.add(Event(REFUSED, "", b'{"rx/queue_full": 2}', 0))
+    box.add(Event(REFUSED, "", b"{}", 0))
+    assert box.dropped == {"rx/queue_full": 5, "beacon/too_large": 1}
+
+
+def test_a_flooded_bus_refuses_beyond_its_caps_and_hands_the_counts_on(zenoh_shm_guard):
+    """A real router and a Bus whose beacon class holds 3 messages of 100 kB: of 10 beacons of one sender put while
+    nobody takes events, 3 are queued and 7 refused (``beacon/queue_full``), another sender's beacon is queued, a
+    beacon longer than any can be is refused unread (``beacon/too_large``); one REFUSED event carries the counts."""
+    import time
+
+    import zenoh
+
+    from vogs_cp.agents.runtime.session import Bus
+    from vogs_cp.broker.zenoh_config import free_port, loopback_endpoint, make_config
+    from vogs_cp.protocol.inbound import MAX_CONTROL_BYTES, MESSAGE_OVERHEAD_BYTES, Limit, inbound_limits
+
+    endpoint = loopback_endpoint(free_port())
+    beacon = 100_000
+    limits = {**inbound_limits(agents=2), "beacon": Limit(3 * (beacon + MESSAGE_OVERHEAD_BYTES), 1 << 30,
+                                                          MAX_CONTROL_BYTES)}
+    with zenoh.open(make_config(mode="router", listen=[endpoint])) as router, \
+            Bus(make_config(mode="client", connect=[endpoint]), run=RUN, limits=limits) as bus:
+        bus.subscribe("beacon")
+        deadline = time.monotonic() + 20.0  # until the router has heard of the subscription
+        while (probe := bus.next_event(0.1)) is None and time.monotonic() < deadline:
+            router.put(keys.key("beacon", run=RUN, agent="-2"), b"probe")
+        assert probe is not None and probe.payload == b"probe"
+        while bus.next_event(0.3) is not None:  # the probes still on their way
+            pass
+        for i in range(10):
+            router.put(keys.key("beacon", run=RUN, agent="941"), bytes([i]) * beacon)
+        router.put(keys.key("beacon", run=RUN, agent="-1"), b"another sender")
+        router.put(keys.key("beacon", run=RUN, agent="941"), bytes(MAX_CONTROL_BYTES + 1))
+        events, deadline = [], time.monotonic() + 10.0
+        while time.monotonic() < deadline and sum(e.kind == "beacon" for e in events) < 4:
+            if (event := bus.next_event(0.1)) is not None:
+                events.append(event)
+        while (event := bus.next_event(0.5)) is not None:
+            events.append(event)
+    beacons = [e.payload for e in events if e.kind == "beacon"]
+    assert beacons == [bytes([0]) * beacon, bytes([1]) * beacon, bytes([2]) * beacon, b"another sender"]
+    box = Inbox(latency_ms=lambda frame, t: None, me="493")
+    for event in events:
+        if event.kind == REFUSED:
+            box.add(event)
+    assert box.dropped == {"beacon/queue_full": 7, "beacon/too_large": 1} == bus.dropped
+    assert sum(e.kind == REFUSED for e in events) <= 2

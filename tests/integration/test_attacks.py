@@ -259,6 +259,102 @@ def test_a_flood_of_far_future_frames_leaves_memory_flat(runner):
     assert dropped.get("tx/signature", 0) + dropped.get("tx/out_of_window", 0) >= 1, dropped
 
 
+class RssSampler(threading.Thread):
+    """Samples one process's resident memory (VmRSS, MB) every 50 ms until stopped."""
+
+    def __init__(self, pid: int) -> None:
+        super().__init__(daemon=True)
+        self.pid, self.stop, self.samples = pid, threading.Event(), [_rss_mb(pid)]
+
+    def run(self) -> None:
+        while not self.stop.wait(0.05):
+            try:
+                self.samples.append(_rss_mb(self.pid))
+            except (OSError, AssertionError):  # the process is gone
+                return
+
+
+# Issue 33: 150 far-future 32 MB packets on tx took the broker from 65 to 2,340 MB (here, before the bounds: 63 to
+# 2,022 MB at the peak, 1,195 MB after). Taking in one such message still costs several copies of it at once
+# (Zenoh's reassembly, zenoh-python's contiguous copy, the bytes the broker peeks at), which the broker's one
+# malloc arena (``broker.process.limit_malloc_arenas``) keeps for the next: it grows once, by about two flood
+# messages, not with the flood's length (measured: 64 MB at most without the flood, 135 MB with it, 1 MB of that
+# after the first 25 packets).
+FLOOD_PACKETS, FLOOD_MB = 150, 32
+FLOOD_LEAST = 50  # packets the run must take before it ends (1.6 GB; on 2 shared cores it took 87 to 150)
+FLOOD_GROWTH_MB = 100  # at most, over the broker's peak in the same run without the flood
+FLOOD_PLATEAU_MB = FLOOD_MB  # at most, from the peak over the first 25 packets (0.8 GB) to the peak over all
+
+
+def test_a_flood_of_oversized_far_future_packets_keeps_the_broker_flat(runner):
+    """Up to 150 packets of about 32 MB each (frame 999999, signed with a stranger's key) on one sender's tx key,
+    put as fast as the router takes them (congestion control BLOCK) from the moment the broker listens until the
+    run's last row, and two longer than any packet may be (the second past Zenoh's largest message too): the
+    broker refuses them on arrival, on their length or, read unverified (``peek_header``), their frame, before any
+    signature is checked, and its inbound queue is bounded. Its resident memory (sampled every 50 ms) peaks at
+    most ``FLOOD_GROWTH_MB`` over its peak in the same run without the flood and grows no more after the first 25
+    packets; the rows equal the clean run's, and every refusal is counted."""
+    from vogs_cp.broker.zenoh_config import MAX_ZENOH_MESSAGE_BYTES
+
+    off = access_control_off(runner.tmp_path)  # the broker's own bounds, not the router's access control
+    args = ("--frames", "40", "--seed", "5", *off)
+    proc, clean_out = runner.start(*args, name="clean")
+    clean_sampler = RssSampler(wait_for_run_json(clean_out, proc)["broker_pid"])
+    clean_sampler.start()
+    assert proc.wait(timeout=300) == 0, (runner.tmp_path / "clean.log").read_text()[-3000:]
+    clean_sampler.stop.set()
+    clean_sampler.join(timeout=5)
+    clean_rows = [json.loads(line) for line in (clean_out / "frames.jsonl").read_text().splitlines()]
+    clean_peak = max(clean_sampler.samples)
+
+    proc, out = runner.start(*args, name="flood")
+    run = wait_for_run_json(out, proc)  # the broker listens; the agents may still load their models
+    sender = next(a for a in run["agents"] if a != run["ego"])
+    stranger = protocol.Signer(sender, protocol.generate_keypair()[0])
+    n = FLOOD_MB * 1_000_000 // protocol.bytes_per_gaussian("f32")
+    body = protocol.GaussianPacket(sender, run["ego"], 999_999, 999_999, 0, np.eye(4), (-20.0, -20.0, -2.3),
+                                   (20.0, 20.0, 0.9), protocol_gaussians(n))
+    data = protocol.encode(body, signer=stranger)
+    oversized = {10: bytes(protocol.MAX_MESSAGE_BYTES + 1), 20: bytes(MAX_ZENOH_MESSAGE_BYTES + 1)}  # Zenoh drops
+    # the second itself: the broker never sees it
+    sampler = RssSampler(run["broker_pid"])
+    sampler.start()
+    session = rogue_session(run)
+    sent, early_peak = 0, None
+    try:
+        tx = session.declare_publisher(keys.key("tx", run=run["run_id"], src=sender, dst=run["ego"]),
+                                       congestion_control=zenoh.CongestionControl.BLOCK)
+        rows_path = out / "frames.jsonl"
+        for i in range(FLOOD_PACKETS):  # until the last row: the broker takes all of it before it closes
+            if proc.poll() is not None or (rows_path.exists()
+                                           and len(rows_path.read_text().splitlines()) >= len(clean_rows)):
+                break
+            tx.put(oversized.get(i, data))
+            sent += 1
+            if sent == 25:
+                early_peak = max(sampler.samples)
+        time.sleep(1.0)  # the broker is done with what it took
+        samples = list(sampler.samples)
+    finally:
+        session.close()
+        assert proc.wait(timeout=300) == 0, (runner.tmp_path / "flood.log").read_text()[-3000:]
+        sampler.stop.set()
+        sampler.join(timeout=5)
+    assert sent >= FLOOD_LEAST, f"the run ended after {sent} of the flood's packets: too few to tell"
+    peak = max(samples)
+    print(f"broker VmRSS: {clean_peak:.0f} MB at most without the flood; with it {samples[0]:.0f} MB before, "
+          f"{early_peak:.0f} MB at most over the first 25 of {sent} packets, {peak:.0f} MB at most over all, "
+          f"{samples[-1]:.0f} MB after ({len(samples)} samples)")
+    assert peak - clean_peak < FLOOD_GROWTH_MB, (clean_peak, samples[0], early_peak, peak, samples[-1])
+    assert peak - early_peak < FLOOD_PLATEAU_MB, (clean_peak, samples[0], early_peak, peak, samples[-1])
+    rows = [json.loads(line) for line in rows_path.read_text().splitlines()]
+    assert _strip_wall(rows) == _strip_wall(clean_rows)
+    dropped = json.loads((out / "summary.json").read_text())["dropped_by_process"].get("broker", {})
+    # every flood packet is counted (summary.json has the broker's counts as it ended)
+    assert dropped.get("tx/out_of_window", 0) + dropped.get("tx/queue_full", 0) == sent - 2, dropped
+    assert dropped.get("tx/too_large", 0) == 1 and "tx/signature" not in dropped, dropped
+
+
 def protocol_gaussians(n: int):
     import torch
 
