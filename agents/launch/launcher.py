@@ -475,8 +475,11 @@ def _dropped(launch: Launch) -> dict[str, dict[str, int]]:
             dropped.pop(name, None)
             if final["dropped"]:
                 dropped[name] = final["dropped"]
+    own = Counter(launch.bus.dropped) if launch.bus is not None else Counter()  # its inbound queue's refusals
     if launch.heard.forged:
-        dropped[protocol.LAUNCHER_ID] = {"stats/unverified": launch.heard.forged}
+        own["stats/unverified"] += launch.heard.forged
+    if own:
+        dropped[protocol.LAUNCHER_ID] = dict(own)
     return dropped
 
 

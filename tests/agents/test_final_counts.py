@@ -18,7 +18,9 @@ def test_final_counts_round_trip_and_a_broken_file_reads_as_none(tmp_path):
 def test_the_summary_takes_a_process_s_final_counts_over_its_last_stats(tmp_path):
     """The broker refused 258 messages, 23 of them before its last Stats: the summary says 258."""
     heard = SimpleNamespace(dropped={"broker": {"tx/signature": 23}, "941": {"beacon/replay": 1}}, forged=0)
-    launch = SimpleNamespace(heard=heard, out=tmp_path, children={"broker": None, "941": None, "493": None})
+    launch = SimpleNamespace(heard=heard, out=tmp_path, children={"broker": None, "941": None, "493": None},
+                             bus=SimpleNamespace(dropped={"tx/queue_full": 2}))
     write_final_counts(tmp_path, "broker", dropped={"tx/signature": 258})
     write_final_counts(tmp_path, "493", dropped={})
-    assert _dropped(launch) == {"broker": {"tx/signature": 258}, "941": {"beacon/replay": 1}}
+    assert _dropped(launch) == {"broker": {"tx/signature": 258}, "941": {"beacon/replay": 1},
+                                "launcher": {"tx/queue_full": 2}}  # the launcher's own queue's refusals too
