@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import shlex
 import subprocess
 import sys
 from dataclasses import dataclass, field
@@ -233,7 +234,7 @@ def main(argv: list[str] | None = None) -> int:
             log.info("%s: %s exists, kept", row.name, out_dir / row.ckpt)
             continue
         for cmd in commands(row, data=args.data, out_dir=out_dir, threads=args.threads):
-            print(" ".join(cmd), flush=True)
+            log.info("%s%s", "would run: " if args.dry_run else "running: ", shlex.join(cmd))
             if not args.dry_run:
                 out_dir.mkdir(parents=True, exist_ok=True)
                 # the same commands, through this interpreter (its environment's vogs-cp)
