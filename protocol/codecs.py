@@ -33,8 +33,8 @@ from vogs_cp.protocol.names import CODECS, MAX_GAUSSIANS  # noqa: F401 - MAX_GAU
 from vogs_cp_core import NUM_CLASSES, Gaussians
 
 __all__ = ["CODECS", "MAX_GAUSSIANS", "REGISTRY", "SCALE_MAX_M", "SCALE_MIN_M", "Codec", "CodecSpec",
-           "bytes_per_gaussian", "check_codec", "codec_of", "compact_field_bits", "compact_order", "decode_payload",
-           "encode_payload", "header_params", "resolve", "validate_fields"]  # fmt: skip
+           "bytes_per_gaussian", "codec_of", "compact_field_bits", "compact_order", "decode_payload", "resolve",
+           "validate_fields"]  # fmt: skip
 
 _FIELD_WIDTHS = (3, 3, 4, 1, NUM_CLASSES)  # floats per Gaussian in each plane
 _LITTLE_ENDIAN = np.little_endian
@@ -169,29 +169,10 @@ def resolve(codec: str | CodecSpec, options: dict) -> tuple[Codec, dict]:
     return c, c.options(options)
 
 
-def check_codec(codec: str | CodecSpec, options: dict) -> dict:
-    """Validated codec options (defaults filled in for compact)."""
-    return resolve(codec, options)[1]
-
-
 def bytes_per_gaussian(codec: str | CodecSpec, **options) -> int:
     """Payload bytes per Gaussian before entropy coding (f32: 96, f16: 48, compact: 18 by default)."""
     c, opts = resolve(codec, options)
     return c.bytes_per_gaussian(opts)
-
-
-def header_params(codec: str | CodecSpec, opts: dict) -> dict:
-    """The codec's header fields with placeholder values of their final encoded size."""
-    return resolve(codec, {})[0].header_params(opts)
-
-
-# ---------------------------------------------------------------------------------------------
-# entry points used by the envelope
-
-
-def encode_payload(g: Gaussians, *, codec: str | CodecSpec, opts: dict, roi_min, roi_max) -> tuple[dict, list]:
-    """-> (codec header parameters, payload as a list of buffers). ``opts`` from ``check_codec``."""
-    return resolve(codec, {})[0].encode(g, opts, roi_min, roi_max)
 
 
 def decode_payload(
