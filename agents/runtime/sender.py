@@ -68,7 +68,7 @@ class Outgoing:
 class Sender:
     cav: str
     grid: VoxelGrid  # this vehicle's ROI is its grid
-    codec: protocol.CodecSpec  # a name alone is taken at full precision
+    codec: protocol.CodecSpec
     selection: str
     seed: int
     comm_range_m: float
@@ -79,8 +79,6 @@ class Sender:
     codec_options: dict | None = field(init=False, default=None)  # every option of the codec (tx.jsonl), None: none
 
     def __post_init__(self) -> None:
-        if isinstance(self.codec, str):  # a codec's name alone: at its full precision
-            self.codec = protocol.CodecSpec(self.codec)
         self.codec_options = self.codec.resolved() or None
 
     def beacon(self, frame: int, true_pose: torch.Tensor, allowance: dict[str, int]) -> protocol.PoseBeacon:

@@ -465,7 +465,7 @@ def test_a_sender_refining_only_the_anchors_its_receiver_can_get_sends_the_same_
     ego = town_frame.ego_id
     receiver = protocol.PoseBeacon(ego, 0, 0, town_frame.lidar_to_world[ego].numpy(), grid.range_min,
                                    grid.range_max, {})
-    sender = Sender("s", grid, "f32", "confidence", 0, 70.0, (0.0, 0.0))
+    sender = Sender("s", grid, protocol.CodecSpec("f32"), "confidence", 0, 70.0, (0.0, 0.0))
     for cav in town_frame.images:
         if cav == ego:
             continue
