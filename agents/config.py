@@ -24,6 +24,7 @@ from typing import Any
 from vogs_cp.broker.channel import PRESETS
 from vogs_cp.errors import VogsCpError
 from vogs_cp.protocol.codec_spec import CodecSpec
+from vogs_cp.protocol.errors import ProtocolError
 from vogs_cp.protocol.names import CLOCKS, CODECS, POLICIES, PRECISIONS, REALTIME, VIRTUAL
 from vogs_cp.scenarios.opv2v import COMM_RANGE_M, GT_MODES
 
@@ -137,9 +138,11 @@ class RunConfig:
             check_field(f.name, getattr(self, f.name))
         if not self.login and self.sign:
             raise ConfigError("--no-login needs --no-sign too: the run's signing keys travel with its login")
-        if self.precision != "full" and self.codec != "compact":
+        try:
+            self.codec_spec  # noqa: B018 - the spec's own rule: a precision preset needs a codec with those bits
+        except ProtocolError:
             raise ConfigError(f"--precision {self.precision} sets compact's bits; --codec {self.codec} has none "
-                              "(use --codec compact)")
+                              "(use --codec compact)") from None
 
     @property
     def codec_spec(self) -> CodecSpec:
