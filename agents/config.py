@@ -21,49 +21,13 @@ from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from vogs_cp.broker.channel import PRESETS
-from vogs_cp.errors import VogsCpError
+from vogs_cp.broker.settings import DEFAULTS as BROKER_DEFAULTS
+from vogs_cp.broker.settings import SHARED as BROKER_SETTINGS
 from vogs_cp.protocol.codec_spec import CodecSpec
 from vogs_cp.protocol.errors import ProtocolError
-from vogs_cp.protocol.names import CLOCKS, CODECS, POLICIES, PRECISIONS, REALTIME, VIRTUAL
+from vogs_cp.protocol.names import CODECS, POLICIES, PRECISIONS
 from vogs_cp.scenarios.opv2v import COMM_RANGE_M, GT_MODES
-
-
-class ConfigError(VogsCpError):
-    """A bad flag or run-file value; the message names the setting."""
-
-
-_SIZE = re.compile(r"^\s*(\d+(?:\.\d+)?)\s*([kKmMgG]?i?[bB]?)?\s*$")
-_UNITS = {"": 1, "b": 1, "kb": 1000, "mb": 1000**2, "gb": 1000**3, "kib": 1024, "mib": 1024**2, "gib": 1024**3}
-
-
-def parse_bytes(text: str | int | float, *, name: str = "--budget") -> int:
-    """'300KB' -> 300000, '20KiB' -> 20480, '1MB' -> 1000000, '512' -> 512 (SI for KB/MB, IEC for KiB/MiB)."""
-    if isinstance(text, int | float) and not isinstance(text, bool):
-        if text < 0:
-            raise ConfigError(f"{name} must not be negative, got {text}")
-        return int(text)
-    match = _SIZE.match(str(text))
-    unit = (match.group(2) or "").lower() if match else None
-    if unit is not None and unit and not unit.endswith("b"):
-        unit += "b"
-    if match is None or unit not in _UNITS:
-        raise ConfigError(f"{name}: {text!r} is not a size; use e.g. 20000, 300KB, 20KiB or 1MB")
-    return int(round(float(match.group(1)) * _UNITS[unit]))
-
-
-_RATE = re.compile(r"^\s*(\d+(?:\.\d+)?(?:[eE]\d+)?)\s*([kKmMgG]?)(?:bps|bit/s)?\s*$")
-_RATE_UNITS = {"": 1.0, "k": 1e3, "m": 1e6, "g": 1e9}
-
-
-def parse_rate(text: str | int | float, *, name: str = "--rate") -> float:
-    """'6000000', '6e6', '6M' or '27Mbps' -> bit/s."""
-    if isinstance(text, int | float) and not isinstance(text, bool):
-        return float(text)
-    match = _RATE.match(str(text))
-    if match is None:
-        raise ConfigError(f"{name}: {text!r} is not a rate; use bit/s such as 6000000, 6e6, 6M or 27Mbps")
-    return float(match.group(1)) * _RATE_UNITS[match.group(2).lower()]
+from vogs_cp.settings import ConfigError, Setting, bounded, choice, named, parse_bytes
 
 
 def parse_pose_noise(text: str, *, name: str = "--pose-noise") -> tuple[float, float]:
@@ -104,7 +68,7 @@ class RunConfig:
     selection: str = "lacks-rare"  # what the receiver cannot see, rare classes first: the best policy of the budget sweeps
     max_gaussians: int | None = None  # Gaussians per agent and frame; None = the encoder's own (module docstring)
     device: str = "auto"  # where the encoder and the fusion module run: auto (CUDA when present), cpu, cuda[:N]
-    channel: str = "ideal"
+    channel: str = BROKER_DEFAULTS["channel"]
     rate_bps: float | None = None
     latency_ms: float | None = None
     jitter_ms: float | None = None
@@ -114,8 +78,8 @@ class RunConfig:
     gt: str = "surface"  # ground truth: "surface" (unobserved voxels empty) or "observed" (ray-cast visibility)
     queue_age_ms: float | None = None
     shared_medium: bool = False
-    clock: str = VIRTUAL
-    speed: float = 1.0
+    clock: str = BROKER_DEFAULTS["clock"]
+    speed: float = BROKER_DEFAULTS["speed"]
     deadline_ms: float = 100.0
     start_grace_s: float = 1.0  # real-time clock: frame 0 this long after every agent has reported ready
     start_timeout_s: float = 300.0  # how long the launcher waits for every agent to report ready
@@ -125,7 +89,7 @@ class RunConfig:
     strict: bool = False  # stop at the first unreadable dataset file instead of leaving out what needs it
     sign: bool = True  # Ed25519 signatures on every message (--no-sign: off; the router's login stays)
     login: bool = True  # the router admits only the run's fresh Zenoh login (--no-login: anyone who reaches it)
-    seed: int = 0
+    seed: int = BROKER_DEFAULTS["seed"]
     out: str = "runs/latest"
     rerun: str = "save"  # "save" = <out>/scene.rrd; "none", "spawn", "serve[:PORT]", "save:PATH"
     listen: tuple[str, ...] = ()
@@ -161,27 +125,6 @@ class RunConfig:
         return asdict(self)
 
 
-def _choice(*options: str) -> Callable[[str, Any], None]:
-    def check(flag: str, value: Any) -> None:
-        if value not in options:
-            raise ConfigError(f"{flag}: {value!r} is not one of {', '.join(options)}")
-    return check
-
-
-def _bounded(*, low: float, strict: bool, what: str = "", high: float | None = None) -> Callable[[str, Any], None]:
-    def check(flag: str, value: Any) -> None:
-        if value is None:
-            return
-        if value != value or value in (float("inf"), float("-inf")):
-            raise ConfigError(f"{flag} must be a finite number, got {value}")
-        if value < low or (strict and value == low) or (high is not None and value > high):
-            bound = f"be in [{low:g}, {high:g}]" if high is not None else ("be positive" if strict and low == 0 else
-                                                                         "be at least 1" if low == 1 else
-                                                                         "not be negative")
-            raise ConfigError(f"{flag} must {bound}{what}, got {value}")
-    return check
-
-
 def _check_device(flag: str, value: Any) -> None:
     if not re.fullmatch(r"auto|cpu|cuda(:\d+)?", value):
         raise ConfigError(f"{flag} must be auto, cpu or cuda[:N], got {value!r}")
@@ -199,23 +142,6 @@ def _check_host_prefix(flag: str, value: Any) -> None:
             raise ConfigError(f"{flag}: {item!r} is not NAME=COMMAND (e.g. 941='ssh host-b')")
 
 
-# field -> its check (flag, value): every setting validated once, here, wherever a RunConfig is built
-FIELD_CHECKS: dict[str, Callable[[str, Any], None]] = {
-    "encoder": _choice(*ENCODERS), "fusion": _choice(*FUSIONS), "clock": _choice(*CLOCKS),
-    "codec": _choice(*CODECS), "selection": _choice(*POLICIES), "precision": _choice(*PRECISIONS),
-    "channel": _choice(*PRESETS), "gt": _choice(*GT_MODES), "device": _check_device,
-    "frames": _bounded(low=1, strict=False), "cavs": _bounded(low=1, strict=False),
-    "max_gaussians": _bounded(low=1, strict=False), "budget": _bounded(low=0, strict=False, what=" (bytes)"),
-    "speed": _bounded(low=0, strict=True), "deadline_ms": _bounded(low=0, strict=True, what=" (ms)"),
-    "start_grace_s": _bounded(low=0, strict=False, what=" (s)"), "start_timeout_s": _bounded(low=0, strict=True, what=" (s)"),
-    "rate_bps": _bounded(low=0, strict=True, what=" (bit/s)"), "latency_ms": _bounded(low=0, strict=False, what=" (ms)"),
-    "jitter_ms": _bounded(low=0, strict=False, what=" (ms)"), "queue_age_ms": _bounded(low=0, strict=True, what=" (ms)"),
-    "range_m": _bounded(low=0, strict=True, what=" (m)"), "comm_range_m": _bounded(low=0, strict=True, what=" (m)"),
-    "loss": _bounded(low=0, strict=False, high=1, what=" (a probability)"),
-    "pose_noise": _check_pose_noise, "host_prefix": _check_host_prefix,
-}
-
-
 def check_field(name: str, value: Any, *, flag: str | None = None) -> None:
     """ConfigError, naming ``flag`` (default the setting's own), when ``value`` is not a valid value of ``name``."""
     check = FIELD_CHECKS.get(name)
@@ -224,14 +150,12 @@ def check_field(name: str, value: Any, *, flag: str | None = None) -> None:
 
 
 def read_setting(name: str, text: str, *, flag: str | None = None) -> Any:
-    """A setting's value from its text, read and checked as `vogs-cp run` does (SETTINGS, FIELD_CHECKS), the
-    errors naming ``flag`` (a sweep axis's) instead of the run's flag."""
-    own = _flag_of(name)
-    try:
-        value = parse_setting(name, text)
-    except ConfigError as exc:
-        message = str(exc)
-        raise ConfigError(flag + message[len(own):] if flag and message.startswith(own) else message) from None
+    """A setting's value from its text, read and checked as `vogs-cp run` does (its SETTINGS row), the errors
+    naming ``flag`` (a sweep axis's) instead of the run's flag."""
+    setting = SETTINGS_BY_FIELD.get(name)
+    if setting is not None:
+        return setting.read(text, flag=flag)
+    value = parse_setting(name, text, where=flag)
     check_field(name, value, flag=flag)
     return value
 
@@ -244,80 +168,71 @@ def _flag_of(name: str) -> str:
     return switch or f"--{name.replace('_', '-')}"
 
 
-@dataclass(frozen=True)
-class Setting:
-    """One flag of the table: the RunConfig field it sets, how its text reads, and where it travels."""
-
-    flag: str
-    field: str
-    parse: Callable[[str], Any]  # text -> value; raises ConfigError (or ValueError / TypeError)
-    help: str
-    to_broker: bool = False  # the broker takes the same flag with the same value
-
-
-def _named(parse: Callable[..., Any], flag: str) -> Callable[[str], Any]:
-    return lambda text: parse(text, name=flag)
-
-
 def _presets() -> str:
     """compact's precision presets with their bits, from their one home (protocol.names.PRECISIONS)."""
     return "; ".join(f"{name} ({', '.join(f'{k} {v}' for k, v in bits.items()) or 'the codec defaults'})"
                      for name, bits in PRECISIONS.items())
 
 
+_BROKER = {s.field: s for s in BROKER_SETTINGS}  # the broker's rows (broker/settings.py), placed below
+
 SETTINGS: tuple[Setting, ...] = (
     Setting("--data", "data", str, "dataset root in the OPV2V layout (default: the embedded synthetic town)"),
     Setting("--scenario", "scenario", str, "scenario name (default: the first)"),
     Setting("--split", "split", str, "split holding the scenario (train, validate, test)"),
-    Setting("--frames", "frames", int, "number of frames to run (default: all)"),
+    Setting("--frames", "frames", int, "number of frames to run (default: all)", check=bounded(low=1, strict=False)),
     Setting("--ego", "ego", str, "ego CAV id, a comma list, or 'all' (default: the scenario's ego)"),
-    Setting("--cavs", "cavs", int, "use only the first K CAVs"),
-    Setting("--encoder", "encoder", str, f"image-to-Gaussian encoder: {', '.join(ENCODERS)}"),
-    Setting("--fusion", "fusion", str, f"fusion at the ego: {', '.join(FUSIONS)}"),
+    Setting("--cavs", "cavs", int, "use only the first K CAVs", check=bounded(low=1, strict=False)),
+    Setting("--encoder", "encoder", str, f"image-to-Gaussian encoder: {', '.join(ENCODERS)}",
+            check=choice(*ENCODERS)),
+    Setting("--fusion", "fusion", str, f"fusion at the ego: {', '.join(FUSIONS)}", check=choice(*FUSIONS)),
     Setting("--ckpt", "checkpoint", str,
             "checkpoint of the learned encoder and fusion: a `vogs-cp train` output, or the name of one shipped "
             "beside the default (`large`: a larger 3-block encoder); default: the shipped one"),
-    Setting("--codec", "codec", str, f"wire codec: {', '.join(CODECS)}"),
+    Setting("--codec", "codec", str, f"wire codec: {', '.join(CODECS)}", check=choice(*CODECS)),
     Setting("--precision", "precision", str,
             f"compact's precision preset: {_presets()} (default full; coarse: about 20 %% fewer bytes per "
-            "Gaussian, more Gaussians under a budget)"),
-    Setting("--budget", "budget", _named(parse_bytes, "--budget"),
-            "bytes per frame an ego accepts from all senders (300KB, 20KiB, 1MB; default none: unlimited)"),
-    Setting("--selection", "selection", str, f"budgeted selection policy: {', '.join(POLICIES)} (default lacks-rare)"),
+            "Gaussian, more Gaussians under a budget)", check=choice(*PRECISIONS)),
+    Setting("--budget", "budget", named(parse_bytes, "--budget"),
+            "bytes per frame an ego accepts from all senders (300KB, 20KiB, 1MB; default none: unlimited)",
+            check=bounded(low=0, strict=False, what=" (bytes)")),
+    Setting("--selection", "selection", str, f"budgeted selection policy: {', '.join(POLICIES)} (default lacks-rare)",
+            check=choice(*POLICIES)),
     Setting("--max-gaussians", "max_gaussians", int,
             "Gaussians per agent and frame (default: the encoder's own, 25600 for the oracle, the checkpoint's for "
-            "learned; fewer keeps the most opaque)"),
-    Setting("--device", "device", str, "where the encoder and fusion run: auto (CUDA when present), cpu, cuda[:N]"),
-    Setting("--channel", "channel", str, f"channel preset: {', '.join(PRESETS)}", to_broker=True),
-    Setting("--rate", "rate_bps", _named(parse_rate, "--rate"), "link rate in bit/s, e.g. 6M or 27Mbps (overrides "
-            "the preset)", to_broker=True),
-    Setting("--latency", "latency_ms", float, "base latency in ms", to_broker=True),
-    Setting("--jitter", "jitter_ms", float, "latency jitter in ms", to_broker=True),
-    Setting("--loss", "loss", float, "packet loss probability", to_broker=True),
-    Setting("--range", "range_m", float, "channel range cutoff in m", to_broker=True),
-    Setting("--comm-range", "comm_range_m", float, f"communication range between CAVs in m (default {COMM_RANGE_M:g})"),
+            "learned; fewer keeps the most opaque)", check=bounded(low=1, strict=False)),
+    Setting("--device", "device", str, "where the encoder and fusion run: auto (CUDA when present), cpu, cuda[:N]",
+            check=_check_device),
+    _BROKER["channel"], _BROKER["rate_bps"], _BROKER["latency_ms"], _BROKER["jitter_ms"], _BROKER["loss"],
+    _BROKER["range_m"],
+    Setting("--comm-range", "comm_range_m", float, f"communication range between CAVs in m (default {COMM_RANGE_M:g})",
+            check=bounded(low=0, strict=True, what=" (m)")),
     Setting("--gt", "gt", str, "ground truth: surface (unobserved voxels are empty; default) or observed (LiDAR "
-            "ray-cast visibility, unobserved voxels unknown and not scored)"),
-    Setting("--queue-age", "queue_age_ms", float, "maximum age of a queued packet in ms", to_broker=True),
-    Setting("--clock", "clock", str, f"{VIRTUAL} (deterministic) or {REALTIME}", to_broker=True),
-    Setting("--speed", "speed", float, "real-time clock speed factor", to_broker=True),
+            "ray-cast visibility, unobserved voxels unknown and not scored)", check=choice(*GT_MODES)),
+    _BROKER["queue_age_ms"], _BROKER["clock"], _BROKER["speed"],
     Setting("--deadline", "deadline_ms", float,
             "fusion deadline after capture in ms of simulated time (default one frame, 100): a packet arriving "
             "later is late; under the real-time clock the ego closes the frame then, and work that cannot meet it "
-            "is dropped where it stands (docs/RUNTIME.md)"),
+            "is dropped where it stands (docs/RUNTIME.md)", check=bounded(low=0, strict=True, what=" (ms)")),
     Setting("--start-grace", "start_grace_s", float,
-            "real-time clock: wall seconds from every agent reporting ready to frame 0's capture (default 1)"),
+            "real-time clock: wall seconds from every agent reporting ready to frame 0's capture (default 1)",
+            check=bounded(low=0, strict=False, what=" (s)")),
     Setting("--start-timeout", "start_timeout_s", float,
             "seconds the launcher waits for every agent to report ready (loading models, compiling kernels; "
-            "default 300); the error names each agent that was not and the step it was at"),
-    Setting("--pose-noise", "pose_noise", _named(parse_pose_noise, "--pose-noise"),
-            "pose noise sigmas 'M:DEG' (or 'M,DEG') on x, y and yaw"),
-    Setting("--seed", "seed", int, "seed of every random choice", to_broker=True),
+            "default 300); the error names each agent that was not and the step it was at",
+            check=bounded(low=0, strict=True, what=" (s)")),
+    Setting("--pose-noise", "pose_noise", named(parse_pose_noise, "--pose-noise"),
+            "pose noise sigmas 'M:DEG' (or 'M,DEG') on x, y and yaw", check=_check_pose_noise),
+    _BROKER["seed"],
     Setting("--out", "out", str, "output folder (default runs/latest)"),
     Setting("--rerun", "rerun", str, "save (to <out>/scene.rrd), save:PATH.rrd, spawn, serve[:PORT], none"),
     Setting("--zenoh-config", "zenoh_config", str, "Zenoh JSON5 config file", to_broker=True),
 )
+assert set(_BROKER) <= {s.field for s in SETTINGS}, "every row the broker shares is a row of the run's table"
 SETTINGS_BY_FIELD: dict[str, Setting] = {s.field: s for s in SETTINGS}
+# field -> its check (flag, value): every setting validated once, in RunConfig.__post_init__, wherever one is built
+FIELD_CHECKS: dict[str, Callable[[str, Any], None]] = {
+    **{s.field: s.check for s in SETTINGS if s.check is not None}, "host_prefix": _check_host_prefix}
 # switch -> (field, the value it sets, help)
 SWITCHES: dict[str, tuple[str, bool, str]] = {
     "--shared-medium": ("shared_medium", True, "senders within range share one channel rate"),
@@ -428,12 +343,7 @@ def parse_setting(name: str, value: Any, *, where: str | None = None) -> Any:
         raise ConfigError(f"unknown setting {name!r} in the run file")
     setting = SETTINGS_BY_FIELD.get(name)
     if setting is not None:
-        try:
-            return setting.parse(",".join(map(str, value)) if isinstance(value, list) else value)
-        except ConfigError:
-            raise
-        except (TypeError, ValueError):
-            raise ConfigError(f"{where or setting.flag}: {value!r} is not a valid value") from None
+        return setting.value_of(value, flag=where)
     if name in _ENDPOINTS:
         return tuple(value if isinstance(value, list) else [value])
     if isinstance(value, bool):

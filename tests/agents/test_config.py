@@ -5,6 +5,7 @@ import pytest
 
 from vogs_cp.agents.config import (
     SETTINGS,
+    SETTINGS_BY_FIELD,
     ConfigError,
     RunConfig,
     add_run_arguments,
@@ -12,6 +13,7 @@ from vogs_cp.agents.config import (
     config_from_args,
     config_to_argv,
     parse_bytes,
+    read_setting,
 )
 
 
@@ -139,6 +141,34 @@ def test_a_run_folder_is_known_by_its_marker_not_by_a_file_name(tmp_path):
     (failed / "logs").mkdir(parents=True)
     (failed / "summary.json").write_text('{"run_id": "r0123456789", "complete": false}')
     assert is_run_folder(failed) and check_out_folder(failed) == failed
+
+
+def test_the_broker_reads_every_shared_setting_with_the_runs_own_row():
+    """broker/cli.py declares no setting of its own grammar: each flag it shares with `vogs-cp run` is read by
+    the very row of the run's SETTINGS, so `--rate 6M` reads there as here and `--latency -5` is refused there
+    with the run's words."""
+    from vogs_cp.broker import cli as broker_cli
+
+    parser = argparse.ArgumentParser(exit_on_error=False)
+    broker_cli.add_arguments(parser)
+    by_flag = {flag: action for action in parser._actions for flag in action.option_strings}
+    shared = [s for s in SETTINGS if s.to_broker and s.field != "zenoh_config"]
+    for s in shared:
+        assert getattr(by_flag[s.flag].type, "setting", None) is SETTINGS_BY_FIELD[s.field], s.flag
+        assert by_flag[s.flag].default == getattr(RunConfig(), s.field), s.flag  # the run's defaults
+    for action in parser._actions:  # a float or int flag outside the table would be a second grammar
+        assert action.type not in (float, int) or action.dest in ("secrets_fd",), action.option_strings
+    assert parser.parse_args(["--run", "r", "--rate", "6M"]).rate_bps == 6e6
+    for flag, bad in (("--latency", "-5"), ("--loss", "1.5"), ("--rate", "fast"), ("--clock", "slow")):
+        with pytest.raises(ConfigError) as run_error:
+            read_setting(_field_of(flag), bad)
+        with pytest.raises(argparse.ArgumentError) as broker_error:
+            parser.parse_args(["--run", "r", flag, bad])
+        assert str(run_error.value) in str(broker_error.value)
+
+
+def _field_of(flag: str) -> str:
+    return next(s.field for s in SETTINGS if s.flag == flag)
 
 
 def test_every_setting_the_run_hands_the_broker_parses_there_to_the_runs_value():

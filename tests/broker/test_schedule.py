@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 
 from vogs_cp.broker.channel import PRESETS, ChannelConfig, ChannelModel, LinkParams
-from vogs_cp.broker.cli import add_channel_arguments, channel_config_from_args
 from vogs_cp.broker.schedule import Delivery, FrameFlush, FrameScheduler, TxPacket
+from vogs_cp.broker.settings import add_setting_arguments, channel_config_from_args
 
 MS = 1_000_000
 
@@ -106,16 +106,13 @@ def test_channel_flags_build_the_preset_with_overrides():
     import argparse
 
     parser = argparse.ArgumentParser()
-    add_channel_arguments(parser)
+    add_setting_arguments(parser)
     config = channel_config_from_args(
         parser.parse_args(["--channel", "dsrc", "--latency", "7", "--shared-medium"])
     )
     assert config.link.latency_ms == 7.0 and config.link.rate_bps == 6e6 and config.shared_medium
     assert channel_config_from_args(parser.parse_args([])) == PRESETS["ideal"]
-    assert (
-        channel_config_from_args(parser.parse_args(["--channel", "cv2x", "--rate", "inf"])).link.rate_bps
-        is None
-    )
+    assert channel_config_from_args(parser.parse_args(["--channel", "cv2x", "--rate", "6M"])).link.rate_bps == 6e6
     with pytest.raises(SystemExit):
         parser.parse_args(["--channel", "wifi"])
 
