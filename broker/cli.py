@@ -72,6 +72,8 @@ def main(args: argparse.Namespace) -> int:
 
     previous = {sig: signal.signal(sig, on_signal) for sig in STOP_SIGNALS}  # SIGHUP (a closed terminal) too
     broker = Broker(config)
+    # the launcher's end of the run, or its token gone: stop, as a broker on another host gets no signal from it
+    broker.launcher.on_left(stop.set)
     if config.zenoh_users is not None:  # the router's refused logins, counted and in this log (zenoh_log)
         from vogs_cp.broker.zenoh_log import watch_refused_logins
 
@@ -81,6 +83,8 @@ def main(args: argparse.Namespace) -> int:
         while not stop.wait(0.5):
             if broker.error is not None:
                 raise BrokerError(f"the broker's worker failed: {broker.error!r}")
+        if broker.launcher.left is not None:
+            log.info("broker: %s: shutting down", broker.launcher.left)
     finally:
         broker.close()
         for sig, handler in previous.items():

@@ -15,6 +15,11 @@ drops.
 A departure (a liveliness token gone) takes effect ``LEAVE_GRACE_S`` after it is seen: Zenoh orders
 data messages among themselves but not against declarations, so what a sender put just before its
 token went can arrive after the undeclaration; acting at once would close the frame without it.
+
+The broker watches the launcher (``launcher``, a ``lifeline.LauncherWatch``): once the launcher's token has gone
+or its signed end of the run (a Stats of role ``END_ROLE``) has come, ``vogs-cp broker`` shuts down, so a broker
+started on another host (``--host-prefix broker='ssh host-b'``), which the launcher's stop by pid cannot reach,
+never outlives its run.
 """
 
 from __future__ import annotations
@@ -49,6 +54,7 @@ from vogs_cp.broker.schedule import (
 from vogs_cp.broker.zenoh_config import make_config
 from vogs_cp.errors import VogsCpError
 from vogs_cp.final_counts import write_final_counts
+from vogs_cp.lifeline import END_ROLE, LauncherWatch
 from vogs_cp.protocol import keys
 from vogs_cp.protocol.inbound import InboundQueue, Refused, inbound_limits, sender_of
 
@@ -146,6 +152,7 @@ class Broker:
         self._links_file: IO[str] | None = None
         self._t_ref_ns = time.time_ns()
         self.error: BaseException | None = None
+        self.launcher = LauncherWatch()  # told by the worker: the launcher's token and its end of the run
 
     # --- life cycle ---------------------------------------------------------------------------
     def start(self) -> Broker:
@@ -354,8 +361,10 @@ class Broker:
     def _on_alive(self, item: _Inbound) -> list:
         """Liveliness tokens cannot be signed: with a key registry, only the run's agents count."""
         agent = keys.parse("alive", item.key)["agent"]
-        if agent == protocol.LAUNCHER_ID:
-            return []  # the launcher's own token: it sends no frames
+        if agent == protocol.LAUNCHER_ID:  # it sends no frames: its token says only whether the run goes on
+            log.info("the launcher %s", "joined" if item.joined else "left")
+            self.launcher.token(item.joined)
+            return []
         if self.verifier is not None and (agent not in self.verifier.registry or agent in protocol.RESERVED_IDS):
             raise protocol.ProtocolError(f"liveliness token of {agent!r}, not an agent of the run",
                                          reason="unknown_agent")
@@ -412,6 +421,10 @@ class Broker:
         stats = self._decode(item)
         if not isinstance(stats, protocol.Stats):
             raise ValueError(f"expected a Stats, got {type(stats).__name__}")
+        if stats.agent == protocol.LAUNCHER_ID and stats.role == END_ROLE:  # verified (with a registry)
+            log.info("the launcher ended the run")
+            self.launcher.ended()
+            return []
         if stats.role == "rejoin":
             return self.scheduler.rejoin(stats.agent, frame=stats.frame, now_ns=self._sim_ns(item.t_wall_ns))
         if stats.agent == protocol.BROKER_ID or stats.role != "sender":

@@ -42,12 +42,12 @@ from vogs_cp.agents.records import (
     write_summary,
 )
 from vogs_cp.agents.runtime.pacing import capture_time_ns
-from vogs_cp.agents.runtime.session import Bus
+from vogs_cp.agents.runtime.session import SESSION_LOST_EXIT, Bus
 from vogs_cp.agents.runtime.stall import StallWatch
 from vogs_cp.broker.link_stats import LINKS_FILE
 from vogs_cp.errors import VogsCpError
 from vogs_cp.final_counts import read_final_counts
-from vogs_cp.lifeline import STOP_SIGNALS
+from vogs_cp.lifeline import END_ROLE, STOP_SIGNALS
 from vogs_cp.protocol import keys
 from vogs_cp.protocol.names import REALTIME, VIRTUAL
 
@@ -55,6 +55,7 @@ log = logging.getLogger(__name__)
 
 FRAME_TIMEOUT_S = 300.0
 STOP_TIMEOUT_S = 10.0
+END_WAIT_S = 5.0  # how long the launcher waits, after telling the run's end, for the broker to close its router
 LATE_CONTROL = "late_control"  # Stats counters "late_control/<kind>": the run's own messages outside the window
 START_ROLE = "start"  # the launcher's Stats that fixes frame 0's wall time (real-time clock)
 LOOKAHEAD = 1  # frames the clock may run ahead of the slowest ego
@@ -288,6 +289,9 @@ def _check_children(launch: Launch, *, final: bool = False) -> None:
         where = f"(its log: {child.log_path})"
         if child.name != "broker" and code - 128 in {int(s) for s in STOP_SIGNALS}:
             code = -(code - 128)  # stopped by that signal: as if killed by it
+        if code == SESSION_LOST_EXIT and child.name != "broker":  # its log says why (a pause past Zenoh's lease)
+            raise LaunchError(f"{_title(child.name)} lost its session to the Zenoh router and stopped (exit code "
+                              f"{code}) {where}{_paused_note(launch)}")
         if code > 0 or child.name == "broker" and code == 0:
             raise LaunchError(f"{_title(child.name)} failed with exit code {code}: {child.last_line()} {where}"
                               f"{_paused_note(launch)}")
@@ -350,6 +354,25 @@ def _left_early(launch: Launch, child: Child, *, final: bool = False) -> bool:
 
 def _title(name: str) -> str:
     return "the broker" if name == "broker" else f"agent {name}"
+
+
+def _end_run(launch: Launch, *, complete: bool) -> None:
+    """Tell every process of the run that it is over (a Stats of role ``END_ROLE`` on ``stats/launcher``, signed
+    like the start), then wait up to ``END_WAIT_S`` for the broker to close its router (it writes its totals and
+    counts first): a broker or agent started through ``--host-prefix`` (ssh) is out of reach of the stop by pid
+    that follows, so it stops on this (or on the launcher's token going), and the summary still reads its files."""
+    login = None if launch.secrets is None or not launch.config.sign else launch.secrets.credentials[protocol.LAUNCHER_ID]
+    end = protocol.Stats(protocol.LAUNCHER_ID, 0, END_ROLE, {"complete": float(complete)})
+    try:
+        launch.bus.put("stats", protocol.encode(end, signer=login.signer if login else None), agent=protocol.LAUNCHER_ID)
+        deadline = time.monotonic() + END_WAIT_S
+        while launch.bus.has_router() and time.monotonic() < deadline:
+            time.sleep(0.02)
+    except Exception:  # noqa: BLE001 - a session already broken: the stop by pid and the token's going remain
+        log.debug("could not tell the run's end", exc_info=True)
+        return
+    if launch.bus.has_router():
+        log.warning("the broker did not close its router within %.0f s of the run's end", END_WAIT_S)
 
 
 def _stop_all(launch: Launch) -> None:
@@ -448,7 +471,8 @@ def launch_run(config: RunConfig, *, say: Callable[[str], None] | None = None) -
         raise
     finally:
         if launch.bus is not None:
-            launch.bus.close()
+            _end_run(launch, complete=failure is None)
+            launch.bus.close()  # its token goes: what stops a process that missed the end
         _stop_all(launch)
         if launch.secrets is not None:
             launch.secrets.remove()

@@ -8,6 +8,7 @@ ego's frame). ``VehicleAgent`` only waits for events and passes them between tho
 
 from __future__ import annotations
 
+import json
 import logging
 import signal
 import threading
@@ -39,13 +40,13 @@ from vogs_cp.agents.runtime.models import make_encoder, make_fusion
 from vogs_cp.agents.runtime.pacing import REALTIME, VIRTUAL, FramePacer
 from vogs_cp.agents.runtime.scene import open_scene_logger
 from vogs_cp.agents.runtime.sender import Sender, beacon_pose
-from vogs_cp.agents.runtime.session import Bus
+from vogs_cp.agents.runtime.session import SESSION_LOST_EXIT, Bus, SessionLost
 from vogs_cp.agents.runtime.shedding import LoadShedder
 from vogs_cp.agents.runtime.stall import StallWatch, report_stall
 from vogs_cp.broker.zenoh_config import ZenohConfigError, wait_until_listening
 from vogs_cp.errors import VogsCpError
 from vogs_cp.final_counts import write_final_counts
-from vogs_cp.lifeline import STOP_SIGNALS
+from vogs_cp.lifeline import END_ROLE, LAUNCHER_GONE, STOP_SIGNALS, LauncherWatch, PauseWatch
 from vogs_cp.scenarios.errors import ScenarioError
 from vogs_cp_core import VoxelGrid, transform_gaussians
 
@@ -62,6 +63,9 @@ ROUTER_WAIT_S = 120.0  # for the router of --connect to listen
 EGO_NICE = (10, 5)
 CATCH_UP = 3  # real-time clock: an ego this many frames behind drops a frame it has no own Gaussians of
 LAST_FLUSH_WAIT_S = 10.0  # how long a sender waits, after its last frame, for the broker to close it
+# A lost link takes the launcher's token with it, a moment before the link's own event: how long a departure of
+# the launcher waits for that event
+LINK_GRACE_S = 0.5
 
 
 class AgentError(VogsCpError):
@@ -119,10 +123,11 @@ def load_keys(config: RunConfig, setup: AgentSetup) -> tuple[protocol.Signer | N
 
 
 class VehicleAgent:
-    def __init__(self, config: RunConfig, setup: AgentSetup, bus: Bus) -> None:
+    def __init__(self, config: RunConfig, setup: AgentSetup, bus: Bus, *, pauses: PauseWatch | None = None) -> None:
+        """``pauses``: this process's pauses, which tell a session lost to a pause from the launcher's departure."""
         from vogs_cp.scenarios import open_dataset
 
-        self.config, self.setup, self.bus, self.cav = config, setup, bus, setup.cav
+        self.config, self.setup, self.bus, self.cav, self.pauses = config, setup, bus, setup.cav, pauses
         self.out = Path(config.out)
         self.grid = VoxelGrid()
         self._step("opening the scenario")
@@ -177,8 +182,35 @@ class VehicleAgent:
         return tuple(self.scenario.t_capture_ns(i) for i in range(len(self.timestamps)))
 
     def _step(self, what: str) -> None:
-        """Log a start-up step: the launcher names the last one of an agent that is not ready in time."""
+        """Log a start-up step: the launcher names the last one of an agent that is not ready in time. An agent
+        whose run is over by then (``_check_run``) goes no further."""
+        self._check_run(f"starting up (next step: {what})")
         log.info("agent %s step: %s", self.cav, what)
+
+    def _check_run(self, doing: str) -> None:
+        """``SessionLost`` once this agent's session has lost its router (after a pause past Zenoh's lease the run
+        has counted it gone), ``AgentError`` once the launcher has left the run or ended it (this agent may run on
+        another host, out of reach of the launcher's stop by pid). A lost link takes every token with it, the
+        launcher's a moment before the link's own event: a launcher's token gone waits ``LINK_GRACE_S`` for that
+        event, and counts as the link's loss when this agent was paused just before (``pauses``). Else it is the
+        launcher's departure, even when the link goes too (the broker stops when the launcher goes: 4 ms later
+        here, while a pause's tokens went 6 ms before its link's event)."""
+        watch = self.bus.launcher
+        left = watch.left if watch is not None else None
+        inbox = getattr(self, "inbox", None)
+        if left is None and inbox is not None and protocol.LAUNCHER_ID in inbox.departed:
+            left = LAUNCHER_GONE
+        if left is None and self.bus.link_lost_at is None:
+            return
+        if left == LAUNCHER_GONE:
+            deadline = time.monotonic() + LINK_GRACE_S
+            while self.bus.link_lost_at is None and time.monotonic() < deadline:
+                time.sleep(0.02)
+        lost = self.bus.link_lost_at
+        if lost is not None and (left is None or left == LAUNCHER_GONE and self.pauses is not None
+                                 and self.pauses.pause_before(lost) is not None):
+            raise SessionLost(f"agent {self.cav}: its session to the Zenoh router was lost while it was {doing}")
+        raise AgentError(f"agent {self.cav}: {left} while this agent was {doing}")
 
     def _latency_ms(self, frame: int, t_arrival_wall_ns: int) -> float | None:
         return None if self.pacer is None else self.pacer.latency_ms(frame, t_arrival_wall_ns)
@@ -260,9 +292,7 @@ class VehicleAgent:
         while not ready():
             if self.stop:
                 raise AgentError("stopped")
-            if protocol.LAUNCHER_ID in self.inbox.departed:
-                raise AgentError(f"agent {self.cav}: the launcher left the run (it ended or died) while this agent "
-                                 f"waited for {what}")
+            self._check_run(f"waiting for {what}")
             left = deadline - time.monotonic()
             if left <= 0:
                 if fatal:
@@ -558,8 +588,7 @@ class VehicleAgent:
                     raise AgentError("stopped")
                 if self._beacon_error is not None:
                     raise AgentError(f"agent {self.cav}: its beacons failed: {self._beacon_error}")
-                if protocol.LAUNCHER_ID in self.inbox.departed:
-                    raise AgentError(f"agent {self.cav}: the launcher left the run (it ended or died)")
+                self._check_run(f"at frame {self.current}")
                 self._drain()  # what arrived while a stage worked counts before any decision
                 self._announce_captured(n)
                 self._live_encode_stage(n)
@@ -829,10 +858,47 @@ class VehicleAgent:
             self.viz.close()
 
 
+def launcher_end_check(verifier: protocol.Verifier | None) -> Callable[[bytes], bool]:
+    """Whether a message on ``stats/launcher`` is the launcher's end of the run, verified with ``verifier`` (one of
+    its own: the inbox's counts each message's stream once)."""
+
+    def is_end(payload: bytes) -> bool:
+        try:
+            message = protocol.decode(payload, verifier=verifier)
+        except protocol.ProtocolError as exc:  # the inbox, which gets it too, counts it among the drops
+            log.debug("not the launcher's end of the run: %s", exc)
+            return False
+        return isinstance(message, protocol.Stats) and message.agent == protocol.LAUNCHER_ID and message.role == END_ROLE
+
+    return is_end
+
+
+def zenoh_lease_s(zenoh_config) -> float | None:
+    """Zenoh's lease of this process's sessions (``transport/link/tx/lease``, ms: 10 s unless a --zenoh-config file
+    sets it): a peer that hears nothing from it for that long counts it gone."""
+    try:
+        return float(json.loads(zenoh_config.get_json("transport/link/tx/lease"))) / 1000
+    except (ValueError, TypeError, AttributeError):
+        return None
+
+
+def session_lost_line(cav: str, *, lost_at: float, pauses: PauseWatch, lease_s: float | None) -> str:
+    """The one line an agent whose session lost its router ends with: what happened, and the likely cause."""
+    lease = f"Zenoh's lease ({lease_s:g} s)" if lease_s is not None else "Zenoh's lease"
+    paused = pauses.pause_before(lost_at)
+    if paused is None:
+        return (f"agent {cav}: its session to the Zenoh router was lost (the router stopped, or nothing came over the "
+                f"link for longer than {lease}), so it stops (exit code {SESSION_LOST_EXIT})")
+    return (f"agent {cav}: its session to the Zenoh router was lost, probably because this agent was paused for "
+            f"{paused:.1f} s (SIGSTOP, a debugger), longer than {lease}: the run has counted it gone and what it "
+            f"would have put meanwhile is lost, so it stops (exit code {SESSION_LOST_EXIT})")
+
+
 def run_agent(config: RunConfig, setup: AgentSetup, zenoh_config) -> int:
     agent = None
     stopping = False  # SIGTERM, SIGINT or SIGHUP: before the agent exists too (waiting for the router, models)
     stopped_by = 0
+    pauses = PauseWatch().start()  # what a lost session is explained by (a pause past Zenoh's lease)
 
     def on_signal(signum, _frame):
         nonlocal stopping, stopped_by
@@ -854,18 +920,29 @@ def run_agent(config: RunConfig, setup: AgentSetup, zenoh_config) -> int:
             raise AgentError(f"agent {setup.cav}: no Zenoh router listens on {', '.join(config.connect)} "
                              f"after {ROUTER_WAIT_S:.0f} s")
     with Bus(zenoh_config, run=setup.run_id) as bus:
+        # from the session's start, before the models load: a run that ends meanwhile ends this agent too
+        bus.watch_link()
+        bus.watch_launcher(LauncherWatch(is_end=launcher_end_check(load_keys(config, setup)[1])))
         try:
-            agent = VehicleAgent(config, setup, bus)
+            agent = VehicleAgent(config, setup, bus, pauses=pauses)
             agent.stop = stopping
             return agent.run()
-        except AgentError:
-            if agent is not None and agent.stop:
+        except Exception as exc:
+            if isinstance(exc, AgentError) and agent is not None and agent.stop:
                 # stopped before its last frame: 128 + the signal, as a shell reports it, so the launcher
                 # records a departure (a sender) or a failure (an ego), never a normal end
                 log.warning("agent %s stopped by %s before its last frame", setup.cav, signal.Signals(stopped_by).name)
                 return 128 + stopped_by
-            raise
+            # what failed after the session lost its router, but for a run that ended first (the launcher's
+            # departure), failed of that: a wait, a put, Zenoh's own error
+            if not isinstance(exc, SessionLost) and (bus.link_lost_at is None or isinstance(exc, VogsCpError)):
+                raise
+            log.debug("agent %s: after the session was lost: %r", setup.cav, exc)
+            log.error("%s", session_lost_line(setup.cav, lost_at=bus.link_lost_at, pauses=pauses,
+                                              lease_s=zenoh_lease_s(zenoh_config)))
+            return SESSION_LOST_EXIT
         finally:
+            pauses.stop()
             if agent is not None:
                 agent.close()
                 write_final_counts(config.out, setup.cav, dropped=agent.inbox.dropped,

@@ -12,6 +12,12 @@ longer than its kind allows is refused on its length, before it is copied). What
 ``<kind>/<reason>`` in ``Bus.dropped`` and handed on as one ``refused`` event (``REFUSED``, its payload the new
 counts as JSON) that the agent's inbox adds to its drops; the queue holds at most one such event at a time,
 however many it refuses.
+
+Two watches read straight from Zenoh's callbacks, not through the queue (each only notes a time or keeps the
+raw bytes, so a process still loading its models notices too): ``watch_link`` notes when the session lost its
+router (``link_lost_at``: the router closed, or nothing came over the link for longer than Zenoh's lease, as
+after a pause of this process), ``watch_launcher`` feeds a ``lifeline.LauncherWatch`` the launcher's token and
+its Stats.
 """
 
 from __future__ import annotations
@@ -28,17 +34,24 @@ from dataclasses import dataclass
 import zenoh
 
 from vogs_cp.errors import VogsCpError
+from vogs_cp.lifeline import LauncherWatch
 from vogs_cp.protocol import keys
-from vogs_cp.protocol.inbound import InboundQueue, Limit, inbound_limits, sender_of
+from vogs_cp.protocol.inbound import MAX_CONTROL_BYTES, InboundQueue, Limit, inbound_limits, sender_of
+from vogs_cp.protocol.names import LAUNCHER_ID
 
 log = logging.getLogger(__name__)
 
 
 REFUSED = "refused"  # the kind of the event that hands on what the bounded queue refused
+SESSION_LOST_EXIT = 3  # an agent whose session lost its router exits with this (the launcher names it so)
 
 
 class SessionError(VogsCpError):
     """The process cannot join the run's Zenoh network."""
+
+
+class SessionLost(SessionError):
+    """The session lost its router during the run (``Bus.link_lost_at``): what was put meanwhile is gone."""
 
 
 @dataclass(frozen=True)
@@ -68,6 +81,46 @@ class Bus:
         self._tokens: list = []
         self._lock = threading.Lock()
         self._closed = False
+        self.link_lost_at: float | None = None  # time.monotonic() when the session first lost its router
+        self.launcher: LauncherWatch | None = None  # watch_launcher's
+
+    def watch_link(self) -> None:
+        """From now on, note when this session loses its router (Zenoh's transport events): ``link_lost_at``.
+        Zenoh's client then connects again at once, but what was put meanwhile is lost and the run has counted
+        this process gone (its token went), so a process that sees this cannot go on."""
+
+        def on_transport(event: zenoh.TransportEvent) -> None:
+            if (event.kind == zenoh.SampleKind.DELETE and event.transport.whatami == zenoh.WhatAmI.ROUTER
+                    and self.link_lost_at is None and not self._closed):
+                self.link_lost_at = time.monotonic()
+
+        handler = zenoh.handlers.Callback(on_transport, indirect=False)
+        self._subscribers.append(self.session.info.declare_transport_events_listener(handler, history=False))
+
+    def watch_launcher(self, watch: LauncherWatch) -> LauncherWatch:
+        """From now on, the launcher's token (``alive/launcher``) and its Stats (``stats/launcher``: its end of the
+        run, checked by ``watch``'s ``is_end`` on the thread that reads ``watch.left``) into ``watch``."""
+        self.launcher = watch
+        token = keys.key("alive", run=self.run, agent=LAUNCHER_ID)
+        stats = keys.key("stats", run=self.run, agent=LAUNCHER_ID)
+
+        def on_token(sample: zenoh.Sample) -> None:
+            watch.token(sample.kind == zenoh.SampleKind.PUT)
+
+        def on_stats(sample: zenoh.Sample) -> None:
+            if len(sample.payload) <= MAX_CONTROL_BYTES:
+                watch.stats(sample.payload.to_bytes())
+
+        liveliness = self.session.liveliness()
+        self._subscribers.append(liveliness.declare_subscriber(
+            token, zenoh.handlers.Callback(on_token, indirect=False), history=True))
+        self._subscribers.append(self.session.declare_subscriber(
+            stats, zenoh.handlers.Callback(on_stats, indirect=False)))
+        return watch
+
+    def has_router(self) -> bool:
+        """Whether the session is connected to a router now."""
+        return bool(list(self.session.info.routers_zid()))
 
     def subscribe(self, name: str, **fixed: str) -> None:
         expr = keys.wildcard(name, run=self.run, **fixed)
@@ -150,4 +203,7 @@ class Bus:
                 item.undeclare()
             except Exception:  # noqa: BLE001 - best effort while the session goes down
                 log.debug("undeclare failed", exc_info=True)
-        self.session.close()
+        try:
+            self.session.close()
+        except zenoh.ZError as exc:  # a session that lost its router may time out closing: nothing is left to do
+            log.debug("closing the Zenoh session: %s", exc)

@@ -114,3 +114,36 @@ def test_a_paused_sender_is_named_while_it_is_paused(runner):
     assert f"agent {sender} goes on after" in log
     summary = json.loads((out / "summary.json").read_text())
     assert summary["complete"] is True and summary["rows"] == 20
+
+
+LEASE_S = 3  # Zenoh's lease of the run below (10 s by default): a pause past it ends a session
+
+
+def test_a_sender_paused_past_zenohs_lease_ends_with_one_line_and_its_own_code(runner, tmp_path):
+    """SIGSTOP for 5 s against a 3 s lease (set for this run by its --zenoh-config file): the router counts the
+    sender gone, and on SIGCONT its session has lost the router. The sender ends with one line that says so and
+    names its pause (no Zenoh error, no traceback) and exit code 3 (SESSION_LOST_EXIT); the run's reason is the
+    launcher's, naming the pause."""
+    from vogs_cp.agents.runtime.session import SESSION_LOST_EXIT
+
+    lease = tmp_path / "lease.json5"
+    lease.write_text(f"{{transport: {{link: {{tx: {{lease: {LEASE_S * 1000}}}}}}}}}\n")
+    proc, out = runner.start("--frames", "20", "--zenoh-config", str(lease), name="paused-long", quiet=False)
+    run = _wait_rows(out, 3, proc)
+    sender = next(c for c in run["agents"] if c not in run["egos"])
+    os.kill(run["agents"][sender], signal.SIGSTOP)
+    time.sleep(LEASE_S + 2.0)
+    os.kill(run["agents"][sender], signal.SIGCONT)
+    assert proc.wait(timeout=120) != 0, (out.parent / "paused-long.log").read_text()[-3000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is False
+    assert summary["reason"].startswith(f"agent {sender} lost its session to the Zenoh router and stopped (exit code "
+                                        f"{SESSION_LOST_EXIT})"), summary["reason"]
+    assert f"; paused: agent {sender} for " in summary["reason"], summary["reason"]
+    text = (out / "logs" / f"{sender}.log").read_text()
+    last = text.strip().splitlines()[-1]
+    assert f"agent {sender}: its session to the Zenoh router was lost, probably because this agent was paused for " \
+           in last and f"longer than Zenoh's lease ({LEASE_S} s)" in last and f"(exit code {SESSION_LOST_EXIT})" in last, text[-3000:]
+    paused_s = float(last.split("paused for ")[1].split(" s")[0])
+    assert LEASE_S < paused_s < LEASE_S + 4, last
+    assert "ZError" not in text and "Traceback" not in text, text[-3000:]
