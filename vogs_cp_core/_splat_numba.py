@@ -5,6 +5,9 @@ each (x, y) column of its cube, solves the quadratic q(z) <= radius_sigmas^2 for
 ellipsoid and evaluates exp only there. The grid is split into x slabs, one task per slab, so threads
 never write to the same voxel; inside a voxel the Gaussians always add up in one order, so the result
 does not depend on the thread count. Channels are padded to 16 floats (one 64-byte line per voxel).
+The splat loops are compiled with numba's numpy error model: no zero-division test per division (every
+divisor is a voxel size or an entry of a positive-definite precision or covariance; splat refuses
+scales <= 0), the same values.
 """
 
 from __future__ import annotations
@@ -84,10 +87,10 @@ Z_SCAN = 8
 _PARALLEL_LOCK = threading.Lock()  # the workqueue layer runs one parallel kernel at a time
 f32 = np.float32
 f64 = np.float64
-_ZERO, half, two, four = f32(0.0), f32(0.5), f32(2.0), f32(4.0)
+_ZERO, _ONE, half, two, four = f32(0.0), f32(1.0), f32(0.5), f32(2.0), f32(4.0)
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always", error_model="numpy")
 def _z_range(b, c, pzz, inv_2a, mz, za, zb, vmin_z, vsize_z, q_max, truncate):
     # The z range of a column's cube [za, zb] that can lie inside the ellipsoid q(z) = c + dz (b + pzz dz)
     # <= q_max (empty, za > zb, when none does): dz = vmin + (z + 1/2) size - mz inside
@@ -103,7 +106,7 @@ def _z_range(b, c, pzz, inv_2a, mz, za, zb, vmin_z, vsize_z, q_max, truncate):
     return max(za, int(math.floor(z_lo))), min(zb, int(math.ceil(z_hi)))
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always", error_model="numpy")
 def _axis_range(centre, half_width, vmin_a, vsize_a, a_lo, a_hi):
     # The voxels a of [a_lo, a_hi] whose centre vmin + (a + 1/2) size may lie within half_width of
     # centre (floor and ceil keep a voxel of slack on each side, so rounding never drops one).
@@ -112,7 +115,7 @@ def _axis_range(centre, half_width, vmin_a, vsize_a, a_lo, a_hi):
     return max(a_lo, int(math.floor(lo))), min(a_hi, int(math.ceil(hi)))
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always", error_model="numpy")
 def _y_range(dx, my, sxx, sxy, syy, q_max, vmin_y, vsize_y, ya, yb):
     # The ellipsoid's shadow on the xy plane is the ellipse of the marginal covariance [[sxx, sxy],
     # [sxy, syy]]: at offset dx its dy lie within sqrt(det (q_max sxx - dx^2)) / sxx of sxy dx / sxx.
@@ -123,14 +126,14 @@ def _y_range(dx, my, sxx, sxy, syy, q_max, vmin_y, vsize_y, ya, yb):
     return _axis_range(my + sxy / sxx * dx, math.sqrt(rad) / sxx, vmin_y, vsize_y, ya, yb)
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always", error_model="numpy")
 def _lanes(row):
     # A Gaussian's 16 pair coefficients as values, not an array: see _add_lanes.
     return (row[0], row[1], row[2], row[3], row[4], row[5], row[6], row[7],
             row[8], row[9], row[10], row[11], row[12], row[13], row[14], row[15])
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always", error_model="numpy")
 def _add_lanes(voxel, w, cf):
     # voxel[0:16] += w * cf, written out over values: as a loop over an array of coefficients its loads
     # may alias the voxel's stores, and every lane stayed scalar; written out, the SLP vectorizer
@@ -154,7 +157,7 @@ def _add_lanes(voxel, w, cf):
     voxel[15] += w * c15
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always", error_model="numpy")
 def _column(column, za, zb, c, b, pzz, step_ratio, mz, vmin_z, vsize_z, q_limit, cf, op, log_channel, clamp):
     # One (x, y) column's voxels za..zb: q(z) = c + dz (b + pzz dz) against q_limit, then the 16 lanes and,
     # with log_channel >= 0, the probabilistic channel. Inlined, so a literal -1 removes that test from
@@ -167,14 +170,17 @@ def _column(column, za, zb, c, b, pzz, step_ratio, mz, vmin_z, vsize_z, q_limit,
     # Past that first voxel every voxel of the column adds w, or 0 where it fails the test (x + 0 w is x,
     # so the sums are those of a loop that skips it): no branch to mispredict where the ellipsoid's
     # boundary crosses the column (1.05-1.1x on the learned encoder's Gaussians).
-    z = za
+    # The voxel index goes along as a float too (zf, exact: an integer below 2^24), so the loops convert
+    # no integer per voxel (the same dz to the bit as f32(z)).
+    z, zf = za, f32(za)
     q, dz = _ZERO, _ZERO
     while z <= zb:  # the first voxel inside
-        dz = vmin_z + (f32(z) + half) * vsize_z - mz
+        dz = vmin_z + (zf + half) * vsize_z - mz
         q = c + dz * (b + pzz * dz)
         if q <= q_limit:
             break
         z += 1
+        zf += _ONE
     if z > zb:
         return
     w = f32(math.exp(-half * q))
@@ -186,7 +192,8 @@ def _column(column, za, zb, c, b, pzz, step_ratio, mz, vmin_z, vsize_z, q_limit,
     if log_channel >= 0:
         column[z, log_channel] += f32(math.log1p(-min(op * w, clamp)))
     for zz in range(z + 1, zb + 1):
-        dz = vmin_z + (f32(zz) + half) * vsize_z - mz
+        zf += _ONE
+        dz = vmin_z + (zf + half) * vsize_z - mz
         q = c + dz * (b + pzz * dz)
         w *= r
         r *= step_ratio
@@ -196,7 +203,7 @@ def _column(column, za, zb, c, b, pzz, step_ratio, mz, vmin_z, vsize_z, q_limit,
             column[zz, log_channel] += f32(math.log1p(-min(op * w, clamp)))
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always")
+@numba.njit(cache=True, nogil=True, boundscheck=False, inline="always", error_model="numpy")
 def _column_exp(column, za, zb, c, b, pzz, step_ratio, mz, vmin_z, vsize_z, q_limit, cf, op, log_channel, clamp):
     # A column that enters its support at q > _Q_RECURRENCE (the cube support only): one exp a voxel
     # until a voxel with q <= _Q_RECURRENCE starts the recurrence, as _column's.
@@ -220,7 +227,7 @@ def _column_exp(column, za, zb, c, b, pzz, step_ratio, mz, vmin_z, vsize_z, q_li
             column[z, log_channel] += f32(math.log1p(-min(op * w, clamp)))
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False)
+@numba.njit(cache=True, nogil=True, boundscheck=False, error_model="numpy")
 def _slab(x0, x1, means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, truncate, z_scan, log_channel, clamp,
           out):
     # The sums of every Gaussian over the voxels with x in [x0, x1]. With truncate the x and z loops
@@ -264,7 +271,7 @@ def _slab(x0, x1, means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, trun
                     _column(out[x, y], za, zb, c, b, pzz, step_ratio, mz, vmin[2], vsize[2], q_limit, cf, op, log_channel, clamp)
 
 
-@numba.njit(cache=True, parallel=True, nogil=True, boundscheck=False)
+@numba.njit(cache=True, parallel=True, nogil=True, boundscheck=False, error_model="numpy")
 def kernel(means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, truncate, z_scan, log_channel, clamp, slabs,
            out):
     # means [P, 3], prec [P, 6] (xx xy xz yy yz zz), coef [P, 16], opac [P] float32; cov [P, 4] (xx xy yy zz)
@@ -275,7 +282,7 @@ def kernel(means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, truncate, z
     return out
 
 
-@numba.njit(cache=True, nogil=True, boundscheck=False)
+@numba.njit(cache=True, nogil=True, boundscheck=False, error_model="numpy")
 def kernel_serial(means, prec, cov, coef, opac, lo, hi, vmin, vsize, q_max, truncate, z_scan, log_channel, clamp,
                   slabs, out):
     # The one-thread kernel: no threading layer, so two Python threads may run it at once.
@@ -497,10 +504,11 @@ def accumulate_lanes(
 
 
 @numba.njit(cache=True, nogil=True, boundscheck=False)
-def labels_from_sums(a, b, has_b, empty_vals, use_empty, empty_channel, n_channels, out_a, out_b):
+def labels_from_sums(a, b, has_b, c, has_c, empty_vals, use_empty, empty_channel, n_channels, out_a, out_b):
     """Argmax labels (channel + 1, first maximum wins, as torch.argmax) of the additive logits a
-    [X, Y, Z, 16] and, with has_b, of a + b; with use_empty, channel empty_channel is empty_vals
-    [X, Y, Z] in both, else the sums."""
+    [X, Y, Z, 16] and, with has_b, of a + b, or with has_c too of a + (b - c) (the difference rounded
+    first, as a tensor b - c would be); with use_empty, channel empty_channel is empty_vals [X, Y, Z] in
+    both, else the sums."""
     nx, ny, nz = out_a.shape
     for x in range(nx):
         for y in range(ny):
@@ -509,7 +517,10 @@ def labels_from_sums(a, b, has_b, empty_vals, use_empty, empty_channel, n_channe
                 arg_a, arg_b = 0, 0
                 for k in range(n_channels):
                     va = a[x, y, z, k]
-                    vb = va + b[x, y, z, k] if has_b else va
+                    if has_c:
+                        vb = va + (b[x, y, z, k] - c[x, y, z, k])
+                    else:
+                        vb = va + b[x, y, z, k] if has_b else va
                     if use_empty and k == empty_channel:
                         va = vb = empty_vals[x, y, z]
                     if va > best_a:

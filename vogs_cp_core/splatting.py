@@ -149,20 +149,28 @@ def splat_labels(
 
 
 def labels_of_sums(
-    sums: Tensor, grid: VoxelGrid, *, empty: EmptyGaussian | None = None, extra: Tensor | None = None
+    sums: Tensor, grid: VoxelGrid, *, empty: EmptyGaussian | None = None, extra: Tensor | None = None,
+    less: Tensor | None = None,
 ) -> tuple[Tensor, Tensor | None]:
     """Additive splat sums [X, Y, Z, 13] (``splat`` without an empty Gaussian) -> (labels of sums, labels
     of sums + extra or None), uint8 [X, Y, Z]; with ``empty``, its density replaces channel 12 in both.
+    ``less`` (with extra): the second labels are those of sums + (extra - less), the same to the bit as
+    passing ``extra - less`` as extra, without that tensor.
 
     Float32 CPU sums take one compiled pass (first maximum wins, as torch.argmax); others the torch ops.
     """
-    if sums.shape != (*grid.shape, NUM_CLASSES) or (extra is not None and extra.shape != sums.shape):
-        raise ValueError(f"sums must be [{', '.join(map(str, grid.shape))}, {NUM_CLASSES}] (and extra the same), "
-                         f"got {list(sums.shape)} and {None if extra is None else list(extra.shape)}")
-    compiled = sums.device.type == "cpu" and sums.dtype == torch.float32 and (
-        extra is None or (extra.device.type == "cpu" and extra.dtype == torch.float32)
+    if less is not None and extra is None:
+        raise ValueError("labels_of_sums: less needs extra")
+    others = [t for t in (extra, less) if t is not None]
+    if sums.shape != (*grid.shape, NUM_CLASSES) or any(t.shape != sums.shape for t in others):
+        raise ValueError(f"sums must be [{', '.join(map(str, grid.shape))}, {NUM_CLASSES}] (and extra, less the "
+                         f"same), got {list(sums.shape)} and {[list(t.shape) for t in others]}")
+    compiled = sums.device.type == "cpu" and sums.dtype == torch.float32 and all(
+        t.device.type == "cpu" and t.dtype == torch.float32 for t in others
     )
     if not compiled:
+        if less is not None:
+            extra = extra - less
         stacked = None if extra is None else logits_to_labels(finish(sums + extra, grid, mode="additive", empty=empty))
         return logits_to_labels(finish(sums, grid, mode="additive", empty=empty)), stacked
     from vogs_cp_core._splat_numba import labels_from_sums
@@ -175,7 +183,8 @@ def labels_of_sums(
     else:
         vals = np.zeros(grid.shape, dtype=np.float32)
     a = sums.detach().numpy()
-    labels_from_sums(a, a if extra is None else extra.detach().numpy(), extra is not None, vals,
+    b = a if extra is None else extra.detach().numpy()
+    labels_from_sums(a, b, extra is not None, b if less is None else less.detach().numpy(), less is not None, vals,
                      empty is not None, EMPTY_CHANNEL, NUM_CLASSES, out_a, out_b)
     return torch.from_numpy(out_a), (torch.from_numpy(out_b) if extra is not None else None)
 

@@ -197,9 +197,8 @@ class EgoFrameCloser:
             labels_fused, _ = splat_labels(fusion.gaussians, self.grid, empty=empty, radius_sigmas=own.radius_sigmas)
             return labels_single, labels_fused
         extra = self.sums(fusion.added(), own.radius_sigmas)
-        if replaced is not None:
-            extra -= self.sums(replaced, own.radius_sigmas)
-        labels_single, labels_fused = labels_of_sums(own_sums, self.grid, empty=empty, extra=extra)
+        less = None if replaced is None else self.sums(replaced, own.radius_sigmas)  # subtracted in the label pass
+        labels_single, labels_fused = labels_of_sums(own_sums, self.grid, empty=empty, extra=extra, less=less)
         return labels_single, labels_fused
 
     @staticmethod

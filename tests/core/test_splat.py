@@ -322,6 +322,25 @@ def test_splat_labels_equal_the_argmax_of_the_splats(with_empty):
     assert none is None and torch.equal(alone, single)
 
 
+@pytest.mark.parametrize("with_empty", [True, False])
+def test_labels_of_sums_less_equals_passing_the_difference(with_empty):
+    """labels_of_sums(sums, extra=a, less=r) is labels_of_sums(sums, extra=a - r) to the voxel: the
+    compiled pass rounds a - r first, as the tensor would be (the ego's learned fusion: its added
+    Gaussians' sums less those of the own ones it replaced)."""
+    from vogs_cp_core import labels_of_sums
+
+    own, added, replaced = (splat(random_gaussians(n, seed=s, dtype=torch.float32), GRID, backend="numba")
+                            for n, s in ((60, 31), (40, 32), (20, 33)))
+    empty = EmptyGaussian(weight=0.3) if with_empty else None
+    single, fused = labels_of_sums(own, GRID, empty=empty, extra=added, less=replaced)
+    expected_single, expected_fused = labels_of_sums(own, GRID, empty=empty, extra=added - replaced)
+    assert torch.equal(single, expected_single) and torch.equal(fused, expected_fused)
+    # the torch path (float64) takes the same arguments
+    single64, fused64 = labels_of_sums(own.double(), GRID, empty=empty, extra=added.double(), less=replaced.double())
+    assert (single64 == single).float().mean() > 0.999 and (fused64 == fused).float().mean() > 0.999
+    with pytest.raises(ValueError, match="less needs extra"):
+        labels_of_sums(own, GRID, less=replaced)
+
 @pytest.mark.parametrize("threads", [1, 2])
 def test_numba_splat_from_two_python_threads_at_once(threads):
     """An agent splats on its encoder thread and its main thread at the same time."""
