@@ -5,9 +5,10 @@ The flags it shares with `vogs-cp run` (--channel and its overrides --rate, --la
 and read there by the same readers and checks as the run's (`--rate 6M` reads as in `vogs-cp run`, `--latency -5`
 is refused with its message); --zenoh-config and the switch --shared-medium come too. The launcher writes them
 with ``broker_argv`` (tests/agents/test_config.py checks that each parses here to the run's value). The others are
-the broker's own: --run, --out, --listen, --registry, --secrets-fd (--secrets-file through --host-prefix) and
---zenoh-users, which the launcher sets for each run, and --pdr-midpoint, --pdr-slope (rows of broker/settings.py
-too), --connect, --zenoh-shm and --log-level, which no run setting reaches.
+the broker's own: --run, --out, --listen, --registry, --secrets-fd (--secrets-file through --host-prefix),
+--zenoh-users and --launcher-timeout (the run's --start-timeout: a launcher that died before its liveliness token
+came leaves no broker listening), which the launcher sets for each run, and --pdr-midpoint, --pdr-slope (rows of
+broker/settings.py too), --connect, --zenoh-shm and --log-level, which no run setting reaches.
 """
 
 from __future__ import annotations
@@ -16,13 +17,22 @@ import argparse
 import logging
 import signal
 import threading
+import time
 from pathlib import Path
 
 from vogs_cp.broker.settings import add_setting_arguments, channel_config_from_args
 from vogs_cp.broker.zenoh_config import add_zenoh_arguments
 from vogs_cp.lifeline import STOP_SIGNALS
+from vogs_cp.settings import Setting, bounded
 
 log = logging.getLogger(__name__)
+
+# the launcher passes its --start-timeout: a launcher that died before its liveliness token came (so neither the
+# token's going nor its end of the run can ever reach a broker on another host) leaves no router listening
+LAUNCHER_TIMEOUT = Setting(
+    "--launcher-timeout", "launcher_timeout_s", float,
+    "stop when the launcher's liveliness token has not come this many seconds after the start (default: wait)",
+    check=bounded(low=0, strict=True, what=" (s)"))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -36,6 +46,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zenoh-users", type=Path,
                         help="file of USER:PASSWORD lines the router admits, USER being IDENTITY@vogs-RUN: each "
                              "login may then publish and subscribe only on its identity's keys (Zenoh access control)")
+    parser.add_argument(LAUNCHER_TIMEOUT.flag, dest=LAUNCHER_TIMEOUT.field, type=LAUNCHER_TIMEOUT.argparse_type(),
+                        metavar="S", help=LAUNCHER_TIMEOUT.help)
     add_setting_arguments(parser)
     add_zenoh_arguments(parser)
 
@@ -80,9 +92,15 @@ def main(args: argparse.Namespace) -> int:
         watch_refused_logins(broker.refused_login)
     try:
         broker.start()
+        started = time.monotonic()
         while not stop.wait(0.5):
             if broker.error is not None:
                 raise BrokerError(f"the broker's worker failed: {broker.error!r}")
+            waited = time.monotonic() - started
+            if args.launcher_timeout_s is not None and not broker.launcher.seen and waited > args.launcher_timeout_s:
+                log.warning("broker: no launcher came within %.0f s of the start (--launcher-timeout): shutting "
+                            "down", args.launcher_timeout_s)
+                break
         if broker.launcher.left is not None:
             log.info("broker: %s: shutting down", broker.launcher.left)
     finally:

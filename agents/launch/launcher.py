@@ -544,7 +544,7 @@ def _run(launch: Launch, progress: bool) -> None:
 def _start_broker(launch: Launch) -> None:
     config = launch.config
     argv = ["broker", "--run", launch.run_id, "--out", str(launch.out), "--listen", launch.endpoint,
-            *broker_argv(config)]
+            "--launcher-timeout", str(config.start_timeout_s), *broker_argv(config)]
     if launch.secrets is not None:
         argv += ["--zenoh-users", str(launch.secrets.zenoh_users)]
     launch.say(f"starting the broker (Zenoh router and channel model `{config.channel}`) on {launch.endpoint}")

@@ -234,6 +234,17 @@ def test_realtime_delivers_each_packet_with_the_models_latency_and_flushes_after
     assert flush_arrival > received[-1][0]  # after the last delivery, though the senders were done before it
 
 
+def test_a_broker_whose_launcher_never_came_stops_after_the_launcher_timeout(processes, free_tcp_port, tmp_path,
+                                                                            zenoh_shm_guard):
+    """A launcher that died before its liveliness token came can neither end the run nor be seen going: a broker
+    started on another host through --host-prefix would listen for ever. --launcher-timeout bounds that."""
+    broker = _start_broker(processes, free_tcp_port, tmp_path, run="t_nolauncher", clock="virtual",
+                           channel=["--launcher-timeout", "1"])
+    assert broker.wait(timeout=30.0) == 0, processes.output(broker)
+    assert "no launcher came within 1 s" in processes.output(broker)
+    assert zenoh_shm_guard.new_files() == []
+
+
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_broker_shuts_down_cleanly_on_signals(sig, processes, free_tcp_port, tmp_path, zenoh_shm_guard):
     broker = _start_broker(processes, free_tcp_port, tmp_path, run="t_sig", clock="virtual", channel=[])
