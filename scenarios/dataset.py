@@ -7,10 +7,12 @@ folders; YAML and images are read per frame by `load_frame`.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import os
 import re
+import stat
 import tempfile
 import threading
 from collections import Counter, OrderedDict
@@ -271,7 +273,11 @@ class CameraFrame:
 
 @dataclass(frozen=True)
 class CavFrame:
-    """One CAV at one timestamp."""
+    """One CAV at one timestamp.
+
+    ``vehicles`` is built when first asked for (a run's encoders never ask): `load_frame` only checks that
+    the YAML's list would read, so a flawed list still fails the frame there, with the same error.
+    """
 
     cav_id: str
     timestamp: str
@@ -281,7 +287,15 @@ class CavFrame:
     lidar_to_world: torch.Tensor  # [4, 4] float64
     ego_speed_kmh: float
     cameras: tuple[CameraFrame, ...]
-    vehicles: tuple[Vehicle, ...]
+    # the vehicles themselves, or (the YAML's dict, its path) to build them from on first use
+    vehicles_of: tuple[Vehicle, ...] | tuple[dict, Path] = field(default=(), repr=False, compare=False)
+
+    @functools.cached_property
+    def vehicles(self) -> tuple[Vehicle, ...]:
+        """The vehicles the CAV's YAML lists, sorted by id."""
+        if len(self.vehicles_of) == 2 and isinstance(self.vehicles_of[0], dict):
+            return _vehicles(*self.vehicles_of)
+        return tuple(self.vehicles_of)
 
 
 _YAML_MEMORY: OrderedDict[tuple[str, int, int], dict] = OrderedDict()
@@ -322,9 +336,10 @@ def read_yaml(path: Path, *, cache_dir: Path | None = None) -> dict:
 
 
 def clear_yaml_memory() -> None:
-    """Forget the YAMLs parsed in this process (the msgpack files stay)."""
+    """Forget the YAMLs parsed in this process and the poses read from them (the msgpack files stay)."""
     with _MEMORY_LOCK:
         _YAML_MEMORY.clear()
+        _POSE_MEMORY.clear()
 
 
 def _yaml_problem(exc: yaml.YAMLError) -> str:
@@ -546,6 +561,31 @@ def _vehicles(data: dict, path: Path) -> tuple[Vehicle, ...]:
     return tuple(out)
 
 
+_VEHICLE_FIELDS = ("location", "center", "extent", "angle")
+
+
+def _vehicles_read(data: dict) -> bool:
+    """Whether every vehicle the YAML lists reads without error in `_vehicles` (its checks in one numpy pass
+    over all fields: 0.1 ms, not the 0.65 of building them); False when it cannot tell, and then `_vehicles`
+    itself reads them, errors and all."""
+    raw = data.get("vehicles") or {}
+    if not isinstance(raw, dict):
+        return False
+    values = []
+    try:
+        for v in raw.values():
+            if not isinstance(v, dict):
+                return False
+            float(v.get("speed", 0.0))
+            values.extend(v[k] for k in _VEHICLE_FIELDS)
+        if not values:
+            return True
+        arr = np.asarray(values, dtype=np.float64)
+    except (KeyError, TypeError, ValueError, OverflowError):
+        return False
+    return arr.shape == (len(values), 3) and bool(np.isfinite(arr).all())
+
+
 def _three_floats(data: dict, key: str, path: Path) -> tuple[float, float, float]:
     """data[key] as 3 finite floats: plain Python for a list of 3 numbers (an OPV2V frame lists tens of
     vehicles, 4 such fields each: through numpy that was 2.8 ms a frame), _floats' errors otherwise."""
@@ -658,12 +698,44 @@ def load_frame(
         lidar_to_world=lidar_to_world,
         ego_speed_kmh=float(speed),
         cameras=cameras,
-        vehicles=_vehicles(data, yaml_path),
+        vehicles_of=(data, yaml_path) if _vehicles_read(data) else _vehicles(data, yaml_path),
     )
 
 
+_POSE_MEMORY: OrderedDict[tuple[str, str, str], tuple[int, int, torch.Tensor]] = OrderedDict()
+_POSE_MEMORY_SIZE = 1024
+
+
 def load_lidar_pose(scenario: Scenario, cav_id: str, timestamp: str) -> torch.Tensor:
-    """Only the LiDAR pose [4, 4] float64 of one CAV at `timestamp` (no images read; the YAML cached)."""
+    """Only the LiDAR pose [4, 4] float64 of one CAV at `timestamp` (no images read; the YAML cached).
+
+    A run reads each pose about 4 times (beacon, ground truth), 0.15 ms each, mostly building paths: a pose
+    once read is kept in memory with its YAML's size and modification time and found again with one stat
+    (an edited YAML is read again; a stat that fails takes the full path, with its errors).
+    """
+    if cav_id in scenario.cav_ids and timestamp in scenario.timestamps:
+        name = os.path.join(str(scenario.path), cav_id, f"{timestamp}.yaml")
+        try:
+            st = os.stat(name)
+        except OSError:
+            st = None
+        if st is not None and stat.S_ISREG(st.st_mode):
+            key = (str(scenario.path), cav_id, timestamp)
+            with _MEMORY_LOCK:
+                kept = _POSE_MEMORY.get(key)
+                if kept is not None and kept[:2] == (st.st_size, st.st_mtime_ns):
+                    _POSE_MEMORY.move_to_end(key)
+                    return kept[2].clone()
+            pose = _read_lidar_pose(scenario, cav_id, timestamp)
+            with _MEMORY_LOCK:
+                _POSE_MEMORY[key] = (st.st_size, st.st_mtime_ns, pose.clone())
+                while len(_POSE_MEMORY) > _POSE_MEMORY_SIZE:
+                    _POSE_MEMORY.popitem(last=False)
+            return pose
+    return _read_lidar_pose(scenario, cav_id, timestamp)
+
+
+def _read_lidar_pose(scenario: Scenario, cav_id: str, timestamp: str) -> torch.Tensor:
     yaml_path = scenario.cav_path(cav_id) / f"{timestamp}.yaml"
     scenario.frame_index(timestamp)
     if not yaml_path.is_file():

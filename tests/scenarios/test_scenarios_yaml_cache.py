@@ -78,3 +78,26 @@ def test_unwritable_cache_place_reads_without_a_cache(mini):
     frame = load_frame(s, "650", TS, images=False)
     assert frame.cav_id == "650"
     assert place.is_file()
+
+
+def test_flawed_vehicles_still_fail_the_frame(mini):
+    """The vehicles are built on first use, but a list that would not read fails load_frame as before."""
+    s = _scenario(mini)
+    assert "vehicles" not in load_frame(s, "650", TS, images=False).__dict__  # not built until asked for
+    path = s.cav_path("650") / f"{TS}.yaml"
+    path.write_text(path.read_text().replace("location: [15.0, 22.0, 0.0]", "location: [15.0, 22.0]"))
+    _touch_later(path)
+    with pytest.raises(ScenarioError, match="'location' must be \\[3\\] finite numbers") as info:
+        load_frame(s, "650", TS, images=False)
+    assert str(path) in str(info.value)
+
+
+def test_kept_pose_is_a_copy_and_a_deleted_yaml_fails(mini):
+    s = _scenario(mini)
+    first = load_lidar_pose(s, "650", TS)
+    first[0, 3] = -1.0  # the caller's tensor, not the one kept
+    assert float(load_lidar_pose(s, "650", TS)[0, 3]) == pytest.approx(20.0)
+    path = s.cav_path("650") / f"{TS}.yaml"
+    path.unlink()
+    with pytest.raises(ScenarioError, match="YAML is missing"):
+        load_lidar_pose(s, "650", TS)
