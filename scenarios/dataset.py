@@ -623,8 +623,9 @@ def _camera_to_lidar(cam: dict, lidar_to_world: torch.Tensor, where: Path) -> to
 
 def _camera(
     data: dict, name: str, cav_dir: Path, timestamp: str, yaml_path: Path, lidar_to_world: torch.Tensor, *,
-    images: bool, image_size: tuple[int, int] | None, cached: bool = True
+    images: bool, image_size: tuple[int, int] | None, image_cache: Path | None
 ) -> CameraFrame:
+    """One camera of the frame; image_cache: the scenario's image cache folder (None reads the PNG itself)."""
     cam = data.get(name)
     if not isinstance(cam, dict):
         raise ScenarioError(
@@ -641,8 +642,7 @@ def _camera(
         also = (f"; {bundle.name} is there, but OPV2V-H's HDF5 image bundles are not read: keep the PNGs"
                 if bundle.is_file() else "")
         raise ScenarioError(f"{png}: camera image is missing (expected <timestamp>_{name}.png{also})")
-    pixels, (width, height) = _camera_pixels(png, image_size, images=images,
-                                             cache_dir=scenario_cache_dir(cav_dir.parent, "images") if cached else None)
+    pixels, (width, height) = _camera_pixels(png, image_size, images=images, cache_dir=image_cache)
     cx, cy = float(intrinsic[0, 2]), float(intrinsic[1, 2])
     if abs(2.0 * cx - width) > 1.0 or abs(2.0 * cy - height) > 1.0:
         raise ScenarioError(
@@ -684,9 +684,10 @@ def load_frame(
     speed = data.get("ego_speed", 0.0)
     if not isinstance(speed, int | float) or not math.isfinite(speed):
         raise ScenarioError(f"{yaml_path}: YAML 'ego_speed' is not a number")
+    image_cache = scenario_cache_dir(scenario.path, "images") if cached else None  # once, not per camera (22 us)
     cameras = tuple(
         _camera(data, name, cav_dir, timestamp, yaml_path, lidar_to_world, images=images, image_size=image_size,
-                cached=cached)
+                image_cache=image_cache)
         for name in CAMERA_NAMES
     )
     return CavFrame(
