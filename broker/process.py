@@ -56,6 +56,7 @@ from vogs_cp.errors import VogsCpError
 from vogs_cp.final_counts import write_final_counts
 from vogs_cp.lifeline import END_ROLE, LauncherWatch
 from vogs_cp.protocol import keys
+from vogs_cp.protocol.envelope import seal_delivery
 from vogs_cp.protocol.inbound import InboundQueue, Refused, inbound_limits, sender_of
 
 log = logging.getLogger(__name__)
@@ -443,7 +444,10 @@ class Broker:
 
     def _deliver(self, delivery: Delivery) -> None:
         packet = delivery.packet
-        attachment = json.dumps({"t_delivery_ns": delivery.t_delivery_ns, "latency_ms": delivery.latency_ms})
+        fields: dict[str, object] = {"t_delivery_ns": delivery.t_delivery_ns, "latency_ms": delivery.latency_ms}
+        if self.signer is not None:  # the receiver takes only what the channel model delivered (envelope's seal)
+            fields["seal"] = seal_delivery(packet.data, signer=self.signer).hex()
+        attachment = json.dumps(fields)
         self._put(
             keys.key("rx", run=self.config.run_id, dst=packet.receiver, src=packet.sender),
             packet.data,

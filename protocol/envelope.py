@@ -29,6 +29,7 @@ from typing import TYPE_CHECKING, Any
 
 import msgpack
 import numpy as np
+from cryptography.exceptions import InvalidSignature
 
 from vogs_cp.protocol.errors import ProtocolError
 from vogs_cp.protocol.messages import (
@@ -467,6 +468,40 @@ def verify_header(data: bytes | bytearray | memoryview, *, verifier: Verifier, n
 def peek_header(data: bytes | bytearray | memoryview) -> PacketHeader:
     """The routing fields of a message, without decoding its payload or checking its signature."""
     return _routing(_Frame(data))
+
+
+# What the broker signs of each packet it delivers on rx: the sender's signature, which covers the packet whole,
+# under a context of its own (a delivery seal is no message). Only the broker delivers, so a packet on rx without
+# the broker's seal came from somewhere else (a client copying tx onto rx ahead of the channel model).
+_SEAL_CONTEXT = b"vogs-cp delivery seal v1\0"
+
+
+def _sender_signature(packet: bytes | bytearray | memoryview) -> bytes:
+    frame = _Frame(packet)
+    if not frame.signed:
+        raise ProtocolError(reason="unsigned", message="an unsigned packet cannot be sealed")
+    return bytes(frame.buf[frame.signed_end : frame.signed_end + SIGNATURE_BYTES])
+
+
+def seal_delivery(packet: bytes | bytearray | memoryview, *, signer: Signer) -> bytes:
+    """The broker's seal (64 bytes) of a signed packet it delivers: what the receiver checks with
+    ``check_delivery_seal`` before it takes the packet as delivered by the channel model."""
+    return signer.sign(_SEAL_CONTEXT + _sender_signature(packet))
+
+
+@_guard
+def check_delivery_seal(packet: bytes | bytearray | memoryview, *, seal: bytes | None, verifier: Verifier) -> None:
+    """ProtocolError unless ``seal`` is the broker's seal of ``packet`` (reason ``unsealed``: none came;
+    ``seal``: it does not match). The packet's own signature is checked apart, by ``decode``."""
+    if not seal:
+        raise ProtocolError(reason="unsealed", message="a packet on rx without the broker's delivery seal")
+    key = verifier.registry.get(BROKER_ID)
+    if key is None:
+        raise ProtocolError(reason="unknown_signer", message="no public key for the broker in the key registry")
+    try:
+        key.verify(bytes(seal), _SEAL_CONTEXT + _sender_signature(packet))
+    except InvalidSignature:
+        raise ProtocolError(reason="seal", message="the delivery seal is not the broker's of this packet") from None
 
 
 def _routing(frame: _Frame) -> PacketHeader:

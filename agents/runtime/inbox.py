@@ -30,8 +30,18 @@ from dataclasses import dataclass, field
 from vogs_cp import protocol
 from vogs_cp.agents.runtime.session import REFUSED, Event
 from vogs_cp.protocol import keys
+from vogs_cp.protocol.envelope import check_delivery_seal
 
 log = logging.getLogger(__name__)
+
+
+def _seal_of(attachment: bytes | None) -> bytes | None:
+    """The broker's delivery seal in an rx sample's attachment (JSON, ``seal`` in hex), None when there is none."""
+    try:
+        seal = json.loads(attachment)["seal"] if attachment else None
+        return bytes.fromhex(seal) if isinstance(seal, str) else None
+    except (ValueError, KeyError, TypeError):
+        return None
 
 
 class _OutOfWindow(protocol.ProtocolError):
@@ -114,6 +124,8 @@ class Inbox:
         self._check_window(header.frame)
         claim = (header.sender, header.seq)
         try:
+            if self.verifier is not None:  # delivered by the channel model, not copied onto rx by a client
+                check_delivery_seal(event.payload, seal=_seal_of(event.attachment), verifier=self.verifier)
             message = protocol.decode(event.payload, verifier=self.verifier)
             if not isinstance(message, protocol.GaussianPacket) or message.receiver != self.me:
                 raise protocol.ProtocolError("not a Gaussian packet for this ego", reason="wrong_receiver")

@@ -61,6 +61,7 @@ class Event:
     payload: bytes
     t_arrival_wall_ns: int
     joined: bool = True  # for "alive": token appeared (True) or vanished (False)
+    attachment: bytes | None = None  # what the sample carried beside its payload (rx: the broker's delivery)
 
 
 class Bus:
@@ -126,12 +127,14 @@ class Bus:
         expr = keys.wildcard(name, run=self.run, **fixed)
 
         def on_sample(sample: zenoh.Sample) -> None:
-            t_wall_ns, key, payload = time.time_ns(), str(sample.key_expr), sample.payload
+            t_wall_ns, key, payload, attachment = time.time_ns(), str(sample.key_expr), sample.payload, sample.attachment
             try:
                 sender = sender_of(name, keys.parse(name, key))
             except ValueError:
                 sender = ""
-            self._offer(name, sender, len(payload), lambda: Event(name, key, payload.to_bytes(), t_wall_ns))
+            self._offer(name, sender, len(payload), lambda: Event(
+                name, key, payload.to_bytes(), t_wall_ns,
+                attachment=attachment.to_bytes() if attachment is not None else None))
 
         handler = zenoh.handlers.Callback(on_sample, indirect=False)
         self._subscribers.append(self.session.declare_subscriber(expr, handler))

@@ -3,6 +3,8 @@ refusal is counted by kind and reason."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -11,16 +13,20 @@ from vogs_cp import protocol
 from vogs_cp.agents.runtime.inbox import Inbox
 from vogs_cp.agents.runtime.session import REFUSED, Event
 from vogs_cp.protocol import keys
+from vogs_cp.protocol.envelope import seal_delivery
 from vogs_cp_core import Gaussians
 
 RUN = "r1"
 ROI = ((-10.0, -10.0, -3.0), (10.0, 10.0, 1.0))
 
 
+BROKER = protocol.Signer(protocol.BROKER_ID, protocol.generate_keypair()[0])  # seals what rx() delivers
+
+
 @pytest.fixture()
 def ids():
-    signers = {i: protocol.Signer(i, protocol.generate_keypair()[0])
-               for i in ("493", "941", protocol.LAUNCHER_ID, protocol.BROKER_ID)}
+    signers = {i: protocol.Signer(i, protocol.generate_keypair()[0]) for i in ("493", "941", protocol.LAUNCHER_ID)}
+    signers[protocol.BROKER_ID] = BROKER
     return signers, protocol.KeyRegistry({i: s.public_key for i, s in signers.items()})
 
 
@@ -31,8 +37,14 @@ def gaussians(n: int = 4) -> Gaussians:
                      torch.full((n,), 0.5), sem)
 
 
-def rx(data: bytes, *, src: str = "941", dst: str = "493") -> Event:
-    return Event("rx", keys.key("rx", run=RUN, dst=dst, src=src), data, 0)
+def rx(data: bytes, *, src: str = "941", dst: str = "493", sealed: bool = True) -> Event:
+    """``data`` on rx as the broker delivers it: sealed by the broker when it is a signed packet and ``sealed``."""
+    try:
+        seal = seal_delivery(data, signer=BROKER).hex() if sealed else None
+    except protocol.ProtocolError:  # not a signed packet: the broker would not have delivered it, nothing to seal
+        seal = None
+    attachment = json.dumps({"latency_ms": 0.0, **({"seal": seal} if seal else {})}).encode()
+    return Event("rx", keys.key("rx", run=RUN, dst=dst, src=src), data, 0, attachment=attachment)
 
 
 def control(kind: str, data: bytes, **fields: str) -> Event:
@@ -45,6 +57,31 @@ def packet(frame: int = 0, seq: int = 0, n: int = 4) -> protocol.GaussianPacket:
 
 def inbox(registry) -> Inbox:
     return Inbox(latency_ms=lambda frame, t: None, me="493", verifier=protocol.Verifier(registry))
+
+
+@pytest.mark.parametrize("copy_first", [True, False])
+def test_a_packet_on_rx_without_the_brokers_seal_is_refused_and_never_displaces_the_delivered_one(ids, copy_first):
+    """A client that copies a genuine packet from tx onto rx ahead of the channel model (an insider behind a router
+    without the run's access control): it has no seal of the broker's, so it is refused (``unsealed``) before its
+    signature or replay state is looked at, and the broker's delivery of the same packet is taken when it comes.
+    A seal of another packet does not fit (``seal``)."""
+    signers, registry = ids
+    box = inbox(registry)
+    real = protocol.encode(packet(n=4), signer=signers["941"])
+    other = protocol.encode(packet(seq=1, n=2), signer=signers["941"])
+    copies = [rx(real, sealed=False), Event("rx", rx(real).key, real, 0, attachment=rx(other).attachment)]
+    for event in (copies + [rx(real)] if copy_first else [rx(real)] + copies):
+        try:
+            box.add(event)
+        except protocol.ProtocolError:
+            pass
+    (kept,) = box.packets(0)
+    assert (kept.sender, kept.seq, len(kept.message.gaussians)) == ("941", 0, 4)
+    assert box.dropped == {"rx/unsealed": 1, "rx/seal": 1}
+    assert box.rejected.get(0, {}) == {}
+    unsigned = Inbox(latency_ms=lambda frame, t: None, me="493")  # --no-sign: no keys, nothing sealed or checked
+    unsigned.add(rx(protocol.encode(packet(n=4)), sealed=False))
+    assert len(unsigned.packets(0)) == 1
 
 
 @pytest.mark.parametrize("forgery_first", [True, False])

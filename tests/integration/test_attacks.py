@@ -132,7 +132,7 @@ def test_forgeries_change_nothing_and_are_counted(runner):
     assert forger.copied > 0
     dropped = attacked["dropped_by_reason"]
     for reason in ("stats/unsigned", "stats/signature", "flush/signature", "beacon/signature", "clock/signature",
-                   "rx/signature", "tx/signature"):
+                   "rx/unsealed", "tx/signature"):  # on rx: no broker's seal, so refused before its signature
         assert dropped.get(reason, 0) > 0, (reason, dropped)
     for key in ("iou", "miou", "packets_by_status", "mean_bytes_per_message"):
         assert attacked[key] == clean.summary()[key]
@@ -199,16 +199,17 @@ def test_an_insider_with_one_senders_login_changes_nothing_the_router_drops_it(r
     assert insider.republished > 0  # it heard its own flushes, and put every one on the ego's key
     assert _strip_wall(rows) == _strip_wall(clean.rows())
     assert summary["dropped_by_reason"] == {}  # the router dropped all of it: no process even saw it
-    # Without the router's access control the same insider gets through: its packets are fused in place of
-    # the real ones (whose delivery is then a replay), and only the ego's receiver check stops the flushes.
-    # It starts once the frames run: before, its spoofed tokens of the ego and a sender tell the launcher they
-    # are ready while they are still loading, and the clock ticks no one hears stall the run (seen here).
+    # Without the router's access control the same insider reaches the ego, and the ego's own checks hold: its
+    # packets on rx carry no seal of the broker's (refused as unsealed, before their signature and replay state,
+    # so the broker's delivery of the real packet is taken; before the seal they were fused in place of the real
+    # ones), and the receiver check stops the flushes. It starts once the frames run: before, its spoofed tokens
+    # of the ego and a sender tell the launcher they are ready while they are still loading, and the clock ticks
+    # no one hears stall the run (seen here).
     summary, rows, insider = _attacked_by_an_insider(runner, "insider-no-acl", *access_control_off(runner.tmp_path),
                                                      once_running=True)
-    assert _strip_wall(rows) != _strip_wall(clean.rows())
-    assert any(e["sender"] == insider.sender and e["n_gaussians"] == 50 for row in rows for e in row["rx"])
+    assert _strip_wall(rows) == _strip_wall(clean.rows())
     assert summary["dropped_by_reason"].get("flush/wrong_receiver", 0) > 0, summary["dropped_by_reason"]
-    assert summary["dropped_by_reason"].get("rx/replay", 0) > 0, summary["dropped_by_reason"]
+    assert summary["dropped_by_reason"].get("rx/unsealed", 0) > 0, summary["dropped_by_reason"]
 
 
 def test_a_client_without_the_runs_login_cannot_connect(runner):
