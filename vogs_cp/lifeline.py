@@ -36,6 +36,11 @@ STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT, signal.SIGHUP)
 _PR_SET_PDEATHSIG = 1
 # the launcher's Stats (on stats/launcher, frame 0, signed like its start) that ends the run for every process
 END_ROLE = "end"
+# the launcher's Stats (on stats/launcher, after each virtual-clock tick) that says which frame it ticked and when,
+# on its wall clock: a rejoining agent, a fresh process without replay state, takes no tick below the newest frame
+# of a fresh one (an old genuine tick replayed to it would pass its checks)
+TICKED_ROLE = "ticked"
+TICKED_FRESH_S = 5.0  # a ticked Stats older than this (or this far ahead: another host's clock) is not taken
 LAUNCHER_ENDED = "the launcher ended the run"
 LAUNCHER_GONE = ("the launcher left the run (its liveliness token went: it ended, died, or nothing came from it for "
                  "longer than Zenoh's lease)")

@@ -47,7 +47,7 @@ from vogs_cp.agents.runtime.stall import StallWatch
 from vogs_cp.broker.link_stats import LINKS_FILE
 from vogs_cp.errors import VogsCpError
 from vogs_cp.final_counts import read_final_counts
-from vogs_cp.lifeline import END_ROLE, STOP_SIGNALS
+from vogs_cp.lifeline import END_ROLE, STOP_SIGNALS, TICKED_ROLE
 from vogs_cp.protocol import keys
 from vogs_cp.protocol.names import REALTIME, VIRTUAL
 
@@ -701,6 +701,9 @@ def _drive(launch: Launch, progress: bool) -> None:
         if launch.config.clock == VIRTUAL:
             clock = protocol.Clock(frame, capture_time_ns(frame, launch.resolved.capture_ns))
             launch.bus.put("clock", protocol.encode(clock, signer=mine.signer if mine else None))
+            ticked = protocol.Stats(protocol.LAUNCHER_ID, frame, TICKED_ROLE, {"t_wall_ns": float(time.time_ns())})
+            launch.bus.put("stats", protocol.encode(ticked, signer=mine.signer if mine else None),
+                           agent=protocol.LAUNCHER_ID)  # a rejoining agent's lower bound (lifeline.TICKED_ROLE)
     while finished < resolved.n_frames:
         wait_done(finished)
     bar.close()

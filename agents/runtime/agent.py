@@ -355,9 +355,15 @@ class VehicleAgent:
         if not self.setup.rejoin:
             return 0
         if self.config.clock == VIRTUAL:
+            # A fresh process has no replay state: an old genuine tick replayed to it would pass. It takes no tick
+            # below the newest frame the launcher says, signed and fresh, it has ticked (TICKED_ROLE).
             self.inbox.behind = self.inbox.ahead = len(self.timestamps)  # any tick of the run, until the first
-            self._wait(lambda: bool(self.inbox.ticks), timeout_s=TICK_WAIT_S, what="a clock tick to rejoin at")
-            first = min(self.inbox.ticks)
+            self._wait(lambda: self.inbox.ticked is not None, timeout_s=TICK_WAIT_S,
+                       what="the launcher's word of its newest tick, to rejoin at")
+            bound = self.inbox.ticked
+            self._wait(lambda: any(t >= bound for t in self.inbox.ticks), timeout_s=TICK_WAIT_S,
+                       what=f"a clock tick of frame {bound} or later, to rejoin at")
+            first = min(t for t in self.inbox.ticks if t >= bound)
             self.inbox.behind, self.inbox.ahead = Inbox.behind, INBOX_AHEAD[VIRTUAL]
         else:
             first = self.pacer.newest_captured(time.time_ns()) + 1

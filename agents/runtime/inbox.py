@@ -23,12 +23,14 @@ from __future__ import annotations
 
 import json
 import logging
+import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 from vogs_cp import protocol
 from vogs_cp.agents.runtime.session import REFUSED, Event
+from vogs_cp.lifeline import TICKED_FRESH_S, TICKED_ROLE
 from vogs_cp.protocol import keys
 from vogs_cp.protocol.envelope import check_delivery_seal
 
@@ -78,6 +80,7 @@ class Inbox:
     dropped: Counter = field(default_factory=Counter)  # "<kind>/<reason>" -> messages refused
     late_control: Counter = field(default_factory=Counter)  # "<kind>" -> the run's own, verified, out of window
     start_wall_ns: int | None = None  # real-time clock: frame 0's wall time, from the launcher's start Stats
+    ticked: int | None = None  # the newest frame the launcher said, freshly, it ticked (a rejoining agent's bound)
     closed_frame: int | None = None  # the ego's last closed frame
 
     def add(self, event: Event) -> None:
@@ -145,6 +148,9 @@ class Inbox:
         if isinstance(message, protocol.Stats) and message.agent == protocol.LAUNCHER_ID:
             if message.role == "start" and "t0_wall_ns" in message.counters:  # the launcher's: frame 0's wall time
                 self.start_wall_ns = int(message.counters["t0_wall_ns"])
+            elif (message.role == TICKED_ROLE and "t_wall_ns" in message.counters
+                  and abs(time.time_ns() - message.counters["t_wall_ns"]) <= TICKED_FRESH_S * 1e9):
+                self.ticked = max(message.frame, self.ticked if self.ticked is not None else -1)
             return
         if isinstance(message, protocol.Flush) and message.receiver != self.me:
             # the broker's genuine flush of another receiver, republished on this vehicle's key (an insider)

@@ -292,3 +292,30 @@ def test_a_flooded_bus_refuses_beyond_its_caps_and_hands_the_counts_on(zenoh_shm
             box.add(event)
     assert box.dropped == {"beacon/queue_full": 7, "beacon/too_large": 1} == bus.dropped
     assert sum(e.kind == REFUSED for e in events) <= 2
+
+
+def test_a_rejoining_agent_takes_its_lower_bound_only_from_a_fresh_ticked_word_of_the_launcher(ids):
+    """The launcher says after each tick which frame it ticked and when (TICKED_ROLE): a fresh process takes no
+    tick below the newest such frame, so an old genuine tick replayed to it cannot set it back. An old word (its
+    wall time past TICKED_FRESH_S) is no bound; an unsigned one or one signed with another key is refused."""
+    import time
+
+    from vogs_cp.lifeline import TICKED_FRESH_S, TICKED_ROLE
+
+    signers, registry = ids
+    box = inbox(registry)
+
+    def ticked(frame: int, age_s: float) -> Event:
+        word = protocol.Stats(protocol.LAUNCHER_ID, frame, TICKED_ROLE, {"t_wall_ns": float(time.time_ns() - age_s * 1e9)})
+        return control("stats", protocol.encode(word, signer=signers[protocol.LAUNCHER_ID]), agent=protocol.LAUNCHER_ID)
+
+    box.add(ticked(3, age_s=TICKED_FRESH_S + 20))  # replayed from long ago
+    assert box.ticked is None
+    box.add(ticked(12, age_s=0.1))
+    box.add(ticked(11, age_s=0.0))  # an older frame's word, late: the bound stays
+    assert box.ticked == 12
+    forged = protocol.Stats(protocol.LAUNCHER_ID, 40, TICKED_ROLE, {"t_wall_ns": float(time.time_ns())})
+    stranger = protocol.Signer(protocol.LAUNCHER_ID, protocol.generate_keypair()[0])  # not the run's launcher key
+    box.add(control("stats", protocol.encode(forged, signer=stranger), agent=protocol.LAUNCHER_ID))
+    box.add(control("stats", protocol.encode(forged), agent=protocol.LAUNCHER_ID))  # unsigned
+    assert box.ticked == 12 and box.dropped == {"stats/signature": 1, "stats/unsigned": 1}
