@@ -5,15 +5,15 @@ an unbounded queue and took the broker from 65 to 2,340 MB)."""
 
 from __future__ import annotations
 
-import time
 from dataclasses import dataclass
 
 import numpy as np
 import pytest
 import torch
+from recording_broker import RecordingBroker
 
 from vogs_cp import protocol
-from vogs_cp.broker.process import Broker, BrokerConfig, _Inbound
+from vogs_cp.broker.process import BrokerConfig
 from vogs_cp.protocol import inbound, keys
 from vogs_cp_core import Gaussians
 
@@ -21,12 +21,11 @@ RUN, SENDER, EGO = "r1", "641", "650"
 ROI_MIN, ROI_MAX = (-20.0, -20.0, -2.3), (20.0, 20.0, 0.9)
 
 
-class _Recorder(Broker):
-    """The broker with its publications recorded instead of put on a session, and its verifier counting."""
+class _Recorder(RecordingBroker):
+    """The recording broker with its verifier counting the signatures it checks."""
 
     def __init__(self, registry) -> None:
         super().__init__(BrokerConfig(RUN, registry=registry))
-        self.published: list[tuple[str, bytes]] = []
         self.checked = 0
         verify = self.verifier.verify
 
@@ -35,13 +34,6 @@ class _Recorder(Broker):
             return verify(**kwargs)
 
         self.verifier.verify = counting
-
-    def _put(self, key: str, data: bytes, *, attachment: bytes | None = None) -> None:
-        self.published.append((key, data))
-
-    def feed(self, kind: str, key: str, payload: bytes = b"", *, joined: bool = True) -> None:
-        self._handle(_Inbound(kind, key, payload, time.time_ns(), joined))
-        self._run_due_timers()
 
     def broker_stats(self) -> list[protocol.Stats]:
         return [protocol.decode(data) for key, data in self.published if key == keys.key("stats", run=RUN,

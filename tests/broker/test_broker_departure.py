@@ -11,10 +11,11 @@ import time
 import numpy as np
 import pytest
 import torch
+from recording_broker import RecordingBroker
 
 from vogs_cp import protocol
 from vogs_cp.broker import process
-from vogs_cp.broker.process import Broker, BrokerConfig, _Inbound
+from vogs_cp.broker.process import BrokerConfig
 from vogs_cp.protocol import keys
 from vogs_cp_core import Gaussians
 
@@ -22,19 +23,9 @@ RUN, SENDER, EGO = "r1", "641", "650"
 ROI_MIN, ROI_MAX = (-20.0, -20.0, -2.3), (20.0, 20.0, 0.9)
 
 
-class _Recorder(Broker):
-    """The broker with its publications recorded instead of put on a session."""
-
+class _Recorder(RecordingBroker):
     def __init__(self) -> None:
         super().__init__(BrokerConfig(RUN))
-        self.published: list[tuple[str, bytes]] = []
-
-    def _put(self, key: str, data: bytes, *, attachment: bytes | None = None) -> None:
-        self.published.append((key, data))
-
-    def feed(self, kind: str, key: str, payload: bytes = b"", *, joined: bool = True) -> None:
-        self._handle(_Inbound(kind, key, payload, time.time_ns(), joined))
-        self._run_due_timers()
 
     def flushes(self) -> list[protocol.Flush]:
         return [protocol.decode(data) for key, data in self.published if key.startswith(f"vogs/{RUN}/flush/")]

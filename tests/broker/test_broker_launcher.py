@@ -4,36 +4,26 @@ the run, and `vogs-cp broker` stops on either. In-process, without Zenoh; `lifel
 
 from __future__ import annotations
 
-import time
+from recording_broker import RecordingBroker
 
 from vogs_cp import protocol
-from vogs_cp.broker.process import Broker, BrokerConfig, _Inbound
+from vogs_cp.broker.process import BrokerConfig
 from vogs_cp.lifeline import END_ROLE, LAUNCHER_ENDED, LAUNCHER_GONE, LauncherWatch
 from vogs_cp.protocol import keys
 
 RUN, SENDER = "r1", "641"
 
 
-class _Recorder(Broker):
-    """The broker with its publications dropped instead of put on a session."""
-
-    def _put(self, key: str, data: bytes, *, attachment: bytes | None = None) -> None:
-        pass
-
-    def feed(self, kind: str, key: str, payload: bytes = b"", *, joined: bool = True) -> None:
-        self._handle(_Inbound(kind, key, payload, time.time_ns(), joined))
-
-
-def _token(broker: _Recorder, agent: str, joined: bool) -> None:
+def _token(broker: RecordingBroker, agent: str, joined: bool) -> None:
     broker.feed("alive", keys.key("alive", run=RUN, agent=agent), joined=joined)
 
 
-def _stats(broker: _Recorder, message: protocol.Stats, signer: protocol.Signer | None = None) -> None:
+def _stats(broker: RecordingBroker, message: protocol.Stats, signer: protocol.Signer | None = None) -> None:
     broker.feed("stats", keys.key("stats", run=RUN, agent=message.agent), protocol.encode(message, signer=signer))
 
 
 def test_the_launchers_token_going_is_the_launcher_leaving():
-    broker = _Recorder(BrokerConfig(RUN))
+    broker = RecordingBroker(BrokerConfig(RUN))
     told = []
     broker.launcher.on_left(lambda: told.append(broker.launcher.left))
     _token(broker, SENDER, True)
@@ -49,7 +39,7 @@ def test_the_launchers_end_of_the_run_counts_only_signed_by_the_launcher(tmp_pat
     launcher, forger = (protocol.Signer(protocol.LAUNCHER_ID, protocol.generate_keypair()[0]) for _ in range(2))
     registry = protocol.KeyRegistry({protocol.LAUNCHER_ID: launcher.public_key})
     registry.save(tmp_path / "registry.json")
-    broker = _Recorder(BrokerConfig(RUN, registry=tmp_path / "registry.json"))
+    broker = RecordingBroker(BrokerConfig(RUN, registry=tmp_path / "registry.json"))
     end = protocol.Stats(protocol.LAUNCHER_ID, 0, END_ROLE, {"complete": 1.0})
     _stats(broker, end)  # unsigned
     _stats(broker, end, signer=forger)  # in the launcher's name, with another key
