@@ -15,7 +15,9 @@ bus's bounded queue hands on what it refused (``session.REFUSED`` events, added 
 message of the run's own processes outside the window's start (a flush, beacon or Stats of a frame this vehicle has closed, common under the real-time clock)
 is no forgery: it is counted apart in ``late_control`` ("<kind>"); one too far ahead is refused. A packet of the frame the ego closed last
 is set aside in ``late`` for the ego to take; one of an older frame is dropped (counted in ``late_control``).
-A flush must name this vehicle as its receiver (``flush/wrong_receiver``: the broker's genuine flush of another
+A packet on rx must carry the broker's delivery seal (``protocol.envelope.check_delivery_seal``, before its own
+signature: ``rx/unsealed``, ``rx/seal``), so nothing reaches the ego ahead of the channel model. A flush must
+name this vehicle as its receiver (``flush/wrong_receiver``: the broker's genuine flush of another
 receiver, republished here), and the first flush kept of a frame stays (``flush/duplicate``).
 """
 
