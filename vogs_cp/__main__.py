@@ -1,3 +1,4 @@
 from vogs_cp.cli import entry
 
-entry()
+if __name__ == "__main__":
+    entry()

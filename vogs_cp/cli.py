@@ -101,7 +101,11 @@ def entry() -> None:
     processes (FAST_EXIT) leave without the interpreter's teardown, which takes torch and rerun about a
     second per process (five processes a run): what they write is closed and flushed by then, and only
     the log handlers and the standard streams are flushed here."""
-    argv = sys.argv[1:]
+    run_and_exit(sys.argv[1:])
+
+
+def run_and_exit(argv: list[str]) -> None:
+    """``main(argv)``, then exit with its code (``entry``; a forked agent, agents/launch/forked.py)."""
     code = main(argv)
     if argv and argv[0] in FAST_EXIT:
         logging.shutdown()

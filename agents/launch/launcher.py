@@ -23,6 +23,7 @@ from vogs_cp import protocol
 from vogs_cp.agents.config import RUN_MARKER, RunConfig, broker_argv, config_to_argv
 from vogs_cp.agents.launch.children import log_tail, spawn, stop_processes
 from vogs_cp.agents.launch.cputime import CpuMeter
+from vogs_cp.agents.launch.forked import ForkedProcess, spawn_forked, start_server
 from vogs_cp.agents.launch.resolve import ResolvedRun, resolve_run
 from vogs_cp.agents.launch.summary import build_summary
 from vogs_cp.agents.recording import (
@@ -73,7 +74,7 @@ class LaunchError(VogsCpError):
 @dataclass
 class Child:
     name: str
-    proc: subprocess.Popen
+    proc: subprocess.Popen | ForkedProcess
     log_path: Path
     critical: bool  # the run fails if it dies (broker, egos)
     reported: bool = False
@@ -250,7 +251,11 @@ def _start(launch: Launch, name: str, argv: list[str], *, critical: bool) -> Chi
             fds = (pipe_with(launch.secrets.credentials[identity].to_json()),)
             argv += ["--secrets-fd", str(fds[0])]
     try:
-        child = Child(name, spawn(argv, log_path=log_path, pass_fds=fds, prefix=prefix), log_path, critical)
+        if name == "broker" or prefix:
+            proc = spawn(argv, log_path=log_path, pass_fds=fds, prefix=prefix)
+        else:  # a local agent: forked with its imports done (agents/launch/forked.py)
+            proc = spawn_forked(argv, log_path=log_path, pass_fds=fds)
+        child = Child(name, proc, log_path, critical)
     finally:
         for fd in fds:
             os.close(fd)
@@ -436,6 +441,8 @@ def launch_run(config: RunConfig, *, say: Callable[[str], None] | None = None) -
 
     progress = say is not None
     say = say or (lambda text: None)
+    if not config.host_prefix:  # the agents' fork server imports them while this process resolves the run
+        start_server()
     rerun_spec = parse_rerun_spec(resolve_rerun(config.rerun, config.out))
     resolved = resolve_run(config, say=say)
     for warning in resolved.warnings:

@@ -22,6 +22,7 @@ import torch
 from vogs_cp import protocol
 from vogs_cp.agents.checkpoints import resolve_device, resolve_models
 from vogs_cp.agents.config import RunConfig
+from vogs_cp.agents.recording import parse_rerun_spec
 from vogs_cp.agents.records import (
     FRAMES_FILE,
     TX_FILE,
@@ -38,7 +39,6 @@ from vogs_cp.agents.runtime.inbox import Inbox
 from vogs_cp.agents.runtime.inputs import InputLog
 from vogs_cp.agents.runtime.models import make_encoder, make_fusion
 from vogs_cp.agents.runtime.pacing import REALTIME, VIRTUAL, FramePacer
-from vogs_cp.agents.runtime.scene import open_scene_logger
 from vogs_cp.agents.runtime.sender import Sender, beacon_pose
 from vogs_cp.agents.runtime.session import SESSION_LOST_EXIT, Bus, SessionLost
 from vogs_cp.agents.runtime.shedding import LoadShedder
@@ -156,9 +156,13 @@ class VehicleAgent:
         fusion = make_fusion(fusion_name, device=device, checkpoint=config.checkpoint) if is_ego else None
         self.closer = EgoFrameCloser(self.cav, self.grid, fusion, self.encoder.name, config.deadline_ms,
                                      config.latency_compensation, config.comm_range_m) if is_ego else None
-        self.viz = open_scene_logger(setup.rerun, recording_id=setup.recording_id or setup.run_id,
-                                     process_name=self.cav, out=self.out, grid=self.grid,
-                                     ego=self.cav if self.cav == setup.egos[0] else None)
+        self.viz = None
+        if parse_rerun_spec(setup.rerun).mode != "none":  # rerun only for a recording: its import takes 0.5 s of
+            from vogs_cp.agents.runtime.scene import open_scene_logger  # CPU and starts 3 threads
+
+            self.viz = open_scene_logger(setup.rerun, recording_id=setup.recording_id or setup.run_id,
+                                         process_name=self.cav, out=self.out, grid=self.grid,
+                                         ego=self.cav if self.cav == setup.egos[0] else None)
         # A sender refines only the anchors its receivers' ROIs can get (agents/runtime/encoding.py).
         staged = self.closer is None and getattr(self.encoder, "staged", False)
         self.anchors = self.encoder.anchors() if staged else None

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import signal
+import textwrap
 import threading
 import time
 from pathlib import Path
@@ -282,9 +283,31 @@ class RssSampler(threading.Thread):
 # messages, not with the flood's length (measured: 64 MB at most without the flood, 135 MB with it, 1 MB of that
 # after the first 25 packets).
 FLOOD_PACKETS, FLOOD_MB = 150, 32
-FLOOD_LEAST = 50  # packets the run must take before it ends (1.6 GB; on 2 shared cores it took 87 to 150)
+FLOOD_LEAST = 50  # packets the run takes before its frames start (1.6 GB; the ego's start waits for them)
 FLOOD_GROWTH_MB = 100  # at most, over the broker's peak in the same run without the flood
 FLOOD_PLATEAU_MB = FLOOD_MB  # at most, from the peak over the first 25 packets (0.8 GB) to the peak over all
+
+
+GATED_CAV_ENV = "VOGS_CP_TEST_GATED_CAV"
+
+
+def gate_hook(folder: Path, gate: Path) -> dict[str, str]:
+    """A sitecustomize.py that holds one agent's start (the one named by VOGS_CP_TEST_GATED_CAV) until ``gate``
+    exists: the run's frames start only then, whatever the agents' speed (the virtual clock's rows are the
+    same)."""
+    folder.mkdir()
+    (folder / "sitecustomize.py").write_text(textwrap.dedent(f"""
+        import os, sys, time
+        if "agent" in sys.argv and os.environ.get("{GATED_CAV_ENV}") in sys.argv:
+            from vogs_cp.agents.runtime import agent
+            start = agent.VehicleAgent.start
+            def gated_start(self):
+                while not os.path.exists({str(gate)!r}):
+                    time.sleep(0.05)
+                start(self)
+            agent.VehicleAgent.start = gated_start
+    """))
+    return {"PYTHONPATH": str(folder)}
 
 
 def test_a_flood_of_oversized_far_future_packets_keeps_the_broker_flat(runner):
@@ -300,7 +323,8 @@ def test_a_flood_of_oversized_far_future_packets_keeps_the_broker_flat(runner):
     off = access_control_off(runner.tmp_path)  # the broker's own bounds, not the router's access control
     args = ("--frames", "40", "--seed", "5", *off)
     proc, clean_out = runner.start(*args, name="clean")
-    clean_sampler = RssSampler(wait_for_run_json(clean_out, proc)["broker_pid"])
+    clean_run = wait_for_run_json(clean_out, proc)
+    clean_sampler = RssSampler(clean_run["broker_pid"])
     clean_sampler.start()
     assert proc.wait(timeout=300) == 0, (runner.tmp_path / "clean.log").read_text()[-3000:]
     clean_sampler.stop.set()
@@ -308,7 +332,9 @@ def test_a_flood_of_oversized_far_future_packets_keeps_the_broker_flat(runner):
     clean_rows = [json.loads(line) for line in (clean_out / "frames.jsonl").read_text().splitlines()]
     clean_peak = max(clean_sampler.samples)
 
-    proc, out = runner.start(*args, name="flood")
+    gate = runner.tmp_path / "flood-in"  # the ego is ready only once the flood's least is in: a run as fast as
+    hook = gate_hook(runner.tmp_path / "hook", gate)  # the agents' start is no shorter than the flood then
+    proc, out = runner.start(*args, name="flood", env={**hook, GATED_CAV_ENV: clean_run["ego"]})
     run = wait_for_run_json(out, proc)  # the broker listens; the agents may still load their models
     sender = next(a for a in run["agents"] if a != run["ego"])
     stranger = protocol.Signer(sender, protocol.generate_keypair()[0])
@@ -334,9 +360,12 @@ def test_a_flood_of_oversized_far_future_packets_keeps_the_broker_flat(runner):
             sent += 1
             if sent == 25:
                 early_peak = max(sampler.samples)
+            if sent == FLOOD_LEAST:
+                gate.touch()
         time.sleep(1.0)  # the broker is done with what it took
         samples = list(sampler.samples)
     finally:
+        gate.touch()
         session.close()
         assert proc.wait(timeout=300) == 0, (runner.tmp_path / "flood.log").read_text()[-3000:]
         sampler.stop.set()
@@ -370,10 +399,15 @@ def protocol_gaussians(n: int):
                      torch.full((n,), 0.5), sem)
 
 
+def _parent(pid: int) -> int:
+    return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+
+
 def test_killing_the_launcher_with_sigkill_stops_every_child(runner):
     proc, out = runner.start("--frames", "20", name="orphans")
     run = wait_for_run_json(out, proc)
     pids = [run["broker_pid"], *run["agents"].values()]
+    pids += {_parent(pid) for pid in run["agents"].values()} - {proc.pid}  # the fork server (agents/launch/forked.py)
     proc.send_signal(signal.SIGKILL)
     proc.wait(timeout=10)
     deadline = time.monotonic() + 15
