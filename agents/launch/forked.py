@@ -75,6 +75,12 @@ def start_server() -> None:
                 os.environ[key] = value
 
 
+def stop_server() -> None:
+    """Stop this process's fork server, if it runs (a caller of ``launch_run`` done with its runs: a launcher
+    that ends takes its server along by itself)."""
+    multiprocessing.forkserver._forkserver._stop()  # private, but what CPython's own tests stop it with
+
+
 class _Inherited:
     """A descriptor handed to the forked child (its number there may differ)."""
 

@@ -12,11 +12,19 @@ import sys
 import textwrap
 import time
 
+import pytest
 from proc_helpers import pid_alive
 
-from vogs_cp.agents.launch.forked import spawn_forked
+from vogs_cp.agents.launch.forked import spawn_forked, stop_server
 
 REPORT_ENV = "VOGS_CP_TEST_FORK_REPORT"
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _server_stops():
+    """The fork server these tests start in the pytest process ends with them, not with the session."""
+    yield
+    stop_server()
 
 
 def report_hook(folder) -> dict[str, str]:

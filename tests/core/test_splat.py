@@ -100,7 +100,9 @@ def test_torch_gradients_equal_reference_and_pass_gradcheck(mode):
         g = Gaussians(means, scales, rotations, opacities, semantics)
         return splat(g, grid, empty=e, mode=mode, backend="torch", radius_sigmas=2.5)
 
-    assert torch.autograd.gradcheck(f, (*leaves, weight), eps=1e-6, atol=1e-5)
+    # fast mode: the Jacobian against finite differences along random directions (the whole Jacobian took 416
+    # backward passes, 5-9 s on 2 cores); the gradients themselves are held to the reference's above
+    assert torch.autograd.gradcheck(f, (*leaves, weight), eps=1e-6, atol=1e-5, fast_mode=True)
 
 
 @pytest.mark.parametrize("backend", ("reference", "torch", "numba"))

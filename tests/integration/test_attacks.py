@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import signal
-import textwrap
 import threading
 import time
 from pathlib import Path
@@ -18,6 +17,7 @@ import pytest
 import zenoh
 from proc_helpers import pid_alive
 from test_run import _strip_wall
+from test_runtime import SLOW_CAV_ENV, late_start_hook
 
 from vogs_cp import protocol
 from vogs_cp.broker.zenoh_config import make_config
@@ -288,28 +288,6 @@ FLOOD_GROWTH_MB = 100  # at most, over the broker's peak in the same run without
 FLOOD_PLATEAU_MB = FLOOD_MB  # at most, from the peak over the first 25 packets (0.8 GB) to the peak over all
 
 
-GATED_CAV_ENV = "VOGS_CP_TEST_GATED_CAV"
-
-
-def gate_hook(folder: Path, gate: Path) -> dict[str, str]:
-    """A sitecustomize.py that holds one agent's start (the one named by VOGS_CP_TEST_GATED_CAV) until ``gate``
-    exists: the run's frames start only then, whatever the agents' speed (the virtual clock's rows are the
-    same)."""
-    folder.mkdir()
-    (folder / "sitecustomize.py").write_text(textwrap.dedent(f"""
-        import os, sys, time
-        if "agent" in sys.argv and os.environ.get("{GATED_CAV_ENV}") in sys.argv:
-            from vogs_cp.agents.runtime import agent
-            start = agent.VehicleAgent.start
-            def gated_start(self):
-                while not os.path.exists({str(gate)!r}):
-                    time.sleep(0.05)
-                start(self)
-            agent.VehicleAgent.start = gated_start
-    """))
-    return {"PYTHONPATH": str(folder)}
-
-
 def test_a_flood_of_oversized_far_future_packets_keeps_the_broker_flat(runner):
     """Up to 150 packets of about 32 MB each (frame 999999, signed with a stranger's key) on one sender's tx key,
     put as fast as the router takes them (congestion control BLOCK) from the moment the broker listens until the
@@ -333,8 +311,9 @@ def test_a_flood_of_oversized_far_future_packets_keeps_the_broker_flat(runner):
     clean_peak = max(clean_sampler.samples)
 
     gate = runner.tmp_path / "flood-in"  # the ego is ready only once the flood's least is in: a run as fast as
-    hook = gate_hook(runner.tmp_path / "hook", gate)  # the agents' start is no shorter than the flood then
-    proc, out = runner.start(*args, name="flood", env={**hook, GATED_CAV_ENV: clean_run["ego"]})
+    (runner.tmp_path / "hook").mkdir()  # the agents' start is no shorter than the flood then
+    hook = late_start_hook(runner.tmp_path / "hook", until=gate)
+    proc, out = runner.start(*args, name="flood", env={**hook, SLOW_CAV_ENV: clean_run["ego"]})
     run = wait_for_run_json(out, proc)  # the broker listens; the agents may still load their models
     sender = next(a for a in run["agents"] if a != run["ego"])
     stranger = protocol.Signer(sender, protocol.generate_keypair()[0])

@@ -18,16 +18,19 @@ def assert_ok(result):
     assert result.returncode == 0, result.report()
 
 
-def slow_encoder_hook(folder, *, delay_s: float):
-    """A sitecustomize.py that makes one agent's encoder sleep: Python imports it at start-up in every child
-    process whose PYTHONPATH holds ``folder``; it acts only in the agent named by VOGS_CP_TEST_SLOW_CAV."""
+def slow_encoder_hook(folder, *, delay_s: float, until=None):
+    """A sitecustomize.py that makes one agent's encoder sleep (while the file ``until`` does not exist, if
+    given): Python imports it at start-up in every child process whose PYTHONPATH holds ``folder``; it acts only
+    in the agent named by VOGS_CP_TEST_SLOW_CAV."""
+    until = None if until is None else str(until)
     (folder / "sitecustomize.py").write_text(textwrap.dedent(f"""
         import os, sys, time
         if "agent" in sys.argv and os.environ.get("{SLOW_CAV_ENV}") in sys.argv:
             from vogs_cp.agents.runtime import models
             fast = models.OracleEncoder.encode
             def slow(self, frame):
-                time.sleep({delay_s})
+                if {until!r} is None or not os.path.exists({until!r}):
+                    time.sleep({delay_s})
                 return fast(self, frame)
             models.OracleEncoder.encode = slow
     """))
@@ -87,8 +90,10 @@ def test_realtime_clock_fuses_packets_in_most_frames(runner):
     assert summary["dropped_by_reason"] == {}, summary["dropped_by_process"]
 
 
-def late_start_hook(folder, *, delay_s: float):
-    """A sitecustomize.py that holds one agent back for ``delay_s`` before it warms up (VOGS_CP_TEST_SLOW_CAV)."""
+def late_start_hook(folder, *, delay_s: float = 0.0, until=None):
+    """A sitecustomize.py that holds one agent (VOGS_CP_TEST_SLOW_CAV) back before it warms up: ``delay_s``, then
+    until the file ``until`` exists, if given."""
+    until = None if until is None else str(until)
     (folder / "sitecustomize.py").write_text(textwrap.dedent(f"""
         import os, sys, time
         if "agent" in sys.argv and os.environ.get("{SLOW_CAV_ENV}") in sys.argv:
@@ -96,6 +101,8 @@ def late_start_hook(folder, *, delay_s: float):
             start = agent.VehicleAgent.start
             def late(self):
                 time.sleep({delay_s})
+                while {until!r} is not None and not os.path.exists({until!r}):
+                    time.sleep(0.05)
                 return start(self)
             agent.VehicleAgent.start = late
     """))
@@ -109,7 +116,7 @@ def test_realtime_frame_zero_waits_for_an_agent_that_is_ready_late(runner, tmp_p
 
     scenario = open_dataset(default_scenario(cache_dir=cache_home / "vogs-cp")).scenarios[0]
     late = next(c for c in scenario.cav_ids if c != scenario.ego_id)
-    env = late_start_hook(tmp_path, delay_s=8.0)
+    env = late_start_hook(tmp_path, delay_s=4.0)  # longer than the frames (6 x 400 ms) and the grace (1 s)
     result = runner.run("--frames", "6", "--clock", "realtime", "--speed", "0.25", name="late",
                         env={**env, SLOW_CAV_ENV: late})
     assert_ok(result)
@@ -175,8 +182,10 @@ def test_encoder_and_fusion_run_on_cuda(runner):
     assert result.summary()["device"].startswith("cuda")
 
 
-def _rejoin_run(runner, *, clock_args: tuple[str, ...], frames: int, name: str, env: dict | None = None):
-    """Kill a sender a few frames in, start it again with run.json's rejoin command, let the run finish."""
+def _rejoin_run(runner, *, clock_args: tuple[str, ...], frames: int, name: str, env: dict | None = None,
+                gate=None):
+    """Kill a sender a few frames in, start it again with run.json's rejoin command, let the run finish.
+    ``gate``: a file made once the restarted sender says it is ready."""
     import json
     import os
     import shlex
@@ -201,6 +210,9 @@ def _rejoin_run(runner, *, clock_args: tuple[str, ...], frames: int, name: str, 
                 with open(runner.tmp_path / f"{name}-rejoin.log", "wb") as log:
                     rejoiner = subprocess.Popen([sys.executable, "-m", "vogs_cp", *argv[1:]], stdout=log,
                                                 stderr=subprocess.STDOUT, env={**os.environ, "OMP_NUM_THREADS": "1"})
+            elif gate is not None and rejoiner is not None and not gate.exists() \
+                    and "step: ready" in (runner.tmp_path / f"{name}-rejoin.log").read_text(errors="replace"):
+                gate.touch()
             time.sleep(0.1)
         assert proc.wait(timeout=240) == 0, (runner.tmp_path / f"{name}.log").read_text()[-3000:]
         assert rejoiner is not None and rejoiner.wait(timeout=60) == 0, \
@@ -214,9 +226,11 @@ def _rejoin_run(runner, *, clock_args: tuple[str, ...], frames: int, name: str, 
 
 
 def test_a_killed_sender_rejoins_under_the_virtual_clock(runner, tmp_path):
-    # every agent of the run encodes 0.7 s a frame, so the run outlasts the restarted sender's start-up
-    env = {**slow_encoder_hook(tmp_path, delay_s=0.7), SLOW_CAV_ENV: "agent"}
-    victim, statuses = _rejoin_run(runner, clock_args=(), frames=20, name="rejoin-virtual", env=env)
+    # every agent of the run encodes 0.7 s a frame until the restarted sender is ready, so the run outlasts its
+    # start-up however long it takes
+    gate = tmp_path / "rejoined"
+    env = {**slow_encoder_hook(tmp_path, delay_s=0.7, until=gate), SLOW_CAV_ENV: "agent"}
+    victim, statuses = _rejoin_run(runner, clock_args=(), frames=20, name="rejoin-virtual", env=env, gate=gate)
     away = [i for i, s in enumerate(statuses) if s == ("missing", "departed")]
     assert statuses[0] == ("fused", None) and away, statuses
     back = [i for i, s in enumerate(statuses) if s[0] == "fused" and i > away[-1]]
