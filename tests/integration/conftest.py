@@ -162,6 +162,20 @@ class Runner:
         return leftovers
 
 
+@pytest.fixture(scope="module")
+def module_runner(tmp_path_factory, cache_home):
+    """A runner whose runs serve every test of one module (a baseline that several tests compare with),
+    checked like ``runner``'s when the module is done."""
+    from proc_helpers import ShmGuard
+
+    guard = ShmGuard()
+    r = Runner(tmp_path_factory.mktemp("module-runs"), cache_home, guard)
+    yield r
+    leftovers = r.close()
+    assert not leftovers, f"processes left running after the run: {leftovers}"
+    assert not guard.remove_new_files(), "the run left /dev/shm/*.zenoh files behind"
+
+
 @pytest.fixture
 def runner(tmp_path, cache_home, zenoh_shm_guard):
     r = Runner(tmp_path, cache_home, zenoh_shm_guard)

@@ -10,6 +10,7 @@ import json
 import signal
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -108,12 +109,37 @@ class Forger(threading.Thread):
             time.sleep(0.05)
 
 
-def test_forgeries_change_nothing_and_are_counted(runner):
+@dataclass
+class Clean:
+    """The run every attacked run of this module is held to: seed 5, FRAMES frames, no attack, the router's
+    access control off (the rows do not depend on it: the insider's run without it gives them too), with its
+    broker's resident memory sampled."""
+
+    rows: list[dict]
+    summary: dict
+    run: dict
+    broker_peak_mb: float
+
+
+@pytest.fixture(scope="module")
+def clean(module_runner) -> Clean:
+    proc, out = module_runner.start("--frames", str(FRAMES), "--seed", "5", *access_control_off(module_runner.tmp_path),
+                                    name="clean")
+    run = wait_for_run_json(out, proc)
+    sampler = RssSampler(run["broker_pid"])
+    sampler.start()
+    proc.wait(timeout=300)
+    sampler.stop.set()
+    sampler.join(timeout=5)
+    assert proc.returncode == 0, (module_runner.tmp_path / "clean.log").read_text(errors="replace")[-3000:]
+    rows = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
+    return Clean(rows, json.loads((out / "summary.json").read_text()), run, max(sampler.samples))
+
+
+def test_forgeries_change_nothing_and_are_counted(runner, clean):
     """The signatures alone: the router's access control is off (see ``access_control_off``), so every forgery
     on every key reaches the process that verifies it."""
     off = access_control_off(runner.tmp_path)
-    clean = runner.run("--frames", str(FRAMES), "--seed", "5", *off, name="clean")
-    assert clean.returncode == 0, clean.log[-3000:]
     proc, out = runner.start("--frames", str(FRAMES), "--seed", "5", *off, name="attacked")
     run = wait_for_run_json(out, proc)
     session = rogue_session(run)
@@ -129,14 +155,14 @@ def test_forgeries_change_nothing_and_are_counted(runner):
     assert proc.returncode == 0, log[-3000:]
     attacked = json.loads((out / "summary.json").read_text())
     rows = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
-    assert _strip_wall(rows) == _strip_wall(clean.rows())
+    assert _strip_wall(rows) == _strip_wall(clean.rows)
     assert forger.copied > 0
     dropped = attacked["dropped_by_reason"]
     for reason in ("stats/unsigned", "stats/signature", "flush/signature", "beacon/signature", "clock/signature",
                    "rx/unsealed", "tx/signature"):  # on rx: no broker's seal, so refused before its signature
         assert dropped.get(reason, 0) > 0, (reason, dropped)
     for key in ("iou", "miou", "packets_by_status", "mean_bytes_per_message"):
-        assert attacked[key] == clean.summary()[key]
+        assert attacked[key] == clean.summary[key]
 
 
 class Insider(threading.Thread):
@@ -193,12 +219,10 @@ def _attacked_by_an_insider(runner, name: str, *flags: str, once_running: bool =
     return json.loads((out / "summary.json").read_text()), rows, insider
 
 
-def test_an_insider_with_one_senders_login_changes_nothing_the_router_drops_it(runner):
-    clean = runner.run("--frames", str(FRAMES), "--seed", "5", name="clean")
-    assert clean.returncode == 0, clean.log[-3000:]
+def test_an_insider_with_one_senders_login_changes_nothing_the_router_drops_it(runner, clean):
     summary, rows, insider = _attacked_by_an_insider(runner, "insider")
     assert insider.republished > 0  # it heard its own flushes, and put every one on the ego's key
-    assert _strip_wall(rows) == _strip_wall(clean.rows())
+    assert _strip_wall(rows) == _strip_wall(clean.rows)
     assert summary["dropped_by_reason"] == {}  # the router dropped all of it: no process even saw it
     # Without the router's access control the same insider reaches the ego, and the ego's own checks hold: its
     # packets on rx carry no seal of the broker's (refused as unsealed, before their signature and replay state,
@@ -208,7 +232,7 @@ def test_an_insider_with_one_senders_login_changes_nothing_the_router_drops_it(r
     # no one hears stall the run (seen here).
     summary, rows, insider = _attacked_by_an_insider(runner, "insider-no-acl", *access_control_off(runner.tmp_path),
                                                      once_running=True)
-    assert _strip_wall(rows) == _strip_wall(clean.rows())
+    assert _strip_wall(rows) == _strip_wall(clean.rows)
     assert summary["dropped_by_reason"].get("flush/wrong_receiver", 0) > 0, summary["dropped_by_reason"]
     assert summary["dropped_by_reason"].get("rx/unsealed", 0) > 0, summary["dropped_by_reason"]
 
@@ -288,7 +312,7 @@ FLOOD_GROWTH_MB = 100  # at most, over the broker's peak in the same run without
 FLOOD_PLATEAU_MB = FLOOD_MB  # at most, from the peak over the first 25 packets (0.8 GB) to the peak over all
 
 
-def test_a_flood_of_oversized_far_future_packets_keeps_the_broker_flat(runner):
+def test_a_flood_of_oversized_far_future_packets_keeps_the_broker_flat(runner, clean):
     """Up to 150 packets of about 32 MB each (frame 999999, signed with a stranger's key) on one sender's tx key,
     put as fast as the router takes them (congestion control BLOCK) from the moment the broker listens until the
     run's last row, and two longer than any packet may be (the second past Zenoh's largest message too): the
@@ -299,16 +323,8 @@ def test_a_flood_of_oversized_far_future_packets_keeps_the_broker_flat(runner):
     from vogs_cp.broker.zenoh_config import MAX_ZENOH_MESSAGE_BYTES
 
     off = access_control_off(runner.tmp_path)  # the broker's own bounds, not the router's access control
-    args = ("--frames", "40", "--seed", "5", *off)
-    proc, clean_out = runner.start(*args, name="clean")
-    clean_run = wait_for_run_json(clean_out, proc)
-    clean_sampler = RssSampler(clean_run["broker_pid"])
-    clean_sampler.start()
-    assert proc.wait(timeout=300) == 0, (runner.tmp_path / "clean.log").read_text()[-3000:]
-    clean_sampler.stop.set()
-    clean_sampler.join(timeout=5)
-    clean_rows = [json.loads(line) for line in (clean_out / "frames.jsonl").read_text().splitlines()]
-    clean_peak = max(clean_sampler.samples)
+    args = ("--frames", str(FRAMES), "--seed", "5", *off)
+    clean_rows, clean_peak, clean_run = clean.rows, clean.broker_peak_mb, clean.run
 
     gate = runner.tmp_path / "flood-in"  # the ego is ready only once the flood's least is in: a run as fast as
     (runner.tmp_path / "hook").mkdir()  # the agents' start is no shorter than the flood then

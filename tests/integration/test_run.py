@@ -21,11 +21,14 @@ def assert_ok(result):
     assert result.returncode == 0, result.report()
 
 
-def test_an_oracle_run_of_the_default_scenario_logs_every_frame_with_exact_sizes(runner):
+def test_an_oracle_run_of_the_default_scenario_says_its_stages_and_logs_every_frame_with_exact_sizes(runner):
     """The LiDAR oracle with zero-shot fusion (the runner's ORACLE models), not the default `auto` encoder:
     test_runtime.py's test_the_documented_default_runs_the_learned_encoder_and_fusion runs that one."""
-    result = runner.run("--frames", str(FRAMES))
+    result = runner.run("--frames", str(FRAMES), quiet=False)
     assert_ok(result)
+    for stage in ("starting the broker", "starting 3 agents", "every agent is ready"):
+        assert stage in result.log, result.report()
+    # --quiet keeps them off: test_virtual_clock_is_deterministic_with_loss_and_jitter's runs are quiet
     rows = result.rows()
     run = json.loads((result.out / "run.json").read_text())
     assert [r["frame"] for r in rows] == list(range(FRAMES))
@@ -59,14 +62,6 @@ def test_an_oracle_run_of_the_default_scenario_logs_every_frame_with_exact_sizes
     for agent in set(run["agents"]) - {run["ego"]}:
         assert "done:" in (log := (result.out / "logs" / f"{agent}.log").read_text())
         assert "no flush of its last frame" not in log
-
-
-def test_the_run_says_its_stages_on_the_terminal(runner):
-    said = runner.run("--frames", "1", name="stages", quiet=False)
-    assert_ok(said)
-    for stage in ("starting the broker", "starting 3 agents", "every agent is ready"):
-        assert stage in said.log, said.report()
-    # --quiet keeps them off: test_virtual_clock_is_deterministic_with_loss_and_jitter's runs are quiet
 
 
 def test_budget_caps_the_bytes_of_each_frame(runner, cache_home):
