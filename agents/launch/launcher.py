@@ -567,7 +567,7 @@ def _start_agents(launch: Launch) -> None:
     base = config_to_argv(agent_config)
     launch.say(f"starting {len(resolved.cavs)} agents ({', '.join(resolved.cavs)}; ego {', '.join(resolved.egos)}; "
                f"encoder {resolved.encoder}, fusion {resolved.fusion}, device {resolved.device}): loading models and "
-               "compiling kernels, 10-40 s")
+               "kernels, a few seconds (a first run compiles the kernels: 10-40 s)")
     for cav in resolved.cavs:
         argv = ["agent", "--cav", cav, "--run-id", launch.run_id, "--egos", ",".join(resolved.egos),
                 "--peers", ",".join(resolved.cavs), "--recording-id", launch.run_id, *base]
