@@ -67,6 +67,8 @@ def start_server() -> None:
     os.environ.update(env)
     try:
         multiprocessing.forkserver.ensure_running()
+    except OSError as exc:  # the launcher says it per agent, when each one starts on its own instead
+        log.debug("no fork server: %s", exc)
     finally:
         for key, value in saved.items():
             if value is None:

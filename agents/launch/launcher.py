@@ -254,7 +254,11 @@ def _start(launch: Launch, name: str, argv: list[str], *, critical: bool) -> Chi
         if name == "broker" or prefix:
             proc = spawn(argv, log_path=log_path, pass_fds=fds, prefix=prefix)
         else:  # a local agent: forked with its imports done (agents/launch/forked.py)
-            proc = spawn_forked(argv, log_path=log_path, pass_fds=fds)
+            try:
+                proc = spawn_forked(argv, log_path=log_path, pass_fds=fds)
+            except (OSError, EOFError) as exc:  # no fork server (its socket's folder, a server that died)
+                log.warning("agent %s: the fork server could not start it (%s): it starts on its own", name, exc)
+                proc = spawn(argv, log_path=log_path, pass_fds=fds)
         child = Child(name, proc, log_path, critical)
     finally:
         for fd in fds:

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 from types import SimpleNamespace
 
-from vogs_cp.agents.launch.launcher import Child, _agent_step, _not_ready
+from vogs_cp.agents.launch import launcher
+from vogs_cp.agents.launch.launcher import Child, _agent_step, _not_ready, _start
 
 
 def child(tmp_path, name: str, text: str) -> Child:
@@ -25,3 +26,18 @@ def test_not_ready_names_each_agent_and_its_last_step(tmp_path):
     text = _not_ready(launch, alive={"493"})
     assert "agent 941 at: warming up the encoder" in text and "agent 1261 at: no step logged yet" in text
     assert "493" not in text.replace(str(tmp_path), "")
+
+
+def test_an_agent_the_fork_server_cannot_start_starts_on_its_own(tmp_path, monkeypatch, caplog):
+    def no_server(argv, **kwargs):
+        raise OSError("no folder for the server's socket")
+
+    started = []
+    monkeypatch.setattr(launcher, "spawn_forked", no_server)
+    monkeypatch.setattr(launcher, "spawn", lambda argv, **kwargs: started.append((argv, kwargs)) or "the process")
+    (tmp_path / "logs").mkdir()
+    launch = SimpleNamespace(out=tmp_path, config=SimpleNamespace(host_prefixes=dict), secrets=None, children={})
+    child = _start(launch, "941", ["agent", "--cav", "941"], critical=False)
+    assert child.proc == "the process" and started[0][0] == ["agent", "--cav", "941"]
+    assert started[0][1]["log_path"] == tmp_path / "logs" / "941.log"
+    assert "agent 941: the fork server could not start it (no folder for the server's socket)" in caplog.text

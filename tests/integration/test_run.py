@@ -166,7 +166,8 @@ def test_sigint_stops_every_process(runner):
 
 
 def test_numpy_tagged_yaml_runs_end_to_end_like_plain_yaml(runner, cache_home, tmp_path):
-    """A copy of the default scenario whose every frame YAML carries OpenCDA's numpy tags runs, and its
+    """A copy of the default scenario whose frame YAMLs carry OpenCDA's numpy tags (the 2 frames of the run:
+    all 60 took 6 s to write; tests/scenarios/test_scenarios_numpy_yaml.py reads every frame) runs, and its
     summary equals the plain copy's (wall times and paths aside)."""
     import importlib.util
     import shutil
@@ -180,9 +181,11 @@ def test_numpy_tagged_yaml_runs_end_to_end_like_plain_yaml(runner, cache_home, t
     shutil.copytree(default_scenario(cache_dir=cache_home / "vogs-cp"), plain)
     tagged = tmp_path / "tagged"
     shutil.copytree(plain, tagged)
-    assert numpy_yaml.rewrite_numpy_tagged(tagged, numpy_module="numpy.core.multiarray") > 0
-    frame_yaml = next(p for p in tagged.rglob("*.yaml") if p.name != "data_protocol.yaml")
-    assert "!!python/object/apply:numpy.core.multiarray" in frame_yaml.read_text()
+    assert numpy_yaml.rewrite_numpy_tagged(tagged, numpy_module="numpy.core.multiarray", first=2) > 0
+    firsts = {}  # each CAV's first frame
+    for path in numpy_yaml.frame_yamls(tagged):
+        firsts[path.parent] = min(firsts.get(path.parent, path), path, key=lambda p: int(p.stem))
+    assert all("!!python/object/apply:numpy.core.multiarray" in p.read_text() for p in firsts.values())
     results = [runner.run("--frames", "2", "--data", str(root), name=f"run-{root.name}") for root in (plain, tagged)]
     for result in results:
         assert_ok(result)

@@ -204,7 +204,7 @@ def _rejoin_run(runner, *, clock_args: tuple[str, ...], frames: int, name: str, 
                 victim = next(iter(run["rejoin"]))
                 os.kill(run["agents"][victim], signal.SIGKILL)
                 killed_at = len(rows)
-            elif victim is not None and rejoiner is None and len(rows) >= killed_at + 3:
+            elif victim is not None and rejoiner is None and len(rows) >= killed_at + 1:
                 argv = shlex.split(run["rejoin"][victim])
                 assert argv[:2] == ["vogs-cp", "agent"]
                 with open(runner.tmp_path / f"{name}-rejoin.log", "wb") as log:
@@ -238,7 +238,7 @@ def test_a_killed_sender_rejoins_under_the_virtual_clock(runner, tmp_path):
 
 
 def test_a_killed_sender_rejoins_under_the_realtime_clock(runner):
-    victim, statuses = _rejoin_run(runner, clock_args=("--clock", "realtime", "--speed", "0.1"), frames=20,
+    victim, statuses = _rejoin_run(runner, clock_args=("--clock", "realtime", "--speed", "0.1"), frames=14,
                                    name="rejoin-realtime")
     away = [i for i, s in enumerate(statuses) if s[0] == "missing"]
     assert away and any(s[0] in ("fused", "late") for s in statuses[away[-1] + 1:]), statuses

@@ -76,13 +76,19 @@ def frame_yamls(folder: Path) -> list[Path]:
     return out
 
 
-def rewrite_numpy_tagged(folder: str | Path, *, numpy_module: str | None = None) -> int:
-    """Rewrite every frame YAML under `folder` in numpy-tagged form, in place; -> how many files.
+def rewrite_numpy_tagged(folder: str | Path, *, numpy_module: str | None = None, first: int | None = None) -> int:
+    """Rewrite every frame YAML under `folder` in numpy-tagged form, in place (``first``: only each CAV's first
+    that many frames); -> how many files.
 
     The new files get a modification time 1 s later than the old, so readers' caches keyed by size and
     mtime parse them again.
     """
     paths = frame_yamls(Path(folder))
+    if first is not None:
+        by_cav: dict[Path, list[Path]] = {}
+        for path in paths:
+            by_cav.setdefault(path.parent, []).append(path)
+        paths = [p for cav in by_cav.values() for p in sorted(cav, key=lambda p: int(p.stem))[:first]]
     for path in paths:
         plain = load_frame_yaml(path.read_text())
         before = path.stat().st_mtime_ns
