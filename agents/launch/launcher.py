@@ -57,6 +57,7 @@ log = logging.getLogger(__name__)
 FRAME_TIMEOUT_S = 300.0
 STOP_TIMEOUT_S = 10.0
 END_WAIT_S = 5.0  # how long the launcher waits, after telling the run's end, for the broker to close its router
+END_AGAIN_S = 1.0  # the end told again this often while the broker has not closed (it closes within ms of it)
 LATE_CONTROL = "late_control"  # Stats counters "late_control/<kind>": the run's own messages outside the window
 START_ROLE = "start"  # the launcher's Stats that fixes frame 0's wall time (real-time clock)
 LOOKAHEAD = 1  # frames the clock may run ahead of the slowest ego
@@ -372,10 +373,15 @@ def _end_run(launch: Launch, *, complete: bool) -> None:
     that follows, so it stops on this (or on the launcher's token going), and the summary still reads its files."""
     login = None if launch.secrets is None or not launch.config.sign else launch.secrets.credentials[protocol.LAUNCHER_ID]
     end = protocol.Stats(protocol.LAUNCHER_ID, 0, END_ROLE, {"complete": float(complete)})
+    data = protocol.encode(end, signer=login.signer if login else None)
     try:
-        launch.bus.put("stats", protocol.encode(end, signer=login.signer if login else None), agent=protocol.LAUNCHER_ID)
+        launch.bus.put("stats", data, agent=protocol.LAUNCHER_ID)
         deadline = time.monotonic() + END_WAIT_S
+        again = time.monotonic() + END_AGAIN_S
         while launch.bus.has_router() and time.monotonic() < deadline:
+            if time.monotonic() >= again:  # a broker not yet subscribed missed it (a run that failed at its start)
+                launch.bus.put("stats", data, agent=protocol.LAUNCHER_ID)
+                again = time.monotonic() + END_AGAIN_S
             time.sleep(0.02)
     except Exception:  # noqa: BLE001 - a session already broken: the stop by pid and the token's going remain
         log.debug("could not tell the run's end", exc_info=True)
