@@ -36,9 +36,9 @@ def main(args: argparse.Namespace) -> int:
     from vogs_cp.agents.recording import check_save_target
 
     check_save_target(config.rerun)
-    if not config.host_prefix:  # the agents' fork server imports torch and the models while this process does
-        from vogs_cp.agents.launch.forked import start_server
+    from vogs_cp.agents.launch.forked import forking, start_server
 
+    if not config.host_prefix and forking():  # the agents' fork server imports torch and the models meanwhile
         start_server()
     from vogs_cp.agents.launch.launcher import launch_run
     from vogs_cp.agents.launch.summary import format_summary

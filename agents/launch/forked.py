@@ -54,8 +54,14 @@ PRELOAD = (
     "PIL.Image",
     "yaml",
 )
+FORK_ENV = "VOGS_CP_FORK"  # "0": every agent starts as its own `vogs-cp agent` process (bench/start.py compares)
 _CONTEXT = multiprocessing.get_context("forkserver")
 _PR_SET_NAME = 15
+
+
+def forking() -> bool:
+    """Whether local agents are forked from the fork server (unless ``VOGS_CP_FORK=0``)."""
+    return os.environ.get(FORK_ENV, "1") != "0"
 
 
 def start_server() -> None:
