@@ -41,3 +41,17 @@ def test_an_agent_the_fork_server_cannot_start_starts_on_its_own(tmp_path, monke
     assert child.proc == "the process" and started[0][0] == ["agent", "--cav", "941"]
     assert started[0][1]["log_path"] == tmp_path / "logs" / "941.log"
     assert "agent 941: the fork server could not start it (no folder for the server's socket)" in caplog.text
+
+
+def test_vogs_cp_fork_0_starts_every_agent_on_its_own(tmp_path, monkeypatch):
+    def forked(argv, **kwargs):
+        raise AssertionError("VOGS_CP_FORK=0: no agent is forked")
+
+    started = []
+    monkeypatch.setenv("VOGS_CP_FORK", "0")
+    monkeypatch.setattr(launcher, "spawn_forked", forked)
+    monkeypatch.setattr(launcher, "spawn", lambda argv, **kwargs: started.append(argv) or "the process")
+    (tmp_path / "logs").mkdir()
+    launch = SimpleNamespace(out=tmp_path, config=SimpleNamespace(host_prefixes=dict), secrets=None, children={})
+    assert _start(launch, "941", ["agent", "--cav", "941"], critical=False).proc == "the process"
+    assert started == [["agent", "--cav", "941"]]
