@@ -1,6 +1,7 @@
 """A run's local agents forked from one process that has already imported them, instead of each starting
-Python and importing torch, numba and the models anew (about 3 s of CPU an agent on 2 cores of an AMD EPYC,
-most of a short run's start when three agents share two cores).
+Python and importing torch, numba and the models anew (about 3 s of CPU an agent by ``python -X importtime``
+on 2 cores of an AMD EPYC; bench/start.py: the default run, learned encoder and fusion, 20 frames of the default
+scenario, 8.07 s forked against 11.50 s with ``VOGS_CP_FORK=0``).
 
 The server is multiprocessing's ``forkserver``: a fresh process, started once per launcher with the
 children's environment (``child_env``), that imports ``PRELOAD`` and then forks one child per request. It runs
@@ -182,12 +183,6 @@ class ForkedProcess:
         if self.poll() is None:
             with contextlib.suppress(ProcessLookupError):
                 os.kill(self.pid, sig)
-
-    def terminate(self) -> None:
-        self.send_signal(15)
-
-    def kill(self) -> None:
-        self.send_signal(9)
 
 
 def spawn_forked(argv: Sequence[str], *, log_path: Path, env: Mapping[str, str] | None = None,

@@ -23,7 +23,7 @@ from vogs_cp import protocol
 from vogs_cp.agents.config import RUN_MARKER, RunConfig, broker_argv, config_to_argv
 from vogs_cp.agents.launch.children import log_tail, spawn, stop_processes
 from vogs_cp.agents.launch.cputime import CpuMeter
-from vogs_cp.agents.launch.forked import ForkedProcess, forking, spawn_forked, start_server
+from vogs_cp.agents.launch.forked import ForkedProcess, forking, spawn_forked
 from vogs_cp.agents.launch.resolve import ResolvedRun, resolve_run
 from vogs_cp.agents.launch.summary import build_summary
 from vogs_cp.agents.recording import (
@@ -451,8 +451,6 @@ def launch_run(config: RunConfig, *, say: Callable[[str], None] | None = None) -
 
     progress = say is not None
     say = say or (lambda text: None)
-    if not config.host_prefix and forking():  # the agents' fork server imports them while this resolves the run
-        start_server()
     rerun_spec = parse_rerun_spec(resolve_rerun(config.rerun, config.out))
     resolved = resolve_run(config, say=say)
     for warning in resolved.warnings:

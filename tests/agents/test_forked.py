@@ -126,3 +126,18 @@ def test_forked_agents_die_with_their_launcher_and_so_does_the_server(tmp_path):
         if launcher.poll() is None:
             launcher.kill()
             launcher.wait()
+
+
+def test_the_servers_imports_start_no_thread_and_no_rerun():
+    """What the fork server imports (``PRELOAD``) leaves it one thread, so a fork copies a whole process; rerun,
+    which starts 3 threads at import, is not among what an agent imports before a recording asks for it."""
+    code = ("import os, sys\n"
+            "from vogs_cp.agents.launch.forked import PRELOAD\n"
+            "for name in PRELOAD: __import__(name)\n"
+            "print(len(os.listdir('/proc/self/task')), 'rerun' in sys.modules)")
+    env = {k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"}
+    from vogs_cp.agents.launch.children import child_env
+
+    out = subprocess.run([sys.executable, "-c", code], env=child_env(env), capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["1", "False"]

@@ -98,6 +98,9 @@ def test_an_agent_that_fails_fails_the_run_with_its_last_line(runner, cache_home
     assert f"agent {sender} failed with exit code 2: vogs-cp agent: error: simulated start-up failure" in result.log
     summary = result.summary()  # written all the same
     assert summary["complete"] is False and f"agent {sender} failed" in summary["reason"]
+    # the broker heard the run's end (told again until it closed: it had not subscribed when it was first told)
+    assert "the launcher ended the run" in (result.out / "logs" / "broker.log").read_text()
+    assert "did not close its router" not in result.log
 
 
 def test_strict_a_corrupt_frame_file_fails_the_run_in_one_line_and_loses_no_earlier_row(runner, cache_home, tmp_path):

@@ -59,15 +59,20 @@ def test_corrupt_cache_file_is_ignored(mini, caplog):
     assert "ignoring unreadable YAML cache" in caplog.text
 
 
+def _edit_then_fail_naming_the_file(s, edit, match: str) -> None:
+    """CAV 650's frame YAML rewritten by ``edit`` (a later mtime): load_frame fails with ``match``, naming it."""
+    path = s.cav_path("650") / f"{TS}.yaml"
+    path.write_text(edit(path.read_text()))
+    _touch_later(path)
+    with pytest.raises(ScenarioError, match=match) as info:
+        load_frame(s, "650", TS, images=False)
+    assert str(path) in str(info.value)
+
+
 def test_corrupt_yaml_still_fails_after_a_good_read(mini):
     s = _scenario(mini)
     load_frame(s, "650", TS, images=False)
-    path = s.cav_path("650") / f"{TS}.yaml"
-    path.write_text("lidar_pose: [1, 2\n")
-    _touch_later(path)
-    with pytest.raises(ScenarioError, match="corrupt YAML") as info:
-        load_frame(s, "650", TS, images=False)
-    assert str(path) in str(info.value)
+    _edit_then_fail_naming_the_file(s, lambda text: "lidar_pose: [1, 2\n", "corrupt YAML")
 
 
 def test_unwritable_cache_place_reads_without_a_cache(mini):
@@ -84,12 +89,9 @@ def test_flawed_vehicles_still_fail_the_frame(mini):
     """The vehicles are built on first use, but a list that would not read fails load_frame as before."""
     s = _scenario(mini)
     assert "vehicles" not in load_frame(s, "650", TS, images=False).__dict__  # not built until asked for
-    path = s.cav_path("650") / f"{TS}.yaml"
-    path.write_text(path.read_text().replace("location: [15.0, 22.0, 0.0]", "location: [15.0, 22.0]"))
-    _touch_later(path)
-    with pytest.raises(ScenarioError, match="'location' must be \\[3\\] finite numbers") as info:
-        load_frame(s, "650", TS, images=False)
-    assert str(path) in str(info.value)
+    _edit_then_fail_naming_the_file(
+        s, lambda text: text.replace("location: [15.0, 22.0, 0.0]", "location: [15.0, 22.0]"),
+        "'location' must be \\[3\\] finite numbers")
 
 
 def test_kept_pose_is_a_copy_and_a_deleted_yaml_fails(mini):
