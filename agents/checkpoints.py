@@ -142,6 +142,7 @@ def fusion_kwargs(cfg: dict) -> dict:
     # checkpoints from before these options had the first version's module
     out.setdefault("semantic_proposal", "uniform")
     out.setdefault("refine_unmatched", False)
+    out.setdefault("absorb_matched", True)
     return out
 
 

@@ -18,8 +18,11 @@ occluded regions that make collaboration worth it); they are kept, as in stackin
 out of its update rules; here (``refine_unmatched=True``, an extension) a per-Gaussian head reads their
 own f_ego features and corrects their opacity and class semantics, residual and zero-initialised, so an
 untrained module appends them unchanged; geometry stays as sent. Received Gaussians that do have an ego
-partner are absorbed into it. ``keep_unmatched=False`` returns the refined ego set alone, as the paper's
-figure describes.
+partner are absorbed into it (``absorb_matched=True``, the default); with ``absorb_matched=False`` (an
+extension) they are kept as well, and a head of their own, residual and zero-initialised like the unmatched
+one, corrects their opacity and class semantics: the fused set then covers every voxel the stacking covers,
+and the module learns where a received Gaussian repeats what the ego has. ``keep_unmatched=False`` returns
+the refined ego set alone, as the paper's figure describes.
 
 Which Gaussians change depends on the means alone: ``plan`` computes it once, and a frozen encoder's
 plan can be reused over training steps (``fuse(..., plan=...)``, ``refine_parts``). The plan's neighbour
@@ -102,6 +105,7 @@ class CrossAgentFusion(nn.Module):
         keep_unmatched: bool = True,
         semantic_proposal: Literal["neighbour", "uniform"] = "neighbour",
         refine_unmatched: bool = True,
+        absorb_matched: bool = True,
     ) -> None:
         super().__init__()
         if pooling not in ("attention", "mean"):
@@ -111,6 +115,10 @@ class CrossAgentFusion(nn.Module):
         self.radius, self.max_neighbors, self.pooling = float(radius), int(max_neighbors), pooling
         self.keep_unmatched = keep_unmatched
         self.semantic_proposal, self.refine_unmatched = semantic_proposal, bool(refine_unmatched)
+        self.absorb_matched = bool(absorb_matched)
+        if not self.absorb_matched and not (keep_unmatched and self.refine_unmatched):
+            raise ValueError("absorb_matched=False keeps the matched received Gaussians beside the unmatched ones: "
+                             "it needs keep_unmatched=True and refine_unmatched=True")
         self.attn_dim = attn_dim
         self.register_buffer("extent", torch.tensor(extent, dtype=torch.float32), persistent=False)
         self.mlp = nn.Sequential(  # in-place ReLUs: no [V, hidden] copy each (a Linear's backward needs its input only)
@@ -129,6 +137,11 @@ class CrossAgentFusion(nn.Module):
                                            nn.Linear(hidden, _UNMATCHED_DIM))
             nn.init.zeros_(self.unmatched[-1].weight)
             nn.init.zeros_(self.unmatched[-1].bias)
+        if not self.absorb_matched:
+            self.matched = nn.Sequential(nn.Linear(_EGO_DIM, hidden), nn.ReLU(inplace=True),
+                                         nn.Linear(hidden, _UNMATCHED_DIM))
+            nn.init.zeros_(self.matched[-1].weight)
+            nn.init.zeros_(self.matched[-1].bias)
 
     def config(self) -> dict:
         return {
@@ -141,6 +154,7 @@ class CrossAgentFusion(nn.Module):
             "keep_unmatched": self.keep_unmatched,
             "semantic_proposal": self.semantic_proposal,
             "refine_unmatched": self.refine_unmatched,
+            "absorb_matched": self.absorb_matched,
         }
 
     def _ego_features(self, g: Gaussians) -> Tensor:
@@ -207,14 +221,28 @@ class CrossAgentFusion(nn.Module):
             weights = weights.index_put((rows,), w)
         extra = None
         if self.keep_unmatched and len(received) > 0:
-            extra = received[~plan.matched]
-            if self.refine_unmatched and len(extra) > 0:
-                extra = self._refine_unmatched(extra)
+            if not self.absorb_matched:  # every received Gaussian, in its order
+                extra = self._refine_received(received, plan.matched)
+            else:
+                extra = received[~plan.matched]
+                if self.refine_unmatched and len(extra) > 0:
+                    extra = self._refine_received(extra)
         return weights, refined, extra
 
-    def _refine_unmatched(self, g: Gaussians) -> Gaussians:
-        """Opacity and class semantics of received Gaussians without an ego partner, residual (geometry kept)."""
-        da, dc = self.unmatched(self._ego_features(g)).split((1, NUM_CLASSES - 1), dim=-1)
+    def kept_received(self, plan: FusionPlan) -> Tensor | None:
+        """[M] bool: the received Gaussians the fused set appends (in their order), None: none."""
+        if not self.keep_unmatched:
+            return None
+        return torch.ones_like(plan.matched) if not self.absorb_matched else ~plan.matched
+
+    def _refine_received(self, g: Gaussians, matched: Tensor | None = None) -> Gaussians:
+        """Opacity and class semantics of kept received Gaussians, residual (geometry kept): the unmatched
+        head's, or where ``matched`` ([M] bool) says a Gaussian has an ego partner, the matched head's."""
+        f = self._ego_features(g)
+        delta = self.unmatched(f)
+        if matched is not None and bool(matched.any()):
+            delta = torch.where(matched[:, None], self.matched(f), delta)
+        da, dc = delta.split((1, NUM_CLASSES - 1), dim=-1)
         opacities = torch.sigmoid(torch.logit(g.opacities.clamp(1e-4, 1 - 1e-4)) + da.squeeze(-1))
         c_cls = refine_semantics(g.semantics[:, : NUM_CLASSES - 1], dc)
         semantics = torch.cat((c_cls, g.semantics[:, NUM_CLASSES - 1:]), dim=-1)

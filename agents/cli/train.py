@@ -15,7 +15,7 @@ import os
 import types
 import typing
 
-from vogs_cp.agents.tools.train_config import POOLINGS
+from vogs_cp.agents.tools.train_config import MATCHED, POOLINGS
 from vogs_cp.errors import VogsCpError
 
 log = logging.getLogger(__name__)
@@ -50,6 +50,14 @@ HELP: dict[str, tuple[str, str]] = {
     "pooling": ("--pooling", "how the learned fusion pools its neighbours' proposals: attention or mean "
                              "(--stage collab --fusion learned; default: the --init checkpoint's, attention for a "
                              "new one)"),
+    "matched": ("--matched", "what the learned fusion does with a received Gaussian that has an ego Gaussian "
+                             "within rho: absorb it into the ego's (the paper's update) or keep it beside them, "
+                             "its opacity and semantics refined by a head of its own (--stage collab --fusion "
+                             "learned; default: the --init checkpoint's, absorb for a new one)"),
+    "joint": ("--joint", "collab stage, learned fusion: train the encoder with the module, end to end through "
+                         "the fused scene (default: the module alone over the frozen encoder)"),
+    "single_weight": ("--single-weight", "with --joint: weight of the ego's own Gaussians' loss on its own GT, "
+                                         "which keeps the one encoder a single-agent one too"),
     "max_frames": ("--max-frames", "use at most this many training frames (evenly spaced)"),
     "val_split": ("--val-split", "split validated on every --val-every steps (loss and mIoU logged, the best "
                                  "checkpoint kept); 'none': no validation. Never test (read by `vogs-cp eval` only)"),
@@ -63,7 +71,7 @@ HELP: dict[str, tuple[str, str]] = {
     "time_limit_s": ("--time-limit", "stop (and save) after this many seconds; the cosine follows the time"),
     "stop_at": ("--stop-at", "stop (and save) at this step, the schedule still that of --steps (resume later)"),
 }
-CHOICES = {"stage": ("single", "collab"), "fusion": ("learned", "naive"), "pooling": POOLINGS}
+CHOICES = {"stage": ("single", "collab"), "fusion": ("learned", "naive"), "pooling": POOLINGS, "matched": MATCHED}
 ENCODER_FLAGS = ("num_blocks", "embed_dim", "ffn_ratio", "feature_dim")  # EncoderConfig fields with a flag
 
 

@@ -11,7 +11,8 @@ from vogs_cp.errors import VogsCpError
 STAGES = ("single", "collab")
 COLLAB_FUSIONS = ("learned", "naive")
 POOLINGS = ("attention", "mean")  # vogs_cp_core.fusion.CrossAgentFusion's, here without loading torch
-FUSION_FIELDS = ("fusion_radius", "pooling")  # the learned fusion module's settings (collab stage, learned)
+MATCHED = ("absorb", "keep")  # CrossAgentFusion(absorb_matched=True / False)
+FUSION_FIELDS = ("fusion_radius", "pooling", "matched")  # the learned fusion module's settings (collab, learned)
 
 
 @dataclass(frozen=True)
@@ -39,6 +40,9 @@ class TrainConfig:
     # the --init checkpoint's, or CrossAgentFusion's own default (0.4 m, attention) for a fusion trained anew
     fusion_radius: float | None = None
     pooling: str | None = None
+    matched: str | None = None  # absorb or keep: the received Gaussians with an ego Gaussian within rho
+    joint: bool = False  # collab, learned: train the encoder with the fusion module, end to end
+    single_weight: float = 1.0  # --joint: weight of the ego's own loss on its own GT beside the fused one
     max_frames: int | None = None
     val_split: str | None = "validate"
     val_every: int = 100

@@ -366,6 +366,65 @@ class _LearnedStage(_Stage):
         ckpt["fusion_config"] = self.module.config()
 
 
+class _JointLogits(nn.Module):
+    """The encoder and the fusion module as one forward (for DDP): samples -> per frame (the fused scene's
+    logits, the ego's own Gaussians' logits or None)."""
+
+    def __init__(self, encoder: GaussianEncoder, fusion: CrossAgentFusion, *, stage: _Stage, own: bool) -> None:
+        super().__init__()
+        self.encoder, self.fusion, self.own = encoder, fusion, own
+        self._stage = (stage,)  # its grid, device and autocast; a tuple, so that it is not a submodule
+
+    def forward(self, samples: list[EgoSample]) -> list[tuple[Tensor, Tensor | None]]:
+        stage = self._stage[0]
+        cavs = [c for s in samples for c in (s.ego, *s.others)]
+        with stage.autocast():
+            gs = [g.to(dtype=torch.float32) for g in encode(self.encoder, cavs, stage.device)]
+        empty = EmptyGaussian(weight=self.encoder.empty_weight)
+        out, at = [], 0
+        for s in samples:
+            mine, at = gs[at:at + 1 + len(s.others)], at + 1 + len(s.others)
+            received = Gaussians.cat(received_in_ego_frame(mine[1:], s.others, s.ego, stage.grid))
+            fused = splat(self.fusion(mine[0], received), stage.grid, empty=empty,
+                          radius_sigmas=stage.radius_sigmas, backend="torch")
+            own = None
+            if self.own:
+                own = splat(mine[0], stage.grid, empty=empty, radius_sigmas=stage.radius_sigmas, backend="torch")
+            out.append((fused, own))
+        return out
+
+
+class _JointStage(_Stage):
+    """--stage collab --fusion learned --joint: the encoder and the fusion module trained together, end to end
+    through the fused scene (the paper trains all of its components so), on the collaborative GT; the ego's
+    own Gaussians are also scored on its own GT, weighted by --single-weight, so that the one encoder stays
+    the single-agent one the run's `single` column and every sender use."""
+
+    parts = "collab"
+    key = "encoder"
+
+    def __init__(self, fusion: CrossAgentFusion, encoder: GaussianEncoder, *, single_weight: float, **kw) -> None:
+        self.encoder, self.fusion, self.single_weight = encoder, fusion, float(single_weight)
+        super().__init__(nn.Module(), **kw)
+        self.module = self.local = self.net = _JointLogits(encoder, fusion, stage=self, own=self.single_weight > 0)
+
+    def logits(self, net, samples):
+        return [fused for fused, _ in net(samples)]
+
+    def loss(self, net, samples):
+        total = 0.0
+        for (fused, own), s in zip(net(samples), samples):
+            total = total + occupancy_loss(fused, s.gt_collab.to(self.device))
+            if own is not None:
+                total = total + self.single_weight * occupancy_loss(own, s.gt_ego.to(self.device))
+        return total / len(samples)
+
+    def checkpoint_part(self, ckpt: dict) -> None:
+        ckpt["encoder"] = _cpu_state(self.encoder)
+        ckpt["fusion"] = _cpu_state(self.fusion)
+        ckpt["fusion_config"] = self.fusion.config()
+
+
 def _replicated(stage: _Stage, procs: Processes) -> None:
     """stage.net under DDP when there are several processes (gradients averaged over them)."""
     if procs.world == 1:
@@ -376,7 +435,7 @@ def _replicated(stage: _Stage, procs: Processes) -> None:
     # the encoder's empty_weight is read outside forward, which find_unused_parameters would mark unused
     # too early; every encoder parameter takes part in every step. The fusion module's heads may not.
     stage.net = DistributedDataParallel(stage.local, device_ids=ids,
-                                        find_unused_parameters=isinstance(stage, _LearnedStage))
+                                        find_unused_parameters=isinstance(stage, (_LearnedStage, _JointStage)))
 
 
 # --------------------------------------------------------------------------- the run
@@ -392,6 +451,10 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> dict:
     if given and (cfg.stage, cfg.fusion) != ("collab", "learned"):
         raise VogsCpError(f"{' and '.join(given)}: settings of the learned fusion module, for --stage collab "
                           "--fusion learned only")
+    if cfg.joint and (cfg.stage, cfg.fusion) != ("collab", "learned"):
+        raise VogsCpError("--joint trains the encoder with the learned fusion: for --stage collab --fusion learned only")
+    if cfg.single_weight < 0:
+        raise VogsCpError(f"--single-weight must be >= 0, got {cfg.single_weight}")
     if cfg.fusion_radius is not None and not cfg.fusion_radius > 0:
         raise VogsCpError(f"--fusion-radius must be > 0 (metres), got {cfg.fusion_radius}")
     if cfg.pooling is not None and cfg.pooling not in POOLINGS:
@@ -448,7 +511,7 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> dict:
 def _stage_name(cfg: TrainConfig) -> str:
     if cfg.stage == "single":
         return "single-finetune" if cfg.init is not None else "single"  # the run --init came from keeps its entry
-    return f"collab-{cfg.fusion}"
+    return f"collab-{cfg.fusion}" + ("-joint" if cfg.joint and cfg.fusion == "learned" else "")
 
 
 def _log_stage(ckpt: dict, cfg: TrainConfig, metrics: dict) -> None:
@@ -467,7 +530,7 @@ def _validation_frames(cfg: TrainConfig, stage: _Stage, grid: VoxelGrid) -> Fram
 
 
 def stage_image_size(stage: _Stage) -> tuple[int, int]:
-    encoder = stage.encoder if isinstance(stage, _LearnedStage) else stage.module
+    encoder = stage.encoder if isinstance(stage, (_LearnedStage, _JointStage)) else stage.module
     return tuple(encoder.cfg.image_size)
 
 
@@ -631,19 +694,37 @@ def _collab_stage(cfg: TrainConfig, *, base: dict, grid: VoxelGrid, device):
     if cfg.fusion == "learned":
         settings = {key: getattr(cfg, name) for name, key in (("fusion_radius", "radius"), ("pooling", "pooling"))
                     if getattr(cfg, name) is not None}  # the flags given; the rest the checkpoint's or the module's
+        if cfg.matched is not None:
+            settings["absorb_matched"] = cfg.matched == "absorb"
         fusion = CrossAgentFusion(**settings)
         if "fusion" in base and "fusion_config" in base:
             fusion = CrossAgentFusion(**{**fusion_kwargs(base["fusion_config"]), **settings})
-            fusion.load_state_dict(base["fusion"])
+            _load_fusion(fusion, base["fusion"], source=cfg.init)
         if settings:
             log.info("learned fusion: %s (the checkpoint's: %s)", fusion.config(), base.get("fusion_config"))
-        stage = _LearnedStage(fusion.to(device).train(), encoder_from_checkpoint(base).to(device), **common)
+        encoder = encoder_from_checkpoint(base).to(device)
+        if cfg.joint:
+            stage = _JointStage(fusion.to(device).train(), encoder.train(), single_weight=cfg.single_weight, **common)
+        else:
+            stage = _LearnedStage(fusion.to(device).train(), encoder, **common)
     else:
         key = "naive_encoder" if "naive_encoder" in base else "encoder"
         model = GaussianEncoder(enc_cfg)
         model.load_state_dict(base[key])
         stage = _NaiveStage(model.to(device).train(), **common)
     return stage, ckpt, frames
+
+
+def _load_fusion(fusion: CrossAgentFusion, weights: dict, *, source: str | None) -> None:
+    """A checkpoint's fusion weights into ``fusion``; a module that keeps the matched received Gaussians where
+    the checkpoint's absorbed them starts its matched head at zero (the checkpoint has none)."""
+    missing, unexpected = fusion.load_state_dict(weights, strict=False)
+    new = [k for k in missing if not k.startswith("matched.")]
+    if new or unexpected:
+        raise VogsCpError(f"{source}: its fusion weights do not fit the module (missing {new}, unexpected "
+                          f"{unexpected})")
+    if missing:
+        log.info("the matched received Gaussians' head starts at zero (the fusion of %s absorbed them)", source)
 
 
 def _truncated(enc_cfg: EncoderConfig, weights: dict, num_blocks: int | None, *,
@@ -698,15 +779,16 @@ def _pruned(enc_cfg: EncoderConfig, weights: dict, num_gaussians: int | None, sa
 
 def cache_fusion_frame(fusion: CrossAgentFusion, ego: Gaussians, received: Gaussians, grid: VoxelGrid,
                   radius_sigmas: float) -> tuple:
-    """(ego, received, plan, fixed sums [X, Y, Z, 13], support pairs of the refined unmatched received
+    """(ego, received, plan, fixed sums [X, Y, Z, 13], support pairs of the refined kept received
     Gaussians or None) of one training frame; see fused_logits."""
     plan = fusion.plan(ego, received)
     fixed = [ego[~plan.changed]]
     pairs = None
-    if fusion.keep_unmatched and fusion.refine_unmatched:  # geometry kept: their sums are linear in a c
-        pairs = support_pairs(received[~plan.matched], grid, radius_sigmas=radius_sigmas)
-    elif fusion.keep_unmatched:
-        fixed.append(received[~plan.matched])
+    kept = fusion.kept_received(plan)
+    if kept is not None and fusion.refine_unmatched:  # geometry kept: their sums are linear in a c
+        pairs = support_pairs(received[kept], grid, radius_sigmas=radius_sigmas)
+    elif kept is not None:
+        fixed.append(received[kept])
     sums = splat(Gaussians.cat(fixed), grid, radius_sigmas=radius_sigmas)
     return ego, received, plan, sums, pairs
 

@@ -333,8 +333,8 @@ def test_fewer_num_gaussians_with_init_keeps_the_anchors_that_decide_the_most_la
     assert float(flips[kept].min()) >= float(flips[dropped].max()) and float(flips.sum()) > 0
 
 
-@pytest.mark.parametrize("refine_unmatched", [True, False])
-def test_cached_fusion_frame_gives_the_logits_of_the_whole_fused_set(refine_unmatched) -> None:
+@pytest.mark.parametrize("refine_unmatched,absorb_matched", [(True, True), (False, True), (True, False)])
+def test_cached_fusion_frame_gives_the_logits_of_the_whole_fused_set(refine_unmatched, absorb_matched) -> None:
     """The learned stage's shortcut (fixed part splatted once, refined unmatched Gaussians through their
     support pairs) equals splatting fusion(ego, received), in value and in gradient."""
     from vogs_cp.agents.tools.training import cache_fusion_frame, fused_logits
@@ -352,7 +352,7 @@ def test_cached_fusion_frame_gives_the_logits_of_the_whole_fused_set(refine_unma
 
     ego, received = gaussians(120, 0.0), gaussians(150, 1.5)
     torch.manual_seed(0)
-    fusion = CrossAgentFusion(refine_unmatched=refine_unmatched)
+    fusion = CrossAgentFusion(refine_unmatched=refine_unmatched, absorb_matched=absorb_matched)
     with torch.no_grad():
         for p in fusion.parameters():
             p.add_(torch.randn_like(p) * 0.05)
@@ -373,6 +373,48 @@ def test_fusion_checkpoints_from_before_the_options_load_as_the_first_version() 
     ckpt = _checkpoint()
     old = CrossAgentFusion(pooling="mean", hidden=16, semantic_proposal="uniform", refine_unmatched=False)
     ckpt["fusion"] = old.state_dict()
-    ckpt["fusion_config"] = {k: v for k, v in old.config().items() if k not in ("semantic_proposal", "refine_unmatched")}
+    ckpt["fusion_config"] = {k: v for k, v in old.config().items() if k not in ("semantic_proposal", "refine_unmatched", "absorb_matched")}
     module = fusion_from_checkpoint(ckpt)
-    assert module.semantic_proposal == "uniform" and not module.refine_unmatched
+    assert module.semantic_proposal == "uniform" and not module.refine_unmatched and module.absorb_matched
+
+
+def test_joint_stage_trains_encoder_and_fusion_together_and_keep_starts_from_an_absorbing_fusion(tmp_path) -> None:
+    """--matched keep from a checkpoint whose fusion absorbed: its weights load, the matched head starts at
+    zero; --joint moves the encoder and the fusion in one stage, the naive encoder stays as it was."""
+    import dataclasses
+
+    from vogs_cp.agents.tools.training import train
+    from vogs_cp.errors import VogsCpError
+    from vogs_cp.scenarios.synth.generate import generate_town
+
+    data = tmp_path / "ds"
+    generate_town(data, seed=5, n_cavs=2, n_frames=1, splits={"train": 1}, image_size=(64, 48), progress=False)
+    overrides = {"embed_dim": 16, "num_blocks": 1, "feature_dim": 8, "backbone_channels": (8, 8, 8, 8)}
+    single = TrainConfig(stage="single", data=str(data), out=str(tmp_path / "s.pt"), steps=1, warmup=1,
+                         num_gaussians=64, image_size=(64, 48), encoder_overrides=overrides, val_split=None)
+    train(single)
+    collab = dataclasses.replace(single, stage="collab", init=str(tmp_path / "s.pt"), out=str(tmp_path / "c.pt"))
+    train(collab)
+    train(dataclasses.replace(collab, fusion="naive", init=str(tmp_path / "c.pt")))
+    base = load_checkpoint(tmp_path / "c.pt")
+    assert base["fusion_config"]["absorb_matched"] is True
+
+    keep = dataclasses.replace(collab, init=str(tmp_path / "c.pt"), out=str(tmp_path / "k.pt"), matched="keep",
+                               steps=2, lr=1e-2)
+    train(keep)
+    kept = load_checkpoint(tmp_path / "k.pt")
+    assert kept["fusion_config"]["absorb_matched"] is False and any(k.startswith("matched.") for k in kept["fusion"])
+    assert torch.equal(kept["encoder"]["empty_weight"], base["encoder"]["empty_weight"])  # the encoder frozen
+
+    joint = dataclasses.replace(keep, init=str(tmp_path / "k.pt"), out=str(tmp_path / "j.pt"), joint=True)
+    train(joint)
+    both = load_checkpoint(tmp_path / "j.pt")
+    assert "collab-learned-joint" in both["history"]
+    assert any(not torch.equal(both["encoder"][k], kept["encoder"][k]) for k in kept["encoder"])
+    assert any(not torch.equal(both["fusion"][k], kept["fusion"][k]) for k in kept["fusion"])
+    assert all(torch.equal(both["naive_encoder"][k], base["naive_encoder"][k]) for k in base["naive_encoder"])
+    assert fusion_from_checkpoint(both).absorb_matched is False
+    with pytest.raises(VogsCpError, match="--joint"):
+        train(dataclasses.replace(joint, fusion="naive", matched=None))
+    with pytest.raises(VogsCpError, match="--matched"):
+        train(dataclasses.replace(keep, fusion="naive"))

@@ -215,3 +215,35 @@ def test_the_shipped_fusion_on_a_real_frame_is_the_same_with_the_compiled_search
     assert torch.equal(fast.neighbours, eager.neighbours) and fast.n_appended == eager.n_appended
     for x, y in zip(fast.gaussians.as_tuple(), eager.gaussians.as_tuple()):
         assert torch.equal(x, y)
+
+
+def test_kept_matched_received_gaussians_follow_the_refined_ego_set_in_their_order() -> None:
+    """absorb_matched=False: every received Gaussian is in the fused set, after the ego's, in its order; the
+    matched ones are corrected by their own head (opacity and semantics only), the unmatched by theirs."""
+    ego = _gaussians(30, seed=21, box=2.0)
+    near = _gaussians(12, seed=22, box=2.0)  # inside the ego's box: most have an ego Gaussian within rho
+    far = _gaussians(5, seed=23, box=2.0)
+    received = Gaussians.cat([near, Gaussians(far.means + 100.0, *far.as_tuple()[1:])])
+    absorbing = _trained_like(seed=4)
+    keeping = CrossAgentFusion(absorb_matched=False)
+    keeping.load_state_dict(absorbing.state_dict(), strict=False)  # the matched head stays at zero
+    plan = keeping.plan(ego, received)
+    assert 0 < int(plan.matched.sum()) < len(received)
+    kept, absorbed = keeping.fuse(ego, received), absorbing.fuse(ego, received)
+    assert kept.n_appended == len(received) and absorbed.n_appended == int((~plan.matched).sum())
+    # the ego part is the same module's update either way
+    for a, b in zip(kept.gaussians[:30].as_tuple(), absorbed.gaussians[:30].as_tuple()):
+        torch.testing.assert_close(a, b)
+    appended = kept.gaussians[30:]
+    torch.testing.assert_close(appended[~plan.matched].opacities, absorbed.gaussians[30:].opacities)
+    # an untrained matched head keeps what was sent
+    torch.testing.assert_close(appended[plan.matched].opacities, received[plan.matched].opacities, atol=1e-5, rtol=0)
+    with torch.no_grad():
+        keeping.matched[-1].bias.fill_(-2.0)  # the head lowers the opacity of every matched Gaussian
+    moved = keeping(ego, received)[30:]
+    assert torch.equal(moved.means, received.means) and torch.equal(moved.scales, received.scales)
+    assert bool((moved.opacities[plan.matched] < received.opacities[plan.matched]).all())
+    torch.testing.assert_close(moved[~plan.matched].opacities, appended[~plan.matched].opacities)
+    assert keeping.config()["absorb_matched"] is False
+    with pytest.raises(ValueError, match="absorb_matched=False"):
+        CrossAgentFusion(absorb_matched=False, refine_unmatched=False)
