@@ -66,10 +66,16 @@ ROWS = (
 
 
 def default_dir() -> Path:
-    """Where the fine-tuned checkpoints live: <user cache>/vogs-cp/ablation."""
+    """Where the fine-tuned checkpoints live: <user cache>/vogs-cp/ablation/<the shipped checkpoint's sha256,
+    first 12 digits>, so that the fine-tunes of another shipped checkpoint are never read as this one's."""
+    import hashlib
+
+    from vogs_cp.agents.checkpoints import shipped_checkpoint
     from vogs_cp.scenarios import cache_root
 
-    return cache_root() / "ablation"
+    shipped = shipped_checkpoint()
+    digest = hashlib.sha256(shipped.read_bytes()).hexdigest()[:12] if shipped is not None else "none"
+    return cache_root() / "ablation" / digest
 
 
 def commands(row: Row, *, data: str, out_dir: Path, init: str = SHIPPED, threads: int | None = None) -> list[list[str]]:

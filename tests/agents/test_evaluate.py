@@ -13,20 +13,20 @@ from __future__ import annotations
 import pytest
 
 # IoU and mIoU (percent) of each column on those 2 frames: `vogs-cp eval` of the shipped checkpoint
-# (agents/weights/vogs_cp.pt, 1 block, 4,800 anchors), 2026-12-23 on the 2-core AMD EPYC (AVX2), the same to
-# the last digit with 1 and 2 torch threads. The published 24 frames give 52.78 / 23.71 single and
-# 64.58 / 30.77 learned.
+# (agents/weights/vogs_cp.pt, 1 block, 4,800 anchors, its encoder and fusion trained together), 2026-12-24 on the
+# 2-core AMD EPYC (AVX2), the same to the last digit with 1 and 2 torch threads. The published 24 frames give
+# 52.76 / 23.29 single and 66.75 / 32.68 learned.
 PINNED = {
-    "single": (51.43, 21.11),
-    "zero-shot": (36.36, 18.67),
+    "single": (51.31, 21.51),
+    "zero-shot": (37.21, 18.83),
     "naive": (60.56, 22.28),
-    "learned": (62.01, 24.10),
-    "single (ego GT)": (68.85, 26.28),
+    "learned": (64.49, 26.33),
+    "single (ego GT)": (68.68, 26.55),
 }
 # Percentage points either way: room for another CPU's float rounding (a voxel or two of a rare class), not for
-# another checkpoint. On these frames `--ckpt large` (the default until 2026-12-17) scores 48.22 / 58.08 IoU
-# single / learned, and the 6,400-anchor encoder the shipped one was cut from 32.79 IoU zero-shot and
-# 25.64 mIoU learned: both fail.
+# another checkpoint. On these frames the checkpoint shipped before (`git show f704654:agents/weights/vogs_cp.pt`,
+# its fusion absorbing the matched received Gaussians over the frozen encoder) scores 62.01 / 24.10 learned,
+# `--ckpt large` 48.22 / 58.08 IoU single / learned: both fail.
 TOLERANCE = 1.0
 
 
