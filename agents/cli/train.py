@@ -58,6 +58,9 @@ HELP: dict[str, tuple[str, str]] = {
                          "the fused scene (default: the module alone over the frozen encoder)"),
     "single_weight": ("--single-weight", "with --joint: weight of the ego's own Gaussians' loss on its own GT, "
                                          "which keeps the one encoder a single-agent one too"),
+    "budget_augment": ("--budget-augment", "collab stage, learned fusion: probability that a frame's received "
+                                           "sets are each cut to their first 15 to 40 %% by the lacks-rare ranking, "
+                                           "as a byte budget leaves them"),
     "max_frames": ("--max-frames", "use at most this many training frames (evenly spaced)"),
     "val_split": ("--val-split", "split validated on every --val-every steps (loss and mIoU logged, the best "
                                  "checkpoint kept); 'none': no validation. Never test (read by `vogs-cp eval` only)"),

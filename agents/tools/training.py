@@ -332,6 +332,35 @@ class _FusedLogits(nn.Module):
         return fused_logits(self.fusion, *frame, grid=self.grid, empty=self.empty, radius_sigmas=self.radius_sigmas)
 
 
+BUDGET_SHARE = (0.15, 0.4)  # --budget-augment: the share of each sender's set a cut frame keeps, uniform
+
+
+class _BudgetCut:
+    """--budget-augment P: with probability P a training frame's received sets are each cut to their first
+    share (``BUDGET_SHARE``) by the ``lacks-rare`` ranking, as a sender under a byte budget sends them, so the
+    fusion also learns from the sparse sets a budget leaves. Training steps only: validation (without
+    gradient) sees the whole sets."""
+
+    def __init__(self, probability: float, *, seed: int) -> None:
+        self.probability = float(probability)
+        self.rng = np.random.default_rng(seed)
+
+    def __call__(self, received: list[Gaussians], ego: CavSample) -> list[Gaussians]:
+        if self.probability <= 0 or not torch.is_grad_enabled() or self.rng.random() >= self.probability:
+            return received
+        from vogs_cp.protocol.visibility import ReceiverView, lacks_order
+
+        cams = ego.lidar_to_image.shape[0]
+        h, w = ego.images.shape[-2:]
+        view = ReceiverView(ego.lidar_to_image.double(), torch.tensor([[float(w), float(h)]] * cams, dtype=torch.float64))
+        out = []
+        for g in received:
+            keep = int(round(self.rng.uniform(*BUDGET_SHARE) * len(g)))
+            order = lacks_order(g, view, rare=True)[:keep]
+            out.append(g[torch.sort(order).values.to(g.means.device)])
+        return out
+
+
 class _LearnedStage(_Stage):
     """--stage collab --fusion learned: the fusion module over the frozen single-agent encoder's Gaussians.
     Which Gaussians the module touches depends on the means alone (``CrossAgentFusion.plan``), so each
@@ -341,8 +370,8 @@ class _LearnedStage(_Stage):
     parts = "collab"
     key = "fusion"
 
-    def __init__(self, fusion: CrossAgentFusion, encoder: GaussianEncoder, **kw) -> None:
-        self.encoder = encoder
+    def __init__(self, fusion: CrossAgentFusion, encoder: GaussianEncoder, *, budget_cut: _BudgetCut, **kw) -> None:
+        self.encoder, self.budget_cut = encoder, budget_cut
         self.empty = EmptyGaussian(weight=float(encoder.empty_weight.detach()))
         super().__init__(fusion, **kw)
         self.local = self.net = _FusedLogits(fusion, grid=self.grid, empty=self.empty,
@@ -355,7 +384,7 @@ class _LearnedStage(_Stage):
         out, at = [], 0
         for s in samples:
             mine, at = gs[at:at + 1 + len(s.others)], at + 1 + len(s.others)
-            received = Gaussians.cat(received_in_ego_frame(mine[1:], s.others, s.ego, self.grid))
+            received = Gaussians.cat(self.budget_cut(received_in_ego_frame(mine[1:], s.others, s.ego, self.grid), s.ego))
             with torch.no_grad():
                 frame = cache_fusion_frame(self.module, mine[0], received, self.grid, self.radius_sigmas)
             out.append(net(frame))
@@ -370,9 +399,10 @@ class _JointLogits(nn.Module):
     """The encoder and the fusion module as one forward (for DDP): samples -> per frame (the fused scene's
     logits, the ego's own Gaussians' logits or None)."""
 
-    def __init__(self, encoder: GaussianEncoder, fusion: CrossAgentFusion, *, stage: _Stage, own: bool) -> None:
+    def __init__(self, encoder: GaussianEncoder, fusion: CrossAgentFusion, *, stage: _Stage, own: bool,
+                 budget_cut: _BudgetCut) -> None:
         super().__init__()
-        self.encoder, self.fusion, self.own = encoder, fusion, own
+        self.encoder, self.fusion, self.own, self.budget_cut = encoder, fusion, own, budget_cut
         self._stage = (stage,)  # its grid, device and autocast; a tuple, so that it is not a submodule
 
     def forward(self, samples: list[EgoSample]) -> list[tuple[Tensor, Tensor | None]]:
@@ -384,7 +414,8 @@ class _JointLogits(nn.Module):
         out, at = [], 0
         for s in samples:
             mine, at = gs[at:at + 1 + len(s.others)], at + 1 + len(s.others)
-            received = Gaussians.cat(received_in_ego_frame(mine[1:], s.others, s.ego, stage.grid))
+            received = Gaussians.cat(self.budget_cut(received_in_ego_frame(mine[1:], s.others, s.ego, stage.grid),
+                                                     s.ego))
             fused = splat(self.fusion(mine[0], received), stage.grid, empty=empty,
                           radius_sigmas=stage.radius_sigmas, backend="torch")
             own = None
@@ -403,10 +434,12 @@ class _JointStage(_Stage):
     parts = "collab"
     key = "encoder"
 
-    def __init__(self, fusion: CrossAgentFusion, encoder: GaussianEncoder, *, single_weight: float, **kw) -> None:
+    def __init__(self, fusion: CrossAgentFusion, encoder: GaussianEncoder, *, single_weight: float,
+                 budget_cut: _BudgetCut, **kw) -> None:
         self.encoder, self.fusion, self.single_weight = encoder, fusion, float(single_weight)
         super().__init__(nn.Module(), **kw)
-        self.module = self.local = self.net = _JointLogits(encoder, fusion, stage=self, own=self.single_weight > 0)
+        self.module = self.local = self.net = _JointLogits(encoder, fusion, stage=self, own=self.single_weight > 0,
+                                                           budget_cut=budget_cut)
 
     def logits(self, net, samples):
         return [fused for fused, _ in net(samples)]
@@ -453,6 +486,11 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> dict:
                           "--fusion learned only")
     if cfg.joint and (cfg.stage, cfg.fusion) != ("collab", "learned"):
         raise VogsCpError("--joint trains the encoder with the learned fusion: for --stage collab --fusion learned only")
+    if not 0 <= cfg.budget_augment <= 1:
+        raise VogsCpError(f"--budget-augment must be a probability from 0 to 1, got {cfg.budget_augment}")
+    if cfg.budget_augment and (cfg.stage, cfg.fusion) != ("collab", "learned"):
+        raise VogsCpError("--budget-augment cuts what the learned fusion receives: for --stage collab --fusion "
+                          "learned only")
     if cfg.single_weight < 0:
         raise VogsCpError(f"--single-weight must be >= 0, got {cfg.single_weight}")
     if cfg.fusion_radius is not None and not cfg.fusion_radius > 0:
@@ -703,10 +741,12 @@ def _collab_stage(cfg: TrainConfig, *, base: dict, grid: VoxelGrid, device):
         if settings:
             log.info("learned fusion: %s (the checkpoint's: %s)", fusion.config(), base.get("fusion_config"))
         encoder = encoder_from_checkpoint(base).to(device)
+        cut = _BudgetCut(cfg.budget_augment, seed=cfg.seed)
         if cfg.joint:
-            stage = _JointStage(fusion.to(device).train(), encoder.train(), single_weight=cfg.single_weight, **common)
+            stage = _JointStage(fusion.to(device).train(), encoder.train(), single_weight=cfg.single_weight,
+                                budget_cut=cut, **common)
         else:
-            stage = _LearnedStage(fusion.to(device).train(), encoder, **common)
+            stage = _LearnedStage(fusion.to(device).train(), encoder, budget_cut=cut, **common)
     else:
         key = "naive_encoder" if "naive_encoder" in base else "encoder"
         model = GaussianEncoder(enc_cfg)

@@ -418,3 +418,38 @@ def test_joint_stage_trains_encoder_and_fusion_together_and_keep_starts_from_an_
         train(dataclasses.replace(joint, fusion="naive", matched=None))
     with pytest.raises(VogsCpError, match="--matched"):
         train(dataclasses.replace(keep, fusion="naive"))
+    with pytest.raises(VogsCpError, match="--budget-augment cuts"):
+        train(dataclasses.replace(keep, fusion="naive", matched=None, budget_augment=0.5))
+    with pytest.raises(VogsCpError, match="a probability from 0 to 1"):
+        train(dataclasses.replace(keep, budget_augment=1.5))
+
+
+def test_budget_cut_keeps_the_lacks_rare_prefix_of_each_set_in_training_steps_only() -> None:
+    from vogs_cp.agents.tools.training import BUDGET_SHARE, CavSample, _BudgetCut
+    from vogs_cp.protocol.visibility import ReceiverView, lacks_order
+    from vogs_cp_core import Gaussians, random_quaternions
+
+    gen = torch.Generator().manual_seed(2)
+
+    def gaussians(n: int) -> Gaussians:
+        sem = torch.rand(n, 13, generator=gen)
+        sem[:, 12] = 0
+        return Gaussians((torch.rand(n, 3, generator=gen) - 0.5) * 30, torch.rand(n, 3, generator=gen) * 0.3 + 0.05,
+                         random_quaternions(n, generator=gen), torch.rand(n, generator=gen), sem)
+
+    k = torch.tensor([[100.0, 0, 32, 0], [0, 100.0, 24, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    to_cam = torch.tensor([[0.0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0], [0, 0, 0, 1]])  # x forward -> z
+    ego = CavSample("1", torch.zeros(4, 3, 48, 64, dtype=torch.uint8), (k @ to_cam).expand(4, 4, 4).clone(),
+                    torch.eye(4, dtype=torch.float64))
+    sets = [gaussians(200), gaussians(120)]
+    cut = _BudgetCut(1.0, seed=0)
+    with torch.no_grad():
+        assert cut(sets, ego) is sets  # validation: the whole sets
+    out = cut(sets, ego)
+    view = ReceiverView(ego.lidar_to_image.double(), torch.tensor([[64.0, 48.0]] * 4, dtype=torch.float64))
+    for g, kept in zip(sets, out):
+        n = len(kept)
+        assert BUDGET_SHARE[0] * len(g) - 1 <= n <= BUDGET_SHARE[1] * len(g) + 1
+        first = torch.sort(lacks_order(g, view, rare=True)[:n]).values
+        assert torch.equal(kept.means, g.means[first])
+    assert _BudgetCut(0.0, seed=0)(sets, ego) is sets

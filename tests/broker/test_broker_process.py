@@ -220,7 +220,7 @@ def test_realtime_delivers_each_packet_with_the_models_latency_and_flushes_after
         sender.done(0)
         ego.done(0)
         received.append(ego.rx.get(timeout=EVENT_TIMEOUT_S))
-        flush_arrival, flush_data = ego.flush.get(timeout=EVENT_TIMEOUT_S)
+        _, flush_data = ego.flush.get(timeout=EVENT_TIMEOUT_S)
         flush = protocol.decode(flush_data)
     finally:
         sender.close()
@@ -231,7 +231,11 @@ def test_realtime_delivers_each_packet_with_the_models_latency_and_flushes_after
     assert ego.rx.empty()  # nothing delivered twice
     assert [(o.seq, o.status) for o in flush.outcomes] == [(seq, "delivered") for seq in range(12)]
     assert [o.latency_ms for o in flush.outcomes] == pytest.approx(expected_ms)
-    assert flush_arrival > received[-1][0]  # after the last delivery, though the senders were done before it
+    # after the last delivery, though the senders were done before it: the broker's flush time against its delivery
+    # times (the order in which two subscriptions' callbacks run is not Zenoh's to keep: on a loaded machine the
+    # flush was counted first although published after; the ego waits for such packets, DELIVERED_WAIT_S)
+    last_delivery_ns = max(attachment["t_delivery_ns"] for _, _, _, attachment in received)
+    assert flush.t_flush_ns >= last_delivery_ns
 
 
 def test_a_broker_whose_launcher_never_came_stops_after_the_launcher_timeout(processes, free_tcp_port, tmp_path,
