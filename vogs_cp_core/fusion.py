@@ -220,13 +220,11 @@ class CrossAgentFusion(nn.Module):
             w, refined = self._refine(ego[rows], received, plan.hood.index[rows], plan.hood.mask[rows])
             weights = weights.index_put((rows,), w)
         extra = None
-        if self.keep_unmatched and len(received) > 0:
-            if not self.absorb_matched:  # every received Gaussian, in its order
-                extra = self._refine_received(received, plan.matched)
-            else:
-                extra = received[~plan.matched]
-                if self.refine_unmatched and len(extra) > 0:
-                    extra = self._refine_received(extra)
+        kept = self.kept_received(plan)
+        if kept is not None and len(received) > 0:
+            extra = received[kept]  # in the received order
+            if self.refine_unmatched and len(extra) > 0:
+                extra = self._refine_received(extra, None if self.absorb_matched else plan.matched)
         return weights, refined, extra
 
     def kept_received(self, plan: FusionPlan) -> Tensor | None:

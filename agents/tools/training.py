@@ -437,9 +437,8 @@ class _JointStage(_Stage):
     def __init__(self, fusion: CrossAgentFusion, encoder: GaussianEncoder, *, single_weight: float,
                  budget_cut: _BudgetCut, **kw) -> None:
         self.encoder, self.fusion, self.single_weight = encoder, fusion, float(single_weight)
-        super().__init__(nn.Module(), **kw)
-        self.module = self.local = self.net = _JointLogits(encoder, fusion, stage=self, own=self.single_weight > 0,
-                                                           budget_cut=budget_cut)
+        super().__init__(_JointLogits(encoder, fusion, stage=self, own=self.single_weight > 0, budget_cut=budget_cut),
+                         **kw)
 
     def logits(self, net, samples):
         return [fused for fused, _ in net(samples)]

@@ -418,6 +418,22 @@ def test_joint_stage_trains_encoder_and_fusion_together_and_keep_starts_from_an_
         train(dataclasses.replace(joint, fusion="naive", matched=None))
     with pytest.raises(VogsCpError, match="--matched"):
         train(dataclasses.replace(keep, fusion="naive"))
+    # the joint loss is the fused scene's plus --single-weight times the ego's own Gaussians' on its own GT
+    from vogs_cp.agents.tools.training import _collab_stage
+    from vogs_cp_core import VoxelGrid
+    from vogs_cp_core.losses import occupancy_loss
+
+    losses, outputs = {}, {}
+    for weight in (0.0, 2.0):
+        stage, _, frames = _collab_stage(dataclasses.replace(joint, single_weight=weight),
+                                         base=load_checkpoint(tmp_path / "j.pt"), grid=VoxelGrid(),
+                                         device=torch.device("cpu"))
+        with torch.no_grad():
+            losses[weight] = float(stage.loss(stage.net, [frames[0]]))
+            outputs[weight] = stage.net([frames[0]])[0]  # (fused logits, own logits or None)
+    assert outputs[0.0][1] is None
+    own_loss = float(occupancy_loss(outputs[2.0][1], frames[0].gt_ego))
+    assert own_loss > 0 and losses[2.0] == pytest.approx(losses[0.0] + 2.0 * own_loss, rel=1e-5)
     with pytest.raises(VogsCpError, match="--budget-augment cuts"):
         train(dataclasses.replace(keep, fusion="naive", matched=None, budget_augment=0.5))
     with pytest.raises(VogsCpError, match="a probability from 0 to 1"):
@@ -453,3 +469,20 @@ def test_budget_cut_keeps_the_lacks_rare_prefix_of_each_set_in_training_steps_on
         first = torch.sort(lacks_order(g, view, rare=True)[:n]).values
         assert torch.equal(kept.means, g.means[first])
     assert _BudgetCut(0.0, seed=0)(sets, ego) is sets
+
+
+def test_the_ablation_cache_is_kept_per_shipped_checkpoint(tmp_path, monkeypatch) -> None:
+    """Fine-tunes of one shipped checkpoint are never read as another's: the folder follows its bytes."""
+    from vogs_cp.agents import checkpoints as ck
+    from vogs_cp.agents.tools import ablation
+
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    shipped = tmp_path / "vogs_cp.pt"
+    monkeypatch.setattr(ck, "shipped_checkpoint", lambda: shipped)
+    shipped.write_bytes(b"one")
+    first = ablation.default_dir()
+    shipped.write_bytes(b"two")
+    second = ablation.default_dir()
+    assert first.parent == second.parent and first != second
+    shipped.write_bytes(b"one")
+    assert ablation.default_dir() == first
