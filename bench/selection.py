@@ -56,16 +56,9 @@ class FrameTruth:
 Order = Callable[[Gaussians, protocol.ReceiverView, FrameTruth], torch.Tensor]
 
 
-def variant_order(
-    alpha: float = 1.0,
-    range_m: float = 10.0,
-    *,
-    confidence_power: float = 1.0,
-    lacks_power: float = 1.0,
-    share_floor: float = 0.0,
-    hard: bool = False,
-    volume_power: float = 0.0,
-) -> Order:
+def variant_order(alpha: float = 1.0, range_m: float = 10.0, *, confidence_power: float = 1.0,
+                  lacks_power: float = 1.0, share_floor: float = 0.0, hard: bool = False,
+                  volume_power: float = 0.0) -> Order:
     """(1 - seen at ``range_m``)^lacks_power x confidence^confidence_power x sum_c p_c (share_c +
     share_floor)^-alpha x (s_x s_y s_z)^volume_power, ties as ``lacks_order``; hard: p one-hot at the
     largest class score. The defaults are ``lacks-rare``."""
@@ -98,15 +91,16 @@ def bound_order(kind: str) -> Order:
         base = lacks_rare(g, view)
         if len(g) == 0:
             return base
-        index, inside = truth.grid.point_to_index(g.detach().to("cpu").means)
+        g = g.detach().to("cpu")
+        index, inside = truth.grid.point_to_index(g.means)
         index = torch.minimum(index.clamp_min(0), torch.tensor(truth.grid.shape) - 1)
-        label = g.detach().to("cpu").semantics[:, : NUM_CLASSES - 1].argmax(dim=1) + 1
+        label = g.semantics[:, : NUM_CLASSES - 1].argmax(dim=1) + 1
         at = lambda volume: volume[index[:, 0], index[:, 1], index[:, 2]].long()  # noqa: E731
         marked = inside & (at(truth.ego_labels) != label)
         if kind == "gt-oracle":
             marked &= at(truth.gt) == label
-        first = (~marked[base]).to(torch.int64)  # 0 for the marked, in lacks-rare's order within each part
-        return base[torch.from_numpy(np.argsort(first.numpy(), kind="stable"))]
+        later = (~marked[base]).to(torch.int64).numpy()  # 0 for the marked: they go first, each part in base's order
+        return base[torch.from_numpy(np.argsort(later, kind="stable"))]
 
     return order
 
@@ -116,19 +110,11 @@ BOUNDS = ("ego-labels", "gt-oracle")
 
 # --variants: the alpha x range grid, then changes of one term at a time around lacks-rare (alpha 1, 10 m)
 VARIANTS = {
-    **{
-        f"alpha={a},range_m={r}": dict(alpha=a, range_m=r)
-        for a in (0.5, 1.0, 1.5)
-        for r in (5.0, 7.5, 10.0, 15.0, 20.0)
-    },
-    "confidence^2": dict(confidence_power=2.0),
-    "confidence^0.5": dict(confidence_power=0.5),
-    "(1-seen)^2": dict(lacks_power=2.0),
-    "(1-seen)^0.5": dict(lacks_power=0.5),
-    "share floor 0.01": dict(share_floor=0.01),
-    "share floor 0.03": dict(share_floor=0.03),
-    "hard classes": dict(hard=True),
-    "x volume^(1/3)": dict(volume_power=1 / 3),
+    **{f"alpha={a},range_m={r}": dict(alpha=a, range_m=r) for a in (0.5, 1.0, 1.5) for r in (5.0, 7.5, 10.0, 15.0, 20.0)},
+    "confidence^2": dict(confidence_power=2.0), "confidence^0.5": dict(confidence_power=0.5),
+    "(1-seen)^2": dict(lacks_power=2.0), "(1-seen)^0.5": dict(lacks_power=0.5),
+    "share floor 0.01": dict(share_floor=0.01), "share floor 0.03": dict(share_floor=0.03),
+    "hard classes": dict(hard=True), "x volume^(1/3)": dict(volume_power=1 / 3),
 }
 
 
@@ -152,37 +138,20 @@ def main(args: argparse.Namespace) -> None:
     fusion = fusion_from_checkpoint(ckpt).eval()
     grid, radius = VoxelGrid(), splat_radius(ckpt)
     empty = EmptyGaussian(weight=float(encoder.empty_weight.detach()))
-    samples = load_samples(
-        args.data,
-        split=args.split,
-        image_size=encoder.cfg.image_size,
-        grid=grid,
-        egos="dataset",
-        max_frames=args.max_frames,
-    )
+    samples = load_samples(args.data, split=args.split, image_size=encoder.cfg.image_size, grid=grid, egos="dataset",
+                           max_frames=args.max_frames)
     frames = []
     with torch.no_grad():
         for s in tqdm(samples, desc="encode", dynamic_ncols=True, leave=False):
             sets = encode(encoder, [s.ego, *s.others], torch.device("cpu"))
-            sizes = torch.tensor(
-                [list(encoder.cfg.image_size)] * len(s.ego.lidar_to_image), dtype=torch.float64
-            )
+            sizes = torch.tensor([list(encoder.cfg.image_size)] * len(s.ego.lidar_to_image), dtype=torch.float64)
             view = protocol.ReceiverView(s.ego.lidar_to_image.double(), sizes)
-            truth = FrameTruth(
-                logits_to_labels(splat(sets[0], grid, empty=empty, radius_sigmas=radius)), s.gt_collab, grid
-            )
+            truth = FrameTruth(logits_to_labels(splat(sets[0], grid, empty=empty, radius_sigmas=radius)), s.gt_collab,
+                               grid)
             frames.append((sets[0], received_in_ego_frame(sets[1:], s.others, s.ego, grid), view, truth))
     signer = protocol.Signer("642", protocol.generate_keypair()[0])
-    fields = dict(
-        sender="642",
-        receiver="641",
-        frame=0,
-        seq=0,
-        t_capture_ns=0,
-        sender_pose=np.eye(4),
-        roi_min=tuple(grid.range_min),
-        roi_max=tuple(grid.range_max),
-    )
+    fields = dict(sender="642", receiver="641", frame=0, seq=0, t_capture_ns=0, sender_pose=np.eye(4),
+                  roi_min=tuple(grid.range_min), roi_max=tuple(grid.range_max))
 
     def labels(g: Gaussians) -> torch.Tensor:
         return logits_to_labels(splat(g, grid, empty=empty, radius_sigmas=radius))
@@ -196,52 +165,29 @@ def main(args: argparse.Namespace) -> None:
                     # a variant's own ranking replaces the policy's (then unused, any valid name)
                     ranking = None if order is None else order(g, view, truth)
                     policy = name if order is None else "lacks-rare"
-                    chosen = protocol.select_for_budget(
-                        g,
-                        budget // len(received),
-                        fields,
-                        policy=policy,
-                        codec=args.codec,
-                        signer=signer,
-                        receiver_view=view,
-                        order=ranking,
-                        **options,
-                    )
+                    chosen = protocol.select_for_budget(g, budget // len(received), fields, policy=policy,
+                                                        codec=args.codec, signer=signer, receiver_view=view,
+                                                        order=ranking, **options)
                     g, data = chosen.gaussians, chosen.data
                 else:
-                    data = protocol.encode(
-                        protocol.GaussianPacket(gaussians=g, **fields),
-                        codec=args.codec,
-                        signer=signer,
-                        **options,
-                    )
+                    data = protocol.encode(protocol.GaussianPacket(gaussians=g, **fields), codec=args.codec,
+                                           signer=signer, **options)
                 sizes.append(len(data))
                 counts.append(len(g))
                 decoded.append(protocol.decode(data).gaussians)
             with torch.no_grad():
                 metric.update(labels(fuse_variant("learned", ego, decoded, fusion=fusion)), truth.gt)
         result = metric.compute()
-        return {
-            "iou": result["iou"],
-            "miou": result["miou"],
-            "bytes_per_message": float(np.mean(sizes)),
-            "gaussians_per_message": float(np.mean(counts)),
-        }
+        return {"iou": result["iou"], "miou": result["miou"], "bytes_per_message": float(np.mean(sizes)),
+                "gaussians_per_message": float(np.mean(counts))}
 
     single = OccupancyMetric()
     for _, _, _, truth in frames:
         single.update(truth.ego_labels, truth.gt)
     single_miou = single.compute()["miou"]
     unbudgeted = score(None, "lacks", None, {})
-    context = dict(
-        data=str(args.data),
-        split=args.split,
-        frames=len(frames),
-        encoder="learned",
-        fusion="learned",
-        checkpoint=args.ckpt or "shipped",
-        codec=args.codec,
-    )
+    context = dict(data=str(args.data), split=args.split, frames=len(frames), encoder="learned", fusion="learned",
+                   checkpoint=args.ckpt or "shipped", codec=args.codec)
     emit = lambda **row: print(json.dumps({**row, **context}), flush=True)  # noqa: E731
     emit(metric="single_miou", value=round(single_miou, 2))
     emit(metric="unbudgeted", **{k: round(v, 4) for k, v in unbudgeted.items()})
@@ -255,31 +201,22 @@ def main(args: argparse.Namespace) -> None:
         for precision in args.precisions:
             for name, order in candidates:
                 row = score(budget, name, order, PRECISIONS[precision] if args.codec == "compact" else {})
-                emit(
-                    metric="selection",
-                    budget_bytes=budget,
-                    precision=precision,
-                    policy=name,
-                    **{k: round(v, 4) for k, v in row.items()},
-                    volume=round(row["bytes_per_message"] / unbudgeted["bytes_per_message"], 4),
-                    gain_kept=round((row["miou"] - single_miou) / gain, 4) if gain > 0 else None,
-                )
+                emit(metric="selection", budget_bytes=budget, precision=precision, policy=name,
+                     **{k: round(v, 4) for k, v in row.items()},
+                     volume=round(row["bytes_per_message"] / unbudgeted["bytes_per_message"], 4),
+                     gain_kept=round((row["miou"] - single_miou) / gain, 4) if gain > 0 else None)
 
 
 def _parse() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument(
-        "--data", default="data/synth", help="a dataset with the split (README: vogs-cp generate)"
-    )
+    parser.add_argument("--data", default="data/synth", help="a dataset with the split (README: vogs-cp generate)")
     parser.add_argument("--split", default="train")
     parser.add_argument("--ckpt", default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--budgets", default="12.8KB,15KB", help="bytes per ego and frame, e.g. 12KB,15KB")
     parser.add_argument("--precisions", default="full,coarse", help=f"from {', '.join(PRECISIONS)}")
     parser.add_argument("--policies", default="lacks,lacks-rare", help=f"from {', '.join(POLICIES)}")
     parser.add_argument("--variants", action="store_true", help="also the alpha x range study of lacks-rare")
-    parser.add_argument(
-        "--bounds", action="store_true", help="also the ego-labels and gt-oracle rankings (bounds)"
-    )
+    parser.add_argument("--bounds", action="store_true", help="also the ego-labels and gt-oracle rankings (bounds)")
     parser.add_argument("--codec", default="compact", choices=("compact", "f32"), help="the packets' codec")
     parser.add_argument("--max-frames", type=int, default=32, help="ego frames, spread over the split")
     parser.add_argument("--threads", type=int, default=2)
@@ -291,10 +228,7 @@ def _parse() -> argparse.Namespace:
     args.precisions, args.policies = args.precisions.split(","), args.policies.split(",")
     if args.codec == "f32":
         args.precisions = ["full"]  # (f32 has no precision settings)
-    for flag, given, known in (
-        ("--precisions", args.precisions, PRECISIONS),
-        ("--policies", args.policies, POLICIES),
-    ):
+    for flag, given, known in (("--precisions", args.precisions, PRECISIONS), ("--policies", args.policies, POLICIES)):
         if unknown := [x for x in given if x not in known]:
             sys.exit(f"bench/selection.py: {flag}: unknown {', '.join(unknown)} (known: {', '.join(known)})")
     return args
