@@ -552,7 +552,16 @@ def _stage_name(cfg: TrainConfig) -> str:
 
 
 def _log_stage(ckpt: dict, cfg: TrainConfig, metrics: dict) -> None:
-    ckpt.setdefault("history", {})[_stage_name(cfg)] = {"config": cfg.to_dict(), "metrics": metrics}
+    """The stage's entry in the checkpoint's history. A stage run again from a checkpoint that has its entry
+    (another --out: not a resume) leaves the earlier entry under the stage's name and a number, 1 for the
+    first one so displaced, so a chain of fine-tunes keeps every run's settings."""
+    history, name = ckpt.setdefault("history", {}), _stage_name(cfg)
+    entry = {"config": cfg.to_dict(), "metrics": metrics}
+    earlier = history.get(name)
+    if earlier is not None and earlier.get("config", {}).get("out") != entry["config"]["out"]:
+        number = 1 + sum(1 for key in history if key.startswith(f"{name}.") and key[len(name) + 1:].isdigit())
+        history[f"{name}.{number}"] = earlier
+    history[name] = entry
 
 
 def _validation_frames(cfg: TrainConfig, stage: _Stage, grid: VoxelGrid) -> FrameDataset | None:
