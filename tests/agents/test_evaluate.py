@@ -13,20 +13,21 @@ from __future__ import annotations
 import pytest
 
 # IoU and mIoU (percent) of each column on those 2 frames: `vogs-cp eval` of the shipped checkpoint
-# (agents/weights/vogs_cp.pt, 1 block, 4,800 anchors, its encoder and fusion trained together), 2026-12-24 on the
-# 2-core AMD EPYC (AVX2), the same to the last digit with 1 and 2 torch threads. The published 24 frames give
-# 52.76 / 23.29 single and 66.75 / 32.68 learned.
+# (agents/weights/vogs_cp.pt, 1 block, 4,800 anchors, its encoder and fusion trained together, also on budget-cut
+# sets; sha256 2c06c3b5...), 2026-12-24 on the 2-core AMD EPYC (AVX2). The published 24 frames give 52.82 / 23.56
+# single and 65.93 / 32.57 learned.
 PINNED = {
-    "single": (51.31, 21.51),
-    "zero-shot": (37.21, 18.83),
+    "single": (51.31, 21.33),
+    "zero-shot": (33.87, 18.57),
     "naive": (60.56, 22.28),
-    "learned": (64.49, 26.33),
-    "single (ego GT)": (68.68, 26.55),
+    "learned": (63.79, 25.97),
+    "single (ego GT)": (67.89, 26.12),
 }
 # Percentage points either way: room for another CPU's float rounding (a voxel or two of a rare class), not for
-# another checkpoint. On these frames the checkpoint shipped before (`git show f704654:agents/weights/vogs_cp.pt`,
-# its fusion absorbing the matched received Gaussians over the frozen encoder) scores 62.01 / 24.10 learned,
-# `--ckpt large` 48.22 / 58.08 IoU single / learned: both fail.
+# another checkpoint. On these frames the checkpoint shipped before (a6921348, `git show
+# 89f93bd:agents/weights/vogs_cp.pt`, the joint stage without the cut) scores 37.21 IoU zero-shot, f704654 (`git show
+# f704654:agents/weights/vogs_cp.pt`, its fusion absorbing the matched received Gaussians over the frozen encoder)
+# 62.01 / 24.10 learned, `--ckpt large` 48.22 / 58.08 IoU single / learned: all three fail.
 TOLERANCE = 1.0
 
 
