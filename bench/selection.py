@@ -54,6 +54,7 @@ class FrameTruth:
 
 
 Order = Callable[[Gaussians, protocol.ReceiverView, FrameTruth], torch.Tensor]
+BOUNDS = ("ego-labels", "gt-oracle")  # --bounds: bound_order's rankings
 
 
 def variant_order(alpha: float = 1.0, range_m: float = 10.0, *, confidence_power: float = 1.0,
@@ -84,7 +85,10 @@ def variant_order(alpha: float = 1.0, range_m: float = 10.0, *, confidence_power
 def bound_order(kind: str) -> Order:
     """lacks-rare's order with the Gaussians ``kind`` marks moved first: "ego-labels", those whose class the
     ego's own labels do not already have at their mean voxel; "gt-oracle", those whose class the ground truth
-    has there and the ego's labels have not (module docstring). A Gaussian outside the grid is never marked."""
+    has there and the ego's labels have not (module docstring). A Gaussian's class is its largest class score
+    (never empty); one whose mean is outside the grid is never marked, so it goes after every marked one."""
+    if kind not in BOUNDS:
+        raise ValueError(f"bound_order: kind must be one of {BOUNDS}, got {kind!r}")
     lacks_rare = variant_order()
 
     def order(g: Gaussians, view: protocol.ReceiverView, truth: FrameTruth) -> torch.Tensor:
@@ -105,7 +109,6 @@ def bound_order(kind: str) -> Order:
     return order
 
 
-BOUNDS = ("ego-labels", "gt-oracle")
 
 
 # --variants: the alpha x range grid, then changes of one term at a time around lacks-rare (alpha 1, 10 m)
@@ -187,7 +190,7 @@ def main(args: argparse.Namespace) -> None:
     single_miou = single.compute()["miou"]
     unbudgeted = score(None, "lacks", None, {})
     context = dict(data=str(args.data), split=args.split, frames=len(frames), encoder="learned", fusion="learned",
-                   checkpoint=args.ckpt or "shipped", codec=args.codec)
+                   checkpoint=f"{args.ckpt or 'shipped'} (sha256 {_digest(args.ckpt)})", codec=args.codec)
     emit = lambda **row: print(json.dumps({**row, **context}), flush=True)  # noqa: E731
     emit(metric="single_miou", value=round(single_miou, 2))
     emit(metric="unbudgeted", **{k: round(v, 4) for k, v in unbudgeted.items()})
@@ -200,11 +203,21 @@ def main(args: argparse.Namespace) -> None:
     for budget in args.budgets:
         for precision in args.precisions:
             for name, order in candidates:
-                row = score(budget, name, order, PRECISIONS[precision] if args.codec == "compact" else {})
+                row = score(budget, name, order, PRECISIONS[precision])
                 emit(metric="selection", budget_bytes=budget, precision=precision, policy=name,
                      **{k: round(v, 4) for k, v in row.items()},
                      volume=round(row["bytes_per_message"] / unbudgeted["bytes_per_message"], 4),
                      gain_kept=round((row["miou"] - single_miou) / gain, 4) if gain > 0 else None)
+
+
+def _digest(ckpt: str | None) -> str:
+    """The first 8 hex digits of the checkpoint file's sha256 (the shipped one for None): rows name the weights."""
+    import hashlib
+
+    from vogs_cp.agents.checkpoints import checkpoint_path, shipped_checkpoint
+
+    path = shipped_checkpoint() if ckpt is None else checkpoint_path(ckpt)
+    return hashlib.sha256(path.read_bytes()).hexdigest()[:8]
 
 
 def _parse() -> argparse.Namespace:
@@ -213,7 +226,8 @@ def _parse() -> argparse.Namespace:
     parser.add_argument("--split", default="train")
     parser.add_argument("--ckpt", default=None, help="checkpoint (default: the shipped one)")
     parser.add_argument("--budgets", default="12.8KB,15KB", help="bytes per ego and frame, e.g. 12KB,15KB")
-    parser.add_argument("--precisions", default="full,coarse", help=f"from {', '.join(PRECISIONS)}")
+    parser.add_argument("--precisions", default=None,
+                        help=f"compact only: from {', '.join(PRECISIONS)} (default full,coarse)")
     parser.add_argument("--policies", default="lacks,lacks-rare", help=f"from {', '.join(POLICIES)}")
     parser.add_argument("--variants", action="store_true", help="also the alpha x range study of lacks-rare")
     parser.add_argument("--bounds", action="store_true", help="also the ego-labels and gt-oracle rankings (bounds)")
@@ -225,9 +239,10 @@ def _parse() -> argparse.Namespace:
         args.budgets = [parse_bytes(b, name="--budgets") for b in args.budgets.split(",")]
     except ConfigError as err:
         sys.exit(f"bench/selection.py: {err}")
-    args.precisions, args.policies = args.precisions.split(","), args.policies.split(",")
-    if args.codec == "f32":
-        args.precisions = ["full"]  # (f32 has no precision settings)
+    if args.codec == "f32" and args.precisions is not None:
+        sys.exit("bench/selection.py: --precisions is compact's setting; f32 has none")
+    args.precisions = (args.precisions or "full,coarse" if args.codec == "compact" else "full").split(",")
+    args.policies = args.policies.split(",")
     for flag, given, known in (("--precisions", args.precisions, PRECISIONS), ("--policies", args.policies, POLICIES)):
         if unknown := [x for x in given if x not in known]:
             sys.exit(f"bench/selection.py: {flag}: unknown {', '.join(unknown)} (known: {', '.join(known)})")

@@ -106,7 +106,7 @@ class _Models:
         self.fusion = fusion_from_checkpoint(ckpt).to(device) if "fusion" in ckpt else None
         self.variants = [v for v in VARIANTS
                          if (v != "naive" or "naive" in self.encoders) and (v != "learned" or self.fusion)]
-        self.empties = {k: EmptyGaussian(weight=float(m.empty_weight)) for k, m in self.encoders.items()}
+        self.empties = {k: EmptyGaussian(weight=float(m.empty_weight.detach())) for k, m in self.encoders.items()}
 
     def labels(self, g, which: str) -> torch.Tensor:
         from vogs_cp_core import logits_to_labels, splat

@@ -523,6 +523,8 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> dict:
         stage, ckpt, frames = _single_stage(cfg, base=base, state=state, grid=grid, device=device)
     else:
         stage, ckpt, frames = _collab_stage(cfg, base=base, grid=grid, device=device)
+    if not resume:
+        _keep_earlier_entry(ckpt, _stage_name(cfg))
     if cfg.epochs is not None:
         cfg = replace(cfg, steps=max(1, math.ceil(cfg.epochs * len(frames) / (cfg.batch * cfg.accum))))
         log.info("%g epochs of %d frames at a global batch of %d: %d steps", cfg.epochs, len(frames),
@@ -552,16 +554,19 @@ def _stage_name(cfg: TrainConfig) -> str:
 
 
 def _log_stage(ckpt: dict, cfg: TrainConfig, metrics: dict) -> None:
-    """The stage's entry in the checkpoint's history. A stage run again from a checkpoint that has its entry
-    (another --out: not a resume) leaves the earlier entry under the stage's name and a number, 1 for the
-    first one so displaced, so a chain of fine-tunes keeps every run's settings."""
-    history, name = ckpt.setdefault("history", {}), _stage_name(cfg)
-    entry = {"config": cfg.to_dict(), "metrics": metrics}
-    earlier = history.get(name)
-    if earlier is not None and earlier.get("config", {}).get("out") != entry["config"]["out"]:
-        number = 1 + sum(1 for key in history if key.startswith(f"{name}.") and key[len(name) + 1:].isdigit())
-        history[f"{name}.{number}"] = earlier
-    history[name] = entry
+    ckpt.setdefault("history", {})[_stage_name(cfg)] = {"config": cfg.to_dict(), "metrics": metrics}
+
+
+def _keep_earlier_entry(ckpt: dict, name: str) -> None:
+    """A run (not a resume) of a stage whose entry the checkpoint it starts from already has: that entry
+    stays, under the stage's name and the next free number (``<name>.1`` first), so a chain of fine-tunes
+    keeps every run's settings; the run's own entry then takes the name."""
+    history = ckpt.setdefault("history", {})
+    if name not in history:
+        return
+    numbers = [int(key[len(name) + 1:]) for key in history
+               if key.startswith(f"{name}.") and key[len(name) + 1:].isdigit()]
+    history[f"{name}.{max(numbers, default=0) + 1}"] = history.pop(name)
 
 
 def _validation_frames(cfg: TrainConfig, stage: _Stage, grid: VoxelGrid) -> FrameDataset | None:

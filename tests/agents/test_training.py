@@ -410,11 +410,14 @@ def test_joint_stage_trains_encoder_and_fusion_together_and_keep_starts_from_an_
     train(joint)
     both = load_checkpoint(tmp_path / "j.pt")
     assert "collab-learned-joint" in both["history"]
-    # the same stage again from it: the earlier run's entry stays, numbered (a resume replaces its own)
-    train(dataclasses.replace(joint, init=str(tmp_path / "j.pt"), out=str(tmp_path / "j2.pt"), steps=1))
+    # the same stage again from it: the earlier run's entry stays, numbered; a resume replaces its own entry
+    again_cfg = dataclasses.replace(joint, init=str(tmp_path / "j.pt"), out=str(tmp_path / "j2.pt"), steps=1)
+    train(again_cfg)
+    train(dataclasses.replace(again_cfg, steps=2), resume=True)
     again = load_checkpoint(tmp_path / "j2.pt")
+    assert set(again["history"]) == {*both["history"], "collab-learned-joint.1"}
     assert again["history"]["collab-learned-joint.1"] == both["history"]["collab-learned-joint"]
-    assert again["history"]["collab-learned-joint"]["config"]["out"] == str(tmp_path / "j2.pt")
+    assert again["history"]["collab-learned-joint"]["metrics"]["steps"] == 2
     assert any(not torch.equal(both["encoder"][k], kept["encoder"][k]) for k in kept["encoder"])
     assert any(not torch.equal(both["fusion"][k], kept["fusion"][k]) for k in kept["fusion"])
     assert all(torch.equal(both["naive_encoder"][k], base["naive_encoder"][k]) for k in base["naive_encoder"])
