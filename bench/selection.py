@@ -130,7 +130,7 @@ def main(args: argparse.Namespace) -> None:
         load_checkpoint,
         splat_radius,
     )
-    from vogs_cp.agents.tools.training import encode, load_samples, received_in_ego_frame
+    from vogs_cp.agents.tools.training import encode, load_samples, received_in_ego_frame, receiver_view
     from vogs_cp_core import logits_to_labels, splat
     from vogs_cp_core.fusion import fuse_variant
     from vogs_cp_core.splatting import EmptyGaussian
@@ -147,8 +147,7 @@ def main(args: argparse.Namespace) -> None:
     with torch.no_grad():
         for s in tqdm(samples, desc="encode", dynamic_ncols=True, leave=False):
             sets = encode(encoder, [s.ego, *s.others], torch.device("cpu"))
-            sizes = torch.tensor([list(encoder.cfg.image_size)] * len(s.ego.lidar_to_image), dtype=torch.float64)
-            view = protocol.ReceiverView(s.ego.lidar_to_image.double(), sizes)
+            view = receiver_view(s.ego)
             truth = FrameTruth(logits_to_labels(splat(sets[0], grid, empty=empty, radius_sigmas=radius)), s.gt_collab,
                                grid)
             frames.append((sets[0], received_in_ego_frame(sets[1:], s.others, s.ego, grid), view, truth))

@@ -141,6 +141,16 @@ def received_in_ego_frame(
     return out
 
 
+def receiver_view(cav: CavSample):
+    """The ``protocol.ReceiverView`` of a CAV's cameras at the size of its sample's images: what a sender ranks
+    its Gaussians by (``lacks``, ``lacks-rare``) once they are in this CAV's frame."""
+    from vogs_cp.protocol.visibility import ReceiverView
+
+    h, w = cav.images.shape[-2:]
+    sizes = torch.tensor([[float(w), float(h)]] * cav.lidar_to_image.shape[0], dtype=torch.float64)
+    return ReceiverView(cav.lidar_to_image.double(), sizes)
+
+
 # --------------------------------------------------------------------------- schedule
 
 
@@ -348,11 +358,9 @@ class _BudgetCut:
     def __call__(self, received: list[Gaussians], ego: CavSample) -> list[Gaussians]:
         if self.probability <= 0 or not torch.is_grad_enabled() or self.rng.random() >= self.probability:
             return received
-        from vogs_cp.protocol.visibility import ReceiverView, lacks_order
+        from vogs_cp.protocol.visibility import lacks_order
 
-        cams = ego.lidar_to_image.shape[0]
-        h, w = ego.images.shape[-2:]
-        view = ReceiverView(ego.lidar_to_image.double(), torch.tensor([[float(w), float(h)]] * cams, dtype=torch.float64))
+        view = receiver_view(ego)
         out = []
         for g in received:
             keep = int(round(self.rng.uniform(*BUDGET_SHARE) * len(g)))
