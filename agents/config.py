@@ -25,7 +25,7 @@ from vogs_cp.broker.settings import DEFAULTS as BROKER_DEFAULTS
 from vogs_cp.broker.settings import SHARED as BROKER_SETTINGS
 from vogs_cp.protocol.codec_spec import CodecSpec
 from vogs_cp.protocol.errors import ProtocolError
-from vogs_cp.protocol.names import CODECS, POLICIES, PRECISIONS
+from vogs_cp.protocol.names import CODECS, DEFAULT_POLICY, POLICIES, PRECISIONS
 from vogs_cp.scenarios.opv2v import COMM_RANGE_M, GT_MODES
 from vogs_cp.settings import ConfigError, Setting, bounded, choice, named, parse_bytes
 
@@ -65,7 +65,7 @@ class RunConfig:
     codec: str = "f32"
     precision: str = "full"  # compact's precision preset (protocol.names.PRECISIONS): full or coarse
     budget: int | None = None  # bytes per frame an ego accepts from all senders together; None = unlimited
-    selection: str = "lacks-rare"  # what the receiver cannot see, rare classes first: the best policy of the budget sweeps
+    selection: str = DEFAULT_POLICY  # lacks-rare-size: what the receiver cannot see, rare classes and large Gaussians first
     max_gaussians: int | None = None  # Gaussians per agent and frame; None = the encoder's own (module docstring)
     device: str = "auto"  # where the encoder and the fusion module run: auto (CUDA when present), cpu, cuda[:N]
     channel: str = BROKER_DEFAULTS["channel"]
@@ -196,7 +196,7 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("--budget", "budget", named(parse_bytes, "--budget"),
             "bytes per frame an ego accepts from all senders (300KB, 20KiB, 1MB; default none: unlimited)",
             check=bounded(low=0, strict=False, what=" (bytes)")),
-    Setting("--selection", "selection", str, f"budgeted selection policy: {', '.join(POLICIES)} (default lacks-rare)",
+    Setting("--selection", "selection", str, f"budgeted selection policy: {', '.join(POLICIES)} (default {DEFAULT_POLICY})",
             check=choice(*POLICIES)),
     Setting("--max-gaussians", "max_gaussians", int,
             "Gaussians per agent and frame (default: the encoder's own, 25600 for the oracle, the checkpoint's for "

@@ -2,7 +2,7 @@
 it (no processes): what each policy keeps of the collaborative mIoU gain at a byte budget.
 
     .venv/bin/python bench/selection.py [--data data/synth] [--split train] [--budgets 12.8KB,15KB]
-        [--precisions full,coarse] [--policies lacks,lacks-rare] [--variants] [--bounds] [--codec compact]
+        [--precisions full,coarse] [--policies lacks-rare,lacks-rare-size] [--variants] [--bounds] [--codec compact]
         [--max-frames 32]
 
 Every ego frame of the split (the dataset's ego, its neighbours in range) is encoded once with the
@@ -15,8 +15,10 @@ and Gaussians per message, ``volume`` (the mean message over the unbudgeted full
 
 ``--variants`` adds the study that chose ``lacks-rare``'s form (``VARIANTS``): the rarity weight
 sum_c p_c share_c^-alpha for alpha 0.5, 1, 1.5 and the resolution range at 5, 7.5, 10, 15 and 20 m
-(``lacks-rare`` is alpha 1 at ``visibility.RARE_RANGE_M``), then one term at a time changed around it.
-Choose on ``--split train`` and confirm on ``--split test``.
+(``lacks-rare`` is alpha 1 at ``visibility.RARE_RANGE_M``), then one term at a time changed around it,
+among them the Gaussian's volume to the powers 1/6 to 1/2 (``lacks-rare-size`` is lacks-rare times
+volume^(1/6), ``visibility.SIZE_POWER``). Choose on ``--split train`` and ``--split validate``, confirm on
+``--split test``.
 
 ``--bounds`` adds two rankings that know what a sender cannot know alone, to bound what a better ranking
 could keep (``BOUNDS``): ``ego-labels`` puts last the Gaussians whose class the ego's own prediction already
@@ -117,7 +119,9 @@ VARIANTS = {
     "confidence^2": dict(confidence_power=2.0), "confidence^0.5": dict(confidence_power=0.5),
     "(1-seen)^2": dict(lacks_power=2.0), "(1-seen)^0.5": dict(lacks_power=0.5),
     "share floor 0.01": dict(share_floor=0.01), "share floor 0.03": dict(share_floor=0.03),
-    "hard classes": dict(hard=True), "x volume^(1/3)": dict(volume_power=1 / 3),
+    "hard classes": dict(hard=True),
+    **{f"x volume^({name})": dict(volume_power=power) for name, power in (("1/6", 1 / 6), ("1/4", 1 / 4),
+                                                                         ("1/3", 1 / 3), ("1/2", 1 / 2))},
 }
 
 
@@ -227,7 +231,7 @@ def _parse() -> argparse.Namespace:
     parser.add_argument("--budgets", default="12.8KB,15KB", help="bytes per ego and frame, e.g. 12KB,15KB")
     parser.add_argument("--precisions", default=None,
                         help=f"compact only: from {', '.join(PRECISIONS)} (default full,coarse)")
-    parser.add_argument("--policies", default="lacks,lacks-rare", help=f"from {', '.join(POLICIES)}")
+    parser.add_argument("--policies", default="lacks-rare,lacks-rare-size", help=f"from {', '.join(POLICIES)}")
     parser.add_argument("--variants", action="store_true", help="also the alpha x range study of lacks-rare")
     parser.add_argument("--bounds", action="store_true", help="also the ego-labels and gt-oracle rankings (bounds)")
     parser.add_argument("--codec", default="compact", choices=("compact", "f32"), help="the packets' codec")

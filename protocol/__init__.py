@@ -3,7 +3,7 @@
 One versioned envelope (``envelope``), the message kinds (``messages``), payload codecs
 (``codecs``, with ``compact`` and its ``rangecoder``), Ed25519 signatures and replay checks
 (``signing``), exact sizes and budgeted selection (``budget``, with the receiver's view of the
-``lacks`` and ``lacks-rare`` policies in ``visibility``) and the registry of key expressions (``keys``).
+``lacks``, ``lacks-rare`` and ``lacks-rare-size`` policies in ``visibility``) and the registry of key expressions (``keys``).
 
 Names are imported on first use (``vogs_cp.lazy``): `import vogs_cp.protocol` alone loads no torch.
 """
@@ -13,6 +13,7 @@ from vogs_cp.lazy import lazy_exports
 _EXPORTS = {
     "POLICIES": "vogs_cp.protocol.names",
     "VIEW_POLICIES": "vogs_cp.protocol.names",
+    "DEFAULT_POLICY": "vogs_cp.protocol.names",
     "PRECISIONS": "vogs_cp.protocol.names",
     "packet_size": "vogs_cp.protocol.budget",
     "rank": "vogs_cp.protocol.budget",

@@ -29,6 +29,7 @@ from vogs_cp.protocol.messages import PoseBeacon as PoseBeacon
 from vogs_cp.protocol.messages import Stats as Stats
 from vogs_cp.protocol.names import BROKER_ID as BROKER_ID
 from vogs_cp.protocol.names import CODECS as CODECS
+from vogs_cp.protocol.names import DEFAULT_POLICY as DEFAULT_POLICY
 from vogs_cp.protocol.names import LAUNCHER_ID as LAUNCHER_ID
 from vogs_cp.protocol.names import POLICIES as POLICIES
 from vogs_cp.protocol.names import PRECISIONS as PRECISIONS
@@ -42,7 +43,7 @@ from vogs_cp.protocol.visibility import ReceiverView as ReceiverView
 from vogs_cp.protocol.visibility import camera_view as camera_view
 
 __all__ = [
-    "BROKER_ID", "CODECS", "Clock", "CodecSpec", "Credentials", "Flush", "GaussianPacket", "KeyRegistry",
+    "BROKER_ID", "CODECS", "Clock", "DEFAULT_POLICY", "CodecSpec", "Credentials", "Flush", "GaussianPacket", "KeyRegistry",
     "LAUNCHER_ID", "LinkOutcome", "MAX_GAUSSIANS", "MAX_MESSAGE_BYTES", "Message", "POLICIES", "PRECISIONS",
     "PacketHeader", "PoseBeacon", "ProtocolError", "RESERVED_IDS", "ReceiverView", "SCHEMA_VERSION",
     "Selection", "Signer", "Stats", "VIEW_POLICIES", "Verifier", "bytes_per_gaussian", "camera_view",

@@ -91,7 +91,9 @@ def rank(
     cell giving its most confident Gaussian first, so any prefix covers space evenly; lacks: what
     the receiver cannot see well itself first, by (1 - seen) x confidence (``visibility``; needs
     ``receiver_view``, the gaussians in the receiver's frame); lacks-rare: the same times the
-    Gaussian's class rarity in the set (``visibility.class_rarity``), what buys the most mIoU per byte.
+    Gaussian's class rarity in the set (``visibility.class_rarity``); lacks-rare-size (the default): that
+    times the sixth root of the Gaussian's volume (``visibility.SIZE_POWER``), what buys the most mIoU
+    per byte.
     """
     n = len(gaussians)
     if policy not in POLICIES:
@@ -99,7 +101,7 @@ def rank(
     if policy in VIEW_POLICIES:
         if receiver_view is None:
             raise ValueError(f"policy {policy!r} needs receiver_view (the receiver's cameras, visibility.camera_view)")
-        return lacks_order(gaussians, receiver_view, rare=policy == "lacks-rare")
+        return lacks_order(gaussians, receiver_view, rare=policy != "lacks", size=policy == "lacks-rare-size")
     g = gaussians.detach().to("cpu")
     score = (g.opacities * g.semantics.max(dim=1).values).double().numpy() if n else np.zeros(0)
     if policy == "random":

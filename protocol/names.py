@@ -10,8 +10,9 @@ MAX_MESSAGE_BYTES = 64 << 20  # bound on a whole message (protocol.envelope), so
 # mean axis instead of 8 and the per-packet choice (13 on the learned encoder's Gaussians); under a
 # byte budget the bytes it saves carry more Gaussians (docs/results/budget)
 PRECISIONS = {"full": {}, "coarse": {"rotation_bits": 6, "mean_bits": 9}}
-POLICIES = ("confidence", "random", "stratified", "lacks", "lacks-rare")  # budgeted selection policies (protocol.budget)
-VIEW_POLICIES = ("lacks", "lacks-rare")  # those that need the receiver's cameras (protocol.visibility)
+POLICIES = ("confidence", "random", "stratified", "lacks", "lacks-rare", "lacks-rare-size")  # budgeted selection (protocol.budget)
+VIEW_POLICIES = ("lacks", "lacks-rare", "lacks-rare-size")  # those that need the receiver's cameras (protocol.visibility)
+DEFAULT_POLICY = "lacks-rare-size"  # the runs' and sweeps' default: the most of the gain kept per byte (docs/results/budget)
 VIRTUAL, REALTIME = "virtual", "realtime"
 CLOCKS = (VIRTUAL, REALTIME)  # the run's clocks (docs/DESIGN.md, "Clocks")
 # The identities of a run besides its agents: the launcher publishes the clock, the broker the flushes and

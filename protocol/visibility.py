@@ -1,4 +1,5 @@
-"""What a receiver can see for itself, as its sender estimates it: the ``lacks`` and ``lacks-rare`` scores.
+"""What a receiver can see for itself, as its sender estimates it: the ``lacks``, ``lacks-rare`` and
+``lacks-rare-size`` scores.
 
 Selection runs on Gaussians already moved into the receiver's LiDAR frame, so the receiver sits
 at the origin and its cameras are the dataset's mounting (the same on every CAV: front,
@@ -30,6 +31,13 @@ road Gaussian. It resolves at ``RARE_RANGE_M`` instead of the view's ``range_m``
 the 10 m were chosen on the training split of Table 1 (``bench/selection.py --variants``,
 docs/results/budget/selection_study), and the test split's budget sweep confirms them.
 
+The ``lacks-rare-size`` ranking (the default) multiplies lacks-rare's score by (s_x s_y s_z)^SIZE_POWER,
+the sixth root of the Gaussian's volume. Every Gaussian costs the same bytes on the wire, and a larger
+one covers more voxels, but its share of the mIoU grows much slower than its volume (sharp small
+Gaussians carry the poles and signs): the power 1/6 was chosen on the train and validate splits with the
+shipped checkpoint (``bench/selection.py --variants``, docs/results/budget/bounds), 1/4 to 1/3 kept as
+much on validate and less on train, 1/2 and above less on both.
+
 The transmittance is a numba kernel (one pass in depth order, each Gaussian painting its
 footprint once); ``transmittance_reference`` is the same quantity by brute force over all pairs,
 the tests' oracle.
@@ -53,6 +61,7 @@ from vogs_cp_core import Gaussians
 BINS_X, BINS_Y = 64, 48  # occlusion bins per camera image (about 1.6 degrees each on the dataset's cameras)
 MAX_FOOTPRINT_BINS = 12.0  # radius cap of one Gaussian's footprint, in bins
 RARE_RANGE_M = 10.0  # the lacks-rare ranking's resolution range (the module docstring says why)
+SIZE_POWER = 1.0 / 6.0  # lacks-rare-size: the power of the Gaussian's volume its score is multiplied by
 
 
 class Camera(Protocol):
@@ -226,9 +235,12 @@ def class_rarity(gaussians: Gaussians) -> Tensor:
     return p @ (1.0 / p.mean(dim=0).clamp_min(1e-12))  # a class no Gaussian scores has p = 0 throughout
 
 
-def lacks_order(gaussians: Gaussians, view: ReceiverView, *, rare: bool = False) -> Tensor:
+def lacks_order(gaussians: Gaussians, view: ReceiverView, *, rare: bool = False, size: bool = False) -> Tensor:
     """All indices [P] int64 by (1 - seen) x confidence, descending; ties by confidence, then index.
-    rare: the ``lacks-rare`` ranking, that score times ``class_rarity`` with seen at ``RARE_RANGE_M``."""
+    rare: the ``lacks-rare`` ranking, that score times ``class_rarity`` with seen at ``RARE_RANGE_M``;
+    size (with rare): ``lacks-rare-size``, that times the volume s_x s_y s_z to the ``SIZE_POWER``."""
+    if size and not rare:
+        raise ValueError("lacks_order: size is a term of the lacks-rare ranking (rare=True)")
     g = gaussians.detach().to("cpu")
     if len(g) == 0:
         return torch.zeros(0, dtype=torch.int64)
@@ -238,5 +250,7 @@ def lacks_order(gaussians: Gaussians, view: ReceiverView, *, rare: bool = False)
     score = (1.0 - seen(g, view).numpy()) * confidence
     if rare:
         score = score * class_rarity(g).numpy()
+    if size:
+        score = score * g.scales.double().prod(dim=1).pow(SIZE_POWER).numpy()
     order = np.lexsort((np.arange(len(g)), -confidence, -score))
     return torch.from_numpy(order.astype(np.int64))

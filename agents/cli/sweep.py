@@ -13,7 +13,7 @@ from vogs_cp.cli import emit
 EXAMPLES = """\
 examples:
   vogs-cp sweep --out runs/budget --budgets 6KB,12KB,24KB,none --codecs compact --frames 10
-  vogs-cp sweep --out runs/select --budgets 12KB --selections lacks-rare,lacks,confidence --codecs compact
+  vogs-cp sweep --out runs/select --budgets 12KB --selections lacks-rare-size,lacks-rare,confidence --codecs compact
   vogs-cp sweep --out runs/latency --latencies 0,50,100,150 --frames 8
   vogs-cp sweep --out runs/pose --pose-noise 0,0.2,0.5,1.0 --frames 8
   vogs-cp sweep --out runs/test --data data/synth --scenarios town_s29_test_00,town_s29_test_01 --budgets 15KB,none

@@ -212,7 +212,7 @@ def evaluate_volume(ckpt: dict, samples: list, frames: Sequence[tuple[int, tuple
         if cav not in signers:
             signers[cav] = protocol.Signer(cav, os.urandom(32))  # a run's key is fresh too; a signature is 64 bytes
         # a run's defaults: the selection policy and seed only act under a budget, which is none here
-        return Sender(cav, models.grid, protocol.CodecSpec(codec), "lacks-rare", 0, COMM_RANGE_M, (0.0, 0.0), signers[cav],
+        return Sender(cav, models.grid, protocol.CodecSpec(codec), protocol.DEFAULT_POLICY, 0, COMM_RANGE_M, (0.0, 0.0), signers[cav],
                       capture_ns=capture_ns)
 
     for s, (frame, capture_ns) in _progress(list(zip(samples, frames, strict=True)), "volume"):

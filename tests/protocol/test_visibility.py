@@ -139,11 +139,33 @@ def test_lacks_rare_weighs_what_the_receiver_lacks_by_class_rarity_at_its_own_ra
         rank(far, "lacks-rare")
 
 
+def test_lacks_rare_size_weighs_lacks_rare_by_the_sixth_root_of_the_volume():
+    view = vis.camera_view([camera(0.0)])
+    # four unseen road Gaussians behind the camera, the same score under lacks-rare: by index there
+    g = one_hot_gaussians([[-5.0, 0.0, 0.0], [-6.0, 0.0, 0.0], [-7.0, 0.0, 0.0], [-8.0, 0.0, 0.0]], [5] * 4)
+    g.scales[:] = torch.tensor([[0.1] * 3, [0.4] * 3, [0.2] * 3, [0.1, 0.1, 6.4]])  # volumes 1, 64, 8, 64 x 1e-3
+    assert rank(g, "lacks-rare", receiver_view=view).tolist() == [0, 1, 2, 3]
+    assert vis.SIZE_POWER == pytest.approx(1 / 6)
+    assert rank(g, "lacks-rare-size", receiver_view=view).tolist() == [1, 3, 2, 0]  # equal volumes: by index
+    # the term multiplies lacks-rare's score (for a ball of radius s, volume^(1/6) is s^(1/2) up to a
+    # constant): an unseen road Gaussian (lacks 1, confidence 0.5, rarity 2: 1.0) goes ahead of a
+    # vehicle seen half at 10 m (0.5 x 0.5 x 2 = 0.5) under lacks-rare, and after it once the vehicle
+    # is 5 times as wide (0.5 x 0.5^(1/2) = 0.35 against 0.1^(1/2) = 0.32)
+    two = one_hot_gaussians([[-5.0, 0.0, 0.0], [10.0, 0.0, 0.0]], [5, 8])
+    two.scales[1] = 0.5
+    assert rank(two, "lacks-rare", receiver_view=view).tolist() == [0, 1]
+    assert rank(two, "lacks-rare-size", receiver_view=view).tolist() == [1, 0]
+    with pytest.raises(ValueError, match="policy 'lacks-rare-size' needs receiver_view"):
+        rank(g, "lacks-rare-size")
+    with pytest.raises(ValueError, match="size is a term of the lacks-rare ranking"):
+        vis.lacks_order(g, view, size=True)
+
+
 def test_lacks_is_equivariant_to_the_input_order():
     view = vis.camera_view([camera(yaw) for yaw in (0, 90, 180, 270)], occlusion=True)
     g = random_gaussians(300, seed=4)
     perm = torch.randperm(300, generator=torch.Generator().manual_seed(1))
-    for policy in ("lacks", "lacks-rare"):
+    for policy in ("lacks", "lacks-rare", "lacks-rare-size"):
         assert torch.equal(perm[rank(g[perm], policy, receiver_view=view)], rank(g, policy, receiver_view=view))
 
 
