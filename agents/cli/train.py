@@ -15,7 +15,7 @@ import os
 import types
 import typing
 
-from vogs_cp.agents.tools.train_config import MATCHED, POOLINGS
+from vogs_cp.agents.tools.train_config import MATCHED, POOLINGS, SINGLE_GTS
 from vogs_cp.errors import VogsCpError
 
 log = logging.getLogger(__name__)
@@ -58,6 +58,8 @@ HELP: dict[str, tuple[str, str]] = {
                          "the fused scene (default: the module alone over the frozen encoder)"),
     "single_weight": ("--single-weight", "with --joint: weight of the ego's own Gaussians' loss on its own GT, "
                                          "which keeps the one encoder a single-agent one too"),
+    "single_gt": ("--single-gt", "with --joint: the GT the ego's own Gaussians are scored on: its own (ego) or the "
+                                 "collaborative one, what the `single` column is scored on (collab)"),
     "budget_augment": ("--budget-augment", "collab stage, learned fusion: probability that a frame's received "
                                            "sets are each cut to their first 15 to 40 %% by the lacks-rare ranking, "
                                            "as a byte budget leaves them"),
@@ -74,7 +76,8 @@ HELP: dict[str, tuple[str, str]] = {
     "time_limit_s": ("--time-limit", "stop (and save) after this many seconds; the cosine follows the time"),
     "stop_at": ("--stop-at", "stop (and save) at this step, the schedule still that of --steps (resume later)"),
 }
-CHOICES = {"stage": ("single", "collab"), "fusion": ("learned", "naive"), "pooling": POOLINGS, "matched": MATCHED}
+CHOICES = {"stage": ("single", "collab"), "fusion": ("learned", "naive"), "pooling": POOLINGS, "matched": MATCHED,
+           "single_gt": SINGLE_GTS}
 ENCODER_FLAGS = ("num_blocks", "embed_dim", "ffn_ratio", "feature_dim")  # EncoderConfig fields with a flag
 
 

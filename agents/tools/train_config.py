@@ -12,6 +12,7 @@ STAGES = ("single", "collab")
 COLLAB_FUSIONS = ("learned", "naive")
 POOLINGS = ("attention", "mean")  # vogs_cp_core.fusion.CrossAgentFusion's, here without loading torch
 MATCHED = ("absorb", "keep")  # CrossAgentFusion(absorb_matched=True / False)
+SINGLE_GTS = ("ego", "collab")  # --single-gt: the GT of the joint stage's loss on the ego's own Gaussians
 FUSION_FIELDS = ("fusion_radius", "pooling", "matched")  # the learned fusion module's settings (collab, learned)
 
 
@@ -43,6 +44,7 @@ class TrainConfig:
     matched: str | None = None  # absorb or keep: the received Gaussians with an ego Gaussian within rho
     joint: bool = False  # collab, learned: train the encoder with the fusion module, end to end
     single_weight: float = 1.0  # --joint: weight of the ego's own loss on its own GT beside the fused one
+    single_gt: str = "ego"  # --joint: the GT of that loss, the ego's own (ego) or the collaborative one (collab)
     budget_augment: float = 0.0  # collab, learned: probability that a frame's received sets are cut as a budget would
     max_frames: int | None = None
     val_split: str | None = "validate"

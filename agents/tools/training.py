@@ -40,7 +40,14 @@ from vogs_cp.agents.checkpoints import (
     save_checkpoint,
     splat_radius,
 )
-from vogs_cp.agents.tools.train_config import COLLAB_FUSIONS, FUSION_FIELDS, POOLINGS, STAGES, TrainConfig
+from vogs_cp.agents.tools.train_config import (
+    COLLAB_FUSIONS,
+    FUSION_FIELDS,
+    POOLINGS,
+    SINGLE_GTS,
+    STAGES,
+    TrainConfig,
+)
 from vogs_cp.agents.tools.train_data import (
     CavSample,
     EgoSample,
@@ -436,15 +443,17 @@ class _JointLogits(nn.Module):
 class _JointStage(_Stage):
     """--stage collab --fusion learned --joint: the encoder and the fusion module trained together, end to end
     through the fused scene (the paper trains all of its components so), on the collaborative GT; the ego's
-    own Gaussians are also scored on its own GT, weighted by --single-weight, so that the one encoder stays
-    the single-agent one the run's `single` column and every sender use."""
+    own Gaussians are also scored on its own GT (--single-gt ego) or on the collaborative one (collab, the
+    GT the run's `single` column is scored on), weighted by --single-weight, so that the one encoder stays
+    the single-agent one that column and every sender use."""
 
     parts = "collab"
     key = "encoder"
 
     def __init__(self, fusion: CrossAgentFusion, encoder: GaussianEncoder, *, single_weight: float,
-                 budget_cut: _BudgetCut, **kw) -> None:
+                 budget_cut: _BudgetCut, single_gt: str = "ego", **kw) -> None:
         self.encoder, self.fusion, self.single_weight = encoder, fusion, float(single_weight)
+        self.single_gt = single_gt
         super().__init__(_JointLogits(encoder, fusion, stage=self, own=self.single_weight > 0, budget_cut=budget_cut),
                          **kw)
 
@@ -456,7 +465,8 @@ class _JointStage(_Stage):
         for (fused, own), s in zip(net(samples), samples):
             total = total + occupancy_loss(fused, s.gt_collab.to(self.device))
             if own is not None:
-                total = total + self.single_weight * occupancy_loss(own, s.gt_ego.to(self.device))
+                gt = s.gt_ego if self.single_gt == "ego" else s.gt_collab
+                total = total + self.single_weight * occupancy_loss(own, gt.to(self.device))
         return total / len(samples)
 
     def checkpoint_part(self, ckpt: dict) -> None:
@@ -500,6 +510,10 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> dict:
                           "learned only")
     if cfg.single_weight < 0:
         raise VogsCpError(f"--single-weight must be >= 0, got {cfg.single_weight}")
+    if cfg.single_gt not in SINGLE_GTS:
+        raise VogsCpError(f"--single-gt must be one of {', '.join(SINGLE_GTS)}, got {cfg.single_gt!r}")
+    if cfg.single_gt != "ego" and not cfg.joint:
+        raise VogsCpError("--single-gt: the GT of the ego's own loss of --joint, for --joint runs only")
     if cfg.fusion_radius is not None and not cfg.fusion_radius > 0:
         raise VogsCpError(f"--fusion-radius must be > 0 (metres), got {cfg.fusion_radius}")
     if cfg.pooling is not None and cfg.pooling not in POOLINGS:
@@ -765,7 +779,7 @@ def _collab_stage(cfg: TrainConfig, *, base: dict, grid: VoxelGrid, device):
         cut = _BudgetCut(cfg.budget_augment, seed=cfg.seed)
         if cfg.joint:
             stage = _JointStage(fusion.to(device).train(), encoder.train(), single_weight=cfg.single_weight,
-                                budget_cut=cut, **common)
+                                single_gt=cfg.single_gt, budget_cut=cut, **common)
         else:
             stage = _LearnedStage(fusion.to(device).train(), encoder, budget_cut=cut, **common)
     else:

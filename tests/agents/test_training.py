@@ -442,6 +442,19 @@ def test_joint_stage_trains_encoder_and_fusion_together_and_keep_starts_from_an_
     assert outputs[0.0][1] is None
     own_loss = float(occupancy_loss(outputs[2.0][1], frames[0].gt_ego))
     assert own_loss > 0 and losses[2.0] == pytest.approx(losses[0.0] + 2.0 * own_loss, rel=1e-5)
+    # --single-gt collab scores the ego's own Gaussians on the collaborative GT instead (the `single` column's)
+    stage, _, _ = _collab_stage(dataclasses.replace(joint, single_weight=2.0, single_gt="collab"),
+                                base=load_checkpoint(tmp_path / "j.pt"), grid=VoxelGrid(), device=torch.device("cpu"))
+    with torch.no_grad():
+        on_collab = float(stage.loss(stage.net, [frames[0]]))
+    collab_own = float(occupancy_loss(outputs[2.0][1], frames[0].gt_collab))
+    assert not torch.equal(frames[0].gt_collab, frames[0].gt_ego)
+    assert on_collab == pytest.approx(losses[0.0] + 2.0 * collab_own, rel=1e-5)
+    assert on_collab != pytest.approx(losses[2.0], rel=1e-4)
+    with pytest.raises(VogsCpError, match="--single-gt must be one of ego, collab"):
+        train(dataclasses.replace(joint, single_gt="both"))
+    with pytest.raises(VogsCpError, match="--single-gt: .* for --joint runs only"):
+        train(dataclasses.replace(keep, single_gt="collab"))
     with pytest.raises(VogsCpError, match="--budget-augment cuts"):
         train(dataclasses.replace(keep, fusion="naive", matched=None, budget_augment=0.5))
     with pytest.raises(VogsCpError, match="a probability from 0 to 1"):
