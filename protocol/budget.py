@@ -154,7 +154,7 @@ def select_for_budget(
     ranking would: for codecs of fixed size per Gaussian the budget is short by less than one
     Gaussian's bytes. If even an empty packet does not fit, the selection is empty (its packet over
     the budget: the caller may send nothing). ``receiver_view``: the receiver's cameras, for the
-    ``lacks`` and ``lacks-rare`` policies (the gaussians must then be in the receiver's frame).
+    view policies (``VIEW_POLICIES``: the gaussians must then be in the receiver's frame).
     The packet is encoded once (range-coded compact: the trial encodes of the search, the chosen one
     kept), so a sender sends these bytes instead of encoding the subset again.
     """

@@ -33,10 +33,10 @@ docs/results/budget/selection_study), and the test split's budget sweep confirms
 
 The ``lacks-rare-size`` ranking (the default) multiplies lacks-rare's score by (s_x s_y s_z)^SIZE_POWER,
 the sixth root of the Gaussian's volume. Every Gaussian costs the same bytes on the wire, and a larger
-one covers more voxels, but its share of the mIoU grows much slower than its volume (sharp small
-Gaussians carry the poles and signs): the power 1/6 was chosen on the train and validate splits with the
-shipped checkpoint (``bench/selection.py --variants``, docs/results/budget/bounds), 1/4 to 1/3 kept as
-much on validate and less on train, 1/2 and above less on both.
+one covers more voxels, but what it buys of the mIoU grows much slower than its volume: the power
+1/6 was chosen on the train and validate splits with the shipped checkpoint (``bench/selection.py
+--variants``, docs/results/budget/selection_study_2c06c3b5), 1/4 and 1/3 kept as much on validate and
+less on train, 1/2 less on both.
 
 The transmittance is a numba kernel (one pass in depth order, each Gaussian painting its
 footprint once); ``transmittance_reference`` is the same quantity by brute force over all pairs,

@@ -56,7 +56,7 @@ HELP: dict[str, tuple[str, str]] = {
                              "learned; default: the --init checkpoint's, absorb for a new one)"),
     "joint": ("--joint", "collab stage, learned fusion: train the encoder with the module, end to end through "
                          "the fused scene (default: the module alone over the frozen encoder)"),
-    "single_weight": ("--single-weight", "with --joint: weight of the ego's own Gaussians' loss on its own GT, "
+    "single_weight": ("--single-weight", "with --joint: weight of the ego's own Gaussians' loss (on --single-gt), "
                                          "which keeps the one encoder a single-agent one too"),
     "single_gt": ("--single-gt", "with --joint: the GT the ego's own Gaussians are scored on: its own (ego) or the "
                                  "collaborative one, what the `single` column is scored on (collab)"),

@@ -43,7 +43,7 @@ class TrainConfig:
     pooling: str | None = None
     matched: str | None = None  # absorb or keep: the received Gaussians with an ego Gaussian within rho
     joint: bool = False  # collab, learned: train the encoder with the fusion module, end to end
-    single_weight: float = 1.0  # --joint: weight of the ego's own loss on its own GT beside the fused one
+    single_weight: float = 1.0  # --joint: weight of the ego's own loss (on --single-gt's GT) beside the fused one
     single_gt: str = "ego"  # --joint: the GT of that loss, the ego's own (ego) or the collaborative one (collab)
     budget_augment: float = 0.0  # collab, learned: probability that a frame's received sets are cut as a budget would
     max_frames: int | None = None

@@ -150,7 +150,7 @@ def received_in_ego_frame(
 
 def receiver_view(cav: CavSample):
     """The ``protocol.ReceiverView`` of a CAV's cameras at the size of its sample's images: what a sender ranks
-    its Gaussians by (``lacks``, ``lacks-rare``) once they are in this CAV's frame."""
+    its Gaussians by (the view policies, ``protocol.VIEW_POLICIES``) once they are in this CAV's frame."""
     from vogs_cp.protocol.visibility import ReceiverView
 
     h, w = cav.images.shape[-2:]
@@ -513,7 +513,10 @@ def train(cfg: TrainConfig, *, resume: bool = False) -> dict:
     if cfg.single_gt not in SINGLE_GTS:
         raise VogsCpError(f"--single-gt must be one of {', '.join(SINGLE_GTS)}, got {cfg.single_gt!r}")
     if cfg.single_gt != "ego" and not cfg.joint:
-        raise VogsCpError("--single-gt: the GT of the ego's own loss of --joint, for --joint runs only")
+        raise VogsCpError(f"--single-gt {cfg.single_gt}: the GT of --joint's loss on the ego's own Gaussians; for "
+                          "--joint runs only")
+    if cfg.single_gt != "ego" and cfg.single_weight == 0:
+        raise VogsCpError(f"--single-gt {cfg.single_gt} needs --single-weight > 0 (0 turns that loss off)")
     if cfg.fusion_radius is not None and not cfg.fusion_radius > 0:
         raise VogsCpError(f"--fusion-radius must be > 0 (metres), got {cfg.fusion_radius}")
     if cfg.pooling is not None and cfg.pooling not in POOLINGS:

@@ -453,8 +453,10 @@ def test_joint_stage_trains_encoder_and_fusion_together_and_keep_starts_from_an_
     assert on_collab != pytest.approx(losses[2.0], rel=1e-4)
     with pytest.raises(VogsCpError, match="--single-gt must be one of ego, collab"):
         train(dataclasses.replace(joint, single_gt="both"))
-    with pytest.raises(VogsCpError, match="--single-gt: .* for --joint runs only"):
+    with pytest.raises(VogsCpError, match="--single-gt collab: .* for --joint runs only"):
         train(dataclasses.replace(keep, single_gt="collab"))
+    with pytest.raises(VogsCpError, match="--single-gt collab needs --single-weight > 0"):
+        train(dataclasses.replace(joint, single_gt="collab", single_weight=0.0))
     with pytest.raises(VogsCpError, match="--budget-augment cuts"):
         train(dataclasses.replace(keep, fusion="naive", matched=None, budget_augment=0.5))
     with pytest.raises(VogsCpError, match="a probability from 0 to 1"):
