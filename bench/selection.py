@@ -111,8 +111,6 @@ def bound_order(kind: str) -> Order:
     return order
 
 
-
-
 # --variants: the alpha x range grid, then changes of one term at a time around lacks-rare (alpha 1, 10 m)
 VARIANTS = {
     **{f"alpha={a},range_m={r}": dict(alpha=a, range_m=r) for a in (0.5, 1.0, 1.5) for r in (5.0, 7.5, 10.0, 15.0, 20.0)},

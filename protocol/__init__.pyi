@@ -44,8 +44,8 @@ from vogs_cp.protocol.visibility import camera_view as camera_view
 
 __all__ = [
     "BROKER_ID", "CODECS", "Clock", "CodecSpec", "Credentials", "DEFAULT_POLICY", "Flush", "GaussianPacket",
-    "KeyRegistry", "LAUNCHER_ID", "LinkOutcome", "MAX_GAUSSIANS", "MAX_MESSAGE_BYTES", "Message", "POLICIES", "PRECISIONS",
-    "PacketHeader", "PoseBeacon", "ProtocolError", "RESERVED_IDS", "ReceiverView", "SCHEMA_VERSION",
+    "KeyRegistry", "LAUNCHER_ID", "LinkOutcome", "MAX_GAUSSIANS", "MAX_MESSAGE_BYTES", "Message", "POLICIES",
+    "PRECISIONS", "PacketHeader", "PoseBeacon", "ProtocolError", "RESERVED_IDS", "ReceiverView", "SCHEMA_VERSION",
     "Selection", "Signer", "Stats", "VIEW_POLICIES", "Verifier", "bytes_per_gaussian", "camera_view",
     "compact_field_bits", "compact_order", "decode", "encode", "generate_keypair", "packet_size", "peek_header",
     "rank", "read_credentials", "select_for_budget", "verify_header",

@@ -76,6 +76,13 @@ def packet_size(
     )
 
 
+_VIEW_TERMS = {  # each view policy's terms of visibility.lacks_order
+    "lacks": dict(rare=False, size=False),
+    "lacks-rare": dict(rare=True, size=False),
+    "lacks-rare-size": dict(rare=True, size=True),
+}
+
+
 def rank(
     gaussians: Gaussians,
     policy: str = "confidence",
@@ -101,7 +108,7 @@ def rank(
     if policy in VIEW_POLICIES:
         if receiver_view is None:
             raise ValueError(f"policy {policy!r} needs receiver_view (the receiver's cameras, visibility.camera_view)")
-        return lacks_order(gaussians, receiver_view, rare=policy != "lacks", size=policy == "lacks-rare-size")
+        return lacks_order(gaussians, receiver_view, **_VIEW_TERMS[policy])
     g = gaussians.detach().to("cpu")
     score = (g.opacities * g.semantics.max(dim=1).values).double().numpy() if n else np.zeros(0)
     if policy == "random":

@@ -45,6 +45,8 @@ def test_flags_fill_the_config():
     assert config.pose_noise == (0.2, 0.5)
     assert config.latency_compensation and not config.sign
     assert (config.frames, config.channel, config.ego) == (5, "dsrc", "all")
+    # the selection policy a budgeted run uses unless told: the one the budget sweeps keep the most with
+    assert config.selection == "lacks-rare-size" and parse(["--selection", "lacks"]).selection == "lacks"
 
 
 @pytest.mark.parametrize(

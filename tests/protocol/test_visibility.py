@@ -12,7 +12,7 @@ import pytest
 import torch
 from protocol_strategies import random_gaussians
 
-from vogs_cp.protocol import rank
+from vogs_cp.protocol import VIEW_POLICIES, rank
 from vogs_cp.protocol import visibility as vis
 from vogs_cp.scenarios.dataset import lidar_to_image_matrix
 from vogs_cp_core import Gaussians
@@ -165,7 +165,8 @@ def test_lacks_is_equivariant_to_the_input_order():
     view = vis.camera_view([camera(yaw) for yaw in (0, 90, 180, 270)], occlusion=True)
     g = random_gaussians(300, seed=4)
     perm = torch.randperm(300, generator=torch.Generator().manual_seed(1))
-    for policy in ("lacks", "lacks-rare", "lacks-rare-size"):
+    assert set(VIEW_POLICIES) == {"lacks", "lacks-rare", "lacks-rare-size"}  # each ranks by its own terms
+    for policy in VIEW_POLICIES:
         assert torch.equal(perm[rank(g[perm], policy, receiver_view=view)], rank(g, policy, receiver_view=view))
 
 
