@@ -26,6 +26,14 @@
   on the frames the real-time run scored; goal <= 1.0), each a median with min and max;
   ``realtime_5cav``: a generated 5-CAV town (seed 7, the default scenario's image size) under ``--clock
   realtime``: frames with collaboration, packets fused, CPU per frame by role.
+- ``core_sharing``: what a second core adds to this machine's vector work. One fixed workload (``splat``:
+  the compiled splat kernel on 4,800 seeded Gaussians; ``conv``: the image backbone of the encoder's
+  configuration on 4 random camera frames; ``python``: a pure-Python loop, the control) runs in one
+  process alone, then in two processes at once, each on one thread, round robin ``--runs`` times;
+  ``value`` is the throughput of the two in units of one process alone (2 x alone / together: 2.0 when the
+  two cores are independent, 1.0 when the second adds nothing). A run's ``cpu_ms_per_frame`` counts
+  the time a process held a core, not what the core did: on a machine whose cores share their vector
+  units the same frame costs more CPU time when every core is busy.
 
 Figures are wall-clock measurements on a shared machine: compare within one run, not across runs.
 ``MEASUREMENTS`` lists the benchmark functions; each takes the parsed arguments and returns metric dicts.
@@ -566,8 +574,92 @@ def agent_frame_ms(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
+CORE_SHARING_ITERS = 20  # timed iterations of each child's workload
+
+
+def _sharing_workload(kind: str) -> Callable[[], object]:
+    """One iteration of a core_sharing workload, built once (seeded: every child does the same work)."""
+    import torch
+
+    torch.set_num_threads(1)
+    if kind == "python":
+        return lambda: sum(i * i for i in range(300_000))
+    if kind == "conv":
+        from vogs_cp_core.backbone import ImageBackbone
+
+        model, images = ImageBackbone().eval(), torch.rand(4, 3, 144, 192, generator=torch.Generator().manual_seed(0))
+
+        def conv() -> object:
+            with torch.no_grad():
+                return model(images)
+
+        return conv
+    from vogs_cp_core import VoxelGrid, random_quaternions
+    from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
+    from vogs_cp_core.splatting import splat
+
+    grid, gen, n = VoxelGrid(), torch.Generator().manual_seed(0), 4_800
+    lo, hi = torch.tensor(grid.range_min), torch.tensor(grid.range_max)
+    g = Gaussians(lo + torch.rand(n, 3, generator=gen) * (hi - lo), 0.1 + 0.9 * torch.rand(n, 3, generator=gen),
+                  random_quaternions(n, generator=gen), torch.rand(n, generator=gen),
+                  torch.softmax(torch.randn(n, NUM_CLASSES, generator=gen), dim=-1))
+    return lambda: splat(g, grid, radius_sigmas=3.0, backend="numba")
+
+
+def _sharing_child(kind: str) -> int:
+    """A core_sharing child: warm up, say ready, wait for go on stdin, print its median ms per iteration."""
+    work = _sharing_workload(kind)
+    for _ in range(3):
+        work()
+    print("ready", flush=True)
+    sys.stdin.readline()
+    samples = []
+    for _ in range(CORE_SHARING_ITERS):
+        tic = time.perf_counter()
+        work()
+        samples.append((time.perf_counter() - tic) * 1e3)
+    print(json.dumps({"ms": statistics.median(samples)}), flush=True)
+    return 0
+
+
+def _sharing_round(kind: str, processes: int) -> float:
+    """The median ms per iteration of ``processes`` children run at once (the mean over them)."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    children = [subprocess.Popen([sys.executable, __file__, "--sharing-child", kind], stdin=subprocess.PIPE,
+                                 stdout=subprocess.PIPE, text=True, env=env) for _ in range(processes)]
+    try:
+        for child in children:
+            if child.stdout.readline().strip() != "ready":
+                raise RuntimeError(f"core_sharing: a {kind} child did not start (exit {child.wait()})")
+        for child in children:
+            child.stdin.write("go\n")
+            child.stdin.flush()
+        return statistics.mean(json.loads(child.stdout.readline())["ms"] for child in children)
+    finally:
+        for child in children:
+            child.kill()
+            child.wait()
+
+
+def core_sharing(args: argparse.Namespace) -> list[dict]:
+    rows = []
+    for kind in ("splat", "conv", "python"):
+        alone, together = [], []
+        for _ in range(args.runs):
+            alone.append(_sharing_round(kind, 1))
+            together.append(_sharing_round(kind, 2))
+        ratios = [2 * a / t for a, t in zip(alone, together)]
+        rows.append({"metric": "core_sharing", "workload": kind, "value": round(statistics.median(ratios), 3),
+                     "min": round(min(ratios), 3), "max": round(max(ratios), 3), "runs": args.runs,
+                     "statistic": "median", "unit": "x one process alone",
+                     "ms_alone": round(statistics.median(alone), 2), "ms_two_at_once": round(statistics.median(together), 2),
+                     "threads": 1, "cores": os.cpu_count()})
+    return rows
+
+
 MEASUREMENTS: list[Callable[[argparse.Namespace], list[dict]]] = [
     broker_added_latency, broker_packets_per_s, ego_frame_ms, agent_frame_ms, realtime_factor, realtime_clock,
+    core_sharing,
 ]
 
 
@@ -579,6 +671,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--runs", type=int, default=5, help="runs of the realtime_factor measurement (default 5)")
     parser.add_argument("--ckpt", help="realtime_factor: also the default run on this checkpoint's learned models")
     parser.add_argument("--sender", action="store_true", help=argparse.SUPPRESS)
+    parser.add_argument("--sharing-child", help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
     parser.add_argument("--mode", default="latency", help=argparse.SUPPRESS)
     parser.add_argument("--bytes", type=int, default=1_000_000, help=argparse.SUPPRESS)
@@ -588,6 +681,8 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.WARNING)
     if args.sender:
         return _sender_main(args)
+    if args.sharing_child:
+        return _sharing_child(args.sharing_child)
     for measure in MEASUREMENTS:
         if args.only and measure.__name__ != args.only:
             continue
