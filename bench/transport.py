@@ -27,13 +27,13 @@
   ``realtime_5cav``: a generated 5-CAV town (seed 7, the default scenario's image size) under ``--clock
   realtime``: frames with collaboration, packets fused, CPU per frame by role.
 - ``core_sharing``: what a second core adds to this machine's vector work. One fixed workload (``splat``:
-  the compiled splat kernel on 4,800 seeded Gaussians; ``conv``: the image backbone of the encoder's
+  the compiled splat kernel on 4,800 seeded Gaussians, as ``ego_frame_ms``'s; ``conv``: the image backbone of the encoder's
   configuration on 4 random camera frames; ``python``: a pure-Python loop, the control) runs in one
   process alone, then in two processes at once, each on one thread, round robin ``--runs`` times;
   ``value`` is the throughput of the two in units of one process alone (2 x alone / together: 2.0 when the
   two cores are independent, 1.0 when the second adds nothing). A run's ``cpu_ms_per_frame`` counts
-  the time a process held a core, not what the core did: on a machine whose cores share their vector
-  units the same frame costs more CPU time when every core is busy.
+  the time a process held a core, not what the core did: where a second busy core slows the first, the
+  same frame costs more CPU time when every core is busy.
 
 Figures are wall-clock measurements on a shared machine: compare within one run, not across runs.
 ``MEASUREMENTS`` lists the benchmark functions; each takes the parsed arguments and returns metric dicts.
@@ -574,7 +574,7 @@ def agent_frame_ms(args: argparse.Namespace) -> list[dict]:
     return rows
 
 
-CORE_SHARING_ITERS = 20  # timed iterations of each child's workload
+CORE_SHARING_S = 1.0  # how long each child times its workload (whole iterations, at least 5)
 
 
 def _sharing_workload(kind: str) -> Callable[[], object]:
@@ -594,15 +594,11 @@ def _sharing_workload(kind: str) -> Callable[[], object]:
                 return model(images)
 
         return conv
-    from vogs_cp_core import VoxelGrid, random_quaternions
-    from vogs_cp_core.gaussians import NUM_CLASSES, Gaussians
+    from vogs_cp_core import VoxelGrid
     from vogs_cp_core.splatting import splat
 
-    grid, gen, n = VoxelGrid(), torch.Generator().manual_seed(0), 4_800
-    lo, hi = torch.tensor(grid.range_min), torch.tensor(grid.range_max)
-    g = Gaussians(lo + torch.rand(n, 3, generator=gen) * (hi - lo), 0.1 + 0.9 * torch.rand(n, 3, generator=gen),
-                  random_quaternions(n, generator=gen), torch.rand(n, generator=gen),
-                  torch.softmax(torch.randn(n, NUM_CLASSES, generator=gen), dim=-1))
+    grid = VoxelGrid()
+    g = _random_gaussians(4_800, seed=0, grid=grid)
     return lambda: splat(g, grid, radius_sigmas=3.0, backend="numba")
 
 
@@ -613,8 +609,8 @@ def _sharing_child(kind: str) -> int:
         work()
     print("ready", flush=True)
     sys.stdin.readline()
-    samples = []
-    for _ in range(CORE_SHARING_ITERS):
+    samples, start = [], time.perf_counter()
+    while len(samples) < 5 or time.perf_counter() - start < CORE_SHARING_S:
         tic = time.perf_counter()
         work()
         samples.append((time.perf_counter() - tic) * 1e3)
@@ -668,7 +664,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", help="run only the measurement with this function name")
     parser.add_argument("--n", type=int, default=50, help="packets per scored path (default 50)")
     parser.add_argument("--frames", type=int, default=20, help="frames of the realtime_factor run (default 20)")
-    parser.add_argument("--runs", type=int, default=5, help="runs of the realtime_factor measurement (default 5)")
+    parser.add_argument("--runs", type=int, default=5, help="runs of the realtime_factor, realtime_clock and core_sharing measurements (default 5)")
     parser.add_argument("--ckpt", help="realtime_factor: also the default run on this checkpoint's learned models")
     parser.add_argument("--sender", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--sharing-child", help=argparse.SUPPRESS)
