@@ -210,6 +210,11 @@ class Broker:
         )
         self._worker = threading.Thread(target=self._work, name="broker-worker", daemon=True)
         self._worker.start()
+        # Only now is it ready: the router listens from zenoh.open on, and a run whose clock started in between
+        # lost what came before these subscribers (a lone ego's frame-0 beacon, so its flush went to nobody).
+        # The launcher starts the clock once this token, and every agent's, is up.
+        self._declared.append(self._session.liveliness().declare_token(keys.key("alive", run=run,
+                                                                                agent=protocol.BROKER_ID)))
         log.info(
             "broker for run %s up: clock %s, channel %s, seed %d",
             run,
@@ -362,6 +367,8 @@ class Broker:
     def _on_alive(self, item: _Inbound) -> list:
         """Liveliness tokens cannot be signed: with a key registry, only the run's agents count."""
         agent = keys.parse("alive", item.key)["agent"]
+        if agent == protocol.BROKER_ID:  # its own (see start), through its own watch: not an agent of the run
+            return []
         if agent == protocol.LAUNCHER_ID:  # it sends no frames: its token says only whether the run goes on
             log.info("the launcher %s", "joined" if item.joined else "left")
             self.launcher.token(item.joined)

@@ -233,14 +233,15 @@ def key_rights(run: str, identity: str) -> dict[str, list[str]]:
     An agent X publishes ``beacon/X``, ``tx/X/*`` and ``stats/X`` and holds ``alive/X``; it reads every beacon
     and Stats, the clock, and its own ``flush/X`` and ``rx/X/*``. The launcher publishes the ``clock`` and
     ``stats/launcher`` and holds ``alive/launcher``; it reads every Stats. The broker (the router itself; its
-    login counts where it connects to another router) publishes ``rx``, ``flush`` and ``stats/broker`` and
-    reads ``tx``, beacons and Stats."""
+    login counts where it connects to another router) publishes ``rx``, ``flush`` and ``stats/broker``, holds
+    ``alive/broker`` once it is subscribed, and reads ``tx``, beacons and Stats."""
     key, every = (lambda name, **f: keys.key(name, run=run, **f)), (lambda name, **f: keys.wildcard(name, run=run, **f))
     if identity == LAUNCHER_ID:
         return {"publish": [key("clock"), key("stats", agent=LAUNCHER_ID)],
                 "token": [key("alive", agent=LAUNCHER_ID)], "read": [every("stats")]}
     if identity == BROKER_ID:
-        return {"publish": [every("rx"), every("flush"), key("stats", agent=BROKER_ID)], "token": [],
+        return {"publish": [every("rx"), every("flush"), key("stats", agent=BROKER_ID)],
+                "token": [key("alive", agent=BROKER_ID)],
                 "read": [every("tx"), every("beacon"), every("stats")]}
     return {"publish": [key("beacon", agent=identity), every("tx", src=identity), key("stats", agent=identity)],
             "token": [key("alive", agent=identity)],

@@ -405,10 +405,14 @@ def _agent_step(child: Child) -> str:
 
 
 def _not_ready(launch: Launch, alive: set[str]) -> str:
-    """What the launcher says when agents are not ready: each one and the step it is at."""
+    """What the launcher says when agents are not ready: each one and the step it is at (and the broker, which
+    listens before it has subscribed)."""
     missing = [c for c in launch.resolved.cavs if c not in alive]
-    return "; ".join(f"agent {c} at: {_agent_step(launch.children[c])} (its log: {launch.children[c].log_path})"
-                     for c in missing if c in launch.children)
+    said = [f"agent {c} at: {_agent_step(launch.children[c])} (its log: {launch.children[c].log_path})"
+            for c in missing if c in launch.children]
+    if protocol.BROKER_ID not in alive and (broker := launch.children.get("broker")) is not None:
+        said.insert(0, f"the broker listens but has not said it is subscribed (its log: {broker.log_path})")
+    return "; ".join(said)
 
 
 def _report_launcher_stall(launch: Launch, watch: StallWatch, waited: float,
@@ -672,8 +676,11 @@ def _drive(launch: Launch, progress: bool) -> None:
     launch.bus.watch_alive()
     launch.bus.declare_alive(protocol.LAUNCHER_ID)  # agents on other hosts, or rejoining, stop when it goes
     t_start = time.monotonic()
-    _wait_for(launch, lambda: set(resolved.cavs) <= heard.alive, timeout_s=launch.config.start_timeout_s,
-              what="every agent to report ready (--start-timeout)", on_event=heard.on_event,
+    # The broker's token comes once its subscribers are declared (its router listens before): a clock started
+    # earlier loses the first beacons and Stats.
+    _wait_for(launch, lambda: {*resolved.cavs, protocol.BROKER_ID} <= heard.alive,
+              timeout_s=launch.config.start_timeout_s,
+              what="the broker and every agent to report ready (--start-timeout)", on_event=heard.on_event,
               explain=lambda: _not_ready(launch, heard.alive))
     launch.say(f"every agent is ready ({time.monotonic() - t_start:.0f} s): running {resolved.n_frames} frames, "
                f"{launch.config.clock} clock")

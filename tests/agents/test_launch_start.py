@@ -28,6 +28,15 @@ def test_not_ready_names_each_agent_and_its_last_step(tmp_path):
     assert "493" not in text.replace(str(tmp_path), "")
 
 
+def test_not_ready_names_a_broker_that_listens_but_has_not_subscribed(tmp_path):
+    broker = child(tmp_path, "broker", "x INFO broker: router listening\n")
+    launch = SimpleNamespace(resolved=SimpleNamespace(cavs=("493",)),
+                             children={"broker": broker, "493": child(tmp_path, "493", "x INFO agent 493 step: ready\n")})
+    text = _not_ready(launch, alive={"493"})
+    assert text == f"the broker listens but has not said it is subscribed (its log: {broker.log_path})"
+    assert _not_ready(launch, alive={"493", "broker"}) == ""
+
+
 def test_an_agent_the_fork_server_cannot_start_starts_on_its_own(tmp_path, monkeypatch, caplog):
     def no_server(argv, **kwargs):
         raise OSError("no folder for the server's socket")

@@ -131,6 +131,27 @@ def test_realtime_frame_zero_waits_for_an_agent_that_is_ready_late(runner, tmp_p
     assert "step: ready" in (result.out / "logs" / f"{late}.log").read_text()
 
 
+def test_the_clock_waits_for_a_broker_that_listens_before_it_has_subscribed(runner, tmp_path):
+    """The broker's router listens from zenoh.open on and its subscribers come after: with them 3 s apart, a
+    lone ego ready at once (oracle encoder) had its frame-0 beacon routed to nobody, the broker flushed the frame
+    to no receiver and the ego waited 120 s for that flush (seen once in CI, on a loaded machine)."""
+    (tmp_path / "sitecustomize.py").write_text(textwrap.dedent("""
+        import sys, time
+        if "broker" in sys.argv:
+            import zenoh
+            opened = zenoh.open
+            def slow(config):
+                session = opened(config)
+                time.sleep(3.0)
+                return session
+            zenoh.open = slow
+    """))
+    result = runner.run("--frames", "3", "--cavs", "1", name="slow-broker", env={"PYTHONPATH": str(tmp_path)})
+    assert_ok(result)
+    assert [r["frame"] for r in result.rows()] == [0, 1, 2] and result.summary()["complete"] is True
+    assert "still waiting" not in result.log
+
+
 def test_the_documented_default_runs_the_learned_encoder_and_fusion(runner, shipped_checkpoint_path):
     from vogs_cp.agents.checkpoints import load_checkpoint
 
