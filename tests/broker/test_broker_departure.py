@@ -96,3 +96,17 @@ def test_a_token_back_within_the_grace_cancels_the_departure(broker):
     time.sleep(0.25)
     broker._run_due_timers()
     assert SENDER in broker.scheduler.alive and SENDER not in broker.scheduler.left
+
+
+def test_the_brokers_own_token_is_no_agent_it_waits_for(broker):
+    """The broker holds ``alive/broker`` once it is subscribed (the launcher waits for it) and its own watch of
+    the tokens sees it: it must hold up no frame, and its going at the end is no departure."""
+    _alive(broker, protocol.BROKER_ID, True)
+    assert protocol.BROKER_ID not in broker.scheduler.alive
+    _ego_frame(broker, 0)
+    _sender_frame(broker, 0)
+    assert [f.frame for f in broker.flushes()] == [0]
+    _alive(broker, protocol.BROKER_ID, False)
+    time.sleep(0.25)
+    broker._run_due_timers()
+    assert protocol.BROKER_ID not in broker.scheduler.left and broker.counters["rejected"] == 0
