@@ -1,6 +1,6 @@
 """The vehicle runtime as users run it: the documented default (learned encoder and fusion), the real-time
 clock dropping stale work at its stage instead of drifting, fusing in most frames and waiting for every agent
-before frame 0, and the device flag."""
+(and for the broker's subscriptions) before frame 0, and the device flag."""
 
 from __future__ import annotations
 
