@@ -27,9 +27,9 @@
   ``realtime_5cav``: a generated 5-CAV town (seed 7, the default scenario's image size) under ``--clock
   realtime``: frames with collaboration, packets fused, CPU per frame by role.
 - ``core_sharing``: what a second core adds to this machine's vector work. One fixed workload (``splat``:
-  the compiled splat kernel on 4,800 seeded Gaussians, as ``ego_frame_ms``'s; ``conv``: the image backbone of the encoder's
-  configuration on 4 random camera frames; ``python``: a pure-Python loop, the control) runs in one
-  process alone, then in two processes at once, each on one thread, round robin ``--runs`` times;
+  the compiled splat kernel on 4,800 seeded Gaussians, as ``ego_frame_ms``'s; ``conv``: the image backbone
+  of the encoder's configuration on 4 random camera frames; ``python``: a pure-Python loop, the control)
+  runs in one process alone, then in two processes at once, each on one thread, round robin ``--runs`` times;
   ``value`` is the throughput of the two in units of one process alone (2 x alone / together: 2.0 when the
   two cores are independent, 1.0 when the second adds nothing). A run's ``cpu_ms_per_frame`` counts
   the time a process held a core, not what the core did: where a second busy core slows the first, the
@@ -587,7 +587,8 @@ def _sharing_workload(kind: str) -> Callable[[], object]:
     if kind == "conv":
         from vogs_cp_core.backbone import ImageBackbone
 
-        model, images = ImageBackbone().eval(), torch.rand(4, 3, 144, 192, generator=torch.Generator().manual_seed(0))
+        model = ImageBackbone().eval()
+        images = torch.rand(4, 3, 144, 192, generator=torch.Generator().manual_seed(0))
 
         def conv() -> object:
             with torch.no_grad():
@@ -648,7 +649,8 @@ def core_sharing(args: argparse.Namespace) -> list[dict]:
         rows.append({"metric": "core_sharing", "workload": kind, "value": round(statistics.median(ratios), 3),
                      "min": round(min(ratios), 3), "max": round(max(ratios), 3), "runs": args.runs,
                      "statistic": "median", "unit": "x one process alone",
-                     "ms_alone": round(statistics.median(alone), 2), "ms_two_at_once": round(statistics.median(together), 2),
+                     "ms_alone": round(statistics.median(alone), 2),
+                     "ms_two_at_once": round(statistics.median(together), 2),
                      "threads": 1, "cores": os.cpu_count()})
     return rows
 
@@ -664,7 +666,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--only", help="run only the measurement with this function name")
     parser.add_argument("--n", type=int, default=50, help="packets per scored path (default 50)")
     parser.add_argument("--frames", type=int, default=20, help="frames of the realtime_factor run (default 20)")
-    parser.add_argument("--runs", type=int, default=5, help="runs of the realtime_factor, realtime_clock and core_sharing measurements (default 5)")
+    parser.add_argument("--runs", type=int, default=5,
+                        help="runs of the realtime_factor, realtime_clock and core_sharing measurements (default 5)")
     parser.add_argument("--ckpt", help="realtime_factor: also the default run on this checkpoint's learned models")
     parser.add_argument("--sender", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--sharing-child", help=argparse.SUPPRESS)

@@ -218,9 +218,10 @@ class VehicleAgent:
 
     def _latency_ms(self, frame: int, t_arrival_wall_ns: int) -> float | None:
         return None if self.pacer is None else self.pacer.latency_ms(frame, t_arrival_wall_ns)
+
     def _receiver_view(self) -> protocol.ReceiverView | None:
-        """What a receiver's cameras see (the view policies, protocol.VIEW_POLICIES): the dataset's mounting, read off this CAV's
-        first frame."""
+        """What a receiver's cameras see (the view policies, protocol.VIEW_POLICIES): the dataset's mounting,
+        read off this CAV's first frame."""
         if self.config.selection not in protocol.VIEW_POLICIES:
             return None
         from vogs_cp.scenarios import load_frame

@@ -74,7 +74,8 @@ class Sender:
     comm_range_m: float
     pose_noise: tuple[float, float]  # sigma in m (x, y) and degrees (yaw)
     signer: protocol.Signer | None = None
-    receiver_view: protocol.ReceiverView | None = None  # the receivers' cameras (protocol.VIEW_POLICIES): the same mounting on every CAV
+    # the receivers' cameras (the view policies, protocol.VIEW_POLICIES): the same mounting on every CAV
+    receiver_view: protocol.ReceiverView | None = None
     capture_ns: tuple[int, ...] = ()  # the scenario's capture time of each frame (pacing.capture_time_ns)
     codec_options: dict | None = field(init=False, default=None)  # every option of the codec (tx.jsonl), None: none
 
