@@ -25,7 +25,9 @@
   ``realtime_miou_gap`` (the virtual clock's mean per-frame collaborative mIoU minus the real-time clock's,
   on the frames the real-time run scored; goal <= 1.0), each a median with min and max;
   ``realtime_5cav``: a generated 5-CAV town (seed 7, the default scenario's image size) under ``--clock
-  realtime``: frames with collaboration, packets fused, CPU per frame by role.
+  realtime``: frames with collaboration, packets fused, CPU per frame by role. With ``--ckpt``, the
+  real-time, virtual and 5-CAV runs of that checkpoint join each round and give the same rows again, each
+  row naming its ``checkpoint``.
 - ``core_sharing``: what a second core adds to this machine's vector work. One fixed workload (``splat``:
   the compiled splat kernel on 4,800 seeded Gaussians, as ``ego_frame_ms``'s; ``conv``: the image backbone
   of the encoder's configuration on 4 random camera frames; ``python``: a pure-Python loop, the control)
@@ -458,7 +460,9 @@ def _five_cav_scenario() -> Path:
 
 def realtime_clock(args: argparse.Namespace) -> list[dict]:
     """Round robin, --runs times: the default run under the real-time and the virtual clock, the oracle run
-    (virtual clock: the machine's state, as realtime_factor's oracle row) and the 5-CAV town (real-time)."""
+    (virtual clock: the machine's state, as realtime_factor's oracle row) and the 5-CAV town (real-time).
+    ``--ckpt`` adds the real-time, virtual and 5-CAV runs on that checkpoint's learned models to each round
+    (their rows carry ``checkpoint``), so both sets of rows see the same machine state."""
     import tempfile
 
     from vogs_cp.agents.config import RunConfig
@@ -466,57 +470,68 @@ def realtime_clock(args: argparse.Namespace) -> list[dict]:
     from vogs_cp.agents.records import read_summary
 
     five = _five_cav_scenario()
-    cases = {
-        "realtime": dict(clock=REALTIME),
-        "virtual": dict(clock=VIRTUAL),
-        "oracle": dict(clock=VIRTUAL, encoder="oracle", fusion="zero-shot"),
-        "5cav": dict(clock=REALTIME, data=str(five)),
-    }
+    live = {"realtime": dict(clock=REALTIME), "virtual": dict(clock=VIRTUAL),
+            "5cav": dict(clock=REALTIME, data=str(five))}
+    cases = {**live, "oracle": dict(clock=VIRTUAL, encoder="oracle", fusion="zero-shot")}
+    checkpoints = [None]
+    if args.ckpt:
+        checkpoints.append(args.ckpt)
+        cases.update({f"{name}@ckpt": dict(extra, checkpoint=args.ckpt) for name, extra in live.items()})
     got: dict[str, list[dict]] = {name: [] for name in cases}
     for _ in range(args.runs):
         for name, extra in cases.items():
             with tempfile.TemporaryDirectory(prefix="vogs-bench-") as tmp:
                 out = launch_run(RunConfig(frames=args.frames, out=tmp, rerun="none", **extra))
                 got[name].append({**_collaboration(out), "summary": read_summary(out)})
+    oracle = [g["summary"].realtime_factor for g in got["oracle"]]
+    rows = []
+    for checkpoint in checkpoints:
+        suffix = "" if checkpoint is None else "@ckpt"
+        rows += _live_rows({name: got[name + suffix] for name in live}, args)
+    rows.append({"metric": "realtime_factor", "config": "oracle", **_median_row(oracle), "clock": VIRTUAL,
+                 "encoder": "oracle", "fusion": "zero-shot", "cpu_ms_per_frame": _median_cpu(got["oracle"]),
+                 "note": "the machine's state in this bench run (<= 0.8: its slow state)"})
+    return rows
 
-    def med(values: list[float]) -> dict:
-        return {"value": round(statistics.median(values), 4), "min": round(min(values), 4),
-                "max": round(max(values), 4), "runs": len(values), "statistic": "median"}
 
-    def cpu(name: str) -> dict | None:
-        runs = [g["cpu"] for g in got[name] if g["cpu"]]
-        return {role: round(statistics.median(c[role] for c in runs), 1) for role in runs[0]} if runs else None
+def _median_row(values: list[float]) -> dict:
+    return {"value": round(statistics.median(values), 4), "min": round(min(values), 4),
+            "max": round(max(values), 4), "runs": len(values), "statistic": "median"}
 
+
+def _median_cpu(runs: list[dict]) -> dict | None:
+    cpu = [g["cpu"] for g in runs if g["cpu"]]
+    return {role: round(statistics.median(c[role] for c in cpu), 1) for role in cpu[0]} if cpu else None
+
+
+def _live_rows(got: dict[str, list[dict]], args: argparse.Namespace) -> list[dict]:
+    """realtime_clock's rows of one checkpoint's runs: ``got`` holds its realtime, virtual and 5cav runs."""
     first = got["realtime"][0]["summary"]
-    context = {"encoder": first.encoder, "fusion": first.fusion, "frames": args.frames, "speed": 1.0,
-               "cores": os.cpu_count()}
+    context = {"encoder": first.encoder, "fusion": first.fusion, "checkpoint": first.resolved.get("checkpoint"),
+               "frames": args.frames, "speed": 1.0, "cores": os.cpu_count()}
     gaps = []
     for live, virtual in zip(got["realtime"], got["virtual"]):
         frames = sorted(set(live["miou_by_frame"]) & set(virtual["miou_by_frame"]))
         if frames:
             gaps.append(statistics.mean(virtual["miou_by_frame"][f] for f in frames)
                         - statistics.mean(live["miou_by_frame"][f] for f in frames))
-    oracle = [g["summary"].realtime_factor for g in got["oracle"]]
-    rows = [
-        {"metric": "realtime_frames_with_collaboration", **med([g["with_collaboration"] for g in got["realtime"]]),
-         "unit": "fraction", "goal": 0.9, "clock": REALTIME, "cpu_ms_per_frame": cpu("realtime"), **context},
-        {"metric": "realtime_packets_fused", **med([g["packets_fused"] for g in got["realtime"]]),
+    return [
+        {"metric": "realtime_frames_with_collaboration",
+         **_median_row([g["with_collaboration"] for g in got["realtime"]]), "unit": "fraction", "goal": 0.9,
+         "clock": REALTIME, "cpu_ms_per_frame": _median_cpu(got["realtime"]), **context},
+        {"metric": "realtime_packets_fused", **_median_row([g["packets_fused"] for g in got["realtime"]]),
          "unit": "fraction", "goal": 0.8, "clock": REALTIME, **context},
-        {"metric": "realtime_miou_gap", **(med(gaps) if gaps else {"value": None}), "unit": "mIoU points",
+        {"metric": "realtime_miou_gap", **(_median_row(gaps) if gaps else {"value": None}), "unit": "mIoU points",
          "goal": 1.0, "note": "virtual minus real-time mean per-frame collaborative mIoU, frames both scored",
          **context},
-        {"metric": "realtime_factor", "config": "default-virtual", **med([g["summary"].realtime_factor
-                                                                         for g in got["virtual"]]),
-         "clock": VIRTUAL, "cpu_ms_per_frame": cpu("virtual"), **context},
-        {"metric": "realtime_factor", "config": "oracle", **med(oracle), "clock": VIRTUAL,
-         "encoder": "oracle", "fusion": "zero-shot", "cpu_ms_per_frame": cpu("oracle"),
-         "note": "the machine's state in this bench run (<= 0.8: its slow state)"},
+        {"metric": "realtime_factor", "config": "default-virtual",
+         **_median_row([g["summary"].realtime_factor for g in got["virtual"]]), "clock": VIRTUAL,
+         "cpu_ms_per_frame": _median_cpu(got["virtual"]), **context},
         {"metric": "realtime_5cav", "cavs": 5, "clock": REALTIME,
-         "frames_with_collaboration": med([g["with_collaboration"] for g in got["5cav"]]),
-         "packets_fused": med([g["packets_fused"] for g in got["5cav"]]), "cpu_ms_per_frame": cpu("5cav"),
-         "skipped_frames": got["5cav"][-1]["skipped"], **context},
+         "frames_with_collaboration": _median_row([g["with_collaboration"] for g in got["5cav"]]),
+         "packets_fused": _median_row([g["packets_fused"] for g in got["5cav"]]),
+         "cpu_ms_per_frame": _median_cpu(got["5cav"]), "skipped_frames": got["5cav"][-1]["skipped"], **context},
     ]
-    return rows
 
 
 def _cpu_by_role(per_process: dict[str, float], egos: list[str]) -> dict[str, float]:
@@ -668,7 +683,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=20, help="frames of the realtime_factor run (default 20)")
     parser.add_argument("--runs", type=int, default=5,
                         help="runs of the realtime_factor, realtime_clock and core_sharing measurements (default 5)")
-    parser.add_argument("--ckpt", help="realtime_factor: also the default run on this checkpoint's learned models")
+    parser.add_argument("--ckpt", help="realtime_factor and realtime_clock: also the default runs on this "
+                        "checkpoint's learned models (a path, or a name such as fast)")
     parser.add_argument("--sender", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--sharing-child", help=argparse.SUPPRESS)
     parser.add_argument("--endpoint", help=argparse.SUPPRESS)
