@@ -188,7 +188,8 @@ SETTINGS: tuple[Setting, ...] = (
     Setting("--fusion", "fusion", str, f"fusion at the ego: {', '.join(FUSIONS)}", check=choice(*FUSIONS)),
     Setting("--ckpt", "checkpoint", str,
             "checkpoint of the learned encoder and fusion: a `vogs-cp train` output, or the name of one shipped "
-            "beside the default (`large`: a larger 3-block encoder); default: the shipped one"),
+            "beside the default (`fast`: half the Gaussians, for live runs on few cores; `large`: a larger "
+            "3-block encoder); default: the shipped one"),
     Setting("--codec", "codec", str, f"wire codec: {', '.join(CODECS)}", check=choice(*CODECS)),
     Setting("--precision", "precision", str,
             f"compact's precision preset: {_presets()} (default full; coarse: about 20 %% fewer bytes per "

@@ -220,6 +220,7 @@ def format_summary(summary: RunSummary) -> str:
     if s.skipped_frames:
         lines.append("  frames skipped        " + ", ".join(f"{a} {n}" for a, n in s.skipped_frames.items())
                      + " (behind the wall clock)")
+        lines.append("                        " + _behind_hint(s))
     if len(s.egos) > 1:  # --ego all: each ego's own scores beside the pooled ones above
         lines.append("  per ego                single IoU / mIoU   collaborative IoU / mIoU")
         for ego, part in s.egos.items():
@@ -227,6 +228,15 @@ def format_summary(summary: RunSummary) -> str:
                          f"{pct(part.get('iou'))} / {pct(part.get('miou'))}")
     lines += [f"  warning               {w}" for w in s.warnings]
     return "\n".join(lines)
+
+
+def _behind_hint(s: RunSummary) -> str:
+    """What to try when agents fell behind the wall clock: a lighter model where the run had the learned
+    encoder on another checkpoint than `fast`, a slower clock, more machines."""
+    checkpoint = s.resolved.get("checkpoint")
+    lighter = s.encoder == "learned" and (checkpoint is None or Path(checkpoint).name != "vogs_cp_fast.pt")
+    return (("the cores did not keep up: try --ckpt fast (half the Gaussians, a quarter less CPU), "
+             if lighter else "the cores did not keep up: try ") + "a lower --speed or more hosts (--host-prefix)")
 
 
 def _budget(value) -> str:

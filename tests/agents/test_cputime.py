@@ -86,3 +86,16 @@ def test_the_cpu_line_names_the_machine_and_its_budget() -> None:
     assert _cpu_budget({**epyc, "vector": None, "cores": 4}) == "4 cores of AMD EPYC give 4 x 100 ms per frame"
     cores = os.cpu_count() or 1
     assert _cpu_budget(None) == f"{cores} cores here give {cores} x 100 ms per frame"  # an older summary
+
+
+def test_a_run_behind_the_wall_clock_is_told_what_to_try() -> None:
+    from types import SimpleNamespace
+
+    from vogs_cp.agents.launch.summary import _behind_hint
+
+    shipped = SimpleNamespace(encoder="learned", resolved={"checkpoint": "/site/vogs_cp/agents/weights/vogs_cp.pt"})
+    fast = SimpleNamespace(encoder="learned", resolved={"checkpoint": "/site/vogs_cp/agents/weights/vogs_cp_fast.pt"})
+    oracle = SimpleNamespace(encoder="oracle", resolved={"checkpoint": None})
+    assert _behind_hint(shipped).startswith("the cores did not keep up: try --ckpt fast (half the Gaussians")
+    for summary in (fast, oracle):  # nothing lighter to offer: the clock and the hosts
+        assert _behind_hint(summary) == "the cores did not keep up: try a lower --speed or more hosts (--host-prefix)"
