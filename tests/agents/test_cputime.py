@@ -1,4 +1,5 @@
-"""The launcher's CPU meter: per-process CPU per frame from /proc (Linux)."""
+"""The launcher's CPU meter: per-process CPU per frame from /proc (Linux); the summary's lines that read
+it (the machine's budget, and what to try when the cores fell behind the wall clock)."""
 
 from __future__ import annotations
 
