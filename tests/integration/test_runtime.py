@@ -196,6 +196,19 @@ def test_max_gaussians_really_changes_what_the_learned_encoder_sends_and_ckpt_pi
     assert f"the learned encoder of the shipped checkpoint makes {anchors} Gaussians per frame" in refused.log
 
 
+def test_ckpt_fast_runs_the_shipped_half_size_models_by_name(runner):
+    """`--ckpt fast` resolves to the checkpoint shipped beside the default: its 2,400 Gaussians per frame
+    go through the learned fusion, and the summary names the file."""
+    from vogs_cp.agents.checkpoints import shipped_names
+
+    result = runner.run("--frames", "1", "--ckpt", "fast", name="fast", models=())
+    assert_ok(result)
+    rows = result.rows()
+    assert [(r["n_gaussians_ego"], r["encoder"], r["fusion"]) for r in rows] == [(2400, "learned", "learned")]
+    assert any(e["status"] == "fused" for r in rows for e in r["rx"])
+    assert result.summary()["resolved"]["checkpoint"] == str(shipped_names()["fast"])
+
+
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device (none in this build or machine)")
 def test_encoder_and_fusion_run_on_cuda(runner):
     result = runner.run("--frames", "2", "--device", "cuda", name="cuda", models=())
