@@ -23,6 +23,7 @@ from pathlib import Path
 import torch
 
 from vogs_cp.errors import VogsCpError
+from vogs_cp.protocol.names import VIRTUAL
 from vogs_cp_core.encoder import EncoderConfig, GaussianEncoder
 from vogs_cp_core.fusion import CrossAgentFusion
 
@@ -221,6 +222,44 @@ def resolve_models(encoder: str, fusion: str, checkpoint: str | None = None) -> 
     """(encoder, fusion) with `auto` resolved (``choose_models``)."""
     choice = choose_models(encoder, fusion, checkpoint)
     return choice.encoder, choice.fusion
+
+
+FALLBACK_AUTO = "fast"  # what --fallback auto falls back on, with the learned encoder on the shipped default
+
+
+def choose_fallback(fallback: str, *, clock: str, models: ModelChoice, checkpoint: str | None) -> str | None:
+    """The checkpoint (absolute path) an agent encodes with while its own work misses its deadlines under the
+    real-time clock (``--fallback``; agents/runtime/shedding.py), or None. None under the virtual clock (no
+    deadlines: the run stays deterministic), without the learned encoder, and for `auto` with a ``checkpoint``
+    other than the shipped default (nothing is known lighter than it); `auto` with the default is `fast`. A
+    given one must hold the encoder (and the fusion where the run's is learned) and take the same images as the
+    run's checkpoint; else an error, raised before any process starts."""
+    if fallback == "none" or clock == VIRTUAL:
+        return None
+    if models.encoder != "learned":
+        if fallback == "auto":
+            return None
+        raise CheckpointError(f"--fallback {fallback}: the run's encoder is {models.encoder}; a fallback checkpoint "
+                              "is the learned encoder's")
+    if fallback == "auto":
+        if checkpoint is not None and checkpoint_path(checkpoint).resolve() != (shipped_checkpoint() or Path()).resolve():
+            return None
+        if FALLBACK_AUTO not in shipped_names():
+            return None
+        fallback = FALLBACK_AUTO
+    try:
+        ckpt, own = read_checkpoint(fallback), read_checkpoint(checkpoint)
+    except CheckpointError as exc:
+        raise CheckpointError(f"--fallback: {exc}") from None
+    if "encoder" not in ckpt or (models.fusion == "learned" and "fusion" not in ckpt):
+        raise CheckpointError(f"--fallback {fallback}: holds no {'encoder' if 'encoder' not in ckpt else 'fusion'} "
+                              "module; the fallback replaces the run's learned models")
+    size, own_size = (tuple(c["encoder_config"]["image_size"]) for c in (ckpt, own))
+    if size != own_size:
+        raise CheckpointError(f"--fallback {fallback}: its encoder takes {size[0]}x{size[1]} images, the run's "
+                              f"{own_size[0]}x{own_size[1]}; a frame is read once, at one size")
+    path = str(checkpoint_path(fallback).resolve())
+    return None if path == models.checkpoint else path
 
 
 def resolve_device(name: str) -> str:

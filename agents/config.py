@@ -86,6 +86,7 @@ class RunConfig:
     pose_noise: tuple[float, float] = (0.0, 0.0)  # sigma in m (x, y) and degrees (yaw)
     latency_compensation: bool = False
     shedding: bool = True  # real-time clock: a sender whose packets keep coming late takes 1 frame in k
+    fallback: str = "auto"  # real-time clock: the checkpoint an agent that falls behind encodes with (agents/checkpoints.py)
     strict: bool = False  # stop at the first unreadable dataset file instead of leaving out what needs it
     sign: bool = True  # Ed25519 signatures on every message (--no-sign: off; the router's login stays)
     login: bool = True  # the router admits only the run's fresh Zenoh login (--no-login: anyone who reaches it)
@@ -222,6 +223,11 @@ SETTINGS: tuple[Setting, ...] = (
             "seconds the launcher waits for every agent to report ready (loading models, compiling kernels; "
             "default 300); the error names each agent that was not and the step it was at",
             check=bounded(low=0, strict=True, what=" (s)")),
+    Setting("--fallback", "fallback", str,
+            "real-time clock: the checkpoint an agent encodes with (an ego: and fuses with) while its own work keeps "
+            "missing its deadline, before a sender skips frames; it goes back once in time: auto (`fast` when the "
+            "run has the learned encoder on the shipped default checkpoint; default), none, or a checkpoint as "
+            "--ckpt takes (docs/RUNTIME.md)"),
     Setting("--pose-noise", "pose_noise", named(parse_pose_noise, "--pose-noise"),
             "pose noise sigmas 'M:DEG' (or 'M,DEG') on x, y and yaw", check=_check_pose_noise),
     _BROKER["seed"],
@@ -258,7 +264,7 @@ HELP_GROUPS: dict[str, tuple[str, ...]] = {
     "communication": ("codec", "precision", "budget", "selection", "comm_range_m", "pose_noise",
                       "latency_compensation"),
     "channel": ("channel", "rate_bps", "latency_ms", "jitter_ms", "loss", "range_m", "queue_age_ms", "shared_medium"),
-    "clock": ("clock", "speed", "deadline_ms", "start_grace_s", "start_timeout_s", "shedding", "seed"),
+    "clock": ("clock", "speed", "deadline_ms", "start_grace_s", "start_timeout_s", "shedding", "fallback", "seed"),
     "outputs": ("out", "rerun"),
     "network and security": ("zenoh_config", "sign", "login", "listen", "connect", "host_prefix"),
 }

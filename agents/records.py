@@ -160,8 +160,9 @@ class FrameRow(_Record):
     score_wall_ms: float
     start_lag_wall_ms: float  # wall time from the frame's capture to the ego starting it (real-time clock; else 0)
     reason: str | None = None  # why skipped
+    fallback: bool | None = None  # True: the ego's own Gaussians and its fusion were the fallback checkpoint's
 
-    _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ("reason",)
+    _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ("reason", "fallback")
 
     def __post_init__(self) -> None:
         if self.status not in FRAME_STATUSES:
@@ -204,8 +205,9 @@ class TxRecord(_Record):
     start_lag_wall_ms: float = 0.0  # wall time from the frame's capture to the sender starting it (real-time clock)
     reason: str | None = None  # why skipped
     codec_options: dict | None = None  # compact's options, every one (its precision preset's bits included)
+    fallback: bool | None = None  # True: its Gaussians came from the fallback checkpoint (--fallback)
 
-    _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ("reason", "codec_options")
+    _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ("reason", "codec_options", "fallback")
 
     def __post_init__(self) -> None:
         if self.status not in TX_STATUSES:
@@ -327,7 +329,7 @@ class RunSummary(Accumulated):
     """The whole run (``summary.json``): its configuration, versions, and scores accumulated over all egos."""
 
     _OMIT_WHEN_NONE: ClassVar[tuple[str, ...]] = ("cpu_ms_per_frame", "machine", "skipped_inputs",
-                                                  "rejoined_agents")  # older
+                                                  "rejoined_agents", "fallback_frames")  # older
     # summaries lack them
 
     run_id: str
@@ -361,6 +363,8 @@ class RunSummary(Accumulated):
     skipped_inputs: list[dict[str, Any]] | None = None
     # agents restarted mid-run (``vogs-cp agent --rejoin``), each with the frame it took the run up from: {agent, frame}
     rejoined_agents: list[dict[str, Any]] | None = None
+    # real-time clock: agent -> frames it encoded with the fallback checkpoint (--fallback; None: no fallback)
+    fallback_frames: dict[str, int] | None = None
 
 
 # --------------------------------------------------------------------------------------------- files

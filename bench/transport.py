@@ -25,9 +25,11 @@
   ``realtime_miou_gap`` (the virtual clock's mean per-frame collaborative mIoU minus the real-time clock's,
   on the frames the real-time run scored; goal <= 1.0), each a median with min and max;
   ``realtime_5cav``: a generated 5-CAV town (seed 7, the default scenario's image size) under ``--clock
-  realtime``: frames with collaboration, packets fused, CPU per frame by role. With ``--ckpt``, the
-  real-time, virtual and 5-CAV runs of that checkpoint join each round and give the same rows again, each
-  row naming its ``checkpoint``.
+  realtime``: frames with collaboration, packets fused, CPU per frame by role. The real-time runs are the
+  default's (``--fallback auto``: an agent that falls behind encodes with ``fast``; ``fallback_share`` is
+  the share of frames each role encoded so), then again with ``--fallback none`` (rows with ``fallback``
+  null), in the same round. With ``--ckpt``, the real-time, virtual and 5-CAV runs of that checkpoint join
+  each round and give the same rows again, each row naming its ``checkpoint``.
 - ``core_sharing``: what a second core adds to this machine's vector work. One fixed workload (``splat``:
   the compiled splat kernel on 4,800 seeded Gaussians, as ``ego_frame_ms``'s; ``conv``: the image backbone
   of the encoder's configuration on 4 random camera frames; ``python``: a pure-Python loop, the control)
@@ -443,7 +445,19 @@ def _collaboration(out: Path) -> dict:
             "packets_fused": fused / max(1, expected),
             "miou_by_frame": {r.frame: r.miou for r in rows if r.status == "scored" and r.miou is not None},
             "cpu": _cpu_by_role(summary.cpu_ms_per_frame, summary.resolved["egos"]) if summary.cpu_ms_per_frame
-            else None, "skipped": dict(summary.skipped_frames), "realtime_factor": summary.realtime_factor}
+            else None, "skipped": dict(summary.skipped_frames), "realtime_factor": summary.realtime_factor,
+            "fallback_share": _fallback_share(summary)}
+
+
+def _fallback_share(summary) -> dict[str, float] | None:
+    """Of the frames of a run: the share each role's agents encoded with the fallback checkpoint (an ego's
+    own Gaussians, a sender's sent ones; the mean over the agents of the role); None without a fallback."""
+    if summary.fallback_frames is None:
+        return None
+    egos = summary.resolved["egos"]
+    shares = {a: summary.fallback_frames.get(a, 0) / max(1, summary.frames) for a in summary.resolved["cavs"]}
+    senders = [v for a, v in shares.items() if a not in egos]
+    return {"egos": statistics.mean(shares[a] for a in egos), "senders": statistics.mean(senders) if senders else 0.0}
 
 
 def _five_cav_scenario() -> Path:
@@ -460,9 +474,11 @@ def _five_cav_scenario() -> Path:
 
 def realtime_clock(args: argparse.Namespace) -> list[dict]:
     """Round robin, --runs times: the default run under the real-time and the virtual clock, the oracle run
-    (virtual clock: the machine's state, as realtime_factor's oracle row) and the 5-CAV town (real-time).
-    ``--ckpt`` adds the real-time, virtual and 5-CAV runs on that checkpoint's learned models to each round
-    (their rows carry ``checkpoint``), so both sets of rows see the same machine state."""
+    (virtual clock: the machine's state, as realtime_factor's oracle row) and the 5-CAV town (real-time); the
+    real-time runs again with ``--fallback none`` (rows with ``fallback`` null: every frame on the default
+    checkpoint, as before the fallback). ``--ckpt`` adds the real-time, virtual and 5-CAV runs on that
+    checkpoint's learned models to each round (their rows carry ``checkpoint``), so every set of rows sees the
+    same machine state."""
     import tempfile
 
     from vogs_cp.agents.config import RunConfig
@@ -472,11 +488,13 @@ def realtime_clock(args: argparse.Namespace) -> list[dict]:
     five = _five_cav_scenario()
     live = {"realtime": dict(clock=REALTIME), "virtual": dict(clock=VIRTUAL),
             "5cav": dict(clock=REALTIME, data=str(five))}
-    cases = {**live, "oracle": dict(clock=VIRTUAL, encoder="oracle", fusion="zero-shot")}
-    checkpoints = [None]
+    variants = {"": {}, "@no-fallback": dict(fallback="none")}  # suffix -> settings of its real-time runs
     if args.ckpt:
-        checkpoints.append(args.ckpt)
-        cases.update({f"{name}@ckpt": dict(extra, checkpoint=args.ckpt) for name, extra in live.items()})
+        variants["@ckpt"] = dict(checkpoint=args.ckpt)
+    cases = {**live, "oracle": dict(clock=VIRTUAL, encoder="oracle", fusion="zero-shot")}
+    for suffix, extra in list(variants.items())[1:]:
+        cases.update({name + suffix: dict(base, **extra) for name, base in live.items()
+                      if base["clock"] == REALTIME or "checkpoint" in extra})
     got: dict[str, list[dict]] = {name: [] for name in cases}
     for _ in range(args.runs):
         for name, extra in cases.items():
@@ -485,9 +503,10 @@ def realtime_clock(args: argparse.Namespace) -> list[dict]:
                 got[name].append({**_collaboration(out), "summary": read_summary(out)})
     oracle = [g["summary"].realtime_factor for g in got["oracle"]]
     rows = []
-    for checkpoint in checkpoints:
-        suffix = "" if checkpoint is None else "@ckpt"
-        rows += _live_rows({name: got[name + suffix] for name in live}, args)
+    for suffix in variants:
+        own_virtual = "virtual" + suffix in got
+        rows += _live_rows({name: got[name + suffix if name + suffix in got else name] for name in live}, args,
+                           virtual_row=own_virtual)
     rows.append({"metric": "realtime_factor", "config": "oracle", **_median_row(oracle), "clock": VIRTUAL,
                  "encoder": "oracle", "fusion": "zero-shot", "cpu_ms_per_frame": _median_cpu(got["oracle"]),
                  "note": "the machine's state in this bench run (<= 0.8: its slow state)"})
@@ -504,21 +523,24 @@ def _median_cpu(runs: list[dict]) -> dict | None:
     return {role: round(statistics.median(c[role] for c in cpu), 1) for role in cpu[0]} if cpu else None
 
 
-def _live_rows(got: dict[str, list[dict]], args: argparse.Namespace) -> list[dict]:
-    """realtime_clock's rows of one checkpoint's runs: ``got`` holds its realtime, virtual and 5cav runs."""
+def _live_rows(got: dict[str, list[dict]], args: argparse.Namespace, *, virtual_row: bool = True) -> list[dict]:
+    """realtime_clock's rows of one set of runs: ``got`` holds its realtime, virtual and 5cav runs (the virtual
+    runs' own row only with ``virtual_row``: a set that shares another's virtual runs has none)."""
     first = got["realtime"][0]["summary"]
     context = {"encoder": first.encoder, "fusion": first.fusion, "checkpoint": first.resolved.get("checkpoint"),
-               "frames": args.frames, "speed": 1.0, "cores": os.cpu_count()}
+               "fallback": first.resolved.get("fallback"), "frames": args.frames, "speed": 1.0,
+               "cores": os.cpu_count()}
     gaps = []
     for live, virtual in zip(got["realtime"], got["virtual"]):
         frames = sorted(set(live["miou_by_frame"]) & set(virtual["miou_by_frame"]))
         if frames:
             gaps.append(statistics.mean(virtual["miou_by_frame"][f] for f in frames)
                         - statistics.mean(live["miou_by_frame"][f] for f in frames))
-    return [
+    rows = [
         {"metric": "realtime_frames_with_collaboration",
          **_median_row([g["with_collaboration"] for g in got["realtime"]]), "unit": "fraction", "goal": 0.9,
-         "clock": REALTIME, "cpu_ms_per_frame": _median_cpu(got["realtime"]), **context},
+         "clock": REALTIME, "cpu_ms_per_frame": _median_cpu(got["realtime"]),
+         "fallback_share": _median_share(got["realtime"]), **context},
         {"metric": "realtime_packets_fused", **_median_row([g["packets_fused"] for g in got["realtime"]]),
          "unit": "fraction", "goal": 0.8, "clock": REALTIME, **context},
         {"metric": "realtime_miou_gap", **(_median_row(gaps) if gaps else {"value": None}), "unit": "mIoU points",
@@ -526,12 +548,21 @@ def _live_rows(got: dict[str, list[dict]], args: argparse.Namespace) -> list[dic
          **context},
         {"metric": "realtime_factor", "config": "default-virtual",
          **_median_row([g["summary"].realtime_factor for g in got["virtual"]]), "clock": VIRTUAL,
-         "cpu_ms_per_frame": _median_cpu(got["virtual"]), **context},
+         "cpu_ms_per_frame": _median_cpu(got["virtual"]),
+         **context, "fallback": got["virtual"][0]["summary"].resolved.get("fallback")},  # none: no deadlines
         {"metric": "realtime_5cav", "cavs": 5, "clock": REALTIME,
          "frames_with_collaboration": _median_row([g["with_collaboration"] for g in got["5cav"]]),
          "packets_fused": _median_row([g["packets_fused"] for g in got["5cav"]]),
-         "cpu_ms_per_frame": _median_cpu(got["5cav"]), "skipped_frames": got["5cav"][-1]["skipped"], **context},
+         "cpu_ms_per_frame": _median_cpu(got["5cav"]), "skipped_frames": got["5cav"][-1]["skipped"],
+         "fallback_share": _median_share(got["5cav"]), **context},
     ]
+    return [r for r in rows if virtual_row or r.get("config") != "default-virtual"]
+
+
+def _median_share(runs: list[dict]) -> dict[str, float] | None:
+    """The median over runs of each role's share of frames on the fallback (``_fallback_share``)."""
+    shares = [g["fallback_share"] for g in runs if g["fallback_share"] is not None]
+    return {role: round(statistics.median(s[role] for s in shares), 3) for role in shares[0]} if shares else None
 
 
 def _cpu_by_role(per_process: dict[str, float], egos: list[str]) -> dict[str, float]:

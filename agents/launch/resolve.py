@@ -6,7 +6,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
-from vogs_cp.agents.checkpoints import choose_models, resolve_device
+from vogs_cp.agents.checkpoints import choose_fallback, choose_models, resolve_device
 from vogs_cp.agents.config import ConfigError, RunConfig
 from vogs_cp.protocol.names import MAX_AGENTS
 
@@ -26,6 +26,7 @@ class ResolvedRun:
     checkpoint: str | None = None  # the learned models' file, absolute (None: no learned model runs)
     warnings: tuple[str, ...] = ()  # what the resolution fell back on or clamped (the terminal and summary say it)
     capture_ns: tuple[int, ...] = ()  # simulated capture time of each frame (the scenario's: a gap spans its time)
+    fallback: str | None = None  # real-time clock: the checkpoint an agent that falls behind encodes with (absolute)
 
 
 def resolve_run(config: RunConfig, *, say: Callable[[str], None] | None = None) -> ResolvedRun:
@@ -34,6 +35,7 @@ def resolve_run(config: RunConfig, *, say: Callable[[str], None] | None = None) 
     from vogs_cp.scenarios import default_scenario, open_dataset
 
     models = choose_models(config.encoder, config.fusion, config.checkpoint)
+    fallback = choose_fallback(config.fallback, clock=config.clock, models=models, checkpoint=config.checkpoint)
     if models.anchors is not None and config.max_gaussians is not None and config.max_gaussians > models.anchors:
         raise ConfigError(f"--max-gaussians {config.max_gaussians}: the learned encoder of {models.checkpoint_name()} "
                           f"makes {models.anchors} Gaussians per frame; give at most {models.anchors} (the most opaque "
@@ -79,7 +81,7 @@ def resolve_run(config: RunConfig, *, say: Callable[[str], None] | None = None) 
         warnings.append(f"only one CAV ({cavs[0]}) takes part: nobody to collaborate with, so collaborative equals single")
     return ResolvedRun(str(root), scenario.name, scenario.split, cavs, egos, n_frames, default_data, models.encoder,
                        models.fusion, device, models.checkpoint, tuple(warnings),
-                       tuple(scenario.t_capture_ns(i) for i in range(n_frames)))
+                       tuple(scenario.t_capture_ns(i) for i in range(n_frames)), fallback)
 
 
 def _id_order(cav: str) -> tuple[int, int | str]:

@@ -119,9 +119,15 @@ def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s
     for row in rows:
         if row.status == FrameStatus.SKIPPED:
             skipped.setdefault(row.ego, set()).add(row.frame)
+    fallback: dict[str, set[int]] = {}
+    for row in rows:
+        if row.fallback:
+            fallback.setdefault(row.ego, set()).add(row.frame)
     for tx in read_tx(out):
         if tx.status == "skipped":
             skipped.setdefault(tx.sender, set()).add(tx.frame)
+        elif tx.fallback:
+            fallback.setdefault(tx.sender, set()).add(tx.frame)
     return RunSummary(
         **RunSummary.fields_of(scores, scores_single, totals),
         run_id=run_id, config=config.to_json(), resolved=_resolved_json(resolved, config), versions=versions(),
@@ -136,6 +142,7 @@ def build_summary(out: Path, *, config: RunConfig, resolved: ResolvedRun, wall_s
         realtime_factor=round(_simulated_s(rows, n_frames) / frames_wall_s, 4) if frames_wall_s else None,
         cpu_ms_per_frame=cpu_ms_per_frame, machine=machine(),
         skipped_inputs=skipped_inputs_by_file(read_skipped_inputs(out)),
+        fallback_frames=None if resolved.fallback is None else {a: len(f) for a, f in sorted(fallback.items())},
     )
 
 
@@ -152,7 +159,7 @@ def _resolved_json(resolved: ResolvedRun, config: RunConfig) -> dict:
             "cavs": list(resolved.cavs), "egos": list(resolved.egos), "frames": resolved.n_frames,
             "default_data": resolved.default_data, "encoder": resolved.encoder, "fusion": resolved.fusion,
             "device": resolved.device, "checkpoint": resolved.checkpoint,
-            "checkpoint_sha256": file_sha256(resolved.checkpoint)}
+            "checkpoint_sha256": file_sha256(resolved.checkpoint), "fallback": resolved.fallback}
 
 
 def _cpu_budget(m: dict | None) -> str:
@@ -217,6 +224,9 @@ def format_summary(summary: RunSummary) -> str:
     if s.skipped_inputs:
         lines.append(f"  unreadable inputs     {len(s.skipped_inputs)} file(s), first: {s.skipped_inputs[0]['file']}: "
                      f"{s.skipped_inputs[0]['reason']} (summary.json's skipped_inputs lists them)")
+    if s.fallback_frames:
+        lines.append("  fallback frames       " + ", ".join(f"{a} {n}" for a, n in s.fallback_frames.items())
+                     + f" (encoded with {_fallback_name(s)} while the agent fell behind; --fallback none: never)")
     if s.skipped_frames:
         lines.append("  frames skipped        " + ", ".join(f"{a} {n}" for a, n in s.skipped_frames.items())
                      + " (behind the wall clock)")
@@ -228,6 +238,13 @@ def format_summary(summary: RunSummary) -> str:
                          f"{pct(part.get('iou'))} / {pct(part.get('miou'))}")
     lines += [f"  warning               {w}" for w in s.warnings]
     return "\n".join(lines)
+
+
+def _fallback_name(s: RunSummary) -> str:
+    """The fallback checkpoint as --ckpt names it: 'fast' for the one shipped so, else its path."""
+    path = Path(s.resolved.get("fallback") or "")
+    shipped = path.parent.name == "weights" and path.stem.startswith("vogs_cp_")
+    return path.stem.removeprefix("vogs_cp_") if shipped else str(path)
 
 
 def _behind_hint(s: RunSummary) -> str:

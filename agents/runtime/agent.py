@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from vogs_cp import protocol
-from vogs_cp.agents.checkpoints import resolve_device, resolve_models
+from vogs_cp.agents.checkpoints import choose_fallback, choose_models, resolve_device
 from vogs_cp.agents.config import RunConfig
 from vogs_cp.agents.recording import parse_rerun_spec
 from vogs_cp.agents.records import (
@@ -41,7 +41,7 @@ from vogs_cp.agents.runtime.models import make_encoder, make_fusion
 from vogs_cp.agents.runtime.pacing import REALTIME, VIRTUAL, FramePacer
 from vogs_cp.agents.runtime.sender import Sender, beacon_pose
 from vogs_cp.agents.runtime.session import SESSION_LOST_EXIT, Bus, SessionLost
-from vogs_cp.agents.runtime.shedding import LoadShedder
+from vogs_cp.agents.runtime.shedding import MAX_STRIDE, LoadShedder
 from vogs_cp.agents.runtime.stall import StallWatch, report_stall
 from vogs_cp.broker.zenoh_config import ZenohConfigError, wait_until_listening
 from vogs_cp.errors import VogsCpError
@@ -83,7 +83,7 @@ class _LiveState:
     unsent: set = None  # encoded frames not packaged yet
     start_lag_ms: dict = None  # frame -> wall ms from its capture to the worker starting it
     announced: int = -1  # an ego that sends to nobody: the newest frame whose sender Stats went out at capture
-    shedder: LoadShedder | None = None  # a sender (not an ego): its stride while its packets come late
+    shedder: LoadShedder | None = None  # its load level: a sender's stride and fallback, an ego's fallback
 
     def __post_init__(self) -> None:
         self.encoded, self.unsent, self.start_lag_ms = {}, set(), {}
@@ -144,18 +144,15 @@ class VehicleAgent:
                            ahead=INBOX_AHEAD[config.clock])
         self.signer = signer
         self._step("loading the models")
-        encoder_name, fusion_name = resolve_models(config.encoder, config.fusion, config.checkpoint)
-        device = resolve_device(config.device)
-        self.encoder = make_encoder(encoder_name, self.scenario, grid=self.grid, max_gaussians=config.max_gaussians,
-                                    device=device, checkpoint=config.checkpoint)
+        is_ego = self.cav in setup.egos
+        fusion, fallback_fusion = self._load_models(with_fusion=is_ego)
         self.sender = Sender(self.cav, self.grid, config.codec_spec, config.selection, config.seed,
                              config.comm_range_m, config.pose_noise, signer, receiver_view=self._receiver_view(),
                              capture_ns=self._capture_ns())
-        is_ego = self.cav in setup.egos
         self.allowances = AllowanceBook(config.budget if is_ego else None)
-        fusion = make_fusion(fusion_name, device=device, checkpoint=config.checkpoint) if is_ego else None
         self.closer = EgoFrameCloser(self.cav, self.grid, fusion, self.encoder.name, config.deadline_ms,
-                                     config.latency_compensation, config.comm_range_m) if is_ego else None
+                                     config.latency_compensation, config.comm_range_m,
+                                     fallback_fusion) if is_ego else None
         self.viz = None
         if parse_rerun_spec(setup.rerun).mode != "none":  # rerun only for a recording: its import takes 0.5 s of
             from vogs_cp.agents.runtime.scene import open_scene_logger  # CPU and starts 3 threads
@@ -166,9 +163,11 @@ class VehicleAgent:
         # A sender refines only the anchors its receivers' ROIs can get (agents/runtime/encoding.py).
         staged = self.closer is None and getattr(self.encoder, "staged", False)
         self.anchors = self.encoder.anchors() if staged else None
+        self.fallback_anchors = self.fallback_encoder.anchors() if staged and self.fallback_encoder else None
         self.encoding = EncodeAhead(load=self._load_frame, encoder=self.encoder,
                                     sums=self.closer.sums if self.closer else None, name=self.cav, staged=staged,
-                                    nice=EGO_NICE[0] if self.closer is not None and config.clock != VIRTUAL else 0)
+                                    nice=EGO_NICE[0] if self.closer is not None and config.clock != VIRTUAL else 0,
+                                    fallback=self.fallback_encoder)
         self.beaconed: dict[int, torch.Tensor] = {}  # frames whose beacon went out early -> the pose claimed
         self.closed_pose: torch.Tensor | None = None  # the ego's pose in its last closed frame
         self.current = -1  # the frame in work
@@ -180,6 +179,27 @@ class VehicleAgent:
         self._allowance_lock = threading.Lock()  # real-time clock: the beacon thread grants, the loop books
         self._beacon_error: BaseException | None = None
         self._live: _LiveState | None = None  # the real-time pipeline's state, once _run_live starts
+
+    def _load_models(self, *, with_fusion: bool):
+        """The encoder and, under the real-time clock, the fallback checkpoint's (--fallback: what this agent
+        encodes with while it falls behind) -> (the fusion, the fallback's fusion), with_fusion (an ego) only."""
+        config = self.config
+        models = choose_models(config.encoder, config.fusion, config.checkpoint)
+        device = resolve_device(config.device)
+        self.fallback = choose_fallback(config.fallback, clock=config.clock, models=models,
+                                        checkpoint=config.checkpoint)
+
+        def encoder(checkpoint: str | None):
+            return make_encoder(models.encoder, self.scenario, grid=self.grid, max_gaussians=config.max_gaussians,
+                                device=device, checkpoint=checkpoint)
+
+        self.encoder = encoder(config.checkpoint)
+        self.fallback_encoder = None if self.fallback is None else encoder(self.fallback)
+        if not with_fusion:
+            return None, None
+        fusion = make_fusion(models.fusion, device=device, checkpoint=config.checkpoint)
+        return fusion, None if self.fallback is None else make_fusion(models.fusion, device=device,
+                                                                       checkpoint=self.fallback)
 
     def _capture_ns(self) -> tuple[int, ...]:
         """The simulated capture time of each frame of the run: the scenario's (a gap spans its time)."""
@@ -246,6 +266,9 @@ class VehicleAgent:
         # Compiled kernels load before the agent says it is alive, so the run's clock leaves them out.
         self._step("warming up the encoder (compiled kernels, one blank frame)")
         self.encoder.warm_up()
+        if self.fallback_encoder is not None:
+            self._step("warming up the fallback encoder (--fallback)")
+            self.fallback_encoder.warm_up()
         self._step("warming up the codec and signatures")
         self.sender.warm_up()
         if self.closer is not None:
@@ -440,7 +463,8 @@ class VehicleAgent:
                        timeout_s=BEACON_WAIT_S, what=f"beacons of frame {index}", fatal=False)
         if isinstance(own, PendingFrame):
             beacons = [b for r in receivers if (b := self.inbox.beacons.get((r, index))) is not None]
-            own = self.encoding.finish(own, self.sender.needed_anchors(pose, beacons, *self.anchors))
+            anchors = self.fallback_anchors if own.fallback else self.anchors
+            own = self.encoding.finish(own, self.sender.needed_anchors(pose, beacons, *anchors))
         # n_gaussians: those this vehicle made this frame (a staged sender's: of the anchors refined)
         counters: dict[str, float] = {"encode_wall_ms": own.encode_wall_ms, "n_gaussians": len(own.gaussians)}
         for receiver in receivers:
@@ -449,7 +473,8 @@ class VehicleAgent:
             if outgoing is None:
                 continue
             self.bus.put("tx", outgoing.data, src=self.cav, dst=outgoing.receiver)
-            append_line(self.out / TX_FILE, replace(outgoing.record, start_lag_wall_ms=round(start_lag_ms, 3)))
+            append_line(self.out / TX_FILE, replace(outgoing.record, start_lag_wall_ms=round(start_lag_ms, 3),
+                                                    fallback=own.fallback or None))
             counters[f"bytes_to/{receiver}"] = outgoing.record.bytes
             self.sent_packets += 1
             self.sent_bytes += outgoing.record.bytes
@@ -588,10 +613,8 @@ class VehicleAgent:
         beacons.start()
         if self.closer is not None:
             lower_priority(EGO_NICE[1])
-        senders = sorted(p for p in self.setup.peers if p not in self.setup.egos)
         self._live = _LiveState(next_encode=first, next_close=first if self.closer is not None else n,
-                                announced=first - 1,
-                                shedder=LoadShedder(phase=senders.index(self.cav)) if self.cav in senders and self.config.shedding else None)
+                                announced=first - 1, shedder=self._shedder())
         live = self._live
         try:
             while True:
@@ -686,6 +709,18 @@ class VehicleAgent:
             live.announced += 1
             self._put_stats(live.announced, "sender", {"announced_at_capture": 1.0})
 
+    def _shedder(self) -> LoadShedder | None:
+        """This agent's load levels under the real-time clock (agents/runtime/shedding.py): a sender's fallback
+        (--fallback) then strides (--no-shedding: none), an ego's fallback alone; None when it has neither."""
+        fallback = self.fallback is not None
+        if self.closer is not None:
+            return LoadShedder(fallback=True, max_stride=1) if fallback else None
+        senders = sorted(p for p in self.setup.peers if p not in self.setup.egos)
+        if self.cav not in senders or not (fallback or self.config.shedding):
+            return None
+        return LoadShedder(phase=senders.index(self.cav), fallback=fallback,
+                           max_stride=MAX_STRIDE if self.config.shedding else 1)
+
     def _live_encode_stage(self, n: int) -> None:
         live, now = self._live, time.time_ns()
         if live.in_work is not None and self.encoding.done(live.in_work):
@@ -698,6 +733,9 @@ class VehicleAgent:
             else:
                 live.encoded[index] = (cav_frame, own)
                 live.unsent.add(index)
+                if self.closer is not None and live.shedder is not None:  # an ego: late when its own Gaussians are
+                    live.shedder.record(done_ms=(now - self.pacer.wall_ns(index)) / 1e6 * self.pacer.speed,
+                                        deadline_ms=self.config.deadline_ms)
         if self._sends_to_nobody():
             # an ego that sends to nobody encodes no frame it has already closed
             for index in range(live.next_encode, min(live.next_close, n)):
@@ -723,7 +761,7 @@ class VehicleAgent:
             live.next_encode = newest + 1
             return
         live.start_lag_ms[newest] = (now - self.pacer.wall_ns(newest)) / 1e6
-        self.encoding.start(newest)
+        self.encoding.start(newest, fallback=live.shedder is not None and live.shedder.on_fallback)
         live.in_work, live.next_encode = newest, newest + 1
 
     def _live_send_stage(self) -> None:
@@ -761,7 +799,7 @@ class VehicleAgent:
         """A sender's frame left the package stage (sent or dropped there) at ``now_ns``: its shedder learns
         how long after the capture that was, in simulated ms."""
         shedder = self._live.shedder
-        if shedder is not None:
+        if shedder is not None and self.closer is None:  # an ego's level follows its own Gaussians instead
             shedder.record(done_ms=(now_ns - self.pacer.wall_ns(index)) / 1e6 * self.pacer.speed,
                            deadline_ms=self.config.deadline_ms)
 

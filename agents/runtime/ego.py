@@ -36,6 +36,7 @@ class OwnFrame:
     encode_wall_ms: float = 0.0
     own_splat_wall_ms: float = 0.0
     vision_only: bool = False  # the Gaussians came from the cameras alone
+    fallback: bool = False  # made by the fallback encoder (--fallback): the fallback's fusion fuses them
 
 
 @dataclass(frozen=True)
@@ -107,6 +108,7 @@ class EgoFrameCloser:
     deadline_ms: float = 100.0
     latency_compensation: bool = False
     comm_range_m: float = COMM_RANGE_M
+    fallback_fusion: Fusion | None = None  # the fallback checkpoint's, for own Gaussians it made (--fallback)
     collab: OccupancyMetric = field(default_factory=OccupancyMetric)
     single: OccupancyMetric = field(default_factory=OccupancyMetric)
     ego_gt: OccupancyMetric = field(default_factory=OccupancyMetric)
@@ -125,7 +127,8 @@ class EgoFrameCloser:
         self.fusion.warm_up()
         own, received = warm_up_sets(self.grid)
         with torch.no_grad():
-            self._labels(OwnFrame(own, empty_weight=1.0, radius_sigmas=3.0), self.fusion(own, [received]))
+            for fusion in (self.fusion, self.fallback_fusion) if self.fallback_fusion is not None else (self.fusion,):
+                self._labels(OwnFrame(own, empty_weight=1.0, radius_sigmas=3.0), fusion(own, [received]))
 
     def sums(self, gaussians: Gaussians, radius_sigmas: float) -> torch.Tensor:
         """The additive splat sums [X, Y, Z, NUM_CLASSES] of a set (no empty Gaussian). close() needs those of the
@@ -146,7 +149,8 @@ class EgoFrameCloser:
         decode_ms = (time.perf_counter() - tic) * 1e3
 
         tic = time.perf_counter()
-        fusion = self.fusion(own.gaussians, received)
+        fuse = self.fallback_fusion if own.fallback and self.fallback_fusion is not None else self.fusion
+        fusion = fuse(own.gaussians, received)
         fused = fusion.gaussians
         fuse_ms = (time.perf_counter() - tic) * 1e3
 
@@ -170,7 +174,7 @@ class EgoFrameCloser:
             iou=iou, miou=miou, iou_single=iou_s, miou_single=miou_s, iou_ego_gt=iou_e, miou_ego_gt=miou_e,
             encode_wall_ms=round(own.encode_wall_ms, 3), own_splat_wall_ms=round(own.own_splat_wall_ms, 3),
             decode_wall_ms=decode_ms, fuse_wall_ms=fuse_ms, splat_wall_ms=splat_ms, score_wall_ms=score_ms,
-            start_lag_wall_ms=round(start_lag_wall_ms, 3),
+            start_lag_wall_ms=round(start_lag_wall_ms, 3), fallback=own.fallback or None,
         )
         self.rows.append(row)
         return row

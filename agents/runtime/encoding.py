@@ -10,6 +10,9 @@ features ahead; once its receivers' beacons say where their ROIs are, ``finish``
 that can reach one of them (``Sender.needed_anchors``), on the caller's thread. The packets are those
 of the whole set: a Gaussian outside every ROI is culled anyway. In the default scenario a sender's
 receivers' ROIs reach 22 to 89 % of its anchors as the vehicles close in.
+
+Under the real-time clock an agent may hold a second, lighter encoder (``--fallback``): each frame is
+queued with the one to encode it with, and what it made says which (``OwnFrame.fallback``).
 """
 
 from __future__ import annotations
@@ -49,26 +52,30 @@ class PendingFrame:
 
     features: object  # the encoder's features(frame)
     features_wall_ms: float
+    fallback: bool = False  # made by the fallback encoder (its finish refines them)
 
 
 class EncodeAhead:
     def __init__(self, *, load: Callable[[int], object], encoder,
                  sums: Callable[[Gaussians, float], torch.Tensor] | None, name: str, staged: bool = False,
-                 nice: int = 0) -> None:
+                 nice: int = 0, fallback=None) -> None:
         """load: frame index -> the dataset frame (scenarios.CavFrame); sums: the ego's own-splat function;
         staged: compute the features only (the encoder's ``features``), ``finish`` does the rest; nice: how
-        much to lower the worker thread's priority (``lower_priority``)."""
-        if staged and (sums is not None or not getattr(encoder, "staged", False)):
-            raise ValueError("EncodeAhead: staged encoding needs a staged encoder and no own-splat sums")
+        much to lower the worker thread's priority (``lower_priority``); fallback: the lighter encoder a frame
+        may be queued with (``start``)."""
+        if staged and (sums is not None or not all(getattr(e, "staged", False) for e in (encoder, fallback)
+                                                   if e is not None)):
+            raise ValueError("EncodeAhead: staged encoding needs staged encoders and no own-splat sums")
         self._load, self._encoder, self._sums, self.staged = load, encoder, sums, staged
+        self._fallback = fallback
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=f"encode-{name}",
                                         initializer=lower_priority, initargs=(nice,))
         self._futures: dict[int, Future] = {}
 
-    def start(self, frame: int) -> None:
-        """Queue ``frame`` (once)."""
+    def start(self, frame: int, *, fallback: bool = False) -> None:
+        """Queue ``frame`` (once), to be encoded by the fallback encoder if ``fallback`` (and there is one)."""
         if frame not in self._futures:
-            self._futures[frame] = self._pool.submit(self._encode, frame)
+            self._futures[frame] = self._pool.submit(self._encode, frame, fallback and self._fallback is not None)
 
     def done(self, frame: int) -> bool:
         """Whether ``frame`` was queued and its encoding is finished (the result waits in ``result``)."""
@@ -88,18 +95,19 @@ class EncodeAhead:
     def finish(self, pending: PendingFrame, select: torch.Tensor) -> OwnFrame:
         """A staged frame's Gaussians of the selected anchors (bool [P]), on this thread."""
         tic = time.perf_counter()
-        encoded = self._encoder.finish(pending.features, select)
+        encoded = (self._fallback if pending.fallback else self._encoder).finish(pending.features, select)
         encode_ms = pending.features_wall_ms + (time.perf_counter() - tic) * 1e3
         return OwnFrame(encoded.gaussians, encoded.empty_weight, encoded.radius_sigmas, None, encode_ms, 0.0,
-                        encoded.vision_only)
+                        encoded.vision_only, pending.fallback)
 
-    def _encode(self, frame: int) -> tuple[object, OwnFrame | PendingFrame]:
+    def _encode(self, frame: int, fallback: bool) -> tuple[object, OwnFrame | PendingFrame]:
         cav_frame = self._load(frame)
+        encoder = self._fallback if fallback else self._encoder
         tic = time.perf_counter()
         if self.staged:
-            features = self._encoder.features(cav_frame)
-            return cav_frame, PendingFrame(features, (time.perf_counter() - tic) * 1e3)
-        encoded = self._encoder.encode(cav_frame)
+            features = encoder.features(cav_frame)
+            return cav_frame, PendingFrame(features, (time.perf_counter() - tic) * 1e3, fallback)
+        encoded = encoder.encode(cav_frame)
         encode_ms = (time.perf_counter() - tic) * 1e3
         sums, sums_ms = None, 0.0
         if self._sums is not None:
@@ -107,7 +115,7 @@ class EncodeAhead:
             sums = self._sums(encoded.gaussians, encoded.radius_sigmas)
             sums_ms = (time.perf_counter() - tic) * 1e3
         own = OwnFrame(encoded.gaussians, encoded.empty_weight, encoded.radius_sigmas, sums, encode_ms, sums_ms,
-                       encoded.vision_only)
+                       encoded.vision_only, fallback)
         return cav_frame, own
 
     def discard(self, frames) -> None:

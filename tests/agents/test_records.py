@@ -62,12 +62,14 @@ def every_entry_kind() -> list[RxEntry]:
 def test_a_row_with_every_field_and_entry_kind_round_trips_through_frames_jsonl(tmp_path):
     skipped = FrameRow.skipped(frame=2, t_capture_ns=2, ego="641", timestamp="000002", reason="behind",
                                encoder="learned", fusion="learned", vision_only=True, start_lag_wall_ms=12.5)
-    rows = [row(0, every_entry_kind(), rx_bytes=1500), row(1, [entry("1", PacketStatus.LOST, reason=None)]), skipped]
+    rows = [row(0, every_entry_kind(), rx_bytes=1500), row(1, [entry("1", PacketStatus.LOST, reason=None)]), skipped,
+            row(3, fallback=True)]
     for r in rows:
         append_line(tmp_path / records.FRAMES_FILE, r)
     assert read_rows(tmp_path) == rows
     line = json.loads((tmp_path / records.FRAMES_FILE).read_text().splitlines()[0])
-    assert set(line) == {f.name for f in fields(FrameRow)} - {"reason"}  # reason only where skipped
+    assert set(line) == {f.name for f in fields(FrameRow)} - {"reason", "fallback"}  # reason only where skipped,
+    # fallback only where the fallback checkpoint made the frame
     # optional entry fields appear only where they apply
     assert [sorted(e) for e in line["rx"]][0] == ["bytes", "latency_ms", "n_gaussians", "sender", "status"]
     assert line["rx"][2]["reason"] == "signature" and line["rx"][4]["distance_m"] == 81.25
@@ -76,7 +78,8 @@ def test_a_row_with_every_field_and_entry_kind_round_trips_through_frames_jsonl(
 
 def test_tx_part_and_summary_round_trip(tmp_path):
     tx = [TxRecord("941", "493", 3, 7, 155_944, 1620, 4000, "f32", start_lag_wall_ms=3.5),
-          TxRecord("941", "493", 4, None, 0, 0, 0, "f32", status="skipped", reason="behind")]
+          TxRecord("941", "493", 4, None, 0, 0, 0, "f32", status="skipped", reason="behind"),
+          TxRecord("941", "493", 5, 5, 80_000, 800, 2000, "f32", fallback=True)]
     for t in tx:
         append_line(tmp_path / records.TX_FILE, t)
     assert read_tx(tmp_path) == tx

@@ -154,6 +154,29 @@ def test_ckpt_takes_the_name_of_a_checkpoint_shipped_beside_the_default(tmp_path
         load_checkpoint("huge")
 
 
+def test_fallback_auto_is_fast_under_the_realtime_clock_with_the_default_checkpoint_alone(tmp_path) -> None:
+    from vogs_cp.agents.checkpoints import choose_fallback, choose_models
+
+    default = choose_models("auto", "auto")
+    fast = str(checkpoints.shipped_names()["fast"].resolve())
+    assert choose_fallback("auto", clock="realtime", models=default, checkpoint=None) == fast
+    assert choose_fallback("auto", clock="virtual", models=default, checkpoint=None) is None  # no deadline there
+    assert choose_fallback("none", clock="realtime", models=default, checkpoint=None) is None
+    on_fast = choose_models("auto", "auto", "fast")
+    assert choose_fallback("auto", clock="realtime", models=on_fast, checkpoint="fast") is None  # nothing lighter
+    assert choose_fallback("fast", clock="realtime", models=on_fast, checkpoint="fast") is None  # itself: nothing to do
+    oracle = choose_models("oracle", "zero-shot")
+    assert choose_fallback("auto", clock="realtime", models=oracle, checkpoint=None) is None
+    with pytest.raises(CheckpointError, match="--fallback fast: the run's encoder is oracle"):
+        choose_fallback("fast", clock="realtime", models=oracle, checkpoint=None)
+    save_checkpoint(small := tmp_path / "small.pt", _checkpoint())  # another image size than the default's
+    w, h = SMALL.image_size
+    with pytest.raises(CheckpointError, match=rf"--fallback {small}: its encoder takes {w}x{h} images, the run's 192x144"):
+        choose_fallback(str(small), clock="realtime", models=default, checkpoint=None)
+    with pytest.raises(CheckpointError, match="--fallback: .*absent.pt: no such checkpoint file"):
+        choose_fallback(str(tmp_path / "absent.pt"), clock="realtime", models=default, checkpoint=None)
+
+
 @pytest.mark.parametrize("name", sorted(checkpoints.shipped_names()))
 def test_every_checkpoint_shipped_by_name_loads_its_models(name) -> None:
     ckpt = load_checkpoint(name)

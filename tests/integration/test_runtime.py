@@ -90,6 +90,29 @@ def test_realtime_clock_fuses_packets_in_most_frames(runner):
     assert summary["dropped_by_reason"] == {}, summary["dropped_by_process"]
 
 
+def test_an_agent_that_falls_behind_encodes_with_the_fallback_and_its_rows_say_so(runner):
+    """The default models at three times real time (a 30 Hz clock that two cores do not carry): the ego's own
+    Gaussians are done after their deadline, so it steps to the fallback (`fast`, --fallback auto); each row
+    made with it says so and holds the fallback's 2,400 Gaussians, the others the default's 4,800, and the
+    summary counts the frames (counts and statuses only)."""
+    result = runner.run("--frames", "20", "--clock", "realtime", "--speed", "3", name="fallback", models=())
+    assert_ok(result)
+    rows, summary = result.rows(), result.summary()
+    ego = summary["resolved"]["egos"][0]
+    assert summary["resolved"]["fallback"].endswith("vogs_cp_fast.pt")
+    scored = [r for r in rows if r["status"] == "scored"]
+    on = [r for r in scored if r.get("fallback")]
+    assert on, [(r["status"], r.get("reason")) for r in rows]
+    assert {r["n_gaussians_ego"] for r in on} == {2400}
+    assert {r["n_gaussians_ego"] for r in scored if not r.get("fallback")} <= {4800}
+    sent: dict[str, set[int]] = {}
+    for t in result.tx():
+        if t.get("fallback"):
+            assert t["status"] == "sent", t
+            sent.setdefault(t["sender"], set()).add(t["frame"])
+    assert summary["fallback_frames"] == {**{s: len(f) for s, f in sent.items()}, ego: len(on)}
+
+
 def late_start_hook(folder, *, delay_s: float = 0.0, until=None):
     """A sitecustomize.py that holds one agent (VOGS_CP_TEST_SLOW_CAV) back before it warms up: ``delay_s``, then
     until the file ``until`` exists, if given."""
