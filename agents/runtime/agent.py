@@ -570,6 +570,7 @@ class VehicleAgent:
         row = self.closer.close(
             frame=index, timestamp=timestamp, t_capture_ns=self.pacer.t_capture_ns(index), ego_pose=pose, own=own,
             arrivals=arrivals, gt_collab=gt_collab, gt_ego=gt_ego, start_lag_wall_ms=start_lag_ms,
+            between=None if self._live is None else (lambda: self._live_encode_stage(len(self.timestamps))),
         )
         if flush is None:  # real-time clock, closed at the deadline: what arrived is what was used
             used = (PacketStatus.FUSED, PacketStatus.LATE, PacketStatus.REJECTED)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -138,8 +139,11 @@ class EgoFrameCloser:
 
     def close(self, *, frame: int, timestamp: str, t_capture_ns: int, ego_pose: torch.Tensor, own: OwnFrame,
               arrivals: Arrivals, gt_collab: torch.Tensor, gt_ego: torch.Tensor,
-              start_lag_wall_ms: float = 0.0) -> FrameRow:
-        """One frame's row. ego_pose: [4, 4] the ego's own (possibly noisy) world pose; gt_*: uint8 [X, Y, Z]."""
+              start_lag_wall_ms: float = 0.0, between: Callable[[], None] | None = None) -> FrameRow:
+        """One frame's row. ego_pose: [4, 4] the ego's own (possibly noisy) world pose; gt_*: uint8 [X, Y, Z];
+        between: called after the fusion and after the splat (the real-time clock's encode stage: a frame
+        captured meanwhile goes to the encoder worker then, not once the whole close is done)."""
+        between = between or (lambda: None)
         tic = time.perf_counter()
         rx, by_sender = self._classify(frame, ego_pose, arrivals)
         held_now = self._take_held(frame, ego_pose)
@@ -153,10 +157,12 @@ class EgoFrameCloser:
         fusion = fuse(own.gaussians, received)
         fused = fusion.gaussians
         fuse_ms = (time.perf_counter() - tic) * 1e3
+        between()
 
         tic = time.perf_counter()
         labels_single, labels_fused = self._labels(own, fusion)
         splat_ms = (time.perf_counter() - tic) * 1e3
+        between()
         self.last_received, self.last_fused, self.last_labels = by_sender, fused, labels_fused
 
         tic = time.perf_counter()
