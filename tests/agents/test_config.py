@@ -100,9 +100,12 @@ def test_argv_round_trip():
 
 def test_deadlines_and_start_settings_are_flags_and_run_file_keys(tmp_path):
     path = tmp_path / "live.toml"
-    path.write_text('[run]\nclock = "realtime"\ndeadline_ms = 150.0\nstart_grace_s = 2.5\nstart_timeout_s = 60\n')
+    path.write_text('[run]\nclock = "realtime"\ndeadline_ms = 150.0\nstart_grace_s = 2.5\nstart_timeout_s = 60\n'
+                    'fallback = "none"\n')
     config = parse(["--config", str(path), "--start-timeout", "90"])
     assert (config.deadline_ms, config.start_grace_s, config.start_timeout_s) == (150.0, 2.5, 90.0)
+    assert config.fallback == "none" and parse(["--fallback", "fast"]).fallback == "fast"
+    assert parse([]).fallback == "auto"
     assert parse(config_to_argv(config)) == config  # they travel to the agents
     for argv, flag in ((["--start-grace", "-1"], "--start-grace"), (["--start-timeout", "0"], "--start-timeout"),
                        (["--deadline", "0"], "--deadline")):
