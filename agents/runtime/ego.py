@@ -128,7 +128,7 @@ class EgoFrameCloser:
         self.fusion.warm_up()
         own, received = warm_up_sets(self.grid)
         with torch.no_grad():
-            for fusion in (self.fusion, self.fallback_fusion) if self.fallback_fusion is not None else (self.fusion,):
+            for fusion in filter(None, (self.fusion, self.fallback_fusion)):
                 self._labels(OwnFrame(own, empty_weight=1.0, radius_sigmas=3.0), fusion(own, [received]))
 
     def sums(self, gaussians: Gaussians, radius_sigmas: float) -> torch.Tensor:
