@@ -34,13 +34,14 @@ def closer(**kw) -> EgoFrameCloser:
     return EgoFrameCloser(ego="0", grid=GRID, fusion=Fusion("zero-shot"), **kw)
 
 
-def close(c, *, frame=0, own=None, packets=(), outcomes=(), peers=None, pose=None, gt=None, rejected=None):
+def close(c, *, frame=0, own=None, packets=(), outcomes=(), peers=None, pose=None, gt=None, rejected=None,
+          fallback=False, between=None):
     gt = torch.full(GRID.shape, 13, dtype=torch.uint8) if gt is None else gt
-    own = OwnFrame(blob(-2.0, 1) if own is None else own, empty_weight=0.4, radius_sigmas=3.0)
+    own = OwnFrame(blob(-2.0, 1) if own is None else own, empty_weight=0.4, radius_sigmas=3.0, fallback=fallback)
     return c.close(frame=frame, timestamp=f"{frame:06d}", t_capture_ns=frame * 100_000_000,
                    ego_pose=torch.eye(4, dtype=torch.float64) if pose is None else pose, own=own,
                    arrivals=Arrivals(list(packets), list(outcomes), peers or {}, rejected=rejected or {}),
-                   gt_collab=gt, gt_ego=gt)
+                   gt_collab=gt, gt_ego=gt, between=between)
 
 
 def test_statuses_and_bytes_follow_the_outcomes():
@@ -169,3 +170,15 @@ def test_the_warm_up_sets_meet_within_the_fusion_radius_and_stay_in_the_grid():
     lo, hi = torch.tensor(grid.range_min), torch.tensor(grid.range_max)
     for g in (own, received):
         assert bool(((g.means >= lo) & (g.means <= hi)).all())
+
+
+def test_own_gaussians_of_the_fallback_are_fused_by_the_fallbacks_fusion_and_the_row_says_so():
+    """The run's fusion stacks, the fallback's (here `single`) keeps the own set alone: which one fused a
+    frame follows its own Gaussians' ``fallback``; the close lets its caller work after fusing and splatting."""
+    data = packet("1", 0, blob(2.0, 8))
+    kw = dict(packets=[arrived("1", 0, data)], outcomes=[protocol.LinkOutcome("1", 0, len(data), "delivered", "", 0.0)])
+    c, calls = closer(fallback_fusion=Fusion("single")), []
+    run = close(c, **kw, between=lambda: calls.append(1))
+    assert run.n_gaussians_fused == run.n_gaussians_ego + 4 and run.fallback is None and len(calls) == 2
+    fell_back = close(c, frame=1, **kw, fallback=True)
+    assert fell_back.n_gaussians_fused == fell_back.n_gaussians_ego and fell_back.fallback is True

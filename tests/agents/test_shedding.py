@@ -5,13 +5,14 @@ from vogs_cp.agents.runtime.shedding import MAX_STRIDE, LoadShedder
 DEADLINE = 100.0
 
 
-def _feed(shedder: LoadShedder, late_at, frames: int) -> list[int]:
-    """Run ``frames`` encoded frames; ``late_at(stride, i)`` says whether frame i at that stride is late."""
-    strides = []
+def _feed(shedder: LoadShedder, late_at, frames: int, *, by: str = "stride") -> list[int]:
+    """Run ``frames`` encoded frames; ``late_at(value, i)`` says whether frame i is late at that value of
+    ``by`` (the shedder's ``stride`` or ``level``) -> that value after each frame."""
+    values = []
     for i in range(frames):
-        shedder.record(done_ms=150.0 if late_at(shedder.stride, i) else 60.0, deadline_ms=DEADLINE)
-        strides.append(shedder.stride)
-    return strides
+        shedder.record(done_ms=150.0 if late_at(getattr(shedder, by), i) else 60.0, deadline_ms=DEADLINE)
+        values.append(getattr(shedder, by))
+    return values
 
 
 def test_a_sender_in_time_keeps_every_frame():
@@ -51,26 +52,17 @@ def test_the_shed_reason_names_the_encode_stage_and_the_stride():
     assert LoadShedder(stride=3).reason().startswith("encode: shed (this sender takes 1 frame in 3")
 
 
-def _feed_levels(shedder: LoadShedder, late_at, frames: int) -> list[int]:
-    """As ``_feed``, by level: ``late_at(level, i)``."""
-    levels = []
-    for i in range(frames):
-        shedder.record(done_ms=150.0 if late_at(shedder.level, i) else 60.0, deadline_ms=DEADLINE)
-        levels.append(shedder.level)
-    return levels
-
-
 def test_a_late_sender_with_a_fallback_steps_to_it_before_skipping_any_frame():
     """Late on its own checkpoint, in time on the fallback: every frame taken, on the fallback."""
     shedder = LoadShedder(fallback=True)
-    levels = _feed_levels(shedder, lambda level, i: level == 0, 60)
+    levels = _feed(shedder, lambda level, i: level == 0, 60, by="level")
     assert max(levels) == 1 and levels.count(1) > 40  # settles on the fallback, tries its own now and then
     assert shedder.stride == 1 and shedder.on_fallback and all(shedder.takes(f) for f in range(8))
 
 
 def test_a_sender_late_on_its_fallback_too_then_sheds_frames_on_it():
     shedder = LoadShedder(fallback=True)
-    _feed_levels(shedder, lambda level, i: level < 2, 8)
+    _feed(shedder, lambda level, i: level < 2, 8, by="level")
     assert shedder.on_fallback and shedder.stride == 2
     assert shedder.max_level == MAX_STRIDE  # the fallback's step comes on top of the strides
 
@@ -78,7 +70,7 @@ def test_a_sender_late_on_its_fallback_too_then_sheds_frames_on_it():
 def test_a_fallback_ego_never_sheds_and_comes_back_once_in_time():
     """An ego (max_stride 1) has two levels: its checkpoint and the fallback; it never skips by choice."""
     ego = LoadShedder(fallback=True, max_stride=1)
-    assert set(_feed_levels(ego, lambda level, i: True, 30)) == {0, 1}
+    assert set(_feed(ego, lambda level, i: True, 30, by="level")) == {0, 1}
     assert ego.stride == 1 and ego.on_fallback
-    assert _feed_levels(ego, lambda level, i: False, 20)[-1] == 0
+    assert _feed(ego, lambda level, i: False, 20, by="level")[-1] == 0
     assert not ego.on_fallback
